@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from protocol.errors import StudyError
 from protocol.study import load_study_text, parse_study
@@ -39,6 +40,36 @@ def cmd_protocol_preview(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_protocol_schema(args: argparse.Namespace) -> int:
+    from protocol.messages import json_schema
+
+    print(json.dumps(json_schema(), indent=2, sort_keys=True))
+    return 0
+
+
+def _settings(args: argparse.Namespace):
+    from server.settings import Settings
+
+    overrides = {}
+    if getattr(args, "data_dir", None):
+        overrides["data_dir"] = args.data_dir
+    if getattr(args, "time_scale", None):
+        overrides["time_scale"] = args.time_scale
+    return Settings(**overrides)
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from server.app import create_app
+
+    settings = _settings(args)
+    config = uvicorn.Config(create_app(settings), host=args.host, port=args.port,
+                            ws_max_size=8 * 1024 * 1024, log_level=args.log_level)
+    uvicorn.Server(config).run()
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sean-together", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -63,6 +94,18 @@ def build_parser() -> argparse.ArgumentParser:
                          help="wall seconds each simulated answer takes")
     preview.add_argument("--json", action="store_true", help="one JSON object per line")
     preview.set_defaults(func=cmd_protocol_preview)
+    schema = proto.add_parser("schema", help="print the wire protocol's JSON Schema")
+    schema.set_defaults(func=cmd_protocol_schema)
+
+    serve = sub.add_parser("serve", help="run the server (settings: SEAN_TOGETHER_* variables)")
+    serve.add_argument("--host", default="127.0.0.1")
+    serve.add_argument("--port", type=int, default=8000)
+    serve.add_argument("--data-dir", type=Path, default=None,
+                       help="database and recordings (default: ./data)")
+    serve.add_argument("--time-scale", type=float, default=None,
+                       help="demos and tests only: run the clock K times faster")
+    serve.add_argument("--log-level", default="info")
+    serve.set_defaults(func=cmd_serve)
     return parser
 
 
@@ -71,6 +114,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.func(args)
+    except BrokenPipeError:  # e.g. piped into `head`
+        return 0
     except StudyError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

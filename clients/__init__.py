@@ -1,0 +1,1 @@
+"""Clients of the sean-together server that are written in Python (the simulator)."""

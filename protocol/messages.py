@@ -1,0 +1,389 @@
+"""The wire protocol: every websocket message, one tagged union per direction.
+
+Depends on pydantic alone. The JSON Schema (`sean-together protocol schema`, docs/wire-schema.json)
+is generated from these models; docs/wire-protocol.md describes order and error codes for client
+authors. Times are integer nanoseconds; a client's times are on its own clock (`t`, `tapped_at`),
+the server's on the server's reference clock.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from typing import Annotated, Any, Literal, Union
+
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
+
+from protocol.features import FACIAL_FEATURES
+
+PROTOCOL_VERSION = 1
+MAX_MESSAGE_BYTES = 2 * 1024 * 1024  # larger messages get `message_too_large`; the socket lives on
+MAX_FRAMES_PER_MESSAGE = 2000
+
+
+class Role(StrEnum):
+    WORLD = "world"  # SEAN via the Unity bridge, the simulator, or a robot adapter
+    PHONE = "phone"  # the pedestrian's survey page
+    CONSOLE = "console"  # the experimenter's console
+
+
+class ErrorCode(StrEnum):
+    MALFORMED_JSON = "malformed_json"
+    INVALID_MESSAGE = "invalid_message"
+    UNKNOWN_TYPE = "unknown_type"
+    HELLO_REQUIRED = "hello_required"
+    UNSUPPORTED_VERSION = "unsupported_version"
+    NOT_ALLOWED_FOR_ROLE = "not_allowed_for_role"
+    MESSAGE_TOO_LARGE = "message_too_large"
+    STREAM_NOT_ANNOUNCED = "stream_not_announced"
+    INVALID_FRAME = "invalid_frame"
+    RATING_OUT_OF_RANGE = "rating_out_of_range"
+    BAD_RATINGS = "bad_ratings"
+    PROMPT_NOT_OPEN = "prompt_not_open"
+    STALE_TASK = "stale_task"
+    NOT_ALLOWED_NOW = "not_allowed_now"
+    SESSION_NOT_RUNNING = "session_not_running"
+    INTERNAL = "internal"
+
+
+# Websocket close codes (4000-4999 are the application's).
+CLOSE_UNAUTHENTICATED = 4401  # missing, malformed or forged token
+CLOSE_FORBIDDEN = 4403  # a valid token that does not grant this role or session
+CLOSE_HELLO_TIMEOUT = 4408  # no hello within the time limit
+CLOSE_REPLACED = 4409  # another connection took this client's place
+
+
+class _Msg(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class Pose(_Msg):
+    x: float
+    y: float
+    yaw: float = 0.0
+
+
+# ------------------------------------------------------------------------- sensor stream payloads
+
+
+class StreamKind(StrEnum):
+    ROBOT_POSE = "robot_pose"
+    PARTICIPANT_POSE = "participant_pose"
+    PEDESTRIANS = "pedestrians"
+    GAZE = "gaze"
+    FACE = "face"
+    OCCUPANCY = "occupancy"
+    GOAL = "goal"
+
+
+class RobotPoseData(_Msg):
+    """The robot's base in the map frame: metres, radians (counter-clockwise from +x)."""
+
+    x: float
+    y: float
+    yaw: float
+
+
+class ParticipantPoseData(_Msg):
+    """The participant (the follower) in the map frame; `yaw` is the body, `head_yaw` the head."""
+
+    x: float
+    y: float
+    yaw: float
+    head_yaw: float | None = None
+
+
+class Agent(_Msg):
+    id: str
+    x: float
+    y: float
+    yaw: float
+
+
+class PedestriansData(_Msg):
+    """Every other pedestrian the world knows about, in the map frame."""
+
+    agents: list[Agent]
+
+
+class GazeData(_Msg):
+    """The participant's combined gaze direction in the map frame (yaw) and its pitch, radians."""
+
+    yaw: float
+    pitch: float = 0.0
+    valid: bool = True
+
+
+class FaceData(_Msg):
+    """The 73 facial features in the order of protocol.features.FACIAL_FEATURES."""
+
+    values: list[float] = Field(min_length=len(FACIAL_FEATURES), max_length=len(FACIAL_FEATURES))
+    eye_valid: bool = True
+    lip_valid: bool = True
+
+
+class OccupancyData(_Msg):
+    """An occupancy grid as in nav_msgs/OccupancyGrid: row-major from `origin`, cells 0 (free)
+    to 100 (occupied), -1 unknown."""
+
+    resolution: float = Field(gt=0, description="Metres per cell.")
+    width: int = Field(gt=0)
+    height: int = Field(gt=0)
+    origin: Pose
+    data: list[int]
+
+
+class GoalData(_Msg):
+    """The current task's destination, map frame."""
+
+    x: float
+    y: float
+
+
+STREAM_DATA: dict[StreamKind, type[_Msg]] = {
+    StreamKind.ROBOT_POSE: RobotPoseData,
+    StreamKind.PARTICIPANT_POSE: ParticipantPoseData,
+    StreamKind.PEDESTRIANS: PedestriansData,
+    StreamKind.GAZE: GazeData,
+    StreamKind.FACE: FaceData,
+    StreamKind.OCCUPANCY: OccupancyData,
+    StreamKind.GOAL: GoalData,
+}
+
+# ---------------------------------------------------------------------------- client to server
+
+
+class Hello(_Msg):
+    type: Literal["hello"] = "hello"
+    version: int = Field(description="The protocol version the client speaks.")
+    role: Role
+    token: str
+    client: str = Field(default="", description="Client name and version, for logs.")
+
+
+class StreamInfo(_Msg):
+    name: str = Field(pattern=r"^[a-z][a-z0-9_]{0,47}$")
+    kind: StreamKind
+    rate_hz: float | None = Field(default=None, gt=0, description="Nominal rate, if any.")
+
+
+class Announce(_Msg):
+    """Declares the streams the world will send; frames of other streams are refused."""
+
+    type: Literal["announce"] = "announce"
+    streams: list[StreamInfo] = Field(min_length=1)
+
+
+class Frame(_Msg):
+    stream: str
+    seq: int = Field(ge=0, description="Per-stream sequence number, +1 per frame.")
+    t: int = Field(description="Capture time on the client's clock (ns).")
+    data: dict[str, Any]
+
+
+class Frames(_Msg):
+    type: Literal["frames"] = "frames"
+    frames: list[Frame] = Field(min_length=1, max_length=MAX_FRAMES_PER_MESSAGE)
+
+
+class GoalReachedMsg(_Msg):
+    type: Literal["goal_reached"] = "goal_reached"
+    task_index: int
+    t: int = Field(description="Client clock (ns).")
+
+
+class AnswerMsg(_Msg):
+    type: Literal["answer"] = "answer"
+    prompt_id: str
+    ratings: dict[str, int] = Field(description="A rating 1-5 for every question of the prompt.")
+    tapped_at: int = Field(description="When the participant submitted, client clock (ns).")
+
+
+class Ping(_Msg):
+    type: Literal["ping"] = "ping"
+    id: int
+    t0: int = Field(description="Client clock when sent (ns).")
+
+
+class ClockReport(_Msg):
+    """The client's current estimate: server_time = client_time + offset."""
+
+    type: Literal["clock"] = "clock"
+    offset: int
+    rtt: int = Field(ge=0)
+    drift_ppm: float = 0.0
+
+
+ClientMessage = Annotated[
+    Union[Hello, Announce, Frames, GoalReachedMsg, AnswerMsg, Ping, ClockReport],
+    Field(discriminator="type"),
+]
+CLIENT_MESSAGE: TypeAdapter[ClientMessage] = TypeAdapter(ClientMessage)
+
+# Which client messages each role may send (after hello).
+ALLOWED: dict[Role, frozenset[str]] = {
+    Role.WORLD: frozenset({"announce", "frames", "goal_reached", "answer", "ping", "clock"}),
+    Role.PHONE: frozenset({"answer", "ping", "clock"}),
+    Role.CONSOLE: frozenset({"ping"}),
+}
+
+# ---------------------------------------------------------------------------- server to client
+
+
+class QuestionMsg(_Msg):
+    id: str
+    text: str
+    anchors: list[str]
+
+
+class PromptMsg(_Msg):
+    """What a participant's client shows: never which behaviours the robot switched between."""
+
+    id: str
+    task_index: int
+    phase: Literal["before", "after"]
+    questions: list[QuestionMsg]
+    opened_at: int
+
+
+class SessionState(_Msg):
+    session_id: str
+    mode: Literal["vr", "real"]
+    phase: str
+    task_index: int
+    task_count: int
+    task_name: str | None = None
+    behaviour: str | None = Field(default=None, description="Only for the world and console.")
+    active: int = Field(description="Session active time (ns) at `at`.")
+    at: int = Field(description="Server time of this state (ns).")
+    prompt: PromptMsg | None = None
+    prompts_answered: int = 0
+    ended_reason: str | None = None
+
+
+class Welcome(_Msg):
+    type: Literal["welcome"] = "welcome"
+    version: int = PROTOCOL_VERSION
+    role: Role
+    session_id: str
+    participant_id: str | None = None
+    time_scale: float = Field(description="Server clock speed: 1 in a study, >1 in demos/tests.")
+    server_time: int
+    state: SessionState
+
+
+class StateMsg(_Msg):
+    type: Literal["state"] = "state"
+    state: SessionState
+
+
+class TaskStartedMsg(_Msg):
+    type: Literal["task_started"] = "task_started"
+    task_index: int
+    name: str
+    start: Pose
+    goal: Pose
+
+
+class BehaviourMsg(_Msg):
+    type: Literal["behaviour"] = "behaviour"
+    task_index: int
+    behaviour: str
+    previous: str | None
+    t: int = Field(description="Task active time of the switch (ns).")
+
+
+class PauseMsg(_Msg):
+    """Stop: freeze the simulation, or stop the robot and show the red light."""
+
+    type: Literal["pause"] = "pause"
+    reason: Literal["prompt", "experimenter"]
+    prompt: PromptMsg | None = Field(default=None, description="Present when this client answers.")
+    due: int
+
+
+class PromptOpen(_Msg):
+    type: Literal["prompt"] = "prompt"
+    prompt: PromptMsg
+
+
+class PromptClosedMsg(_Msg):
+    type: Literal["prompt_closed"] = "prompt_closed"
+    prompt_id: str
+    outcome: Literal["answered", "skipped", "timed_out", "missed"]
+
+
+class ResumeMsg(_Msg):
+    type: Literal["resume"] = "resume"
+
+
+class TaskEndedMsg(_Msg):
+    type: Literal["task_ended"] = "task_ended"
+    task_index: int
+    reason: str
+
+
+class SessionEndedMsg(_Msg):
+    type: Literal["session_ended"] = "session_ended"
+    reason: str
+
+
+class AnswerAck(_Msg):
+    type: Literal["answer_ack"] = "answer_ack"
+    prompt_id: str
+    duplicate: bool = Field(description="True when this answer had already been stored.")
+
+
+class Pong(_Msg):
+    type: Literal["pong"] = "pong"
+    id: int
+    t0: int
+    t1: int = Field(description="Server clock when the ping arrived (ns).")
+    t2: int = Field(description="Server clock when the pong left (ns).")
+
+
+class ErrorMsg(_Msg):
+    type: Literal["error"] = "error"
+    code: ErrorCode
+    message: str
+    ref: str | None = Field(default=None, description="The `type` of the offending message.")
+
+
+class LogMsg(_Msg):
+    """Console only: one line of the session's timeline (an engine effect or a server event)."""
+
+    type: Literal["log"] = "log"
+    at: int
+    kind: str
+    data: dict[str, Any]
+
+
+class WorldSnapshot(_Msg):
+    """Console only, throttled: the latest value of each stream."""
+
+    type: Literal["world"] = "world"
+    at: int
+    streams: dict[str, dict[str, Any]]
+
+
+ServerMessage = Annotated[
+    Union[
+        Welcome, StateMsg, TaskStartedMsg, BehaviourMsg, PauseMsg, PromptOpen, PromptClosedMsg,
+        ResumeMsg, TaskEndedMsg, SessionEndedMsg, AnswerAck, Pong, ErrorMsg, LogMsg, WorldSnapshot,
+    ],
+    Field(discriminator="type"),
+]
+SERVER_MESSAGE: TypeAdapter[ServerMessage] = TypeAdapter(ServerMessage)
+
+
+def json_schema() -> dict:
+    """The JSON Schema of both directions, for client authors (C#, JavaScript)."""
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": "sean-together wire protocol",
+        "version": PROTOCOL_VERSION,
+        "client_to_server": CLIENT_MESSAGE.json_schema(),
+        "server_to_client": SERVER_MESSAGE.json_schema(),
+        "stream_data": {kind.value: model.model_json_schema() for kind, model in STREAM_DATA.items()},
+        "facial_features": list(FACIAL_FEATURES),
+        "error_codes": [code.value for code in ErrorCode],
+    }

@@ -1,0 +1,333 @@
+"""The REST API: studies, sessions and their controls, join links and QR codes, health.
+
+Thin route functions; every experimenter endpoint depends on `ExperimenterDep`. HTTP errors use
+short, stable `detail` strings (docs/server.md).
+"""
+
+from __future__ import annotations
+
+import io
+from datetime import datetime
+from typing import Annotated, Any, Literal
+
+import qrcode
+import qrcode.image.svg
+from fastapi import APIRouter, Body, Depends, Header, HTTPException, Request, Response
+from pydantic import BaseModel, Field
+
+from protocol.engine import (
+    AbortSession, EndSession, NextTask, PauseSession, ResumeSession, SkipPrompt, StartSession,
+)
+from protocol.errors import IllegalEvent, StudyError
+from protocol.messages import Role, SessionState
+from server.hub import Hub
+from server.runner import SessionRunner
+from storage.db import SessionRow
+
+# ------------------------------------------------------------------------------------- deps
+# Routes are `async def` on purpose: the session runners live on the event loop and are not
+# thread-safe, and FastAPI would run plain `def` routes in a thread pool.
+
+
+async def get_hub(request: Request) -> Hub:
+    return request.app.state.hub
+
+
+HubDep = Annotated[Hub, Depends(get_hub)]
+
+
+async def require_experimenter(hub: HubDep, authorization: Annotated[str | None, Header()] = None):
+    token = None
+    if authorization and authorization.startswith("Bearer "):
+        token = authorization[len("Bearer "):]
+    if not hub.auth.check(token):
+        raise HTTPException(401, "invalid_token", headers={"WWW-Authenticate": "Bearer"})
+
+
+ExperimenterDep = Annotated[None, Depends(require_experimenter)]
+
+# ----------------------------------------------------------------------------------- models
+
+
+class StudyPublic(BaseModel):
+    id: str
+    name: str
+    sha256: str
+    created_at: datetime
+
+
+class StudyDetail(StudyPublic):
+    toml: str
+
+
+class SessionCreate(BaseModel):
+    study_id: str = "default"
+    mode: Literal["vr", "real"]
+    participant_code: str | None = Field(default=None, min_length=1, max_length=64,
+                                         pattern=r"^[A-Za-z0-9_.-]+$")
+    seed: int | None = Field(default=None, ge=0, le=2**63 - 1)
+
+
+class ParticipantPublic(BaseModel):
+    id: str
+    code: str
+
+
+class SessionPublic(BaseModel):
+    id: str
+    study_id: str
+    mode: str
+    seed: int
+    time_scale: float
+    status: str
+    participant: ParticipantPublic
+    created_at: datetime
+    started_at: datetime | None
+    ended_at: datetime | None
+    ended_reason: str | None
+    recording: str | None
+    state: SessionState | None = Field(description="Live state, while the server runs it.")
+
+
+class Credentials(BaseModel):
+    world_token: str
+    phone_token: str
+    join_url: str
+
+
+class AnswerPublic(BaseModel):
+    question_id: str
+    rating: int
+    tapped_at_ns: int
+    received_at_ns: int
+    active_ns: int
+    role: str
+
+
+class PromptPublic(BaseModel):
+    prompt_id: str
+    task_index: int
+    phase: str
+    from_behaviour: str
+    to_behaviour: str
+    t_ns: int
+    active_ns: int
+    due_ns: int
+    opened_at_ns: int
+    closed_at_ns: int | None
+    outcome: str | None
+    answers: list[AnswerPublic]
+
+
+class EventPublic(BaseModel):
+    seq: int
+    kind: str
+    at_ns: int
+    engine: bool
+    payload: dict[str, Any]
+
+
+class NoteCreate(BaseModel):
+    text: str = Field(min_length=1, max_length=2000)
+
+
+class SkipRequest(BaseModel):
+    prompt_id: str | None = None
+
+
+# ----------------------------------------------------------------------------------- routes
+
+router = APIRouter(prefix="/api")
+
+
+@router.get("/health")
+async def health(hub: HubDep) -> dict[str, Any]:
+    return {"status": "ok", "time_scale": hub.clock.time_scale, "server_time": hub.clock.now(),
+            "sessions_live": sum(not r.ended for r in hub.runners.values())}
+
+
+@router.post("/studies", status_code=201, response_model=StudyPublic)
+async def upload_study(hub: HubDep, _: ExperimenterDep,
+                 toml: Annotated[str, Body(media_type="text/plain")]) -> Any:
+    try:
+        study_id, _study = hub.add_study(toml)
+    except StudyError as exc:
+        raise HTTPException(422, {"error": "invalid_study", "issues": [
+            {"field": i.field, "message": i.message} for i in exc.issues]}) from None
+    return hub.db.get_study(study_id=study_id)
+
+
+@router.get("/studies", response_model=list[StudyPublic])
+async def list_studies(hub: HubDep, _: ExperimenterDep) -> Any:
+    return hub.db.list_studies()
+
+
+@router.get("/studies/{study_id}", response_model=StudyDetail)
+async def show_study(study_id: str, hub: HubDep, _: ExperimenterDep) -> Any:
+    row = hub.db.get_study(study_id=study_id)
+    if row is None:
+        raise HTTPException(404, "study_not_found")
+    return row
+
+
+def _public(hub: Hub, row: SessionRow) -> SessionPublic:
+    participant = hub.db.get_participant(participant_id=row.participant_id)
+    runner = hub.runner(row.id)
+    return SessionPublic(
+        **row.model_dump(exclude={"study_toml", "participant_id", "task_index"}),
+        participant=ParticipantPublic(id=participant.id, code=participant.code),
+        state=runner.state_message(Role.CONSOLE) if runner else None)
+
+
+def _row(hub: Hub, session_id: str) -> SessionRow:
+    row = hub.db.get_session(session_id=session_id)
+    if row is None:
+        raise HTTPException(404, "session_not_found")
+    return row
+
+
+def _runner(hub: Hub, session_id: str) -> SessionRunner:
+    _row(hub, session_id)
+    runner = hub.runner(session_id)
+    if runner is None:
+        raise HTTPException(409, "session_ended")
+    return runner
+
+
+@router.post("/sessions", status_code=201, response_model=SessionPublic)
+async def create_session(body: SessionCreate, hub: HubDep, _: ExperimenterDep) -> Any:
+    try:
+        runner = hub.create_session(study_id=body.study_id, mode=body.mode,
+                                    participant_code=body.participant_code, seed=body.seed)
+    except KeyError:
+        raise HTTPException(404, "study_not_found") from None
+    return _public(hub, _row(hub, runner.id))
+
+
+@router.get("/sessions", response_model=list[SessionPublic])
+async def list_sessions(hub: HubDep, _: ExperimenterDep) -> Any:
+    rows = hub.db.list_sessions()
+    rows.sort(key=lambda r: (r.status == "ended", -r.created_at.timestamp()))
+    return [_public(hub, r) for r in rows]
+
+
+@router.get("/sessions/{session_id}", response_model=SessionPublic)
+async def show_session(session_id: str, hub: HubDep, _: ExperimenterDep) -> Any:
+    return _public(hub, _row(hub, session_id))
+
+
+def _control(hub: Hub, session_id: str, make_event) -> SessionPublic:
+    runner = _runner(hub, session_id)
+    try:
+        runner.apply(make_event(hub.clock.now(), runner))
+    except IllegalEvent as exc:
+        raise HTTPException(409, exc.code if exc.code != "not_allowed" else
+                            f"not_allowed_while_{exc.phase}") from None
+    return _public(hub, _row(hub, session_id))
+
+
+@router.post("/sessions/{session_id}/start", response_model=SessionPublic)
+async def start_session(session_id: str, hub: HubDep, _: ExperimenterDep) -> Any:
+    _control(hub, session_id, lambda at, r: StartSession(at=at))
+    hub.db.update_session(session_id=session_id, started_at=datetime.now().astimezone())
+    return _public(hub, _row(hub, session_id))
+
+
+@router.post("/sessions/{session_id}/pause", response_model=SessionPublic)
+async def pause_session(session_id: str, hub: HubDep, _: ExperimenterDep) -> Any:
+    return _control(hub, session_id, lambda at, r: PauseSession(at=at))
+
+
+@router.post("/sessions/{session_id}/resume", response_model=SessionPublic)
+async def resume_session(session_id: str, hub: HubDep, _: ExperimenterDep) -> Any:
+    return _control(hub, session_id, lambda at, r: ResumeSession(at=at))
+
+
+@router.post("/sessions/{session_id}/skip", response_model=SessionPublic)
+async def skip_prompt(session_id: str, hub: HubDep, _: ExperimenterDep,
+                body: SkipRequest | None = None) -> Any:
+    def make(at, runner: SessionRunner):
+        prompt = runner.engine.state.prompt
+        prompt_id = (body.prompt_id if body and body.prompt_id else
+                     prompt.id if prompt else "")
+        return SkipPrompt(at=at, prompt_id=prompt_id)
+
+    return _control(hub, session_id, make)
+
+
+@router.post("/sessions/{session_id}/next-task", response_model=SessionPublic)
+async def next_task(session_id: str, hub: HubDep, _: ExperimenterDep) -> Any:
+    return _control(hub, session_id, lambda at, r: NextTask(at=at))
+
+
+@router.post("/sessions/{session_id}/end", response_model=SessionPublic)
+async def end_session(session_id: str, hub: HubDep, _: ExperimenterDep) -> Any:
+    return _control(hub, session_id, lambda at, r: EndSession(at=at))
+
+
+@router.post("/sessions/{session_id}/abort", response_model=SessionPublic)
+async def abort_session(session_id: str, hub: HubDep, _: ExperimenterDep) -> Any:
+    return _control(hub, session_id, lambda at, r: AbortSession(at=at, reason="experimenter"))
+
+
+@router.post("/sessions/{session_id}/notes", status_code=201)
+async def add_note(session_id: str, body: NoteCreate, hub: HubDep, _: ExperimenterDep) -> dict:
+    runner = _runner(hub, session_id)
+    at = runner.note(kind="note", text=body.text)
+    return {"at_ns": at, "text": body.text}
+
+
+@router.get("/sessions/{session_id}/prompts", response_model=list[PromptPublic])
+async def list_prompts(session_id: str, hub: HubDep, _: ExperimenterDep) -> Any:
+    _row(hub, session_id)
+    answers: dict[str, list] = {}
+    for a in hub.db.answers(session_id=session_id):
+        answers.setdefault(a.prompt_id, []).append(AnswerPublic(**a.model_dump()))
+    return [PromptPublic(**p.model_dump(), answers=answers.get(p.prompt_id, []))
+            for p in hub.db.prompts(session_id=session_id)]
+
+
+@router.get("/sessions/{session_id}/events", response_model=list[EventPublic])
+async def list_events(session_id: str, hub: HubDep, _: ExperimenterDep) -> Any:
+    import json
+
+    _row(hub, session_id)
+    return [EventPublic(seq=e.seq, kind=e.kind, at_ns=e.at_ns, engine=e.engine,
+                        payload=json.loads(e.payload))
+            for e in hub.db.events(session_id=session_id)]
+
+
+def join_url(hub: Hub, request: Request, phone_token: str) -> str:
+    base = (hub.settings.public_url or str(request.base_url)).rstrip("/")
+    return f"{base}/m/#t={phone_token}"
+
+
+@router.get("/sessions/{session_id}/credentials", response_model=Credentials)
+async def credentials(session_id: str, request: Request, hub: HubDep, _: ExperimenterDep) -> Any:
+    runner = _runner(hub, session_id)
+    creds = hub.credentials(runner)
+    return Credentials(**creds, join_url=join_url(hub, request, creds["phone_token"]))
+
+
+@router.get("/sessions/{session_id}/join.png", response_class=Response,
+            responses={200: {"content": {"image/png": {}}}})
+async def join_png(session_id: str, request: Request, hub: HubDep, _: ExperimenterDep,
+             box: int = 10) -> Response:
+    url = join_url(hub, request, hub.credentials(_runner(hub, session_id))["phone_token"])
+    qr = qrcode.QRCode(error_correction=qrcode.constants.ERROR_CORRECT_M,
+                       box_size=max(2, min(box, 40)), border=4)
+    qr.add_data(url)
+    buffer = io.BytesIO()
+    qr.make_image().save(buffer, format="PNG")
+    return Response(buffer.getvalue(), media_type="image/png")
+
+
+@router.get("/sessions/{session_id}/join.svg", response_class=Response,
+            responses={200: {"content": {"image/svg+xml": {}}}})
+async def join_svg(session_id: str, request: Request, hub: HubDep, _: ExperimenterDep) -> Response:
+    url = join_url(hub, request, hub.credentials(_runner(hub, session_id))["phone_token"])
+    image = qrcode.make(url, image_factory=qrcode.image.svg.SvgPathImage,
+                        error_correction=qrcode.constants.ERROR_CORRECT_M)
+    buffer = io.BytesIO()
+    image.save(buffer)
+    return Response(buffer.getvalue(), media_type="image/svg+xml")

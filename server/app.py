@@ -1,0 +1,69 @@
+"""The FastAPI application: REST routes, the websocket, the phone page and the console.
+
+The database and the hub are created in the lifespan, never at import time.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from fastapi import FastAPI
+from fastapi.responses import RedirectResponse
+from fastapi.staticfiles import StaticFiles
+
+from server import api, ws
+from server.auth import setup_auth
+from server.clock import ServerClock
+from server.hub import Hub
+from server.settings import Settings, get_settings
+from storage.db import Database
+
+log = logging.getLogger("sean_together")
+
+ROOT = Path(__file__).resolve().parent.parent
+PHONE_DIR = ROOT / "clients" / "mobile_survey"
+CONSOLE_DIR = Path(__file__).resolve().parent / "console"
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or get_settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        settings.data_dir.mkdir(parents=True, exist_ok=True)
+        settings.recordings_dir.mkdir(parents=True, exist_ok=True)
+        db = Database(settings.db_url)
+        configured = settings.experimenter_token.get_secret_value() if \
+            settings.experimenter_token else None
+        auth, tokens, generated = setup_auth(db, configured)
+        if generated:
+            # Printed once: only its hash is stored.
+            print(f"experimenter token (shown once, keep it): {generated}", file=sys.stderr,
+                  flush=True)
+        hub = Hub(settings=settings, db=db, clock=ServerClock(settings.time_scale), auth=auth,
+                  tokens=tokens)
+        hub.ensure_default_study()
+        hub.recover()
+        app.state.hub = hub
+        try:
+            yield
+        finally:
+            await hub.shutdown()
+            db.close()
+
+    app = FastAPI(title="sean-together", version="0.1.0", lifespan=lifespan,
+                  description="Run SEAN TOGETHER studies: sessions, prompts, answers, recordings.")
+    app.include_router(api.router)
+    app.include_router(ws.router)
+    app.mount("/m", StaticFiles(directory=PHONE_DIR, html=True, check_dir=False), name="phone")
+    app.mount("/console", StaticFiles(directory=CONSOLE_DIR, html=True, check_dir=False),
+              name="console")
+
+    @app.get("/", include_in_schema=False)
+    def root() -> RedirectResponse:
+        return RedirectResponse("/console/")
+
+    return app

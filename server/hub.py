@@ -1,0 +1,104 @@
+"""The hub: every session runner of this server, created, rebuilt after a restart, and stopped."""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import secrets
+
+from protocol.engine import Engine
+from protocol.study import Study, default_study_text, parse_study
+from server.auth import Claims, ExperimenterAuth, Tokens
+from server.clock import ServerClock
+from server.runner import SessionRunner, events_from_log, recovery_pause
+from server.settings import Settings
+from storage.db import Database, ParticipantRow, SessionRow
+
+log = logging.getLogger("sean_together.hub")
+
+DEFAULT_STUDY_ID = "default"
+
+
+def new_id(prefix: str) -> str:
+    return f"{prefix}_{secrets.token_hex(6)}"
+
+
+class Hub:
+    def __init__(self, *, settings: Settings, db: Database, clock: ServerClock,
+                 auth: ExperimenterAuth, tokens: Tokens):
+        self.settings = settings
+        self.db = db
+        self.clock = clock
+        self.auth = auth
+        self.tokens = tokens
+        self.runners: dict[str, SessionRunner] = {}
+
+    # -- studies ------------------------------------------------------------------------------
+
+    def ensure_default_study(self) -> None:
+        text = default_study_text()
+        study = parse_study(text, source="default")
+        self.db.add_study(study_id=DEFAULT_STUDY_ID, name=study.name, toml=text,
+                          sha256=hashlib.sha256(text.encode()).hexdigest())
+
+    def add_study(self, text: str) -> tuple[str, Study]:
+        study = parse_study(text, source="upload")  # raises StudyError
+        digest = hashlib.sha256(text.encode()).hexdigest()
+        study_id = f"st_{digest[:12]}"  # the same file uploaded twice is one study
+        self.db.add_study(study_id=study_id, name=study.name, toml=text, sha256=digest)
+        return study_id, study
+
+    # -- sessions -----------------------------------------------------------------------------
+
+    def create_session(self, *, study_id: str, mode: str, participant_code: str | None,
+                       seed: int | None) -> SessionRunner:
+        study_row = self.db.get_study(study_id=study_id)
+        if study_row is None:
+            raise KeyError(study_id)
+        participant = ParticipantRow(id=new_id("pa"),
+                                     code=participant_code or f"P-{secrets.token_hex(2).upper()}")
+        row = SessionRow(
+            id=new_id("se"), study_id=study_id, study_toml=study_row.toml,
+            seed=secrets.randbelow(2**31) if seed is None else seed, mode=mode,
+            time_scale=self.settings.time_scale, participant_id=participant.id)
+        self.db.create_session(session=row, participant=participant)
+        return self._runner_for(row, events=[])
+
+    def _runner_for(self, row: SessionRow, *, events) -> SessionRunner:
+        study = parse_study(row.study_toml, source=f"session {row.id}")
+        engine = Engine.replay(study, row.seed, events)
+        runner = SessionRunner(row=row, study=study, engine=engine, db=self.db, clock=self.clock,
+                               recordings_dir=self.settings.recordings_dir,
+                               console_hz=self.settings.console_hz)
+        self.runners[row.id] = runner
+        runner.start_tasks()
+        return runner
+
+    def recover(self) -> list[str]:
+        """Rebuild every unfinished session from its event log (after a crash or restart)."""
+        recovered = []
+        for row in self.db.list_sessions():
+            if row.status == "ended" or row.id in self.runners:
+                continue
+            events = events_from_log(self.db, row.id)
+            runner = self._runner_for(row, events=events)
+            if events:
+                recovery_pause(runner)
+                recovered.append(row.id)
+        if recovered:
+            log.warning("rebuilt %d unfinished session(s) from their event logs: %s",
+                        len(recovered), ", ".join(recovered))
+        return recovered
+
+    def runner(self, session_id: str) -> SessionRunner | None:
+        return self.runners.get(session_id)
+
+    def credentials(self, runner: SessionRunner) -> dict[str, str]:
+        world = self.tokens.issue(Claims(role="world", session_id=runner.id))
+        phone = self.tokens.issue(Claims(role="phone", session_id=runner.id,
+                                         participant_id=runner.row.participant_id))
+        return {"world_token": world, "phone_token": phone}
+
+    async def shutdown(self) -> None:
+        for runner in self.runners.values():
+            await runner.shutdown()

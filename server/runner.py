@@ -1,0 +1,463 @@
+"""Session runners: one per live session, driving the engine with the server clock.
+
+Everything a runner decides happens synchronously on the event loop: engine step, database commit,
+recording, then messages to clients. No await sits between the engine and the commit, so events
+are serialised without a lock, and nothing is acknowledged before it is committed. A timer task
+sleeps until the engine's next deadline (never polls) and feeds it a tick.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from pydantic import BaseModel, ValidationError
+
+from protocol.engine import (
+    EVENT_ADAPTER, Answer, BehaviourSet, Effect, Engine, Event, Paused, PauseSession, Phase,
+    PromptClosed, Prompt, Resumed, SessionEnded, SkipPrompt, TaskEnded, TaskStarted, Tick,
+)
+from protocol.errors import IllegalEvent
+from protocol.messages import (
+    STREAM_DATA, AnswerAck, AnswerMsg, BehaviourMsg, ErrorCode, ErrorMsg, Frames, LogMsg,
+    PauseMsg, Pose, PromptClosedMsg, PromptMsg, PromptOpen, QuestionMsg, ResumeMsg, Role,
+    SessionEndedMsg, SessionState, StateMsg, StreamKind, TaskEndedMsg, TaskStartedMsg,
+    WorldSnapshot,
+)
+from protocol.study import RATING_MAX, RATING_MIN, Study
+from server.clock import ServerClock
+from storage.db import AnswerRow, Database, PromptRow, SessionRow
+from storage.recorder import Recorder
+
+log = logging.getLogger("sean_together.runner")
+
+SEND_QUEUE = 4096  # messages a client may fall behind before it is dropped
+
+ENGINE_CODES = {
+    "prompt_not_open": ErrorCode.PROMPT_NOT_OPEN,
+    "rating_out_of_range": ErrorCode.RATING_OUT_OF_RANGE,
+    "bad_ratings": ErrorCode.BAD_RATINGS,
+    "stale_task": ErrorCode.STALE_TASK,
+}
+
+
+class ClientError(Exception):
+    """A message the session cannot take; becomes an `error` reply, the socket lives on."""
+
+    def __init__(self, code: ErrorCode, message: str):
+        self.code = code
+        super().__init__(message)
+
+
+@dataclass
+class Connection:
+    """One websocket client. `send` never waits: a client that falls too far behind is dropped."""
+
+    role: Role
+    session_id: str
+    name: str
+    close: Callable[[int, str], Any]  # schedules closing the socket
+    queue: asyncio.Queue = field(default_factory=lambda: asyncio.Queue(SEND_QUEUE))
+    streams: dict[str, StreamKind] = field(default_factory=dict)
+    offset: int = 0  # server clock = client clock + offset
+    rtt: int | None = None
+    clock_synced: bool = False
+    dropped: bool = False
+
+    def send(self, message: BaseModel) -> None:
+        self.send_text(message.model_dump_json())
+
+    def send_text(self, text: str | Callable[[], str]) -> None:
+        """Queue text, or a function the writer calls just before sending (for timestamps)."""
+        if self.dropped:
+            return
+        try:
+            self.queue.put_nowait(text)
+        except asyncio.QueueFull:
+            self.dropped = True
+            log.warning("dropping slow %s client of session %s", self.role, self.session_id)
+            self.close(1008, "client too slow")
+
+
+def prompt_message(study: Study, prompt: Prompt) -> PromptMsg:
+    return PromptMsg(
+        id=prompt.id, task_index=prompt.task_index, phase=prompt.phase,
+        opened_at=prompt.opened_at,
+        questions=[QuestionMsg(id=q.id, text=q.text, anchors=list(q.anchors))
+                   for q in study.questions if q.id in prompt.questions],
+    )
+
+
+class SessionRunner:
+    def __init__(self, *, row: SessionRow, study: Study, engine: Engine, db: Database,
+                 clock: ServerClock, recordings_dir: Path, console_hz: float = 10.0):
+        self.id = row.id
+        self.row = row
+        self.mode = row.mode
+        self.study = study
+        self.engine = engine
+        self.db = db
+        self.clock = clock
+        self.console_period = 1.0 / console_hz
+        self.world: Connection | None = None
+        self.phone: Connection | None = None
+        self.consoles: set[Connection] = set()
+        self.seq = db.next_seq(session_id=row.id)
+        self.answered = {p.prompt_id for p in db.prompts(session_id=row.id)
+                         if p.outcome == "answered"}
+        self.latest: dict[str, dict] = {}  # stream name -> latest data, for the console
+        self._latest_dirty = False
+        self._wake = asyncio.Event()
+        self._tasks: list[asyncio.Task] = []
+        self.recorder = Recorder(self._recording_path(recordings_dir, row.id), metadata={
+            "session_id": row.id, "study_id": row.study_id, "mode": row.mode,
+            "seed": row.seed, "time_scale": row.time_scale, "participant_id": row.participant_id,
+            "study_toml": row.study_toml,
+        })
+        if row.recording is None:
+            db.update_session(session_id=row.id, recording=str(self.recorder.path))
+
+    @staticmethod
+    def _recording_path(directory: Path, session_id: str) -> Path:
+        """`<id>.mcap`, or `<id>.<n>.mcap` for the n-th part after a restart."""
+        path, n = directory / f"{session_id}.mcap", 1
+        while path.exists():
+            path, n = directory / f"{session_id}.{n}.mcap", n + 1
+        return path
+
+    # -- lifecycle ------------------------------------------------------------------------
+
+    def start_tasks(self) -> None:
+        self._tasks = [asyncio.create_task(self._timer(), name=f"timer-{self.id}"),
+                       asyncio.create_task(self._console_loop(), name=f"console-{self.id}")]
+
+    @property
+    def ended(self) -> bool:
+        return self.engine.state.phase is Phase.ENDED
+
+    async def shutdown(self) -> None:
+        for task in self._tasks:
+            task.cancel()
+        for task in self._tasks:
+            try:
+                await task
+            except (asyncio.CancelledError, Exception):
+                pass
+        self.recorder.close()
+
+    async def _timer(self) -> None:
+        while not self.ended:
+            self._wake.clear()
+            deadline = self.engine.next_deadline()
+            if deadline is None:
+                await self._wake.wait()
+                continue
+            delay = self.clock.real_seconds(deadline - self.clock.now())
+            if delay > 0:
+                try:
+                    await asyncio.wait_for(self._wake.wait(), delay)
+                    continue  # something changed the schedule: look again
+                except TimeoutError:
+                    pass
+            now = self.clock.now()
+            if now < deadline:
+                continue
+            try:
+                self._on_deadline(now)
+            except Exception:  # noqa: BLE001 - a fault here must not kill the session silently
+                log.exception("session %s: timer step failed", self.id)
+                await asyncio.sleep(0.05)
+
+    def _on_deadline(self, now: int) -> None:
+        state = self.engine.state
+        if state.phase is Phase.PROMPTING and state.prompt and self._answerer() is None:
+            # The prompt's time limit ran out while the participant's client was away.
+            self.apply(SkipPrompt(at=now, prompt_id=state.prompt.id, outcome="missed"))
+        else:
+            self.apply(Tick(at=now))
+
+    def _answerer(self) -> Connection | None:
+        return self.world if self.mode == "vr" else self.phone
+
+    # -- the one way state changes ----------------------------------------------------------
+
+    def apply(self, event: Event, *, answer: tuple[Connection, AnswerMsg] | None = None) -> list[Effect]:
+        """Step the engine, commit the event and its consequences, record, then notify clients.
+        Raises IllegalEvent (nothing is stored) when the engine refuses the event."""
+        effects = self.engine.handle(event)
+        if isinstance(event, Tick) and not effects:
+            return effects
+        opened, closed = [], []
+        for effect in effects:
+            if isinstance(effect, Paused) and effect.prompt is not None:
+                p = effect.prompt
+                opened.append(PromptRow(
+                    session_id=self.id, prompt_id=p.id, task_index=p.task_index, phase=p.phase,
+                    from_behaviour=p.from_behaviour, to_behaviour=p.to_behaviour,
+                    switch_at_ns=p.switch_at, t_ns=p.t, active_ns=p.active, due_ns=p.due,
+                    opened_at_ns=p.opened_at))
+            elif isinstance(effect, PromptClosed):
+                closed.append((effect.prompt_id, effect.due, effect.outcome))
+        answers = []
+        if answer is not None:
+            conn, msg = answer
+            for qid, rating in msg.ratings.items():
+                answers.append(AnswerRow(
+                    session_id=self.id, prompt_id=msg.prompt_id, question_id=qid, rating=rating,
+                    tapped_at_client_ns=msg.tapped_at, tapped_at_ns=msg.tapped_at + conn.offset,
+                    received_at_ns=event.at, active_ns=self.engine.state.active, role=conn.role))
+        state = self.engine.state
+        values: dict[str, Any] = {"status": state.phase.value, "task_index": state.task_index}
+        if any(isinstance(e, SessionEnded) for e in effects):
+            values["ended_reason"] = state.ended_reason
+        self.db.commit_step(
+            session_id=self.id, seq=self.seq, kind=event.kind, at_ns=event.at,
+            payload=EVENT_ADAPTER.dump_python(event, mode="json"), engine_event=True,
+            opened=opened, closed=closed, answers=answers, session_values=values)
+        self.seq += 1
+        self._record(event, effects, answer)
+        self._dispatch(effects)
+        if self.ended:
+            self.recorder.close()  # complete the file now: it is ready for export at once
+            self.db.update_session(session_id=self.id, ended_at=_utcnow())
+        self._wake.set()
+        return effects
+
+    def note(self, *, kind: str, text: str, data: dict | None = None) -> int:
+        """A server note in the event log and the recording (not replayed by the engine)."""
+        at = self.clock.now()
+        payload = {"text": text, "kind": kind, **(data or {})}
+        self.db.commit_step(session_id=self.id, seq=self.seq, kind=kind, at_ns=at,
+                            payload=payload, engine_event=False)
+        self.seq += 1
+        self.recorder.write("/session/notes", log_time=at, message=payload)
+        self._to_consoles(LogMsg(at=at, kind=kind, data=payload))
+        return at
+
+    def _record(self, event: Event, effects: list[Effect], answer) -> None:
+        rec = self.recorder
+        rec.write("/protocol/events", log_time=event.at,
+                  message=EVENT_ADAPTER.dump_python(event, mode="json"))
+        for effect in effects:
+            rec.write("/protocol/effects", log_time=event.at, publish_time=effect.due,
+                      message=effect.model_dump(mode="json"))
+            if isinstance(effect, Paused) and effect.prompt is not None:
+                rec.write("/protocol/prompts", log_time=event.at, publish_time=effect.due,
+                          message=prompt_message(self.study, effect.prompt).model_dump(mode="json"))
+        if answer is not None:
+            conn, msg = answer
+            rec.write("/protocol/answers", log_time=event.at,
+                      publish_time=msg.tapped_at + conn.offset, message={
+                          **msg.model_dump(mode="json"), "tapped_at_server": msg.tapped_at + conn.offset,
+                          "received_at": event.at, "role": conn.role.value, "duplicate": False})
+
+    # -- messages to clients ----------------------------------------------------------------
+
+    def state_message(self, role: Role) -> SessionState:
+        s, now = self.engine.state, self.clock.now()
+        task = self.study.tasks[s.task_index] if s.task_index >= 0 else None
+        prompt = s.prompt
+        show_prompt = prompt is not None and (
+            role is Role.CONSOLE or (role is Role.WORLD) == (self.mode == "vr"))
+        return SessionState(
+            session_id=self.id, mode=self.mode, phase=s.phase.value, task_index=s.task_index,
+            task_count=len(self.study.tasks), task_name=task.name if task else None,
+            behaviour=s.behaviour if role is not Role.PHONE and s.task_index >= 0 else None,
+            active=s.active_at(now), at=now,
+            prompt=prompt_message(self.study, prompt) if show_prompt else None,
+            prompts_answered=len(self.answered), ended_reason=s.ended_reason,
+        )
+
+    def _dispatch(self, effects: list[Effect]) -> None:
+        world, phone = self.world, self.phone
+        for effect in effects:
+            if isinstance(effect, TaskStarted):
+                msg = TaskStartedMsg(task_index=effect.task_index, name=effect.name,
+                                     start=Pose(**effect.start.model_dump()),
+                                     goal=Pose(**effect.goal.model_dump()))
+                self._send(world, msg)
+            elif isinstance(effect, BehaviourSet):
+                self._send(world, BehaviourMsg(task_index=effect.task_index,
+                                               behaviour=effect.behaviour,
+                                               previous=effect.previous, t=effect.t))
+            elif isinstance(effect, Paused):
+                if effect.prompt is None:
+                    self._send(world, PauseMsg(reason="experimenter", due=effect.due))
+                else:
+                    pmsg = prompt_message(self.study, effect.prompt)
+                    self._send(world, PauseMsg(reason="prompt", due=effect.due,
+                                               prompt=pmsg if self.mode == "vr" else None))
+                    if self.mode == "real":
+                        self._send(phone, PromptOpen(prompt=pmsg))
+            elif isinstance(effect, PromptClosed):
+                if effect.outcome == "answered":
+                    self.answered.add(effect.prompt_id)
+                msg = PromptClosedMsg(prompt_id=effect.prompt_id, outcome=effect.outcome)
+                self._send(world, msg)
+                self._send(phone, msg)
+            elif isinstance(effect, Resumed):
+                self._send(world, ResumeMsg())
+            elif isinstance(effect, TaskEnded):
+                msg = TaskEndedMsg(task_index=effect.task_index, reason=effect.reason)
+                self._send(world, msg)
+                self._send(phone, msg)
+            elif isinstance(effect, SessionEnded):
+                msg = SessionEndedMsg(reason=effect.reason)
+                for conn in (world, phone, *self.consoles):
+                    self._send(conn, msg)
+            self._to_consoles(LogMsg(at=effect.due, kind=effect.kind,
+                                     data=effect.model_dump(mode="json")))
+        if phone is not None:
+            self._send(phone, StateMsg(state=self.state_message(Role.PHONE)))
+        if self.consoles:
+            self._to_consoles(StateMsg(state=self.state_message(Role.CONSOLE)))
+        if self.ended:
+            for conn in (world, phone, *self.consoles):
+                if conn is not None:
+                    conn.close(1000, "session ended")
+
+    @staticmethod
+    def _send(conn: Connection | None, message: BaseModel) -> None:
+        if conn is not None:
+            conn.send(message)
+
+    def _to_consoles(self, message: BaseModel) -> None:
+        if self.consoles:
+            text = message.model_dump_json()
+            for conn in list(self.consoles):
+                conn.send_text(text)
+
+    async def _console_loop(self) -> None:
+        """Throttled world snapshots for consoles: ingest never waits for a viewer."""
+        while not self.ended:
+            await asyncio.sleep(self.console_period)
+            if self.consoles and self._latest_dirty:
+                self._latest_dirty = False
+                self._to_consoles(WorldSnapshot(at=self.clock.now(), streams=dict(self.latest)))
+
+    # -- client input -------------------------------------------------------------------------
+
+    def attach(self, conn: Connection) -> None:
+        if conn.role is Role.CONSOLE:
+            self.consoles.add(conn)
+            return
+        previous = self.world if conn.role is Role.WORLD else self.phone
+        if previous is not None:
+            previous.close(4409, "replaced by a new connection")
+        if conn.role is Role.WORLD:
+            self.world = conn
+        else:
+            self.phone = conn
+        self.note(kind="client_connected", text=f"{conn.role.value} connected ({conn.name})",
+                  data={"role": conn.role.value, "client": conn.name})
+
+    def detach(self, conn: Connection) -> None:
+        if conn.role is Role.CONSOLE:
+            self.consoles.discard(conn)
+            return
+        if self.world is conn:
+            self.world = None
+        elif self.phone is conn:
+            self.phone = None
+        else:
+            return  # already replaced
+        if not self.ended:
+            self.note(kind="client_disconnected", text=f"{conn.role.value} disconnected",
+                      data={"role": conn.role.value})
+
+    def announce(self, conn: Connection, streams) -> None:
+        if self.ended:
+            raise ClientError(ErrorCode.SESSION_NOT_RUNNING, "the session has ended")
+        for info in streams:
+            conn.streams[info.name] = info.kind
+            self.recorder.add_stream(info.name, info.kind)
+
+    def frames(self, conn: Connection, msg: Frames) -> list[ClientError]:
+        """The hot path: validate, map the clock, record. Bad frames are reported, good ones kept."""
+        if self.ended:
+            raise ClientError(ErrorCode.SESSION_NOT_RUNNING, "the session has ended")
+        now = self.clock.now()
+        errors: list[ClientError] = []
+        offset, rec, latest = conn.offset, self.recorder, self.latest
+        for frame in msg.frames:
+            kind = conn.streams.get(frame.stream)
+            if kind is None:
+                errors.append(ClientError(ErrorCode.STREAM_NOT_ANNOUNCED,
+                                          f"stream {frame.stream!r} was not announced"))
+                continue
+            try:
+                STREAM_DATA[kind].model_validate(frame.data)
+            except ValidationError as exc:
+                errors.append(ClientError(ErrorCode.INVALID_FRAME, f"{frame.stream} seq "
+                                          f"{frame.seq}: {_first_error(exc)}"))
+                continue
+            rec.write_frame(frame.stream, seq=frame.seq, log_time=now,
+                            publish_time=frame.t + offset, data=frame.data)
+            if kind is not StreamKind.FACE:
+                latest[frame.stream] = frame.data
+        self._latest_dirty = True
+        return errors
+
+    def answer(self, conn: Connection, msg: AnswerMsg) -> AnswerAck:
+        expected_role = Role.WORLD if self.mode == "vr" else Role.PHONE
+        if conn.role is not expected_role:
+            raise ClientError(ErrorCode.NOT_ALLOWED_FOR_ROLE,
+                              f"in {self.mode} mode the {expected_role.value} client answers")
+        for qid, rating in msg.ratings.items():
+            if not RATING_MIN <= rating <= RATING_MAX:
+                raise ClientError(ErrorCode.RATING_OUT_OF_RANGE,
+                                  f"{qid}: rating {rating} is outside 1-5")
+        if msg.prompt_id in self.answered:
+            self.recorder.write("/protocol/answers", log_time=self.clock.now(), message={
+                **msg.model_dump(mode="json"), "tapped_at_server": msg.tapped_at + conn.offset,
+                "received_at": self.clock.now(), "role": conn.role.value, "duplicate": True})
+            return AnswerAck(prompt_id=msg.prompt_id, duplicate=True)
+        event = Answer(at=self.clock.now(), prompt_id=msg.prompt_id, ratings=msg.ratings)
+        self._engine_call(event, answer=(conn, msg))
+        return AnswerAck(prompt_id=msg.prompt_id, duplicate=False)
+
+    def goal_reached(self, task_index: int) -> None:
+        from protocol.engine import GoalReached
+
+        self._engine_call(GoalReached(at=self.clock.now(), task_index=task_index))
+
+    def _engine_call(self, event: Event, **kwargs) -> None:
+        try:
+            self.apply(event, **kwargs)
+        except IllegalEvent as exc:
+            code = ENGINE_CODES.get(exc.code)
+            if code is None:
+                code = (ErrorCode.SESSION_NOT_RUNNING if exc.phase in ("idle", "ended")
+                        else ErrorCode.NOT_ALLOWED_NOW)
+            raise ClientError(code, exc.reason) from None
+
+
+def _utcnow():
+    from datetime import datetime, timezone
+
+    return datetime.now(timezone.utc)
+
+
+def _first_error(exc: ValidationError) -> str:
+    err = exc.errors()[0]
+    loc = ".".join(str(p) for p in err["loc"])
+    return f"{loc}: {err['msg']}" if loc else err["msg"]
+
+
+def recovery_pause(runner: SessionRunner) -> None:
+    """After a restart, a session that was running is paused at its last logged event: the
+    experimenter resumes it (or ends it) from the console."""
+    state = runner.engine.state
+    if state.phase is Phase.RUNNING:
+        runner.apply(PauseSession(at=state.last_at))
+    runner.note(kind="recovered", text="server restarted; session rebuilt from its event log",
+                data={"phase": runner.engine.state.phase.value})
+
+
+def events_from_log(db: Database, session_id: str) -> list[Event]:
+    return [EVENT_ADAPTER.validate_python(json.loads(row.payload))
+            for row in db.events(session_id=session_id, engine_only=True)]

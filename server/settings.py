@@ -1,0 +1,38 @@
+"""Server settings, from the environment with the prefix SEAN_TOGETHER_ (or from the CLI)."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+from pydantic import Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="SEAN_TOGETHER_")
+
+    data_dir: Path = Path("data")
+    database_url: str | None = Field(
+        default=None, description="SQLAlchemy URL; default SQLite at DATA_DIR/sean-together.db. "
+        "PostgreSQL: postgresql+psycopg://user:pass@host/db")
+    experimenter_token: SecretStr | None = None
+    time_scale: float = Field(default=1.0, gt=0, description="Demos and tests only: >1 runs the "
+                              "server clock that many times faster; recorded in every session.")
+    public_url: str | None = Field(default=None, description="Base URL that phones can reach, "
+                                   "for join links; default: the URL of the request.")
+    hello_timeout_s: float = 10.0
+    console_hz: float = 10.0
+
+    @property
+    def db_url(self) -> str:
+        return self.database_url or f"sqlite:///{self.data_dir / 'sean-together.db'}"
+
+    @property
+    def recordings_dir(self) -> Path:
+        return self.data_dir / "recordings"
+
+
+@lru_cache
+def get_settings() -> Settings:
+    return Settings()

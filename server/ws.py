@@ -1,0 +1,258 @@
+"""The websocket endpoint: hello and authentication, then parse, check the role, dispatch.
+
+Errors in three layers: a bad message gets an `error` reply and the socket lives on; an
+unexpected exception closes that one socket with 1011 and is logged; `finally` always detaches.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+
+from fastapi import APIRouter, WebSocket
+from pydantic import ValidationError
+from starlette.websockets import WebSocketDisconnect, WebSocketState
+
+from protocol.messages import (
+    ALLOWED, CLIENT_MESSAGE, CLOSE_FORBIDDEN, CLOSE_HELLO_TIMEOUT, CLOSE_UNAUTHENTICATED,
+    MAX_MESSAGE_BYTES, PROTOCOL_VERSION, Announce, AnswerMsg, ClockReport, ErrorCode, ErrorMsg,
+    Frames, GoalReachedMsg, Hello, Ping, Pong, Role, SessionEndedMsg, Welcome,
+)
+from server.hub import Hub
+from server.runner import ClientError, Connection, SessionRunner
+
+log = logging.getLogger("sean_together.ws")
+router = APIRouter()
+
+CLOSE_UNSUPPORTED = 4400
+_CLOSE = object()
+
+
+def classify(exc: ValidationError) -> tuple[ErrorCode, str]:
+    err = exc.errors()[0]
+    kind = err["type"]
+    if kind == "json_invalid":
+        return ErrorCode.MALFORMED_JSON, "the message is not valid JSON"
+    if kind == "union_tag_invalid":
+        return ErrorCode.UNKNOWN_TYPE, f"unknown message type {err['input'].get('type')!r}" if \
+            isinstance(err.get("input"), dict) else "unknown message type"
+    if kind in ("union_tag_not_found", "model_attributes_type", "model_type"):
+        return ErrorCode.INVALID_MESSAGE, "a message is a JSON object with a 'type'"
+    loc = ".".join(str(p) for p in err["loc"][1:])
+    return ErrorCode.INVALID_MESSAGE, f"{loc}: {err['msg']}" if loc else err["msg"]
+
+
+def _ref(raw: str) -> str | None:
+    # Cheap look at the type for error replies, without trusting the message.
+    import json
+
+    try:
+        value = json.loads(raw)
+        return value.get("type") if isinstance(value, dict) else None
+    except ValueError:
+        return None
+
+
+class Socket:
+    """A websocket with a writer task that drains the connection's queue in order."""
+
+    def __init__(self, ws: WebSocket):
+        self.ws = ws
+        self.conn: Connection | None = None
+        self._writer: asyncio.Task | None = None
+
+    def bind(self, conn: Connection) -> None:
+        self.conn = conn
+        self._writer = asyncio.create_task(self._write(conn))
+
+    def request_close(self, code: int, reason: str) -> None:
+        conn = self.conn
+        try:
+            conn.queue.put_nowait((_CLOSE, code, reason))
+        except asyncio.QueueFull:  # a slow client: close now, without draining its backlog
+            if self._writer:
+                self._writer.cancel()
+            asyncio.create_task(self._close(code, reason))
+
+    async def _write(self, conn: Connection) -> None:
+        try:
+            while True:
+                item = await conn.queue.get()
+                if isinstance(item, tuple) and item and item[0] is _CLOSE:
+                    await self._close(item[1], item[2])
+                    return
+                await self.ws.send_text(item() if callable(item) else item)
+        except (WebSocketDisconnect, RuntimeError, asyncio.CancelledError):
+            pass
+
+    async def _close(self, code: int, reason: str) -> None:
+        if self.ws.client_state is WebSocketState.CONNECTED:
+            try:
+                await self.ws.close(code, reason)
+            except RuntimeError:
+                pass
+
+    async def stop(self) -> None:
+        if self._writer is not None and not self._writer.done():
+            # Let queued messages (session_ended, a close) go out before giving up on them.
+            try:
+                await asyncio.wait_for(asyncio.shield(self._writer), 0.5)
+            except (TimeoutError, asyncio.CancelledError):
+                self._writer.cancel()
+
+
+async def _send_now(ws: WebSocket, message) -> None:
+    await ws.send_text(message.model_dump_json())
+
+
+@router.websocket("/ws")
+async def websocket_endpoint(ws: WebSocket) -> None:
+    hub: Hub = ws.app.state.hub
+    await ws.accept()
+    hello = await _receive_hello(ws, hub.settings.hello_timeout_s)
+    if hello is None:
+        return
+    runner, participant_id = await _authenticate(ws, hub, hello)
+    if runner is None:
+        return
+    sock = Socket(ws)
+    conn = Connection(role=hello.role, session_id=runner.id, name=hello.client,
+                      close=sock.request_close)
+    sock.bind(conn)
+    conn.send(Welcome(role=hello.role, session_id=runner.id, participant_id=participant_id,
+                      time_scale=hub.clock.time_scale, server_time=hub.clock.now(),
+                      state=runner.state_message(hello.role)))
+    if runner.ended:
+        conn.send(SessionEndedMsg(reason=runner.engine.state.ended_reason or "ended"))
+        conn.close(1000, "session ended")
+        await sock.stop()
+        return
+    runner.attach(conn)
+    try:
+        await _serve(ws, runner, conn)
+    except WebSocketDisconnect:
+        pass
+    except Exception:  # noqa: BLE001
+        log.exception("session %s: %s connection failed", runner.id, conn.role.value)
+        conn.close(1011, "internal error")
+    finally:
+        runner.detach(conn)
+        await sock.stop()
+
+
+async def _receive_hello(ws: WebSocket, timeout: float) -> Hello | None:
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout
+    while True:
+        try:
+            message = await asyncio.wait_for(ws.receive(), max(0.0, deadline - loop.time()))
+        except TimeoutError:
+            await ws.close(CLOSE_HELLO_TIMEOUT, "no hello")
+            return None
+        if message["type"] == "websocket.disconnect":
+            return None
+        raw = message.get("text") or (message.get("bytes") or b"").decode("utf-8", "replace")
+        try:
+            parsed = CLIENT_MESSAGE.validate_json(raw)
+        except ValidationError as exc:
+            code, reason = classify(exc)
+            await _send_now(ws, ErrorMsg(code=code, message=reason, ref=_ref(raw)))
+            continue
+        if not isinstance(parsed, Hello):
+            await _send_now(ws, ErrorMsg(code=ErrorCode.HELLO_REQUIRED,
+                                         message="the first message must be hello",
+                                         ref=parsed.type))
+            continue
+        if parsed.version != PROTOCOL_VERSION:
+            await _send_now(ws, ErrorMsg(code=ErrorCode.UNSUPPORTED_VERSION, ref="hello",
+                                         message=f"this server speaks version {PROTOCOL_VERSION}"))
+            await ws.close(CLOSE_UNSUPPORTED, "unsupported protocol version")
+            return None
+        return parsed
+
+
+async def _authenticate(ws: WebSocket, hub: Hub, hello: Hello):
+    """(runner, participant id) for a valid token, or close the socket with 4401/4403."""
+    if hello.role is Role.CONSOLE:
+        # Console tokens are the experimenter's; the session comes from the query string.
+        if not hub.auth.check(hello.token):
+            await ws.close(CLOSE_UNAUTHENTICATED, "invalid token")
+            return None, None
+        session_id = ws.query_params.get("session", "")
+        participant_id = None
+    else:
+        claims = hub.tokens.verify(hello.token)
+        if claims is None:
+            await ws.close(CLOSE_UNAUTHENTICATED, "invalid token")
+            return None, None
+        if claims.role != hello.role.value:
+            await ws.close(CLOSE_FORBIDDEN, f"this token does not grant the {hello.role.value} role")
+            return None, None
+        session_id, participant_id = claims.session_id, claims.participant_id
+    runner = hub.runner(session_id)
+    if runner is None:
+        row = hub.db.get_session(session_id=session_id)
+        if row is None:
+            await ws.close(CLOSE_FORBIDDEN, "no such session")
+        else:  # ended before this server started: nothing more will happen in it
+            await _send_now(ws, SessionEndedMsg(reason=row.ended_reason or "ended"))
+            await ws.close(1000, "session ended")
+        return None, None
+    return runner, participant_id
+
+
+async def _serve(ws: WebSocket, runner: SessionRunner, conn: Connection) -> None:
+    allowed = ALLOWED[conn.role]
+    clock = runner.clock
+    while True:
+        message = await ws.receive()
+        if message["type"] == "websocket.disconnect":
+            return
+        received = clock.now()
+        raw = message.get("text")
+        if raw is None:
+            raw = (message.get("bytes") or b"").decode("utf-8", "replace")
+        if len(raw) > MAX_MESSAGE_BYTES:
+            conn.send(ErrorMsg(code=ErrorCode.MESSAGE_TOO_LARGE, ref=None,
+                               message=f"{len(raw)} bytes; the limit is {MAX_MESSAGE_BYTES}"))
+            continue
+        try:
+            msg = CLIENT_MESSAGE.validate_json(raw)
+        except ValidationError as exc:
+            code, reason = classify(exc)
+            if code is ErrorCode.INVALID_MESSAGE and _ref(raw) == "frames" and \
+                    any(e["type"] == "too_long" for e in exc.errors()):
+                code = ErrorCode.MESSAGE_TOO_LARGE
+            conn.send(ErrorMsg(code=code, message=reason, ref=_ref(raw)))
+            continue
+        if msg.type not in allowed:
+            conn.send(ErrorMsg(code=ErrorCode.NOT_ALLOWED_FOR_ROLE, ref=msg.type,
+                               message=f"a {conn.role.value} client may not send {msg.type!r}"))
+            continue
+        try:
+            _dispatch(runner, conn, msg, received)
+        except ClientError as exc:
+            conn.send(ErrorMsg(code=exc.code, message=str(exc), ref=msg.type))
+
+
+def _dispatch(runner: SessionRunner, conn: Connection, msg, received: int) -> None:
+    if isinstance(msg, Frames):
+        errors = runner.frames(conn, msg)
+        seen = set()
+        for error in errors:  # one reply per kind of problem and batch, not one per frame
+            if (error.code, str(error)) not in seen:
+                seen.add((error.code, str(error)))
+                conn.send(ErrorMsg(code=error.code, message=str(error), ref="frames"))
+    elif isinstance(msg, Ping):
+        clock = runner.clock
+        # t2 is read by the writer just before the pong goes out.
+        conn.send_text(lambda: Pong(id=msg.id, t0=msg.t0, t1=received,
+                                    t2=clock.now()).model_dump_json())
+    elif isinstance(msg, ClockReport):
+        conn.offset, conn.rtt, conn.clock_synced = msg.offset, msg.rtt, True
+    elif isinstance(msg, AnswerMsg):
+        conn.send(runner.answer(conn, msg))
+    elif isinstance(msg, GoalReachedMsg):
+        runner.goal_reached(msg.task_index)
+    elif isinstance(msg, Announce):
+        runner.announce(conn, msg.streams)

@@ -1,0 +1,283 @@
+"""The database: studies, sessions, participants, prompts, answers and each session's event log.
+
+SQLModel on SQLite (WAL) by default, PostgreSQL when a URL says so. Functions take keyword-only
+arguments and commit before they return: a caller may acknowledge what they stored.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from contextlib import contextmanager
+from datetime import datetime, timezone
+
+from sqlalchemy import UniqueConstraint, event
+from sqlalchemy.engine import Engine
+from sqlalchemy.exc import IntegrityError
+from sqlmodel import Field, Session, SQLModel, create_engine, select
+
+# ------------------------------------------------------------------------------------- tables
+
+
+def _now() -> datetime:
+    return datetime.now(timezone.utc)
+
+
+class ServerSecret(SQLModel, table=True):
+    key: str = Field(primary_key=True)
+    value: str
+
+
+class StudyRow(SQLModel, table=True):
+    __tablename__ = "study"
+    id: str = Field(primary_key=True)
+    name: str
+    toml: str
+    sha256: str = Field(index=True)
+    created_at: datetime = Field(default_factory=_now)
+
+
+class ParticipantRow(SQLModel, table=True):
+    __tablename__ = "participant"
+    id: str = Field(primary_key=True)
+    code: str = Field(index=True)
+    created_at: datetime = Field(default_factory=_now)
+
+
+class SessionRow(SQLModel, table=True):
+    __tablename__ = "session"
+    id: str = Field(primary_key=True)
+    study_id: str = Field(foreign_key="study.id")
+    study_toml: str  # the snapshot the session runs on, whatever happens to the study later
+    seed: int
+    mode: str  # "vr" | "real"
+    time_scale: float = 1.0
+    participant_id: str = Field(foreign_key="participant.id")
+    status: str = "created"  # the engine phase, or "created" / "interrupted"
+    task_index: int = -1
+    recording: str | None = None
+    created_at: datetime = Field(default_factory=_now)
+    started_at: datetime | None = None
+    ended_at: datetime | None = None
+    ended_reason: str | None = None
+
+
+class PromptRow(SQLModel, table=True):
+    __tablename__ = "prompt"
+    __table_args__ = (UniqueConstraint("session_id", "prompt_id"),)
+    id: int | None = Field(default=None, primary_key=True)
+    session_id: str = Field(foreign_key="session.id", index=True)
+    prompt_id: str
+    task_index: int
+    phase: str
+    from_behaviour: str
+    to_behaviour: str
+    switch_at_ns: int
+    t_ns: int  # task active time
+    active_ns: int  # session active time
+    due_ns: int
+    opened_at_ns: int
+    closed_at_ns: int | None = None
+    outcome: str | None = None  # answered | skipped | timed_out | missed
+
+
+class AnswerRow(SQLModel, table=True):
+    __tablename__ = "answer"
+    __table_args__ = (UniqueConstraint("session_id", "prompt_id", "question_id"),)
+    id: int | None = Field(default=None, primary_key=True)
+    session_id: str = Field(foreign_key="session.id", index=True)
+    prompt_id: str
+    question_id: str
+    rating: int
+    tapped_at_client_ns: int
+    tapped_at_ns: int  # the tap mapped to the server clock
+    received_at_ns: int
+    active_ns: int
+    role: str  # which client answered: world (VR) or phone (real)
+
+
+class EventRow(SQLModel, table=True):
+    """The append-only event log: every event the engine accepted, and server notes."""
+
+    __tablename__ = "event"
+    __table_args__ = (UniqueConstraint("session_id", "seq"),)
+    id: int | None = Field(default=None, primary_key=True)
+    session_id: str = Field(foreign_key="session.id", index=True)
+    seq: int
+    kind: str
+    at_ns: int
+    payload: str  # JSON; for engine events, the event itself (protocol.engine.EVENT_ADAPTER)
+    engine: bool = True  # False for server notes that the engine does not replay
+
+
+# ---------------------------------------------------------------------------------- the database
+
+
+def make_engine(url: str) -> Engine:
+    if url.startswith("sqlite"):
+        engine = create_engine(url, connect_args={"check_same_thread": False})
+
+        @event.listens_for(engine, "connect")
+        def _sqlite_pragmas(dbapi_connection, _record):  # noqa: ANN001
+            cursor = dbapi_connection.cursor()
+            # WAL keeps readers off the writer's back; NORMAL sync loses nothing on a process
+            # crash (kill -9), only possibly the last commits on a power cut.
+            cursor.execute("PRAGMA journal_mode=WAL")
+            cursor.execute("PRAGMA synchronous=NORMAL")
+            cursor.execute("PRAGMA foreign_keys=ON")
+            cursor.close()
+    else:
+        engine = create_engine(url, pool_pre_ping=True)
+    SQLModel.metadata.create_all(engine)
+    return engine
+
+
+class Database:
+    def __init__(self, url: str):
+        self.url = url
+        self.engine = make_engine(url)
+
+    def close(self) -> None:
+        self.engine.dispose()
+
+    @contextmanager
+    def session(self) -> Iterator[Session]:
+        with Session(self.engine, expire_on_commit=False) as session:
+            yield session
+
+    # -- secrets ----------------------------------------------------------------------------
+
+    def get_secret(self, *, key: str) -> str | None:
+        with self.session() as s:
+            row = s.get(ServerSecret, key)
+            return row.value if row else None
+
+    def set_secret_once(self, *, key: str, value: str) -> str:
+        """Store `value` under `key` unless one is there already; return the stored value."""
+        with self.session() as s:
+            row = s.get(ServerSecret, key)
+            if row is not None:
+                return row.value
+            s.add(ServerSecret(key=key, value=value))
+            try:
+                s.commit()
+            except IntegrityError:  # another process won the race
+                s.rollback()
+                return s.get(ServerSecret, key).value
+            return value
+
+    # -- studies ----------------------------------------------------------------------------
+
+    def add_study(self, *, study_id: str, name: str, toml: str, sha256: str) -> StudyRow:
+        with self.session() as s:
+            existing = s.get(StudyRow, study_id)
+            if existing is not None:
+                return existing
+            row = StudyRow(id=study_id, name=name, toml=toml, sha256=sha256)
+            s.add(row)
+            s.commit()
+            return row
+
+    def get_study(self, *, study_id: str) -> StudyRow | None:
+        with self.session() as s:
+            return s.get(StudyRow, study_id)
+
+    def list_studies(self) -> list[StudyRow]:
+        with self.session() as s:
+            return list(s.exec(select(StudyRow).order_by(StudyRow.created_at)))
+
+    # -- sessions ---------------------------------------------------------------------------
+
+    def create_session(self, *, session: SessionRow, participant: ParticipantRow) -> SessionRow:
+        with self.session() as s:
+            s.add(participant)
+            s.add(session)
+            s.commit()
+            return session
+
+    def get_session(self, *, session_id: str) -> SessionRow | None:
+        with self.session() as s:
+            return s.get(SessionRow, session_id)
+
+    def list_sessions(self) -> list[SessionRow]:
+        with self.session() as s:
+            return list(s.exec(select(SessionRow).order_by(SessionRow.created_at.desc())))
+
+    def get_participant(self, *, participant_id: str) -> ParticipantRow | None:
+        with self.session() as s:
+            return s.get(ParticipantRow, participant_id)
+
+    def update_session(self, *, session_id: str, **values) -> None:
+        with self.session() as s:
+            row = s.get(SessionRow, session_id)
+            for key, value in values.items():
+                setattr(row, key, value)
+            s.add(row)
+            s.commit()
+
+    # -- the event log, prompts, answers -----------------------------------------------------
+
+    def next_seq(self, *, session_id: str) -> int:
+        with self.session() as s:
+            last = s.exec(
+                select(EventRow.seq).where(EventRow.session_id == session_id)
+                .order_by(EventRow.seq.desc()).limit(1)
+            ).first()
+            return 0 if last is None else last + 1
+
+    def commit_step(
+        self,
+        *,
+        session_id: str,
+        seq: int,
+        kind: str,
+        at_ns: int,
+        payload: dict,
+        engine_event: bool,
+        opened: list[PromptRow] = (),
+        closed: list[tuple[str, int, str]] = (),
+        answers: list[AnswerRow] = (),
+        session_values: dict | None = None,
+    ) -> None:
+        """One transaction: the event, the prompts it opened or closed, the answers it carried,
+        and the session's new status. Nothing is acknowledged before this returns."""
+        with self.session() as s:
+            s.add(EventRow(session_id=session_id, seq=seq, kind=kind, at_ns=at_ns,
+                           payload=json.dumps(payload, separators=(",", ":")),
+                           engine=engine_event))
+            for row in opened:
+                s.add(row)
+            if closed:
+                s.flush()
+            for prompt_id, closed_at, outcome in closed:
+                row = s.exec(select(PromptRow).where(PromptRow.session_id == session_id,
+                                                     PromptRow.prompt_id == prompt_id)).one()
+                row.closed_at_ns, row.outcome = closed_at, outcome
+                s.add(row)
+            for answer in answers:
+                s.add(answer)
+            if session_values:
+                row = s.get(SessionRow, session_id)
+                for key, value in session_values.items():
+                    setattr(row, key, value)
+                s.add(row)
+            s.commit()
+
+    def events(self, *, session_id: str, engine_only: bool = False) -> list[EventRow]:
+        with self.session() as s:
+            query = select(EventRow).where(EventRow.session_id == session_id)
+            if engine_only:
+                query = query.where(EventRow.engine == True)  # noqa: E712
+            return list(s.exec(query.order_by(EventRow.seq)))
+
+    def prompts(self, *, session_id: str) -> list[PromptRow]:
+        with self.session() as s:
+            return list(s.exec(select(PromptRow).where(PromptRow.session_id == session_id)
+                               .order_by(PromptRow.opened_at_ns)))
+
+    def answers(self, *, session_id: str, prompt_id: str | None = None) -> list[AnswerRow]:
+        with self.session() as s:
+            query = select(AnswerRow).where(AnswerRow.session_id == session_id)
+            if prompt_id is not None:
+                query = query.where(AnswerRow.prompt_id == prompt_id)
+            return list(s.exec(query.order_by(AnswerRow.id)))
