@@ -4,8 +4,10 @@
 # downloads a browser of its own).
 set -euo pipefail
 
+# PostgreSQL backs the tests of the Postgres storage (a throwaway cluster per test run).
 need=()
 [ -x /usr/bin/chromium ] || need+=(chromium)
+compgen -G "/usr/lib/postgresql/*/bin/initdb" >/dev/null || need+=(postgresql)
 
 if [ ${#need[@]} -eq 0 ]; then
   exit 0

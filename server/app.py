@@ -43,7 +43,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             # Printed once: only its hash is stored.
             print(f"experimenter token (shown once, keep it): {generated}", file=sys.stderr,
                   flush=True)
-        hub = Hub(settings=settings, db=db, clock=ServerClock(settings.time_scale), auth=auth,
+        hub = Hub(settings=settings, db=db, clock=ServerClock(settings.time_scale, not_before=db.last_event_at()), auth=auth,
                   tokens=tokens)
         hub.ensure_default_study()
         hub.recover()

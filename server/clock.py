@@ -10,9 +10,11 @@ import time
 
 
 class ServerClock:
-    def __init__(self, time_scale: float = 1.0):
+    def __init__(self, time_scale: float = 1.0, *, not_before: int = 0):
+        """`not_before`: the latest time already on record. A server restarted after running a
+        fast (scaled) clock must not go back in time, so it starts just after that."""
         self.time_scale = time_scale
-        self._wall0 = time.time_ns()
+        self._wall0 = max(time.time_ns(), not_before + 1)
         self._mono0 = time.monotonic_ns()
 
     def now(self) -> int:

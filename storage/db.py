@@ -11,7 +11,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from datetime import datetime, timezone
 
-from sqlalchemy import UniqueConstraint, event
+from sqlalchemy import BigInteger, UniqueConstraint, event
 from sqlalchemy.engine import Engine
 from sqlalchemy.exc import IntegrityError
 from sqlmodel import Field, Session, SQLModel, create_engine, select
@@ -49,7 +49,7 @@ class SessionRow(SQLModel, table=True):
     id: str = Field(primary_key=True)
     study_id: str = Field(foreign_key="study.id")
     study_toml: str  # the snapshot the session runs on, whatever happens to the study later
-    seed: int
+    seed: int = Field(sa_type=BigInteger)
     mode: str  # "vr" | "real"
     time_scale: float = 1.0
     participant_id: str = Field(foreign_key="participant.id")
@@ -72,12 +72,12 @@ class PromptRow(SQLModel, table=True):
     phase: str
     from_behaviour: str
     to_behaviour: str
-    switch_at_ns: int
-    t_ns: int  # task active time
-    active_ns: int  # session active time
-    due_ns: int
-    opened_at_ns: int
-    closed_at_ns: int | None = None
+    switch_at_ns: int = Field(sa_type=BigInteger)
+    t_ns: int = Field(sa_type=BigInteger)  # task active time
+    active_ns: int = Field(sa_type=BigInteger)  # session active time
+    due_ns: int = Field(sa_type=BigInteger)
+    opened_at_ns: int = Field(sa_type=BigInteger)
+    closed_at_ns: int | None = Field(default=None, sa_type=BigInteger)
     outcome: str | None = None  # answered | skipped | timed_out | missed
 
 
@@ -89,10 +89,10 @@ class AnswerRow(SQLModel, table=True):
     prompt_id: str
     question_id: str
     rating: int
-    tapped_at_client_ns: int
-    tapped_at_ns: int  # the tap mapped to the server clock
-    received_at_ns: int
-    active_ns: int
+    tapped_at_client_ns: int = Field(sa_type=BigInteger)
+    tapped_at_ns: int = Field(sa_type=BigInteger)  # the tap mapped to the server clock
+    received_at_ns: int = Field(sa_type=BigInteger)
+    active_ns: int = Field(sa_type=BigInteger)
     role: str  # which client answered: world (VR) or phone (real)
 
 
@@ -105,7 +105,7 @@ class EventRow(SQLModel, table=True):
     session_id: str = Field(foreign_key="session.id", index=True)
     seq: int
     kind: str
-    at_ns: int
+    at_ns: int = Field(sa_type=BigInteger)
     payload: str  # JSON; for engine events, the event itself (protocol.engine.EVENT_ADAPTER)
     engine: bool = True  # False for server notes that the engine does not replay
 
@@ -262,6 +262,13 @@ class Database:
                     setattr(row, key, value)
                 s.add(row)
             s.commit()
+
+    def last_event_at(self) -> int:
+        """The latest event time of any session (0 when there is none)."""
+        from sqlalchemy import func
+
+        with self.session() as s:
+            return s.exec(select(func.max(EventRow.at_ns))).one() or 0
 
     def events(self, *, session_id: str, engine_only: bool = False) -> list[EventRow]:
         with self.session() as s:

@@ -142,3 +142,12 @@ def server_factory(tmp_path):
 def live_server(server_factory) -> LiveServer:
     """A real server whose clock runs 40 times faster: the first pause comes after 0.9 s."""
     return server_factory(time_scale=40.0)
+
+
+@pytest.fixture(scope="session")
+def postgres():
+    from tests.pg import PostgresCluster
+
+    cluster = PostgresCluster().start()
+    yield cluster
+    cluster.stop()

@@ -1,0 +1,515 @@
+"""The phone survey page (clients/mobile_survey/) in a real browser against a real server.
+
+Debian's Chromium, driven by Playwright, on a phone-sized viewport; the server is the `live_server`
+fixture (tests/conftest.py): uvicorn on a loopback port, its clock running faster. Screenshots of
+the main screens go to test-artifacts/phone/.
+
+Network drops: Playwright's `set_offline` does not cut an open WebSocket in Chromium (nor, in
+every version, stop new ones: microsoft/playwright#4910, Chromium's DevTools offline emulation
+leaves WebSockets alone). So these tests put a loopback TCP relay (`Relay`) between the browser
+and the server and drop the network there, where a real Wi-Fi loss happens: open connections die
+without a close frame, new ones are refused. The page is not told; it must notice by itself.
+`set_offline` is used as well, so that `navigator.onLine` and the online/offline events are real.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import socket
+import struct
+import threading
+import time
+from pathlib import Path
+from urllib.parse import urlsplit, urlunsplit
+
+import pytest
+
+from protocol.study import default_study
+
+pytest.importorskip("playwright")
+from playwright.sync_api import Browser, Page, expect, sync_playwright  # noqa: E402
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts" / "phone"
+PHONE = {"viewport": {"width": 390, "height": 844}, "device_scale_factor": 2,
+         "is_mobile": True, "has_touch": True}
+
+# Every wait is a multiple of one unit; slow machines scale it with the environment.
+UNIT_MS = 1000 * float(os.environ.get("SEAN_TOGETHER_TEST_TIMEOUT_SCALE", "1"))
+PROMPT_WAIT = 30 * UNIT_MS  # the first pause is 36 s of active time after the start (sped up)
+WAIT = 10 * UNIT_MS
+
+BEHAVIOUR_NAMES = tuple(default_study().behaviours)
+QUESTIONS = default_study().questions
+
+
+pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"needs Chromium at {CHROMIUM}")
+
+
+# ------------------------------------------------------------------------------- fixtures
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        yield b
+        b.close()
+
+
+@pytest.fixture
+def phone(browser: Browser):
+    """A fresh phone: its own browser context (storage, cookies), phone-sized."""
+    contexts = []
+
+    def make():
+        context = browser.new_context(**PHONE)
+        context.set_default_timeout(WAIT)
+        contexts.append(context)
+        return context
+
+    yield make
+    for context in contexts:
+        context.close()
+
+
+class Wire:
+    """What the page and the server said to each other, as seen by the browser."""
+
+    def __init__(self, page: Page):
+        self.sent: list[dict] = []
+        self.received: list[dict] = []
+        self.sockets = 0
+        page.on("websocket", self._attach)
+
+    def _attach(self, ws) -> None:
+        self.sockets += 1
+        ws.on("framesent", lambda payload: self.sent.append(_json(payload)))
+        ws.on("framereceived", lambda payload: self.received.append(_json(payload)))
+
+    def of_type(self, kind: str, direction: str = "received") -> list[dict]:
+        return [m for m in getattr(self, direction) if m.get("type") == kind]
+
+
+def _json(payload) -> dict:
+    try:
+        value = json.loads(payload)
+    except (TypeError, ValueError):
+        return {}
+    return value if isinstance(value, dict) else {}
+
+
+# Records every screen the page shows, in order, however briefly (it only observes the DOM). The
+# follow screen is noted with the session phase it shows ("follow:running" = "Follow the robot").
+SCREEN_LOG = """
+window.__screens = [];
+document.addEventListener("DOMContentLoaded", () => {
+  const note = () => {
+    let s = document.body.dataset.screen;
+    if (s === "follow") s += ":" + document.getElementById("screen-follow").dataset.phase;
+    if (s && window.__screens[window.__screens.length - 1] !== s) window.__screens.push(s);
+  };
+  new MutationObserver(note).observe(document.body, {
+    attributes: true, subtree: true, attributeFilter: ["data-screen", "data-phase"]});
+  note();
+});
+"""
+
+
+def open_phone(context, url: str) -> tuple[Page, Wire]:
+    page = context.new_page()
+    page.add_init_script(SCREEN_LOG)
+    wire = Wire(page)
+    page.goto(url)
+    return page, wire
+
+
+def screens(page: Page) -> list[str]:
+    return page.evaluate("window.__screens")
+
+
+def shot(page: Page, name: str, *, full_page: bool = False) -> None:
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(ARTIFACTS / f"{name}.png"), full_page=full_page)
+
+
+def new_session(live_server, code: str, *, start: bool = True) -> dict:
+    session = live_server.api("POST", "/api/sessions",
+                              {"study_id": "default", "mode": "real", "participant_code": code})
+    if start:
+        live_server.api("POST", f"/api/sessions/{session['id']}/start")
+    creds = live_server.api("GET", f"/api/sessions/{session['id']}/credentials")
+    return {"id": session["id"], **creds}
+
+
+def prompts(live_server, session_id: str) -> dict[str, dict]:
+    rows = live_server.api("GET", f"/api/sessions/{session_id}/prompts")
+    return {row["prompt_id"]: row for row in rows}
+
+
+def stored_ratings(live_server, session_id: str, prompt_id: str) -> list[tuple[str, int]]:
+    row = prompts(live_server, session_id)[prompt_id]
+    return sorted((a["question_id"], a["rating"]) for a in row["answers"])
+
+
+def wait_for_prompt(page: Page) -> str:
+    form = page.locator("#screen-prompt")
+    expect(form).to_be_visible(timeout=PROMPT_WAIT)
+    return page.locator("#prompt-form").get_attribute("data-prompt-id")
+
+
+def question(page: Page, question_id: str):
+    return page.locator(f'fieldset[data-question-id="{question_id}"]')
+
+
+def choose(page: Page, question_id: str, rating: int) -> None:
+    button = question(page, question_id).locator(f'button[data-rating="{rating}"]')
+    button.tap()
+    expect(button).to_have_attribute("aria-pressed", "true")
+
+
+def stored_answers_in_browser(page: Page) -> dict[str, dict]:
+    return page.evaluate("""() => Object.fromEntries(Object.keys(localStorage)
+        .filter(k => k.startsWith("sean-together/answer/"))
+        .map(k => [k, JSON.parse(localStorage.getItem(k))]))""")
+
+
+def assert_no_behaviour_names(page: Page, wire: Wire | None = None) -> None:
+    """Participants are not told which behaviours the robot switches between."""
+    text = page.content() + page.evaluate("document.body.innerText")
+    for name in BEHAVIOUR_NAMES:
+        assert name not in text
+    if wire is not None:
+        for message in wire.received:
+            for name in BEHAVIOUR_NAMES:
+                assert name not in json.dumps(message), message
+
+
+class Relay:
+    """A loopback TCP relay in front of the server: the browser's network, which a test can drop.
+
+    `cut()` is a network drop: every open connection is reset (no close frame), new connections
+    are refused. `drop_replies()` loses what the server sends while the browser's messages still
+    arrive (an acknowledgement lost on the way). `restore()` brings the network back."""
+
+    def __init__(self, target_port: int):
+        self.target = ("127.0.0.1", target_port)
+        self.listener = socket.create_server(("127.0.0.1", 0))
+        self.port = self.listener.getsockname()[1]
+        self.refusing = False
+        self.replies_lost = False
+        self._lock = threading.Lock()
+        self._pairs: set[tuple[socket.socket, socket.socket]] = set()
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def url(self, url: str) -> str:
+        parts = urlsplit(url)
+        return urlunsplit(parts._replace(netloc=f"127.0.0.1:{self.port}"))
+
+    def cut(self) -> None:
+        self.refusing = True
+        with self._lock:
+            pairs = list(self._pairs)
+        for pair in pairs:
+            self._close(pair)
+
+    def drop_replies(self) -> None:
+        self.replies_lost = True
+
+    def restore(self) -> None:
+        self.refusing = False
+        self.replies_lost = False
+
+    def close(self) -> None:
+        self.listener.close()
+        self.cut()
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                client, _ = self.listener.accept()
+            except OSError:
+                return
+            if self.refusing:
+                _reset(client)
+                continue
+            try:
+                upstream = socket.create_connection(self.target)
+            except OSError:
+                _reset(client)
+                continue
+            pair = (client, upstream)
+            with self._lock:
+                self._pairs.add(pair)
+            threading.Thread(target=self._pump, args=(client, upstream, pair, False),
+                             daemon=True).start()
+            threading.Thread(target=self._pump, args=(upstream, client, pair, True),
+                             daemon=True).start()
+
+    def _pump(self, src, dst, pair, reply: bool) -> None:
+        try:
+            while data := src.recv(65536):
+                if reply and self.replies_lost:
+                    continue
+                dst.sendall(data)
+        except OSError:
+            pass
+        finally:
+            self._close(pair)
+
+    def _close(self, pair) -> None:
+        with self._lock:
+            if pair not in self._pairs:
+                return
+            self._pairs.discard(pair)
+        for sock in pair:
+            _reset(sock)
+
+
+def _reset(sock: socket.socket) -> None:
+    """Close with a TCP reset, as a dead link looks once the OS notices, not a polite FIN."""
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+        sock.shutdown(socket.SHUT_RDWR)  # wakes the relay thread blocked in recv
+    except OSError:
+        pass
+    sock.close()
+
+
+@pytest.fixture
+def relay(live_server):
+    r = Relay(urlsplit(live_server.base_url).port)
+    yield r
+    r.close()
+
+
+# ---------------------------------------------------------------------------------- tests
+
+
+def test_answer_is_confirmed_after_the_server_acknowledges_it(live_server, phone):
+    session = new_session(live_server, "P01", start=False)
+    page, wire = open_phone(phone(), session["join_url"])
+
+    # Before the start: waiting, connected, the participant known.
+    expect(page.locator("#screen-follow")).to_be_visible()
+    expect(page.locator("#follow-title")).to_have_text("Please wait")
+    expect(page.locator("#conn")).to_have_attribute("data-conn", "ok")
+    expect(page.locator("#conn-text")).to_have_text("Connected")
+    welcome = wire.of_type("welcome")[0]
+    expect(page.locator("#participant")).to_contain_text(str(welcome["participant_id"]))
+    shot(page, "01-waiting")
+
+    live_server.api("POST", f"/api/sessions/{session['id']}/start")
+    prompt_id = wait_for_prompt(page)
+    seen = screens(page)
+    assert seen.index("follow:idle") < seen.index("follow:running") < seen.index("prompt")
+
+    # Three questions, five anchors each, in the study's words and order.
+    fieldsets = page.locator("#questions fieldset")
+    expect(fieldsets).to_have_count(len(QUESTIONS))
+    for q in QUESTIONS:
+        box = question(page, q.id)
+        expect(box.locator("legend")).to_contain_text(q.text)
+        buttons = box.locator("button.choice")
+        expect(buttons).to_have_count(5)
+        for i, anchor in enumerate(q.anchors):
+            expect(buttons.nth(i)).to_contain_text(anchor)
+            expect(buttons.nth(i)).to_have_attribute("aria-pressed", "false")
+    shot(page, "02-prompt")
+    shot(page, "02-prompt-full", full_page=True)
+
+    submit = page.locator("#submit")
+    expect(submit).to_be_disabled()
+    choose(page, "competence", 4)
+    expect(submit).to_be_disabled()
+    choose(page, "surprise", 2)
+    choose(page, "surprise", 1)  # a change of mind: only the last choice is pressed
+    expect(question(page, "surprise").locator('[aria-pressed="true"]')).to_have_count(1)
+    expect(submit).to_be_disabled()
+
+    # The keyboard works too: focus the first choice, arrow down to the fifth, press Enter.
+    question(page, "intention").locator('button[data-rating="1"]').focus()
+    for _ in range(4):
+        page.keyboard.press("ArrowDown")
+    page.keyboard.press("Enter")
+    expect(question(page, "intention").locator('button[data-rating="5"]')).to_have_attribute(
+        "aria-pressed", "true")
+    expect(submit).to_be_enabled()
+    shot(page, "03-answered")
+
+    submit.tap()
+    expect(page.get_by_text("Thank you — saved")).to_be_visible()
+    shot(page, "04-saved")
+    acks = [m for m in wire.of_type("answer_ack") if m["prompt_id"] == prompt_id]
+    assert acks and acks[0]["duplicate"] is False
+    sent = [m for m in wire.of_type("answer", "sent") if m["prompt_id"] == prompt_id]
+    assert len(sent) == 1
+    assert sent[0]["ratings"] == {"competence": 4, "surprise": 1, "intention": 5}
+    assert isinstance(sent[0]["tapped_at"], int) and sent[0]["tapped_at"] > 1.6e18
+    seen = screens(page)
+    assert seen.index("prompt") < seen.index("sending") < seen.index("thanks")  # ack, then saved
+
+    row = prompts(live_server, session["id"])[prompt_id]
+    assert row["outcome"] == "answered"
+    assert stored_ratings(live_server, session["id"], prompt_id) == [
+        ("competence", 4), ("intention", 5), ("surprise", 1)]
+    assert stored_answers_in_browser(page) == {}  # acknowledged: nothing left to deliver
+
+    # The robot goes on; the next pause brings fresh, unanswered questions.
+    next_id = wait_for_prompt(page)
+    assert next_id != prompt_id
+    expect(page.locator('#questions [aria-pressed="true"]')).to_have_count(0)
+    assert_no_behaviour_names(page, wire)
+
+
+def test_answer_given_offline_is_kept_and_delivered_once_back_online(live_server, phone, relay):
+    session = new_session(live_server, "P02")
+    context = phone()
+    page, wire = open_phone(context, relay.url(session["join_url"]))
+    prompt_id = wait_for_prompt(page)
+    choose(page, "competence", 2)
+
+    # The Wi-Fi goes: the page notices without being told.
+    context.set_offline(True)
+    relay.cut()
+    expect(page.locator("#conn")).to_have_attribute("data-conn", "down")
+    expect(page.locator("#conn-text")).to_contain_text("reconnecting")
+    expect(page.locator("#screen-prompt")).to_be_visible()  # the questions stay answerable
+
+    choose(page, "surprise", 5)
+    choose(page, "intention", 3)
+    page.locator("#submit").tap()
+    expect(page.get_by_text("Saved on this phone, will send when back online")).to_be_visible()
+    expect(page.get_by_text("Thank you — saved")).to_be_hidden()
+    shot(page, "05-kept-offline")
+
+    kept = stored_answers_in_browser(page)
+    key = f"sean-together/answer/{session['id']}/{prompt_id}"
+    assert list(kept) == [key]
+    assert kept[key]["ratings"] == {"competence": 2, "surprise": 5, "intention": 3}
+    # The page keeps trying (and failing) to reconnect meanwhile; nothing reaches the server.
+    page.wait_for_timeout(2 * UNIT_MS)
+    assert prompts(live_server, session["id"])[prompt_id]["answers"] == []
+    assert prompts(live_server, session["id"])[prompt_id]["outcome"] is None
+    expect(page.get_by_text("Saved on this phone, will send when back online")).to_be_visible()
+
+    relay.restore()
+    context.set_offline(False)
+    expect(page.get_by_text("Thank you — saved")).to_be_visible()
+    expect(page.locator("#conn")).to_have_attribute("data-conn", "ok")
+    assert stored_answers_in_browser(page) == {}
+    assert stored_ratings(live_server, session["id"], prompt_id) == [
+        ("competence", 2), ("intention", 3), ("surprise", 5)]
+    assert prompts(live_server, session["id"])[prompt_id]["outcome"] == "answered"
+    assert [m["duplicate"] for m in wire.of_type("answer_ack") if m["prompt_id"] == prompt_id] \
+        == [False]
+    assert "kept" in screens(page)
+    assert_no_behaviour_names(page, wire)
+
+
+def test_answer_whose_ack_was_lost_is_sent_again_and_stored_once(live_server, phone, relay):
+    session = new_session(live_server, "P05")
+    page, wire = open_phone(phone(), relay.url(session["join_url"]))
+    prompt_id = wait_for_prompt(page)
+    choose(page, "competence", 5)
+    choose(page, "surprise", 3)
+    choose(page, "intention", 1)
+
+    # The answer gets through, the acknowledgement does not; the socket still looks open.
+    relay.drop_replies()
+    page.locator("#submit").tap()
+    expect(page.get_by_text("Sending…")).to_be_visible()
+    deadline = time.monotonic() + WAIT / 1000
+    while prompts(live_server, session["id"])[prompt_id]["outcome"] != "answered":
+        assert time.monotonic() < deadline, "the answer never reached the server"
+        time.sleep(0.1)
+    assert len(stored_answers_in_browser(page)) == 1  # not acknowledged: still kept
+    relay.restore()
+
+    # The page finds out that its socket is dead, reconnects and sends the answer again.
+    expect(page.get_by_text("Thank you — saved")).to_be_visible(timeout=2 * WAIT)
+    sent = [m for m in wire.of_type("answer", "sent") if m["prompt_id"] == prompt_id]
+    assert len(sent) == 2 and sent[0] == sent[1]
+    assert [m["duplicate"] for m in wire.of_type("answer_ack") if m["prompt_id"] == prompt_id] \
+        == [True]
+    assert stored_ratings(live_server, session["id"], prompt_id) == [
+        ("competence", 5), ("intention", 1), ("surprise", 3)]
+    assert stored_answers_in_browser(page) == {}
+    assert wire.sockets >= 2
+
+
+def test_reopening_the_link_returns_the_same_participant_and_prompt(live_server, phone):
+    session = new_session(live_server, "P03")
+    context = phone()
+    page, wire = open_phone(context, session["join_url"])
+    prompt_id = wait_for_prompt(page)
+    participant = wire.of_type("welcome")[0]["participant_id"]
+    assert participant
+    expect(page.locator("#participant")).to_have_text(f"Participant {participant}")
+    choose(page, "competence", 3)
+
+    # A reload (the phone's browser discarded the tab, or the participant pulled to refresh).
+    page.reload()
+    assert wait_for_prompt(page) == prompt_id
+    expect(page.locator("#participant")).to_have_text(f"Participant {participant}")
+    expect(question(page, "competence").locator('button[data-rating="3"]')).to_have_attribute(
+        "aria-pressed", "true")  # the choice made before the reload is still there
+
+    # The link opened again elsewhere (scanned again, another browser): the server knows who.
+    other, other_wire = open_phone(phone(), session["join_url"])
+    assert wait_for_prompt(other) == prompt_id
+    assert other_wire.of_type("welcome")[0]["participant_id"] == participant
+    expect(other.locator("#participant")).to_have_text(f"Participant {participant}")
+
+    # The first page was replaced; it says so instead of fighting for the connection.
+    expect(page.locator("#screen-replaced")).to_be_visible()
+    shot(page, "06-replaced")
+    sockets = wire.sockets
+    page.wait_for_timeout(2 * UNIT_MS)
+    assert wire.sockets == sockets
+
+    choose(other, "competence", 1)
+    choose(other, "surprise", 1)
+    choose(other, "intention", 1)
+    other.locator("#submit").tap()
+    expect(other.get_by_text("Thank you — saved")).to_be_visible()
+    assert stored_ratings(live_server, session["id"], prompt_id) == [
+        ("competence", 1), ("intention", 1), ("surprise", 1)]
+
+
+@pytest.mark.parametrize("token", ["not-a-token", "world", ""])
+def test_an_invalid_link_says_so_and_stops(live_server, phone, token):
+    if token == "world":  # a real token, but for the robot's side: refused with 4403
+        token = new_session(live_server, "P04", start=False)["world_token"]
+    page, wire = open_phone(phone(), f"{live_server.base_url}/m/#t={token}")
+    expect(page.get_by_text("This link is not valid")).to_be_visible()
+    expect(page.locator("#conn-text")).to_have_text("Not connected")
+    sockets = wire.sockets
+    assert sockets == (1 if token else 0)
+    page.wait_for_timeout(2 * UNIT_MS)
+    assert wire.sockets == sockets  # no reconnecting
+    if token == "not-a-token":
+        shot(page, "07-invalid")
+
+
+def test_session_end_shows_the_end_screen(live_server, phone):
+    session = new_session(live_server, "P06")
+    page, wire = open_phone(phone(), session["join_url"])
+    wait_for_prompt(page)
+    live_server.api("POST", f"/api/sessions/{session['id']}/end")
+    expect(page.get_by_text("The session has ended")).to_be_visible()
+    expect(page.locator("#conn-text")).to_have_text("Session ended")
+    shot(page, "08-ended")
+    sockets = wire.sockets
+    page.wait_for_timeout(2 * UNIT_MS)
+    assert wire.sockets == sockets
+    assert wire.of_type("session_ended")
+
+    # Opening the link after the end shows the end screen, not an error.
+    late, _ = open_phone(phone(), session["join_url"])
+    expect(late.get_by_text("The session has ended")).to_be_visible()
+    assert_no_behaviour_names(page, wire)
