@@ -11,7 +11,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from datetime import datetime, timezone
 
-from sqlalchemy import BigInteger, UniqueConstraint, event
+from sqlalchemy import BigInteger, UniqueConstraint, event, insert, update
 from sqlalchemy.engine import Engine
 from sqlalchemy.exc import IntegrityError
 from sqlmodel import Field, Session, SQLModel, create_engine, select
@@ -240,28 +240,29 @@ class Database:
         session_values: dict | None = None,
     ) -> None:
         """One transaction: the event, the prompts it opened or closed, the answers it carried,
-        and the session's new status. Nothing is acknowledged before this returns."""
-        with self.session() as s:
-            s.add(EventRow(session_id=session_id, seq=seq, kind=kind, at_ns=at_ns,
-                           payload=json.dumps(payload, separators=(",", ":")),
-                           engine=engine_event))
-            for row in opened:
-                s.add(row)
-            if closed:
-                s.flush()
+        and the session's new status. Nothing is acknowledged before this returns.
+
+        SQLAlchemy Core rather than the ORM: this runs on the prompt path, at every pause."""
+        with self.engine.begin() as conn:
+            conn.execute(insert(EventRow.__table__), [{
+                "session_id": session_id, "seq": seq, "kind": kind, "at_ns": at_ns,
+                "payload": json.dumps(payload, separators=(",", ":")), "engine": engine_event}])
+            if opened:
+                conn.execute(insert(PromptRow.__table__),
+                             [row.model_dump(exclude={"id"}) for row in opened])
+            prompts = PromptRow.__table__.c
             for prompt_id, closed_at, outcome in closed:
-                row = s.exec(select(PromptRow).where(PromptRow.session_id == session_id,
-                                                     PromptRow.prompt_id == prompt_id)).one()
-                row.closed_at_ns, row.outcome = closed_at, outcome
-                s.add(row)
-            for answer in answers:
-                s.add(answer)
+                conn.execute(update(PromptRow.__table__)
+                             .where(prompts.session_id == session_id,
+                                    prompts.prompt_id == prompt_id)
+                             .values(closed_at_ns=closed_at, outcome=outcome))
+            if answers:
+                conn.execute(insert(AnswerRow.__table__),
+                             [row.model_dump(exclude={"id"}) for row in answers])
             if session_values:
-                row = s.get(SessionRow, session_id)
-                for key, value in session_values.items():
-                    setattr(row, key, value)
-                s.add(row)
-            s.commit()
+                conn.execute(update(SessionRow.__table__)
+                             .where(SessionRow.__table__.c.id == session_id)
+                             .values(**session_values))
 
     def last_event_at(self) -> int:
         """The latest event time of any session (0 when there is none)."""

@@ -2,17 +2,12 @@
 
 from __future__ import annotations
 
-import json
 import os
-import socket
-import subprocess
-import sys
-import time
-import urllib.error
-import urllib.request
 from pathlib import Path
 
 import pytest
+
+from server.launcher import HTTPError, ServerProcess, free_port  # noqa: F401 - used by tests
 
 # Every real-time wait in the tests is a multiple of this; raise it on a slow machine.
 TIMEOUT_SCALE = float(os.environ.get("SEAN_TOGETHER_TEST_TIMEOUT_SCALE", "1"))
@@ -23,103 +18,11 @@ def timeout(seconds: float) -> float:
     return seconds * TIMEOUT_SCALE
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class HTTPError(Exception):
-    def __init__(self, status: int, body):
-        self.status, self.body = status, body
-        super().__init__(f"HTTP {status}: {body}")
-
-
-class LiveServer:
-    """`sean-together serve` in a subprocess, on 127.0.0.1."""
-
+class LiveServer(ServerProcess):
     def __init__(self, data_dir: Path, *, time_scale: float, token: str | None = EXPERIMENTER_TOKEN,
                  extra_env: dict | None = None):
-        self.data_dir = data_dir
-        self.time_scale = time_scale
-        self.token = token
-        self.extra_env = extra_env or {}
-        self.port = free_port()
-        self.base_url = f"http://127.0.0.1:{self.port}"
-        self.ws_url = f"ws://127.0.0.1:{self.port}/ws"
-        self.proc: subprocess.Popen | None = None
-        self.log_path = data_dir / "server.log"
-
-    def start(self) -> "LiveServer":
-        env = {k: v for k, v in os.environ.items() if not k.startswith("SEAN_TOGETHER_")}
-        if self.token:
-            env["SEAN_TOGETHER_EXPERIMENTER_TOKEN"] = self.token
-        env.update(self.extra_env)
-        self._log = open(self.log_path, "ab")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "server.cli", "serve", "--port", str(self.port),
-             "--data-dir", str(self.data_dir), "--time-scale", str(self.time_scale),
-             "--log-level", "warning"],
-            env=env, stdout=self._log, stderr=subprocess.STDOUT)
-        deadline = time.monotonic() + timeout(20)
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"server exited: {self.log()}")
-            try:
-                self.api("GET", "/api/health", auth=False)
-                return self
-            except (urllib.error.URLError, ConnectionError, HTTPError):
-                time.sleep(0.05)
-        raise RuntimeError(f"server did not start: {self.log()}")
-
-    def log(self) -> str:
-        return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
-
-    def api(self, method: str, path: str, json_body=None, *, auth: bool | str = True,
-            raw: bool = False, text_body: str | None = None):
-        headers = {}
-        data = None
-        if json_body is not None:
-            data = json.dumps(json_body).encode()
-            headers["Content-Type"] = "application/json"
-        elif text_body is not None:
-            data = text_body.encode()
-            headers["Content-Type"] = "text/plain"
-        elif method == "POST":
-            data = b""
-        token = auth if isinstance(auth, str) else (self.token if auth else None)
-        if token:
-            headers["Authorization"] = f"Bearer {token}"
-        request = urllib.request.Request(self.base_url + path, data=data, method=method,
-                                         headers=headers)
-        try:
-            with urllib.request.urlopen(request, timeout=timeout(10)) as response:
-                body = response.read()
-                return body if raw else json.loads(body)
-        except urllib.error.HTTPError as exc:
-            body = exc.read()
-            try:
-                body = json.loads(body)
-            except ValueError:
-                pass
-            raise HTTPError(exc.code, body) from None
-
-    def kill(self) -> None:
-        """SIGKILL: what a crash looks like."""
-        if self.proc and self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(timeout=10)
-
-    def stop(self) -> None:
-        if self.proc and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=timeout(10))
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        if getattr(self, "_log", None):
-            self._log.close()
+        super().__init__(data_dir, time_scale=time_scale, token=token, extra_env=extra_env,
+                         timeout_scale=TIMEOUT_SCALE)
 
 
 @pytest.fixture

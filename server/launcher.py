@@ -1,0 +1,118 @@
+"""Start `sean-together serve` in its own process on a loopback port, and talk REST to it.
+
+Used by the demo, the benchmarks and the tests: each runs the real server, as a lab would.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class HTTPError(Exception):
+    def __init__(self, status: int, body):
+        self.status, self.body = status, body
+        super().__init__(f"HTTP {status}: {body}")
+
+
+class ServerProcess:
+    """`sean-together serve` in a subprocess, on 127.0.0.1."""
+
+    def __init__(self, data_dir: Path, *, time_scale: float, token: str | None,
+                 extra_env: dict | None = None, timeout_scale: float = 1.0,
+                 log_level: str = "warning"):
+        self.timeout_scale = timeout_scale
+        self.log_level = log_level
+        self.data_dir = data_dir
+        self.time_scale = time_scale
+        self.token = token
+        self.extra_env = extra_env or {}
+        self.port = free_port()
+        self.base_url = f"http://127.0.0.1:{self.port}"
+        self.ws_url = f"ws://127.0.0.1:{self.port}/ws"
+        self.proc: subprocess.Popen | None = None
+        self.log_path = data_dir / "server.log"
+
+    def start(self) -> "ServerProcess":
+        env = {k: v for k, v in os.environ.items() if not k.startswith("SEAN_TOGETHER_")}
+        if self.token:
+            env["SEAN_TOGETHER_EXPERIMENTER_TOKEN"] = self.token
+        env.update(self.extra_env)
+        self._log = open(self.log_path, "ab")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "server.cli", "serve", "--port", str(self.port),
+             "--data-dir", str(self.data_dir), "--time-scale", str(self.time_scale),
+             "--log-level", self.log_level],
+            env=env, stdout=self._log, stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + 20 * self.timeout_scale
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"server exited: {self.log()}")
+            try:
+                self.api("GET", "/api/health", auth=False)
+                return self
+            except (urllib.error.URLError, ConnectionError, HTTPError):
+                time.sleep(0.05)
+        raise RuntimeError(f"server did not start: {self.log()}")
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
+
+    def api(self, method: str, path: str, json_body=None, *, auth: bool | str = True,
+            raw: bool = False, text_body: str | None = None):
+        headers = {}
+        data = None
+        if json_body is not None:
+            data = json.dumps(json_body).encode()
+            headers["Content-Type"] = "application/json"
+        elif text_body is not None:
+            data = text_body.encode()
+            headers["Content-Type"] = "text/plain"
+        elif method == "POST":
+            data = b""
+        token = auth if isinstance(auth, str) else (self.token if auth else None)
+        if token:
+            headers["Authorization"] = f"Bearer {token}"
+        request = urllib.request.Request(self.base_url + path, data=data, method=method,
+                                         headers=headers)
+        try:
+            with urllib.request.urlopen(request, timeout=10 * self.timeout_scale) as response:
+                body = response.read()
+                return body if raw else json.loads(body)
+        except urllib.error.HTTPError as exc:
+            body = exc.read()
+            try:
+                body = json.loads(body)
+            except ValueError:
+                pass
+            raise HTTPError(exc.code, body) from None
+
+    def kill(self) -> None:
+        """SIGKILL: what a crash looks like."""
+        if self.proc and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(timeout=10)
+
+    def stop(self) -> None:
+        if self.proc and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=10 * self.timeout_scale)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        if getattr(self, "_log", None):
+            self._log.close()
