@@ -24,7 +24,7 @@ test: $(STAMP) system-deps
 	$(PY) -m pytest
 
 demo: $(STAMP)
-	$(VENV)/bin/sean-together protocol preview --seed 1
+	$(VENV)/bin/sean-together demo --data-dir data/demo
 
 bench: $(STAMP)
 	@for b in bench/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done

@@ -70,6 +70,21 @@ def cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_simulate(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from clients.simulator.client import cli
+
+    return asyncio.run(cli(args))
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from server.demo import run_demo
+
+    return run_demo(data_dir=args.data_dir, time_scale=args.time_scale, mode=args.mode,
+                    seed=args.seed, keep_serving=args.keep_serving, port=args.port)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sean-together", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -106,6 +121,24 @@ def build_parser() -> argparse.ArgumentParser:
                        help="demos and tests only: run the clock K times faster")
     serve.add_argument("--log-level", default="info")
     serve.set_defaults(func=cmd_serve)
+
+    from clients.simulator.client import add_arguments
+
+    simulate = sub.add_parser("simulate", help="stand in for SEAN and a participant (or a robot "
+                              "and a pedestrian's phone with --mode real)")
+    add_arguments(simulate)
+    simulate.set_defaults(func=cmd_simulate)
+
+    demo = sub.add_parser("demo", help="run a complete simulated session on a fresh server")
+    demo.add_argument("--data-dir", type=Path, default=Path("data/demo"))
+    demo.add_argument("--time-scale", type=float, default=20.0,
+                      help="clock speed of the demo server and simulator (default 20)")
+    demo.add_argument("--mode", choices=("vr", "real"), default="vr")
+    demo.add_argument("--seed", type=int, default=1)
+    demo.add_argument("--port", type=int, default=None, help="default: a free port")
+    demo.add_argument("--keep-serving", action="store_true",
+                      help="keep the server up after the session, to look at it in the console")
+    demo.set_defaults(func=cmd_demo)
     return parser
 
 

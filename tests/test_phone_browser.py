@@ -290,7 +290,9 @@ def relay(live_server):
 # ---------------------------------------------------------------------------------- tests
 
 
-def test_answer_is_confirmed_after_the_server_acknowledges_it(live_server, phone):
+def test_answer_is_confirmed_after_the_server_acknowledges_it(server_factory, phone):
+    # A slower clock than live_server's: "Follow the robot" stays up 3.6 s, long enough to look at.
+    live_server = server_factory(time_scale=10.0)
     session = new_session(live_server, "P01", start=False)
     page, wire = open_phone(phone(), session["join_url"])
 
@@ -301,9 +303,11 @@ def test_answer_is_confirmed_after_the_server_acknowledges_it(live_server, phone
     expect(page.locator("#conn-text")).to_have_text("Connected")
     welcome = wire.of_type("welcome")[0]
     expect(page.locator("#participant")).to_contain_text(str(welcome["participant_id"]))
-    shot(page, "01-waiting")
+    shot(page, "00-waiting")
 
     live_server.api("POST", f"/api/sessions/{session['id']}/start")
+    expect(page.locator("#follow-title")).to_have_text("Follow the robot")
+    shot(page, "01-follow")
     prompt_id = wait_for_prompt(page)
     seen = screens(page)
     assert seen.index("follow:idle") < seen.index("follow:running") < seen.index("prompt")
@@ -428,10 +432,16 @@ def test_answer_whose_ack_was_lost_is_sent_again_and_stored_once(live_server, ph
         assert time.monotonic() < deadline, "the answer never reached the server"
         time.sleep(0.1)
     assert len(stored_answers_in_browser(page)) == 1  # not acknowledged: still kept
+
+    # The link stays dead (on a live TCP connection nothing is lost): the page's ping after the
+    # submit gets no reply, so it gives the socket up by itself.
+    expect(page.locator("#conn")).to_have_attribute("data-conn", "down")
+    expect(page.get_by_text("Saved on this phone, will send when back online")).to_be_visible()
+    relay.cut()  # the dead connection is gone for good, as the OS would find out eventually
     relay.restore()
 
-    # The page finds out that its socket is dead, reconnects and sends the answer again.
-    expect(page.get_by_text("Thank you — saved")).to_be_visible(timeout=2 * WAIT)
+    # Back online: it reconnects and sends the answer again; the server knows it already.
+    expect(page.get_by_text("Thank you — saved")).to_be_visible()
     sent = [m for m in wire.of_type("answer", "sent") if m["prompt_id"] == prompt_id]
     assert len(sent) == 2 and sent[0] == sent[1]
     assert [m["duplicate"] for m in wire.of_type("answer_ack") if m["prompt_id"] == prompt_id] \
@@ -513,3 +523,39 @@ def test_session_end_shows_the_end_screen(live_server, phone):
     late, _ = open_phone(phone(), session["join_url"])
     expect(late.get_by_text("The session has ended")).to_be_visible()
     assert_no_behaviour_names(page, wire)
+
+
+# Headless Chromium reports every page as visible and never fires visibilitychange
+# (microsoft/playwright#2286, #3570), so the lock screen is emulated the way those threads do it:
+# the page's document reports the state a phone's browser would, and gets the event it would fire.
+SET_VISIBILITY = """state => {
+  Object.defineProperty(document, "visibilityState", {configurable: true, get: () => state});
+  Object.defineProperty(document, "hidden", {configurable: true, get: () => state === "hidden"});
+  document.dispatchEvent(new Event("visibilitychange"));
+}"""
+
+
+def test_coming_back_to_the_page_reconnects_at_once(live_server, phone, relay):
+    session = new_session(live_server, "P07")
+    page, wire = open_phone(phone(), relay.url(session["join_url"]))
+    prompt_id = wait_for_prompt(page)
+
+    # The phone is locked and loses the network; the page's retries back off: 0.25, 0.5, 1, 2 s,
+    # then 4 s (each +-25 %). Right after the fourth failed retry the next is >= 3 s away.
+    page.evaluate(SET_VISIBILITY, "hidden")
+    sockets = wire.sockets
+    relay.cut()
+    expect(page.locator("#conn")).to_have_attribute("data-conn", "down")
+    deadline = time.monotonic() + WAIT / 1000
+    while wire.sockets < sockets + 4:
+        assert time.monotonic() < deadline, "the page stopped retrying"
+        page.wait_for_timeout(20)
+    page.wait_for_timeout(100)  # the relay refuses it at once
+    relay.restore()
+
+    # Unlocked: the page reconnects now, not at its next retry.
+    page.evaluate(SET_VISIBILITY, "visible")
+    expect(page.locator("#conn")).to_have_attribute("data-conn", "ok", timeout=1 * UNIT_MS)
+    assert wire.sockets == sockets + 5
+    assert wait_for_prompt(page) == prompt_id  # re-synced from the new welcome
+    assert len(wire.of_type("welcome")) == 2

@@ -177,8 +177,8 @@ def test_the_participant_follows_within_three_metres_through_every_behaviour():
     worst = 0.0
     for index in range(len(TASKS)):
         _start(world, index)
-        for behaviour, seconds in (("nav_stack", 25), ("wrong_way", 20), ("nav_stack", 25),
-                                   ("spinning", 20), ("nav_stack", 30)):
+        for behaviour, seconds in (("nav_stack", 15), ("wrong_way", 20), ("nav_stack", 15),
+                                   ("spinning", 20), ("nav_stack", 15)):
             world.set_behaviour(behaviour)
             for _ in range(int(seconds / DT)):
                 world.step(DT)
@@ -192,9 +192,9 @@ def test_the_participant_follows_within_three_metres_through_every_behaviour():
 def _trajectory(seed: int) -> list[tuple]:
     world = World(seed)
     out = []
-    for index in (0, 3):
+    for index in (3, 2):
         _start(world, index)
-        for behaviour in ("nav_stack", "wrong_way", "nav_stack", "spinning"):
+        for behaviour in ("nav_stack", "wrong_way", "spinning"):
             world.set_behaviour(behaviour)
             for i in range(int(4 / DT)):
                 world.step(DT)

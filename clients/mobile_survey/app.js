@@ -496,10 +496,16 @@ function choose(questionId, rating) {
   store.set(draftKey(app.sessionId, prompt.id), app.ratings); // survives a reload mid-answer
   render();
   if (first) {
+    // Bring the next question up; after the last one, scroll to the end of the form, where the
+    // sticky Submit bar rests below the last question instead of covering it.
     const next = prompt.questions.find((q) => app.ratings[q.id] == null);
-    const target = next ? document.querySelector(`fieldset[data-question-id="${CSS.escape(next.id)}"]`) : $("submit");
-    const smooth = !matchMedia("(prefers-reduced-motion: reduce)").matches;
-    target?.scrollIntoView({ behavior: smooth ? "smooth" : "auto", block: next ? "start" : "center" });
+    const behavior = matchMedia("(prefers-reduced-motion: reduce)").matches ? "auto" : "smooth";
+    if (next) {
+      document.querySelector(`fieldset[data-question-id="${CSS.escape(next.id)}"]`)
+        ?.scrollIntoView({ behavior, block: "start" });
+    } else {
+      window.scrollTo({ top: document.documentElement.scrollHeight, behavior });
+    }
   }
 }
 

@@ -35,6 +35,8 @@ ROBOT_RADIUS = 0.25  # m: collision footprint
 PERSON_RADIUS = 0.2  # m
 PEDESTRIAN_MARGIN = 0.35  # m: inflation of the pedestrians' coarse grid
 PEDESTRIAN_CELL = 5  # fine cells per coarse cell (0.5 m)
+# Inflating the A* heuristic trades a few percent of path cost for far fewer expanded cells.
+HEURISTIC_WEIGHT = 1.3
 
 PARTICIPANT_MAX_SPEED = 1.5
 PARTICIPANT_ACCEL = 2.5
@@ -161,6 +163,7 @@ class PlanGrid:
         best[s] = 0.0
         heap = [(0.0, s)]
         diag = SQRT2 - 2.0
+        k = HEURISTIC_WEIGHT
         pop, push = heapq.heappop, heapq.heappush
         while heap:
             _, cur = pop(heap)
@@ -182,7 +185,7 @@ class PlanGrid:
                     parent[n] = cur
                     dx = abs(n % w - gx)
                     dy = abs(n // w - gy)
-                    push(heap, (ng + dx + dy + diag * (dx if dx < dy else dy), n))
+                    push(heap, (ng + k * (dx + dy + diag * (dx if dx < dy else dy)), n))
         path = [g]
         while path[-1] != s:
             path.append(parent[path[-1]])
