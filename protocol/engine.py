@@ -419,9 +419,11 @@ class _Step:
             TaskEnded(due=at, active=s.active, task_index=s.task_index, reason=reason,
                       t=s.active - s.task_start)
         )
-        self.s = replace(s, prompt=None, end_pending=None)
         if reason == "session_ended":
+            self.s = replace(s, prompt=None, end_pending=None)
             return
+        # The task is over: nothing runs until the next one starts (or the session ends).
+        self.s = replace(s, prompt=None, end_pending=None, phase=Phase.BETWEEN_TASKS)
         if s.task_index + 1 >= len(self.study.tasks):
             self.end_session(at, "completed")
         elif self.study.advance == "auto":

@@ -86,7 +86,8 @@ def test_a_task_ends_at_its_time_limit_and_the_last_task_ends_the_session():
         now += 30 * S
         effects = engine.handle(Tick(at=now))
         assert effects[0].kind == "task_ended" and effects[0].reason == "time_limit"
-    assert isinstance(effects[-1], SessionEnded) and effects[-1].reason == "completed"
+    assert [e.kind for e in effects] == ["task_ended", "session_ended"]
+    assert effects[-1].reason == "completed"
     assert engine.state.phase is Phase.ENDED
 
 

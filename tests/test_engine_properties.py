@@ -147,6 +147,9 @@ def test_behaviour_sequence_follows_the_table_and_durations(study, seed, data):
             assert cur.previous == prev.behaviour
             assert cur.t - prev.t == seconds_to_ns(study.behaviours[prev.behaviour].duration_s)
         ends = [e for e in effects if isinstance(e, TaskEnded)]
+        assert len([e for e in effects if isinstance(e, TaskStarted)]) == 1
+        assert len(ends) == (1 if run.engine.state.phase is Phase.ENDED else len(ends))
+        assert len(ends) <= 1, "a task ends once"
         for end in ends:
             assert end.t <= seconds_to_ns(study.tasks[end.task_index].max_duration_s)
 

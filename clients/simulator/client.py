@@ -37,7 +37,12 @@ log = logging.getLogger("sean_together.simulator")
 CLIENT_NAME = "sean-together-simulator/0.1"
 NS_PER_S = 1_000_000_000
 STEP_HZ = 120  # the world steps at the gaze rate; the 60 Hz streams take every other step
-STEP_PERIOD_S = 0.01  # real seconds between stepping: bounds how far the world runs past a pause
+STEP_PERIOD_S = 0.01  # real seconds between stepping the world
+# The world runs this many real seconds behind the clock, so that a pause reaches us before the
+# world gets to it: then it freezes exactly at the pause's `due`, and its active time stays the
+# server's (a capture-to-send delay of 50 ms, like any sensor pipeline).
+HORIZON_S = 0.05
+MAX_CATCH_UP_S = 30.0  # simulated seconds a pause may make the world catch up in one go
 SEND_PERIOD_S = 0.05  # real seconds between `frames` batches
 MAX_STEPS_PER_TICK = 2 * STEP_HZ  # more than this in one go: let the event loop breathe
 LAG_WARN_S = 3.0  # real seconds the world may stay behind before we say so
@@ -208,8 +213,12 @@ class Simulation:
 
         self._task_active = False
         self._frozen = False  # VR pause: the world does not step
-        self._step_base = 0
+        self._step_base = 0  # client time of step 0 since the last (re)start of stepping
         self._step_k = 0
+        self._offset = 0  # server clock = client clock + offset (from the world link's probes)
+        self._one_way = 0  # half the best round trip: how long ago the server acted
+        self._pending_behaviours: list[tuple[float, str]] = []  # (task active s, behaviour)
+        self._unhold_at: int | None = None  # real mode: the robot goes on at this client time
         self._lag_warned = False
         self._lag_since: float | None = None
         self._seq = {s.name: 0 for s in STREAMS}
@@ -359,10 +368,18 @@ class Simulation:
             self._task_active = False
             return
         self._task_active = True
+        self._pending_behaviours.clear()
         if state.behaviour and state.behaviour != self.world.behaviour:
             self.world.set_behaviour(state.behaviour)  # a switch we missed while disconnected
         paused = state.phase in ("prompting", "paused")
-        self._set_paused(paused)
+        if self.mode == "real":
+            self.world.hold(paused)
+            self._unhold_at = None
+        elif paused:
+            self._frozen = True
+        elif self._frozen:  # the resume came while we were away
+            self._frozen = False
+            self._restart_steps(self.clock.now())
         self._queue_task_frames()  # a restarted server's recording should get the map again
         if self._goal_pending is None and state.task_index in self._goal_sent_for:
             # We reported the goal but the task still runs: the report may have been lost.
@@ -415,21 +432,27 @@ class Simulation:
                              (message.goal.x, message.goal.y))
             self._task_active = True
             self._goal_pending = None
-            self._set_paused(False)
-            self._restart_steps()
+            self._frozen = False
+            self._unhold_at = None
+            self._pending_behaviours.clear()
+            self._restart_steps(self._server_moment())
             self._queue_task_frames()
         elif isinstance(message, BehaviourMsg):
             if self._task_active and message.task_index == world.task_index:
-                world.set_behaviour(message.behaviour)
+                log.debug("behaviour %s at task time %.2f s (world %.2f s)", message.behaviour,
+                          message.t / NS_PER_S, world.time)
+                # The world runs a little behind: switch when it reaches the switch's task time.
+                self._pending_behaviours.append((message.t / NS_PER_S, message.behaviour))
+                self._apply_due_behaviours()
             else:
                 log.debug("behaviour for task %d ignored (current %s)", message.task_index, world.task_index)
         elif isinstance(message, PauseMsg):
-            self._set_paused(True)
+            self._pause_at(message.due - self._offset)
             await self._flush()  # what was captured before the pause goes out now
             if message.prompt is not None and self.answer_link is self.world_link:
                 self._on_prompt(message.prompt)
         elif isinstance(message, ResumeMsg):
-            self._set_paused(False)
+            self._resume_at(self._server_moment())
         elif isinstance(message, TaskEndedMsg):
             log.info("task %d ended (%s)", message.task_index, message.reason)
             if message.task_index not in self._ended_tasks:
@@ -445,13 +468,40 @@ class Simulation:
         else:
             log.debug("world: ignoring %s", message.type)
 
-    def _set_paused(self, paused: bool) -> None:
+    def _server_moment(self) -> int:
+        """Client time at which the server most likely sent the message we are handling."""
+        return self.clock.now() - self._one_way
+
+    def _pause_at(self, at: int) -> None:
+        """Stop the world's active time at client time `at` (the pause's due)."""
+        if self._stepping():
+            self._advance(at, max_steps=int(MAX_CATCH_UP_S * STEP_HZ))
+            overshoot = self._last_step_time() - at
+            if overshoot > NS_PER_S // STEP_HZ:
+                log.debug("the world ran %.3f s past the pause", overshoot / NS_PER_S)
         if self.mode == "real":
-            self.world.hold(paused)  # the robot stops; people and sensors go on
-            return
-        if self._frozen and not paused:
-            self._restart_steps()  # the frozen interval is not simulated
-        self._frozen = paused
+            self.world.hold(True)  # the robot stops; people and sensors go on
+            self._unhold_at = None
+        else:
+            self._frozen = True
+
+    def _resume_at(self, at: int) -> None:
+        if self.mode == "real":
+            self._unhold_at = at
+            self._apply_unhold(self._last_step_time())
+        elif self._frozen:
+            self._frozen = False
+            self._restart_steps(at)  # the frozen interval is not simulated
+
+    def _apply_due_behaviours(self) -> None:
+        half_step = 0.5 / STEP_HZ
+        while self._pending_behaviours and self.world.time + half_step >= self._pending_behaviours[0][0]:
+            self.world.set_behaviour(self._pending_behaviours.pop(0)[1])
+
+    def _apply_unhold(self, t: int) -> None:
+        if self._unhold_at is not None and t >= self._unhold_at:
+            self._unhold_at = None
+            self.world.hold(False)
 
     def _on_error(self, link: _Link, error: ErrorMsg) -> None:
         self.result.errors_received += 1
@@ -529,26 +579,35 @@ class Simulation:
             if best is not None:
                 rtt, offset, at = best
                 link.samples.append((at, offset, rtt))
+                if link is self.world_link:
+                    self._offset, self._one_way = offset, rtt // 2
                 await link.send(ClockReport(offset=offset, rtt=rtt, drift_ppm=_drift_ppm(link.samples)))
             await asyncio.sleep(CLOCK_RESYNC_S)
 
     # ------------------------------------------------------------------------ stepping, frames
 
-    def _restart_steps(self) -> None:
-        self._step_base = self.clock.now() if self.clock.anchored else 0
-        self._step_k = 0
+    def _restart_steps(self, at: int) -> None:
+        self._step_base, self._step_k = at, 0
+
+    def _last_step_time(self) -> int:
+        return self._step_base + self._step_k * NS_PER_S // STEP_HZ
+
+    def _horizon(self) -> int:
+        return self.clock.now() - int(HORIZON_S * NS_PER_S * self.clock.scale)
 
     def _stepping(self) -> bool:
         return self._task_active and not self._frozen and self.clock.anchored
 
-    def _advance(self, now: int) -> None:
-        """Step the world up to `now` (at most MAX_STEPS_PER_TICK), queueing each step's frames."""
+    def _advance(self, until: int, max_steps: int = MAX_STEPS_PER_TICK) -> None:
+        """Step the world up to client time `until`, queueing each step's frames."""
         world = self.world
-        for _ in range(MAX_STEPS_PER_TICK):
+        for _ in range(max_steps):
             k = self._step_k + 1
             t = self._step_base + k * NS_PER_S // STEP_HZ
-            if t > now:
+            if t > until:
                 break
+            self._apply_unhold(t)
+            self._apply_due_behaviours()
             world.step(1.0 / STEP_HZ)
             self._step_k = k
             for name, read in _EVERY_STEP:
@@ -561,7 +620,8 @@ class Simulation:
                 self._goal_pending = GoalReachedMsg(task_index=world.task_index, t=t)
                 self.result.goals_reached += 1
                 log.info("goal of task %d reached", world.task_index)
-        self._check_lag(now - (self._step_base + self._step_k * NS_PER_S // STEP_HZ))
+        if max_steps == MAX_STEPS_PER_TICK:
+            self._check_lag(until - self._last_step_time())
 
     def _check_lag(self, behind: int) -> None:
         """Warn once when the world stays behind the clock; a short stall (planning) catches up."""
@@ -589,8 +649,9 @@ class Simulation:
         last_flush = loop.time()
         while not self._done.is_set():
             await asyncio.sleep(STEP_PERIOD_S)
+            await asyncio.sleep(0)  # let a pause that just arrived be handled before we step
             if self._stepping():
-                self._advance(self.clock.now())
+                self._advance(self._horizon())
             if self._goal_pending is not None and self.world_link.announced:
                 pending = self._goal_pending
                 if await self.world_link.send(pending) and self._goal_pending is pending:
