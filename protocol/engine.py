@@ -55,17 +55,22 @@ class Answer(_Frozen):
     ratings: dict[str, int]
 
 
-SkipOutcome = Literal["skipped", "missed"]
-
-
 class SkipPrompt(_Frozen):
-    """Close the open prompt without a rating: by the experimenter ('skipped'), or by the server
-    because the participant's client was disconnected ('missed')."""
+    """The experimenter closes the open prompt without a rating."""
 
     kind: Literal["skip"] = "skip"
     at: int
     prompt_id: str
-    outcome: SkipOutcome = "skipped"
+
+
+class Presence(_Frozen):
+    """The participant's answering client (the VR world or the phone) connected or went away.
+
+    A prompt whose time limit runs out while it is away is 'missed', not 'timed_out'."""
+
+    kind: Literal["presence"] = "presence"
+    at: int
+    connected: bool
 
 
 class PauseSession(_Frozen):
@@ -102,8 +107,8 @@ class AbortSession(_Frozen):
 
 Event = Annotated[
     Union[
-        StartSession, Tick, Answer, SkipPrompt, PauseSession, ResumeSession, GoalReached,
-        NextTask, EndSession, AbortSession,
+        StartSession, Tick, Answer, SkipPrompt, Presence, PauseSession, ResumeSession,
+        GoalReached, NextTask, EndSession, AbortSession,
     ],
     Field(discriminator="kind"),
 ]
@@ -217,6 +222,7 @@ class EngineState:
     prompt: Prompt | None = None
     prompt_count: int = 0
     end_pending: TaskEndReason | None = None  # the task ends once the pause or prompt closes
+    answerer_connected: bool = False
     ended_reason: SessionEndReason | None = None
 
     @property
@@ -300,7 +306,7 @@ class _Step:
             if s.phase is Phase.PROMPTING and self.study.prompt.timeout_s > 0 and s.prompt:
                 deadline = s.prompt.opened_at + seconds_to_ns(self.study.prompt.timeout_s)
                 if now >= deadline:
-                    self.close_prompt(now, "timed_out", None)
+                    self.close_prompt(now, "timed_out" if s.answerer_connected else "missed", None)
                     continue
                 return
             if s.phase is not Phase.RUNNING:
@@ -472,7 +478,11 @@ def _on_skip(step: _Step, event: SkipPrompt) -> None:
     assert prompt is not None
     if event.prompt_id != prompt.id:
         step.fail("prompt_not_open", f"prompt {event.prompt_id!r} is not open (open: {prompt.id})")
-    step.close_prompt(event.at, event.outcome, None)
+    step.close_prompt(event.at, "skipped", None)
+
+
+def _on_presence(step: _Step, event: Presence) -> None:
+    step.s = replace(step.s, answerer_connected=event.connected)
 
 
 def _on_pause(step: _Step, event: PauseSession) -> None:
@@ -520,6 +530,7 @@ _IN_TASK = (Phase.RUNNING, Phase.PROMPTING, Phase.PAUSED)
 
 TRANSITIONS: dict[tuple[Phase, str], Callable[[_Step, object], None]] = {
     **{(phase, "tick"): _on_tick for phase in Phase},
+    **{(phase, "presence"): _on_presence for phase in Phase},
     (Phase.IDLE, "start"): _on_start,
     (Phase.PROMPTING, "answer"): _on_answer,
     (Phase.PROMPTING, "skip"): _on_skip,

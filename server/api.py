@@ -73,6 +73,11 @@ class ParticipantPublic(BaseModel):
     code: str
 
 
+class ParticipantDetail(ParticipantPublic):
+    created_at: datetime
+    sessions: list[str]
+
+
 class SessionPublic(BaseModel):
     id: str
     study_id: str
@@ -295,6 +300,21 @@ async def list_events(session_id: str, hub: HubDep, _: ExperimenterDep) -> Any:
     return [EventPublic(seq=e.seq, kind=e.kind, at_ns=e.at_ns, engine=e.engine,
                         payload=json.loads(e.payload))
             for e in hub.db.events(session_id=session_id)]
+
+
+@router.get("/participants", response_model=list[ParticipantDetail])
+async def list_participants(hub: HubDep, _: ExperimenterDep) -> Any:
+    return [ParticipantDetail(**p.model_dump(), sessions=[
+        s.id for s in hub.db.sessions_of(participant_id=p.id)]) for p in hub.db.list_participants()]
+
+
+@router.get("/participants/{participant_id}", response_model=ParticipantDetail)
+async def show_participant(participant_id: str, hub: HubDep, _: ExperimenterDep) -> Any:
+    p = hub.db.get_participant(participant_id=participant_id)
+    if p is None:
+        raise HTTPException(404, "participant_not_found")
+    return ParticipantDetail(**p.model_dump(), sessions=[
+        s.id for s in hub.db.sessions_of(participant_id=p.id)])
 
 
 def join_url(hub: Hub, request: Request, phone_token: str) -> str:

@@ -19,7 +19,8 @@ from pydantic import BaseModel, ValidationError
 
 from protocol.engine import (
     EVENT_ADAPTER, Answer, BehaviourSet, Effect, Engine, Event, Paused, PauseSession, Phase,
-    PromptClosed, Prompt, Resumed, SessionEnded, SkipPrompt, TaskEnded, TaskStarted, Tick,
+    Presence,
+    PromptClosed, Prompt, Resumed, SessionEnded, TaskEnded, TaskStarted, Tick,
 )
 from protocol.errors import IllegalEvent
 from protocol.messages import (
@@ -167,21 +168,13 @@ class SessionRunner:
             if now < deadline:
                 continue
             try:
-                self._on_deadline(now)
+                self.apply(Tick(at=now))
             except Exception:  # noqa: BLE001 - a fault here must not kill the session silently
                 log.exception("session %s: timer step failed", self.id)
                 await asyncio.sleep(0.05)
 
-    def _on_deadline(self, now: int) -> None:
-        state = self.engine.state
-        if state.phase is Phase.PROMPTING and state.prompt and self._answerer() is None:
-            # The prompt's time limit ran out while the participant's client was away.
-            self.apply(SkipPrompt(at=now, prompt_id=state.prompt.id, outcome="missed"))
-        else:
-            self.apply(Tick(at=now))
-
-    def _answerer(self) -> Connection | None:
-        return self.world if self.mode == "vr" else self.phone
+    def _answer_role(self) -> Role:
+        return Role.WORLD if self.mode == "vr" else Role.PHONE
 
     # -- the one way state changes ----------------------------------------------------------
 
@@ -354,6 +347,8 @@ class SessionRunner:
             self.phone = conn
         self.note(kind="client_connected", text=f"{conn.role.value} connected ({conn.name})",
                   data={"role": conn.role.value, "client": conn.name})
+        if conn.role is self._answer_role() and not self.ended:
+            self.apply(Presence(at=self.clock.now(), connected=True))
 
     def detach(self, conn: Connection) -> None:
         if conn.role is Role.CONSOLE:
@@ -368,6 +363,8 @@ class SessionRunner:
         if not self.ended:
             self.note(kind="client_disconnected", text=f"{conn.role.value} disconnected",
                       data={"role": conn.role.value})
+            if conn.role is self._answer_role():
+                self.apply(Presence(at=self.clock.now(), connected=False))
 
     def announce(self, conn: Connection, streams) -> None:
         if self.ended:
@@ -403,7 +400,7 @@ class SessionRunner:
         return errors
 
     def answer(self, conn: Connection, msg: AnswerMsg) -> AnswerAck:
-        expected_role = Role.WORLD if self.mode == "vr" else Role.PHONE
+        expected_role = self._answer_role()
         if conn.role is not expected_role:
             raise ClientError(ErrorCode.NOT_ALLOWED_FOR_ROLE,
                               f"in {self.mode} mode the {expected_role.value} client answers")
@@ -454,6 +451,8 @@ def recovery_pause(runner: SessionRunner) -> None:
     state = runner.engine.state
     if state.phase is Phase.RUNNING:
         runner.apply(PauseSession(at=state.last_at))
+    if runner.engine.state.answerer_connected:  # nobody is connected to a fresh server
+        runner.apply(Presence(at=runner.clock.now(), connected=False))
     runner.note(kind="recovered", text="server restarted; session rebuilt from its event log",
                 data={"phase": runner.engine.state.phase.value})
 

@@ -207,6 +207,15 @@ class Database:
         with self.session() as s:
             return s.get(ParticipantRow, participant_id)
 
+    def list_participants(self) -> list[ParticipantRow]:
+        with self.session() as s:
+            return list(s.exec(select(ParticipantRow).order_by(ParticipantRow.created_at)))
+
+    def sessions_of(self, *, participant_id: str) -> list[SessionRow]:
+        with self.session() as s:
+            return list(s.exec(select(SessionRow).where(SessionRow.participant_id == participant_id)
+                               .order_by(SessionRow.created_at)))
+
     def update_session(self, *, session_id: str, **values) -> None:
         with self.session() as s:
             row = s.get(SessionRow, session_id)

@@ -126,3 +126,13 @@ def test_without_a_configured_token_one_is_generated_printed_once_and_stored_has
     again = server_factory(token=None, data_dir=tmp_path / "gen")  # appends to the same log
     assert again.log().count("experimenter token") == 1, "printed again on the second start"
     assert again.api("GET", "/api/sessions", auth=token) == []
+
+
+def test_participants_are_listed_with_their_sessions_and_nothing_personal(live_server):
+    session = live_server.api("POST", "/api/sessions", {"mode": "vr", "participant_code": "P09"})
+    participants = live_server.api("GET", "/api/participants")
+    assert len(participants) == 1
+    p = participants[0]
+    assert set(p) == {"id", "code", "created_at", "sessions"}
+    assert (p["code"], p["sessions"]) == ("P09", [session["id"]])
+    assert live_server.api("GET", f"/api/participants/{p['id']}") == p

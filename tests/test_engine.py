@@ -6,7 +6,7 @@ import pytest
 
 from protocol.engine import (
     Answer, BehaviourSet, EndSession, Engine, GoalReached, IllegalEvent, NextTask, Paused,
-    PauseSession, Phase, PromptClosed, Resumed, ResumeSession, SessionEnded, SkipPrompt,
+    PauseSession, Phase, Presence, PromptClosed, Resumed, ResumeSession, SessionEnded, SkipPrompt,
     StartSession, TaskEnded, TaskStarted, Tick,
 )
 from protocol.study import default_study, default_study_text, parse_study
@@ -120,10 +120,21 @@ def test_a_skipped_prompt_is_recorded_as_skipped_never_as_a_rating():
 def test_a_prompt_timeout_closes_it_as_timed_out():
     study = parse_study(default_study_text().replace("timeout_s = 0.0", "timeout_s = 20.0"))
     engine = started(study=study)
+    engine.handle(Presence(at=T0 + S, connected=True))
     engine.handle(Tick(at=T0 + 36 * S))
     assert engine.next_deadline() == T0 + 56 * S
     closed, resumed = engine.handle(Tick(at=T0 + 56 * S))
     assert closed.outcome == "timed_out" and isinstance(resumed, Resumed)
+
+
+def test_a_prompt_that_times_out_while_the_answering_client_is_away_is_missed():
+    study = parse_study(default_study_text().replace("timeout_s = 0.0", "timeout_s = 20.0"))
+    engine = started(study=study)
+    engine.handle(Presence(at=T0 + S, connected=True))
+    engine.handle(Tick(at=T0 + 36 * S))
+    engine.handle(Presence(at=T0 + 40 * S, connected=False))
+    closed, _ = engine.handle(Tick(at=T0 + 56 * S))
+    assert closed.outcome == "missed" and closed.ratings is None
 
 
 def test_ending_the_session_during_a_prompt_skips_it_and_ends_the_task():

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from protocol.engine import (
     AbortSession, Answer, BehaviourSet, EndSession, Engine, GoalReached, IllegalEvent, NextTask,
-    Paused, PauseSession, Phase, PromptClosed, Resumed, ResumeSession, SessionEnded, SkipPrompt,
+    Paused, PauseSession, Phase, Presence, PromptClosed, Resumed, ResumeSession, SessionEnded, SkipPrompt,
     StartSession, TaskEnded, TaskStarted, Tick,
 )
 from protocol.study import Study, default_study, seconds_to_ns
@@ -53,7 +53,8 @@ def drive(study: Study, seed: int, data, *, chaos: bool = True, max_steps: int =
         if state.phase is Phase.ENDED:
             break
         action = data.draw(st.sampled_from(
-            ["wait"] * 6 + (["goal", "pause", "skip", "next", "junk", "early"] if chaos else [])
+            ["wait"] * 6 + (["goal", "pause", "skip", "next", "junk", "early", "presence"]
+                            if chaos else [])
         ), label="action")
         if state.phase is Phase.PROMPTING and action in ("wait", "early"):
             now += data.draw(st.integers(0, 30 * S), label="answer delay")
@@ -84,6 +85,8 @@ def drive(study: Study, seed: int, data, *, chaos: bool = True, max_steps: int =
             run.send(PauseSession(at=now))
         elif action == "skip" and state.prompt is not None:
             run.send(SkipPrompt(at=now, prompt_id=state.prompt.id))
+        elif action == "presence":
+            run.send(Presence(at=now, connected=data.draw(st.booleans())))
         elif action == "next":
             if data.draw(st.integers(0, 9)) == 0:
                 run.send(NextTask(at=now))

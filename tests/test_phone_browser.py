@@ -103,9 +103,13 @@ def _json(payload) -> dict:
     return value if isinstance(value, dict) else {}
 
 
-# Records every screen the page shows, in order, however briefly (it only observes the DOM). The
+# Records every vibration (the device is the boundary: the call is noted, then passed on).
+# And records every screen the page shows, in order, however briefly (it only observes the DOM). The
 # follow screen is noted with the session phase it shows ("follow:running" = "Follow the robot").
 SCREEN_LOG = """
+window.__vibrations = [];
+const vibrate = navigator.vibrate ? navigator.vibrate.bind(navigator) : () => true;
+navigator.vibrate = pattern => { window.__vibrations.push(pattern); return vibrate(pattern); };
 window.__screens = [];
 document.addEventListener("DOMContentLoaded", () => {
   const note = () => {
@@ -132,8 +136,20 @@ def screens(page: Page) -> list[str]:
     return page.evaluate("window.__screens")
 
 
+SCROLL_SETTLED = """() => new Promise(resolve => {
+  let last = -1, still = 0;
+  const step = () => {
+    still = scrollY === last ? still + 1 : 0;
+    last = scrollY;
+    still > 5 ? resolve() : requestAnimationFrame(step);
+  };
+  step();
+})"""
+
+
 def shot(page: Page, name: str, *, full_page: bool = False) -> None:
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    page.evaluate(SCROLL_SETTLED)  # a capture during smooth scrolling misplaces the sticky bar
     page.screenshot(path=str(ARTIFACTS / f"{name}.png"), full_page=full_page)
 
 
@@ -311,6 +327,7 @@ def test_answer_is_confirmed_after_the_server_acknowledges_it(server_factory, ph
     prompt_id = wait_for_prompt(page)
     seen = screens(page)
     assert seen.index("follow:idle") < seen.index("follow:running") < seen.index("prompt")
+    assert len(page.evaluate("window.__vibrations")) == 1  # the phone buzzes for a new prompt
 
     # Three questions, five anchors each, in the study's words and order.
     fieldsets = page.locator("#questions fieldset")
@@ -367,6 +384,7 @@ def test_answer_is_confirmed_after_the_server_acknowledges_it(server_factory, ph
     next_id = wait_for_prompt(page)
     assert next_id != prompt_id
     expect(page.locator('#questions [aria-pressed="true"]')).to_have_count(0)
+    assert len(page.evaluate("window.__vibrations")) == 2  # once per prompt, not per message
     assert_no_behaviour_names(page, wire)
 
 
@@ -450,6 +468,34 @@ def test_answer_whose_ack_was_lost_is_sent_again_and_stored_once(live_server, ph
         ("competence", 5), ("intention", 1), ("surprise", 3)]
     assert stored_answers_in_browser(page) == {}
     assert wire.sockets >= 2
+
+
+def test_offline_answer_to_a_prompt_skipped_meanwhile_is_dropped(live_server, phone, relay):
+    session = new_session(live_server, "P08")
+    context = phone()
+    page, wire = open_phone(context, relay.url(session["join_url"]))
+    prompt_id = wait_for_prompt(page)
+    relay.cut()
+    expect(page.locator("#conn")).to_have_attribute("data-conn", "down")
+    for q in QUESTIONS:
+        choose(page, q.id, 4)
+    page.locator("#submit").tap()
+    expect(page.get_by_text("Saved on this phone, will send when back online")).to_be_visible()
+
+    # Meanwhile the experimenter skips the prompt; the robot goes on to the next pause.
+    live_server.api("POST", f"/api/sessions/{session['id']}/skip", {"prompt_id": prompt_id})
+    relay.restore()
+
+    # Delivered, refused as prompt_not_open, dropped: the page moves on to the current prompt.
+    expect(page.locator("#conn")).to_have_attribute("data-conn", "ok")
+    expect(page.locator("#screen-prompt")).to_be_visible()
+    expect(page.locator("#prompt-form")).not_to_have_attribute("data-prompt-id", prompt_id)
+    assert [m["code"] for m in wire.of_type("error")] == ["prompt_not_open"]
+    page.wait_for_function("() => !Object.keys(localStorage).some("
+                           "k => k.startsWith('sean-together/answer/'))")
+    row = prompts(live_server, session["id"])[prompt_id]
+    assert row["outcome"] == "skipped" and row["answers"] == []
+    expect(page.get_by_text("Thank you — saved")).to_be_hidden()
 
 
 def test_reopening_the_link_returns_the_same_participant_and_prompt(live_server, phone):

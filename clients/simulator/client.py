@@ -219,6 +219,7 @@ class Simulation:
         self._one_way = 0  # half the best round trip: how long ago the server acted
         self._pending_behaviours: list[tuple[float, str]] = []  # (task active s, behaviour)
         self._unhold_at: int | None = None  # real mode: the robot goes on at this client time
+        self._overshoot = 0  # how far the world ran past the last pause (client ns)
         self._lag_warned = False
         self._lag_since: float | None = None
         self._seq = {s.name: 0 for s in STREAMS}
@@ -448,6 +449,8 @@ class Simulation:
                 log.debug("behaviour for task %d ignored (current %s)", message.task_index, world.task_index)
         elif isinstance(message, PauseMsg):
             self._pause_at(message.due - self._offset)
+            log.debug("paused (%s) at world task time %.3f s", message.prompt.id if message.prompt else
+                      message.reason, self.world.time)
             await self._flush()  # what was captured before the pause goes out now
             if message.prompt is not None and self.answer_link is self.world_link:
                 self._on_prompt(message.prompt)
@@ -474,11 +477,13 @@ class Simulation:
 
     def _pause_at(self, at: int) -> None:
         """Stop the world's active time at client time `at` (the pause's due)."""
-        if self._stepping():
+        if self._stepping() and not self.world.held:
             self._advance(at, max_steps=int(MAX_CATCH_UP_S * STEP_HZ))
-            overshoot = self._last_step_time() - at
-            if overshoot > NS_PER_S // STEP_HZ:
-                log.debug("the world ran %.3f s past the pause", overshoot / NS_PER_S)
+            # A pause that reached us late (a busy server): the world ran on past it. It will
+            # wait as long after the resume, so that its active time stays the server's.
+            self._overshoot = max(0, self._last_step_time() - at)
+            if self._overshoot > NS_PER_S // STEP_HZ:
+                log.debug("the world ran %.3f s past the pause", self._overshoot / NS_PER_S)
         if self.mode == "real":
             self.world.hold(True)  # the robot stops; people and sensors go on
             self._unhold_at = None
@@ -486,6 +491,8 @@ class Simulation:
             self._frozen = True
 
     def _resume_at(self, at: int) -> None:
+        at += self._overshoot
+        self._overshoot = 0
         if self.mode == "real":
             self._unhold_at = at
             self._apply_unhold(self._last_step_time())
