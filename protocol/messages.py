@@ -205,12 +205,15 @@ class Ping(_Msg):
 
 
 class ClockReport(_Msg):
-    """The client's current estimate: server_time = client_time + offset."""
+    """The client's current estimate (protocol.clocksync):
+    server_time = client_time + offset + drift_ppm * 1e-6 * (client_time - at)."""
 
     type: Literal["clock"] = "clock"
     offset: int
     rtt: int = Field(ge=0)
-    drift_ppm: float = 0.0
+    drift_ppm: float = Field(default=0.0, ge=-1000, le=1000)
+    at: int | None = Field(default=None, description="Client time at which `offset` holds (ns); "
+                           "without it drift is not applied.")
 
 
 ClientMessage = Annotated[

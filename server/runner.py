@@ -24,7 +24,7 @@ from protocol.engine import (
 )
 from protocol.errors import IllegalEvent
 from protocol.messages import (
-    STREAM_DATA, AnswerAck, AnswerMsg, BehaviourMsg, ErrorCode, ErrorMsg, Frames, LogMsg,
+    STREAM_DATA, AnswerAck, AnswerMsg, BehaviourMsg, ClockReport, ErrorCode, ErrorMsg, Frames, LogMsg,
     PauseMsg, Pose, PromptClosedMsg, PromptMsg, PromptOpen, QuestionMsg, ResumeMsg, Role,
     SessionEndedMsg, SessionState, StateMsg, StreamKind, TaskEndedMsg, TaskStartedMsg,
     WorldSnapshot,
@@ -64,10 +64,17 @@ class Connection:
     close: Callable[[int, str], Any]  # schedules closing the socket
     queue: asyncio.Queue = field(default_factory=lambda: asyncio.Queue(SEND_QUEUE))
     streams: dict[str, StreamKind] = field(default_factory=dict)
-    offset: int = 0  # server clock = client clock + offset
+    offset: int = 0  # server clock = client clock + offset (+ drift since `clock_at`)
+    clock_at: int = 0
+    drift: float = 0.0  # ppm / 1e6
     rtt: int | None = None
     clock_synced: bool = False
     dropped: bool = False
+
+    def to_server(self, client_time: int) -> int:
+        if self.drift:
+            return client_time + self.offset + round(self.drift * (client_time - self.clock_at))
+        return client_time + self.offset
 
     def send(self, message: BaseModel) -> None:
         self.send_text(message.model_dump_json())
@@ -134,7 +141,15 @@ class SessionRunner:
 
     def start_tasks(self) -> None:
         self._tasks = [asyncio.create_task(self._timer(), name=f"timer-{self.id}"),
-                       asyncio.create_task(self._console_loop(), name=f"console-{self.id}")]
+                       asyncio.create_task(self._console_loop(), name=f"console-{self.id}"),
+                       asyncio.create_task(self._flusher(), name=f"flush-{self.id}")]
+
+    async def _flusher(self) -> None:
+        """Bound what a crash can lose: frames reach the file within about half a second."""
+        while not self.ended:
+            await asyncio.sleep(0.25)
+            if not self.ended:
+                self.recorder.maybe_flush()
 
     @property
     def ended(self) -> bool:
@@ -201,7 +216,7 @@ class SessionRunner:
             for qid, rating in msg.ratings.items():
                 answers.append(AnswerRow(
                     session_id=self.id, prompt_id=msg.prompt_id, question_id=qid, rating=rating,
-                    tapped_at_client_ns=msg.tapped_at, tapped_at_ns=msg.tapped_at + conn.offset,
+                    tapped_at_client_ns=msg.tapped_at, tapped_at_ns=conn.to_server(msg.tapped_at),
                     received_at_ns=event.at, active_ns=self.engine.state.active, role=conn.role))
         state = self.engine.state
         values: dict[str, Any] = {"status": state.phase.value, "task_index": state.task_index}
@@ -213,6 +228,7 @@ class SessionRunner:
             opened=opened, closed=closed, answers=answers, session_values=values)
         self.seq += 1
         self._record(event, effects, answer)
+        self.recorder.flush()  # protocol events are rare and precious: on disk at once
         self._dispatch(effects)
         if self.ended:
             self.recorder.close()  # complete the file now: it is ready for export at once
@@ -228,6 +244,7 @@ class SessionRunner:
                             payload=payload, engine_event=False)
         self.seq += 1
         self.recorder.write("/session/notes", log_time=at, message=payload)
+        self.recorder.write_log(f"{kind}: {text}", log_time=at)
         self._to_consoles(LogMsg(at=at, kind=kind, data=payload))
         return at
 
@@ -238,15 +255,18 @@ class SessionRunner:
         for effect in effects:
             rec.write("/protocol/effects", log_time=event.at, publish_time=effect.due,
                       message=effect.model_dump(mode="json"))
+            rec.write_log(_describe(effect), log_time=effect.due)
             if isinstance(effect, Paused) and effect.prompt is not None:
                 rec.write("/protocol/prompts", log_time=event.at, publish_time=effect.due,
                           message=prompt_message(self.study, effect.prompt).model_dump(mode="json"))
         if answer is not None:
             conn, msg = answer
             rec.write("/protocol/answers", log_time=event.at,
-                      publish_time=msg.tapped_at + conn.offset, message={
-                          **msg.model_dump(mode="json"), "tapped_at_server": msg.tapped_at + conn.offset,
+                      publish_time=conn.to_server(msg.tapped_at), message={
+                          **msg.model_dump(mode="json"), "tapped_at_server": conn.to_server(msg.tapped_at),
                           "received_at": event.at, "role": conn.role.value, "duplicate": False})
+            rec.write_log(f"answer {msg.prompt_id}: " + ", ".join(
+                f"{q} {r}" for q, r in msg.ratings.items()), log_time=event.at)
 
     # -- messages to clients ----------------------------------------------------------------
 
@@ -379,7 +399,7 @@ class SessionRunner:
             raise ClientError(ErrorCode.SESSION_NOT_RUNNING, "the session has ended")
         now = self.clock.now()
         errors: list[ClientError] = []
-        offset, rec, latest = conn.offset, self.recorder, self.latest
+        rec, latest, to_server = self.recorder, self.latest, conn.to_server
         for frame in msg.frames:
             kind = conn.streams.get(frame.stream)
             if kind is None:
@@ -393,11 +413,21 @@ class SessionRunner:
                                           f"{frame.seq}: {_first_error(exc)}"))
                 continue
             rec.write_frame(frame.stream, seq=frame.seq, log_time=now,
-                            publish_time=frame.t + offset, data=frame.data)
+                            publish_time=to_server(frame.t), data=frame.data)
             if kind is not StreamKind.FACE:
                 latest[frame.stream] = frame.data
         self._latest_dirty = True
+        rec.maybe_flush()
         return errors
+
+    def clock_report(self, conn: Connection, msg: ClockReport) -> None:
+        """Adopt a client's clock estimate, and record it so the mapping can be redone offline."""
+        conn.offset, conn.rtt, conn.clock_synced = msg.offset, msg.rtt, True
+        conn.drift = msg.drift_ppm * 1e-6 if msg.at is not None else 0.0
+        conn.clock_at = msg.at or 0
+        if not self.ended:
+            self.recorder.write_clock(conn.role.value, log_time=self.clock.now(),
+                                      message=msg.model_dump(mode="json"))
 
     def answer(self, conn: Connection, msg: AnswerMsg) -> AnswerAck:
         expected_role = self._answer_role()
@@ -410,7 +440,7 @@ class SessionRunner:
                                   f"{qid}: rating {rating} is outside 1-5")
         if msg.prompt_id in self.answered:
             self.recorder.write("/protocol/answers", log_time=self.clock.now(), message={
-                **msg.model_dump(mode="json"), "tapped_at_server": msg.tapped_at + conn.offset,
+                **msg.model_dump(mode="json"), "tapped_at_server": conn.to_server(msg.tapped_at),
                 "received_at": self.clock.now(), "role": conn.role.value, "duplicate": True})
             return AnswerAck(prompt_id=msg.prompt_id, duplicate=True)
         event = Answer(at=self.clock.now(), prompt_id=msg.prompt_id, ratings=msg.ratings)
@@ -431,6 +461,26 @@ class SessionRunner:
                 code = (ErrorCode.SESSION_NOT_RUNNING if exc.phase in ("idle", "ended")
                         else ErrorCode.NOT_ALLOWED_NOW)
             raise ClientError(code, exc.reason) from None
+
+
+def _describe(effect: Effect) -> str:
+    """One line per engine effect, for Foxglove's Log panel."""
+    if isinstance(effect, BehaviourSet):
+        return f"task {effect.task_index + 1}: behaviour {effect.behaviour}"
+    if isinstance(effect, Paused):
+        if effect.prompt is None:
+            return "paused by the experimenter"
+        p = effect.prompt
+        return (f"pause {p.phase} switch {p.from_behaviour} -> {p.to_behaviour}: prompt {p.id}")
+    if isinstance(effect, PromptClosed):
+        return f"prompt {effect.prompt_id} {effect.outcome}"
+    if isinstance(effect, Resumed):
+        return "resumed"
+    if isinstance(effect, TaskStarted):
+        return f"task {effect.task_index + 1} ({effect.name}) started"
+    if isinstance(effect, TaskEnded):
+        return f"task {effect.task_index + 1} ended: {effect.reason}"
+    return f"session ended: {effect.reason}"
 
 
 def _utcnow():

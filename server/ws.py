@@ -249,7 +249,7 @@ def _dispatch(runner: SessionRunner, conn: Connection, msg, received: int) -> No
         conn.send_text(lambda: Pong(id=msg.id, t0=msg.t0, t1=received,
                                     t2=clock.now()).model_dump_json())
     elif isinstance(msg, ClockReport):
-        conn.offset, conn.rtt, conn.clock_synced = msg.offset, msg.rtt, True
+        runner.clock_report(conn, msg)
     elif isinstance(msg, AnswerMsg):
         conn.send(runner.answer(conn, msg))
     elif isinstance(msg, GoalReachedMsg):

@@ -9,13 +9,15 @@ mapped to the server clock. Channel list: docs/recording.md.
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 from typing import Any
 
 from mcap.writer import CompressionType, Writer
 
 from protocol.engine import EFFECT_ADAPTER, EVENT_ADAPTER
-from protocol.messages import STREAM_DATA, AnswerMsg, PromptMsg, StreamKind
+from protocol.messages import STREAM_DATA, AnswerMsg, ClockReport, PromptMsg, StreamKind
+from storage import foxglove
 
 PROFILE = "sean-together"
 FORMAT_VERSION = "1"
@@ -45,7 +47,21 @@ PROTOCOL_CHANNELS: dict[str, tuple[str, dict]] = {
     "/session/notes": ("sean_together.Note", {
         "type": "object", "properties": {"text": {"type": "string"}, "kind": {"type": "string"}},
     }),
+    # Foxglove's well-known schemas, derived from the channels above, for its 3D and Log panels.
+    "/foxglove/tf": ("foxglove.FrameTransform", foxglove.FrameTransform.model_json_schema()),
+    "/foxglove/pedestrians": ("foxglove.PosesInFrame", foxglove.PosesInFrame.model_json_schema()),
+    "/foxglove/occupancy": ("foxglove.Grid", foxglove.Grid.model_json_schema()),
+    "/foxglove/log": ("foxglove.Log", foxglove.Log.model_json_schema()),
 }
+
+CLOCK_SCHEMA = {
+    "type": "object",
+    "properties": {**ClockReport.model_json_schema()["properties"],
+                   "received_at": {"type": "integer", "description": "server clock (ns)"}},
+}
+
+# Which of our streams also go to a Foxglove channel, and as what.
+_FOXGLOVE_CHILD = {StreamKind.ROBOT_POSE: "robot", StreamKind.PARTICIPANT_POSE: "participant"}
 
 
 def stream_topic(name: str) -> str:
@@ -55,8 +71,16 @@ def stream_topic(name: str) -> str:
 class Recorder:
     """Writes one session's MCAP file. Use as a context manager, or call `close()`."""
 
-    def __init__(self, path: Path, *, metadata: dict[str, str], chunk_size: int = 256 * 1024):
+    def __init__(self, path: Path, *, metadata: dict[str, str], chunk_size: int = 256 * 1024,
+                 flush_interval_s: float = 0.25):
+        """`flush_interval_s`: the longest a message waits in memory before it is in the file
+        (real seconds): a crash (kill -9) loses at most this much of what reached the server.
+        The writer keeps its open chunk in memory; `flush()` closes it and writes it out."""
         self.path = Path(path)
+        self._flush_interval = flush_interval_s
+        self._last_flush = time.monotonic()
+        self._dirty = False
+        self._kinds: dict[str, StreamKind] = {}
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
@@ -80,6 +104,7 @@ class Recorder:
 
     def add_stream(self, name: str, kind: StreamKind) -> None:
         topic = stream_topic(name)
+        self._kinds[name] = kind
         if topic not in self._channels:
             model = STREAM_DATA[kind]
             self._channels[topic] = self._channel(topic, f"sean_together.{model.__name__}",
@@ -90,10 +115,24 @@ class Recorder:
 
     def write_frame(self, name: str, *, seq: int, log_time: int, publish_time: int,
                     data: dict[str, Any]) -> None:
-        self._writer.add_message(self._channels[stream_topic(name)], log_time=log_time,
-                                 data=_DUMPS(data).encode(), publish_time=publish_time,
-                                 sequence=seq)
+        add = self._writer.add_message
+        add(self._channels[stream_topic(name)], log_time=log_time, data=_DUMPS(data).encode(),
+            publish_time=publish_time, sequence=seq)
         self.messages += 1
+        kind = self._kinds[name]
+        if kind in _FOXGLOVE_CHILD:
+            message = foxglove.frame_transform(_FOXGLOVE_CHILD[kind], data, publish_time)
+            topic = "/foxglove/tf"
+        elif kind is StreamKind.PEDESTRIANS:
+            message, topic = foxglove.poses_in_frame(data["agents"], publish_time), "/foxglove/pedestrians"
+        elif kind is StreamKind.OCCUPANCY:
+            message, topic = foxglove.grid(data, publish_time), "/foxglove/occupancy"
+        else:
+            self._dirty = True
+            return
+        add(self._channels[topic], log_time=log_time, data=_DUMPS(message).encode(),
+            publish_time=publish_time, sequence=seq)
+        self._dirty = True
 
     def write(self, topic: str, *, log_time: int, message: dict[str, Any],
               publish_time: int | None = None) -> None:
@@ -101,6 +140,33 @@ class Recorder:
                                  data=_DUMPS(message).encode(),
                                  publish_time=log_time if publish_time is None else publish_time)
         self.messages += 1
+        self._dirty = True
+
+    def write_log(self, text: str, *, log_time: int, warning: bool = False) -> None:
+        """A line for Foxglove's Log panel (protocol events, prompts, answers, notes)."""
+        self.write("/foxglove/log", log_time=log_time, message=foxglove.log(
+            text, log_time, level=foxglove.WARNING if warning else foxglove.INFO))
+
+    def write_clock(self, client: str, *, log_time: int, message: dict[str, Any]) -> None:
+        """Each clock estimate of a client, on /clock/<client>, so mapping can be redone offline."""
+        topic = f"/clock/{client}"
+        if topic not in self._channels:
+            self._channels[topic] = self._channel(topic, "sean_together.ClockEstimate", CLOCK_SCHEMA)
+        self.write(topic, log_time=log_time, message={**message, "received_at": log_time})
+
+    def maybe_flush(self) -> bool:
+        """Flush when the oldest unflushed message has waited `flush_interval_s`."""
+        if self._dirty and time.monotonic() - self._last_flush >= self._flush_interval:
+            self.flush()
+            return True
+        return False
+
+    def flush(self) -> None:
+        if self._closed:
+            return
+        self._writer.flush()
+        self._last_flush = time.monotonic()
+        self._dirty = False
 
     def close(self) -> None:
         if self._closed:

@@ -61,7 +61,11 @@ async def test_a_simulated_session_answers_every_prompt_once_and_its_log_replays
         counts = {summary.channels[cid].topic: n
                   for cid, n in summary.statistics.channel_message_counts.items()}
         assert counts["/protocol/prompts"] == len(prompts)
-        assert counts["/protocol/answers"] == len(prompts)
+        answers = [json.loads(m.data) for _, _, m in reader.iter_messages(
+            topics=["/protocol/answers"])]
+        # A resent answer (say, the ack was slow) is recorded as a duplicate, never stored twice.
+        assert sorted(a["prompt_id"] for a in answers if not a["duplicate"]) == \
+            sorted(p["prompt_id"] for p in prompts)
         seqs: dict[str, list[int]] = {}
         for _, channel, message in reader.iter_messages(
                 topics=[f"/world/{name}" for name in result.frames_sent]):

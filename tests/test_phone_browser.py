@@ -4,19 +4,20 @@ Debian's Chromium, driven by Playwright, on a phone-sized viewport; the server i
 fixture (tests/conftest.py): uvicorn on a loopback port, its clock running faster. Screenshots of
 the main screens go to test-artifacts/phone/.
 
-Network drops: Playwright's `set_offline` does not cut an open WebSocket in Chromium (nor, in
-every version, stop new ones: microsoft/playwright#4910, Chromium's DevTools offline emulation
-leaves WebSockets alone). So these tests put a loopback TCP relay (`Relay`) between the browser
-and the server and drop the network there, where a real Wi-Fi loss happens: open connections die
-without a close frame, new ones are refused. The page is not told; it must notice by itself.
-`set_offline` is used as well, so that `navigator.onLine` and the online/offline events are real.
+Network drops: Playwright's `set_offline` is not a network drop for WebSockets. In this Chromium
+(156, Playwright 1.66) it refuses new sockets, but an open one stays OPEN with no close event
+while its traffic stops (older versions kept it working: microsoft/playwright#4910). So these
+tests put a loopback TCP relay (`Relay`) between the browser and the server and drop the network
+there, as a real Wi-Fi loss does: connections reset, or (`lose`) bytes silently vanish while the
+socket looks open. The page is never told; it must notice by itself. `set_offline` is used too,
+so that `navigator.onLine` and the online/offline events are the browser's own.
+Page visibility is emulated (see SET_VISIBILITY): headless Chromium has no lock screen.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import re
 import socket
 import struct
 import threading
@@ -55,10 +56,12 @@ pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"needs Chro
 
 @pytest.fixture(scope="module")
 def browser():
+    expect.set_options(timeout=WAIT)  # expect() has its own default (5 s), apart from the page's
     with sync_playwright() as p:
         b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         yield b
         b.close()
+    expect.set_options(timeout=5000)
 
 
 @pytest.fixture
@@ -188,6 +191,14 @@ def choose(page: Page, question_id: str, rating: int) -> None:
     expect(button).to_have_attribute("aria-pressed", "true")
 
 
+def kept_notice(page: Page):
+    """The screen of an answer kept on the phone: "Saved on this phone, will send when back online"."""
+    kept = page.locator("#screen-kept")
+    expect(kept.locator("h1")).to_have_text("Saved on this phone")
+    expect(kept.locator("p")).to_contain_text("Will send when back online")
+    return kept
+
+
 def stored_answers_in_browser(page: Page) -> dict[str, dict]:
     return page.evaluate("""() => Object.fromEntries(Object.keys(localStorage)
         .filter(k => k.startsWith("sean-together/answer/"))
@@ -209,15 +220,16 @@ class Relay:
     """A loopback TCP relay in front of the server: the browser's network, which a test can drop.
 
     `cut()` is a network drop: every open connection is reset (no close frame), new connections
-    are refused. `drop_replies()` loses what the server sends while the browser's messages still
-    arrive (an acknowledgement lost on the way). `restore()` brings the network back."""
+    are refused. `lose()` makes bytes vanish while the connections stay open, as when Wi-Fi dies
+    without the phone noticing; `lose(requests=False)` loses only what the server sends (the
+    browser's messages still arrive). `restore()` brings the network back."""
 
     def __init__(self, target_port: int):
         self.target = ("127.0.0.1", target_port)
         self.listener = socket.create_server(("127.0.0.1", 0))
         self.port = self.listener.getsockname()[1]
         self.refusing = False
-        self.replies_lost = False
+        self.losing = {"requests": False, "replies": False}
         self._lock = threading.Lock()
         self._pairs: set[tuple[socket.socket, socket.socket]] = set()
         threading.Thread(target=self._accept, daemon=True).start()
@@ -233,12 +245,12 @@ class Relay:
         for pair in pairs:
             self._close(pair)
 
-    def drop_replies(self) -> None:
-        self.replies_lost = True
+    def lose(self, *, requests: bool = True, replies: bool = True) -> None:
+        self.losing = {"requests": requests, "replies": replies}
 
     def restore(self) -> None:
         self.refusing = False
-        self.replies_lost = False
+        self.losing = {"requests": False, "replies": False}
 
     def close(self) -> None:
         self.listener.close()
@@ -261,15 +273,15 @@ class Relay:
             pair = (client, upstream)
             with self._lock:
                 self._pairs.add(pair)
-            threading.Thread(target=self._pump, args=(client, upstream, pair, False),
+            threading.Thread(target=self._pump, args=(client, upstream, pair, "requests"),
                              daemon=True).start()
-            threading.Thread(target=self._pump, args=(upstream, client, pair, True),
+            threading.Thread(target=self._pump, args=(upstream, client, pair, "replies"),
                              daemon=True).start()
 
-    def _pump(self, src, dst, pair, reply: bool) -> None:
+    def _pump(self, src, dst, pair, direction: str) -> None:
         try:
             while data := src.recv(65536):
-                if reply and self.replies_lost:
+                if self.losing[direction]:
                     continue
                 dst.sendall(data)
         except OSError:
@@ -405,7 +417,7 @@ def test_answer_given_offline_is_kept_and_delivered_once_back_online(live_server
     choose(page, "surprise", 5)
     choose(page, "intention", 3)
     page.locator("#submit").tap()
-    expect(page.get_by_text("Saved on this phone, will send when back online")).to_be_visible()
+    expect(kept_notice(page)).to_be_visible()
     expect(page.get_by_text("Thank you — saved")).to_be_hidden()
     shot(page, "05-kept-offline")
 
@@ -417,7 +429,7 @@ def test_answer_given_offline_is_kept_and_delivered_once_back_online(live_server
     page.wait_for_timeout(2 * UNIT_MS)
     assert prompts(live_server, session["id"])[prompt_id]["answers"] == []
     assert prompts(live_server, session["id"])[prompt_id]["outcome"] is None
-    expect(page.get_by_text("Saved on this phone, will send when back online")).to_be_visible()
+    expect(kept_notice(page)).to_be_visible()
 
     relay.restore()
     context.set_offline(False)
@@ -442,7 +454,7 @@ def test_answer_whose_ack_was_lost_is_sent_again_and_stored_once(live_server, ph
     choose(page, "intention", 1)
 
     # The answer gets through, the acknowledgement does not; the socket still looks open.
-    relay.drop_replies()
+    relay.lose(requests=False)
     page.locator("#submit").tap()
     expect(page.get_by_text("Sending…")).to_be_visible()
     deadline = time.monotonic() + WAIT / 1000
@@ -454,7 +466,7 @@ def test_answer_whose_ack_was_lost_is_sent_again_and_stored_once(live_server, ph
     # The link stays dead (on a live TCP connection nothing is lost): the page's ping after the
     # submit gets no reply, so it gives the socket up by itself.
     expect(page.locator("#conn")).to_have_attribute("data-conn", "down")
-    expect(page.get_by_text("Saved on this phone, will send when back online")).to_be_visible()
+    expect(kept_notice(page)).to_be_visible()
     relay.cut()  # the dead connection is gone for good, as the OS would find out eventually
     relay.restore()
 
@@ -470,6 +482,24 @@ def test_answer_whose_ack_was_lost_is_sent_again_and_stored_once(live_server, ph
     assert wire.sockets >= 2
 
 
+def test_network_loss_without_any_sign_is_noticed_by_the_ping(live_server, phone, relay):
+    session = new_session(live_server, "P09")
+    page, wire = open_phone(phone(), relay.url(session["join_url"]))
+    prompt_id = wait_for_prompt(page)
+    expect(page.locator("#conn")).to_have_attribute("data-conn", "ok")
+
+    # Nothing gets through any more, yet the socket looks open and the browser says it is online.
+    relay.lose()
+    lost_at = time.monotonic()
+    expect(page.locator("#conn")).to_have_attribute("data-conn", "down", timeout=12 * UNIT_MS)
+    assert time.monotonic() - lost_at < 11  # silent for 5 s: ping; no reply in 4 s: give up
+    relay.cut()
+    relay.restore()
+    expect(page.locator("#conn")).to_have_attribute("data-conn", "ok")
+    assert wait_for_prompt(page) == prompt_id
+    assert wire.sockets >= 2
+
+
 def test_offline_answer_to_a_prompt_skipped_meanwhile_is_dropped(live_server, phone, relay):
     session = new_session(live_server, "P08")
     context = phone()
@@ -480,7 +510,7 @@ def test_offline_answer_to_a_prompt_skipped_meanwhile_is_dropped(live_server, ph
     for q in QUESTIONS:
         choose(page, q.id, 4)
     page.locator("#submit").tap()
-    expect(page.get_by_text("Saved on this phone, will send when back online")).to_be_visible()
+    expect(kept_notice(page)).to_be_visible()
 
     # Meanwhile the experimenter skips the prompt; the robot goes on to the next pause.
     live_server.api("POST", f"/api/sessions/{session['id']}/skip", {"prompt_id": prompt_id})
@@ -535,6 +565,12 @@ def test_reopening_the_link_returns_the_same_participant_and_prompt(live_server,
     expect(other.get_by_text("Thank you — saved")).to_be_visible()
     assert stored_ratings(live_server, session["id"], prompt_id) == [
         ("competence", 1), ("intention", 1), ("surprise", 1)]
+
+    # The participant goes back to the first page and takes the connection back.
+    page.locator("#use-here").tap()
+    expect(page.locator("#conn")).to_have_attribute("data-conn", "ok")
+    expect(other.locator("#screen-replaced")).to_be_visible()
+    assert wire.of_type("welcome")[-1]["participant_id"] == participant
 
 
 @pytest.mark.parametrize("token", ["not-a-token", "world", ""])

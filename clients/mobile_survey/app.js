@@ -323,6 +323,10 @@ function welcome(msg) {
   app.sessionId = msg.session_id;
   app.participantId = msg.participant_id ?? null;
   applyState(msg.state);
+  const keep = app.prompt ? draftKey(app.sessionId, app.prompt.id) : null;
+  for (const key of store.keys(`${KEY_PREFIX}draft/${app.sessionId}/`)) {
+    if (key !== keep) store.remove(key); // drafts of prompts that closed while the page was away
+  }
   flushOutbox();
   for (let i = 0; i < CLOCK_PROBES; i++) {
     const ws = app.ws;
