@@ -6,6 +6,7 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
+NODE_DEPS := tests/node/node_modules/.package-lock.json
 
 .PHONY: test demo setup system-deps clean bench
 
@@ -17,10 +18,15 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
+# The independent MCAP reader (@mcap/core) the tests check recordings with.
+$(NODE_DEPS): tests/node/package.json tests/node/package-lock.json
+	cd tests/node && npm ci --no-audit --no-fund --loglevel=error
+
 system-deps:
 	@bash scripts/ensure-system-deps.sh
 
 test: $(STAMP) system-deps
+	@$(MAKE) --no-print-directory $(NODE_DEPS)
 	$(PY) -m pytest
 
 demo: $(STAMP)

@@ -20,6 +20,7 @@ from server.clock import ServerClock
 from server.hub import Hub
 from server.settings import Settings, get_settings
 from storage.db import Database
+from storage.recovery import recover_directory
 
 log = logging.getLogger("sean_together")
 
@@ -46,6 +47,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         hub = Hub(settings=settings, db=db, clock=ServerClock(settings.time_scale, not_before=db.last_event_at()), auth=auth,
                   tokens=tokens)
         hub.ensure_default_study()
+        for done in recover_directory(settings.recordings_dir):
+            log.warning("recovered unfinished recording %s (%d messages; %s); the original is "
+                        "kept as %s", done.path, done.messages, done.damage, done.damaged)
         hub.recover()
         app.state.hub = hub
         try:

@@ -70,6 +70,22 @@ def cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_doctor(args: argparse.Namespace) -> int:
+    from storage.doctor import diagnose, format_report
+    from storage.recovery import is_complete, recover
+
+    report = diagnose(args.recording)
+    print(json.dumps(report, indent=2) if args.json else format_report(report))
+    if args.recover:
+        if is_complete(args.recording) and report["damage"] is None:
+            print("nothing to recover: the recording is complete")
+        else:
+            done = recover(args.recording)
+            print(f"recovered {done.messages} messages on {done.channels} channels into "
+                  f"{done.path}; the damaged original is {done.damaged}")
+    return 0 if report["complete"] or args.recover else 1
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
     import asyncio
 
@@ -121,6 +137,14 @@ def build_parser() -> argparse.ArgumentParser:
                        help="demos and tests only: run the clock K times faster")
     serve.add_argument("--log-level", default="info")
     serve.set_defaults(func=cmd_serve)
+
+    doctor = sub.add_parser("doctor", help="report a recording's health; --recover repairs it")
+    doctor.add_argument("recording", type=Path)
+    doctor.add_argument("--recover", action="store_true",
+                        help="rewrite a damaged recording as a complete file (keeps the original "
+                        "as RECORDING.damaged)")
+    doctor.add_argument("--json", action="store_true")
+    doctor.set_defaults(func=cmd_doctor)
 
     from clients.simulator.client import add_arguments
 

@@ -255,7 +255,7 @@ class SessionRunner:
         for effect in effects:
             rec.write("/protocol/effects", log_time=event.at, publish_time=effect.due,
                       message=effect.model_dump(mode="json"))
-            rec.write_log(_describe(effect), log_time=effect.due)
+            rec.write_log(_describe(effect), log_time=event.at, stamp=effect.due)
             if isinstance(effect, Paused) and effect.prompt is not None:
                 rec.write("/protocol/prompts", log_time=event.at, publish_time=effect.due,
                           message=prompt_message(self.study, effect.prompt).model_dump(mode="json"))

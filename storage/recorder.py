@@ -142,10 +142,13 @@ class Recorder:
         self.messages += 1
         self._dirty = True
 
-    def write_log(self, text: str, *, log_time: int, warning: bool = False) -> None:
-        """A line for Foxglove's Log panel (protocol events, prompts, answers, notes)."""
-        self.write("/foxglove/log", log_time=log_time, message=foxglove.log(
-            text, log_time, level=foxglove.WARNING if warning else foxglove.INFO))
+    def write_log(self, text: str, *, log_time: int, stamp: int | None = None,
+                  warning: bool = False) -> None:
+        """A line for Foxglove's Log panel (protocol events, prompts, answers, notes); `stamp`
+        is when it happened if that differs from when it was logged (log_time)."""
+        stamp = log_time if stamp is None else stamp
+        self.write("/foxglove/log", log_time=log_time, publish_time=stamp, message=foxglove.log(
+            text, stamp, level=foxglove.WARNING if warning else foxglove.INFO))
 
     def write_clock(self, client: str, *, log_time: int, message: dict[str, Any]) -> None:
         """Each clock estimate of a client, on /clock/<client>, so mapping can be redone offline."""

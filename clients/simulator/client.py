@@ -219,7 +219,7 @@ class Simulation:
         self._one_way = 0  # half the best round trip: how long ago the server acted
         self._pending_behaviours: list[tuple[float, str]] = []  # (task active s, behaviour)
         self._unhold_at: int | None = None  # real mode: the robot goes on at this client time
-        self._overshoot = 0  # how far the world ran past the last pause (client ns)
+        self._overshoot = 0  # how far the world ran past the last pause (client ns; < 0: short)
         self._lag_warned = False
         self._lag_since: float | None = None
         self._seq = {s.name: 0 for s in STREAMS}
@@ -294,8 +294,11 @@ class Simulation:
                 return
             if self._done.is_set():
                 return
-            if self.result.session_ended is not None and self.stop_after_session:
-                self._finish("session_ended")
+            if self.result.session_ended is not None:
+                if self.stop_after_session:
+                    self._finish("session_ended")
+                else:  # nothing more can happen in an ended session: idle until cancelled
+                    await self._done.wait()
                 return
             if link.had_welcome:
                 failing_since, attempt, link.had_welcome = None, 0, False
@@ -381,7 +384,7 @@ class Simulation:
         elif self._frozen:  # the resume came while we were away
             self._frozen = False
             self._restart_steps(self.clock.now())
-        self._queue_task_frames()  # a restarted server's recording should get the map again
+        self._queue_task_frames(self.clock.now())  # a restarted server's recording needs the map
         if self._goal_pending is None and state.task_index in self._goal_sent_for:
             # We reported the goal but the task still runs: the report may have been lost.
             self._goal_pending = GoalReachedMsg(task_index=state.task_index, t=self.clock.now())
@@ -436,8 +439,9 @@ class Simulation:
             self._frozen = False
             self._unhold_at = None
             self._pending_behaviours.clear()
-            self._restart_steps(self._server_moment())
-            self._queue_task_frames()
+            started = self._server_moment()
+            self._restart_steps(started)
+            self._queue_task_frames(started)
         elif isinstance(message, BehaviourMsg):
             if self._task_active and message.task_index == world.task_index:
                 log.debug("behaviour %s at task time %.2f s (world %.2f s)", message.behaviour,
@@ -479,9 +483,10 @@ class Simulation:
         """Stop the world's active time at client time `at` (the pause's due)."""
         if self._stepping() and not self.world.held:
             self._advance(at, max_steps=int(MAX_CATCH_UP_S * STEP_HZ))
-            # A pause that reached us late (a busy server): the world ran on past it. It will
-            # wait as long after the resume, so that its active time stays the server's.
-            self._overshoot = max(0, self._last_step_time() - at)
+            # The world stops on its step grid, short of `at` by less than a step, or past it
+            # when the pause reached us late (a busy server). The resume shifts the grid by as
+            # much, so that the world's active time stays the server's.
+            self._overshoot = self._last_step_time() - at
             if self._overshoot > NS_PER_S // STEP_HZ:
                 log.debug("the world ran %.3f s past the pause", self._overshoot / NS_PER_S)
         if self.mode == "real":
@@ -532,16 +537,15 @@ class Simulation:
             return
         if prompt.id in self._answer_tasks:
             return
-        # What the person saw is fixed when the prompt opens (in VR the world is frozen now).
-        recent = self.world.recent_behaviours(RATING_WINDOW_S)
-        self._answer_tasks[prompt.id] = asyncio.create_task(self._answer(prompt, recent))
+        self._answer_tasks[prompt.id] = asyncio.create_task(self._answer(prompt))
 
-    async def _answer(self, prompt: PromptMsg, recent: list[tuple[str, float]]) -> None:
-        think_s = self.rater.think_time()
+    async def _answer(self, prompt: PromptMsg) -> None:
+        await asyncio.sleep(self.rater.think_time() / self.clock.scale)
+        # The world stands still during the pause, so its last 8 s of active time are exactly
+        # what the person saw before the prompt (in real mode the world link may only now
+        # have caught up with the pause).
+        recent = self.world.recent_behaviours(RATING_WINDOW_S)
         ratings = self.rater.rate([q.id for q in prompt.questions], recent, prompt.phase)
-        await asyncio.sleep(think_s / self.clock.scale)
-        if prompt.id in self._closed_prompts:
-            return
         answer = AnswerMsg(prompt_id=prompt.id, ratings=ratings, tapped_at=self.clock.now())
         self._unacked[prompt.id] = answer
         self.result.prompts_answered += 1
@@ -646,10 +650,9 @@ class Simulation:
         self._outbox.append({"stream": stream, "seq": self._seq[stream], "t": t, "data": data})
         self._seq[stream] += 1
 
-    def _queue_task_frames(self) -> None:
-        now = self.clock.now()
-        self._queue("occupancy", now, self.world.occupancy())
-        self._queue("goal", now, self.world.goal())
+    def _queue_task_frames(self, at: int) -> None:
+        self._queue("occupancy", at, self.world.occupancy())
+        self._queue("goal", at, self.world.goal())
 
     async def _stepper(self) -> None:
         loop = asyncio.get_running_loop()
@@ -722,7 +725,7 @@ async def run_simulation(
     """Stand in for SEAN and its participant until the session ends.
 
     `mode="real"` also connects as the phone (with `phone_token`) and answers there. With
-    `stop_after_session=False` the simulator stays connected (reconnecting as needed) until cancelled.
+    `stop_after_session=False` it does not return when the session ends but idles until cancelled.
     Raises SimulatorError when the server refuses a token or stays unreachable for give_up_after_s.
     """
     simulation = Simulation(server_url, world_token=world_token, phone_token=phone_token, mode=mode,
@@ -760,7 +763,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="vr: the world answers the prompts; real: a second connection as the phone")
     parser.add_argument("--seed", type=int, default=0, help="seeds the world and the participant")
     parser.add_argument("--keep-running", action="store_true",
-                        help="stay connected after the session ends (until interrupted)")
+                        help="do not exit when the session ends (until interrupted)")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
 
 

@@ -1,0 +1,144 @@
+"""Export speed: `sean-together export` of a simulated study against a plain full read of the same
+MCAP files with the `mcap` reader, measured in the same run.
+
+The study is simulated first (a real server on 127.0.0.1, the simulator as SEAN and its
+participants, several sessions at once), unless --data-dir points at an existing data folder.
+Goal: export time <= 0.3 x full-read time, because the export seeks to the windows through the
+MCAP index instead of reading every message.
+
+Run: .venv/bin/python bench/export_speed.py [--sessions 10] [--concurrency 2] [--repeats 3]
+     [--data-dir DIR] [--keep]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import secrets
+import shutil
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from server.launcher import ServerProcess  # noqa: E402
+
+GOAL = 0.3
+
+
+async def _one_session(server: ServerProcess, *, code: str, seed: int) -> str:
+    from clients.simulator.client import run_simulation
+
+    session = await asyncio.to_thread(server.api, "POST", "/api/sessions",
+                                      {"mode": "vr", "participant_code": code, "seed": seed})
+    sid = session["id"]
+    creds = await asyncio.to_thread(server.api, "GET", f"/api/sessions/{sid}/credentials")
+    simulation = asyncio.create_task(run_simulation(
+        server.ws_url, world_token=creds["world_token"], phone_token=creds["phone_token"],
+        mode="vr", seed=seed))
+    deadline = time.monotonic() + 30
+    while not any(e["kind"] == "client_connected" for e in await asyncio.to_thread(
+            server.api, "GET", f"/api/sessions/{sid}/events")):
+        if simulation.done() or time.monotonic() > deadline:
+            break
+        await asyncio.sleep(0.05)
+    await asyncio.to_thread(server.api, "POST", f"/api/sessions/{sid}/start")
+    await simulation
+    return sid
+
+
+def simulate_study(data_dir: Path, *, sessions: int, concurrency: int, time_scale: float,
+                   first_seed: int = 1) -> list[str]:
+    """Run `sessions` simulated VR sessions (participant codes P01, P02, ...) into data_dir."""
+    server = ServerProcess(data_dir, time_scale=time_scale, token=secrets.token_urlsafe(12))
+    data_dir.mkdir(parents=True, exist_ok=True)
+    server.start()
+    try:
+        async def run_all() -> list[str]:
+            gate = asyncio.Semaphore(concurrency)
+
+            async def gated(i: int) -> str:
+                async with gate:
+                    return await _one_session(server, code=f"P{i + 1:02d}", seed=first_seed + i)
+
+            return await asyncio.gather(*(gated(i) for i in range(sessions)))
+
+        return asyncio.run(run_all())
+    finally:
+        server.stop()
+
+
+def full_read(paths: list[Path]) -> int:
+    """Every message of every file, as a plain `mcap` reader gives them."""
+    from mcap.reader import make_reader
+
+    count = 0
+    for path in paths:
+        with open(path, "rb") as handle:
+            for _ in make_reader(handle).iter_messages():
+                count += 1
+    return count
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sessions", type=int, default=10)
+    parser.add_argument("--concurrency", type=int, default=2)
+    parser.add_argument("--time-scale", type=float, default=20.0)
+    parser.add_argument("--repeats", type=int, default=3, help="timed runs of each; medians shown")
+    parser.add_argument("--data-dir", type=Path, default=None,
+                        help="an existing data folder to export instead of simulating one")
+    parser.add_argument("--keep", action="store_true", help="keep the simulated data folder")
+    args = parser.parse_args(argv)
+
+    from storage.export import ExportOptions, export_dataset
+
+    tmp = Path(tempfile.mkdtemp(prefix="sean-export-bench-"))
+    try:
+        if args.data_dir is None:
+            data_dir = tmp / "data"
+            started = time.monotonic()
+            simulate_study(data_dir, sessions=args.sessions, concurrency=args.concurrency,
+                           time_scale=args.time_scale)
+            print(f"simulated {args.sessions} sessions in {time.monotonic() - started:.0f} s "
+                  f"(clock x{args.time_scale:g}, {args.concurrency} at a time): {data_dir}")
+        else:
+            data_dir = args.data_dir
+        paths = sorted((data_dir / "recordings").glob("*.mcap"))
+        size = sum(p.stat().st_size for p in paths)
+
+        read_s, export_s = [], []
+        messages = samples = 0
+        for i in range(args.repeats):
+            # Alternate the order so that neither always runs on a warmer cache.
+            for which in (("read", "export") if i % 2 == 0 else ("export", "read")):
+                started = time.perf_counter()
+                if which == "read":
+                    messages = full_read(paths)
+                    read_s.append(time.perf_counter() - started)
+                else:
+                    report = export_dataset(data_dir, tmp / f"export{i}", ExportOptions(),
+                                            progress=False, warn=lambda _msg: None)
+                    export_s.append(time.perf_counter() - started)
+                    samples = report.samples
+        read_med, export_med = statistics.median(read_s), statistics.median(export_s)
+        ratio = export_med / read_med
+        print(f"{len(paths)} recordings, {size / 2**20:.1f} MiB, {messages} messages; "
+              f"{samples} samples exported")
+        print(f"full read (mcap reader, every message): median {read_med:.3f} s "
+              f"(runs: {', '.join(f'{t:.3f}' for t in read_s)})")
+        print(f"export (windows via the MCAP index):    median {export_med:.3f} s "
+              f"(runs: {', '.join(f'{t:.3f}' for t in export_s)})")
+        print(f"ratio export / full read: {ratio:.3f} (goal <= {GOAL})")
+        return 0 if ratio <= GOAL else 1
+    finally:
+        if args.keep and args.data_dir is None:
+            print(f"kept: {tmp}")
+        else:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
