@@ -366,6 +366,10 @@ class WorldSnapshot(_Msg):
     type: Literal["world"] = "world"
     at: int
     streams: dict[str, dict[str, Any]]
+    health: list[dict[str, Any]] = Field(default_factory=list,
+                                         description="Per stream: rate, age, gaps, latency.")
+    clients: list[dict[str, Any]] = Field(default_factory=list,
+                                          description="Connected clients and their clocks.")
 
 
 ServerMessage = Annotated[

@@ -282,6 +282,40 @@ async def add_note(session_id: str, body: NoteCreate, hub: HubDep, _: Experiment
     return {"at_ns": at, "text": body.text}
 
 
+class StreamHealth(BaseModel):
+    stream: str
+    kind: str
+    client: str
+    count: int
+    rate_hz: float
+    last_age_ms: float | None
+    silent: bool = Field(description="No message for more than 1 s (session time).")
+    gaps: int
+    missing: int
+    latency_ms_median: float | None
+    latency_ms_p99: float | None
+
+
+class ClientInfo(BaseModel):
+    role: str
+    client: str
+    clock_synced: bool
+    offset_ms: float
+    rtt_ms: float | None
+    drift_ppm: float
+
+
+class StreamsPublic(BaseModel):
+    streams: list[StreamHealth]
+    clients: list[ClientInfo]
+
+
+@router.get("/sessions/{session_id}/streams", response_model=StreamsPublic)
+async def stream_health(session_id: str, hub: HubDep, _: ExperimenterDep) -> Any:
+    runner = _runner(hub, session_id)
+    return StreamsPublic(streams=runner.stream_health(), clients=runner.clients())
+
+
 @router.get("/sessions/{session_id}/prompts", response_model=list[PromptPublic])
 async def list_prompts(session_id: str, hub: HubDep, _: ExperimenterDep) -> Any:
     _row(hub, session_id)

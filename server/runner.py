@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -91,6 +92,49 @@ class Connection:
             self.close(1008, "client too slow")
 
 
+class StreamStats:
+    """Live health of one stream: rate, last message age, sequence gaps, latency."""
+
+    __slots__ = ("name", "kind", "role", "count", "last_seq", "gaps", "missing", "last_at",
+                 "recent", "latencies")
+
+    def __init__(self, name: str, kind: StreamKind, role: Role):
+        self.name, self.kind, self.role = name, kind, role
+        self.count = self.gaps = self.missing = 0
+        self.last_seq: int | None = None
+        self.last_at: int | None = None
+        self.recent: deque[int] = deque(maxlen=4096)  # receive times, for the rate
+        self.latencies: deque[int] = deque(maxlen=512)  # receive - mapped capture time
+
+    def add(self, seq: int, received: int, captured: int) -> None:
+        if self.last_seq is not None and seq > self.last_seq + 1:
+            self.gaps += 1
+            self.missing += seq - self.last_seq - 1
+        self.last_seq = seq if self.last_seq is None else max(seq, self.last_seq)
+        self.count += 1
+        self.last_at = received
+        self.recent.append(received)
+        self.latencies.append(received - captured)
+
+    def report(self, now: int, window: int = 2_000_000_000) -> dict:
+        recent = [t for t in self.recent if now - t <= window]
+        age = None if self.last_at is None else now - self.last_at
+        ordered = sorted(self.latencies)
+        return {
+            "stream": self.name, "kind": self.kind.value, "client": self.role.value,
+            "count": self.count, "rate_hz": round(len(recent) / (window / 1e9), 2),
+            "last_age_ms": None if age is None else round(age / 1e6, 1),
+            "silent": age is None or age > SILENT_AFTER_NS,
+            "gaps": self.gaps, "missing": self.missing,
+            "latency_ms_median": round(ordered[len(ordered) // 2] / 1e6, 3) if ordered else None,
+            "latency_ms_p99": round(ordered[int(0.99 * (len(ordered) - 1))] / 1e6, 3)
+            if ordered else None,
+        }
+
+
+SILENT_AFTER_NS = 1_000_000_000  # a stream silent this long (session time) is flagged
+
+
 def prompt_message(study: Study, prompt: Prompt) -> PromptMsg:
     return PromptMsg(
         id=prompt.id, task_index=prompt.task_index, phase=prompt.phase,
@@ -118,7 +162,7 @@ class SessionRunner:
         self.answered = {p.prompt_id for p in db.prompts(session_id=row.id)
                          if p.outcome == "answered"}
         self.latest: dict[str, dict] = {}  # stream name -> latest data, for the console
-        self._latest_dirty = False
+        self.stats: dict[str, StreamStats] = {}
         self._wake = asyncio.Event()
         self._tasks: list[asyncio.Task] = []
         self.recorder = Recorder(self._recording_path(recordings_dir, row.id), metadata={
@@ -348,9 +392,10 @@ class SessionRunner:
         """Throttled world snapshots for consoles: ingest never waits for a viewer."""
         while not self.ended:
             await asyncio.sleep(self.console_period)
-            if self.consoles and self._latest_dirty:
-                self._latest_dirty = False
-                self._to_consoles(WorldSnapshot(at=self.clock.now(), streams=dict(self.latest)))
+            if self.consoles:  # also when nothing arrives: that is what "silent" is about
+                self._to_consoles(WorldSnapshot(at=self.clock.now(), streams=dict(self.latest),
+                                                health=self.stream_health(),
+                                                clients=self.clients()))
 
     # -- client input -------------------------------------------------------------------------
 
@@ -392,6 +437,8 @@ class SessionRunner:
         for info in streams:
             conn.streams[info.name] = info.kind
             self.recorder.add_stream(info.name, info.kind)
+            if info.name not in self.stats:
+                self.stats[info.name] = StreamStats(info.name, info.kind, conn.role)
 
     def frames(self, conn: Connection, msg: Frames) -> list[ClientError]:
         """The hot path: validate, map the clock, record. Bad frames are reported, good ones kept."""
@@ -399,7 +446,7 @@ class SessionRunner:
             raise ClientError(ErrorCode.SESSION_NOT_RUNNING, "the session has ended")
         now = self.clock.now()
         errors: list[ClientError] = []
-        rec, latest, to_server = self.recorder, self.latest, conn.to_server
+        rec, latest, to_server, stats = self.recorder, self.latest, conn.to_server, self.stats
         for frame in msg.frames:
             kind = conn.streams.get(frame.stream)
             if kind is None:
@@ -412,13 +459,24 @@ class SessionRunner:
                 errors.append(ClientError(ErrorCode.INVALID_FRAME, f"{frame.stream} seq "
                                           f"{frame.seq}: {_first_error(exc)}"))
                 continue
-            rec.write_frame(frame.stream, seq=frame.seq, log_time=now,
-                            publish_time=to_server(frame.t), data=frame.data)
+            captured = to_server(frame.t)
+            rec.write_frame(frame.stream, seq=frame.seq, log_time=now, publish_time=captured,
+                            data=frame.data)
+            stats[frame.stream].add(frame.seq, now, captured)
             if kind is not StreamKind.FACE:
                 latest[frame.stream] = frame.data
-        self._latest_dirty = True
         rec.maybe_flush()
         return errors
+
+    def stream_health(self) -> list[dict]:
+        now = self.clock.now()
+        return [stats.report(now) for stats in self.stats.values()]
+
+    def clients(self) -> list[dict]:
+        return [{"role": c.role.value, "client": c.name, "clock_synced": c.clock_synced,
+                 "offset_ms": c.offset / 1e6, "rtt_ms": None if c.rtt is None else c.rtt / 1e6,
+                 "drift_ppm": c.drift * 1e6}
+                for c in (self.world, self.phone, *self.consoles) if c is not None]
 
     def clock_report(self, conn: Connection, msg: ClockReport) -> None:
         """Adopt a client's clock estimate, and record it so the mapping can be redone offline."""
