@@ -305,15 +305,25 @@ class ClientInfo(BaseModel):
     drift_ppm: float
 
 
+class RecorderHealth(BaseModel):
+    messages: int
+    flushes: int
+    disk_wait_ms_p99: float | None = Field(description="Receive-to-disk wait of the oldest "
+                                           "message of each flush (real ms), p99 over flushes.")
+    disk_wait_ms_max: float | None
+
+
 class StreamsPublic(BaseModel):
     streams: list[StreamHealth]
     clients: list[ClientInfo]
+    recorder: RecorderHealth
 
 
 @router.get("/sessions/{session_id}/streams", response_model=StreamsPublic)
 async def stream_health(session_id: str, hub: HubDep, _: ExperimenterDep) -> Any:
     runner = _runner(hub, session_id)
-    return StreamsPublic(streams=runner.stream_health(), clients=runner.clients())
+    return StreamsPublic(streams=runner.stream_health(), clients=runner.clients(),
+                         recorder=runner.recorder_health())
 
 
 @router.get("/sessions/{session_id}/prompts", response_model=list[PromptPublic])

@@ -468,6 +468,13 @@ class SessionRunner:
         rec.maybe_flush()
         return errors
 
+    def recorder_health(self) -> dict:
+        waits = sorted(self.recorder.flush_latencies)
+        return {"messages": self.recorder.messages, "flushes": len(waits),
+                "disk_wait_ms_p99": round(waits[int(0.99 * (len(waits) - 1))] / 1e6, 1)
+                if waits else None,
+                "disk_wait_ms_max": round(waits[-1] / 1e6, 1) if waits else None}
+
     def stream_health(self) -> list[dict]:
         now = self.clock.now()
         return [stats.report(now) for stats in self.stats.values()]

@@ -233,6 +233,9 @@ async def _serve(ws: WebSocket, runner: SessionRunner, conn: Connection) -> None
             _dispatch(runner, conn, msg, received)
         except ClientError as exc:
             conn.send(ErrorMsg(code=exc.code, message=str(exc), ref=msg.type))
+        # receive() does not suspend while messages are queued: yield, so that one busy client
+        # cannot starve the others, the timers and the flusher.
+        await asyncio.sleep(0)
 
 
 def _dispatch(runner: SessionRunner, conn: Connection, msg, received: int) -> None:

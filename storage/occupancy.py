@@ -42,6 +42,14 @@ class Grid:
         return cls(data, float(message["resolution"]), float(origin.get("x", 0.0)),
                    float(origin.get("y", 0.0)), float(origin.get("yaw", 0.0)))
 
+    def padded(self) -> np.ndarray:
+        """The grid with a one-cell border of UNKNOWN (cached)."""
+        cached = self.__dict__.get("_padded")
+        if cached is None:
+            cached = np.pad(self.data, 1, constant_values=UNKNOWN)
+            object.__setattr__(self, "_padded", cached)
+        return cached
+
 
 def pixel_offsets(size_m: float, px: int) -> tuple[np.ndarray, np.ndarray]:
     """Robot-frame (forward, left) metres of each pixel centre: row 0 is the far front, column 0
@@ -58,19 +66,34 @@ def crop(grid: Grid, poses: np.ndarray, *, size_m: float = 7.2, px: int = 72) ->
     robot frame: (n, px, px) int8, nearest cell; outside the map is UNKNOWN."""
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
     forward, left = pixel_offsets(size_m, px)
-    x, y, yaw = poses[:, 0, None, None], poses[:, 1, None, None], poses[:, 2, None, None]
-    c, s = np.cos(yaw), np.sin(yaw)
-    mx = x + c * forward - s * left
-    my = y + s * forward + c * left
-    dx, dy = mx - grid.origin_x, my - grid.origin_y
+    # float32 halves the time of this, the export's busiest loop; cells stay exact to ~1e-4.
+    f = (forward / grid.resolution).astype(np.float32)
+    l_ = (left / grid.resolution).astype(np.float32)
+    # Pixel -> cell is affine per pose, in cell units; +1 for the border of UNKNOWN added below.
+    yaw = poses[:, 2] - grid.origin_yaw
+    c = np.cos(yaw).astype(np.float32)[:, None, None]
+    s = np.sin(yaw).astype(np.float32)[:, None, None]
     oc, os_ = math.cos(grid.origin_yaw), math.sin(grid.origin_yaw)
-    col = np.floor((oc * dx + os_ * dy) / grid.resolution).astype(np.int64)
-    row = np.floor((-os_ * dx + oc * dy) / grid.resolution).astype(np.int64)
-    height, width = grid.data.shape
-    inside = (col >= 0) & (col < width) & (row >= 0) & (row < height)
-    out = np.full(inside.shape, UNKNOWN, dtype=np.int8)
-    out[inside] = grid.data[row[inside], col[inside]]
-    return out
+    dx, dy = poses[:, 0] - grid.origin_x, poses[:, 1] - grid.origin_y
+    bx = ((oc * dx + os_ * dy) / grid.resolution + 1).astype(np.float32)[:, None, None]
+    by = ((-os_ * dx + oc * dy) / grid.resolution + 1).astype(np.float32)[:, None, None]
+    padded = grid.padded()
+    height, width = padded.shape
+    # In place: this runs for every step of every sample.
+    col = c * f
+    col -= s * l_
+    col += bx
+    row = s * f
+    row += c * l_
+    row += by
+    np.floor(col, out=col)
+    np.floor(row, out=row)
+    np.clip(col, 0, width - 1, out=col)  # anything off the map lands on the UNKNOWN border
+    np.clip(row, 0, height - 1, out=row)
+    index = row.astype(np.intp)
+    index *= width
+    index += col.astype(np.intp)
+    return padded.ravel().take(index)
 
 
 def to_intensity(crops: np.ndarray) -> np.ndarray:

@@ -80,6 +80,8 @@ class Recorder:
         self._flush_interval = flush_interval_s
         self._last_flush = time.monotonic()
         self._dirty = False
+        self._oldest: int | None = None  # monotonic ns of the oldest message not yet on disk
+        self.flush_latencies: list[int] = []  # per flush: oldest message's wait, ns
         self._kinds: dict[str, StreamKind] = {}
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")
@@ -128,11 +130,16 @@ class Recorder:
         elif kind is StreamKind.OCCUPANCY:
             message, topic = foxglove.grid(data, publish_time), "/foxglove/occupancy"
         else:
-            self._dirty = True
+            self._mark()
             return
         add(self._channels[topic], log_time=log_time, data=_DUMPS(message).encode(),
             publish_time=publish_time, sequence=seq)
-        self._dirty = True
+        self._mark()
+
+    def _mark(self) -> None:
+        if not self._dirty:
+            self._dirty = True
+            self._oldest = time.monotonic_ns()
 
     def write(self, topic: str, *, log_time: int, message: dict[str, Any],
               publish_time: int | None = None) -> None:
@@ -140,7 +147,7 @@ class Recorder:
                                  data=_DUMPS(message).encode(),
                                  publish_time=log_time if publish_time is None else publish_time)
         self.messages += 1
-        self._dirty = True
+        self._mark()
 
     def write_log(self, text: str, *, log_time: int, stamp: int | None = None,
                   warning: bool = False) -> None:
@@ -169,6 +176,9 @@ class Recorder:
             return
         self._writer.flush()
         self._last_flush = time.monotonic()
+        if self._dirty and self._oldest is not None:
+            self.flush_latencies.append(time.monotonic_ns() - self._oldest)
+            del self.flush_latencies[:-4096]
         self._dirty = False
 
     def close(self) -> None:

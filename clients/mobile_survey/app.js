@@ -396,10 +396,17 @@ function pong(msg) {
   app.pings.delete(msg.id);
   const rtt = Math.max(0, t3 - t0 - (msg.t2 - msg.t1));
   const offset = (msg.t1 - t0 + (msg.t2 - t3)) / 2; // server = client + offset
-  app.clockSamples.push({ rtt, offset });
+  app.clockSamples.push({ rtt, offset, at: (t0 + t3) / 2 });
   if (app.clockSamples.length === CLOCK_PROBES) {
+    // The probe with the shortest round trip is the least disturbed by queues on the way.
     const best = app.clockSamples.reduce((a, b) => (b.rtt < a.rtt ? b : a));
-    send({ type: "clock", offset: Math.round(best.offset), rtt: Math.round(best.rtt), drift_ppm: 0 });
+    send({
+      type: "clock",
+      offset: Math.round(best.offset),
+      rtt: Math.round(best.rtt),
+      drift_ppm: 0,
+      at: Math.round(best.at),
+    });
   }
 }
 

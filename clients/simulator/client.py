@@ -24,6 +24,7 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
 
 from clients.simulator.rater import Rater
 from clients.simulator.world import World
+from protocol.clocksync import ClockEstimator, Probe
 from protocol.messages import (
     MAX_MESSAGE_BYTES, MAX_FRAMES_PER_MESSAGE, PROTOCOL_VERSION, SERVER_MESSAGE, Announce,
     AnswerAck, AnswerMsg, BehaviourMsg, ClockReport, ErrorMsg, Frames, GoalReachedMsg, Hello,
@@ -50,6 +51,7 @@ RATING_WINDOW_S = 8.0  # the participant judges the last 8 s of active time (the
 CLOCK_PROBES = 5
 CLOCK_RESYNC_S = 10.0
 PONG_TIMEOUT_S = 2.0
+MAX_DRIFT_PPM = 1000.0  # the most ClockReport accepts; more means a jump, not a drift
 BACKOFF_MIN_S, BACKOFF_MAX_S = 0.25, 5.0
 FRAMES_PER_BATCH = 1000  # well under MAX_FRAMES_PER_MESSAGE, and well under 2 MiB of faces
 
@@ -165,7 +167,7 @@ class _Link:
         self._lock = asyncio.Lock()
         self._ping_id = 0
         self.pongs: dict[int, asyncio.Future] = {}
-        self.samples: list[tuple[int, int, int]] = []  # (client time, offset, rtt) per sync
+        self.clock = ClockEstimator()
 
     async def send(self, message: BaseModel | str) -> bool:
         """Send if connected; False if not (the caller keeps what must be sent again)."""
@@ -220,6 +222,8 @@ class Simulation:
         self._pending_behaviours: list[tuple[float, str]] = []  # (task active s, behaviour)
         self._unhold_at: int | None = None  # real mode: the robot goes on at this client time
         self._overshoot = 0  # how far the world ran past the last pause (client ns; < 0: short)
+        self._active_before_task = 0  # ns of active time the world spent in earlier tasks
+        self._tracking_active: bool | None = None  # whether that sum covers the whole session
         self._lag_warned = False
         self._lag_since: float | None = None
         self._seq = {s.name: 0 for s in STREAMS}
@@ -353,6 +357,8 @@ class Simulation:
         if state.mode != self.mode and not self._mode_warned:
             self._mode_warned = True
             log.warning("the session runs in %r mode but the simulator in %r mode", state.mode, self.mode)
+        if self._tracking_active is None:  # the first welcome: did we see the session from its start?
+            self._tracking_active = state.phase == "idle"
         if link is self.world_link:
             if await link.send(Announce(streams=list(STREAMS))):
                 link.announced = True
@@ -379,15 +385,40 @@ class Simulation:
         if self.mode == "real":
             self.world.hold(paused)
             self._unhold_at = None
-        elif paused:
-            self._frozen = True
-        elif self._frozen:  # the resume came while we were away
-            self._frozen = False
-            self._restart_steps(self.clock.now())
+        else:
+            # The world stood still while the link was down; it goes on from now if it runs.
+            self._frozen = paused
+            self._restart_steps(self._server_moment())
+            self._realign(state, paused)
         self._queue_task_frames(self.clock.now())  # a restarted server's recording needs the map
         if self._goal_pending is None and state.task_index in self._goal_sent_for:
             # We reported the goal but the task still runs: the report may have been lost.
             self._goal_pending = GoalReachedMsg(task_index=state.task_index, t=self.clock.now())
+
+    def _realign(self, state: SessionState, paused: bool) -> None:
+        """VR, after a reconnect: the world stood still while the server ran on (or it ran past
+        a pause that we never got). Compare active times and make up the difference."""
+        if not self._tracking_active:
+            return  # we joined mid-session and cannot add up the earlier tasks
+        ours = self._active_before_task + round(self.world.time * NS_PER_S)
+        if not paused:
+            ours += (state.at - self._offset) - self._last_step_time()  # it is about to step there
+        ahead = ours - state.active
+        if abs(ahead) <= NS_PER_S // STEP_HZ:
+            return
+        log.info("realigning the world with the server: %+.3f s", ahead / NS_PER_S)
+        if ahead < 0:
+            self._fast_forward(-ahead)
+        elif paused:
+            self._overshoot = ahead  # waited out after the resume
+        else:
+            self._step_base += ahead  # stand still as long
+
+    def _fast_forward(self, ns: int) -> None:
+        """Step the world without frames (they belong to an interval the server did not get)."""
+        for _ in range(min(ns * STEP_HZ // NS_PER_S, int(MAX_CATCH_UP_S * STEP_HZ))):
+            self._apply_due_behaviours()
+            self.world.step(1.0 / STEP_HZ)
 
     async def _on_state(self, link: _Link, state: SessionState) -> None:
         if state.phase == "ended":
@@ -432,6 +463,8 @@ class Simulation:
         world = self.world
         if isinstance(message, TaskStartedMsg):
             log.info("task %d (%s) started", message.task_index, message.name)
+            if world.task_index is not None:
+                self._active_before_task += round(world.time * NS_PER_S)
             world.start_task(message.task_index, (message.start.x, message.start.y, message.start.yaw),
                              (message.goal.x, message.goal.y))
             self._task_active = True
@@ -566,33 +599,31 @@ class Simulation:
     # -------------------------------------------------------------------------------- clock sync
 
     async def _clock_sync(self, link: _Link) -> None:
-        """Probe with pings, report the lowest-RTT estimate, and again every CLOCK_RESYNC_S."""
+        """A burst of pings now and every CLOCK_RESYNC_S; report protocol.clocksync's estimate."""
         loop = asyncio.get_running_loop()
         while True:
-            best: tuple[int, int, int] | None = None  # (rtt, offset, client time)
+            probes = []
             for _ in range(CLOCK_PROBES):
                 ping_id = link.next_ping_id()
                 fut = loop.create_future()
                 link.pongs[ping_id] = fut
-                t0 = self.clock.now()
-                if not await link.send(Ping(id=ping_id, t0=t0)):
+                if not await link.send(Ping(id=ping_id, t0=self.clock.now())):
                     return
                 try:
                     pong, t3 = await asyncio.wait_for(fut, PONG_TIMEOUT_S)
                 except TimeoutError:
                     link.pongs.pop(ping_id, None)
                     continue
-                rtt = max(0, (t3 - pong.t0) - (pong.t2 - pong.t1))
-                offset = ((pong.t1 - pong.t0) + (pong.t2 - t3)) // 2
-                if best is None or rtt < best[0]:
-                    best = (rtt, offset, (pong.t0 + t3) // 2)
+                probes.append(Probe(t0=pong.t0, t1=pong.t1, t2=pong.t2, t3=t3))
                 await asyncio.sleep(0.02)
-            if best is not None:
-                rtt, offset, at = best
-                link.samples.append((at, offset, rtt))
+            estimate = link.clock.add_burst(probes) if probes else None
+            if estimate is not None:
                 if link is self.world_link:
-                    self._offset, self._one_way = offset, rtt // 2
-                await link.send(ClockReport(offset=offset, rtt=rtt, drift_ppm=_drift_ppm(link.samples)))
+                    self._offset, self._one_way = estimate.offset, max(0, estimate.rtt) // 2
+                log.debug("%s: clock offset %d ns, rtt %d ns, drift %.3f ppm", link.role,
+                          estimate.offset, estimate.rtt, estimate.drift_ppm)
+                await link.send(ClockReport(offset=estimate.offset, rtt=max(0, estimate.rtt), at=estimate.at,
+                                            drift_ppm=min(MAX_DRIFT_PPM, max(-MAX_DRIFT_PPM, estimate.drift_ppm))))
             await asyncio.sleep(CLOCK_RESYNC_S)
 
     # ------------------------------------------------------------------------ stepping, frames
@@ -607,7 +638,9 @@ class Simulation:
         return self.clock.now() - int(HORIZON_S * NS_PER_S * self.clock.scale)
 
     def _stepping(self) -> bool:
-        return self._task_active and not self._frozen and self.clock.anchored
+        # In VR the world only moves while the server can see (and pause) it.
+        connected = self.mode == "real" or self.world_link.announced
+        return self._task_active and not self._frozen and self.clock.anchored and connected
 
     def _advance(self, until: int, max_steps: int = MAX_STEPS_PER_TICK) -> None:
         """Step the world up to client time `until`, queueing each step's frames."""
@@ -698,18 +731,6 @@ def _frames_messages(frames: list[dict]) -> list[tuple[str, list[dict]]]:
         half = len(frames) // 2
         return _frames_messages(frames[:half]) + _frames_messages(frames[half:])
     return [(text, frames)]
-
-
-def _drift_ppm(samples: list[tuple[int, int, int]]) -> float:
-    """Slope of the offset over client time (ppm), once the samples span at least 10 s."""
-    if len(samples) < 2 or samples[-1][0] - samples[0][0] < 10 * NS_PER_S:
-        return 0.0
-    n = len(samples)
-    mt = sum(s[0] for s in samples) / n
-    mo = sum(s[1] for s in samples) / n
-    var = sum((s[0] - mt) ** 2 for s in samples)
-    cov = sum((s[0] - mt) * (s[1] - mo) for s in samples)
-    return round(cov / var * 1e6, 3) if var else 0.0
 
 
 async def run_simulation(

@@ -1,0 +1,229 @@
+"""Ingest throughput: N simulated VR clients against the real server, and against a bare baseline.
+
+The full path (websocket, validation, clock mapping, MCAP with Foxglove copies and 0.5 s flushes)
+versus a plain `websockets` server that only parses the JSON and writes each frame to MCAP.
+Both are fed by the same clients, in client processes of their own, in the same run: VR-shaped
+frames (robot, participant, pedestrians, gaze x2, face with 73 values) sent as fast as the server
+takes them. Printed: frames per second for both and their ratio, frames lost, the receive-to-disk
+wait (p99 over flushes), and the real server's rate with 20 console viewers connected.
+Goal: ratio >= 0.5, nothing lost.
+
+Run: .venv/bin/python bench/ingest.py [--clients 8] [--seconds 10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import multiprocessing
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from websockets.asyncio.client import connect
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from server.launcher import ServerProcess, free_port  # noqa: E402
+
+TOKEN = "bench-token"
+STREAMS = [("robot_pose", "robot_pose"), ("participant_pose", "participant_pose"),
+           ("pedestrians", "pedestrians"), ("gaze", "gaze"), ("face", "face")]
+TICK_NS = 16_666_667  # one 60 Hz step of simulated time
+
+
+def tick_frames(seqs: dict[str, int], t: int) -> list[dict]:
+    """One 60 Hz step of a VR session: 6 frames (gaze at 120 Hz)."""
+    frames = []
+
+    def add(stream, data):
+        frames.append({"stream": stream, "seq": seqs[stream], "t": t, "data": data})
+        seqs[stream] += 1
+
+    add("robot_pose", {"x": 1.25, "y": 3.5, "yaw": 0.3})
+    add("participant_pose", {"x": 0.5, "y": 3.0, "yaw": 0.2, "head_yaw": 0.4})
+    add("pedestrians", {"agents": [{"id": f"p{i}", "x": i * 1.5, "y": 2.0, "yaw": 0.1}
+                                   for i in range(5)]})
+    add("gaze", {"yaw": 0.31, "pitch": -0.05, "valid": True})
+    add("gaze", {"yaw": 0.32, "pitch": -0.04, "valid": True})
+    add("face", {"values": [round(0.01 * i, 3) for i in range(73)]})
+    return frames
+
+
+async def one_client(ws_url: str, token: str | None, seconds: float, batch_ticks: int) -> int:
+    sent = 0
+    async with connect(ws_url, max_size=None, ping_interval=None) as ws:
+        if token:
+            await ws.send(json.dumps({"type": "hello", "version": 1, "role": "world",
+                                      "token": token, "client": "ingest-bench"}))
+            await ws.recv()
+            await ws.send(json.dumps({"type": "announce", "streams": [
+                {"name": n, "kind": k} for n, k in STREAMS]}))
+        seqs = {name: 0 for name, _ in STREAMS}
+        t = time.time_ns()
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            frames = []
+            for _ in range(batch_ticks):
+                frames += tick_frames(seqs, t)
+                t += TICK_NS
+            await ws.send(json.dumps({"type": "frames", "frames": frames}))
+            sent += len(frames)
+            await asyncio.sleep(0)  # let the connection answer the server's keepalive pings
+        if token:  # the pong comes after every frame before it was handled
+            await ws.send(json.dumps({"type": "ping", "id": 1, "t0": 0}))
+            async for raw in ws:
+                if json.loads(raw)["type"] == "pong":
+                    break
+    return sent
+
+
+def client_process(args) -> int:
+    ws_url, tokens, seconds, batch_ticks = args
+
+    async def run():
+        return sum(await asyncio.gather(*(one_client(ws_url, token, seconds, batch_ticks)
+                                          for token in tokens)))
+
+    return asyncio.run(run())
+
+
+def drive(ws_url: str, tokens: list[str | None], seconds: float, processes: int = 2,
+          batch_ticks: int = 10) -> tuple[int, float]:
+    """All clients, split over `processes` client processes; (frames sent, seconds taken)."""
+    groups = [tokens[i::processes] for i in range(processes)]
+    started = time.monotonic()
+    with multiprocessing.get_context("spawn").Pool(processes) as pool:
+        sent = sum(pool.map(client_process, [(ws_url, g, seconds, batch_ticks) for g in groups]))
+    return sent, time.monotonic() - started
+
+
+# ---------------------------------------------------------------------------- the baseline
+
+BASELINE = r'''
+import asyncio, json, signal, sys, time
+from mcap.writer import Writer
+from websockets.asyncio.server import serve
+
+port, path = int(sys.argv[1]), sys.argv[2]
+out = open(path, "wb")
+writer = Writer(out)
+writer.start(profile="", library="baseline")
+schema = writer.register_schema(name="frame", encoding="jsonschema", data=b"{}")
+channels = {}
+count = 0
+
+async def handler(ws):
+    global count
+    async for raw in ws:
+        now = time.time_ns()
+        for frame in json.loads(raw)["frames"]:
+            cid = channels.get(frame["stream"])
+            if cid is None:
+                cid = channels[frame["stream"]] = writer.register_channel(
+                    topic=frame["stream"], message_encoding="json", schema_id=schema)
+            writer.add_message(cid, log_time=now, data=json.dumps(frame["data"]).encode(),
+                               publish_time=frame["t"], sequence=frame["seq"])
+            count += 1
+
+async def main():
+    stop = asyncio.Event()
+    asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, stop.set)
+    async with serve(handler, "127.0.0.1", port, max_size=None):
+        print("ready", flush=True)
+        await stop.wait()
+    writer.finish()
+    out.close()
+    print(count, flush=True)
+
+asyncio.run(main())
+'''
+
+
+def run_baseline(clients: int, seconds: float, tmp: Path) -> tuple[int, int, float]:
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-c", BASELINE, str(port), str(tmp / "base.mcap")],
+                            stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "ready"
+    sent, took = drive(f"ws://127.0.0.1:{port}", [None] * clients, seconds)
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGTERM)
+    received = int(proc.stdout.readline())
+    proc.wait(timeout=30)
+    return sent, received, took
+
+
+def run_real(clients: int, seconds: float, tmp: Path, consoles: int = 0) -> dict:
+    server = ServerProcess(tmp / f"real{consoles}", time_scale=1.0, token=TOKEN)
+    server.data_dir.mkdir(parents=True)
+    server.start()
+    try:
+        sessions = [server.api("POST", "/api/sessions", {"mode": "vr"})["id"]
+                    for _ in range(clients)]
+        tokens = [server.api("GET", f"/api/sessions/{sid}/credentials")["world_token"]
+                  for sid in sessions]
+        viewers = subprocess.Popen([sys.executable, __file__, "--viewers", server.ws_url,
+                                    ",".join(sessions), str(consoles)]) if consoles else None
+        sent, took = drive(server.ws_url, tokens, seconds)
+        health = [server.api("GET", f"/api/sessions/{sid}/streams") for sid in sessions]
+        recorded = sum(s["count"] for h in health for s in h["streams"])
+        waits = [h["recorder"]["disk_wait_ms_p99"] for h in health if h["recorder"]["flushes"]]
+        for sid in sessions:
+            server.api("POST", f"/api/sessions/{sid}/end")
+        if viewers:
+            viewers.terminate()
+            viewers.wait()
+        return {"sent": sent, "recorded": recorded, "took": took,
+                "disk_wait_p99_ms": max(waits) if waits else None}
+    finally:
+        server.stop()
+
+
+async def _viewers(ws_url: str, sessions: list[str], count: int) -> None:
+    """Console viewers that read every message, as many open consoles would."""
+    async def viewer(session):
+        async with connect(f"{ws_url}?session={session}") as ws:
+            await ws.send(json.dumps({"type": "hello", "version": 1, "role": "console",
+                                      "token": TOKEN}))
+            async for _ in ws:
+                pass
+
+    await asyncio.gather(*(viewer(sessions[i % len(sessions)]) for i in range(count)),
+                         return_exceptions=True)
+
+
+def main() -> int:
+    if len(sys.argv) > 1 and sys.argv[1] == "--viewers":
+        asyncio.run(_viewers(sys.argv[2], sys.argv[3].split(","), int(sys.argv[4])))
+        return 0
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--clients", type=int, default=8)
+    parser.add_argument("--seconds", type=float, default=10.0)
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        b_sent, b_received, b_took = run_baseline(args.clients, args.seconds, tmp)
+        real = run_real(args.clients, args.seconds, tmp)
+        viewed = run_real(args.clients, args.seconds, tmp, consoles=20)
+    base_fps = b_received / b_took
+    real_fps = real["recorded"] / real["took"]
+    viewed_fps = viewed["recorded"] / viewed["took"]
+    print(f"{args.clients} clients, {args.seconds:.0f} s each, VR-shaped frames "
+          f"(cores: {os.cpu_count()})")
+    print(f"bare baseline : {base_fps:>9.0f} frames/s  (sent {b_sent}, received {b_received})")
+    print(f"sean-together : {real_fps:>9.0f} frames/s  (sent {real['sent']}, recorded "
+          f"{real['recorded']}, lost {real['sent'] - real['recorded']}); receive-to-disk p99 "
+          f"{real['disk_wait_p99_ms']} ms")
+    print(f"  + 20 consoles: {viewed_fps:>8.0f} frames/s  (lost {viewed['sent'] - viewed['recorded']})")
+    ratio = real_fps / base_fps
+    print(f"ratio {ratio:.2f} (goal >= 0.5: {'met' if ratio >= 0.5 else 'NOT met'}); with consoles "
+          f"{viewed_fps / base_fps:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
