@@ -1048,12 +1048,25 @@ class Exporter:
                     damaged += 1
         if damaged:
             self.warn(f"{label}: {EFFECTS_TOPIC}: {damaged} damaged messages skipped")
-        if not effects or damaged:
+        paused = {(e.get("prompt") or {}).get("id") for e in effects if e["kind"] == "pause"}
+        missing = [p.prompt_id for p in info.prompts if p.prompt_id not in paused]
+        if not effects or damaged or missing:
+            problem = ("not in the recording" if not effects else
+                       f"without the pauses of {', '.join(missing[:3])}"
+                       f"{' ...' if len(missing) > 3 else ''}" if missing else "damaged")
             # The engine is deterministic: its effects follow from the logged events.
-            self.warn(f"{label}: {EFFECTS_TOPIC} "
-                      f"{'incomplete' if effects else 'not in the recording'}; pauses taken "
-                      f"from the database's event log instead")
-            effects = self._effects_from_log(info)
+            try:
+                replayed = self._effects_from_log(info)
+            except Exception as exc:  # an event log the engine refuses: keep what was recorded
+                replayed = []
+                problem += f" (and the event log cannot be replayed: {exc})"
+            if replayed:
+                self.warn(f"{label}: {EFFECTS_TOPIC} {problem}; pauses taken from the database's "
+                          f"event log instead")
+                effects = replayed
+            else:
+                self.warn(f"{label}: {EFFECTS_TOPIC} {problem}, and the database has no event "
+                          f"log to rebuild them; windows use the effects that were recorded")
         # Stable: effects of one step share their due and keep the engine's order.
         return sorted(effects, key=lambda e: int(e["due"]))
 

@@ -167,7 +167,7 @@ class _Link:
         self._lock = asyncio.Lock()
         self._ping_id = 0
         self.pongs: dict[int, asyncio.Future] = {}
-        self.clock = ClockEstimator()
+        self.estimator = ClockEstimator()
 
     async def send(self, message: BaseModel | str) -> bool:
         """Send if connected; False if not (the caller keeps what must be sent again)."""
@@ -351,6 +351,11 @@ class Simulation:
     async def _on_welcome(self, link: _Link, welcome: Welcome) -> None:
         self.clock.anchor(welcome.server_time, welcome.time_scale)
         link.welcomed = True
+        # A restarted server has another clock: start the estimate afresh, from the welcome
+        # until the first ping burst is back.
+        link.estimator = ClockEstimator()
+        if link is self.world_link:
+            self._offset = welcome.server_time - self._server_moment()
         state = welcome.state
         log.info("%s: joined session %s (phase %s, task %s, time scale %g)", link.role,
                  welcome.session_id, state.phase, state.task_index, welcome.time_scale)
@@ -400,10 +405,9 @@ class Simulation:
         a pause that we never got). Compare active times and make up the difference."""
         if not self._tracking_active:
             return  # we joined mid-session and cannot add up the earlier tasks
-        ours = self._active_before_task + round(self.world.time * NS_PER_S)
-        if not paused:
-            ours += (state.at - self._offset) - self._last_step_time()  # it is about to step there
-        ahead = ours - state.active
+        # The steps restart at the moment the welcome (and its state) left the server.
+        ahead = self._active_before_task + round(self.world.time * NS_PER_S) - state.active
+        self._overshoot = 0  # any earlier overshoot is part of the world's time already
         if abs(ahead) <= NS_PER_S // STEP_HZ:
             return
         log.info("realigning the world with the server: %+.3f s", ahead / NS_PER_S)
@@ -616,7 +620,7 @@ class Simulation:
                     continue
                 probes.append(Probe(t0=pong.t0, t1=pong.t1, t2=pong.t2, t3=t3))
                 await asyncio.sleep(0.02)
-            estimate = link.clock.add_burst(probes) if probes else None
+            estimate = link.estimator.add_burst(probes) if probes else None
             if estimate is not None:
                 if link is self.world_link:
                     self._offset, self._one_way = estimate.offset, max(0, estimate.rtt) // 2

@@ -1,0 +1,383 @@
+"""Export to the SEAN TOGETHER format: window arithmetic on hand-built recordings with known
+trajectories, damaged and missing data, and simulated sessions from a real server."""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import math
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import pytest
+
+from protocol.engine import (BehaviourSet, Paused, Prompt, PromptClosed, Resumed, SessionEnded,
+                             TaskEnded, TaskStarted)
+from protocol.features import EYE_FEATURES, FACIAL_FEATURES
+from protocol.messages import StreamKind
+from protocol.study import Pose2D, default_study_text
+from storage.dataset import load_dataset
+from storage.db import AnswerRow, Database, ParticipantRow, PromptRow, SessionRow
+from storage.export import ExportOptions, export_dataset
+from storage.recorder import Recorder
+from tests.conftest import LiveServer, timeout
+
+NS = 1_000_000_000
+W0 = 1_800_000_000 * NS  # wall time of the session start in the hand-built recordings
+RATE = 60  # Hz, the hand-built streams' rate
+N_EYE = len(EYE_FEATURES)
+
+# ----------------------------------------------------------------------- hand-built sessions
+
+Frame = Callable[[float], dict | None]  # active seconds -> payload, or None for no frame
+
+
+@dataclass
+class Pause:
+    active_s: float
+    wall_s: float  # how long the pause lasted
+    phase: str = "before"
+    ratings: dict = field(default_factory=lambda: {"competence": 1, "surprise": 5,
+                                                   "intention": 3})
+
+
+def _wall(active_s: float, pauses: list[Pause]) -> int:
+    """Wall ns of an active time: an active time at a pause is the moment it began."""
+    return W0 + round(active_s * NS) + sum(round(p.wall_s * NS) for p in pauses
+                                           if p.active_s < active_s)
+
+
+def build_session(data_dir: Path, *, pauses: list[Pause], end_s: float,
+                  streams: dict[str, Frame], sid: str = "se_hand", code: str = "P1",
+                  in_pause: dict[str, Frame] | None = None, state: dict[str, dict] | None = None,
+                  raw: list[tuple[str, float, dict]] = ()) -> Path:
+    """One session: a database row per prompt and answer, and a recording in the server's
+    channel layout (storage.recorder) with the engine's effects and the given frames.
+
+    `streams` give frames at RATE over active time; `in_pause` frames during the pauses (as a
+    real-world session, where the world goes on); `state` one message each at the start
+    (occupancy, goal); `raw` extra messages written as they are (damaged ones)."""
+    (data_dir / "recordings").mkdir(parents=True, exist_ok=True)
+    study_text = default_study_text()
+    db = Database(f"sqlite:///{data_dir / 'sean-together.db'}")
+    db.add_study(study_id="default", name="default", toml=study_text,
+                 sha256=hashlib.sha256(study_text.encode()).hexdigest())
+    participant = ParticipantRow(id=f"pa_{code}", code=code)
+    db.create_session(session=SessionRow(
+        id=sid, study_id="default", study_toml=study_text, seed=0, mode="vr", time_scale=1.0,
+        participant_id=participant.id, status="ended"), participant=participant)
+
+    messages: list[tuple[int, int, str, dict]] = []  # (log, pub, topic or stream, data)
+    for kind, fn in streams.items():
+        for k in range(int(end_s * RATE) + 1):
+            t = k / RATE
+            data = fn(t)
+            if data is not None:
+                pub = _wall(t, pauses)
+                messages.append((pub + 20_000_000, pub, kind, data))
+    for kind, data in (state or {}).items():
+        messages.append((W0, W0, kind, data))
+    for kind, t, data in raw:
+        pub = _wall(t, pauses)
+        messages.append((pub + 20_000_000, pub, "!" + kind, data))
+
+    effects = [TaskStarted(due=W0, active=0, task_index=0, name="task-1",
+                           start=Pose2D(x=0, y=0), goal=Pose2D(x=50, y=5)),
+               BehaviourSet(due=W0, active=0, t=0, task_index=0, segment=0, behaviour="nav_stack",
+                            previous=None)]
+    rows, answers = [], []
+    for i, p in enumerate(pauses):
+        start = _wall(p.active_s, pauses)
+        end = start + round(p.wall_s * NS)
+        a = round(p.active_s * NS)
+        prompt = Prompt(id=f"p{i + 1:04d}", task_index=0, phase=p.phase,
+                        from_behaviour="nav_stack", to_behaviour="spinning",
+                        switch_at=a + 4 * NS, t=a, active=a, due=start, opened_at=start,
+                        questions=("competence", "surprise", "intention"))
+        effects += [Paused(due=start, active=a, prompt=prompt),
+                    PromptClosed(due=end, active=a, prompt_id=prompt.id, outcome="answered",
+                                 ratings=p.ratings),
+                    Resumed(due=end, active=a)]
+        if in_pause:
+            for k in range(1, int(p.wall_s * RATE)):
+                for kind, fn in in_pause.items():
+                    pub = start + round(k / RATE * NS)
+                    messages.append((pub + 20_000_000, pub, kind, fn(p.active_s)))
+        rows.append(PromptRow(session_id=sid, prompt_id=prompt.id, task_index=0, phase=p.phase,
+                              from_behaviour="nav_stack", to_behaviour="spinning",
+                              switch_at_ns=a + 4 * NS, t_ns=a, active_ns=a, due_ns=start,
+                              opened_at_ns=start, closed_at_ns=end, outcome="answered"))
+        answers += [AnswerRow(session_id=sid, prompt_id=prompt.id, question_id=q, rating=r,
+                              tapped_at_client_ns=end, tapped_at_ns=end, received_at_ns=end,
+                              active_ns=a, role="world") for q, r in p.ratings.items()]
+    end_wall, end_a = _wall(end_s, pauses), round(end_s * NS)
+    effects += [TaskEnded(due=end_wall, active=end_a, task_index=0, reason="goal_reached",
+                          t=end_a),
+                SessionEnded(due=end_wall, active=end_a, reason="completed")]
+    for e in effects:
+        messages.append((e.due, e.due, "/protocol/effects", e.model_dump(mode="json")))
+    with db.session() as s:
+        s.add_all(rows + answers)
+        s.commit()
+    db.close()
+
+    path = data_dir / "recordings" / f"{sid}.mcap"
+    # Small chunks, as the live recorder's frequent flushes make them.
+    with Recorder(path, metadata={"session_id": sid}, chunk_size=16 * 1024) as rec:
+        seq: dict[str, int] = {}
+        kinds = {k.value: k for k in StreamKind}
+        for name in {m[2].lstrip("!") for m in messages if not m[2].startswith("/")}:
+            rec.add_stream(name, kinds[name])
+        for log, pub, name, data in sorted(messages, key=lambda m: (m[0], m[1], m[2])):
+            if name.startswith("/"):
+                rec.write(name, log_time=log, publish_time=pub, message=data)
+            elif name.startswith("!"):  # as it is: no derived Foxglove message
+                rec.write(f"/world/{name[1:]}", log_time=log, publish_time=pub, message=data)
+            else:
+                rec.write_frame(name, seq=seq.setdefault(name, 0), log_time=log,
+                                publish_time=pub, data=data)
+                seq[name] += 1
+    return path
+
+
+def export(data_dir: Path, out: Path, **options):
+    warnings: list[str] = []
+    report = export_dataset(data_dir, out, ExportOptions(**options), progress=False,
+                            warn=warnings.append)
+    return load_dataset(out), report, warnings
+
+
+def steps_before(prompt_s: float, n: int = 40, rate: float = 5.0) -> np.ndarray:
+    return prompt_s - (n - 1 - np.arange(n)) / rate
+
+
+FACE = np.linspace(0.0, 1.0, len(FACIAL_FEATURES))
+
+
+def face(t: float, *, eye: bool = True) -> dict:
+    return {"values": FACE.tolist(), "eye_valid": eye, "lip_valid": True}
+
+
+def empty_map(width: int = 300, height: int = 200, cells: tuple = ()) -> dict:
+    data = np.zeros((height, width), int)
+    for row, col in cells:
+        data[row, col] = 100
+    return {"resolution": 0.1, "width": width, "height": height,
+            "origin": {"x": 0.0, "y": 0.0, "yaw": 0.0}, "data": data.ravel().tolist()}
+
+
+def moving_world(speed: float = 0.5) -> dict[str, Frame]:
+    """The robot drives along +x; the participant follows 1.5 m behind and 0.3 m to the left."""
+    def x(t):
+        return 1.0 + speed * t
+    return {
+        "robot_pose": lambda t: {"x": x(t), "y": 2.0, "yaw": 0.0},
+        "participant_pose": lambda t: {"x": x(t) - 1.5, "y": 2.3, "yaw": 0.0, "head_yaw": 0.0},
+        "pedestrians": lambda t: {"agents": [
+            {"id": "near", "x": x(t) + 3.0, "y": 1.0, "yaw": math.pi},
+            {"id": "far", "x": x(t) + 10.0, "y": 2.0, "yaw": 0.0}]},
+        "gaze": lambda t: {"yaw": 0.3, "pitch": -0.1, "valid": True},
+        "face": face,
+    }
+
+
+STATE = {"occupancy": empty_map(), "goal": {"x": 50.0, "y": 5.0}}
+
+# ------------------------------------------------------------------------------ window tests
+
+
+def test_a_participant_at_a_fixed_offset_gives_constant_features(tmp_path):
+    build_session(tmp_path / "data", pauses=[Pause(20.0, 3.0, phase="after")], end_s=22.0,
+                  streams=moving_world(), state=STATE)
+    ds, report, warnings = export(tmp_path / "data", tmp_path / "out")
+    assert warnings == [] and report.samples == len(ds) == 1
+    f = ds.features
+    for mask in ("robot_pose_mask", "participant_pose_mask", "goal_mask", "gaze_direction_mask",
+                 "occupancy_mask", "facial_mask"):
+        assert f[mask].all(), mask
+    np.testing.assert_allclose(f["participant_pose"][0], np.tile([-1.5, 0.3, 1.0, 0.0], (40, 1)),
+                               atol=1e-5)
+    t = steps_before(20.0)
+    np.testing.assert_allclose(f["robot_pose"][0, :, 0], 1.0 + 0.5 * t, atol=1e-5)
+    # The goal is fixed in the map, so in the robot frame it comes nearer as the robot drives.
+    np.testing.assert_allclose(f["goal"][0], np.stack([49.0 - 0.5 * t, np.full(40, 3.0)], 1),
+                               atol=1e-4)
+    assert (f["nearby_agents_count"][0] == 1).all()  # "far" is beyond 7.2 m
+    np.testing.assert_allclose(f["nearby_agents_pose"][0, :, 0], np.tile([3.0, -1.0, -1.0, 0.0],
+                                                                         (40, 1)), atol=1e-5)
+    assert f["nearby_agents_mask"][0, :, 0].all() and not f["nearby_agents_mask"][0, :, 1:].any()
+    assert np.isnan(f["nearby_agents_pose"][0, :, 1:]).all()  # padding is masked, not zero
+    gaze = [math.cos(-0.1) * math.cos(0.3), math.cos(-0.1) * math.sin(0.3), math.sin(-0.1)]
+    np.testing.assert_allclose(f["gaze_direction"][0], np.tile(gaze, (40, 1)), atol=1e-5)
+    np.testing.assert_allclose(f["facial"][0], np.tile(FACE, (40, 1)), atol=1e-6)
+
+    # Labels by the study's rules (competence 1-2 low, surprise 4-5 low), and the metadata.
+    assert ds.question_ids == ["competence", "surprise", "intention"]
+    assert ds.labels["ratings"][0].tolist() == [1, 5, 3]
+    assert ds.labels["low"][0].tolist() == [1, 1, 0]
+    m = {k: v[0].item() for k, v in ds.meta.items()}
+    assert m["sample_id"] == "se_hand/p0001" and m["participant_code"] == "P1"
+    assert (m["phase"], m["behaviour_before"], m["behaviour_after"]) == ("after", "nav_stack",
+                                                                          "spinning")
+    assert (m["mode"], m["task_index"], m["outcome"]) == ("vr", 0, "answered")
+    assert m["session_time_s"] == pytest.approx(20.0) and m["active_time_s"] == pytest.approx(20)
+    manifest = ds.manifest
+    assert manifest["features"]["facial"]["names"] == list(FACIAL_FEATURES)
+    assert manifest["features"]["participant_pose"]["names"] == [
+        "participant_pose_x", "participant_pose_y", "participant_pose_cos_theta",
+        "participant_pose_sin_theta"]
+    assert manifest["sources"][0]["path"] == "recordings/se_hand.mcap"
+    assert manifest["sources"][0]["sha256"] == hashlib.sha256(
+        (tmp_path / "data/recordings/se_hand.mcap").read_bytes()).hexdigest()
+
+
+def rotated_world() -> tuple[dict[str, Frame], dict]:
+    """The robot stands at (2, 3) facing +y (yaw 90 degrees)."""
+    streams = {
+        "robot_pose": lambda t: {"x": 2.0, "y": 3.0, "yaw": math.pi / 2},
+        "participant_pose": lambda t: {"x": 2.0, "y": 5.0, "yaw": math.pi},
+        "pedestrians": lambda t: {"agents": [
+            {"id": "left", "x": 1.0, "y": 3.0, "yaw": 0.0},
+            {"id": "behind", "x": 2.0, "y": 1.0, "yaw": math.pi / 2}]},
+        "gaze": lambda t: {"yaw": math.pi, "pitch": 0.0, "valid": True},
+        "face": face,
+    }
+    # One occupied cell, [1.0, 1.1) x [3.0, 3.1): 1 m to the robot's left, 0.05 m ahead.
+    state = {"occupancy": empty_map(100, 100, cells=[(30, 10)]), "goal": {"x": 2.0, "y": 10.0}}
+    return streams, state
+
+
+def test_a_rotated_robot_gives_the_right_frame_transform(tmp_path):
+    streams, state = rotated_world()
+    build_session(tmp_path / "data", pauses=[Pause(10.0, 2.0)], end_s=11.0, streams=streams,
+                  state=state)
+    ds, _, warnings = export(tmp_path / "data", tmp_path / "out")
+    assert warnings == []
+    f = ds.features
+    # Robot frame: x forward (map +y), y left (map -x).
+    np.testing.assert_allclose(f["participant_pose"][0], np.tile([2.0, 0.0, 0.0, 1.0], (40, 1)),
+                               atol=1e-6)
+    np.testing.assert_allclose(f["goal"][0], np.tile([7.0, 0.0], (40, 1)), atol=1e-6)
+    np.testing.assert_allclose(f["nearby_agents_pose"][0, :, 0], np.tile([0.0, 1.0, 0.0, -1.0],
+                                                                         (40, 1)), atol=1e-6)
+    np.testing.assert_allclose(f["nearby_agents_pose"][0, :, 1], np.tile([-2.0, 0.0, 1.0, 0.0],
+                                                                         (40, 1)), atol=1e-6)
+    np.testing.assert_allclose(f["gaze_direction"][0], np.tile([0.0, 1.0, 0.0], (40, 1)),
+                               atol=1e-6)
+    # The occupied cell lands on one pixel: row 35 (0.05 m ahead), column 26 (0.95 m left).
+    occupancy = f["occupancy"][0]
+    assert occupancy.shape == (40, 72, 72)
+    assert (occupancy[:, 35, 26] == 100).all() and ((occupancy == 100).sum(axis=(1, 2)) == 1).all()
+    # Off the map (map x < 0: more than 2 m to the left; map y < 0: 3 m behind) is unknown.
+    assert (occupancy[:, :, :16] == -1).all() and (occupancy[:, 66:, :] == -1).all()
+    assert np.isin(occupancy[:, :66, 16:], [0, 100]).all()
+
+    # The paper's real-world comparison: 120 degrees forward and backward, at most 5 people.
+    ds, _, _ = export(tmp_path / "data", tmp_path / "fov", fov_deg=120, max_people=5)
+    assert (ds.features["nearby_agents_count"][0] == 1).all()  # "left" is outside the view
+    np.testing.assert_allclose(ds.features["nearby_agents_pose"][0, :, 0, :2],
+                               np.tile([-2.0, 0.0], (40, 1)), atol=1e-6)
+    assert ds.features["nearby_agents_pose"].shape == (1, 40, 5, 4)
+    ds, _, _ = export(tmp_path / "data", tmp_path / "one", max_people=1)
+    assert (ds.features["nearby_agents_count"][0] == 2).all()  # counted before the cut
+    np.testing.assert_allclose(ds.features["nearby_agents_pose"][0, :, 0, :2],
+                               np.tile([0.0, 1.0], (40, 1)), atol=1e-6)  # the nearest
+
+
+def test_a_pause_inside_the_window_is_excluded(tmp_path):
+    # The robot drives at 1 m/s, so its x is the active time. During the pauses the world goes
+    # on (as in a real-world session) and the participant wanders 5 m off: that must not show.
+    def robot(t):
+        return {"x": t, "y": 2.0, "yaw": 0.0}
+
+    def participant(t):
+        return {"x": t - 1.5, "y": 2.0, "yaw": 0.0}
+
+    pauses = [Pause(5.0, 1.0), Pause(15.0, 5.0), Pause(20.0, 3.0)]
+    build_session(tmp_path / "data", pauses=pauses, end_s=21.0,
+                  streams={"robot_pose": robot, "participant_pose": participant},
+                  in_pause={"robot_pose": robot,
+                            "participant_pose": lambda t: {"x": t + 5.0, "y": 2.0, "yaw": 0.0}})
+    ds, _, warnings = export(tmp_path / "data", tmp_path / "out")
+    assert len(ds) == 3
+    f = ds.features
+    # p0003: 8 s of active time, 12.2 .. 20.0, across the 5 s pause at 15.
+    t = steps_before(20.0)
+    assert f["robot_pose_mask"][2].all() and f["participant_pose_mask"][2].all()
+    np.testing.assert_allclose(f["robot_pose"][2, :, 0], t, atol=1e-5)
+    np.testing.assert_allclose(f["participant_pose"][2, :, 0], -1.5, atol=1e-5)
+    expected_wall = [_wall(a, pauses) for a in t]
+    assert f["step_wall_ns"][2].tolist() == expected_wall
+    assert f["step_wall_ns"][2, 15] - f["step_wall_ns"][2, 14] == 5 * NS + NS // 5  # 15.0 -> 15.2
+    # p0001 opened 5 s into the session: its first 14 steps are before the start.
+    assert not f["robot_pose_mask"][0, :14].any() and f["robot_pose_mask"][0, 14:].all()
+    assert (f["step_wall_ns"][0, :14] == -1).all() and f["step_wall_ns"][0, 14] == W0
+    assert np.isnan(f["robot_pose"][0, :14]).all()
+    assert ds.meta["session_time_s"].tolist() == pytest.approx([5.0, 16.0, 26.0])
+    assert any("stream face: not in the recording" in w for w in warnings)
+
+
+def test_a_gap_gives_a_masked_step_and_invalid_eyes_mask_the_eye_features(tmp_path):
+    world = moving_world()
+    follow = world["participant_pose"]
+    world["participant_pose"] = lambda t: None if 16.3 < t < 16.9 else follow(t)
+    world["face"] = lambda t: face(t, eye=not 17.5 <= t <= 18.5)
+    raw = [("robot_pose", 14.01, {"x": 1.0})]  # damaged: no y, no yaw
+    build_session(tmp_path / "data", pauses=[Pause(20.0, 2.0)], end_s=21.0, streams=world,
+                  state=STATE, raw=raw)
+    ds, _, warnings = export(tmp_path / "data", tmp_path / "out")
+    f = ds.features
+    t = steps_before(20.0)
+    gap = np.flatnonzero(~f["participant_pose_mask"][0])
+    assert t[gap].tolist() == pytest.approx([16.6])  # 0.3 s from the nearest sample each way
+    assert np.isnan(f["participant_pose"][0, gap]).all()
+    assert f["robot_pose_mask"][0].all()  # the robot stream has no gap
+    eye_masked = ~f["facial_mask"][0, :, 0]
+    assert t[eye_masked].tolist() == pytest.approx([17.6, 17.8, 18.0, 18.2, 18.4])
+    assert f["facial_mask"][0, :, N_EYE:].all()  # the lips were tracked all along
+    assert np.isnan(f["facial"][0, eye_masked, :N_EYE]).all()
+    assert [w for w in warnings if "robot_pose" in w and "damaged" in w and "se_hand" in w]
+    np.testing.assert_allclose(f["robot_pose"][0, :, 0], 1.0 + 0.5 * t, atol=1e-5)
+
+
+def test_a_missing_stream_is_a_warning_and_a_masked_feature(tmp_path):
+    world = moving_world()
+    del world["face"]
+    build_session(tmp_path / "data", pauses=[Pause(12.0, 2.0)], end_s=13.0, streams=world,
+                  state={"goal": STATE["goal"]})
+    ds, report, warnings = export(tmp_path / "data", tmp_path / "out")
+    assert report.samples == 1
+    assert any("se_hand" in w and "stream face" in w and "masked" in w for w in warnings)
+    assert any("se_hand" in w and "stream occupancy" in w for w in warnings)
+    assert not ds.features["facial_mask"].any() and np.isnan(ds.features["facial"]).all()
+    assert not ds.features["occupancy_mask"].any() and (ds.features["occupancy"] == -1).all()
+    assert ds.features["participant_pose_mask"].all() and ds.features["goal_mask"].all()
+    assert ds.manifest["warnings"] == warnings
+
+
+def test_the_occupancy_embedding_uses_a_local_resnet18_state_dict(tmp_path):
+    torch = pytest.importorskip("torch")
+    from storage.occupancy import ResNet18Encoder, build_resnet18, save_random_weights
+
+    # torchvision's resnet18 layout: 122 entries, e.g. the projection shortcut of layer 2.
+    keys = list(build_resnet18().state_dict())
+    assert len(keys) == 122 and "layer2.0.downsample.0.weight" in keys and keys[-1] == "fc.bias"
+    weights = save_random_weights(tmp_path / "resnet18.pt", seed=3)
+    streams, state = rotated_world()
+    build_session(tmp_path / "data", pauses=[Pause(4.0, 1.0)], end_s=5.0, streams=streams,
+                  state=state)
+    ds, _, _ = export(tmp_path / "data", tmp_path / "out", window_s=1.0, resnet_weights=weights)
+    emb = ds.features["map_resnet18"]
+    assert emb.shape == (1, 5, 512) and emb.dtype == np.float32 and np.isfinite(emb).all()
+    assert ds.manifest["feature_groups"]["occupancy"] == ["occupancy", "occupancy_mask",
+                                                           "map_resnet18"]
+    direct = ResNet18Encoder(weights).embed(ds.features["occupancy"][0])
+    np.testing.assert_allclose(emb[0], direct, rtol=1e-5, atol=1e-6)
+    assert torch.is_tensor(torch.load(weights, weights_only=True)["conv1.weight"])
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(Exception):
+        ResNet18Encoder(tmp_path / "bad.pt")
