@@ -381,3 +381,150 @@ def test_the_occupancy_embedding_uses_a_local_resnet18_state_dict(tmp_path):
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(Exception):
         ResNet18Encoder(tmp_path / "bad.pt")
+
+
+# ------------------------------------------------------------------- simulated sessions, for real
+
+SIM_TIME_SCALE = 20.0  # faster and the simulated world falls behind the clock on a busy machine
+SIM_PARTICIPANTS = ("P01", "P02", "P03", "P04")
+_SIMULATED: dict[str, Path] = {}  # one simulated study per test run, shared with test_baseline
+
+
+def short_study() -> str:
+    """The paper's protocol with two tasks of at most 72 s: four prompts each, in half the time
+    of the full four-task session."""
+    head, *tasks = default_study_text().split("[[tasks]]")
+    text = head + "[[tasks]]" + "[[tasks]]".join(tasks[:2])
+    return (text.replace("max_duration_s = 240.0", "max_duration_s = 72.0")
+            .replace('name = "sean-together-default"', 'name = "export-test-two-tasks"'))
+
+
+async def _run_sessions(server: LiveServer, study_id: str) -> list[str]:
+    from clients.simulator.client import run_simulation
+
+    gate = asyncio.Semaphore(2)
+
+    async def one(i: int, code: str) -> str:
+        async with gate:
+            session = await asyncio.to_thread(server.api, "POST", "/api/sessions", {
+                "mode": "vr", "study_id": study_id, "participant_code": code, "seed": 100 + i})
+            sid = session["id"]
+            creds = await asyncio.to_thread(server.api, "GET", f"/api/sessions/{sid}/credentials")
+            simulation = asyncio.create_task(run_simulation(
+                server.ws_url, world_token=creds["world_token"], mode="vr", seed=i + 1))
+            deadline = time.monotonic() + timeout(30)
+            while not any(e["kind"] == "client_connected" for e in await asyncio.to_thread(
+                    server.api, "GET", f"/api/sessions/{sid}/events")):
+                assert not simulation.done() and time.monotonic() < deadline
+                await asyncio.sleep(0.05)
+            await asyncio.to_thread(server.api, "POST", f"/api/sessions/{sid}/start")
+            result = await asyncio.wait_for(simulation, timeout(240))
+            assert result.session_ended == "completed", result
+            return sid
+
+    return await asyncio.gather(*(one(i, c) for i, c in enumerate(SIM_PARTICIPANTS)))
+
+
+def simulated_study(tmp_path_factory) -> Path:
+    """A data folder with one completed session per participant, from a real server on loopback
+    and the simulator over websockets (made once per test run)."""
+    if "data" not in _SIMULATED:
+        data_dir = tmp_path_factory.mktemp("simulated-study")
+        server = LiveServer(data_dir, time_scale=SIM_TIME_SCALE)
+        server.start()
+        try:
+            study = server.api("POST", "/api/studies", text_body=short_study())
+            asyncio.run(_run_sessions(server, study["id"]))
+        finally:
+            server.stop()
+        _SIMULATED["data"] = data_dir
+    return _SIMULATED["data"]
+
+
+@pytest.fixture
+def sim_data(tmp_path_factory) -> Path:
+    return simulated_study(tmp_path_factory)
+
+
+def _tree(root: Path) -> dict[str, bytes]:
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*"))
+            if p.is_file()}
+
+
+def test_simulated_sessions_export_to_the_documented_shapes_and_twice_identically(sim_data,
+                                                                                 tmp_path):
+    db = Database(f"sqlite:///{sim_data / 'sean-together.db'}")
+    sessions = db.list_sessions()
+    answered = {s.id: [p for p in db.prompts(session_id=s.id) if p.outcome == "answered"]
+                for s in sessions}
+    db.close()
+    ds, report, warnings = export(sim_data, tmp_path / "a")
+    n = sum(len(v) for v in answered.values())
+    assert len(ds) == report.samples == n > 0 and report.sessions == len(sessions) == 4
+    assert warnings == []
+    T = 40
+    shapes = {"facial": (n, T, 73), "facial_mask": (n, T, 73), "participant_pose": (n, T, 4),
+              "nearby_agents_pose": (n, T, 10, 4), "nearby_agents_mask": (n, T, 10),
+              "goal": (n, T, 2), "gaze_direction": (n, T, 3), "occupancy": (n, T, 72, 72),
+              "robot_pose": (n, T, 3), "step_wall_ns": (n, T)}
+    for name, shape in shapes.items():
+        assert ds.features[name].shape == shape, name
+        assert list(ds.manifest["features"][name]["shape"]) == ["N", *shape[1:]]
+    assert ds.labels["ratings"].shape == (n, 3) and ds.labels["ratings"].dtype == np.int8
+    assert ((ds.labels["ratings"] >= 1) & (ds.labels["ratings"] <= 5)).all()
+    assert set(np.unique(ds.labels["low"])) <= {0, 1}
+    np.testing.assert_array_equal(ds.labels["low"][:, 0], ds.labels["ratings"][:, 0] <= 2)
+    np.testing.assert_array_equal(ds.labels["low"][:, 1], ds.labels["ratings"][:, 1] >= 4)
+    assert set(ds.meta["phase"].tolist()) == {"before", "after"}
+    assert set(ds.meta["participant_code"].tolist()) == set(SIM_PARTICIPANTS)
+    assert set(ds.meta["behaviour_before"].tolist()) | set(ds.meta["behaviour_after"].tolist()) \
+        <= {"nav_stack", "spinning", "wrong_way"}
+    assert (ds.meta["session_time_s"] >= ds.meta["active_time_s"] - 1e-6).all()
+    # The robot-frame features are there for almost every step (the simulator sends all).
+    assert ds.features["robot_pose_mask"].mean() > 0.9
+    assert ds.features["participant_pose_mask"].mean() > 0.9
+    assert ds.features["facial_mask"].mean() > 0.8
+    # Values where masked are NaN, never zeros passed off as data.
+    assert np.isnan(ds.features["participant_pose"][~ds.features["participant_pose_mask"]]).all()
+    masked = ds.features["participant_pose_mask"]
+    assert np.isfinite(ds.features["participant_pose"][masked]).all()
+    # The participant follows: within a few metres of the robot.
+    assert np.nanmax(np.abs(ds.features["participant_pose"][..., :2])) < 6.0
+    # The manifest lists every recording with its checksum.
+    for source in ds.manifest["sources"]:
+        path = sim_data / source["path"]
+        assert source["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
+        assert source["status"] == "read"
+
+    export(sim_data, tmp_path / "b")
+    assert _tree(tmp_path / "a") == _tree(tmp_path / "b")
+
+
+def test_a_truncated_recording_is_read_as_far_as_it_goes_and_a_garbage_one_is_skipped(
+        sim_data, tmp_path):
+    data = tmp_path / "data"
+    shutil.copytree(sim_data, data)
+    db = Database(f"sqlite:///{data / 'sean-together.db'}")
+    first, second, *_ = sorted(db.list_sessions(), key=lambda s: (s.created_at, s.id))
+    answered = [p for p in db.prompts(session_id=first.id) if p.outcome == "answered"]
+    db.close()
+    cut = data / "recordings" / f"{first.id}.mcap"
+    content = cut.read_bytes()
+    cut.write_bytes(content[:int(len(content) * 0.6)])  # as if the server died there
+    (data / "recordings" / f"{second.id}.mcap").write_bytes(b"this is not an MCAP file" * 100)
+
+    ds, report, warnings = export(data, tmp_path / "out", sessions=None) if False else \
+        export(data, tmp_path / "out")
+    text = "\n".join(warnings)
+    assert f"session {first.id}: {first.id}.mcap has no readable summary" in text
+    assert "cut short" in text
+    assert f"session {second.id}: recording {second.id}.mcap cannot be read" in text
+    assert [s["session_id"] for s in report.skipped_sessions] == [second.id]
+    mine = ds.meta["session_id"] == first.id
+    assert mine.sum() == len(answered)
+    valid = ds.features["robot_pose_mask"][mine].mean(axis=1)
+    # The windows in the part that is left have their data; those after the cut have none.
+    assert valid[0] > 0.9 and valid[-1] == 0.0
+    statuses = {s["session_id"]: s["status"] for s in ds.manifest["sources"]}
+    assert statuses[first.id] == "read without index (no summary)"
+    assert statuses[second.id].startswith("unreadable")
