@@ -370,6 +370,8 @@ class WorldSnapshot(_Msg):
                                          description="Per stream: rate, age, gaps, latency.")
     clients: list[dict[str, Any]] = Field(default_factory=list,
                                           description="Connected clients and their clocks.")
+    map_version: int = Field(default=0, description="Bumped when a new occupancy map arrives: "
+                             "fetch it from GET /api/sessions/{id}/map.")
 
 
 ServerMessage = Annotated[

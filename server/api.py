@@ -326,6 +326,18 @@ async def stream_health(session_id: str, hub: HubDep, _: ExperimenterDep) -> Any
                          recorder=runner.recorder_health())
 
 
+class MapPublic(BaseModel):
+    version: int
+    occupancy: dict[str, Any] | None = Field(description="The latest occupancy frame's data "
+                                             "(OccupancyData), or null before the world sent one.")
+
+
+@router.get("/sessions/{session_id}/map", response_model=MapPublic)
+async def session_map(session_id: str, hub: HubDep, _: ExperimenterDep) -> Any:
+    runner = _runner(hub, session_id)
+    return MapPublic(version=runner.map_version, occupancy=runner.occupancy)
+
+
 @router.get("/sessions/{session_id}/prompts", response_model=list[PromptPublic])
 async def list_prompts(session_id: str, hub: HubDep, _: ExperimenterDep) -> Any:
     _row(hub, session_id)

@@ -163,6 +163,8 @@ class SessionRunner:
                          if p.outcome == "answered"}
         self.latest: dict[str, dict] = {}  # stream name -> latest data, for the console
         self.stats: dict[str, StreamStats] = {}
+        self.occupancy: dict | None = None  # the latest occupancy map, and how often it changed
+        self.map_version = 0
         self._wake = asyncio.Event()
         self._tasks: list[asyncio.Task] = []
         self.recorder = Recorder(self._recording_path(recordings_dir, row.id), metadata={
@@ -395,7 +397,8 @@ class SessionRunner:
             if self.consoles:  # also when nothing arrives: that is what "silent" is about
                 self._to_consoles(WorldSnapshot(at=self.clock.now(), streams=dict(self.latest),
                                                 health=self.stream_health(),
-                                                clients=self.clients()))
+                                                clients=self.clients(),
+                                                map_version=self.map_version))
 
     # -- client input -------------------------------------------------------------------------
 
@@ -463,7 +466,10 @@ class SessionRunner:
             rec.write_frame(frame.stream, seq=frame.seq, log_time=now, publish_time=captured,
                             data=frame.data)
             stats[frame.stream].add(frame.seq, now, captured)
-            if kind is not StreamKind.FACE:
+            if kind is StreamKind.OCCUPANCY:  # large and rare: consoles fetch it by REST
+                self.occupancy = frame.data
+                self.map_version += 1
+            elif kind is not StreamKind.FACE:
                 latest[frame.stream] = frame.data
         rec.maybe_flush()
         return errors

@@ -513,11 +513,12 @@ def test_a_truncated_recording_is_read_as_far_as_it_goes_and_a_garbage_one_is_sk
     cut.write_bytes(content[:int(len(content) * 0.6)])  # as if the server died there
     (data / "recordings" / f"{second.id}.mcap").write_bytes(b"this is not an MCAP file" * 100)
 
-    ds, report, warnings = export(data, tmp_path / "out", sessions=None) if False else \
-        export(data, tmp_path / "out")
+    ds, report, warnings = export(data, tmp_path / "out")
     text = "\n".join(warnings)
     assert f"session {first.id}: {first.id}.mcap has no readable summary" in text
     assert "cut short" in text
+    # The pauses after the cut are rebuilt from the database's event log.
+    assert "pauses taken from the database's event log" in text
     assert f"session {second.id}: recording {second.id}.mcap cannot be read" in text
     assert [s["session_id"] for s in report.skipped_sessions] == [second.id]
     mine = ds.meta["session_id"] == first.id
