@@ -41,7 +41,7 @@ def fast_study() -> str:
     return text
 
 
-async def run_session(server: ServerProcess, study_id: str, prompts: int) -> dict[str, list[float]]:
+async def open_session(server: ServerProcess, study_id: str):
     session = server.api("POST", "/api/sessions", {"mode": "real", "study_id": study_id})
     creds = server.api("GET", f"/api/sessions/{session['id']}/credentials")
     world = await connect(server.ws_url)
@@ -50,6 +50,10 @@ async def run_session(server: ServerProcess, study_id: str, prompts: int) -> dic
                             (phone, "phone", creds["phone_token"])):
         await ws.send(json.dumps({"type": "hello", "version": 1, "role": role, "token": token}))
         assert json.loads(await ws.recv())["type"] == "welcome"
+    return session["id"], world, phone
+
+
+async def run_session(world, phone, prompts: int, started: asyncio.Event) -> dict[str, list[float]]:
     pauses: list[tuple[int, int]] = []  # (due, received)
     opened: list[tuple[int, int]] = []  # (opened_at, received)
 
@@ -76,31 +80,37 @@ async def run_session(server: ServerProcess, study_id: str, prompts: int) -> dic
                     return
 
     world_task = asyncio.create_task(world_loop())
-    server.api("POST", f"/api/sessions/{session['id']}/start")
     await phone_loop()
-    await asyncio.sleep(0.05)
-    await asyncio.to_thread(server.api, "POST", f"/api/sessions/{session['id']}/end")
-    await asyncio.wait_for(world_task, 10)
-    await world.close()
-    await phone.close()
     n = min(len(pauses), len(opened))
-    return {
+    return world_task, {
         "latency": [(r - o) / 1e6 for o, r in opened[:n]],
         "error": [(r - d) / 1e6 for d, r in pauses[:n]],
         "lateness": [(o - d) / 1e6 for (d, _), (o, _) in zip(pauses[:n], opened[:n])],
     }
 
 
+async def measure(server: ServerProcess, study_id: str, sessions: int, prompts: int) -> dict:
+    """Steady state: every session is created and connected first, then all start together;
+    they are ended after the last prompt (creating or ending a session takes the event loop for
+    a few ms, which is not what this measures)."""
+    opened = [await open_session(server, study_id) for _ in range(sessions)]
+    started = asyncio.Event()
+    runs = [asyncio.create_task(run_session(w, p, prompts, started)) for _, w, p in opened]
+    for sid, _, _ in opened:
+        await asyncio.to_thread(server.api, "POST", f"/api/sessions/{sid}/start")
+    results = await asyncio.gather(*runs)
+    for sid, _, _ in opened:
+        await asyncio.to_thread(server.api, "POST", f"/api/sessions/{sid}/end")
+    for (world_task, _), (_, world, phone) in zip(results, opened):
+        await asyncio.wait_for(world_task, 10)
+        await world.close()
+        await phone.close()
+    return {k: [v for _, r in results for v in r[k]] for k in ("latency", "error", "lateness")}
+
+
 def p99(values: list[float]) -> float:
     ordered = sorted(values)
     return ordered[min(len(ordered) - 1, int(round(0.99 * (len(ordered) - 1))))]
-
-
-async def measure(server: ServerProcess, study_id: str, sessions: int, prompts: int) -> dict:
-    results = await asyncio.gather(*(run_session(server, study_id, prompts)
-                                     for _ in range(sessions)))
-    merged = {k: [v for r in results for v in r[k]] for k in ("latency", "error", "lateness")}
-    return merged
 
 
 def main() -> int:

@@ -84,7 +84,8 @@ class RobotPoseData(_Msg):
 
 
 class ParticipantPoseData(_Msg):
-    """The participant (the follower) in the map frame; `yaw` is the body, `head_yaw` the head."""
+    """The participant (the follower) in the map frame; `yaw` is the body's and `head_yaw` the
+    head's heading, both in the map frame (radians CCW from +x), not relative to each other."""
 
     x: float
     y: float
@@ -285,6 +286,10 @@ class TaskStartedMsg(_Msg):
     name: str
     start: Pose
     goal: Pose
+    due: int | None = Field(default=None, description="Server time at which the task started "
+                            "(ns). Also sent to a world that connects mid-task, then with `t`.")
+    t: int | None = Field(default=None, description="Task active time now (ns), when sent to a "
+                          "world that connects mid-task; absent at the task's start.")
 
 
 class BehaviourMsg(_Msg):
@@ -317,6 +322,8 @@ class PromptClosedMsg(_Msg):
 
 class ResumeMsg(_Msg):
     type: Literal["resume"] = "resume"
+    due: int | None = Field(default=None, description="Server time at which active time "
+                            "started again (ns).")
 
 
 class TaskEndedMsg(_Msg):

@@ -245,6 +245,12 @@ class SessionRunner:
         effects = self.engine.handle(event)
         if isinstance(event, Tick) and not effects:
             return effects
+        # A tick acknowledges nothing a client sent, and its effects follow from the log: a
+        # replay after a crash decides the same pause with the same prompt id. So the world
+        # hears of a due pause before the commit, not after it (the commit is most of the wait).
+        early = isinstance(event, Tick)
+        if early:
+            self._dispatch(effects)
         opened, closed = [], []
         for effect in effects:
             if isinstance(effect, Paused) and effect.prompt is not None:
@@ -275,7 +281,8 @@ class SessionRunner:
         self.seq += 1
         self._record(event, effects, answer)
         self.recorder.flush()  # protocol events are rare and precious: on disk at once
-        self._dispatch(effects)
+        if not early:
+            self._dispatch(effects)
         if self.ended:
             self.recorder.close()  # complete the file now: it is ready for export at once
             self.db.update_session(session_id=self.id, ended_at=_utcnow())
@@ -337,7 +344,7 @@ class SessionRunner:
             if isinstance(effect, TaskStarted):
                 msg = TaskStartedMsg(task_index=effect.task_index, name=effect.name,
                                      start=Pose(**effect.start.model_dump()),
-                                     goal=Pose(**effect.goal.model_dump()))
+                                     goal=Pose(**effect.goal.model_dump()), due=effect.due)
                 self._send(world, msg)
             elif isinstance(effect, BehaviourSet):
                 self._send(world, BehaviourMsg(task_index=effect.task_index,
@@ -359,7 +366,7 @@ class SessionRunner:
                 self._send(world, msg)
                 self._send(phone, msg)
             elif isinstance(effect, Resumed):
-                self._send(world, ResumeMsg())
+                self._send(world, ResumeMsg(due=effect.due))
             elif isinstance(effect, TaskEnded):
                 msg = TaskEndedMsg(task_index=effect.task_index, reason=effect.reason)
                 self._send(world, msg)
@@ -411,12 +418,32 @@ class SessionRunner:
             previous.close(4409, "replaced by a new connection")
         if conn.role is Role.WORLD:
             self.world = conn
+            self._catch_up(conn)
         else:
             self.phone = conn
         self.note(kind="client_connected", text=f"{conn.role.value} connected ({conn.name})",
                   data={"role": conn.role.value, "client": conn.name})
         if conn.role is self._answer_role() and not self.ended:
             self.apply(Presence(at=self.clock.now(), connected=True))
+
+    def _catch_up(self, conn: Connection) -> None:
+        """A world that (re)connects mid-task learns where things are: the task, the current
+        behaviour and, if the interaction is paused, the pause."""
+        s, now = self.engine.state, self.clock.now()
+        if s.phase not in (Phase.RUNNING, Phase.PROMPTING, Phase.PAUSED):
+            return
+        task = self.study.tasks[s.task_index]
+        conn.send(TaskStartedMsg(task_index=s.task_index, name=task.name,
+                                 start=Pose(**task.start.model_dump()),
+                                 goal=Pose(**task.goal.model_dump()), t=s.task_time_at(now)))
+        conn.send(BehaviourMsg(task_index=s.task_index, behaviour=s.behaviour,
+                               previous=s.sequence[s.segment - 1] if s.segment else None,
+                               t=s.segment_start))
+        if s.phase is Phase.PROMPTING:
+            conn.send(PauseMsg(reason="prompt", due=s.prompt.due, prompt=prompt_message(
+                self.study, s.prompt) if self.mode == "vr" else None))
+        elif s.phase is Phase.PAUSED:
+            conn.send(PauseMsg(reason="experimenter", due=s.last_at or now))
 
     def detach(self, conn: Connection) -> None:
         if conn.role is Role.CONSOLE:

@@ -35,11 +35,12 @@ def _values(array: np.ndarray) -> np.ndarray:
     return np.nan_to_num(_flat(array), nan=0.0)
 
 
-def pooled_occupancy(crops: np.ndarray, cells: int = POOLED_CELLS) -> np.ndarray:
+def pooled_occupancy(crops: np.ndarray, cells: int | None = None) -> np.ndarray:
     """(N, T, P, P) int8 crops -> (N, T, cells*cells) mean occupancy in 0..1 (unknown 0.5).
 
     Raw pixels (5184 per step) are far too many columns for a forest on a few thousand samples;
     the paper used a ResNet-18 embedding instead, which the export adds when given weights."""
+    cells = cells or POOLED_CELLS
     n, t, p, _ = crops.shape
     block = max(1, p // cells)
     size = block * cells if p >= cells else p
@@ -100,6 +101,7 @@ class Results:
     # (question, method, feature set, metric) -> per-fold scores; metrics: f1, accuracy, mae,
     # binary_f1, binary_accuracy
     scores: dict[tuple[str, str, str, str], Score]
+    note: str = ""
 
     def get(self, question: str, method: str, feature_set: str, metric: str) -> Score:
         return self.scores[(question, method, feature_set, metric)]
@@ -107,7 +109,7 @@ class Results:
     def as_dict(self) -> dict:
         return {
             "questions": self.questions, "feature_sets": self.feature_sets, "folds": self.folds,
-            "samples": self.samples, "participants": self.participants,
+            "samples": self.samples, "participants": self.participants, "note": self.note,
             "averaging": "macro over the classes present in the fold's truth or predictions; "
                          "mean and std over leave-one-participant-out folds",
             "scores": [{"question": q, "method": m, "feature_set": s, "metric": k,
@@ -126,9 +128,29 @@ def _low_rules(ds: Dataset) -> dict[str, dict[str, set[int]]]:
     return rules
 
 
+GROUPINGS = {"code": "participant_code", "participant": "participant_id",
+             "session": "session_id"}
+
+
+def fold_groups(ds: Dataset, group_by: str = "code") -> tuple[np.ndarray, str]:
+    """Who is held out together. A participant code names a person across sessions (the server
+    makes a participant row per session); when every sample has the same code (the demo's
+    "DEMO"), there is no one to leave out, so each session's participant counts as one."""
+    if group_by not in GROUPINGS:
+        raise BaselineError(f"group_by must be one of {', '.join(GROUPINGS)}")
+    groups = ds.meta[GROUPINGS[group_by]]
+    if group_by == "code":
+        groups = np.where(groups != "", groups, ds.meta["participant_id"])
+        if len(set(groups.tolist())) < 2 <= len(set(ds.meta["participant_id"].tolist())):
+            return ds.meta["participant_id"], (
+                f"every sample has participant code {groups[0]!r}: folds are by participant "
+                f"id instead (one per session)")
+    return groups, ""
+
+
 def evaluate(ds: Dataset, *, seed: int = 0, n_estimators: int = 100, n_jobs: int | None = None,
              feature_sets: list[str] | None = None, questions: list[str] | None = None,
-             progress=None) -> Results:
+             group_by: str = "code", progress=None) -> Results:
     """Leave-one-participant-out: for each participant, train on everyone else, test on them."""
     try:
         from sklearn.ensemble import RandomForestClassifier
@@ -139,8 +161,7 @@ def evaluate(ds: Dataset, *, seed: int = 0, n_estimators: int = 100, n_jobs: int
 
     feature_sets = feature_sets or list(FEATURE_SETS)
     questions = questions or ds.question_ids
-    groups = np.where(ds.meta["participant_code"] != "", ds.meta["participant_code"],
-                      ds.meta["participant_id"])
+    groups, note = fold_groups(ds, group_by)
     participants = sorted(set(groups.tolist()))
     if len(participants) < 2:
         raise BaselineError(f"leave-one-participant-out needs at least 2 participants, the "
@@ -195,7 +216,8 @@ def evaluate(ds: Dataset, *, seed: int = 0, n_estimators: int = 100, n_jobs: int
                         f1_score(low_true, low_pred, average="macro", zero_division=0))
                     s[(question, key, feature_set, "binary_accuracy")].values.append(
                         accuracy_score(low_true, low_pred))
-    return Results(questions, feature_sets, len(participants), len(ds), participants, scores)
+    return Results(questions, feature_sets, len(participants), len(ds), participants, scores,
+                   note)
 
 
 def _cell(score: Score) -> str:
@@ -230,7 +252,9 @@ def format_table(results: Results) -> str:
     lines = [f"Leave-one-participant-out over {results.folds} participants, {results.samples} "
              f"samples. R: random sampling from the training labels; RF: random forest (100 "
              f"trees, grown until leaves have fewer than 2 samples). mean ± std over folds; "
-             f"F1 is macro-averaged."]
+             f"F1 is macro-averaged. R ignores the features, so its row is the same for each."]
+    if results.note:
+        lines.append(f"Note: {results.note}.")
     lines += [""] + block("5-class", [("F1-Score ↑", "f1"), ("Accuracy ↑", "accuracy"),
                                        ("Mean Absolute Error ↓", "mae")])
     lines += [""] + block("Binary (low vs medium-to-high, by the study's low_ratings)",
@@ -255,7 +279,7 @@ def run(args) -> int:
                 sys.stderr.flush()
 
         results = evaluate(ds, seed=args.seed, n_jobs=args.jobs, feature_sets=feature_sets,
-                           progress=progress)
+                           group_by=args.group_by, progress=progress)
         if not args.quiet:
             sys.stderr.write("\n")
     except (BaselineError, DatasetError) as exc:

@@ -13,7 +13,6 @@ needs are JSON-decoded.
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import math
 import os
@@ -482,7 +481,13 @@ class _Recording:
                 continue
             got = self._select(loaded, cid, None)
             if got is not None:
-                pieces.append((rank, loaded.records, *got))
+                offsets, length, seq, pub = got
+                # Copy out just these records: a whole chunk per message would add up over a
+                # session (bounded memory).
+                parts = [loaded.records[o:o + 9 + n] for o, n in zip(offsets.tolist(),
+                                                                      length.tolist())]
+                compact = np.cumsum([0] + [len(b) for b in parts[:-1]]).astype(np.int64)
+                pieces.append((rank, b"".join(parts), compact, length, seq, pub))
         return _Messages.collect(pieces)
 
     def window(self, kinds: tuple[str, ...], wall_lo: int, wall_hi: int,
@@ -830,7 +835,8 @@ class _Stream:
             self.messages = self.messages.take(keep)
             self.decoded = {int(remap[i]): v for i, v in self.decoded.items() if keep[i]}
 
-    def values(self, indices: np.ndarray, width: int) -> np.ndarray:
+    def values(self, width: int) -> np.ndarray:
+        """Decoded samples as rows (NaN where not decoded: no step uses them)."""
         out = np.full((len(self.t) if len(self.t) else 1, width), np.nan)
         for i, v in self.decoded.items():
             out[i] = v
@@ -1116,7 +1122,7 @@ class Exporter:
         robot = np.full((T, 3), np.nan)
         r_ok = br["robot_pose"].ok
         if r_ok.any():
-            v = streams["robot_pose"].values(None, 3)
+            v = streams["robot_pose"].values(3)
             robot[:, :2] = _lerp(v[:, :2], br["robot_pose"])
             robot[:, 2] = _lerp_angle(v[:, 2], br["robot_pose"])
         robot[~r_ok] = np.nan
@@ -1132,7 +1138,7 @@ class Exporter:
         part = np.full((T, 4), np.nan)
         p_ok = br["participant_pose"].ok & r_ok
         if p_ok.any():
-            v = streams["participant_pose"].values(None, 3)
+            v = streams["participant_pose"].values(3)
             xy = _lerp(v[:, :2], br["participant_pose"])
             yaw = _lerp_angle(v[:, 2], br["participant_pose"])
             rx, ry = to_robot(xy[:, 0], xy[:, 1])
@@ -1147,7 +1153,7 @@ class Exporter:
         g_br = br["gaze"]
         g_ok = g_br.ok & r_ok
         if g_ok.any():
-            v = streams["gaze"].values(None, 3)
+            v = streams["gaze"].values(3)
             yaw = _lerp_angle(v[:, 0], g_br) - robot[:, 2]
             pitch = _lerp(v[:, 1], g_br)
             valid_src = np.where(g_br.prev >= 0, g_br.prev, g_br.a)
@@ -1163,7 +1169,7 @@ class Exporter:
         f_mask = np.zeros((T, N_FACE), bool)
         f_br = br["face"]
         if f_br.ok.any():
-            v = streams["face"].values(None, N_FACE + 2)
+            v = streams["face"].values(N_FACE + 2)
             face = _lerp(v[:, :N_FACE], f_br)
             flag_src = np.where(f_br.prev >= 0, f_br.prev, f_br.a)
             eye = f_br.ok & (v[flag_src, N_FACE] > 0.5)

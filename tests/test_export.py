@@ -43,6 +43,7 @@ class Pause:
     phase: str = "before"
     ratings: dict = field(default_factory=lambda: {"competence": 1, "surprise": 5,
                                                    "intention": 3})
+    outcome: str = "answered"
 
 
 def _wall(active_s: float, pauses: list[Pause]) -> int:
@@ -54,13 +55,15 @@ def _wall(active_s: float, pauses: list[Pause]) -> int:
 def build_session(data_dir: Path, *, pauses: list[Pause], end_s: float,
                   streams: dict[str, Frame], sid: str = "se_hand", code: str = "P1",
                   in_pause: dict[str, Frame] | None = None, state: dict[str, dict] | None = None,
-                  raw: list[tuple[str, float, dict]] = ()) -> Path:
+                  raw: list[tuple[str, float, dict]] = (), split_at_s: float | None = None
+                  ) -> list[Path]:
     """One session: a database row per prompt and answer, and a recording in the server's
     channel layout (storage.recorder) with the engine's effects and the given frames.
 
     `streams` give frames at RATE over active time; `in_pause` frames during the pauses (as a
     real-world session, where the world goes on); `state` one message each at the start
-    (occupancy, goal); `raw` extra messages written as they are (damaged ones)."""
+    (occupancy, goal); `raw` extra messages written as they are (damaged ones); `split_at_s`
+    starts a second part there, as a server restart does."""
     (data_dir / "recordings").mkdir(parents=True, exist_ok=True)
     study_text = default_study_text()
     db = Database(f"sqlite:///{data_dir / 'sean-together.db'}")
@@ -98,9 +101,10 @@ def build_session(data_dir: Path, *, pauses: list[Pause], end_s: float,
                         from_behaviour="nav_stack", to_behaviour="spinning",
                         switch_at=a + 4 * NS, t=a, active=a, due=start, opened_at=start,
                         questions=("competence", "surprise", "intention"))
+        answered = p.outcome == "answered"
         effects += [Paused(due=start, active=a, prompt=prompt),
-                    PromptClosed(due=end, active=a, prompt_id=prompt.id, outcome="answered",
-                                 ratings=p.ratings),
+                    PromptClosed(due=end, active=a, prompt_id=prompt.id, outcome=p.outcome,
+                                 ratings=p.ratings if answered else None),
                     Resumed(due=end, active=a)]
         if in_pause:
             for k in range(1, int(p.wall_s * RATE)):
@@ -110,10 +114,11 @@ def build_session(data_dir: Path, *, pauses: list[Pause], end_s: float,
         rows.append(PromptRow(session_id=sid, prompt_id=prompt.id, task_index=0, phase=p.phase,
                               from_behaviour="nav_stack", to_behaviour="spinning",
                               switch_at_ns=a + 4 * NS, t_ns=a, active_ns=a, due_ns=start,
-                              opened_at_ns=start, closed_at_ns=end, outcome="answered"))
+                              opened_at_ns=start, closed_at_ns=end, outcome=p.outcome))
         answers += [AnswerRow(session_id=sid, prompt_id=prompt.id, question_id=q, rating=r,
                               tapped_at_client_ns=end, tapped_at_ns=end, received_at_ns=end,
-                              active_ns=a, role="world") for q, r in p.ratings.items()]
+                              active_ns=a, role="world")
+                    for q, r in p.ratings.items() if answered]
     end_wall, end_a = _wall(end_s, pauses), round(end_s * NS)
     effects += [TaskEnded(due=end_wall, active=end_a, task_index=0, reason="goal_reached",
                           t=end_a),
@@ -125,23 +130,31 @@ def build_session(data_dir: Path, *, pauses: list[Pause], end_s: float,
         s.commit()
     db.close()
 
-    path = data_dir / "recordings" / f"{sid}.mcap"
-    # Small chunks, as the live recorder's frequent flushes make them.
-    with Recorder(path, metadata={"session_id": sid}, chunk_size=16 * 1024) as rec:
-        seq: dict[str, int] = {}
-        kinds = {k.value: k for k in StreamKind}
-        for name in {m[2].lstrip("!") for m in messages if not m[2].startswith("/")}:
-            rec.add_stream(name, kinds[name])
-        for log, pub, name, data in sorted(messages, key=lambda m: (m[0], m[1], m[2])):
-            if name.startswith("/"):
-                rec.write(name, log_time=log, publish_time=pub, message=data)
-            elif name.startswith("!"):  # as it is: no derived Foxglove message
-                rec.write(f"/world/{name[1:]}", log_time=log, publish_time=pub, message=data)
-            else:
-                rec.write_frame(name, seq=seq.setdefault(name, 0), log_time=log,
-                                publish_time=pub, data=data)
-                seq[name] += 1
-    return path
+    messages.sort(key=lambda m: (m[0], m[1], m[2]))
+    split = _wall(split_at_s, pauses) if split_at_s is not None else None
+    batches = [messages] if split is None else [[m for m in messages if m[0] < split],
+                                                [m for m in messages if m[0] >= split]]
+    paths = []
+    kinds = {k.value: k for k in StreamKind}
+    names = sorted({m[2].lstrip("!") for m in messages if not m[2].startswith("/")})
+    for number, batch in enumerate(batches):
+        path = data_dir / "recordings" / (f"{sid}.mcap" if number == 0 else f"{sid}.{number}.mcap")
+        # Small chunks, as the live recorder's frequent flushes make them.
+        with Recorder(path, metadata={"session_id": sid}, chunk_size=16 * 1024) as rec:
+            seq: dict[str, int] = {}
+            for name in names:
+                rec.add_stream(name, kinds[name])
+            for log, pub, name, data in batch:
+                if name.startswith("/"):
+                    rec.write(name, log_time=log, publish_time=pub, message=data)
+                elif name.startswith("!"):  # as it is: no derived Foxglove message
+                    rec.write(f"/world/{name[1:]}", log_time=log, publish_time=pub, message=data)
+                else:
+                    rec.write_frame(name, seq=seq.setdefault(name, 0), log_time=log,
+                                    publish_time=pub, data=data)
+                    seq[name] += 1
+        paths.append(path)
+    return paths
 
 
 def export(data_dir: Path, out: Path, **options):
@@ -359,6 +372,36 @@ def test_a_missing_stream_is_a_warning_and_a_masked_feature(tmp_path):
     assert ds.manifest["warnings"] == warnings
 
 
+def test_a_session_recorded_in_two_parts_exports_as_one(tmp_path):
+    # A server restart starts <id>.1.mcap; a window may reach back into the first part.
+    pauses = [Pause(10.0, 2.0), Pause(20.0, 2.0)]
+    for name, split in (("whole", None), ("parts", 16.0)):
+        paths = build_session(tmp_path / name, pauses=pauses, end_s=21.0,
+                              streams=moving_world(), state=STATE, split_at_s=split)
+        assert len(paths) == (1 if split is None else 2)
+    whole, _, _ = export(tmp_path / "whole", tmp_path / "whole-out")
+    parts, _, warnings = export(tmp_path / "parts", tmp_path / "parts-out")
+    assert warnings == [] and len(parts) == 2
+    assert [s["path"] for s in parts.manifest["sources"]] == [
+        "recordings/se_hand.mcap", "recordings/se_hand.1.mcap"]
+    for name, array in whole.features.items():
+        np.testing.assert_array_equal(parts.features[name], array, err_msg=name)
+    assert parts.features["robot_pose_mask"].all()
+
+
+def test_only_answered_prompts_are_samples_unless_all_prompts_are_asked_for(tmp_path):
+    pauses = [Pause(10.0, 2.0), Pause(20.0, 2.0, outcome="skipped")]
+    build_session(tmp_path / "data", pauses=pauses, end_s=21.0, streams=moving_world(),
+                  state=STATE)
+    ds, _, _ = export(tmp_path / "data", tmp_path / "answered")
+    assert ds.meta["prompt_id"].tolist() == ["p0001"]
+    ds, _, _ = export(tmp_path / "data", tmp_path / "all", all_prompts=True)
+    assert ds.meta["outcome"].tolist() == ["answered", "skipped"]
+    assert ds.labels["ratings"][1].tolist() == [0, 0, 0] and ds.labels["low"][1].tolist() == [
+        -1, -1, -1]
+    assert ds.features["robot_pose_mask"][1].all()  # its window is there all the same
+
+
 def test_the_occupancy_embedding_uses_a_local_resnet18_state_dict(tmp_path):
     torch = pytest.importorskip("torch")
     from storage.occupancy import ResNet18Encoder, build_resnet18, save_random_weights
@@ -386,7 +429,7 @@ def test_the_occupancy_embedding_uses_a_local_resnet18_state_dict(tmp_path):
 # ------------------------------------------------------------------- simulated sessions, for real
 
 SIM_TIME_SCALE = 20.0  # faster and the simulated world falls behind the clock on a busy machine
-SIM_PARTICIPANTS = ("P01", "P02", "P03", "P04")
+SIM_PARTICIPANTS = ("P01", "P02", "P03", "P04", "P05", "P06")
 _SIMULATED: dict[str, Path] = {}  # one simulated study per test run, shared with test_baseline
 
 
@@ -460,7 +503,7 @@ def test_simulated_sessions_export_to_the_documented_shapes_and_twice_identicall
     db.close()
     ds, report, warnings = export(sim_data, tmp_path / "a")
     n = sum(len(v) for v in answered.values())
-    assert len(ds) == report.samples == n > 0 and report.sessions == len(sessions) == 4
+    assert len(ds) == report.samples == n > 0 and report.sessions == len(sessions) == 6
     assert warnings == []
     T = 40
     shapes = {"facial": (n, T, 73), "facial_mask": (n, T, 73), "participant_pose": (n, T, 4),
