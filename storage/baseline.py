@@ -143,7 +143,7 @@ def fold_groups(ds: Dataset, group_by: str = "code") -> tuple[np.ndarray, str]:
         groups = np.where(groups != "", groups, ds.meta["participant_id"])
         if len(set(groups.tolist())) < 2 <= len(set(ds.meta["participant_id"].tolist())):
             return ds.meta["participant_id"], (
-                f"every sample has participant code {groups[0]!r}: folds are by participant "
+                f"every sample has participant code {str(groups[0])!r}: folds are by participant "
                 f"id instead (one per session)")
     return groups, ""
 

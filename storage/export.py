@@ -309,7 +309,7 @@ class _Part:
                     self.chunks.append(_Chunk(self.number, order, pos, 9 + length, 0, start, end,
                                               None, index))
                     order += 1
-                except (RecordingError, Exception) as exc:
+                except Exception as exc:  # one bad chunk: the others are still worth reading
                     warn(f"{label}: {self.path.name}: chunk at byte {pos} unreadable ({exc}); "
                          f"its messages are missing")
             elif op in (_OP_SCHEMA, _OP_CHANNEL):
@@ -437,7 +437,7 @@ class _Recording:
         part = self._by_number[chunk.part]
         try:
             loaded = part.load(chunk, self._wanted)
-        except (RecordingError, Exception) as exc:
+        except Exception as exc:  # a damaged chunk costs its messages, not the export
             if key not in self._bad_chunks:
                 self._bad_chunks.add(key)
                 self.warn(f"{self.label}: {part.path.name}: chunk at byte {chunk.offset} "
@@ -1014,12 +1014,14 @@ class Exporter:
                     self.warn(f"{label}: stream {kind}: not in the recording; "
                               f"{_AFFECTED[kind]} masked")
             study = self._study(info)
-            for prompt in info.prompts[:1]:
-                wall, _ = timeline.to_wall(np.array([int(prompt.active_ns)]))
-                if abs(int(wall[0]) - int(prompt.due_ns)) > 1_000_000:
-                    self.warn(f"{label}: prompt {prompt.prompt_id} is due at {prompt.due_ns} in "
-                              f"the database but the recorded effects put its active time at "
-                              f"{int(wall[0])}; windows follow the effects")
+            # The database and the effects must agree on when each prompt opened.
+            walls, _ = timeline.to_wall(np.array([int(p.active_ns) for p in info.prompts]))
+            off = [p.prompt_id for p, w in zip(info.prompts, walls.tolist())
+                   if abs(w - int(p.due_ns)) > 1_000_000]
+            if off:
+                self.warn(f"{label}: {len(off)} prompts ({', '.join(off[:3])}) are due at "
+                          f"other times in the database than their active time in the recorded "
+                          f"effects; their windows follow the effects")
             state = {k: _StateStream(recording.all_messages(k), k) if recording.streams.get(k)
                      else None for k in STATE_KINDS}
             damaged = {k: 0 for k in KINDS}

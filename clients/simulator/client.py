@@ -193,6 +193,7 @@ class Simulation:
     def __init__(
         self, server_url: str, *, world_token: str, phone_token: str | None, mode: str, seed: int,
         stop_after_session: bool, give_up_after_s: float = 60.0,
+        time_scale: float | None = None,
     ):
         if mode not in ("vr", "real"):
             raise ValueError(f"mode must be 'vr' or 'real', not {mode!r}")
@@ -202,6 +203,7 @@ class Simulation:
         self.mode = mode
         self.stop_after_session = stop_after_session
         self.give_up_after_s = give_up_after_s
+        self.expected_time_scale = time_scale  # a check: the server's clock sets the pace
         self.world = World(seed)
         self.rater = Rater(seed)
         self.clock = ScaledClock()
@@ -349,6 +351,12 @@ class Simulation:
     # ---------------------------------------------------------------------------- messages in
 
     async def _on_welcome(self, link: _Link, welcome: Welcome) -> None:
+        if self.expected_time_scale is not None and welcome.time_scale != self.expected_time_scale:
+            self._fatal = SimulatorError(
+                f"the server runs at time scale {welcome.time_scale:g}, not "
+                f"{self.expected_time_scale:g} (start it with serve --time-scale)")
+            self._finish("error")
+            return
         self.clock.anchor(welcome.server_time, welcome.time_scale)
         link.welcomed = True
         # A restarted server has another clock: start the estimate afresh, from the welcome
@@ -746,6 +754,7 @@ async def run_simulation(
     seed: int = 0,
     stop_after_session: bool = True,
     give_up_after_s: float = 60.0,
+    time_scale: float | None = None,
 ) -> SimulationResult:
     """Stand in for SEAN and its participant until the session ends.
 
@@ -754,7 +763,8 @@ async def run_simulation(
     Raises SimulatorError when the server refuses a token or stays unreachable for give_up_after_s.
     """
     simulation = Simulation(server_url, world_token=world_token, phone_token=phone_token, mode=mode,
-                            seed=seed, stop_after_session=stop_after_session, give_up_after_s=give_up_after_s)
+                            seed=seed, stop_after_session=stop_after_session, give_up_after_s=give_up_after_s,
+                            time_scale=time_scale)
     return await simulation.run()
 
 
@@ -789,6 +799,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seeds the world and the participant")
     parser.add_argument("--keep-running", action="store_true",
                         help="do not exit when the session ends (until interrupted)")
+    parser.add_argument("--time-scale", type=float, default=None, metavar="K",
+                        help="demos and tests: the speed the server was started with (serve "
+                        "--time-scale K); the simulator follows the server's clock and stops if "
+                        "it differs")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
 
 
@@ -806,7 +820,8 @@ async def cli(args: argparse.Namespace) -> int:
             phone_token = phone_token or credentials.get("phone_token")
         result = await run_simulation(args.server, world_token=world_token, phone_token=phone_token,
                                       mode=args.mode, seed=args.seed,
-                                      stop_after_session=not args.keep_running)
+                                      stop_after_session=not args.keep_running,
+                                      time_scale=args.time_scale)
     except SimulatorError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
