@@ -358,19 +358,22 @@ async def list_events(session_id: str, hub: HubDep, _: ExperimenterDep) -> Any:
             for e in hub.db.events(session_id=session_id)]
 
 
+def _participant(hub: Hub, row) -> ParticipantDetail:
+    return ParticipantDetail(**row.model_dump(), sessions=[
+        s.id for s in hub.db.sessions_of(participant_id=row.id)])
+
+
 @router.get("/participants", response_model=list[ParticipantDetail])
 async def list_participants(hub: HubDep, _: ExperimenterDep) -> Any:
-    return [ParticipantDetail(**p.model_dump(), sessions=[
-        s.id for s in hub.db.sessions_of(participant_id=p.id)]) for p in hub.db.list_participants()]
+    return [_participant(hub, p) for p in hub.db.list_participants()]
 
 
 @router.get("/participants/{participant_id}", response_model=ParticipantDetail)
 async def show_participant(participant_id: str, hub: HubDep, _: ExperimenterDep) -> Any:
-    p = hub.db.get_participant(participant_id=participant_id)
-    if p is None:
+    row = hub.db.get_participant(participant_id=participant_id)
+    if row is None:
         raise HTTPException(404, "participant_not_found")
-    return ParticipantDetail(**p.model_dump(), sessions=[
-        s.id for s in hub.db.sessions_of(participant_id=p.id)])
+    return _participant(hub, row)
 
 
 def join_url(hub: Hub, request: Request, phone_token: str) -> str:
