@@ -23,29 +23,14 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from server.demo import run_simulated_session  # noqa: E402
 from server.launcher import ServerProcess  # noqa: E402
 
 GOAL = 0.3
 
 
 async def _one_session(server: ServerProcess, *, code: str, seed: int) -> str:
-    from clients.simulator.client import run_simulation
-
-    session = await asyncio.to_thread(server.api, "POST", "/api/sessions",
-                                      {"mode": "vr", "participant_code": code, "seed": seed})
-    sid = session["id"]
-    creds = await asyncio.to_thread(server.api, "GET", f"/api/sessions/{sid}/credentials")
-    simulation = asyncio.create_task(run_simulation(
-        server.ws_url, world_token=creds["world_token"], phone_token=creds["phone_token"],
-        mode="vr", seed=seed))
-    deadline = time.monotonic() + 30
-    while not any(e["kind"] == "client_connected" for e in await asyncio.to_thread(
-            server.api, "GET", f"/api/sessions/{sid}/events")):
-        if simulation.done() or time.monotonic() > deadline:
-            break
-        await asyncio.sleep(0.05)
-    await asyncio.to_thread(server.api, "POST", f"/api/sessions/{sid}/start")
-    await simulation
+    sid, _ = await run_simulated_session(server, mode="vr", code=code, seed=seed)
     return sid
 
 

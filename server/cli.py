@@ -158,11 +158,16 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--time-scale", type=float, default=20.0,
                       help="clock speed of the demo server and simulator (default 20)")
     demo.add_argument("--mode", choices=("vr", "real"), default="vr")
-    demo.add_argument("--seed", type=int, default=1)
+    demo.add_argument("--seed", type=int, default=None,
+                      help="default: the number of this run in the data folder (1, 2, ...)")
     demo.add_argument("--port", type=int, default=None, help="default: a free port")
     demo.add_argument("--keep-serving", action="store_true",
                       help="keep the server up after the session, to look at it in the console")
     demo.set_defaults(func=cmd_demo)
+
+    from storage.export_cli import add_parsers as add_dataset_parsers
+
+    add_dataset_parsers(sub)
     return parser
 
 

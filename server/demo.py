@@ -17,46 +17,56 @@ from pathlib import Path
 from server.launcher import ServerProcess
 
 
-def run_demo(*, data_dir: Path, time_scale: float, mode: str, seed: int, keep_serving: bool,
+async def run_simulated_session(server: ServerProcess, *, mode: str, code: str, seed: int,
+                                on_created=None):
+    """Create a session on `server`, run the simulator in it as SEAN and its participant, start
+    it once the world is connected (as an experimenter would), and wait for the end.
+    Returns (session id, SimulationResult); `on_created(session, credentials)` is called first."""
+    from clients.simulator.client import run_simulation
+
+    session = await asyncio.to_thread(server.api, "POST", "/api/sessions",
+                                      {"mode": mode, "participant_code": code, "seed": seed})
+    sid = session["id"]
+    creds = await asyncio.to_thread(server.api, "GET", f"/api/sessions/{sid}/credentials")
+    if on_created:
+        on_created(session, creds)
+    simulation = asyncio.create_task(run_simulation(
+        server.ws_url, world_token=creds["world_token"], phone_token=creds["phone_token"],
+        mode=mode, seed=seed))
+    deadline = time.monotonic() + 30
+    while not any(e["kind"] == "client_connected" for e in await asyncio.to_thread(
+            server.api, "GET", f"/api/sessions/{sid}/events")):
+        if simulation.done() or time.monotonic() > deadline:
+            break
+        await asyncio.sleep(0.05)
+    await asyncio.to_thread(server.api, "POST", f"/api/sessions/{sid}/start")
+    return sid, await simulation
+
+
+def run_demo(*, data_dir: Path, time_scale: float, mode: str, seed: int | None, keep_serving: bool,
              port: int | None = None) -> int:
-    from clients.simulator.client import SimulatorError, run_simulation
+    from clients.simulator.client import SimulatorError
 
     data_dir = data_dir.resolve()
     data_dir.mkdir(parents=True, exist_ok=True)
     token = os.environ.get("SEAN_TOGETHER_EXPERIMENTER_TOKEN") or secrets.token_urlsafe(18)
-    server = ServerProcess(data_dir, time_scale=time_scale, token=token, log_level="warning")
-    if port:
-        server.port = port
-        server.base_url = f"http://127.0.0.1:{port}"
-        server.ws_url = f"ws://127.0.0.1:{port}/ws"
+    server = ServerProcess(data_dir, time_scale=time_scale, token=token, port=port)
     started = time.monotonic()
     server.start()
     try:
-        session = server.api("POST", "/api/sessions", {"mode": mode, "participant_code": "DEMO",
-                                                       "seed": seed})
-        sid = session["id"]
-        creds = server.api("GET", f"/api/sessions/{sid}/credentials")
-        print(f"console:  {server.base_url}/console/#session/{sid}")
-        print(f"          (experimenter token: {token})")
-        print(f"session:  {sid} ({mode}, seed {seed}, clock x{time_scale:g}); server log "
-              f"{server.log_path}", flush=True)
+        def announce(session, _creds):
+            print(f"console:  {server.base_url}/console/#session/{session['id']}")
+            print(f"          (experimenter token: {token})")
+            print(f"session:  {session['id']} ({mode}, seed {seed}, clock x{time_scale:g}); "
+                  f"server log {server.log_path}", flush=True)
 
-        async def session_run():
-            simulation = asyncio.create_task(run_simulation(
-                server.ws_url, world_token=creds["world_token"], phone_token=creds["phone_token"],
-                mode=mode, seed=seed))
-            # Start once the world is connected, as an experimenter would.
-            deadline = time.monotonic() + 30
-            while not any(e["kind"] == "client_connected" for e in await asyncio.to_thread(
-                    server.api, "GET", f"/api/sessions/{sid}/events")):
-                if simulation.done() or time.monotonic() > deadline:
-                    break
-                await asyncio.sleep(0.05)
-            await asyncio.to_thread(server.api, "POST", f"/api/sessions/{sid}/start")
-            return await simulation
-
+        # Each demo run into the same folder is a new simulated participant, so that a few runs
+        # make a dataset that `sean-together baseline` can split by participant.
+        number = len(server.api("GET", "/api/sessions")) + 1
+        seed = number if seed is None else seed
         try:
-            result = asyncio.run(session_run())
+            sid, result = asyncio.run(run_simulated_session(
+                server, mode=mode, code=f"DEMO-{number:02d}", seed=seed, on_created=announce))
         except SimulatorError as exc:
             print(f"error: the simulator failed: {exc}", file=sys.stderr)
             return 1

@@ -33,14 +33,14 @@ class ServerProcess:
 
     def __init__(self, data_dir: Path, *, time_scale: float, token: str | None,
                  extra_env: dict | None = None, timeout_scale: float = 1.0,
-                 log_level: str = "warning"):
+                 log_level: str = "warning", port: int | None = None):
         self.timeout_scale = timeout_scale
         self.log_level = log_level
         self.data_dir = data_dir
         self.time_scale = time_scale
         self.token = token
         self.extra_env = extra_env or {}
-        self.port = free_port()
+        self.port = port or free_port()
         self.base_url = f"http://127.0.0.1:{self.port}"
         self.ws_url = f"ws://127.0.0.1:{self.port}/ws"
         self.proc: subprocess.Popen | None = None

@@ -165,7 +165,8 @@ def evaluate(ds: Dataset, *, seed: int = 0, n_estimators: int = 100, n_jobs: int
     participants = sorted(set(groups.tolist()))
     if len(participants) < 2:
         raise BaselineError(f"leave-one-participant-out needs at least 2 participants, the "
-                            f"dataset has {len(participants)}")
+                            f"dataset has {len(participants)} (each `make demo` run adds a "
+                            f"simulated participant to data/demo)")
     rules = _low_rules(ds)
     sessions = ds.meta["session_id"]
     matrices = {s: feature_matrix(ds, s) for s in feature_sets}

@@ -1,4 +1,4 @@
-"""Load an exported SEAN TOGETHER dataset with numpy alone: `load_dataset(path)` (docs/dataset.md)."""
+"""Load an exported SEAN TOGETHER dataset with numpy alone: `load_dataset(path)`."""
 
 from __future__ import annotations
 

@@ -65,7 +65,7 @@ class ExportOptions:
     window_s: float = 8.0
     rate_hz: float = 5.0
     tolerance_s: float = 0.2  # a step needs a sample this close, else it is masked
-    radius_m: float = 7.2  # other pedestrians within this distance of the robot (Hall's public space)
+    radius_m: float = 7.2  # other pedestrians this close to the robot (Hall's public space)
     max_people: int = 10
     fov_deg: float | None = None  # forward field of view (whole angle); None: all around
     rear_fov_deg: float | None = None  # backward field of view; None: as fov_deg
@@ -102,19 +102,19 @@ class ExportOptions:
         return round(self.tolerance_s * NS)
 
     def as_dict(self) -> dict:
+        rear = self.rear_fov_deg if self.rear_fov_deg is not None else self.fov_deg
+        weights = None if self.resnet_weights is None else Path(self.resnet_weights).name
         return {"window_s": self.window_s, "rate_hz": self.rate_hz, "steps": self.steps,
                 "tolerance_s": self.tolerance_s, "radius_m": self.radius_m,
-                "max_people": self.max_people, "fov_deg": self.fov_deg,
-                "rear_fov_deg": self.rear_fov_deg if self.rear_fov_deg is not None else self.fov_deg,
+                "max_people": self.max_people, "fov_deg": self.fov_deg, "rear_fov_deg": rear,
                 "occupancy_size_m": self.occupancy_size_m, "occupancy_px": self.occupancy_px,
-                "all_prompts": self.all_prompts,
-                "resnet_weights": None if self.resnet_weights is None else Path(self.resnet_weights).name}
+                "all_prompts": self.all_prompts, "resnet_weights": weights}
 
 
 # ================================================================================ reading MCAP
 
 _MAGIC = b"\x89MCAP0\r\n"
-_OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 1, 2, 3, 4, 5, 6
+_OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 2, 3, 4, 5, 6
 _OP_MESSAGE_INDEX, _OP_DATA_END = 7, 15
 _U64 = struct.Struct("<Q")
 _U32 = struct.Struct("<I")
@@ -124,20 +124,24 @@ _U16 = struct.Struct("<H")
 _LAG_CAP_S = 2.0
 # Frames captured inside a window may be logged slightly before it (clock mapping error).
 _EARLY_S = 0.5
+_CACHE_BYTES = 32 * 2**20  # decompressed chunks kept for the next window
 
 
 class RecordingError(Exception):
     """A recording part cannot be read at all."""
 
 
-def _gather_u64(buf: np.ndarray, positions: np.ndarray) -> np.ndarray:
-    idx = positions[:, None] + np.arange(8)
-    return buf[idx].copy().view("<u8")[:, 0]
+_HEADER = np.arange(31)  # a message record's opcode, length, channel, sequence and two times
 
 
-def _gather_u32(buf: np.ndarray, positions: np.ndarray) -> np.ndarray:
-    idx = positions[:, None] + np.arange(4)
-    return buf[idx].copy().view("<u4")[:, 0]
+def _message_headers(buf: np.ndarray, offsets: np.ndarray):
+    """(record length, sequence, publish time) of the message records at `offsets`, in one
+    vectorised gather instead of a Python loop over the records."""
+    block = buf[offsets[:, None] + _HEADER]
+    length = np.ascontiguousarray(block[:, 1:9]).view("<u8")[:, 0].astype(np.int64)
+    seq = np.ascontiguousarray(block[:, 11:15]).view("<u4")[:, 0].astype(np.int64)
+    pub = np.ascontiguousarray(block[:, 23:31]).view("<u8")[:, 0].astype(np.int64)
+    return length, seq, pub
 
 
 def _read_str(data, pos: int) -> tuple[str, int]:
@@ -401,9 +405,12 @@ class _Recording:
             self.part_status[path] = "read" if part.indexed else "read without index (no summary)"
         self.chunks = sorted((c for p in self.parts for c in p.chunks),
                              key=lambda c: (c.start, c.part, c.order))
-        self._starts = np.array([c.start for c in self.chunks], dtype=np.uint64)
-        self._ends = np.array([c.end for c in self.chunks], dtype=np.uint64)
+        # Chunks sorted by start; their ends are only nearly sorted (the recovery pause is logged
+        # back in time), so search the running maximum of the ends.
+        ends = np.array([c.end for c in self.chunks], dtype=np.uint64)
+        self._ends_max = np.maximum.accumulate(ends) if len(ends) else ends
         self._cache: OrderedDict[tuple[int, int], _Loaded | None] = OrderedDict()
+        self._cached_bytes = 0
         self.streams: dict[str, dict[int, int]] = {}  # kind -> {part number: channel id}
         self.effects_channel: dict[int, int] = {}
         for part in self.parts:
@@ -444,8 +451,11 @@ class _Recording:
                           f"unreadable ({exc}); its messages are missing")
             loaded = None
         self._cache[key] = loaded
-        if len(self._cache) > 16:  # bounded memory: a window spans a few chunks
-            self._cache.popitem(last=False)
+        self._cached_bytes += len(loaded.records) if loaded else 0
+        # Bounded memory: enough for a window and its neighbours, whatever the chunk size.
+        while self._cached_bytes > _CACHE_BYTES and len(self._cache) > 1:
+            _, old = self._cache.popitem(last=False)
+            self._cached_bytes -= len(old.records) if old else 0
         return loaded
 
     def _channel_of(self, kind_or_topic: str) -> dict[int, int]:
@@ -462,10 +472,7 @@ class _Recording:
             offsets = offsets[keep]
         if len(offsets) == 0:
             return None
-        view = loaded.view
-        length = _gather_u64(view, offsets + 1).astype(np.int64)
-        seq = _gather_u32(view, offsets + 11).astype(np.int64)
-        pub = _gather_u64(view, offsets + 23).astype(np.int64)
+        length, seq, pub = _message_headers(loaded.view, offsets)
         return offsets, length, seq, pub
 
     def all_messages(self, kind_or_topic: str) -> _Messages:
@@ -501,11 +508,9 @@ class _Recording:
         cap = int(_LAG_CAP_S * max(1.0, time_scale) * NS)
         pending = {k for k in kinds if self._channel_of(k)}
         found: dict[str, list] = {k: [] for k in kinds}
-        first = int(np.searchsorted(self._ends, np.uint64(max(wall_lo - early, 0)), side="left"))
-        # Chunk ends are only nearly sorted (the recovery pause is logged back in time): step
-        # back over any earlier chunk whose end still reaches the window.
-        while first > 0 and int(self._ends[first - 1]) >= wall_lo - early:
-            first -= 1
+        # Every chunk before `first` ends before the window.
+        first = int(np.searchsorted(self._ends_max, np.uint64(max(wall_lo - early, 0)),
+                                    side="left"))
         for rank in range(first, len(self.chunks)):
             if not pending:
                 break
@@ -886,6 +891,7 @@ class Exporter:
                                                                           file=sys.stderr))
         self.sources: list[Source] = []
         self.skipped_sessions: list[dict] = []
+        self.skipped_samples: list[str] = []
         self.session_infos = self._load_sessions(sessions)
         self.studies: dict[str, Any] = {}
         self.question_ids = self._question_ids()
@@ -981,9 +987,46 @@ class Exporter:
                                       "prompts": len(info.prompts)})
 
     def _session_samples(self, info: SessionInfo) -> Iterator[Sample]:
-        label = f"session {info.id}"
         if not info.prompts:
             return
+        try:
+            prepared = self._prepare(info)
+        except Exception as exc:  # data no rule above foresaw: this session, not the export
+            self._skip(info, f"cannot be read ({type(exc).__name__}: {exc})")
+            return
+        if prepared is None:
+            return
+        recording, study, timeline, state, started = prepared
+        label = f"session {info.id}"
+        damaged = {k: 0 for k in KINDS}
+        with_data = {k: 0 for k in KINDS}
+        try:
+            for prompt in info.prompts:
+                try:
+                    sample = self._sample(info, prompt, study, recording, timeline, state,
+                                          started, damaged, with_data)
+                except Exception as exc:
+                    self.warn(f"{label}: prompt {prompt.prompt_id} cannot be exported "
+                              f"({type(exc).__name__}: {exc}); skipped")
+                    self.skipped_samples.append(f"{info.id}/{prompt.prompt_id}")
+                    continue
+                yield sample
+            for kind in KINDS:
+                extra = state[kind].damaged if kind in state and state[kind] else 0
+                if damaged[kind] + extra:
+                    self.warn(f"{label}: stream {kind}: {damaged[kind] + extra} damaged messages "
+                              f"skipped; the steps that needed them are masked if no other "
+                              f"sample was close enough")
+                if recording.streams.get(kind) and not with_data[kind]:
+                    self.warn(f"{label}: stream {kind}: no data in any window; "
+                              f"{_AFFECTED[kind]} masked")
+        finally:
+            recording.close()
+
+    def _prepare(self, info: SessionInfo):
+        """Open a session's recording and read what every window needs: the timeline of
+        running time, the state streams. None if the session is skipped."""
+        label = f"session {info.id}"
         paths = self.recording_paths(info)
         sources = [Source(info.id, p) for p in paths]
         self.sources.extend(sources)
@@ -991,7 +1034,7 @@ class Exporter:
             source.size, source.sha256 = _sha256(source.path)
         if not paths:
             self._skip(info, "no recording found")
-            return
+            return None
         if info.status not in ("ended", "interrupted", "created"):
             self.warn(f"{label}: has not ended (status {info.status}); its recording may be "
                       f"incomplete")
@@ -1001,12 +1044,14 @@ class Exporter:
                 source.status = recording.part_status.get(source.path, "unreadable")
             if not recording.parts:
                 self._skip(info, "no part of its recording can be read")
-                return
+                recording.close()
+                return None
             effects = self._effects(info, recording, label)
             timeline = Timeline.from_effects(effects)
             if not timeline.segments:
                 self._skip(info, "no running time in its effects")
-                return
+                recording.close()
+                return None
             started = next((int(e["due"]) for e in effects if e.get("kind") == "task_started"),
                            timeline.segments[0].wall0)
             for kind in KINDS:
@@ -1024,23 +1069,10 @@ class Exporter:
                           f"effects; their windows follow the effects")
             state = {k: _StateStream(recording.all_messages(k), k) if recording.streams.get(k)
                      else None for k in STATE_KINDS}
-            damaged = {k: 0 for k in KINDS}
-            with_data = {k: 0 for k in KINDS}
-            for prompt in info.prompts:
-                sample = self._sample(info, prompt, study, recording, timeline, state, started,
-                                      damaged, with_data)
-                yield sample
-            for kind in KINDS:
-                extra = state[kind].damaged if kind in state and state[kind] else 0
-                if damaged[kind] + extra:
-                    self.warn(f"{label}: stream {kind}: {damaged[kind] + extra} damaged messages "
-                              f"skipped; the steps that needed them are masked if no other "
-                              f"sample was close enough")
-                if recording.streams.get(kind) and not with_data[kind]:
-                    self.warn(f"{label}: stream {kind}: no data in any window; "
-                              f"{_AFFECTED[kind]} masked")
-        finally:
+        except BaseException:
             recording.close()
+            raise
+        return recording, study, timeline, state, started
 
     def _effects(self, info: SessionInfo, recording: _Recording, label: str) -> list[dict]:
         effects = []
@@ -1653,6 +1685,7 @@ def build_manifest(exporter: Exporter, layout: dict, stats: _Stats, count: int) 
                      "bytes": s.size, "sha256": s.sha256, "status": s.status}
                     for s in exporter.sources],
         "skipped_sessions": exporter.skipped_sessions,
+        "skipped_samples": exporter.skipped_samples,
         "warnings": exporter.warnings,
     }
 

@@ -19,11 +19,13 @@ def cmd_export(args: argparse.Namespace) -> int:
             all_prompts=args.all_prompts, resnet_weights=args.resnet_weights)
         report = export_dataset(args.data_dir, args.out, options, sessions=args.session or None,
                                 progress=not args.quiet, force=args.force)
-    except (ExportError, ResNetUnavailable, ValueError) as exc:
+    except (ExportError, ResNetUnavailable, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     skipped = report.skipped_sessions
-    print(f"exported {report.samples} samples from {report.sessions} sessions to {report.out}"
+    print(f"exported {report.samples} sample{'s' if report.samples != 1 else ''} from "
+          f"{report.sessions} "
+          f"session{'s' if report.sessions != 1 else ''} to {report.out}"
           + (f"; {len(skipped)} sessions skipped" if skipped else "")
           + (f"; {len(report.warnings)} warnings (in the manifest)" if report.warnings else ""))
     return 0

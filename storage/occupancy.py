@@ -1,4 +1,4 @@
-"""Occupancy features: the map crop around the robot in the robot's frame, and its ResNet-18 embedding.
+"""Occupancy features: the map crop around the robot, in its frame, and its ResNet-18 embedding.
 
 The crop needs numpy alone. The embedding needs the optional `resnet` extra (torch); the network is
 defined here in torchvision's layout, so a torchvision ResNet-18 state_dict loads as it is, but
@@ -180,7 +180,12 @@ class ResNet18Encoder:
         self._torch = torch
         self.weights = Path(weights)
         self.batch_size = batch_size
-        state = torch.load(self.weights, map_location="cpu", weights_only=True)
+        try:
+            state = torch.load(self.weights, map_location="cpu", weights_only=True)
+        except FileNotFoundError:
+            raise
+        except Exception as exc:  # torch reports a bad file in many ways (pickle, zip, ...)
+            raise ValueError(f"{self.weights}: not a torch state_dict file ({exc})") from None
         if isinstance(state, dict) and isinstance(state.get("state_dict"), dict):
             state = state["state_dict"]
         if not isinstance(state, dict):

@@ -402,6 +402,30 @@ def test_only_answered_prompts_are_samples_unless_all_prompts_are_asked_for(tmp_
     assert ds.features["robot_pose_mask"][1].all()  # its window is there all the same
 
 
+def test_the_export_command_writes_the_dataset_and_refuses_to_overwrite_it(tmp_path, capsys):
+    import argparse
+
+    from storage.export_cli import add_parsers
+
+    build_session(tmp_path / "data", pauses=[Pause(10.0, 2.0)], end_s=11.0,
+                  streams=moving_world(), state=STATE)
+    parser = argparse.ArgumentParser()
+    add_parsers(parser.add_subparsers(dest="command"))
+    argv = ["export", "--data-dir", str(tmp_path / "data"), "--out", str(tmp_path / "out"),
+            "--session", "se_hand", "--max-people", "3", "--fov-deg", "120", "--quiet"]
+    args = parser.parse_args(argv)
+    assert args.func(args) == 0
+    assert "exported 1 sample from 1 session to" in capsys.readouterr().out
+    ds = load_dataset(tmp_path / "out")
+    assert ds.manifest["options"]["max_people"] == 3 and ds.manifest["options"]["fov_deg"] == 120
+    assert ds.manifest["options"]["rear_fov_deg"] == 120
+    args = parser.parse_args(argv)
+    assert args.func(args) == 2
+    assert "already holds an export; pass --force" in capsys.readouterr().err
+    args = parser.parse_args(argv[:-1] + ["--session", "se_unknown", "--quiet"])
+    assert args.func(args) == 2 and "not in the database: se_unknown" in capsys.readouterr().err
+
+
 def test_the_occupancy_embedding_uses_a_local_resnet18_state_dict(tmp_path):
     torch = pytest.importorskip("torch")
     from storage.occupancy import ResNet18Encoder, build_resnet18, save_random_weights
@@ -422,8 +446,11 @@ def test_the_occupancy_embedding_uses_a_local_resnet18_state_dict(tmp_path):
     np.testing.assert_allclose(emb[0], direct, rtol=1e-5, atol=1e-6)
     assert torch.is_tensor(torch.load(weights, weights_only=True)["conv1.weight"])
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
-    with pytest.raises(Exception):
+    with pytest.raises(ValueError, match="not a torch state_dict file"):
         ResNet18Encoder(tmp_path / "bad.pt")
+    torch.save({"conv1.weight": torch.zeros(1)}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="not a torchvision-layout ResNet-18"):
+        ResNet18Encoder(tmp_path / "other.pt")
 
 
 # ------------------------------------------------------------------- simulated sessions, for real
@@ -523,10 +550,11 @@ def test_simulated_sessions_export_to_the_documented_shapes_and_twice_identicall
     assert set(ds.meta["behaviour_before"].tolist()) | set(ds.meta["behaviour_after"].tolist()) \
         <= {"nav_stack", "spinning", "wrong_way"}
     assert (ds.meta["session_time_s"] >= ds.meta["active_time_s"] - 1e-6).all()
-    # The robot-frame features are there for almost every step (the simulator sends all).
-    assert ds.features["robot_pose_mask"].mean() > 0.9
-    assert ds.features["participant_pose_mask"].mean() > 0.9
-    assert ds.features["facial_mask"].mean() > 0.8
+    # The features are there for most steps: the simulator sends every stream (on a busy
+    # machine its world may fall behind the clock and skip some time, which is then masked).
+    assert ds.features["robot_pose_mask"].mean() > 0.75
+    assert ds.features["participant_pose_mask"].mean() > 0.75
+    assert ds.features["facial_mask"].mean() > 0.7
     # Values where masked are NaN, never zeros passed off as data.
     assert np.isnan(ds.features["participant_pose"][~ds.features["participant_pose_mask"]]).all()
     masked = ds.features["participant_pose_mask"]

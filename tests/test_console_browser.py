@@ -1,0 +1,552 @@
+"""The experimenter console (server/console/) in a real browser against a real server.
+
+Debian's Chromium, driven by Playwright; the server is a real `sean-together serve` on a loopback
+port with its clock sped up (tests/conftest.py); the world is the real simulator over websockets,
+in a background thread with its own event loop. Screenshots of the main screens go to
+test-artifacts/console/ (desktop 1280x800 and a tablet, 820x1180).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import re
+import threading
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from clients.simulator.client import run_simulation
+
+pytest.importorskip("playwright")
+from playwright.sync_api import Browser, Page, expect, sync_playwright  # noqa: E402
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts" / "console"
+DESKTOP = {"viewport": {"width": 1280, "height": 800}}
+TABLET = {"viewport": {"width": 820, "height": 1180}, "device_scale_factor": 2, "has_touch": True}
+
+# Every wait is a multiple of one unit; slow machines scale it with the environment.
+SCALE = float(os.environ.get("SEAN_TOGETHER_TEST_TIMEOUT_SCALE", "1"))
+WAIT = 15_000 * SCALE  # ms
+LONG_WAIT = 40_000 * SCALE
+
+pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"needs Chromium at {CHROMIUM}")
+
+
+# ------------------------------------------------------------------------------- fixtures
+
+
+@pytest.fixture(scope="module")
+def browser():
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    expect.set_options(timeout=WAIT)  # expect() has its own default (5 s), apart from the page's
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        yield b
+        b.close()
+    expect.set_options(timeout=5000)
+
+
+@pytest.fixture
+def open_page(browser: Browser):
+    """A fresh console tab in its own context; page errors fail the test at the end."""
+    contexts, errors = [], []
+
+    def make(device=DESKTOP) -> Page:
+        context = browser.new_context(**device)
+        context.set_default_timeout(WAIT)
+        contexts.append(context)
+        page = context.new_page()
+        page.on("pageerror", lambda exc: errors.append(f"pageerror: {exc}"))
+        # Chromium logs every 4xx as a console error; the expected ones (a refused token, a
+        # rejected study) are checked by the tests themselves, server faults are failures.
+        page.on("console", lambda msg: errors.append(f"console: {msg.text}")
+                if msg.type == "error" and "Failed to load resource" not in msg.text else None)
+        page.on("response", lambda r: errors.append(f"HTTP {r.status} {r.url}")
+                if r.status >= 500 else None)
+        return page
+
+    yield make
+    for context in contexts:
+        context.close()
+    assert not errors, errors
+
+
+class Simulator:
+    """The simulator (world, and in VR the participant answering) in a thread with its own loop."""
+
+    def __init__(self, server, session_id: str, *, mode: str = "vr", seed: int = 7):
+        creds = server.api("GET", f"/api/sessions/{session_id}/credentials")
+        self.result = None
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._run, daemon=True, args=(
+            server.ws_url, creds, mode, seed))
+
+    def _run(self, url, creds, mode, seed) -> None:
+        try:
+            self.result = asyncio.run(run_simulation(
+                url, world_token=creds["world_token"], phone_token=creds["phone_token"],
+                mode=mode, seed=seed))
+        except BaseException as exc:  # noqa: BLE001 - reported by join()
+            self.error = exc
+
+    def start(self) -> "Simulator":
+        self.thread.start()
+        return self
+
+    def join(self, timeout: float):
+        self.thread.join(timeout)
+        assert not self.thread.is_alive(), "the simulator did not stop after the session ended"
+        if self.error:
+            raise self.error
+        return self.result
+
+
+def log_in(page: Page, server, hash_: str = "") -> None:
+    page.goto(f"{server.base_url}/console/{hash_}")
+    expect(page.get_by_role("heading", name="Experimenter log-in")).to_be_visible()
+    page.get_by_label("Experimenter token").fill(server.token)
+    page.get_by_role("button", name="Log in").click()
+
+
+def create_session(page: Page, *, mode: str, code: str) -> str:
+    page.get_by_role("link", name="Sessions", exact=True).click()
+    expect(page.get_by_role("heading", name="New session")).to_be_visible()
+    page.get_by_label("Mode").select_option(mode)
+    page.get_by_label("Participant code").fill(code)
+    page.get_by_role("button", name="Create session").click()
+    expect(page).to_have_url(re.compile(r"#session/se_[0-9a-f]+$"))
+    session_id = page.url.rsplit("/", 1)[1]
+    expect(page.locator("#s-id")).to_have_text(session_id)
+    expect(page.locator("#s-link")).to_have_text("live")
+    return session_id
+
+
+def shot(page: Page, name: str, *, full_page: bool = True) -> None:
+    page.screenshot(path=str(ARTIFACTS / f"{name}.png"), full_page=full_page)
+
+
+def canvas_colours(page: Page) -> dict:
+    """How many pixels of the top-down view have the colours of the map and the agents."""
+    return page.evaluate("""() => {
+      const c = document.getElementById('topdown');
+      const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+      const near = (i, r, g, b) => Math.abs(d[i]-r) < 12 && Math.abs(d[i+1]-g) < 12 && Math.abs(d[i+2]-b) < 12;
+      const n = {robot: 0, participant: 0, gaze: 0, goal: 0, pedestrian: 0, black: 0, white: 0};
+      for (let i = 0; i < d.length; i += 4) {
+        if (near(i, 0x0a, 0x3d, 0x91)) n.robot++;
+        else if (near(i, 0x0b, 0x6b, 0x2f)) n.participant++;
+        else if (near(i, 0xe0, 0x70, 0x00)) n.gaze++;
+        else if (near(i, 0xd0, 0x02, 0x1b)) n.goal++;
+        else if (near(i, 0x6b, 0x3f, 0xa0)) n.pedestrian++;
+        else if (near(i, 0, 0, 0)) n.black++;
+        else if (near(i, 255, 255, 255)) n.white++;
+      }
+      return n;
+    }""")
+
+
+def mcap_notes(path: Path) -> list[dict]:
+    with open(path, "rb") as handle:
+        return [json.loads(message.data) for _, _, message in
+                make_reader(handle).iter_messages(topics=["/session/notes"])]
+
+
+# ------------------------------------------------------------------------------- tests
+
+
+def test_a_simulated_vr_session_runs_from_the_console_and_its_note_is_recorded(server_factory,
+                                                                               open_page):
+    server = server_factory(time_scale=30.0)
+    page = open_page()
+    page.goto(f"{server.base_url}/console/")
+    expect(page.get_by_label("Experimenter token")).to_be_focused()
+    shot(page, "01-login-desktop")
+    page.get_by_label("Experimenter token").fill("not-the-token")
+    page.get_by_role("button", name="Log in").click()
+    expect(page.get_by_role("alert").filter(has_text="not accepted")).to_be_visible()
+    log_in(page, server)
+
+    sid = create_session(page, mode="vr", code="P01")
+    expect(page.locator("#s-phase")).to_have_text("Not started")
+    expect(page.locator("#s-meta")).to_contain_text("Participant P01 · VR")
+    # Only what the engine accepts now is offered.
+    expect(page.get_by_role("button", name="Start")).to_be_enabled()
+    expect(page.get_by_role("button", name="Pause")).to_be_disabled()
+    expect(page.get_by_role("button", name="Skip prompt")).to_be_disabled()
+
+    simulator = Simulator(server, sid, mode="vr", seed=7).start()
+    world = page.locator("#client-list tr[data-role=world]")
+    expect(world).to_contain_text("connected", timeout=LONG_WAIT)
+    expect(world.locator(".badge")).to_have_text("connected", timeout=LONG_WAIT)  # clock synced
+    page.get_by_role("button", name="Start").click()
+    expect(page.locator("#s-task")).to_contain_text("1 of 4")
+    expect(page.locator("#s-behaviour")).not_to_have_text("–")
+
+    # Prompts open, the simulated participant answers in the headset, the answers appear.
+    answered = page.locator("#prompt-list tr[data-outcome=answered]")
+    expect(answered.nth(2)).to_be_attached(timeout=LONG_WAIT)
+    first = page.locator("#prompt-list tr[data-prompt=p0001]")
+    expect(first.locator(".ratings li")).to_have_count(3)
+    expect(first).to_contain_text("competence")
+    expect(page.locator("#timeline li[data-kind=behaviour]").first).to_contain_text("→")
+    expect(page.locator("#timeline li[data-kind=closed-answered]").first).to_contain_text("answered:")
+    expect(page.locator("#timeline-strip .seg").nth(1)).to_be_attached()
+    expect(page.locator("#s-answered")).to_contain_text("answered")
+
+    # Every stream is listed with its rate; the world's clock offset and round trip are shown.
+    for stream in ("robot_pose", "participant_pose", "pedestrians", "gaze", "face", "goal",
+                   "occupancy"):
+        expect(page.locator(f"#stream-list tr[data-stream={stream}]")).to_be_attached()
+    expect(world.locator("td.num").nth(1)).to_have_text(re.compile(r"\d+\.\d+ ms"))
+
+    # The top-down view has drawn the map (black and white), the robot, the participant, the goal.
+    page.wait_for_function("() => document.querySelector('#view-status').textContent.includes('Map')")
+    page.wait_for_timeout(300)
+    colours = canvas_colours(page)
+    expect(page.locator("#topdown")).to_have_attribute("aria-label", re.compile(
+        r"Robot at x [-\d.]+, y [-\d.]+ m, heading \d+°\. Participant [\d.]+ m away"))
+    for key in ("robot", "participant", "black", "white"):
+        assert colours[key] > 20, colours
+    assert colours["goal"] + colours["gaze"] > 0, colours
+
+    # A note, typed and sent with the keyboard alone.
+    note = page.get_by_label("Note")
+    note.focus()
+    page.keyboard.type("participant stopped to look at a poster")
+    page.keyboard.press("Enter")
+    expect(page.locator("#timeline li.note")).to_have_text(
+        re.compile(r"\+\d+:\d\d participant stopped to look at a poster"))
+    expect(note).to_have_value("")
+    expect(page.locator("#timeline-strip .note-mark")).to_have_count(1)
+    shot(page, "03-session-desktop", full_page=False)
+    shot(page, "03-session-desktop-full")
+
+    # The same session on a tablet, in a second console (several consoles may watch).
+    tablet = open_page(TABLET)
+    log_in(tablet, server, f"#session/{sid}")
+    expect(tablet.locator("#s-link")).to_have_text("live")
+    expect(tablet.locator("#prompt-list tr[data-outcome=answered]").nth(2)).to_be_attached()
+    # Opened mid-session, it shows the earlier note and prompts from the server's record.
+    expect(tablet.locator("#timeline li.note")).to_contain_text("poster")
+    expect(tablet.locator("#client-list tr[data-role=console]")).to_contain_text("2 open")
+    # ...and works out the countdown from the prompts and the event log.
+    expect(tablet.locator("#s-next")).to_have_text(re.compile(r"^(\d+(\.\d)? s|now)$"))
+    tablet.wait_for_timeout(500)
+    shot(tablet, "04-session-tablet", full_page=False)
+    shot(tablet, "04-session-tablet-full")
+
+    # End, after confirming in the page's dialog: cancel first, and nothing happens.
+    page.get_by_role("button", name="End", exact=True).click()
+    dialog = page.get_by_role("dialog")
+    expect(dialog).to_contain_text("End the session now?")
+    dialog.get_by_role("button", name="Cancel").click()
+    expect(dialog).to_be_hidden()
+    expect(page.locator("#s-phase")).not_to_have_text(re.compile("Ended"))
+    page.get_by_role("button", name="End", exact=True).click()
+    page.get_by_role("dialog").get_by_role("button", name="End session").click()
+    expect(page.locator("#s-phase")).to_have_text("Ended (experimenter)")
+    expect(page.locator("#s-link")).to_contain_text("ended")
+    expect(tablet.locator("#s-phase")).to_have_text("Ended (experimenter)")
+    expect(page.locator("#timeline li[data-kind=end]")).to_contain_text("Session ended")
+    for button in ("Start", "Pause", "Resume", "Skip prompt", "Next task", "End", "Abort"):
+        expect(page.get_by_role("button", name=button, exact=True)).to_be_disabled()
+
+    result = simulator.join(timeout=20 * SCALE)
+    assert result.session_ended == "experimenter" and result.prompts_answered >= 3
+
+    # The recording holds the note, with its text, on /session/notes.
+    final = server.api("GET", f"/api/sessions/{sid}")
+    recording = server.data_dir / "recordings" / f"{sid}.mcap"
+    assert Path(final["recording"]) == recording
+    notes = [n for n in mcap_notes(recording) if n["kind"] == "note"]
+    assert [n["text"] for n in notes] == ["participant stopped to look at a poster"]
+    events = server.api("GET", f"/api/sessions/{sid}/events")
+    assert [e["payload"]["text"] for e in events if e["kind"] == "note"] == [notes[0]["text"]]
+
+
+def test_a_real_world_prompt_is_skipped_and_the_list_shows_every_session(server_factory,
+                                                                          open_page):
+    # Real mode with no phone connected: a prompt stays open until the experimenter skips it.
+    server = server_factory(time_scale=10.0)
+    page = open_page()
+    log_in(page, server)
+    idle_sid = create_session(page, mode="vr", code="P02")
+    sid = create_session(page, mode="real", code="P03")
+    expect(page.locator("#client-list tr[data-role=phone]")).to_contain_text("not connected")
+    expect(page.locator("#client-list tr[data-role=world]")).to_contain_text("not connected")
+
+    # The join link and a QR code big enough to scan from a screen.
+    qr = page.locator("#qr")
+    page.wait_for_function("() => document.getElementById('qr').naturalWidth > 0")
+    box = qr.bounding_box()
+    assert box["width"] >= 240 and box["height"] >= 240, box
+    expect(page.locator("#join-url")).to_have_attribute("href", re.compile(r"/m/#t=.+"))
+    page.get_by_role("button", name="Show the QR code full screen").click()
+    big = page.get_by_role("dialog").locator("img")
+    expect(big).to_be_visible()
+    assert big.bounding_box()["width"] >= 600
+    page.keyboard.press("Escape")
+    expect(page.get_by_role("dialog")).to_be_hidden()
+
+    page.get_by_role("button", name="Start").click()
+    expect(page.locator("#s-phase")).to_have_text("Running")
+    # The countdown: the first pause is 36 s of active time in (nav_stack 40 s, 4 s before).
+    readings = page.evaluate("""() => [document.getElementById('s-active').textContent,
+                                       document.getElementById('s-next').textContent]""")
+    m, s = readings[0].split(":")
+    active = int(m) * 60 + int(s)
+    left = float(readings[1].removesuffix(" s"))
+    assert 34.5 <= active + left <= 37.5, readings
+    expect(page.locator("#s-next-detail")).to_contain_text("Before the switch out of nav_stack")
+
+    expect(page.locator("#s-phase")).to_have_text("Prompt open: paused", timeout=LONG_WAIT)
+    expect(page.locator("#s-prompt")).to_have_attribute("data-open", "true")
+    expect(page.locator("#s-prompt-questions li")).to_have_count(3)
+    expect(page.locator("#s-prompt-questions")).to_contain_text("competence waiting")
+    expect(page.locator("#prompt-list tr[data-prompt=p0001]")).to_contain_text("open")
+    expect(page.locator("#s-next")).to_have_text("now")
+    shot(page, "05-prompt-open-desktop", full_page=False)
+
+    # Skip asks first; Escape cancels, with the keyboard.
+    skip = page.get_by_role("button", name="Skip prompt")
+    skip.focus()
+    page.keyboard.press("Enter")
+    expect(page.get_by_role("dialog")).to_contain_text("Skip the open prompt?")
+    page.keyboard.press("Escape")
+    expect(page.get_by_role("dialog")).to_be_hidden()
+    expect(page.locator("#s-phase")).to_have_text("Prompt open: paused")
+    skip.click()
+    page.get_by_role("dialog").get_by_role("button", name="Skip prompt").click()
+    row = page.locator("#prompt-list tr[data-prompt=p0001]")
+    expect(row).to_have_attribute("data-outcome", "skipped")
+    expect(page.locator("#timeline li[data-kind=closed-skipped]")).to_contain_text("p0001 skipped")
+    assert server.api("GET", f"/api/sessions/{sid}/prompts")[0]["outcome"] == "skipped"
+    # The next pause is the after-pause, 8 s after the switch at 40 s.
+    expect(page.locator("#s-next-detail")).to_contain_text("After the next switch", timeout=WAIT)
+
+    # The printable join sheet: only the sheet, with the QR code, is printed.
+    page.emulate_media(media="print")
+    expect(page.locator("#print-sheet")).to_be_visible()
+    expect(page.locator("#view-session")).to_be_hidden()
+    assert page.locator("#print-qr").bounding_box()["width"] >= 400
+    expect(page.locator("#print-code")).to_have_text("P03")
+    shot(page, "06-join-sheet-print")
+    page.emulate_media(media="screen")
+
+    # Abort another session, confirming in the dialog.
+    page.goto(f"{server.base_url}/console/#session/{idle_sid}")
+    expect(page.locator("#s-phase")).to_have_text("Not started")
+    page.get_by_role("button", name="Abort").click()
+    page.get_by_role("dialog").get_by_role("button", name="Abort session").click()
+    expect(page.locator("#s-phase")).to_have_text("Ended (aborted)")
+
+    # A third, idle; the list shows all three, the running one first.
+    create_session(page, mode="vr", code="P04")
+    page.get_by_role("link", name="Sessions", exact=True).click()
+    rows = page.locator("#session-list tr")
+    expect(rows).to_have_count(3)
+    expect(rows.nth(0)).to_have_attribute("data-session", sid)
+    expect(rows.nth(0)).to_contain_text("P03")
+    expect(rows.nth(2)).to_have_attribute("data-session", idle_sid)
+    expect(rows.nth(2)).to_contain_text("Ended (aborted)")
+    shot(page, "02-sessions-desktop")
+    tablet = open_page(TABLET)
+    log_in(tablet, server)
+    expect(tablet.locator("#session-list tr")).to_have_count(3)
+    shot(tablet, "02-sessions-tablet")
+
+
+def test_a_study_with_mistakes_shows_each_issue_at_its_line(server_factory, open_page):
+    server = server_factory(time_scale=1.0)
+    page = open_page()
+    log_in(page, server, "#studies")
+    editor = page.get_by_label("Study TOML")
+    expect(editor).to_have_value(re.compile(r"name = \"sean-together-default\""))
+    text = editor.input_value()
+    broken = (text.replace('name = "sean-together-default"', 'name = "corridor-pilot"')
+              .replace("before_s = 4.0", "before_s = -1")
+              .replace('{ to = "spinning", weight = 1.0 }', '{ to = "spinning", weight = 0 }')
+              .replace("max_duration_s = 240.0\n", "", 1))
+    editor.fill(broken)
+    page.get_by_role("button", name="Upload study").click()
+    issues = page.locator("#study-issues li")
+    expect(issues).to_have_count(3)
+    lines = broken.split("\n")
+
+    def line_of(fragment: str) -> int:
+        return next(i for i, line in enumerate(lines, 1) if fragment in line)
+
+    expect(issues.filter(has_text="pauses.before_s")).to_contain_text(
+        f"Line {line_of('before_s = -1')}")
+    weight = issues.filter(has_text="transitions.nav_stack[0].weight")
+    expect(weight).to_contain_text(f"Line {line_of('weight = 0 }')}")
+    expect(weight).to_contain_text("greater than 0")
+    # A missing field is shown at the table it is missing from.
+    missing = issues.filter(has_text="tasks[0].max_duration_s")
+    expect(missing).to_contain_text(f"Line {line_of('[[tasks]]')}")
+    expect(missing).to_contain_text("Field required")
+    # The messages sit on the editor's lines too, and the gutter marks them.
+    expect(page.locator(".editor .mark-line")).to_have_count(3)
+    expect(page.locator("#editor-gutter .bad")).to_have_count(3)
+    expect(editor).to_have_attribute("aria-invalid", "true")
+    # Each issue's button selects its line in the editor.
+    issues.filter(has_text="pauses.before_s").get_by_role("button").click()
+    expect(editor).to_be_focused()
+    selected = page.evaluate("""() => { const t = document.getElementById('editor-text');
+      return t.value.slice(t.selectionStart, t.selectionEnd); }""")
+    assert selected.strip() == "before_s = -1"
+    shot(page, "07-study-errors-desktop", full_page=False)
+
+    fixed = broken.replace("before_s = -1", "before_s = 4.0").replace("weight = 0 }", "weight = 1.0 }") \
+        .replace('name = "task-1"\n', 'name = "task-1"\nmax_duration_s = 240.0\n', 1)
+    editor.fill(fixed)
+    page.get_by_role("button", name="Upload study").click()
+    expect(page.get_by_role("status").filter(has_text="Uploaded as")).to_contain_text("corridor-pilot")
+    expect(page.locator("#study-issues-box")).to_be_hidden()
+    expect(page.locator("#study-list li")).to_have_count(2)
+    # The new study can run a session.
+    page.get_by_role("link", name="Sessions", exact=True).click()
+    study_id = next(s["id"] for s in server.api("GET", "/api/studies")
+                    if s["name"] == "corridor-pilot")
+    page.get_by_label("Study", exact=True).select_option(study_id)
+    page.get_by_label("Participant code").fill("P10")
+    page.get_by_role("button", name="Create session").click()
+    expect(page.locator("#s-meta")).to_contain_text(f"study {study_id}")
+
+
+def test_the_console_modules_compute_lines_and_the_schedule(server_factory, open_page):
+    """The pure helpers, run in the browser as the console runs them."""
+    server = server_factory(time_scale=1.0)
+    page = open_page()
+    page.goto(f"{server.base_url}/console/")
+    result = page.evaluate("""async () => {
+      const toml = await import('/console/toml.js');
+      const sched = await import('/console/schedule.js');
+      const tl = await import('/console/timeline.js');
+      const text = 'name = "x"\\n[pauses]\\nbefore_s = 2 # soon\\n[[tasks]]\\nname = "a"\\n'
+        + 'start = { x = 1.0, y = 2 }\\n[[tasks]]\\nname = "b"\\n'
+        + 'anchors = [\\n  "one",\\n  "two",\\n]\\n[behaviours.nav_stack]\\nduration_s = 40\\n';
+      const { lines, values } = toml.scanToml(text);
+      const s = { firstBehaviour: 'nav_stack', behaviours: { nav_stack: 40, spinning: 20 },
+        transitions: { nav_stack: ['spinning'], spinning: ['nav_stack'] }, beforeS: 4, afterS: 8,
+        tasks: [{ max_duration_s: 240 }, { max_duration_s: 30 }] };
+      const S = 1e9;
+      const seg0 = { taskIndex: 0, taskStartActive: 0, segmentStart: 0, behaviour: 'nav_stack',
+        afterPending: false, beforePending: true };
+      const seg1 = sched.segmentFromBehaviour({ task_index: 0, segment: 1, behaviour: 'spinning',
+        previous: 'nav_stack', t: 40 * S, active: 40 * S });
+      return {
+        before: lines.get('pauses.before_s'), beforeValue: values.get('pauses.before_s'),
+        task1: lines.get('tasks[1]'), startY: lines.get('tasks[0].start.y'),
+        anchor1: lines.get('tasks[1].anchors[1]'), duration: values.get('behaviours.nav_stack.duration_s'),
+        missing: toml.issueLine('tasks[1].goal', '', lines),
+        file: toml.issueLine('(file)', 'not valid TOML: oops (at line 7, column 2)', lines),
+        p0: sched.nextPause(s, seg0, 10 * S),
+        p0done: sched.nextPause(s, { ...seg0, beforePending: false }, 37 * S),
+        p1: sched.nextPause(s, seg1, 41 * S),
+        p1after: sched.nextPause(s, sched.afterPause(seg1, { task_index: 0, phase: 'after' }), 49 * S),
+        limit: sched.nextPause(s, { ...seg0, taskIndex: 1 }, 10 * S),
+        forward: tl.runningForward(100, 50, [[120, 200], [210, 220]]),
+        back: tl.runningBack(300, 50, [[120, 200], [260, 280]]),
+      };
+    }""")
+    assert result["before"] == 3 and result["beforeValue"] == 2
+    assert result["task1"] == 7 and result["startY"] == 6 and result["anchor1"] == 11
+    assert result["duration"] == 40
+    assert result["missing"] == {"line": 7, "exact": False}
+    assert result["file"] == {"line": 7, "exact": True}
+    S = 1e9
+    assert result["p0"] == {"kind": "before", "at": 36 * S}
+    assert result["p0done"] == {"kind": "after", "at": 48 * S, "nextSegment": True}
+    assert result["p1"] == {"kind": "after", "at": 48 * S}
+    assert result["p1after"] == {"kind": "before", "at": 56 * S}
+    assert result["limit"] == {"kind": "limit", "at": 30 * S}
+    # 100 + 20 running, frozen 120-200, 10 more by 210, frozen to 220, 20 more: 240.
+    assert result["forward"] == 240
+    # Back from 300: 20 running to 280, frozen 280-260, 30 more: 230.
+    assert result["back"] == 230
+
+
+def test_after_a_server_restart_the_console_resumes_the_session_and_shows_its_record(
+        server_factory, open_page, tmp_path):
+    data = tmp_path / "lab"
+    server = server_factory(time_scale=10.0, data_dir=data)
+    session = server.api("POST", "/api/sessions", {"mode": "real", "participant_code": "P20"})
+    sid = session["id"]
+    server.api("POST", f"/api/sessions/{sid}/start")
+    server.api("POST", f"/api/sessions/{sid}/notes", {"text": "before the crash"})
+    server.kill()  # mid-task, before the first pause (36 s of active time, 3.6 s here)
+
+    server = server_factory(time_scale=10.0, data_dir=data)
+    page = open_page()
+    log_in(page, server, f"#session/{sid}")
+    # Rebuilt from the event log and paused for the experimenter.
+    expect(page.locator("#s-phase")).to_have_text("Paused: the server restarted")
+    expect(page.locator("#timeline li.server").filter(has_text="server restarted")).to_be_visible()
+    expect(page.locator("#timeline li.note")).to_contain_text("before the crash")
+    expect(page.locator("#s-next")).to_have_text(re.compile(r"^\d+(\.\d)? s$"))
+    expect(page.locator("#s-next-detail")).to_contain_text("frozen while paused")
+    shot(page, "08-recovered-desktop", full_page=False)
+    page.get_by_role("button", name="Resume").click()
+    expect(page.locator("#s-phase")).to_have_text(re.compile("Running|Prompt open"))
+    expect(page.locator("#s-phase")).to_have_text("Prompt open: paused", timeout=LONG_WAIT)
+    page.get_by_role("button", name="End", exact=True).click()
+    page.get_by_role("dialog").get_by_role("button", name="End session").click()
+    expect(page.locator("#s-phase")).to_have_text("Ended (experimenter)")
+    server.stop()
+
+    # A session that ended before this server started: its record, no live parts.
+    server = server_factory(time_scale=10.0, data_dir=data)
+    page = open_page()
+    log_in(page, server, f"#session/{sid}")
+    expect(page.locator("#s-phase")).to_have_text("Ended (experimenter)")
+    expect(page.locator("#s-link")).to_have_text("session ended")
+    expect(page.locator("#join-status")).to_contain_text("has ended")
+    expect(page.locator("#prompt-list tr[data-prompt=p0001]")).to_have_attribute(
+        "data-outcome", "skipped")
+    expect(page.locator("#timeline li.note")).to_contain_text("before the crash")
+    expect(page.locator("#timeline-strip .seg")).not_to_have_count(0)
+    for button in ("Start", "Resume", "End", "Abort"):
+        expect(page.get_by_role("button", name=button, exact=True)).to_be_disabled()
+
+
+def test_a_stream_with_gaps_that_falls_silent_is_flagged(server_factory, open_page):
+    import time
+
+    from websockets.sync.client import connect
+
+    server = server_factory(time_scale=1.0)
+    sid = server.api("POST", "/api/sessions", {"mode": "real", "participant_code": "P30"})["id"]
+    creds = server.api("GET", f"/api/sessions/{sid}/credentials")
+    page = open_page()
+    log_in(page, server, f"#session/{sid}")
+    expect(page.locator("#s-link")).to_have_text("live")
+    server.api("POST", f"/api/sessions/{sid}/start")
+    with connect(server.ws_url, proxy=None) as world:
+        world.send(json.dumps({"type": "hello", "version": 1, "role": "world",
+                               "token": creds["world_token"], "client": "gappy-robot/0"}))
+        world.send(json.dumps({"type": "announce", "streams": [
+            {"name": "base", "kind": "robot_pose", "rate_hz": 50}]}))
+        # Frames 3 and 4 never arrive; then the robot keeps quiet.
+        world.send(json.dumps({"type": "frames", "frames": [
+            {"stream": "base", "seq": seq, "t": time.time_ns(), "data": {"x": 1.0, "y": 2.0, "yaw": 0.0}}
+            for seq in (0, 1, 2, 5)]}))
+        row = page.locator("#stream-list tr[data-stream=base]")
+        expect(row).to_contain_text("base (robot_pose)")
+        expect(row).to_contain_text("1 gap, 2 missing (new)")
+        expect(row).to_have_attribute("data-level", "bad")
+        expect(row).to_contain_text(re.compile(r"silent for \d+\.\d s"))
+        world_row = page.locator("#client-list tr[data-role=world]")
+        expect(world_row).to_contain_text("gappy-robot/0")
+        expect(world_row).to_contain_text("clock not synced yet")
+        # The view is centred on the robot's last pose, with no map yet.
+        expect(page.locator("#topdown")).to_have_attribute("aria-label", re.compile(
+            r"Robot at x 1\.0, y 2\.0 m.*No occupancy map yet"))
+        expect(page.locator("#client-list tr[data-role=phone]")).to_contain_text("not connected")
+        shot(page, "09-stream-flags-desktop", full_page=False)
