@@ -33,7 +33,7 @@ demo: $(STAMP)
 	$(VENV)/bin/sean-together demo --data-dir data/demo
 
 bench: $(STAMP)
-	@for b in bench/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+	@for b in bench/[a-z]*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis data
