@@ -11,6 +11,10 @@ compgen -G "/usr/lib/postgresql/*/bin/initdb" >/dev/null || need+=(postgresql)
 # Node.js runs the independent MCAP reader (@mcap/core) the recording tests use.
 command -v node >/dev/null || need+=(nodejs)
 command -v npm >/dev/null || need+=(npm)
+# Mono compiles and runs the Unity bridge's C# (tests/test_unity_bridge.py): mcs, and the runtime
+# with the base class library (System.dll holds System.Net.WebSockets.ClientWebSocket).
+command -v mcs >/dev/null || need+=(mono-mcs)
+command -v mono >/dev/null || need+=(mono-runtime)
 
 if [ ${#need[@]} -eq 0 ]; then
   exit 0

@@ -71,6 +71,8 @@ def build(tmp_path_factory) -> Path:
          refs=[core, unity, unity_standins, sranipal_standins], defines=["SEAN_TOGETHER_SRANIPAL"])
     # Without the define (a project without the SDK) the streamer compiles to nothing.
     _mcs(out / "SeanTogether.SRanipal.NoSdk.dll", _sources("Runtime/SRanipal"), refs=[core, unity, unity_standins])
+    _mcs(out / "Samples.dll", sorted(str(p) for p in (BRIDGE / "Samples~").rglob("*.cs")),
+         refs=[core, unity, unity_standins])
     _mcs(out / "SeanTogether.Tests.exe", _sources("Tests/Runner"), target="exe", refs=[core])
     return out
 
@@ -87,7 +89,7 @@ def _summary(output: str) -> tuple[int, int]:
     return int(match[1]), int(match[2])
 
 
-def test_the_package_is_laid_out_for_unity(build):
+def test_every_assembly_compiles_and_the_package_is_laid_out_for_unity(build):
     package = json.loads((BRIDGE / "package.json").read_text())
     assert re.fullmatch(r"[a-z0-9.\-_]+", package["name"]) and package["unity"] >= "2020.3"
     for sample in package["samples"]:
@@ -96,6 +98,10 @@ def test_the_package_is_laid_out_for_unity(build):
                for p in BRIDGE.rglob("*.asmdef")}
     assert asmdefs["Runtime/Core"]["noEngineReferences"] is True  # Unity enforces the pure core
     assert asmdefs["Runtime/SRanipal"]["defineConstraints"] == ["SEAN_TOGETHER_SRANIPAL"]
+    names = {a["name"] for a in asmdefs.values()}
+    external = {"UnityEngine.UI", "ViveSR"}  # uGUI; the SRanipal SDK's asmdef (README)
+    for folder, asmdef in asmdefs.items():
+        assert set(asmdef["references"]) <= names | external, folder
     # The stand-ins must never compile inside Unity, next to the real UnityEngine.
     assert asmdefs["Tests"]["defineConstraints"] and not asmdefs["Tests"]["autoReferenced"]
     for source in (BRIDGE / "Runtime" / "Core").glob("*.cs"):
@@ -327,6 +333,7 @@ def test_the_csharp_client_runs_a_live_session_through_two_server_restarts(build
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+    (out / "transcript.txt").write_text("\n".join(transcript.lines) + "\n")  # kept with the test's tmp dir
     passed, failed = _summary("\n".join(transcript.lines))
     assert rc == 0 and failed == 0, transcript.tail(120)
 

@@ -223,14 +223,10 @@ namespace SeanTogether.Unity
 
         private static Font BuiltinFont()
         {
-            // Renamed in Unity 2022.2; try the new name first.
-            Font f = null;
-            try { f = Resources.GetBuiltinResource<Font>("LegacyRuntime.ttf"); } catch (ArgumentException) { }
-            if (f == null)
-            {
-                try { f = Resources.GetBuiltinResource<Font>("Arial.ttf"); } catch (ArgumentException) { }
-            }
-            return f;
+            // Arial.ttf up to Unity 2022.1; from 2022.2 asking for it throws, and the font is
+            // LegacyRuntime.ttf (which older versions do not have).
+            try { return Resources.GetBuiltinResource<Font>("Arial.ttf"); }
+            catch (ArgumentException) { return Resources.GetBuiltinResource<Font>("LegacyRuntime.ttf"); }
         }
 
         // Top-centre anchored rectangles: y grows downwards from the panel's top edge.

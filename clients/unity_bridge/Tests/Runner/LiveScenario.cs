@@ -101,19 +101,62 @@ namespace SeanTogether.Tests
             Console.Out.Flush();
         }
 
-        public void Run()
+        private SessionClient NewClient(string token, IClientClock clock = null)
         {
-            _client = new SessionClient(new SessionClientOptions
+            return new SessionClient(new SessionClientOptions
             {
                 ServerUrl = _url,
-                Token = _token,
+                Token = token,
                 ClientName = "sean-together-unity-bridge-tests/0.1",
                 FlushHz = 20,
                 ResyncSeconds = 1.0, // many bursts in a short test: the drift fit gets to work
                 BackoffMinSeconds = 0.2,
                 BackoffMaxSeconds = 1.0,
                 RandomSeed = 1,
-            }, _clock);
+            }, clock);
+        }
+
+        private T WaitFor<T>(SessionClient client, double seconds) where T : SessionEvent
+        {
+            DateTime deadline = DateTime.UtcNow.AddSeconds(seconds * _timeoutScale);
+            SessionEvent e;
+            while (DateTime.UtcNow < deadline)
+            {
+                if (client.Events.TryTake(out e, deadline - DateTime.UtcNow) && e is T) return (T)e;
+            }
+            return null;
+        }
+
+        // Before the session starts: a client that stops cleanly, a forged token, and a client
+        // the main one will replace.
+        private SessionClient SideClients()
+        {
+            SessionClient a = NewClient(_token);
+            a.Start();
+            Expect("a_world_client_connects", WaitFor<ConnectedEvent>(a, 15) != null, "no welcome");
+            a.Stop(TimeSpan.FromSeconds(5 * _timeoutScale));
+            StoppedEvent stopped = WaitFor<StoppedEvent>(a, 5);
+            Expect("stop_closes_the_connection_cleanly", stopped != null && stopped.Reason == "stopped" && !stopped.Fatal,
+                stopped == null ? "no stop" : stopped.Reason);
+
+            SessionClient forged = NewClient(_token + "x");
+            forged.Start();
+            StoppedEvent refused = WaitFor<StoppedEvent>(forged, 15);
+            Expect("a_forged_token_stops_the_client_for_good",
+                refused != null && refused.Fatal && refused.CloseCode == WireProtocol.CloseUnauthenticated,
+                refused == null ? "no stop" : refused.Reason + " (" + refused.CloseCode + ")");
+            forged.Stop(TimeSpan.FromSeconds(1));
+
+            SessionClient replaced = NewClient(_token);
+            replaced.Start();
+            Expect("a_second_world_client_connects", WaitFor<ConnectedEvent>(replaced, 15) != null, "no welcome");
+            return replaced;
+        }
+
+        public void Run()
+        {
+            SessionClient replaced = SideClients();
+            _client = NewClient(_token, _clock);
             var capture = new Thread(CaptureLoop) { IsBackground = true, Name = "capture" };
             capture.Start();
             _client.Start();
@@ -129,6 +172,11 @@ namespace SeanTogether.Tests
             _done = true;
             capture.Join();
             if (!_stopped) _client.Stop(TimeSpan.FromSeconds(2));
+
+            StoppedEvent gone = WaitFor<StoppedEvent>(replaced, 5);
+            Expect("a_replaced_client_stops", gone != null && gone.CloseCode == WireProtocol.CloseReplaced && !gone.Fatal,
+                gone == null ? "no stop" : gone.Reason);
+            replaced.Stop(TimeSpan.FromSeconds(1));
 
             SessionStats stats = _client.Stats;
             Say(string.Format(CultureInfo.InvariantCulture,

@@ -188,3 +188,17 @@ namespace UnityEngine.Events
         public void Invoke(T0 arg0, T1 arg1) { throw new NotSupportedException("stand-in: compile only"); }
     }
 }
+
+namespace UnityEngine
+{
+    public struct Rect
+    {
+        public float x, y, width, height;
+        public Rect(float x, float y, float width, float height) { this.x = x; this.y = y; this.width = width; this.height = height; }
+    }
+
+    public static class GUI
+    {
+        public static void Label(Rect position, string text) { throw new System.NotSupportedException("stand-in: compile only"); }
+    }
+}
