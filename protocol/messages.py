@@ -252,7 +252,8 @@ class PromptMsg(_Msg):
 class SessionState(_Msg):
     session_id: str
     mode: Literal["vr", "real"]
-    phase: str
+    phase: Literal["idle", "running", "prompting", "paused", "between_tasks", "ended"] = Field(
+        description="The engine phase (docs/protocol.md).")
     task_index: int
     task_count: int
     task_name: str | None = None

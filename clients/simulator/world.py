@@ -833,12 +833,13 @@ class World:
         v += self._rng.standard_normal(_N_FACE) * self._face_sd
         v[_PUPIL_D] += self._pupil_drift
         closure = self._eye_closure()
-        # Eye-in-head direction; the head takes up half of the pitch. x points to the person's right.
+        # Eye-in-head direction; the head takes up half of the pitch. SRanipal's frame is
+        # right-handed with y up and z forward, so +x is the wearer's LEFT (Unity flips x).
         yaw_eye = wrap_angle(self.gaze_yaw - self.head_yaw)
         pitch_eye = 0.5 * self.gaze_pitch
         for side, verge in (("left", -0.02), ("right", 0.02), ("combined", 0.0)):
             a = yaw_eye + verge
-            dx, dy, dz = -math.sin(a) * math.cos(pitch_eye), math.sin(pitch_eye), math.cos(a) * math.cos(pitch_eye)
+            dx, dy, dz = math.sin(a) * math.cos(pitch_eye), math.sin(pitch_eye), math.cos(a) * math.cos(pitch_eye)
             v[_F[f"gaze_direction_normalized_{side}_x"]] = dx
             v[_F[f"gaze_direction_normalized_{side}_y"]] = dy
             v[_F[f"gaze_direction_normalized_{side}_z"]] = dz
