@@ -91,6 +91,7 @@ class SessionPublic(BaseModel):
     ended_at: datetime | None
     ended_reason: str | None
     recording: str | None
+    study_toml: str = Field(description="The study as this session runs it (a snapshot).")
     state: SessionState | None = Field(description="Live state, while the server runs it.")
 
 
@@ -179,7 +180,7 @@ def _public(hub: Hub, row: SessionRow) -> SessionPublic:
     participant = hub.db.get_participant(participant_id=row.participant_id)
     runner = hub.runner(row.id)
     return SessionPublic(
-        **row.model_dump(exclude={"study_toml", "participant_id", "task_index"}),
+        **row.model_dump(exclude={"participant_id", "task_index"}),
         participant=ParticipantPublic(id=participant.id, code=participant.code),
         state=runner.state_message(Role.CONSOLE) if runner else None)
 

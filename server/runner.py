@@ -55,7 +55,7 @@ class ClientError(Exception):
         super().__init__(message)
 
 
-@dataclass
+@dataclass(eq=False)  # compared and hashed by identity: consoles live in a set
 class Connection:
     """One websocket client. `send` never waits: a client that falls too far behind is dropped."""
 

@@ -127,8 +127,8 @@ async def websocket_endpoint(ws: WebSocket) -> None:
         conn.close(1000, "session ended")
         await sock.stop()
         return
-    runner.attach(conn)
     try:
+        runner.attach(conn)
         await _serve(ws, runner, conn)
     except WebSocketDisconnect:
         pass

@@ -13,10 +13,12 @@ import json
 import os
 import re
 import threading
+import time
 from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
+from websockets.sync.client import connect
 
 from clients.simulator.client import run_simulation
 
@@ -198,6 +200,7 @@ def test_a_simulated_vr_session_runs_from_the_console_and_its_note_is_recorded(s
     expect(page.locator("#timeline li[data-kind=closed-answered]").first).to_contain_text("answered:")
     expect(page.locator("#timeline-strip .seg").nth(1)).to_be_attached()
     expect(page.locator("#s-answered")).to_contain_text("answered")
+    expect(page.locator("#s-health")).to_contain_text(re.compile(r"world connected.*7 streams"))
 
     # Every stream is listed with its rate; the world's clock offset and round trip are shown.
     for stream in ("robot_pose", "participant_pose", "pedestrians", "gaze", "face", "goal",
@@ -224,6 +227,7 @@ def test_a_simulated_vr_session_runs_from_the_console_and_its_note_is_recorded(s
         re.compile(r"\+\d+:\d\d participant stopped to look at a poster"))
     expect(note).to_have_value("")
     expect(page.locator("#timeline-strip .note-mark")).to_have_count(1)
+    page.evaluate("window.scrollTo(0, 0)")
     shot(page, "03-session-desktop", full_page=False)
     shot(page, "03-session-desktop-full")
 
@@ -237,7 +241,19 @@ def test_a_simulated_vr_session_runs_from_the_console_and_its_note_is_recorded(s
     expect(tablet.locator("#client-list tr[data-role=console]")).to_contain_text("2 open")
     # ...and works out the countdown from the prompts and the event log.
     expect(tablet.locator("#s-next")).to_have_text(re.compile(r"^(\d+(\.\d)? s|now)$"))
+    # The tablet rebuilt the current segment from the prompts; the desktop saw it start live. The
+    # two agree to the nanosecond (read again if a switch fell between the two readings).
+    def basis(p: Page):
+        return p.evaluate("() => ({...document.getElementById('s-next').dataset})")
+
+    for _ in range(20):
+        live, rebuilt = basis(page), basis(tablet)
+        if live == rebuilt and live:
+            break
+        page.wait_for_timeout(100)
+    assert live == rebuilt and live.get("taskStart") is not None, (live, rebuilt)
     tablet.wait_for_timeout(500)
+    tablet.evaluate("window.scrollTo(0, 0)")
     shot(tablet, "04-session-tablet", full_page=False)
     shot(tablet, "04-session-tablet-full")
 
@@ -402,6 +418,9 @@ def test_a_study_with_mistakes_shows_each_issue_at_its_line(server_factory, open
       return t.value.slice(t.selectionStart, t.selectionEnd); }""")
     assert selected.strip() == "before_s = -1"
     shot(page, "07-study-errors-desktop", full_page=False)
+    page.set_viewport_size(TABLET["viewport"])
+    shot(page, "07-study-errors-tablet")
+    page.set_viewport_size(DESKTOP["viewport"])
 
     fixed = broken.replace("before_s = -1", "before_s = 4.0").replace("weight = 0 }", "weight = 1.0 }") \
         .replace('name = "task-1"\n', 'name = "task-1"\nmax_duration_s = 240.0\n', 1)
@@ -492,6 +511,7 @@ def test_after_a_server_restart_the_console_resumes_the_session_and_shows_its_re
     expect(page.locator("#timeline li.note")).to_contain_text("before the crash")
     expect(page.locator("#s-next")).to_have_text(re.compile(r"^\d+(\.\d)? s$"))
     expect(page.locator("#s-next-detail")).to_contain_text("frozen while paused")
+    page.wait_for_function("() => document.getElementById('qr').naturalWidth > 0")
     shot(page, "08-recovered-desktop", full_page=False)
     page.get_by_role("button", name="Resume").click()
     expect(page.locator("#s-phase")).to_have_text(re.compile("Running|Prompt open"))
@@ -517,10 +537,6 @@ def test_after_a_server_restart_the_console_resumes_the_session_and_shows_its_re
 
 
 def test_a_stream_with_gaps_that_falls_silent_is_flagged(server_factory, open_page):
-    import time
-
-    from websockets.sync.client import connect
-
     server = server_factory(time_scale=1.0)
     sid = server.api("POST", "/api/sessions", {"mode": "real", "participant_code": "P30"})["id"]
     creds = server.api("GET", f"/api/sessions/{sid}/credentials")
@@ -533,12 +549,16 @@ def test_a_stream_with_gaps_that_falls_silent_is_flagged(server_factory, open_pa
                                "token": creds["world_token"], "client": "gappy-robot/0"}))
         world.send(json.dumps({"type": "announce", "streams": [
             {"name": "base", "kind": "robot_pose", "rate_hz": 50}]}))
-        # Frames 3 and 4 never arrive; then the robot keeps quiet.
-        world.send(json.dumps({"type": "frames", "frames": [
-            {"stream": "base", "seq": seq, "t": time.time_ns(), "data": {"x": 1.0, "y": 2.0, "yaw": 0.0}}
-            for seq in (0, 1, 2, 5)]}))
+        def frames(*seqs):
+            world.send(json.dumps({"type": "frames", "frames": [
+                {"stream": "base", "seq": seq, "t": time.time_ns(),
+                 "data": {"x": 1.0, "y": 2.0, "yaw": 0.0}} for seq in seqs]}))
+
+        frames(0, 1, 2)
         row = page.locator("#stream-list tr[data-stream=base]")
-        expect(row).to_contain_text("base (robot_pose)")
+        expect(row).to_contain_text("base (robot_pose)")  # the console has seen the stream whole
+        # Frames 3 and 4 never arrive; then the robot keeps quiet.
+        frames(5)
         expect(row).to_contain_text("1 gap, 2 missing (new)")
         expect(row).to_have_attribute("data-level", "bad")
         expect(row).to_contain_text(re.compile(r"silent for \d+\.\d s"))
@@ -549,4 +569,9 @@ def test_a_stream_with_gaps_that_falls_silent_is_flagged(server_factory, open_pa
         expect(page.locator("#topdown")).to_have_attribute("aria-label", re.compile(
             r"Robot at x 1\.0, y 2\.0 m.*No occupancy map yet"))
         expect(page.locator("#client-list tr[data-role=phone]")).to_contain_text("not connected")
+        # The summary at the top of the page says the same at a glance.
+        summary = page.locator("#s-health")
+        expect(summary).to_contain_text("world connected")
+        expect(summary).to_contain_text("phone not connected")
+        expect(summary).to_contain_text("1 of 1 streams need attention")
         shot(page, "09-stream-flags-desktop", full_page=False)

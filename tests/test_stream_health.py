@@ -36,3 +36,23 @@ async def test_stream_health_shows_rates_gaps_and_silence(live_server):
     pose = next(s for s in live_server.api("GET", f"/api/sessions/{sid}/streams")["streams"]
                 if s["stream"] == "robot_pose")
     assert pose["silent"] and pose["last_age_ms"] > 1000
+
+
+async def test_a_console_connects_and_gets_state_and_live_snapshots(live_server):
+    sid = live_server.api("POST", "/api/sessions", {"mode": "vr"})["id"]
+    from tests.wsclient import Client as _Client
+    from websockets.asyncio.client import connect
+
+    ws = await connect(f"{live_server.ws_url}?session={sid}")
+    console = _Client(ws)
+    await console.send({"type": "hello", "version": 1, "role": "console",
+                        "token": live_server.token})
+    welcome = await console.expect("welcome")
+    assert welcome["role"] == "console" and welcome["state"]["phase"] == "idle"
+    snapshot = await console.expect("world")  # ten times a second, even with nothing streaming
+    assert snapshot["map_version"] == 0 and snapshot["clients"] == [
+        {"role": "console", "client": "", "clock_synced": False, "offset_ms": 0.0,
+         "rtt_ms": None, "drift_ppm": 0.0}]
+    live_server.api("POST", f"/api/sessions/{sid}/start")
+    assert (await console.expect("log", kind="task_started"))["data"]["task_index"] == 0
+    assert (await console.expect("state"))["state"]["phase"] == "running"

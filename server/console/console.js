@@ -32,7 +32,7 @@ const ERRORS = {
 
 let page = null; // the open SessionPage
 let listTimer = null;
-const health = { timeScale: 1 };
+const serverInfo = { timeScale: 1 }; // from /api/health
 
 // ------------------------------------------------------------------------------ small helpers
 
@@ -349,7 +349,7 @@ class SessionPage {
     this.mapVersion = 0;
     this.mapLoading = false;
     this.urls = [];
-    this.timeScale = health.timeScale;
+    this.timeScale = serverInfo.timeScale;
     this.clock = null; // { server, local }: the server clock, estimated from its messages
     this.pending = []; // live messages that arrive before the history is loaded
     this.historyLoaded = false;
@@ -377,7 +377,7 @@ class SessionPage {
     const session = await api("GET", `/api/sessions/${encodeURIComponent(this.id)}`);
     if (this.closed) return;
     this.session = session;
-    this.timeScale = session.time_scale || health.timeScale;
+    this.timeScale = session.time_scale || serverInfo.timeScale;
     this.renderMeta();
     if (session.state) {
       this.anchor(session.state.at);
@@ -386,8 +386,8 @@ class SessionPage {
       this.renderEnded(session);
     }
     try {
-      const study = await api("GET", `/api/studies/${encodeURIComponent(session.study_id)}`);
-      this.schedule = studySchedule(study.toml);
+      // The session runs on its own snapshot of the study, whatever became of the study since.
+      this.schedule = studySchedule(session.study_toml);
     } catch (error) {
       $("s-next-detail").textContent = `No countdown: the study could not be read (${errorText(error)}).`;
     }
@@ -422,7 +422,9 @@ class SessionPage {
     $("join-url").textContent = "";
     $("join-status").textContent = "";
     $("view-status").textContent = "";
-    $("s-health").replaceChildren();
+    $("s-health").textContent = "Clients and streams: waiting for the first live update…";
+    $("qr").hidden = true; // no broken-image box while the code loads
+    $("join-status").textContent = "Loading the join link…";
     this.setLink("connecting", "connecting…");
     this.view.draw();
   }
@@ -760,6 +762,7 @@ class SessionPage {
     const s = this.state;
     const out = $("s-next");
     const detail = $("s-next-detail");
+    for (const key of ["task", "taskStart", "segmentStart", "behaviour"]) delete out.dataset[key];
     if (!this.schedule) { out.textContent = "–"; return; }
     if (s.phase === "idle") { out.textContent = "–"; detail.textContent = "Starts with the session."; return; }
     if (s.phase === "ended") { out.textContent = "–"; detail.textContent = ""; return; }
@@ -774,6 +777,9 @@ class SessionPage {
       detail.textContent = "Not known yet: this console opened mid-task; known from the next switch or prompt.";
       return;
     }
+    // What the countdown is computed from, for anyone checking it (and the tests).
+    Object.assign(out.dataset, { task: this.segment.taskIndex, taskStart: this.segment.taskStartActive,
+      segmentStart: this.segment.segmentStart, behaviour: this.segment.behaviour });
     const taskNow = active - this.segment.taskStartActive;
     const next = nextPause(this.schedule, this.segment, taskNow);
     if (!next) { out.textContent = "none"; detail.textContent = "No further pause in this task."; return; }
@@ -884,7 +890,7 @@ class SessionPage {
       e.preventDefault(); // the hash routes pages: move focus instead
       $("health-title").scrollIntoView({ block: "start" });
       $("health-title").focus();
-    } }, "Clients and streams"), ":", ...badges);
+    } }, "Clients and streams"), ...badges);
   }
 
   // -- join link ---------------------------------------------------------------------------------
@@ -897,6 +903,8 @@ class SessionPage {
       const url = URL.createObjectURL(svg);
       this.urls.push(url);
       for (const id of ["qr", "print-qr", "qr-big"]) $(id).src = url;
+      $("qr").hidden = false;
+      $("join-status").textContent = "";
       $("join-url").href = creds.join_url;
       // The token is the participant's credential: shown shortened, copied and printed in full.
       $("join-url").textContent = creds.join_url.replace(/#t=(.{6}).*$/, "#t=$1…");
@@ -1005,7 +1013,7 @@ async function route() {
 async function loadHealth() {
   try {
     const info = await api("GET", "/api/health", undefined, { token: "" });
-    health.timeScale = info.time_scale;
+    serverInfo.timeScale = info.time_scale;
     $("server-info").textContent = info.time_scale !== 1 ? `server clock ×${info.time_scale} (demo or test)` : "";
   } catch {
     $("server-info").textContent = "server unreachable";
