@@ -13,6 +13,7 @@ from typing import Annotated, Any, Literal
 import qrcode
 import qrcode.image.svg
 from fastapi import APIRouter, Body, Depends, Header, HTTPException, Request, Response
+from fastapi.responses import FileResponse
 from pydantic import BaseModel, Field
 
 from protocol.engine import (
@@ -375,6 +376,53 @@ async def show_participant(participant_id: str, hub: HubDep, _: ExperimenterDep)
     if row is None:
         raise HTTPException(404, "participant_not_found")
     return _participant(hub, row)
+
+
+class ExportCreate(BaseModel):
+    sessions: list[str] | None = Field(default=None, description="Session ids; all when absent.")
+
+
+class ExportPublic(BaseModel):
+    id: str
+    status: Literal["running", "done", "failed"]
+    done: int
+    total: int
+    samples: int
+    warnings: list[str]
+    error: str | None
+    sessions: list[str] | None
+
+
+def _exports(request: Request):
+    return request.app.state.exports
+
+
+@router.post("/exports", status_code=202, response_model=ExportPublic)
+async def start_export(body: ExportCreate, request: Request, hub: HubDep,
+                       _: ExperimenterDep) -> Any:
+    for sid in body.sessions or []:
+        _row(hub, sid)
+    return _exports(request).start(body.sessions).public()
+
+
+@router.get("/exports/{export_id}", response_model=ExportPublic)
+async def show_export(export_id: str, request: Request, _: ExperimenterDep) -> Any:
+    job = _exports(request).jobs.get(export_id)
+    if job is None:
+        raise HTTPException(404, "export_not_found")
+    return job.public()
+
+
+@router.get("/exports/{export_id}/download", response_class=FileResponse,
+            responses={200: {"content": {"application/zip": {}}}})
+async def download_export(export_id: str, request: Request, _: ExperimenterDep) -> Any:
+    job = _exports(request).jobs.get(export_id)
+    if job is None:
+        raise HTTPException(404, "export_not_found")
+    if job.status != "done" or job.archive is None:
+        raise HTTPException(409, "export_not_ready")
+    return FileResponse(job.archive, media_type="application/zip",
+                        filename=f"sean-together-{job.id}.zip")
 
 
 def join_url(hub: Hub, request: Request, phone_token: str) -> str:

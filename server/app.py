@@ -17,6 +17,7 @@ from fastapi.staticfiles import StaticFiles
 from server import api, ws
 from server.auth import setup_auth
 from server.clock import ServerClock
+from server.exports import Exports
 from server.hub import Hub
 from server.settings import Settings, get_settings
 from storage.db import Database
@@ -52,6 +53,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                         "kept as %s", done.path, done.messages, done.damage, done.damaged)
         hub.recover()
         app.state.hub = hub
+        app.state.exports = Exports(settings)
         try:
             yield
         finally:

@@ -883,8 +883,12 @@ class Exporter:
     """Reads a data folder and yields samples; collects warnings and the source recordings."""
 
     def __init__(self, data_dir: Path, options: ExportOptions = ExportOptions(), *,
-                 sessions: list[str] | None = None, warn: Warn | None = None):
+                 sessions: list[str] | None = None, warn: Warn | None = None,
+                 database_url: str | None = None):
         self.data_dir = Path(data_dir)
+        # The server's database: SEAN_TOGETHER_DATABASE_URL (PostgreSQL) or the data folder's
+        # SQLite file, as `sean-together serve` chooses it.
+        self.database_url = database_url or os.environ.get("SEAN_TOGETHER_DATABASE_URL")
         self.options = options
         self.warnings: list[str] = []
         self._warn_out = warn if warn is not None else (lambda m: print(f"warning: {m}",
@@ -908,10 +912,13 @@ class Exporter:
     def _load_sessions(self, wanted: list[str] | None) -> list[SessionInfo]:
         from storage.db import Database
 
-        db_path = self.data_dir / "sean-together.db"
-        if not db_path.exists():
-            raise ExportError(f"no database at {db_path}")
-        db = Database(f"sqlite:///{db_path}")
+        if self.database_url:
+            db = Database(self.database_url)
+        else:
+            db_path = self.data_dir / "sean-together.db"
+            if not db_path.exists():
+                raise ExportError(f"no database at {db_path}")
+            db = Database(f"sqlite:///{db_path}")
         try:
             rows = db.list_sessions()
             by_id = {r.id: r for r in rows}
@@ -1558,9 +1565,13 @@ class ExportReport:
 
 def export_dataset(data_dir: Path, out: Path, options: ExportOptions = ExportOptions(), *,
                    sessions: list[str] | None = None, progress: bool = True,
-                   warn: Warn | None = None, force: bool = False) -> ExportReport:
-    """Export a data folder (database + recordings) to OUT; see docs/dataset.md."""
-    exporter = Exporter(data_dir, options, sessions=sessions, warn=warn)
+                   warn: Warn | None = None, force: bool = False,
+                   database_url: str | None = None,
+                   on_progress: Callable[[int, int], None] | None = None) -> ExportReport:
+    """Export a data folder (database + recordings) to OUT; see docs/dataset.md.
+    `on_progress(done, total)` is called after every sample (the console's progress bar)."""
+    exporter = Exporter(data_dir, options, sessions=sessions, warn=warn,
+                        database_url=database_url)
     layout = group_layout(options, resnet=exporter.encoder is not None)
     writer = DatasetWriter(out, layout, exporter.question_ids, force=force)
     bar = Progress(exporter.expected_samples(), enabled=progress)
@@ -1570,6 +1581,8 @@ def export_dataset(data_dir: Path, out: Path, options: ExportOptions = ExportOpt
             writer.append(sample)
             stats.add(sample)
             bar.update(writer.count, sample.meta["session_id"])
+            if on_progress is not None:
+                on_progress(writer.count, bar.total)
         bar.close()
         manifest = build_manifest(exporter, layout, stats, writer.count)
         writer.finish(manifest)

@@ -575,3 +575,36 @@ def test_a_stream_with_gaps_that_falls_silent_is_flagged(server_factory, open_pa
         expect(summary).to_contain_text("phone not connected")
         expect(summary).to_contain_text("1 of 1 streams need attention")
         shot(page, "09-stream-flags-desktop", full_page=False)
+
+
+def test_the_export_button_shows_progress_and_downloads_the_dataset(server_factory, open_page):
+    import io
+    import json
+    import zipfile
+
+    from server.demo import run_simulated_session
+
+    from concurrent.futures import ThreadPoolExecutor
+
+    server = server_factory(time_scale=60.0)
+    with ThreadPoolExecutor(1) as pool:  # Playwright's sync API holds this thread's loop
+        sid, result = pool.submit(asyncio.run, run_simulated_session(
+            server, mode="vr", code="P03", seed=5)).result(timeout=240)
+    assert result.session_ended == "completed"
+    page = open_page()
+    log_in(page, server)
+    page.get_by_role("link", name="Sessions", exact=True).click()
+    expect(page.get_by_role("button", name="Export all sessions")).to_be_visible()
+    page.get_by_role("button", name="Export all sessions").click()
+    link = page.get_by_role("link", name="Download the dataset (.zip)")
+    expect(link).to_be_visible()
+    expect(page.locator("#export-status")).to_have_text(re.compile(r"^\d+ samples exported"))
+    shot(page, "export-done")
+    with page.expect_download() as download_info:
+        link.click()
+    archive = zipfile.ZipFile(io.BytesIO(Path(download_info.value.path()).read_bytes()))
+    manifest = json.loads(archive.read("manifest.json"))
+    answered = [p for p in server.api("GET", f"/api/sessions/{sid}/prompts")
+                if p["outcome"] == "answered"]
+    assert manifest["counts"]["samples"] == len(answered) > 0
+    assert page.locator("#export-progress").evaluate("p => p.value === p.max")

@@ -9,6 +9,7 @@ import {
 import { issueLine, scanToml, studySchedule } from "./toml.js";
 import { Timeline, behaviourColour, clockText, runningBetween } from "./timeline.js";
 import { TopDownView } from "./topdown.js";
+import { runExport } from "./export.js";
 
 const $ = (id) => document.getElementById(id);
 const S = 1e9;
@@ -1023,3 +1024,12 @@ async function loadHealth() {
 window.addEventListener("hashchange", route);
 loadHealth();
 route();
+
+$("export-all").addEventListener("click", () => runExport(null, {
+  button: $("export-all"), progress: $("export-progress"), status: $("export-status"),
+  link: $("export-download"),
+}));
+$("s-export").addEventListener("click", () => page && runExport([page.id], {
+  button: $("s-export"), progress: $("s-export-progress"), status: $("s-export-status"),
+  link: $("s-export-download"),
+}));
