@@ -608,3 +608,16 @@ def test_the_export_button_shows_progress_and_downloads_the_dataset(server_facto
                 if p["outcome"] == "answered"]
     assert manifest["counts"]["samples"] == len(answered) > 0
     assert page.locator("#export-progress").evaluate("p => p.value === p.max")
+
+
+def test_the_device_token_for_the_bridge_is_at_hand_in_the_session_page(server_factory, open_page):
+    server = server_factory(time_scale=10.0)
+    page = open_page()
+    page.context.grant_permissions(["clipboard-read", "clipboard-write"])
+    log_in(page, server)
+    sid = create_session(page, mode="vr", code="P04")
+    page.get_by_text("Device token for the Unity bridge or a robot").click()
+    page.get_by_role("button", name="Copy device token").click()
+    expect(page.locator("#device-status")).to_have_text("Copied.")
+    copied = page.evaluate("navigator.clipboard.readText()")
+    assert copied == server.api("GET", f"/api/sessions/{sid}/credentials")["world_token"]

@@ -911,6 +911,7 @@ class SessionPage {
       $("join-url").textContent = creds.join_url.replace(/#t=(.{6}).*$/, "#t=$1…");
       $("print-url").textContent = creds.join_url;
       this.joinUrl = creds.join_url;
+      this.deviceToken = creds.world_token;
     } catch (error) {
       $("join-status").textContent = error instanceof ApiError && error.detail === "session_ended"
         ? "The session has ended: its join link no longer opens anything."
@@ -1033,3 +1034,13 @@ $("s-export").addEventListener("click", () => page && runExport([page.id], {
   button: $("s-export"), progress: $("s-export-progress"), status: $("s-export-status"),
   link: $("s-export-download"),
 }));
+$("device-copy").addEventListener("click", async () => {
+  if (!page || !page.deviceToken) return;
+  try {
+    await navigator.clipboard.writeText(page.deviceToken);
+    $("device-status").textContent = "Copied.";
+  } catch {
+    // No clipboard (plain http on another host): show it to copy by hand.
+    $("device-status").textContent = page.deviceToken;
+  }
+});
