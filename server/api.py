@@ -393,32 +393,30 @@ class ExportPublic(BaseModel):
     sessions: list[str] | None
 
 
-def _exports(request: Request):
-    return request.app.state.exports
-
-
 @router.post("/exports", status_code=202, response_model=ExportPublic)
 async def start_export(body: ExportCreate, request: Request, hub: HubDep,
                        _: ExperimenterDep) -> Any:
     for sid in body.sessions or []:
         _row(hub, sid)
-    return _exports(request).start(body.sessions).public()
+    return request.app.state.exports.start(body.sessions).public()
+
+
+def _job(request: Request, export_id: str):
+    job = request.app.state.exports.jobs.get(export_id)
+    if job is None:
+        raise HTTPException(404, "export_not_found")
+    return job
 
 
 @router.get("/exports/{export_id}", response_model=ExportPublic)
 async def show_export(export_id: str, request: Request, _: ExperimenterDep) -> Any:
-    job = _exports(request).jobs.get(export_id)
-    if job is None:
-        raise HTTPException(404, "export_not_found")
-    return job.public()
+    return _job(request, export_id).public()
 
 
 @router.get("/exports/{export_id}/download", response_class=FileResponse,
             responses={200: {"content": {"application/zip": {}}}})
 async def download_export(export_id: str, request: Request, _: ExperimenterDep) -> Any:
-    job = _exports(request).jobs.get(export_id)
-    if job is None:
-        raise HTTPException(404, "export_not_found")
+    job = _job(request, export_id)
     if job.status != "done" or job.archive is None:
         raise HTTPException(409, "export_not_ready")
     return FileResponse(job.archive, media_type="application/zip",

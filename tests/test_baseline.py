@@ -9,9 +9,9 @@ import re
 import numpy as np
 import pytest
 
-pytest.importorskip("sklearn")
+import sklearn  # noqa: F401 - in the test extra: a missing install must fail, not skip
 
-from storage.baseline import FEATURE_SETS, evaluate, feature_matrix, format_table  # noqa: E402
+from storage.baseline import FEATURE_SETS, evaluate, feature_matrix, format_table
 from storage.dataset import load_dataset  # noqa: E402
 from storage.export import ExportOptions, export_dataset  # noqa: E402
 from storage.export_cli import add_parsers  # noqa: E402

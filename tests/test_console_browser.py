@@ -22,12 +22,10 @@ from websockets.sync.client import connect
 
 from clients.simulator.client import run_simulation
 
-pytest.importorskip("playwright")
 from playwright.sync_api import Browser, Page, expect, sync_playwright  # noqa: E402
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+from tests.browser import launch_chromium  # noqa: E402
+
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts" / "console"
 DESKTOP = {"viewport": {"width": 1280, "height": 800}}
 TABLET = {"viewport": {"width": 820, "height": 1180}, "device_scale_factor": 2, "has_touch": True}
@@ -37,7 +35,6 @@ SCALE = float(os.environ.get("SEAN_TOGETHER_TEST_TIMEOUT_SCALE", "1"))
 WAIT = 15_000 * SCALE  # ms
 LONG_WAIT = 40_000 * SCALE
 
-pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"needs Chromium at {CHROMIUM}")
 
 
 # ------------------------------------------------------------------------------- fixtures
@@ -48,7 +45,7 @@ def browser():
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     expect.set_options(timeout=WAIT)  # expect() has its own default (5 s), apart from the page's
     with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        b = launch_chromium(p)
         yield b
         b.close()
     expect.set_options(timeout=5000)

@@ -427,7 +427,7 @@ def test_the_export_command_writes_the_dataset_and_refuses_to_overwrite_it(tmp_p
 
 
 def test_the_occupancy_embedding_uses_a_local_resnet18_state_dict(tmp_path):
-    torch = pytest.importorskip("torch")
+    import torch  # the resnet extra is in the test extra: a missing install fails here
     from storage.occupancy import ResNet18Encoder, build_resnet18, save_random_weights
 
     # torchvision's resnet18 layout: 122 entries, e.g. the projection shortcut of layer 2.

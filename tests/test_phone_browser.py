@@ -29,12 +29,10 @@ import pytest
 
 from protocol.study import default_study
 
-pytest.importorskip("playwright")
 from playwright.sync_api import Browser, Page, expect, sync_playwright  # noqa: E402
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+from tests.browser import launch_chromium  # noqa: E402
+
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts" / "phone"
 PHONE = {"viewport": {"width": 390, "height": 844}, "device_scale_factor": 2,
          "is_mobile": True, "has_touch": True}
@@ -48,7 +46,6 @@ BEHAVIOUR_NAMES = tuple(default_study().behaviours)
 QUESTIONS = default_study().questions
 
 
-pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"needs Chromium at {CHROMIUM}")
 
 
 # ------------------------------------------------------------------------------- fixtures
@@ -58,7 +55,7 @@ pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"needs Chro
 def browser():
     expect.set_options(timeout=WAIT)  # expect() has its own default (5 s), apart from the page's
     with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        b = launch_chromium(p)
         yield b
         b.close()
     expect.set_options(timeout=5000)
