@@ -6,7 +6,7 @@
 
 The server runs at real speed (time scale 1) on a study with short behaviours so that many pauses
 happen in a few seconds; phones answer at once. Targets: p99 latency < 20 ms, p99 error < 5 ms.
-Same host, so the bench's wall clock and the server's reference clock agree to microseconds.
+Receive times are mapped to the server's clock with a ping burst (protocol.clocksync) first.
 
 Run: .venv/bin/python bench/prompt_latency.py [--prompts N] [--sessions 1,10]
 """
@@ -25,6 +25,7 @@ from pathlib import Path
 from websockets.asyncio.client import connect
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from protocol.clocksync import ClockEstimator, Estimate, Probe  # noqa: E402
 from protocol.study import default_study_text  # noqa: E402
 from server.launcher import ServerProcess  # noqa: E402
 
@@ -50,16 +51,29 @@ async def open_session(server: ServerProcess, study_id: str):
                             (phone, "phone", creds["phone_token"])):
         await ws.send(json.dumps({"type": "hello", "version": 1, "role": role, "token": token}))
         assert json.loads(await ws.recv())["type"] == "welcome"
-    return session["id"], world, phone
+    return session["id"], world, phone, await server_clock(world)
 
 
-async def run_session(world, phone, prompts: int, started: asyncio.Event) -> dict[str, list[float]]:
+async def server_clock(ws) -> Estimate:
+    """This process's clock against the server's (protocol.clocksync), so that receive times are
+    compared with the server's times on one clock: the wall clock and the server's monotonic
+    reference drift apart (NTP slews the former), by milliseconds over a run."""
+    probes = []
+    for i in range(16):
+        t0 = time.time_ns()
+        await ws.send(json.dumps({"type": "ping", "id": i, "t0": t0}))
+        pong = json.loads(await ws.recv())
+        probes.append(Probe(t0, pong["t1"], pong["t2"], time.time_ns()))
+    return ClockEstimator().add_burst(probes)
+
+
+async def run_session(world, phone, clock: Estimate, prompts: int) -> dict[str, list[float]]:
     pauses: list[tuple[int, int]] = []  # (due, received)
     opened: list[tuple[int, int]] = []  # (opened_at, received)
 
     async def world_loop():
         async for raw in world:
-            received = time.time_ns()
+            received = clock.to_server(time.time_ns())
             msg = json.loads(raw)
             if msg["type"] == "pause":
                 pauses.append((msg["due"], received))
@@ -68,7 +82,7 @@ async def run_session(world, phone, prompts: int, started: asyncio.Event) -> dic
 
     async def phone_loop():
         async for raw in phone:
-            received = time.time_ns()
+            received = clock.to_server(time.time_ns())
             msg = json.loads(raw)
             if msg["type"] == "prompt":
                 prompt = msg["prompt"]
@@ -94,14 +108,13 @@ async def measure(server: ServerProcess, study_id: str, sessions: int, prompts: 
     they are ended after the last prompt (creating or ending a session takes the event loop for
     a few ms, which is not what this measures)."""
     opened = [await open_session(server, study_id) for _ in range(sessions)]
-    started = asyncio.Event()
-    runs = [asyncio.create_task(run_session(w, p, prompts, started)) for _, w, p in opened]
-    for sid, _, _ in opened:
+    runs = [asyncio.create_task(run_session(w, p, c, prompts)) for _, w, p, c in opened]
+    for sid, _, _, _ in opened:
         await asyncio.to_thread(server.api, "POST", f"/api/sessions/{sid}/start")
     results = await asyncio.gather(*runs)
-    for sid, _, _ in opened:
+    for sid, _, _, _ in opened:
         await asyncio.to_thread(server.api, "POST", f"/api/sessions/{sid}/end")
-    for (world_task, _), (_, world, phone) in zip(results, opened):
+    for (world_task, _), (_, world, phone, _) in zip(results, opened):
         await asyncio.wait_for(world_task, 10)
         await world.close()
         await phone.close()
