@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from pathlib import Path
 
 CHROMIUM = "/usr/bin/chromium"
@@ -16,3 +17,21 @@ def launch_chromium(playwright):
         raise RuntimeError(f"no Chromium at {CHROMIUM}: run `make test`, which installs Debian's "
                            "chromium")
     return playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+
+
+@contextmanager
+def chromium(expect_timeout_ms: float):
+    """A browser for a test module; `expect()` waits this long by default (its own default is
+    5 s, apart from the page's)."""
+    from playwright.sync_api import expect, sync_playwright
+
+    expect.set_options(timeout=expect_timeout_ms)
+    try:
+        with sync_playwright() as p:
+            browser = launch_chromium(p)
+            try:
+                yield browser
+            finally:
+                browser.close()
+    finally:
+        expect.set_options(timeout=5000)

@@ -22,9 +22,9 @@ from websockets.sync.client import connect
 
 from clients.simulator.client import run_simulation
 
-from playwright.sync_api import Browser, Page, expect, sync_playwright  # noqa: E402
+from playwright.sync_api import Browser, Page, expect  # noqa: E402
 
-from tests.browser import launch_chromium  # noqa: E402
+from tests.browser import chromium  # noqa: E402
 
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts" / "console"
 DESKTOP = {"viewport": {"width": 1280, "height": 800}}
@@ -43,12 +43,8 @@ LONG_WAIT = 40_000 * SCALE
 @pytest.fixture(scope="module")
 def browser():
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
-    expect.set_options(timeout=WAIT)  # expect() has its own default (5 s), apart from the page's
-    with sync_playwright() as p:
-        b = launch_chromium(p)
+    with chromium(WAIT) as b:
         yield b
-        b.close()
-    expect.set_options(timeout=5000)
 
 
 @pytest.fixture

@@ -29,9 +29,9 @@ import pytest
 
 from protocol.study import default_study
 
-from playwright.sync_api import Browser, Page, expect, sync_playwright  # noqa: E402
+from playwright.sync_api import Browser, Page, expect  # noqa: E402
 
-from tests.browser import launch_chromium  # noqa: E402
+from tests.browser import chromium  # noqa: E402
 
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts" / "phone"
 PHONE = {"viewport": {"width": 390, "height": 844}, "device_scale_factor": 2,
@@ -53,12 +53,8 @@ QUESTIONS = default_study().questions
 
 @pytest.fixture(scope="module")
 def browser():
-    expect.set_options(timeout=WAIT)  # expect() has its own default (5 s), apart from the page's
-    with sync_playwright() as p:
-        b = launch_chromium(p)
+    with chromium(WAIT) as b:
         yield b
-        b.close()
-    expect.set_options(timeout=5000)
 
 
 @pytest.fixture
