@@ -23,6 +23,7 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
+from protocol.features import FACIAL_FEATURES
 from protocol.messages import (
     CLIENT_MESSAGE, SERVER_MESSAGE, STREAM_DATA, AnswerAck, BehaviourMsg, ErrorCode, ErrorMsg,
     LogMsg, PauseMsg, Pong, Pose, PromptClosedMsg, PromptMsg, PromptOpen, QuestionMsg, ResumeMsg,
@@ -237,6 +238,8 @@ def test_the_csharp_messages_match_the_servers_models(build, tmp_path):
     assert {f.stream for f in by_type["frames"].frames} == set(kinds)
     face = next(f for f in by_type["frames"].frames if f.stream == "face").data
     assert len(face["values"]) == 73 and face["eye_valid"] is True and face["lip_valid"] is False
+    names = (tmp_path / "facial_features.txt").read_text(encoding="utf-8").split()
+    assert names == list(FACIAL_FEATURES), "the C# facial feature order differs from the server's"
     assert by_type["clock"].offset == -3_217_000_000 and by_type["clock"].at == T
     assert by_type["answer"].ratings == {"competence": 4, "surprise": 2, "intention": 5}
     assert by_type["answer"].tapped_at == T  # exact: integers never pass through a double

@@ -17,7 +17,7 @@ namespace SeanTogether.Tests
     public static class Contract
     {
         /// <summary>Reads `valid.jsonl` and `invalid.jsonl` from dir; writes `decoded.jsonl`,
-        /// `refused.jsonl` and `client.jsonl` there.</summary>
+        /// `refused.jsonl`, `client.jsonl` and `facial_features.txt` there.</summary>
         public static int Run(string dir)
         {
             var decoded = new StringBuilder();
@@ -43,6 +43,9 @@ namespace SeanTogether.Tests
             File.WriteAllText(Path.Combine(dir, "refused.jsonl"), refused.ToString());
 
             File.WriteAllText(Path.Combine(dir, "client.jsonl"), string.Join("\n", ClientSamples()) + "\n");
+            // The 73 facial feature names in the order the face vector is built in, so Python can
+            // check them against protocol/features.py name by name, not just by count.
+            File.WriteAllText(Path.Combine(dir, "facial_features.txt"), string.Join("\n", FacialFeatures.Names) + "\n");
             return 0;
         }
 
