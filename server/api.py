@@ -7,6 +7,7 @@ short, stable `detail` strings (docs/server.md).
 from __future__ import annotations
 
 import io
+import json
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
@@ -352,8 +353,6 @@ async def list_prompts(session_id: str, hub: HubDep, _: ExperimenterDep) -> Any:
 
 @router.get("/sessions/{session_id}/events", response_model=list[EventPublic])
 async def list_events(session_id: str, hub: HubDep, _: ExperimenterDep) -> Any:
-    import json
-
     _row(hub, session_id)
     return [EventPublic(seq=e.seq, kind=e.kind, at_ns=e.at_ns, engine=e.engine,
                         payload=json.loads(e.payload))

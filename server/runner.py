@@ -19,13 +19,12 @@ from typing import Any, Callable
 from pydantic import BaseModel, ValidationError
 
 from protocol.engine import (
-    EVENT_ADAPTER, Answer, BehaviourSet, Effect, Engine, Event, Paused, PauseSession, Phase,
-    Presence,
-    PromptClosed, Prompt, Resumed, SessionEnded, TaskEnded, TaskStarted, Tick,
+    EVENT_ADAPTER, Answer, BehaviourSet, Effect, Engine, Event, GoalReached, Paused, PauseSession,
+    Phase, Presence, PromptClosed, Prompt, Resumed, SessionEnded, TaskEnded, TaskStarted, Tick,
 )
 from protocol.errors import IllegalEvent
 from protocol.messages import (
-    STREAM_DATA, AnswerAck, AnswerMsg, BehaviourMsg, ClockReport, ErrorCode, ErrorMsg, Frames, LogMsg,
+    STREAM_DATA, AnswerAck, AnswerMsg, BehaviourMsg, ClockReport, ErrorCode, Frames, LogMsg,
     PauseMsg, Pose, PromptClosedMsg, PromptMsg, PromptOpen, QuestionMsg, ResumeMsg, Role,
     SessionEndedMsg, SessionState, StateMsg, StreamKind, TaskEndedMsg, TaskStartedMsg,
     WorldSnapshot,
@@ -537,17 +536,16 @@ class SessionRunner:
                 raise ClientError(ErrorCode.RATING_OUT_OF_RANGE,
                                   f"{qid}: rating {rating} is outside 1-5")
         if msg.prompt_id in self.answered:
-            self.recorder.write("/protocol/answers", log_time=self.clock.now(), message={
+            now = self.clock.now()
+            self.recorder.write("/protocol/answers", log_time=now, message={
                 **msg.model_dump(mode="json"), "tapped_at_server": conn.to_server(msg.tapped_at),
-                "received_at": self.clock.now(), "role": conn.role.value, "duplicate": True})
+                "received_at": now, "role": conn.role.value, "duplicate": True})
             return AnswerAck(prompt_id=msg.prompt_id, duplicate=True)
         event = Answer(at=self.clock.now(), prompt_id=msg.prompt_id, ratings=msg.ratings)
         self._engine_call(event, answer=(conn, msg))
         return AnswerAck(prompt_id=msg.prompt_id, duplicate=False)
 
     def goal_reached(self, task_index: int) -> None:
-        from protocol.engine import GoalReached
-
         self._engine_call(GoalReached(at=self.clock.now(), task_index=task_index))
 
     def _engine_call(self, event: Event, **kwargs) -> None:

@@ -7,6 +7,7 @@ unexpected exception closes that one socket with 1011 and is logged; `finally` a
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 
 from fastapi import APIRouter, WebSocket
@@ -44,8 +45,6 @@ def classify(exc: ValidationError) -> tuple[ErrorCode, str]:
 
 def _ref(raw: str) -> str | None:
     # Cheap look at the type for error replies, without trusting the message.
-    import json
-
     try:
         value = json.loads(raw)
         return value.get("type") if isinstance(value, dict) else None

@@ -119,9 +119,6 @@ class Recorder:
             self._channels[topic] = self._channel(topic, f"sean_together.{model.__name__}",
                                                   model.model_json_schema())
 
-    def has_stream(self, name: str) -> bool:
-        return stream_topic(name) in self._channels
-
     def write_frame(self, name: str, *, seq: int, log_time: int, publish_time: int,
                     data: dict[str, Any]) -> None:
         add = self._writer.add_message

@@ -6,8 +6,8 @@ import pytest
 
 from protocol.engine import (
     Answer, BehaviourSet, EndSession, Engine, GoalReached, IllegalEvent, NextTask, Paused,
-    PauseSession, Phase, Presence, PromptClosed, Resumed, ResumeSession, SessionEnded, SkipPrompt,
-    StartSession, TaskEnded, TaskStarted, Tick,
+    PauseSession, Phase, Presence, PromptClosed, Resumed, ResumeSession, SkipPrompt,
+    StartSession, TaskStarted, Tick,
 )
 from protocol.study import default_study, default_study_text, parse_study
 

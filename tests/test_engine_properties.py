@@ -12,8 +12,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from protocol.engine import (
-    AbortSession, Answer, BehaviourSet, EndSession, Engine, GoalReached, IllegalEvent, NextTask,
-    Paused, PauseSession, Phase, Presence, PromptClosed, Resumed, ResumeSession, SessionEnded, SkipPrompt,
+    AbortSession, Answer, BehaviourSet, Engine, GoalReached, IllegalEvent, NextTask,
+    Paused, PauseSession, Phase, Presence, Resumed, ResumeSession, SessionEnded, SkipPrompt,
     StartSession, TaskEnded, TaskStarted, Tick,
 )
 from protocol.study import Study, default_study, seconds_to_ns
