@@ -1,0 +1,82 @@
+"""Active time: the running stretches of a session, and the map between wall and active time."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Segment:
+    """A stretch of running (unpaused) time: wall [wall0, wall0 + duration], active from active0."""
+
+    wall0: int
+    active0: int
+    duration: int
+    task_index: int
+
+
+class Timeline:
+    """Maps between wall time and session active time, from the engine's effects."""
+
+    def __init__(self, segments: list[Segment]):
+        self.segments = segments
+        self._wall0 = np.array([s.wall0 for s in segments], dtype=np.int64)
+        self._active0 = np.array([s.active0 for s in segments], dtype=np.int64)
+        self._dur = np.array([s.duration for s in segments], dtype=np.int64)
+
+    @classmethod
+    def from_effects(cls, effects: list[dict]) -> "Timeline":
+        """Running from task_started or resume until pause, task_ended or session_ended. The
+        duration is the engine's active time between the two, so a stretch the engine did not
+        count (the time between a crash and the last logged event) is left out."""
+        segments: list[Segment] = []
+        start: tuple[int, int, int] | None = None
+        task = -1
+        for effect in effects:
+            kind = effect.get("kind")
+            due, active = int(effect["due"]), int(effect["active"])
+            if kind == "task_started":
+                task = int(effect.get("task_index", task + 1))
+            if kind in ("task_started", "resume"):
+                if start is None:
+                    start = (due, active, task)
+            elif kind in ("pause", "task_ended", "session_ended"):
+                if start is not None:
+                    wall0, active0, t = start
+                    duration = max(0, min(active - active0, due - wall0))
+                    segments.append(Segment(wall0, active0, duration, t))
+                    start = None
+        if start is not None:  # still running when the recording stops
+            wall0, active0, t = start
+            segments.append(Segment(wall0, active0, 2**62 - wall0, t))
+        return cls(segments)
+
+    def to_active(self, wall: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(active time, segment index or -1 in paused time) of each wall time."""
+        wall = np.asarray(wall, dtype=np.int64)
+        if not self.segments:
+            return np.zeros_like(wall), np.full(wall.shape, -1, np.int64)
+        idx = np.searchsorted(self._wall0, wall, side="right") - 1
+        safe = np.clip(idx, 0, None)
+        ok = (idx >= 0) & (wall <= self._wall0[safe] + self._dur[safe])
+        active = self._active0[safe] + (wall - self._wall0[safe])
+        return np.where(ok, active, 0), np.where(ok, idx, -1)
+
+    def to_wall(self, active: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(wall time, segment index or -1) of each active time. An active time at a pause maps to
+        the moment the pause began (the end of the earlier segment)."""
+        active = np.asarray(active, dtype=np.int64)
+        if not self.segments:
+            return np.full(active.shape, -1, np.int64), np.full(active.shape, -1, np.int64)
+        idx = np.searchsorted(self._active0, active, side="left") - 1
+        safe = np.clip(idx, 0, None)
+        ok = (idx >= 0) & (active <= self._active0[safe] + self._dur[safe])
+        # At the very start of a segment with nothing running before it.
+        nxt = np.clip(idx + 1, 0, len(self.segments) - 1)
+        at_start = ~ok & (self._active0[nxt] == active)
+        idx = np.where(ok, idx, np.where(at_start, nxt, -1))
+        safe = np.clip(idx, 0, None)
+        wall = self._wall0[safe] + (active - self._active0[safe])
+        return np.where(idx >= 0, wall, -1), idx
