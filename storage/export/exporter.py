@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
 import sys
 from collections.abc import Callable, Iterator
@@ -16,15 +15,14 @@ from typing import Any
 import numpy as np
 
 from storage import occupancy as occ
-from storage.export.features import (AFFECTED, N_EYE, N_FACE, group_layout, parse_agents,
-                                     parse_face, parse_gaze, parse_goal, parse_pose)
+from storage.export.features import (AFFECTED, Window, group_layout, parse_agents, parse_face,
+                                     parse_gaze, parse_pose, window_features)
 from storage.export.manifest import Stats, build_manifest
 from storage.export.options import NS, ExportError, ExportOptions, Warn
 from storage.export.progress import Progress
 from storage.export.recording import (EFFECTS_TOPIC, KINDS, STATE_KINDS, WINDOW_KINDS,
                                       Recording)
-from storage.export.resample import (Brackets, StateStream, Stream, decode_json, lerp,
-                                     lerp_angle, wrap)
+from storage.export.resample import StateStream, Stream, decode_json
 from storage.export.timeline import Timeline
 from storage.export.writer import DatasetWriter
 
@@ -62,6 +60,7 @@ class Source:
     status: str = "pending"
     sha256: str | None = None
     size: int | None = None
+
 
 class Exporter:
     """Reads a data folder and yields samples; collects warnings and the source recordings."""
@@ -342,104 +341,11 @@ class Exporter:
             if br[k].ok.any():
                 with_data[k] += 1
 
-        arrays: dict[str, np.ndarray] = {"step_wall_ns": wall.astype(np.int64)}
-        # The robot: every robot-frame feature needs its pose at the step.
-        robot = np.full((T, 3), np.nan)
-        r_ok = br["robot_pose"].ok
-        if r_ok.any():
-            v = streams["robot_pose"].values(3)
-            robot[:, :2] = lerp(v[:, :2], br["robot_pose"])
-            robot[:, 2] = lerp_angle(v[:, 2], br["robot_pose"])
-        robot[~r_ok] = np.nan
-        arrays["robot_pose"] = robot.astype(np.float32)
-        arrays["robot_pose_mask"] = r_ok.copy()
-        cos_r, sin_r = np.cos(robot[:, 2]), np.sin(robot[:, 2])
-
-        def to_robot(x, y):
-            dx, dy = x - robot[:, 0], y - robot[:, 1]
-            return cos_r * dx + sin_r * dy, -sin_r * dx + cos_r * dy
-
-        # Participant.
-        part = np.full((T, 4), np.nan)
-        p_ok = br["participant_pose"].ok & r_ok
-        if p_ok.any():
-            v = streams["participant_pose"].values(3)
-            xy = lerp(v[:, :2], br["participant_pose"])
-            yaw = lerp_angle(v[:, 2], br["participant_pose"])
-            rx, ry = to_robot(xy[:, 0], xy[:, 1])
-            rel = yaw - robot[:, 2]
-            part = np.stack([rx, ry, np.cos(rel), np.sin(rel)], axis=1)
-            part[~p_ok] = np.nan
-        arrays["participant_pose"] = part.astype(np.float32)
-        arrays["participant_pose_mask"] = p_ok
-
-        # Gaze: yaw and pitch in the map frame; valid is discrete (the latest sample's flag).
-        gaze = np.full((T, 3), np.nan)
-        g_br = br["gaze"]
-        g_ok = g_br.ok & r_ok
-        if g_ok.any():
-            v = streams["gaze"].values(3)
-            yaw = lerp_angle(v[:, 0], g_br) - robot[:, 2]
-            pitch = lerp(v[:, 1], g_br)
-            valid_src = np.where(g_br.prev >= 0, g_br.prev, g_br.a)
-            g_ok &= v[valid_src, 2] > 0.5
-            gaze = np.stack([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw),
-                             np.sin(pitch)], axis=1)
-            gaze[~g_ok] = np.nan
-        arrays["gaze_direction"] = gaze.astype(np.float32)
-        arrays["gaze_direction_mask"] = g_ok
-
-        # Face: 73 values, linear; eye_valid / lip_valid discrete.
-        face = np.full((T, N_FACE), np.nan)
-        f_mask = np.zeros((T, N_FACE), bool)
-        f_br = br["face"]
-        if f_br.ok.any():
-            v = streams["face"].values(N_FACE + 2)
-            face = lerp(v[:, :N_FACE], f_br)
-            flag_src = np.where(f_br.prev >= 0, f_br.prev, f_br.a)
-            eye = f_br.ok & (v[flag_src, N_FACE] > 0.5)
-            lip = f_br.ok & (v[flag_src, N_FACE + 1] > 0.5)
-            f_mask[:, :N_EYE] = eye[:, None]
-            f_mask[:, N_EYE:] = lip[:, None]
-            face[~f_mask] = np.nan
-        arrays["facial"] = face.astype(np.float32)
-        arrays["facial_mask"] = f_mask
-
-        # Other pedestrians.
-        arrays.update(self._agents(streams["pedestrians"], br["pedestrians"], robot, r_ok))
-
-        # Goal and occupancy: state, the latest message at or before the step.
-        goal = np.full((T, 2), np.nan)
-        goal_ok = np.zeros(T, bool)
-        if state["goal"] is not None:
-            values, ok = state["goal"].at(wall, step_ok & r_ok, parse_goal, 2)
-            gx, gy = to_robot(values[:, 0], values[:, 1])
-            goal_ok = ok
-            goal = np.stack([gx, gy], axis=1)
-            goal[~goal_ok] = np.nan
-            if goal_ok.any():
-                with_data["goal"] += 1
-        arrays["goal"] = goal.astype(np.float32)
-        arrays["goal_mask"] = goal_ok
-
-        px = opt.occupancy_px
-        grid_img = np.full((T, px, px), occ.UNKNOWN, np.int8)
-        o_ok = np.zeros(T, bool)
-        if state["occupancy"] is not None:
-            grids, o_ok = state["occupancy"].grids_at(wall, step_ok & r_ok)
-            for g in sorted(set(i for i in grids.tolist() if i >= 0)):
-                rows = np.flatnonzero(grids == g)
-                grid_img[rows] = occ.crop(state["occupancy"].grid(g), robot[rows],
-                                          size_m=opt.occupancy_size_m, px=px)
-            if o_ok.any():
-                with_data["occupancy"] += 1
-        arrays["occupancy"] = grid_img
-        arrays["occupancy_mask"] = o_ok
-        if self.encoder is not None:
-            emb = np.full((T, occ.EMBEDDING_DIM), np.nan, np.float32)
-            if o_ok.any():
-                emb[o_ok] = self.encoder.embed(grid_img[o_ok])
-            arrays["map_resnet18"] = emb
+        window = Window(T, wall, step_ok, streams, br, state)
+        arrays = window_features(window, opt, self.encoder)
+        for kind in STATE_KINDS:
+            if arrays[f"{kind}_mask"].any():
+                with_data[kind] += 1
 
         ratings = info.ratings.get(prompt.prompt_id, {}) if prompt.outcome == "answered" else {}
         low = {q.id: q.is_low(ratings[q.id]) for q in study.questions if q.id in ratings}
@@ -463,65 +369,6 @@ class Exporter:
         }
         return Sample(meta, ratings, low, arrays)
 
-    def _agents(self, stream: Stream, br: Brackets, robot: np.ndarray,
-                r_ok: np.ndarray) -> dict[str, np.ndarray]:
-        """Other pedestrians at each step in the robot frame: within the radius (and field of
-        view), nearest first (ties by id), padded or cut to max_people."""
-        opt = self.options
-        T, K = opt.steps, opt.max_people
-        poses = np.full((T, K, 4), np.nan)
-        mask = np.zeros((T, K), bool)
-        count = np.full(T, -1, np.int16)
-        rows, names = [], []  # per agent of each step: (step, x, y, yaw) in the map frame
-        for k in np.flatnonzero(br.ok & r_ok).tolist():
-            ids_a, pa = stream.decoded[int(br.a[k])]
-            pos = pa
-            w = float(br.w[k])
-            if w > 0 and br.b[k] != br.a[k] and len(ids_a):
-                ids_b, pb = stream.decoded[int(br.b[k])]
-                where_b = {pid: i for i, pid in enumerate(ids_b)}
-                j = np.array([where_b.get(pid, -1) for pid in ids_a])
-                both = j >= 0
-                if both.any():
-                    pos = pa.copy()
-                    other = pb[j[both]]
-                    pos[both, :2] = pa[both, :2] * (1 - w) + other[:, :2] * w
-                    pos[both, 2] = wrap(pa[both, 2] + w * wrap(other[:, 2] - pa[both, 2]))
-            count[k] = 0
-            if len(ids_a):
-                rows.append(np.column_stack([np.full(len(ids_a), k), pos]))
-                names.extend(ids_a)
-        if not rows:
-            return {"nearby_agents_pose": poses.astype(np.float32), "nearby_agents_mask": mask,
-                    "nearby_agents_count": count}
-        table = np.concatenate(rows)
-        step = table[:, 0].astype(np.int64)
-        rx, ry, ryaw = robot[step, 0], robot[step, 1], robot[step, 2]
-        c, s = np.cos(ryaw), np.sin(ryaw)
-        dx, dy = table[:, 1] - rx, table[:, 2] - ry
-        x, y = c * dx + s * dy, -s * dx + c * dy
-        dist = np.hypot(x, y)
-        keep = dist <= opt.radius_m
-        if opt.fov_deg is not None:
-            rear_deg = opt.rear_fov_deg if opt.rear_fov_deg is not None else opt.fov_deg
-            bearing = np.abs(np.arctan2(y, x))
-            keep &= ((bearing <= math.radians(opt.fov_deg) / 2)
-                     | (bearing >= math.pi - math.radians(rear_deg) / 2))
-        idx = np.flatnonzero(keep)
-        id_rank = np.unique(np.array(names, dtype=object)[idx].astype(str), return_inverse=True)[1]
-        order = idx[np.lexsort((id_rank, dist[idx], step[idx]))]
-        steps_kept = step[order]
-        per_step = np.bincount(steps_kept, minlength=T)
-        count[per_step > 0] = per_step[per_step > 0]
-        first = np.concatenate([[0], np.cumsum(per_step)[:-1]])
-        slot = np.arange(len(order)) - first[steps_kept]
-        take = slot < K
-        o, st, sl = order[take], steps_kept[take], slot[take]
-        rel = table[o, 3] - ryaw[o]
-        poses[st, sl] = np.column_stack([x[o], y[o], np.cos(rel), np.sin(rel)])
-        mask[st, sl] = True
-        return {"nearby_agents_pose": poses.astype(np.float32), "nearby_agents_mask": mask,
-                "nearby_agents_count": count}
 
 def sha256_of(path: Path) -> tuple[int | None, str | None]:
     try:

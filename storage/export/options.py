@@ -10,6 +10,7 @@ FORMAT_VERSION = "1"
 NS = 1_000_000_000
 Warn = Callable[[str], None]
 
+
 class ExportError(Exception):
     """The export as a whole cannot go on (no database, an unknown session, an existing output)."""
 

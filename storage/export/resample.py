@@ -69,6 +69,7 @@ def lerp_angle(values: np.ndarray, br: Brackets) -> np.ndarray:
     a = values[br.a]
     return wrap(a + br.w * wrap(values[br.b] - a))
 
+
 decode_json = json.JSONDecoder().decode
 
 
@@ -123,6 +124,7 @@ class Stream:
         for i, v in self.decoded.items():
             out[i] = v
         return out
+
 
 class StateStream:
     """A sparse stream whose latest message holds until the next one (goal, occupancy)."""
