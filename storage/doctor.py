@@ -62,7 +62,8 @@ def diagnose(path: Path) -> dict:
         elif channel.topic == "/protocol/effects":
             effect = json.loads(message.data)
             if effect["kind"] == "pause":
-                open_pause = {"start": effect["due"], "prompt": (effect.get("prompt") or {}).get("id")}
+                prompt = (effect.get("prompt") or {}).get("id")
+                open_pause = {"start": effect["due"], "prompt": prompt}
             elif effect["kind"] in ("resume", "task_ended", "session_ended") and open_pause:
                 pauses.append({**open_pause, "end": effect["due"],
                                "seconds": (effect["due"] - open_pause["start"]) / NS})

@@ -1,25 +1,21 @@
 """Reading damaged recordings, and making them whole again.
 
 A recording cut short (the server was killed) has every flushed chunk but no summary or footer.
-`scan` reads records in file order until the damage; `recover` writes what it read into a new,
-complete MCAP file (indexes and summary rebuilt by the writer) and keeps the damaged original
-beside it as `<name>.damaged`.
+`scan` reads records in file order as far as they go (storage.mcapfile, the export's reader
+too); `recover` writes what it read into a new, complete MCAP file (indexes and summary rebuilt
+by the writer) and keeps the damaged original beside it as `<name>.damaged`.
 """
 
 from __future__ import annotations
 
 import os
-import struct
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
-from mcap.exceptions import McapError
-from mcap.records import Channel, Footer, Header, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-MAGIC = b"\x89MCAP0\r\n"
+from storage.mcapfile import MAGIC, Channel, Message, Scan, read_records
 
 
 def is_complete(path: Path) -> bool:
@@ -34,49 +30,11 @@ def is_complete(path: Path) -> bool:
         return False
 
 
-@dataclass
-class Scan:
-    """What a linear read of a recording found."""
-
-    complete: bool = False
-    damage: str | None = None  # why the read stopped early
-    profile: str = ""
-    library: str = ""
-    schemas: dict[int, Schema] = field(default_factory=dict)
-    channels: dict[int, Channel] = field(default_factory=dict)
-    metadata: list[Metadata] = field(default_factory=list)
-    messages: int = 0
-
-
 def scan(path: Path) -> tuple[Scan, Iterator[tuple[Channel, Message]]]:
-    """Read a recording record by record, good or damaged. Returns the scan (filled in as the
-    iterator advances) and an iterator over (channel, message) in file order."""
-    result = Scan()
-
-    def messages() -> Iterator[tuple[Channel, Message]]:
-        with open(path, "rb") as handle:
-            reader = StreamReader(handle, validate_crcs=True)
-            try:
-                for record in reader.records:
-                    if isinstance(record, Message):
-                        result.messages += 1
-                        yield result.channels[record.channel_id], record
-                    elif isinstance(record, Channel):
-                        result.channels[record.id] = record
-                    elif isinstance(record, Schema):
-                        result.schemas[record.id] = record
-                    elif isinstance(record, Metadata):
-                        result.metadata.append(record)
-                    elif isinstance(record, Header):
-                        result.profile, result.library = record.profile, record.library
-                    elif isinstance(record, Footer):
-                        result.complete = True
-            except (McapError, ValueError, KeyError, EOFError, OSError, struct.error) as exc:
-                result.damage = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
-        if not result.complete and result.damage is None:
-            result.damage = "the file ends without a footer"
-
-    return result, messages()
+    """Read a recording record by record, good or damaged (storage.mcapfile.read_records): the
+    scan, filled in as the iterator advances, and (channel, message) in file order. A damaged
+    chunk costs its own messages; the read goes on after it."""
+    return read_records(path)
 
 
 @dataclass(frozen=True)

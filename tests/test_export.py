@@ -594,9 +594,17 @@ def test_a_truncated_recording_is_read_as_far_as_it_goes_and_a_garbage_one_is_sk
     assert [s["session_id"] for s in report.skipped_sessions] == [second.id]
     mine = ds.meta["session_id"] == first.id
     assert mine.sum() == len(answered)
-    valid = ds.features["robot_pose_mask"][mine].mean(axis=1)
-    # The windows in the part that is left have their data; those after the cut have none.
-    assert valid[0] > 0.9 and valid[-1] == 0.0
+    # The windows in the part that is left are as an export of the whole file gives them (on a
+    # busy machine the simulated world may have fallen behind, so compare, not threshold);
+    # those after the cut have no data.
+    whole, _, _ = export(sim_data, tmp_path / "whole")
+    first_whole = np.flatnonzero(whole.meta["session_id"] == first.id)[0]
+    first_cut = np.flatnonzero(mine)[0]
+    for name, array in whole.features.items():
+        np.testing.assert_array_equal(ds.features[name][first_cut], array[first_whole],
+                                      err_msg=name)
+    assert ds.features["robot_pose_mask"][first_cut].any()
+    assert not ds.features["robot_pose_mask"][np.flatnonzero(mine)[-1]].any()
     statuses = {s["session_id"]: s["status"] for s in ds.manifest["sources"]}
     assert statuses[first.id] == "read without index (no summary)"
     assert statuses[second.id].startswith("unreadable")
