@@ -608,3 +608,40 @@ def test_a_truncated_recording_is_read_as_far_as_it_goes_and_a_garbage_one_is_sk
     statuses = {s["session_id"]: s["status"] for s in ds.manifest["sources"]}
     assert statuses[first.id] == "read without index (no summary)"
     assert statuses[second.id].startswith("unreadable")
+
+
+def test_a_step_at_a_pause_boundary_holds_the_values_of_its_own_wall_time(tmp_path):
+    # The real world goes on during a pause: the robot's x is the wall time in seconds, so any
+    # step whose values came from the other side of a pause is off by the pause's length.
+    pauses = [Pause(15.0, 5.0), Pause(20.0, 2.0), Pause(25.0, 4.0), Pause(30.0, 2.0)]
+
+    def robot(t):
+        # No robot frame in the 0.1 s before the pause at 15 (tracking lost), none in the 0.45 s
+        # after the resume at 25: the nearest frame of those steps is across the pause.
+        if 14.9 < t <= 15.0 or 25.0 < t < 25.45:
+            return None
+        return {"x": (_wall(t, pauses) - W0) / NS, "y": 0.0, "yaw": 0.0}
+
+    def participant(t):
+        return {"x": (_wall(t, pauses) - W0) / NS - 1.5, "y": 0.0, "yaw": 0.0}
+
+    build_session(tmp_path / "data", pauses=pauses, end_s=31.0,
+                  streams={"robot_pose": robot, "participant_pose": participant})
+    ds, _, _ = export(tmp_path / "data", tmp_path / "out")
+    f = ds.features
+    ok = f["robot_pose_mask"]
+    wall_s = (f["step_wall_ns"] - W0) / NS
+    assert ok[1].sum() == 40 and ok[3].sum() == 39
+    # Every step's robot is where the robot was at the step's wall time (within the 0.1 s to
+    # its nearest frame), and the participant's offset holds.
+    np.testing.assert_allclose(f["robot_pose"][ok][:, 0], wall_s[ok], atol=0.1 + 1e-4)
+    np.testing.assert_allclose(f["participant_pose"][ok][:, 0], -1.5, atol=0.1 + 1e-4)
+    # p0002's step at active 15.0 is the moment the pause began, with the values of then.
+    k = int(np.flatnonzero(np.isclose(steps_before(20.0), 15.0))[0])
+    assert f["step_wall_ns"][1, k] == _wall(15.0, pauses)
+    assert f["robot_pose"][1, k, 0] == pytest.approx(14.9, abs=1e-4)
+    # p0004's step at active 25.2 has no frame of its own stretch within the tolerance: masked,
+    # not filled with the robot of 4 s earlier.
+    k = int(np.flatnonzero(np.isclose(steps_before(30.0), 25.2))[0])
+    assert not ok[3, k] and np.isnan(f["robot_pose"][3, k]).all()
+    assert f["step_wall_ns"][3, k] == _wall(25.2, pauses)

@@ -15,15 +15,14 @@ from typing import Any
 import numpy as np
 
 from storage import occupancy as occ
-from storage.export.features import (AFFECTED, Window, group_layout, parse_agents, parse_face,
-                                     parse_gaze, parse_pose, window_features)
+from storage.export.features import AFFECTED, PARSERS, Window, group_layout, window_features
 from storage.export.manifest import Stats, build_manifest
 from storage.export.options import NS, ExportError, ExportOptions, Warn
 from storage.export.progress import Progress
 from storage.export.recording import (EFFECTS_TOPIC, KINDS, STATE_KINDS, WINDOW_KINDS,
                                       Recording)
 from storage.export.resample import StateStream, Stream, decode_json
-from storage.export.timeline import Timeline
+from storage.export.timeline import Timeline, window_steps
 from storage.export.writer import DatasetWriter
 
 
@@ -319,29 +318,19 @@ class Exporter:
                 timeline: Timeline, state: dict, started: int, damaged: dict,
                 with_data: dict) -> Sample:
         opt = self.options
-        T, tol = opt.steps, opt.tolerance_ns
-        end = int(prompt.active_ns)
-        steps = end - opt.step_ns * np.arange(T - 1, -1, -1, dtype=np.int64)
-        step_ok = steps >= 0
-        wall, step_seg = timeline.to_wall(np.where(step_ok, steps, 0))
-        step_ok &= step_seg >= 0
-        wall = np.where(step_ok, wall, -1)
-        first = steps[0] - tol
-        lo_wall, _ = timeline.to_wall(np.array([max(first, 0)]))
-        lo_wall = int(lo_wall[0]) if lo_wall[0] >= 0 else timeline.segments[0].wall0
-        hi_wall = int(prompt.due_ns)
-        messages = recording.window(WINDOW_KINDS, lo_wall, hi_wall, info.time_scale)
-        parsers = {"robot_pose": parse_pose, "participant_pose": parse_pose,
-                   "pedestrians": parse_agents, "gaze": parse_gaze, "face": parse_face}
-        streams = {k: Stream(k, messages[k], timeline, first, end, parsers[k])
+        steps = window_steps(timeline, int(prompt.active_ns), int(prompt.due_ns),
+                             count=opt.steps, step_ns=opt.step_ns, tolerance_ns=opt.tolerance_ns)
+        messages = recording.window(WINDOW_KINDS, steps.lo_wall, steps.hi_wall, info.time_scale)
+        streams = {k: Stream(k, messages[k], timeline, steps.first, steps.end, PARSERS[k])
                    for k in WINDOW_KINDS}
-        br = {k: s.resolve(steps, step_ok, tol) for k, s in streams.items()}
+        br = {k: s.resolve(steps.active, steps.seg, opt.tolerance_ns)
+              for k, s in streams.items()}
         for k, s in streams.items():
             damaged[k] += s.damaged
             if br[k].ok.any():
                 with_data[k] += 1
 
-        window = Window(T, wall, step_ok, streams, br, state)
+        window = Window(opt.steps, steps.wall, steps.ok, streams, br, state)
         arrays = window_features(window, opt, self.encoder)
         for kind in STATE_KINDS:
             if arrays[f"{kind}_mask"].any():

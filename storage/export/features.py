@@ -128,6 +128,11 @@ def parse_goal(d) -> tuple:
     return finite((float(d["x"]), float(d["y"])))
 
 
+# The continuous streams of a window, each with its message parser.
+PARSERS = {"robot_pose": parse_pose, "participant_pose": parse_pose, "pedestrians": parse_agents,
+           "gaze": parse_gaze, "face": parse_face}
+
+
 AFFECTED = {
     "robot_pose": "every robot-frame feature (spatial, goal, occupancy, gaze)",
     "participant_pose": "participant_pose",

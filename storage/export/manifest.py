@@ -75,9 +75,10 @@ def build_manifest(exporter: Exporter, layout: dict, stats: Stats, count: int) -
                     "window is 8 s of unpaused time and may reach back across an earlier pause",
         },
         "resampling": {
-            "continuous": "linear between the samples around the step, both within tolerance "
-                          "and in the same running stretch (never across a pause or a task "
-                          "change); else the nearer sample within tolerance; else masked",
+            "continuous": "linear between the samples around the step, both within tolerance; "
+                          "else the nearer sample within tolerance; else masked; only samples "
+                          "of the step's own running stretch (never across a pause or a task "
+                          "change), so step_wall_ns is the time of the values",
             "angles": "yaw interpolated along the shorter arc",
             "discrete": "the latest sample at or before the step, within tolerance (eye_valid, "
                         "lip_valid, gaze valid)",

@@ -35,21 +35,31 @@ class Brackets:
         return sorted(set(used.tolist()))
 
 
-def brackets(t: np.ndarray, seg: np.ndarray, steps: np.ndarray, step_ok: np.ndarray,
+def brackets(t: np.ndarray, seg: np.ndarray, steps: np.ndarray, step_seg: np.ndarray,
              tol: int) -> Brackets:
-    """Linear interpolation between the samples around each step when both are within `tol`
-    and in the same running segment (never across a pause or a task change); otherwise the
-    nearer one within `tol`; otherwise the step has no data."""
+    """Linear interpolation between the samples around each step when both are within `tol`;
+    otherwise the nearer one within `tol`; otherwise the step has no data.
+
+    A step only takes samples of its own running segment (`step_seg`, -1 for a step without
+    running time): never across a pause or a task change, so that a step's wall time is the time
+    of the values it holds even where the world went on during the pause (the real world does).
+    A step exactly at a pause boundary belongs to the segment that ends there."""
     n, count = len(t), len(steps)
     if n == 0:
         z = np.zeros(count, np.int64)
         return Brackets(z, z, np.zeros(count), np.zeros(count, bool), np.full(count, -1))
-    left = np.searchsorted(t, steps, side="right") - 1
-    right = left + 1
+    step_ok = step_seg >= 0
+    # Samples are in time order, so segment by segment: the step's own are [seg_lo, seg_hi).
+    # (Two segments meet at one active time, a pause's start and its resume: clamp to the
+    # step's own instead of taking the sample at that time from the other.)
+    seg_lo = np.searchsorted(seg, step_seg, side="left")
+    seg_hi = np.searchsorted(seg, step_seg, side="right")
+    left = np.minimum(np.searchsorted(t, steps, side="right") - 1, seg_hi - 1)
+    right = np.maximum(left + 1, seg_lo)
     lc, rc = np.clip(left, 0, n - 1), np.clip(right, 0, n - 1)
-    left_ok = (left >= 0) & (steps - t[lc] <= tol) & step_ok
-    right_ok = (right < n) & (t[rc] - steps <= tol) & step_ok
-    both = left_ok & right_ok & (seg[lc] == seg[rc])
+    left_ok = (left >= seg_lo) & (steps - t[lc] <= tol) & step_ok
+    right_ok = (right < seg_hi) & (t[rc] - steps <= tol) & step_ok
+    both = left_ok & right_ok
     span = np.where(both, t[rc] - t[lc], 1)
     w = np.where(both, (steps - t[lc]) / np.maximum(span, 1), 0.0)
     nearer_right = right_ok & (~left_ok | ((t[rc] - steps) < (steps - t[lc])))
@@ -95,11 +105,11 @@ class Stream:
         self.decoded: dict[int, Any] = {}
         self.damaged = 0
 
-    def resolve(self, steps: np.ndarray, step_ok: np.ndarray, tol: int) -> Brackets:
+    def resolve(self, steps: np.ndarray, step_seg: np.ndarray, tol: int) -> Brackets:
         """Brackets over the samples that decode; a damaged sample is dropped and the steps
         around it are bracketed again."""
         while True:
-            br = brackets(self.t, self.seg, steps, step_ok, tol)
+            br = brackets(self.t, self.seg, steps, step_seg, tol)
             bad = []
             for i in br.needed():
                 if i in self.decoded:

@@ -80,3 +80,35 @@ class Timeline:
         safe = np.clip(idx, 0, None)
         wall = self._wall0[safe] + (active - self._active0[safe])
         return np.where(idx >= 0, wall, -1), idx
+
+
+@dataclass(frozen=True)
+class Steps:
+    """A window's steps: their active time, running segment (-1: none) and wall time (-1: none),
+    and the range of active and wall time its samples may come from."""
+
+    active: np.ndarray
+    seg: np.ndarray
+    wall: np.ndarray
+    first: int  # active: the first step minus the tolerance
+    end: int  # active: the last step, the moment the prompt opened
+    lo_wall: int
+    hi_wall: int
+
+    @property
+    def ok(self) -> np.ndarray:
+        return self.seg >= 0
+
+
+def window_steps(timeline: Timeline, end: int, end_wall: int, *, count: int, step_ns: int,
+                 tolerance_ns: int) -> Steps:
+    """The `count` steps `step_ns` apart that end at active time `end` (wall `end_wall`). A step
+    at a pause boundary is in the segment that ends there, at the moment the pause began."""
+    active = end - step_ns * np.arange(count - 1, -1, -1, dtype=np.int64)
+    wall, seg = timeline.to_wall(np.where(active >= 0, active, 0))
+    seg = np.where(active >= 0, seg, -1)
+    wall = np.where(seg >= 0, wall, -1)
+    first = int(active[0]) - tolerance_ns
+    lo_wall, _ = timeline.to_wall(np.array([max(first, 0)]))
+    lo = int(lo_wall[0]) if lo_wall[0] >= 0 else timeline.segments[0].wall0
+    return Steps(active, seg, wall, first, end, lo, end_wall)
