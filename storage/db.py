@@ -113,7 +113,8 @@ class EventRow(SQLModel, table=True):
 # ---------------------------------------------------------------------------------- the database
 
 
-def make_engine(url: str) -> Engine:
+def make_engine(url: str, *, create: bool = True) -> Engine:
+    """An engine for `url`; `create` makes the tables that are missing (readers pass False)."""
     if url.startswith("sqlite"):
         engine = create_engine(url, connect_args={"check_same_thread": False})
 
@@ -128,17 +129,25 @@ def make_engine(url: str) -> Engine:
             cursor.close()
     else:
         engine = create_engine(url, pool_pre_ping=True)
-    SQLModel.metadata.create_all(engine)
+    if create:
+        SQLModel.metadata.create_all(engine)
     return engine
 
 
 class Database:
-    def __init__(self, url: str):
+    def __init__(self, url: str, *, create: bool = True):
         self.url = url
-        self.engine = make_engine(url)
+        self.engine = make_engine(url, create=create)
 
     def close(self) -> None:
         self.engine.dispose()
+
+    def has_tables(self) -> bool:
+        """Whether the database holds our tables (a reader that did not create them asks)."""
+        from sqlalchemy import inspect
+
+        names = set(inspect(self.engine).get_table_names())
+        return {"session", "prompt", "answer", "event"} <= names
 
     @contextmanager
     def session(self) -> Iterator[Session]:

@@ -7,6 +7,7 @@ import statistics
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from storage.layout import part_of
 from storage.recovery import scan
 
 NS = 1_000_000_000
@@ -87,9 +88,12 @@ def diagnose(path: Path) -> dict:
                            "drift_ppm_last": reports[-1].get("drift_ppm", 0.0)}
     metadata = {m.name: dict(m.metadata) for m in info.metadata}
     session = metadata.get("session", {})
+    # The file's name says whose recording it is, and which part, if its metadata is lost.
+    named, part = part_of(path) or (None, None)
     return {
         "path": str(path), "complete": info.complete, "damage": info.damage,
-        "session_id": session.get("session_id"), "mode": session.get("mode"),
+        "problems": info.problems, "session_id": session.get("session_id") or named,
+        "part": part, "mode": session.get("mode"),
         "time_scale": session.get("time_scale"), "messages": info.messages,
         "start": min(times) if times else None, "end": max(times) if times else None,
         "streams": streams, "clock_offsets": offsets, "pauses": pauses,
@@ -99,8 +103,11 @@ def diagnose(path: Path) -> dict:
 def format_report(report: dict) -> str:
     lines = [f"{report['path']}: {'complete' if report['complete'] else 'DAMAGED'}"
              + (f" ({report['damage']})" if report["damage"] else "")]
+    for problem in report["problems"][1:]:  # the first one is the damage, above
+        lines.append(f"also: {problem}")
     if report["session_id"]:
-        lines.append(f"session {report['session_id']} ({report['mode']}, clock x"
+        part = f", part {report['part']}" if report["part"] else ""
+        lines.append(f"session {report['session_id']}{part} ({report['mode']}, clock x"
                      f"{report['time_scale']}), {report['messages']} messages")
     if report["start"] is not None:
         lines.append(f"time range: {(report['end'] - report['start']) / NS:.3f} s "

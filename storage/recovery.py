@@ -15,6 +15,7 @@ from pathlib import Path
 
 from mcap.writer import CompressionType, Writer
 
+from storage.layout import DataLayout
 from storage.mcapfile import MAGIC, Channel, Message, Scan, read_records
 
 
@@ -90,7 +91,9 @@ def recover(path: Path) -> Recovered:
                      channels=len(channel_ids), damage=info.damage or "")
 
 
-def recover_directory(directory: Path) -> list[Recovered]:
-    """Make every unfinished recording in `directory` readable again."""
-    return [recover(path) for path in sorted(Path(directory).glob("*.mcap"))
-            if not is_complete(path)]
+def recover_directory(where: DataLayout | Path) -> list[Recovered]:
+    """Make every unfinished recording readable again: those of a data folder (its layout), or
+    those in a directory of recordings."""
+    paths = (where.recordings() if isinstance(where, DataLayout)
+             else sorted(Path(where).glob("*.mcap")))
+    return [recover(path) for path in paths if not is_complete(path)]
