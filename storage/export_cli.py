@@ -3,8 +3,18 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
+
+# The server's setting for its database (server/settings.py: SEAN_TOGETHER_ + database_url).
+DATABASE_URL_VARIABLE = "SEAN_TOGETHER_DATABASE_URL"
+
+
+def database_url(args: argparse.Namespace) -> str | None:
+    """--database-url, else the server's own setting: the command line is the layer that reads
+    the server's environment; storage/ is given the URL."""
+    return args.database_url or os.environ.get(DATABASE_URL_VARIABLE) or None
 
 
 def cmd_export(args: argparse.Namespace) -> int:
@@ -18,7 +28,8 @@ def cmd_export(args: argparse.Namespace) -> int:
             rear_fov_deg=args.rear_fov_deg, occupancy_px=args.occupancy_px,
             all_prompts=args.all_prompts, resnet_weights=args.resnet_weights)
         report = export_dataset(args.data_dir, args.out, options, sessions=args.session or None,
-                                progress=not args.quiet, force=args.force)
+                                progress=not args.quiet, force=args.force,
+                                database_url=database_url(args))
     except (ExportError, ResNetUnavailable, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -43,6 +54,10 @@ def add_parsers(subparsers) -> None:
         "prompt; docs/dataset.md)")
     export.add_argument("--data-dir", type=Path, required=True,
                         help="the server's data folder (sean-together.db and recordings/)")
+    export.add_argument("--database-url", default=None, metavar="URL",
+                        help="the database the server wrote, as `serve` takes it (default: "
+                        f"${DATABASE_URL_VARIABLE} if set, else DATA_DIR/sean-together.db); e.g. "
+                        "postgresql+psycopg://user@host/db")
     export.add_argument("--out", type=Path, required=True, help="the dataset folder to write")
     export.add_argument("--session", action="append", metavar="ID",
                         help="export only this session (repeat for several); default: all")

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import sys
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -13,8 +12,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from sqlalchemy.exc import SQLAlchemyError
 
 from storage import occupancy as occ
+from storage.db import Database
 from storage.export.features import AFFECTED, PARSERS, Window, group_layout, window_features
 from storage.export.manifest import Stats, build_manifest
 from storage.export.options import NS, ExportError, ExportOptions, Warn
@@ -22,8 +23,9 @@ from storage.export.progress import Progress
 from storage.export.recording import (EFFECTS_TOPIC, KINDS, STATE_KINDS, WINDOW_KINDS,
                                       Recording)
 from storage.export.resample import StateStream, Stream, decode_json
-from storage.export.timeline import Timeline, window_steps
+from storage.export.timeline import Steps, Timeline, window_steps
 from storage.export.writer import DatasetWriter
+from storage.layout import DatabaseNotFound, DataLayout
 
 
 @dataclass
@@ -67,10 +69,11 @@ class Exporter:
     def __init__(self, data_dir: Path, options: ExportOptions = ExportOptions(), *,
                  sessions: list[str] | None = None, warn: Warn | None = None,
                  database_url: str | None = None):
-        self.data_dir = Path(data_dir)
-        # The server's database: SEAN_TOGETHER_DATABASE_URL (PostgreSQL) or the data folder's
-        # SQLite file, as `sean-together serve` chooses it.
-        self.database_url = database_url or os.environ.get("SEAN_TOGETHER_DATABASE_URL")
+        """`database_url`: the database the server wrote (its SEAN_TOGETHER_DATABASE_URL, e.g.
+        PostgreSQL); None for the data folder's SQLite file. The export only reads it: a
+        database that is not there is an ExportError, never created."""
+        self.layout = DataLayout(Path(data_dir), database_url)
+        self.data_dir = self.layout.data_dir
         self.options = options
         self.warnings: list[str] = []
         self._warn_out = warn if warn is not None else (lambda m: print(f"warning: {m}",
@@ -91,16 +94,17 @@ class Exporter:
 
     # -- the database ----------------------------------------------------------------------
 
-    def _load_sessions(self, wanted: list[str] | None) -> list[SessionInfo]:
-        from storage.db import Database
+    def _database(self) -> Database:
+        try:
+            return self.layout.open_database(create=False)
+        except DatabaseNotFound as exc:
+            raise ExportError(str(exc)) from None
+        except SQLAlchemyError as exc:  # a server that is down, a wrong password, ...
+            raise ExportError(f"cannot read the database {self.layout.describe_database()}: "
+                              f"{type(exc).__name__}: {str(exc).splitlines()[0]}") from None
 
-        if self.database_url:
-            db = Database(self.database_url)
-        else:
-            db_path = self.data_dir / "sean-together.db"
-            if not db_path.exists():
-                raise ExportError(f"no database at {db_path}")
-            db = Database(f"sqlite:///{db_path}")
+    def _load_sessions(self, wanted: list[str] | None) -> list[SessionInfo]:
+        db = self._database()
         try:
             rows = db.list_sessions()
             by_id = {r.id: r for r in rows}
@@ -148,18 +152,9 @@ class Exporter:
         return sum(len(info.prompts) for info in self.session_infos)
 
     def recording_paths(self, info: SessionInfo) -> list[Path]:
-        """`<id>.mcap`, then the parts after restarts, `<id>.1.mcap`, `<id>.2.mcap`, ..."""
-        directory = self.data_dir / "recordings"
-        paths = []
-        first = directory / f"{info.id}.mcap"
-        if first.exists():
-            paths.append(first)
-        numbered = []
-        for path in directory.glob(f"{info.id}.*.mcap"):
-            middle = path.name[len(info.id) + 1:-len(".mcap")]
-            if middle.isdigit():
-                numbered.append((int(middle), path))
-        paths += [p for _, p in sorted(numbered)]
+        """`<id>.mcap`, then the parts after restarts, `<id>.1.mcap`, `<id>.2.mcap`, ...; or the
+        session's recording column, when the data folder has none (a folder moved since)."""
+        paths = self.layout.recording_parts(info.id)
         if not paths and info.recording_column and Path(info.recording_column).exists():
             paths.append(Path(info.recording_column))
         return paths
@@ -179,7 +174,7 @@ class Exporter:
         if not info.prompts:
             return
         try:
-            prepared = self._prepare(info)
+            prepared = self.prepare(info)
         except Exception as exc:  # data no rule above foresaw: this session, not the export
             self._skip(info, f"cannot be read ({type(exc).__name__}: {exc})")
             return
@@ -212,9 +207,10 @@ class Exporter:
         finally:
             recording.close()
 
-    def _prepare(self, info: SessionInfo):
-        """Open a session's recording and read what every window needs: the timeline of
-        running time, the state streams. None if the session is skipped."""
+    def prepare(self, info: SessionInfo):
+        """Open a session's recording and read what every window needs: (recording, study,
+        timeline of running time, state streams, start time), or None if the session is skipped.
+        The caller closes the recording."""
         label = f"session {info.id}"
         paths = self.recording_paths(info)
         sources = [Source(info.id, p) for p in paths]
@@ -301,9 +297,8 @@ class Exporter:
 
     def _effects_from_log(self, info: SessionInfo) -> list[dict]:
         from protocol.engine import EVENT_ADAPTER, Engine
-        from storage.db import Database
 
-        db = Database(f"sqlite:///{self.data_dir / 'sean-together.db'}")
+        db = self._database()  # the one the sessions came from, whichever it is
         try:
             engine = Engine(self._study(info), info.seed)
             out = []
@@ -314,13 +309,18 @@ class Exporter:
         finally:
             db.close()
 
+    def steps_of(self, prompt, timeline: Timeline) -> Steps:
+        """The steps of a prompt's window."""
+        opt = self.options
+        return window_steps(timeline, int(prompt.active_ns), int(prompt.due_ns),
+                            count=opt.steps, step_ns=opt.step_ns, tolerance_ns=opt.tolerance_ns)
+
     def _sample(self, info: SessionInfo, prompt, study, recording: Recording,
                 timeline: Timeline, state: dict, started: int, damaged: dict,
                 with_data: dict) -> Sample:
         opt = self.options
-        steps = window_steps(timeline, int(prompt.active_ns), int(prompt.due_ns),
-                             count=opt.steps, step_ns=opt.step_ns, tolerance_ns=opt.tolerance_ns)
-        messages = recording.window(WINDOW_KINDS, steps.lo_wall, steps.hi_wall, info.time_scale)
+        steps = self.steps_of(prompt, timeline)
+        messages = recording.window(WINDOW_KINDS, steps.lo_wall, steps.hi_wall)
         streams = {k: Stream(k, messages[k], timeline, steps.first, steps.end, PARSERS[k])
                    for k in WINDOW_KINDS}
         br = {k: s.resolve(steps.active, steps.seg, opt.tolerance_ns)

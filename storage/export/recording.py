@@ -26,9 +26,6 @@ WINDOW_KINDS = ("robot_pose", "participant_pose", "pedestrians", "gaze", "face")
 STATE_KINDS = ("occupancy", "goal")  # sent once per task or on change: the latest one holds
 EFFECTS_TOPIC = "/protocol/effects"
 
-# Beyond a window, how far (log time) to look for late frames of a stream before giving up:
-# frames reach the server some time after capture, more so on a sped-up clock.
-_LAG_CAP_S = 2.0
 # Frames captured inside a window may be logged slightly before it (clock mapping error).
 _EARLY_S = 0.5
 _CACHE_BYTES = 32 * 2**20  # decompressed chunks kept for the next window
@@ -124,6 +121,7 @@ class Recording:
                 if number not in current or topic == f"/world/{kind}":
                     current[number] = cid
         self._bad_chunks: set[tuple[int, int]] = set()
+        self._ranks_of: dict[str, np.ndarray] = {}
         self._wanted = set(self.effects_channel.values()) | {
             cid for streams in self.streams.values() for cid in streams.values()}
 
@@ -180,26 +178,34 @@ class Recording:
                 pieces.append((rank, b"".join(parts), compact, length, seq, pub))
         return Messages.collect(pieces)
 
-    def window(self, kinds: tuple[str, ...], wall_lo: int, wall_hi: int,
-               time_scale: float) -> dict[str, Messages]:
+    def _ranks(self, kind: str) -> np.ndarray:
+        """Positions in `chunks` of the chunks that hold a stream's messages."""
+        ranks = self._ranks_of.get(kind)
+        if ranks is None:
+            channels = self._channel_of(kind)
+            ranks = self._ranks_of[kind] = np.array(
+                [rank for rank, (number, chunk) in enumerate(self.chunks)
+                 if number in channels and chunk.has(channels[number])], dtype=np.int64)
+        return ranks
+
+    def window(self, kinds: tuple[str, ...], wall_lo: int, wall_hi: int) -> dict[str, Messages]:
         """Messages of each stream captured (publish time) within [wall_lo, wall_hi].
 
-        Chunks are visited in log-time order from just before wall_lo; a stream is done once one
-        of its frames was captured after wall_hi (frames of a stream arrive in order), or when the
-        log time is past wall_hi by more than any plausible delivery lag."""
+        The chunks that hold a stream are visited in log-time order from just before wall_lo
+        until one of its frames was captured after wall_hi (frames of a stream arrive in order),
+        however late they were delivered; a stream that stopped has no chunks left to visit."""
         early = int(_EARLY_S * NS)
-        cap = int(_LAG_CAP_S * max(1.0, time_scale) * NS)
         pending = {k for k in kinds if self._channel_of(k)}
         found: dict[str, list] = {k: [] for k in kinds}
         # Every chunk before `first` ends before the window.
         first = int(np.searchsorted(self._ends_max, np.uint64(max(wall_lo - early, 0)),
                                     side="left"))
-        for rank in range(first, len(self.chunks)):
+        ranks = [self._ranks(k) for k in pending]
+        candidates = np.unique(np.concatenate(ranks)) if ranks else np.zeros(0, np.int64)
+        for rank in candidates[np.searchsorted(candidates, first):].tolist():
             if not pending:
                 break
             number, chunk = self.chunks[rank]
-            if chunk.start > wall_hi + cap:
-                break
             if chunk.end < wall_lo - early:
                 continue
             todo = [(k, self._channel_of(k).get(number)) for k in sorted(pending)]
