@@ -4,24 +4,15 @@ session, for real (a throwaway cluster and a live server), whose recording lost 
 from __future__ import annotations
 
 import argparse
-import asyncio
-import time
 
 import numpy as np
 import psycopg
 
-from protocol.study import default_study_text
 from storage.dataset import load_dataset
 from storage.export import export_dataset
 from storage.export_cli import add_parsers
 from storage.mcapfile import read_records
-from tests.conftest import timeout
-
-
-def one_task_study() -> str:
-    """The paper's protocol cut to its first task of at most 72 s: four prompts."""
-    head, first, *_ = default_study_text().split("[[tasks]]")
-    return (head + "[[tasks]]" + first).replace("max_duration_s = 240.0", "max_duration_s = 72.0")
+from tests.sessions import one_task_study, run_session
 
 
 def fresh_database(postgres, name: str) -> str:
@@ -31,26 +22,6 @@ def fresh_database(postgres, name: str) -> str:
         conn.execute(f'DROP DATABASE IF EXISTS "{name}"')
         conn.execute(f'CREATE DATABASE "{name}"')
     return postgres.url.rsplit("/", 1)[0] + f"/{name}"
-
-
-async def run_session(server, study_id: str) -> str:
-    from clients.simulator.client import run_simulation
-
-    session = server.api("POST", "/api/sessions", {"mode": "vr", "study_id": study_id,
-                                                   "participant_code": "P01", "seed": 5})
-    sid = session["id"]
-    creds = server.api("GET", f"/api/sessions/{sid}/credentials")
-    simulation = asyncio.create_task(run_simulation(
-        server.ws_url, world_token=creds["world_token"], mode="vr", seed=5))
-    deadline = time.monotonic() + timeout(30)
-    while not any(e["kind"] == "client_connected" for e in await asyncio.to_thread(
-            server.api, "GET", f"/api/sessions/{sid}/events")):
-        assert not simulation.done() and time.monotonic() < deadline
-        await asyncio.sleep(0.05)
-    server.api("POST", f"/api/sessions/{sid}/start")
-    result = await asyncio.wait_for(simulation, timeout(120))
-    assert result.session_ended == "completed", result
-    return sid
 
 
 def drop_channel(path, topic: str) -> int:

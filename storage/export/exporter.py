@@ -16,13 +16,12 @@ from sqlalchemy.exc import SQLAlchemyError
 
 from storage import occupancy as occ
 from storage.db import Database
-from storage.export.features import AFFECTED, PARSERS, Window, group_layout, window_features
+from storage.export.features import AFFECTED, group_layout, resampled_window, window_features
 from storage.export.manifest import Stats, build_manifest
 from storage.export.options import NS, ExportError, ExportOptions, Warn
 from storage.export.progress import Progress
-from storage.export.recording import (EFFECTS_TOPIC, KINDS, STATE_KINDS, WINDOW_KINDS,
-                                      Recording)
-from storage.export.resample import StateStream, Stream, decode_json
+from storage.export.recording import EFFECTS_TOPIC, KINDS, STATE_KINDS, WINDOW_KINDS, Recording
+from storage.export.resample import StateStream
 from storage.export.timeline import Steps, Timeline, window_steps
 from storage.export.writer import DatasetWriter
 from storage.layout import DatabaseNotFound, DataLayout
@@ -266,7 +265,7 @@ class Exporter:
             messages = recording.all_messages(EFFECTS_TOPIC)
             for i in range(len(messages)):
                 try:
-                    effect = decode_json(messages.payload(i))
+                    effect = messages.load(i)
                     int(effect["due"]), int(effect["active"]), effect["kind"]
                     effects.append(effect)
                 except (ValueError, KeyError, TypeError, AttributeError):
@@ -321,16 +320,11 @@ class Exporter:
         opt = self.options
         steps = self.steps_of(prompt, timeline)
         messages = recording.window(WINDOW_KINDS, steps.lo_wall, steps.hi_wall)
-        streams = {k: Stream(k, messages[k], timeline, steps.first, steps.end, PARSERS[k])
-                   for k in WINDOW_KINDS}
-        br = {k: s.resolve(steps.active, steps.seg, opt.tolerance_ns)
-              for k, s in streams.items()}
-        for k, s in streams.items():
+        window = resampled_window(steps, messages, state, timeline, opt)
+        for k, s in window.streams.items():
             damaged[k] += s.damaged
-            if br[k].ok.any():
+            if window.brackets[k].ok.any():
                 with_data[k] += 1
-
-        window = Window(opt.steps, steps.wall, steps.ok, streams, br, state)
         arrays = window_features(window, opt, self.encoder)
         for kind in STATE_KINDS:
             if arrays[f"{kind}_mask"].any():

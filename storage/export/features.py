@@ -11,8 +11,10 @@ import numpy as np
 from protocol.features import EYE_FEATURES, FACIAL_FEATURES
 from storage import occupancy as occ
 from storage.export.options import ExportOptions
-from storage.export.resample import (Brackets, StateStream, Stream, finite, lerp, lerp_angle,
-                                     wrap)
+from storage.export.recording import WINDOW_KINDS
+from storage.export.resample import (Brackets, Frames, StateStream, Stream, finite, lerp,
+                                     lerp_angle, wrap)
+from storage.export.timeline import Steps, Timeline
 
 N_EYE = len(EYE_FEATURES)
 N_FACE = len(FACIAL_FEATURES)
@@ -340,6 +342,17 @@ def occupancy(window: Window, robot: RobotFrame, options: ExportOptions,
             emb[ok] = encoder.embed(crops[ok])
         arrays["map_resnet18"] = emb
     return arrays
+
+
+def resampled_window(steps: Steps, frames: dict[str, Frames], state: dict[str, StateStream | None],
+                     timeline: Timeline, options: ExportOptions) -> Window:
+    """The window of `steps` from each continuous stream's frames around it (publish times
+    within [steps.lo_wall, steps.hi_wall]), whoever read them: the one resampling of both
+    drivers, the recording's (storage.export.exporter) and the live buffer's (.live)."""
+    streams = {k: Stream(k, frames[k], timeline, steps.first, steps.end, PARSERS[k])
+               for k in WINDOW_KINDS}
+    br = {k: s.resolve(steps.active, steps.seg, options.tolerance_ns) for k, s in streams.items()}
+    return Window(options.steps, steps.wall, steps.ok, streams, br, state)
 
 
 def window_features(window: Window, options: ExportOptions,

@@ -3,6 +3,7 @@ messages of a stream within a time range, read through storage.mcapfile."""
 
 from __future__ import annotations
 
+import json
 from collections import OrderedDict
 from pathlib import Path
 
@@ -31,6 +32,7 @@ _EARLY_S = 0.5
 _CACHE_BYTES = 32 * 2**20  # decompressed chunks kept for the next window
 
 RecordingError = McapReadError  # a recording part cannot be read at all
+decode_json = json.JSONDecoder().decode
 
 
 class Messages:
@@ -49,6 +51,10 @@ class Messages:
         o = int(self._offset[i])
         return self._buffers[int(self._src[i])][o + MESSAGE_HEADER_BYTES:
                                                 o + 9 + int(self._length[i])].decode()
+
+    def load(self, i: int):
+        """Message i's JSON payload, decoded."""
+        return decode_json(self.payload(i))
 
     def take(self, keep: np.ndarray) -> "Messages":
         return Messages(self.pub[keep], self.seq[keep], self._src[keep], self._offset[keep],

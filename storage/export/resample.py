@@ -3,16 +3,14 @@ lazily decoded streams of a window (continuous and state)."""
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from storage import occupancy as occ
-from storage.export.recording import Messages
 from storage.export.timeline import Timeline
 
 
@@ -80,19 +78,30 @@ def lerp_angle(values: np.ndarray, br: Brackets) -> np.ndarray:
     return wrap(a + br.w * wrap(values[br.b] - a))
 
 
-decode_json = json.JSONDecoder().decode
-
-
 def finite(values: tuple) -> tuple:
     if not all(map(math.isfinite, values)):
         raise ValueError("a value is not finite")
     return values
 
 
-class Stream:
-    """One stream's messages in a window, decoded lazily (only the samples a step needs)."""
+class Frames(Protocol):
+    """A stream's frames sorted by publish time, whatever holds them: a recording's messages
+    (storage.export.recording.Messages) or a live session's buffer (storage.export.live)."""
 
-    def __init__(self, kind: str, messages: Messages, timeline: Timeline, lo: int, hi: int,
+    pub: np.ndarray
+
+    def __len__(self) -> int: ...
+
+    def take(self, keep: np.ndarray) -> Frames: ...
+
+    def load(self, i: int) -> Any:
+        """Frame i's data, as the wire's JSON object; ValueError if it is not one."""
+
+
+class Stream:
+    """One stream's frames in a window, decoded lazily (only the samples a step needs)."""
+
+    def __init__(self, kind: str, messages: Frames, timeline: Timeline, lo: int, hi: int,
                  parse: Callable[[Any], Any]):
         self.kind = kind
         active, seg = timeline.to_active(messages.pub)
@@ -115,7 +124,7 @@ class Stream:
                 if i in self.decoded:
                     continue
                 try:
-                    self.decoded[i] = self.parse(decode_json(self.messages.payload(i)))
+                    self.decoded[i] = self.parse(self.messages.load(i))
                 except (ValueError, KeyError, TypeError, IndexError, AttributeError):
                     bad.append(i)
             if not bad:
@@ -139,7 +148,7 @@ class Stream:
 class StateStream:
     """A sparse stream whose latest message holds until the next one (goal, occupancy)."""
 
-    def __init__(self, messages: Messages, kind: str):
+    def __init__(self, messages: Frames, kind: str):
         self.kind = kind
         self.pub = messages.pub
         self.messages = messages
@@ -153,7 +162,7 @@ class StateStream:
         if i in self._bad:
             return None
         try:
-            value = parse(decode_json(self.messages.payload(i)))
+            value = parse(self.messages.load(i))
         except (ValueError, KeyError, TypeError, IndexError, AttributeError):
             self._bad.add(i)
             self.damaged += 1

@@ -1,0 +1,169 @@
+"""The export's feature pipeline on a live session: a bounded buffer of the frames and effects
+as they arrive, and the window ending at any recent active time, computed by the very code
+that exports a recording (`features.resampled_window`, `features.window_features`).
+
+Feeding is cheap (two list appends per frame, nothing parsed: a window decodes the few samples
+its steps use) and the buffer keeps only what a window can still reach: the last window's
+worth of active time (and what came since, during a pause), and the latest state message (goal,
+occupancy) before it. Frames are
+stored by publish time alone and mapped to active time when a window is made, so a frame that
+arrives before the effect that pauses its time is still placed right.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from storage import occupancy as occ
+from storage.export.features import resampled_window, window_features
+from storage.export.options import NS, ExportOptions
+from storage.export.recording import STATE_KINDS, WINDOW_KINDS
+from storage.export.resample import StateStream
+from storage.export.timeline import Timeline, window_steps
+
+_MARGIN_S = 2.0  # active time kept beyond a window and its tolerance
+
+
+class BufferedFrames:
+    """A stream's frames from the buffer, sorted by publish time (arrival order among equals,
+    as a recording's file order): `storage.export.resample.Frames`."""
+
+    def __init__(self, pub: np.ndarray, data: list[Any]):
+        self.pub = pub
+        self._data = data
+
+    def __len__(self) -> int:
+        return len(self.pub)
+
+    def take(self, keep: np.ndarray) -> BufferedFrames:
+        return BufferedFrames(self.pub[keep], [d for d, k in zip(self._data, keep) if k])
+
+    def load(self, i: int) -> Any:
+        return self._data[i]
+
+
+class _Column:
+    """One stream's frames in arrival order."""
+
+    __slots__ = ("pub", "data")
+
+    def __init__(self):
+        self.pub: list[int] = []
+        self.data: list[Any] = []
+
+    def frames(self, lo: int | None = None, hi: int | None = None) -> BufferedFrames:
+        pub = np.asarray(self.pub, dtype=np.int64)
+        order = np.argsort(pub, kind="stable")
+        pub = pub[order]
+        a = 0 if lo is None else int(np.searchsorted(pub, lo, side="left"))
+        b = len(pub) if hi is None else int(np.searchsorted(pub, hi, side="right"))
+        return BufferedFrames(pub[a:b], [self.data[i] for i in order[a:b].tolist()])
+
+    def drop(self, gone: np.ndarray) -> None:
+        if gone.any():
+            keep = np.flatnonzero(~gone).tolist()
+            self.pub = [self.pub[i] for i in keep]
+            self.data = [self.data[i] for i in keep]
+
+
+class LiveBuffer:
+    """A running session's recent frames and effects; `window(end, end_wall)` gives the feature
+    arrays of the window ending at active time `end` (wall time `end_wall`, e.g. a prompt's
+    active and due), as the export of the finished recording gives them."""
+
+    def __init__(self, options: ExportOptions = ExportOptions(),
+                 encoder: occ.ResNet18Encoder | None = None):
+        self.options = options
+        self.encoder = encoder
+        self._columns = {kind: _Column() for kind in WINDOW_KINDS + STATE_KINDS}
+        self._effects: list[dict] = []
+        self._timeline: Timeline | None = None
+        self._latest: dict[str, int] = {}  # kind -> the latest publish time fed
+        self._size = 0
+        self._trim_at = 4096
+        self._horizon_ns = round((options.window_s + options.tolerance_s + _MARGIN_S) * NS)
+
+    # -- feeding (the ingest path: no parsing, no numpy) ----------------------------------
+
+    def add_frame(self, kind: str, publish_time: int, data: Any) -> None:
+        """A frame of a stream kind (`robot_pose`, `gaze`, ...; others are ignored): its
+        publish time (the capture time on the server clock) and its JSON data."""
+        column = self._columns.get(kind)
+        if column is None:
+            return
+        column.pub.append(publish_time)
+        column.data.append(data)
+        if publish_time > self._latest.get(kind, -1):
+            self._latest[kind] = publish_time
+        self._size += 1
+        if self._size >= self._trim_at:
+            self._trim()
+
+    def add_effect(self, effect: dict) -> None:
+        """An engine effect as the recording has it (`kind`, `due`, `active`, ...)."""
+        self._effects.append(effect)
+        self._timeline = None
+
+    # -- windows ---------------------------------------------------------------------------
+
+    @property
+    def timeline(self) -> Timeline:
+        if self._timeline is None:
+            ordered = sorted(self._effects, key=lambda e: int(e["due"]))  # stable, as exported
+            self._timeline = Timeline.from_effects(ordered)
+        return self._timeline
+
+    def ready(self, end_wall: int) -> bool:
+        """Whether every stream seen so far has shown a frame captured after `end_wall`: the
+        frames of a window ending there are all in (frames of a stream arrive in order)."""
+        return all(self._latest.get(k, end_wall + 1) > end_wall for k in WINDOW_KINDS
+                   if k in self._latest)
+
+    def window(self, end: int, end_wall: int) -> dict[str, np.ndarray]:
+        """The feature arrays (storage.export.features.group_layout) of the window ending at
+        active time `end`, from the frames fed so far."""
+        timeline = self.timeline
+        if not timeline.segments:
+            raise ValueError("no running time yet: no task has started")
+        opt = self.options
+        steps = window_steps(timeline, end, end_wall, count=opt.steps, step_ns=opt.step_ns,
+                             tolerance_ns=opt.tolerance_ns)
+        frames = {k: self._columns[k].frames(steps.lo_wall, steps.hi_wall) for k in WINDOW_KINDS}
+        state = {k: StateStream(self._columns[k].frames(), k) if self._columns[k].pub else None
+                 for k in STATE_KINDS}
+        return window_features(resampled_window(steps, frames, state, timeline, opt), opt,
+                               self.encoder)
+
+    def __len__(self) -> int:
+        """Frames held."""
+        return sum(len(c.pub) for c in self._columns.values())
+
+    def _trim(self) -> None:
+        """Drop what no window can use any more: frames captured before the reach of a window
+        ending at the latest active time (a state keeps its latest such message), and frames of
+        a continuous stream captured in paused time before the latest effect (final: the
+        effects come in order). Amortised O(1) per frame: the next trim waits until the buffer
+        has grown by half."""
+        timeline = self.timeline
+        latest = max(self._latest.values(), default=0)
+        segments = [s for s in timeline.segments if s.wall0 <= latest]
+        if segments:
+            # The active time of the latest frame, or where it stood when the latest pause or
+            # task end stopped it.
+            last = segments[-1]
+            now = last.active0 + min(latest - last.wall0, last.duration)
+            cut = int(timeline.to_wall(np.array([max(now - self._horizon_ns, 0)]))[0][0])
+            settled = max(int(e["due"]) for e in self._effects)
+            for kind, column in self._columns.items():
+                pub = np.asarray(column.pub, dtype=np.int64)
+                gone = pub < cut
+                if kind in STATE_KINDS:
+                    if gone.any():
+                        gone[np.flatnonzero(pub == pub[gone].max())[-1]] = False
+                else:
+                    gone |= (pub < settled) & (timeline.to_active(pub)[1] < 0)
+                column.drop(gone)
+        self._size = len(self)
+        self._trim_at = max(4096, self._size + self._size // 2)

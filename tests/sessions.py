@@ -1,0 +1,38 @@
+"""Short simulated sessions on a live server, for the export's tests: a one-task study and one
+session run by the simulator as SEAN (and, in real mode, its phone)."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+from protocol.study import default_study_text
+from tests.conftest import timeout
+
+
+def one_task_study() -> str:
+    """The paper's protocol cut to its first task of at most 72 s: four prompts."""
+    head, first, *_ = default_study_text().split("[[tasks]]")
+    return (head + "[[tasks]]" + first).replace("max_duration_s = 240.0", "max_duration_s = 72.0")
+
+
+async def run_session(server, study_id: str, *, mode: str = "vr", seed: int = 5) -> str:
+    """One session of `study_id`, started once the world is connected; its id when it ended."""
+    from clients.simulator.client import run_simulation
+
+    session = await asyncio.to_thread(server.api, "POST", "/api/sessions", {
+        "mode": mode, "study_id": study_id, "participant_code": "P01", "seed": seed})
+    sid = session["id"]
+    creds = await asyncio.to_thread(server.api, "GET", f"/api/sessions/{sid}/credentials")
+    simulation = asyncio.create_task(run_simulation(
+        server.ws_url, world_token=creds["world_token"], phone_token=creds["phone_token"],
+        mode=mode, seed=seed))
+    deadline = time.monotonic() + timeout(30)
+    while not any(e["kind"] == "client_connected" for e in await asyncio.to_thread(
+            server.api, "GET", f"/api/sessions/{sid}/events")):
+        assert not simulation.done() and time.monotonic() < deadline
+        await asyncio.sleep(0.05)
+    await asyncio.to_thread(server.api, "POST", f"/api/sessions/{sid}/start")
+    result = await asyncio.wait_for(simulation, timeout(120))
+    assert result.session_ended == "completed", result
+    return sid
