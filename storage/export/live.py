@@ -115,11 +115,18 @@ class LiveBuffer:
             self._timeline = Timeline.from_effects(ordered)
         return self._timeline
 
+    def _streaming(self) -> dict[str, int]:
+        """The latest publish time of each continuous stream that is still coming: one whose
+        latest frame is more than a window behind the newest of any stream has stopped (a
+        tracker lost, a stream the world no longer sends) and is waited for no more."""
+        latest = {k: self._latest[k] for k in WINDOW_KINDS if k in self._latest}
+        newest = max(latest.values(), default=0)
+        return {k: p for k, p in latest.items() if p >= newest - self._horizon_ns}
+
     def ready(self, end_wall: int) -> bool:
-        """Whether every stream seen so far has shown a frame captured after `end_wall`: the
+        """Whether every stream still coming has shown a frame captured after `end_wall`: the
         frames of a window ending there are all in (frames of a stream arrive in order)."""
-        return all(self._latest.get(k, end_wall + 1) > end_wall for k in WINDOW_KINDS
-                   if k in self._latest)
+        return all(p > end_wall for p in self._streaming().values())
 
     def window(self, end: int, end_wall: int) -> dict[str, np.ndarray]:
         """The feature arrays (storage.export.features.group_layout) of the window ending at
@@ -142,16 +149,18 @@ class LiveBuffer:
 
     def _trim(self) -> None:
         """Drop what no window can use any more: frames captured before the reach of a window
-        ending at the latest active time (a state keeps its latest such message), and frames of
+        ending where the slowest stream is (a state keeps its latest such message), and frames of
         a continuous stream captured in paused time before the latest effect (final: the
         effects come in order). Amortised O(1) per frame: the next trim waits until the buffer
         has grown by half."""
         timeline = self.timeline
-        latest = max(self._latest.values(), default=0)
+        # Windows wait for the slowest stream (`ready`): keep what a window ending at its
+        # latest frame reaches, not the fastest stream's, nor a state message's.
+        latest = min(self._streaming().values(), default=0)
         segments = [s for s in timeline.segments if s.wall0 <= latest]
         if segments:
-            # The active time of the latest frame, or where it stood when the latest pause or
-            # task end stopped it.
+            # The active time of that frame, or where it stood when the latest pause or task
+            # end stopped it.
             last = segments[-1]
             now = last.active0 + min(latest - last.wall0, last.duration)
             cut = int(timeline.to_wall(np.array([max(now - self._horizon_ns, 0)]))[0][0])

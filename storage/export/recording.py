@@ -47,7 +47,7 @@ class Messages:
     def __len__(self) -> int:
         return len(self.pub)
 
-    def payload(self, i: int) -> bytes:
+    def payload(self, i: int) -> str:
         o = int(self._offset[i])
         return self._buffers[int(self._src[i])][o + MESSAGE_HEADER_BYTES:
                                                 o + 9 + int(self._length[i])].decode()
@@ -58,7 +58,7 @@ class Messages:
 
     def take(self, keep: np.ndarray) -> "Messages":
         return Messages(self.pub[keep], self.seq[keep], self._src[keep], self._offset[keep],
-                         self._length[keep], self._buffers)
+                        self._length[keep], self._buffers)
 
     @classmethod
     def collect(cls, parts: list[tuple]) -> "Messages":
