@@ -4,9 +4,10 @@ Rows first: `Exporter.samples()` yields one `Sample` per prompt (the 8 s of unpa
 it, resampled to 5 Hz, plus labels and metadata); `DatasetWriter` puts them on disk as .npy files
 with a manifest. The layout and every rule are in docs/dataset.md.
 
-The modules, in the order a sample is made: `options`, `recording` (the MCAP reading),
-`timeline` (active time), `resample`, `features` (one function per feature group), `exporter`
-(the rows), `writer`, `manifest`, `progress`.
+The modules, in the order a sample is made: `options`, `recording` (a session's recording,
+read through storage.mcapfile), `timeline` (active time, a window's steps), `resample`,
+`features` (one function per feature group), `exporter` (the rows), `writer`, `manifest`,
+`progress`; and `live`, the same pipeline driven by a running session's frames.
 """
 
 from storage.export.exporter import (ExportReport, Exporter, Sample, SessionInfo, Source,
