@@ -308,9 +308,9 @@ def read_records(path: Path) -> tuple[Scan, Iterator[tuple[Channel, Message]]]:
     def messages() -> Iterator[tuple[Channel, Message]]:
         with open(path, "rb") as handle:
             for op, pos, item in _top_level(handle, scan, keep_records=True):
-                if op == OP_MESSAGE:
+                if op == OP_MESSAGE and isinstance(item, bytes):
                     found = [_message(item)]
-                elif op == OP_CHUNK:
+                elif isinstance(item, ScannedChunk) and item.records is not None:
                     view = memoryview(item.records)
                     found = [_message(view[body:end]) for kind, _, body, end in
                              _records(item.records) if kind == OP_MESSAGE]
@@ -345,8 +345,9 @@ class Chunk:
     scanned: dict[int, tuple[np.ndarray, np.ndarray]] | None = None  # without a summary
 
     def has(self, channel_id: int) -> bool:
-        source = self.index_offsets if self.index_offsets is not None else self.scanned
-        return channel_id in source
+        if self.index_offsets is not None:
+            return channel_id in self.index_offsets
+        return self.scanned is not None and channel_id in self.scanned
 
 
 _HEADER = np.arange(MESSAGE_HEADER_BYTES)
@@ -367,9 +368,10 @@ class LoadedChunk:
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
         """(record offsets, record lengths, sequences, publish times) of a channel's messages
         logged at or after `log_lo`, in one vectorised gather; None when there are none."""
-        logs, offsets = self.index.get(channel_id, (None, None))
-        if logs is None or len(logs) == 0:
+        found = self.index.get(channel_id)
+        if found is None or len(found[0]) == 0:
             return None
+        logs, offsets = found
         if log_lo is not None:
             offsets = offsets[logs >= np.uint64(max(log_lo, 0))]
         if len(offsets) == 0:
@@ -448,8 +450,8 @@ class McapFile:
 
     def _scan(self) -> None:
         scan = Scan()
-        for op, _, item in _top_level(self._handle, scan, keep_records=False):
-            if op == OP_CHUNK:
+        for _, _, item in _top_level(self._handle, scan, keep_records=False):
+            if isinstance(item, ScannedChunk):
                 self.chunks.append(Chunk(len(self.chunks), item.offset, item.length, 0,
                                          item.start, item.end, None, item.index))
         self.schemas, self.channels = scan.schemas, scan.channels
@@ -466,7 +468,7 @@ class McapFile:
         if chunk.scanned is not None:
             return LoadedChunk(records, chunk.scanned)
         index = {}
-        for cid, offset in chunk.index_offsets.items():
+        for cid, offset in (chunk.index_offsets or {}).items():
             if channel_ids is not None and cid not in channel_ids:
                 continue
             p = offset - chunk.offset

@@ -4,6 +4,7 @@ are parsed, and one function per feature group that computes its arrays from a w
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -344,8 +345,9 @@ def occupancy(window: Window, robot: RobotFrame, options: ExportOptions,
     return arrays
 
 
-def resampled_window(steps: Steps, frames: dict[str, Frames], state: dict[str, StateStream | None],
-                     timeline: Timeline, options: ExportOptions) -> Window:
+def resampled_window(steps: Steps, frames: Mapping[str, Frames],
+                     state: dict[str, StateStream | None], timeline: Timeline,
+                     options: ExportOptions) -> Window:
     """The window of `steps` from each continuous stream's frames around it (publish times
     within [steps.lo_wall, steps.hi_wall]), whoever read them: the one resampling of both
     drivers, the recording's (storage.export.exporter) and the live buffer's (.live)."""
