@@ -271,6 +271,8 @@ class Welcome(_Msg):
     role: Role
     session_id: str
     participant_id: str | None = None
+    participant_code: str | None = Field(default=None, description="The participant's code "
+                                         "(e.g. P07), for the phone to show; with participant_id.")
     time_scale: float = Field(description="Server clock speed: 1 in a study, >1 in demos/tests.")
     server_time: int
     state: SessionState

@@ -118,7 +118,9 @@ async def websocket_endpoint(ws: WebSocket) -> None:
     conn = Connection(role=hello.role, session_id=runner.id, name=hello.client,
                       close=sock.request_close)
     sock.bind(conn)
+    participant = hub.db.get_participant(participant_id=participant_id) if participant_id else None
     conn.send(Welcome(role=hello.role, session_id=runner.id, participant_id=participant_id,
+                      participant_code=participant.code if participant else None,
                       time_scale=hub.clock.time_scale, server_time=hub.clock.now(),
                       state=runner.state_message(hello.role)))
     if runner.ended:
