@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import socket
 import struct
 import threading
@@ -36,6 +37,8 @@ from tests.browser import chromium  # noqa: E402
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts" / "phone"
 PHONE = {"viewport": {"width": 390, "height": 844}, "device_scale_factor": 2,
          "is_mobile": True, "has_touch": True}
+SMALL_PHONE = {**PHONE, "viewport": {"width": 320, "height": 568}}
+MIN_TARGET_PX = 44
 
 # Every wait is a multiple of one unit; slow machines scale it with the environment.
 UNIT_MS = 1000 * float(os.environ.get("SEAN_TOGETHER_TEST_TIMEOUT_SCALE", "1"))
@@ -62,8 +65,8 @@ def phone(browser: Browser):
     """A fresh phone: its own browser context (storage, cookies), phone-sized."""
     contexts = []
 
-    def make():
-        context = browser.new_context(**PHONE)
+    def make(device=PHONE):
+        context = browser.new_context(**device)
         context.set_default_timeout(WAIT)
         contexts.append(context)
         return context
@@ -106,6 +109,17 @@ SCREEN_LOG = """
 window.__vibrations = [];
 const vibrate = navigator.vibrate ? navigator.vibrate.bind(navigator) : () => true;
 navigator.vibrate = pattern => { window.__vibrations.push(pattern); return vibrate(pattern); };
+window.__wakeLocks = [];
+if (navigator.wakeLock) {
+  const request = navigator.wakeLock.request.bind(navigator.wakeLock);
+  navigator.wakeLock.request = type => {
+    const note = {type, at: performance.now(), outcome: "pending"};
+    window.__wakeLocks.push(note);
+    return request(type).then(
+      lock => { note.outcome = "granted"; return lock; },
+      error => { note.outcome = error.name; throw error; });
+  };
+}
 window.__screens = [];
 document.addEventListener("DOMContentLoaded", () => {
   const note = () => {
@@ -178,10 +192,18 @@ def question(page: Page, question_id: str):
     return page.locator(f'fieldset[data-question-id="{question_id}"]')
 
 
+def choice(page: Page, question_id: str, rating: int):
+    """The tap target (the label) of one rating of one question."""
+    return question(page, question_id).locator(f'label[data-rating="{rating}"]')
+
+
+def radio(page: Page, question_id: str, rating: int):
+    return question(page, question_id).locator(f'input[data-rating="{rating}"]')
+
+
 def choose(page: Page, question_id: str, rating: int) -> None:
-    button = question(page, question_id).locator(f'button[data-rating="{rating}"]')
-    button.tap()
-    expect(button).to_have_attribute("aria-pressed", "true")
+    choice(page, question_id, rating).tap()
+    expect(radio(page, question_id, rating)).to_be_checked()
 
 
 def kept_notice(page: Page):
@@ -311,20 +333,55 @@ def relay(live_server):
 # ---------------------------------------------------------------------------------- tests
 
 
+def in_view(page: Page, locator) -> bool:
+    box = locator.bounding_box()
+    size = page.viewport_size
+    return box is not None and box["y"] >= 0 and box["y"] + box["height"] <= size["height"] \
+        and box["x"] >= 0 and box["x"] + box["width"] <= size["width"]
+
+
+def assert_touch_targets(page: Page) -> None:
+    for target in page.locator("#questions label.choice, #submit").all():
+        box = target.bounding_box()
+        assert box["width"] >= MIN_TARGET_PX and box["height"] >= MIN_TARGET_PX, box
+
+
+def focused(page: Page) -> dict:
+    return page.evaluate("""() => { const e = document.activeElement;
+      return {id: e.id, question: e.closest('fieldset')?.dataset.questionId ?? null,
+              rating: e.dataset?.rating ?? null}; }""")
+
+
 def test_answer_is_confirmed_after_the_server_acknowledges_it(server_factory, phone):
     # A slower clock than live_server's: "Follow the robot" stays up 3.6 s, long enough to look at.
     live_server = server_factory(time_scale=10.0)
     session = new_session(live_server, "P01", start=False)
     page, wire = open_phone(phone(), session["join_url"])
 
-    # Before the start: waiting, connected, the participant known.
+    # Before the start: waiting, connected, the participant's code (not the internal id) shown.
     expect(page.locator("#screen-follow")).to_be_visible()
     expect(page.locator("#follow-title")).to_have_text("Please wait")
     expect(page.locator("#conn")).to_have_attribute("data-conn", "ok")
     expect(page.locator("#conn-text")).to_have_text("Connected")
     welcome = wire.of_type("welcome")[0]
-    expect(page.locator("#participant")).to_contain_text(str(welcome["participant_id"]))
+    assert welcome["participant_code"] == "P01"
+    expect(page.locator("#participant")).to_have_text("P01")
+    expect(page.locator("#participant")).to_have_accessible_name("Participant P01")
+    assert welcome["participant_id"] not in page.evaluate("document.body.innerText")
+
+    # The first tap: it unlocks the buzz and asks for the screen wake lock (none before it).
+    ready = page.get_by_role("button", name="Tap when you are ready")
+    expect(ready).to_be_visible()
+    assert page.evaluate("window.__wakeLocks") == []
     shot(page, "00-waiting")
+    ready.tap()
+    expect(ready).to_be_hidden()
+    expect(page.locator("#ready-done")).to_contain_text("Ready. This phone will buzz")
+    page.wait_for_function("window.__wakeLocks.length > 0 && "
+                           "window.__wakeLocks[0].outcome !== 'pending'")
+    assert page.evaluate("window.__wakeLocks[0].type") == "screen"
+    assert page.evaluate("window.__vibrations") == [40]
+    shot(page, "00b-ready")
 
     live_server.api("POST", f"/api/sessions/{session['id']}/start")
     expect(page.locator("#follow-title")).to_have_text("Follow the robot")
@@ -332,39 +389,64 @@ def test_answer_is_confirmed_after_the_server_acknowledges_it(server_factory, ph
     prompt_id = wait_for_prompt(page)
     seen = screens(page)
     assert seen.index("follow:idle") < seen.index("follow:running") < seen.index("prompt")
-    assert len(page.evaluate("window.__vibrations")) == 1  # the phone buzzes for a new prompt
+    assert len(page.evaluate("window.__vibrations")) == 2  # the phone buzzes for a new prompt
 
-    # Three questions, five anchors each, in the study's words and order.
+    # Three questions, each a 1-5 scale with its end anchors in view; all of it and Submit on
+    # one 390x844 screen, every target at least 44 px.
     fieldsets = page.locator("#questions fieldset")
     expect(fieldsets).to_have_count(len(QUESTIONS))
-    for q in QUESTIONS:
+    for i, q in enumerate(QUESTIONS):
         box = question(page, q.id)
         expect(box.locator("legend")).to_contain_text(q.text)
-        buttons = box.locator("button.choice")
-        expect(buttons).to_have_count(5)
-        for i, anchor in enumerate(q.anchors):
-            expect(buttons.nth(i)).to_contain_text(anchor)
-            expect(buttons.nth(i)).to_have_attribute("aria-pressed", "false")
+        expect(box.locator(".end-low")).to_have_text(q.anchors[0])
+        expect(box.locator(".end-high")).to_have_text(q.anchors[-1])
+        assert in_view(page, box.locator(".end-low")) and in_view(page, box.locator(".end-high"))
+        expect(box.get_by_role("radio")).to_have_count(5)
+        # What a screen reader says: the question (the group), each choice's number and anchor.
+        expect(page.get_by_role("group", name=re.compile(re.escape(q.text)))).to_have_count(1)
+        for rating, anchor in enumerate(q.anchors, 1):
+            expect(radio(page, q.id, rating)).to_have_accessible_name(f"{rating}, {anchor}")
+            expect(radio(page, q.id, rating)).not_to_be_checked()
     shot(page, "02-prompt")
-    shot(page, "02-prompt-full", full_page=True)
+    assert in_view(page, page.locator("#submit"))
+    assert page.evaluate("document.documentElement.scrollHeight") <= 844
+    assert_touch_targets(page)
 
     submit = page.locator("#submit")
     expect(submit).to_be_disabled()
     choose(page, "competence", 4)
+    assert focused(page)["question"] == "surprise"  # focus moves on to the next question
+    expect(question(page, "competence").locator(".chosen")).to_have_text("Somewhat competent")
     expect(submit).to_be_disabled()
     choose(page, "surprise", 2)
-    choose(page, "surprise", 1)  # a change of mind: only the last choice is pressed
-    expect(question(page, "surprise").locator('[aria-pressed="true"]')).to_have_count(1)
+    choose(page, "surprise", 1)  # a change of mind: only the last choice is checked
+    expect(question(page, "surprise").locator("input:checked")).to_have_count(1)
     expect(submit).to_be_disabled()
+    expect(page.locator("#recap")).to_be_hidden()
 
-    # The keyboard works too: focus the first choice, arrow down to the fifth, press Enter.
-    question(page, "intention").locator('button[data-rating="1"]').focus()
-    for _ in range(4):
-        page.keyboard.press("ArrowDown")
-    page.keyboard.press("Enter")
-    expect(question(page, "intention").locator('button[data-rating="5"]')).to_have_attribute(
-        "aria-pressed", "true")
+    # The keyboard: one tab stop per question, arrow keys inside it.
+    radio(page, "competence", 4).focus()
+    page.keyboard.press("Tab")
+    assert focused(page) == {"id": "q-surprise-1", "question": "surprise", "rating": "1"}
+    page.keyboard.press("Tab")
+    assert focused(page)["question"] == "intention"  # not the surprise's other four choices
+    page.keyboard.press("Shift+Tab")
+    assert focused(page)["question"] == "surprise"
+    page.keyboard.press("Tab")
+    assert focused(page)["id"] == "q-intention-1"  # none checked yet: the first choice
+    expect(radio(page, "intention", 1)).not_to_be_checked()
+    for _ in range(3):
+        page.keyboard.press("ArrowRight")  # selects as it moves, focus stays in the question
+    assert focused(page) == {"id": "q-intention-4", "question": "intention", "rating": "4"}
+    page.keyboard.press("ArrowRight")
+    expect(radio(page, "intention", 5)).to_be_checked()
+    assert focused(page)["question"] == "intention"
     expect(submit).to_be_enabled()
+
+    # The recap above Submit: what will be sent, in the study's words.
+    recap = page.locator("#recap li")
+    expect(recap).to_have_text(["4Somewhat competent", "1Unsurprising", "5Clear"])
+    assert in_view(page, page.locator("#recap")) and in_view(page, submit)
     shot(page, "03-answered")
 
     submit.tap()
@@ -388,12 +470,54 @@ def test_answer_is_confirmed_after_the_server_acknowledges_it(server_factory, ph
     # The robot goes on; the next pause brings fresh, unanswered questions.
     next_id = wait_for_prompt(page)
     assert next_id != prompt_id
-    expect(page.locator('#questions [aria-pressed="true"]')).to_have_count(0)
-    assert len(page.evaluate("window.__vibrations")) == 2  # once per prompt, not per message
+    expect(page.locator("#questions input:checked")).to_have_count(0)
+    assert len(page.evaluate("window.__vibrations")) == 3  # once per prompt, not per message
     assert_no_behaviour_names(page, wire)
     # Every message the page sent (hello, ping, clock, answer) was valid for the server.
     assert wire.of_type("clock", "sent") and wire.of_type("pong")
     assert wire.of_type("error") == []
+
+
+def test_the_page_pings_at_least_every_two_seconds(live_server, phone):
+    session = new_session(live_server, "P11", start=False)
+    page, wire = open_phone(phone(), session["join_url"])
+    expect(page.locator("#conn")).to_have_attribute("data-conn", "ok")
+    page.evaluate("""() => { window.__pingTimes = [];
+      const send = WebSocket.prototype.send;
+      WebSocket.prototype.send = function (data) {
+        if (String(data).includes('"ping"')) window.__pingTimes.push(performance.now());
+        return send.call(this, data);
+      }; }""")
+    page.wait_for_timeout(7 * UNIT_MS)
+    times = page.evaluate("window.__pingTimes")
+    assert len(times) >= 3, times
+    gaps = [b - a for a, b in zip(times, times[1:])]
+    assert max(gaps) <= 2000 + 100, gaps  # a timer may fire a little late, never a tick late
+    assert len(wire.of_type("pong")) >= len(times)
+
+
+def test_a_small_phone_answers_with_submit_always_at_hand(live_server, phone):
+    session = new_session(live_server, "P12")
+    page, wire = open_phone(phone(SMALL_PHONE), session["join_url"])
+    expect(page.locator("#participant")).to_have_text("P12")
+    wait_for_prompt(page)
+    assert_touch_targets(page)
+    submit = page.locator("#submit")
+    assert in_view(page, submit)  # the Submit bar stays at the bottom of the screen
+    shot(page, "09-prompt-320")
+    for q in QUESTIONS:
+        target = choice(page, q.id, 3)
+        target.tap()  # Playwright scrolls it into view if needed, as a thumb would
+        expect(radio(page, q.id, 3)).to_be_checked()
+        page.evaluate(SCROLL_SETTLED)
+        nxt = focused(page)
+        if nxt["question"]:
+            assert in_view(page, question(page, nxt["question"]).locator(".scale")), nxt
+    assert focused(page)["id"] == "submit"
+    assert in_view(page, submit) and in_view(page, page.locator("#recap"))
+    shot(page, "10-answered-320")
+    submit.tap()
+    expect(page.get_by_text("Thank you — saved")).to_be_visible()
 
 
 def test_answer_given_offline_is_kept_and_delivered_once_back_online(live_server, phone, relay):
@@ -485,10 +609,10 @@ def test_network_loss_without_any_sign_is_noticed_by_the_ping(live_server, phone
     expect(page.locator("#conn")).to_have_attribute("data-conn", "ok")
 
     # Nothing gets through any more, yet the socket looks open and the browser says it is online.
-    # The page pings after 5 s of silence and gives up 4 s later, on 1 s ticks: at most 11 s.
-    # TCP by itself would not notice for minutes.
+    # The page pings every 1.5 s and gives up 4 s after an unanswered one, on 0.5 s ticks: at
+    # most 6 s (more on a loaded machine). TCP by itself would not notice for minutes.
     relay.lose()
-    expect(page.locator("#conn")).to_have_attribute("data-conn", "down", timeout=15 * UNIT_MS)
+    expect(page.locator("#conn")).to_have_attribute("data-conn", "down", timeout=10 * UNIT_MS)
     relay.cut()
     relay.restore()
     expect(page.locator("#conn")).to_have_attribute("data-conn", "ok")
@@ -531,21 +655,20 @@ def test_reopening_the_link_returns_the_same_participant_and_prompt(live_server,
     prompt_id = wait_for_prompt(page)
     participant = wire.of_type("welcome")[0]["participant_id"]
     assert participant
-    expect(page.locator("#participant")).to_have_text(f"Participant {participant}")
+    expect(page.locator("#participant")).to_have_text("P03")
     choose(page, "competence", 3)
 
     # A reload (the phone's browser discarded the tab, or the participant pulled to refresh).
     page.reload()
     assert wait_for_prompt(page) == prompt_id
-    expect(page.locator("#participant")).to_have_text(f"Participant {participant}")
-    expect(question(page, "competence").locator('button[data-rating="3"]')).to_have_attribute(
-        "aria-pressed", "true")  # the choice made before the reload is still there
+    expect(page.locator("#participant")).to_have_text("P03")
+    expect(radio(page, "competence", 3)).to_be_checked()  # chosen before the reload: still there
 
     # The link opened again elsewhere (scanned again, another browser): the server knows who.
     other, other_wire = open_phone(phone(), session["join_url"])
     assert wait_for_prompt(other) == prompt_id
     assert other_wire.of_type("welcome")[0]["participant_id"] == participant
-    expect(other.locator("#participant")).to_have_text(f"Participant {participant}")
+    expect(other.locator("#participant")).to_have_text("P03")
 
     # The first page was replaced; it says so instead of fighting for the connection.
     expect(page.locator("#screen-replaced")).to_be_visible()

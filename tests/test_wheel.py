@@ -107,7 +107,7 @@ def test_the_installed_wheel_serves_the_console_the_phone_page_and_the_openapi_p
         status, console = _get(f"{base}/console/")
         assert status == 200 and "Experimenter log-in" in console
         status, phone = _get(f"{base}/m/")
-        assert status == 200 and "Robot study" in phone
+        assert status == 200 and "Tap when you are ready" in phone
         for page, html in (("console", console), ("m", phone)):
             for asset in re.findall(r'(?:src|href)="([\w.-]+\.(?:js|css))"', html):
                 status, text = _get(f"{base}/{page}/{asset}")

@@ -8,8 +8,11 @@ const CLIENT_NAME = "mobile-survey/0.1";
 
 const BACKOFF_BASE_MS = 250;
 const BACKOFF_CAP_MS = 4000;
-const IDLE_PROBE_MS = 5000; // ping when the server has been silent this long...
-const PROBE_TIMEOUT_MS = 4000; // ...and give the socket up if nothing comes back in time
+// A ping at least every 2 s: the server closes a client it has not heard from in about 6 s, and
+// the experimenter's console shows how long ago each client was heard.
+const PING_EVERY_MS = 1500; // checked on 500 ms ticks: never more than 2 s apart
+const TICK_MS = 500;
+const PROBE_TIMEOUT_MS = 4000; // give the socket up if nothing comes back in time
 const WELCOME_TIMEOUT_MS = 10000; // from creating the socket to the welcome
 const THANKS_MIN_MS = 2000; // the confirmation stays up at least this long
 const CLOCK_PROBES = 4;
@@ -95,7 +98,7 @@ const app = {
   lastTick: 0,
   stopped: null, // "invalid" | "ended" | "replaced" | "outdated": no more reconnecting
   sessionId: null,
-  participantId: null,
+  participantCode: null, // what the page shows (P07); the internal id is never shown
   state: null, // the latest SessionState
   prompt: null, // the open prompt, if any
   ratings: {}, // the open prompt's choices so far: {question_id: 1..5}
@@ -109,6 +112,9 @@ const app = {
   clockSamples: [],
   screen: null,
   wakeLock: null,
+  ready: false, // the participant has tapped the page: vibrate and the wake lock are allowed
+  lastPingAt: 0,
+  arrowing: false, // a choice made with the arrow keys keeps focus in its question
 };
 
 function readToken() {
@@ -255,7 +261,9 @@ function send(msg) {
 function ping() {
   const id = ++app.pingId;
   const t0 = nowNs();
+  app.lastPingAt = performance.now();
   if (send({ type: "ping", id, t0 })) app.pings.set(id, t0);
+  for (const old of app.pings.keys()) if (old < id - 8) app.pings.delete(old); // lost pongs
 }
 
 function probe() {
@@ -277,8 +285,8 @@ function tick() {
     app.probeDeadline = now + PROBE_TIMEOUT_MS; // the pong may be queued behind this timer
   } else if (app.probeDeadline && now > app.probeDeadline) {
     dropAndReconnect();
-  } else if (!app.probeDeadline && now - app.lastHeard > IDLE_PROBE_MS) {
-    probe();
+  } else if (!app.probeDeadline && now - app.lastPingAt >= PING_EVERY_MS) {
+    probe(); // every keepalive ping is also a probe: a dead socket is noticed within 4 s
   }
 }
 
@@ -321,7 +329,7 @@ function welcome(msg) {
   app.everWelcomed = true;
   app.attempt = 0;
   app.sessionId = msg.session_id;
-  app.participantId = msg.participant_id ?? null;
+  app.participantCode = msg.participant_code ?? null;
   applyState(msg.state);
   const keep = app.prompt ? draftKey(app.sessionId, app.prompt.id) : null;
   for (const key of store.keys(`${KEY_PREFIX}draft/${app.sessionId}/`)) {
@@ -332,7 +340,7 @@ function welcome(msg) {
     const ws = app.ws;
     setTimeout(() => app.ws === ws && app.welcomed && ping(), i * CLOCK_PROBE_GAP_MS);
   }
-  requestWakeLock();
+  if (app.ready) requestWakeLock();
 }
 
 function applyState(state) {
@@ -349,7 +357,7 @@ function openPrompt(prompt) {
   app.ratings = store.get(draftKey(app.sessionId, prompt.id)) ?? {};
   buildForm(prompt);
   const answered = app.acked.has(prompt.id) || hasOutbox(prompt.id);
-  if (!answered && !app.vibrated.has(prompt.id)) {
+  if (!answered && !app.vibrated.has(prompt.id) && document.visibilityState === "visible") {
     app.vibrated.add(prompt.id);
     try {
       navigator.vibrate?.([200, 100, 200]);
@@ -396,6 +404,7 @@ function pong(msg) {
   app.pings.delete(msg.id);
   const rtt = Math.max(0, t3 - t0 - (msg.t2 - msg.t1));
   const offset = (msg.t1 - t0 + (msg.t2 - t3)) / 2; // server = client + offset
+  if (app.clockSamples.length >= CLOCK_PROBES) return; // a keepalive ping, not a clock probe
   app.clockSamples.push({ rtt, offset, at: (t0 + t3) / 2 });
   if (app.clockSamples.length === CLOCK_PROBES) {
     // The probe with the shortest round trip is the least disturbed by queues on the way.
@@ -459,76 +468,78 @@ function allAnswered(prompt) {
 
 const $ = (id) => document.getElementById(id);
 
+// One compact 1-5 scale per question, its two end anchors under it: three questions and Submit
+// fit one phone screen. Native radio inputs make each question one tab stop with arrow keys
+// inside; a screen reader reads the question (the legend), then each choice as "4, Somewhat
+// competent" (the number and its anchor), checked or not.
 function buildForm(prompt) {
   const form = $("prompt-form");
   form.dataset.promptId = prompt.id;
   const box = $("questions");
   box.replaceChildren();
+  const total = prompt.questions.length;
   prompt.questions.forEach((q, i) => {
-    const fieldset = document.createElement("fieldset");
-    fieldset.className = "q";
+    const fieldset = el("fieldset", "q");
     fieldset.dataset.questionId = q.id;
-    const legend = document.createElement("legend");
-    legend.className = "q-text";
-    const num = document.createElement("span");
-    num.className = "q-num";
-    num.textContent = `Question ${i + 1} of ${prompt.questions.length}`;
-    legend.append(num, document.createTextNode(q.text));
-    const choices = document.createElement("div");
-    choices.className = "choices";
+    const legend = el("legend", "q-text");
+    const num = el("span", "q-num");
+    num.append(el("span", "q-of", `Question ${i + 1} of ${total}`));
+    const chosen = el("span", "chosen");
+    chosen.setAttribute("aria-hidden", "true"); // the checked radio says it already
+    num.append(chosen);
+    legend.append(num, q.text);
+    const scale = el("div", "scale");
     q.anchors.forEach((anchor, j) => {
       const rating = j + 1;
-      const button = document.createElement("button");
-      button.type = "button";
-      button.className = "choice";
-      button.dataset.rating = String(rating);
-      button.setAttribute("aria-pressed", "false");
-      const n = document.createElement("span");
-      n.className = "choice-n";
-      n.textContent = String(rating);
-      const label = document.createElement("span");
-      label.className = "choice-label";
-      label.textContent = anchor;
-      button.append(n, label);
-      button.addEventListener("click", () => choose(q.id, rating));
-      choices.append(button);
+      const input = el("input", "choice-input");
+      Object.assign(input, { type: "radio", name: `q-${q.id}`, value: String(rating),
+        id: `q-${q.id}-${rating}` });
+      input.dataset.rating = String(rating);
+      input.setAttribute("aria-label", `${rating}, ${anchor}`);
+      input.addEventListener("change", () => choose(q.id, rating));
+      const label = el("label", "choice");
+      label.htmlFor = input.id;
+      label.dataset.rating = String(rating);
+      label.textContent = String(rating);
+      scale.append(input, label);
     });
-    choices.addEventListener("keydown", moveFocus);
-    fieldset.append(legend, choices);
+    scale.addEventListener("keydown", (event) => {
+      if (event.key.startsWith("Arrow")) app.arrowing = true;
+    });
+    scale.addEventListener("keyup", () => { app.arrowing = false; });
+    const ends = el("div", "ends");
+    ends.setAttribute("aria-hidden", "true"); // each choice's label already carries its anchor
+    ends.append(el("span", "end-low", q.anchors[0]), el("span", "end-high", q.anchors.at(-1)));
+    fieldset.append(legend, scale, ends);
     box.append(fieldset);
   });
+}
+
+function el(tag, className, text) {
+  const node = document.createElement(tag);
+  if (className) node.className = className;
+  if (text !== undefined) node.textContent = text;
+  return node;
 }
 
 function choose(questionId, rating) {
   const prompt = app.prompt;
   if (!prompt) return;
-  const first = app.ratings[questionId] == null;
   app.ratings = { ...app.ratings, [questionId]: rating };
   store.set(draftKey(app.sessionId, prompt.id), app.ratings); // survives a reload mid-answer
   render();
-  if (first) {
-    // Bring the next question up; after the last one, scroll to the end of the form, where the
-    // sticky Submit bar rests below the last question instead of covering it.
-    const next = prompt.questions.find((q) => app.ratings[q.id] == null);
-    const behavior = matchMedia("(prefers-reduced-motion: reduce)").matches ? "auto" : "smooth";
-    if (next) {
-      document.querySelector(`fieldset[data-question-id="${CSS.escape(next.id)}"]`)
-        ?.scrollIntoView({ behavior, block: "start" });
-    } else {
-      window.scrollTo({ top: document.documentElement.scrollHeight, behavior });
-    }
-  }
-}
-
-// Up/down (and left/right) move between the five choices of a question.
-function moveFocus(event) {
-  const step = { ArrowDown: 1, ArrowRight: 1, ArrowUp: -1, ArrowLeft: -1 }[event.key];
-  if (!step) return;
-  const buttons = [...event.currentTarget.querySelectorAll("button")];
-  const i = buttons.indexOf(document.activeElement);
-  if (i < 0) return;
-  event.preventDefault();
-  buttons[Math.max(0, Math.min(buttons.length - 1, i + step))].focus();
+  if (app.arrowing) return; // still moving through this question's choices
+  // On to the next unanswered question (after this one first), or to Submit when all are in.
+  const at = prompt.questions.findIndex((q) => q.id === questionId);
+  const order = [...prompt.questions.slice(at + 1), ...prompt.questions.slice(0, at)];
+  const next = order.find((q) => app.ratings[q.id] == null);
+  const target = next
+    ? document.querySelector(`#questions fieldset[data-question-id="${CSS.escape(next.id)}"] input`)
+    : $("submit");
+  const behavior = matchMedia("(prefers-reduced-motion: reduce)").matches ? "auto" : "smooth";
+  target?.focus({ preventScroll: true });
+  const scrollTo = next ? target?.closest("fieldset") : $("submit");
+  scrollTo?.scrollIntoView({ behavior, block: next ? "nearest" : "end" });
 }
 
 // The server sends prompt_closed and the new state before the answer_ack, so "Sending…" rests on
@@ -554,6 +565,14 @@ const WAITING = {
 
 function renderFollow() {
   const state = app.state;
+  $("ready").hidden = app.ready;
+  $("ready-done").hidden = !app.ready;
+  if (app.ready) {
+    const awake = app.wakeLock && !app.wakeLock.released;
+    const text = awake ? "Ready. This phone will buzz for questions; its screen stays on."
+      : "Ready. This phone will buzz for questions. Keep its screen on.";
+    if ($("ready-done").textContent !== text) $("ready-done").textContent = text;
+  }
   const [title, text] = WAITING[state?.phase] ?? ["Follow the robot", "When the robot stops, questions will appear here."];
   $("follow-title").textContent = title;
   $("follow-text").textContent = text;
@@ -568,16 +587,29 @@ function renderPrompt() {
   const prompt = app.prompt;
   if (!prompt) return;
   for (const fieldset of document.querySelectorAll("#questions fieldset")) {
-    const chosen = app.ratings[fieldset.dataset.questionId];
+    const q = prompt.questions.find((x) => x.id === fieldset.dataset.questionId);
+    const chosen = app.ratings[q.id];
     fieldset.classList.toggle("answered", chosen != null);
-    for (const button of fieldset.querySelectorAll("button.choice")) {
-      button.setAttribute("aria-pressed", String(Number(button.dataset.rating) === chosen));
+    for (const input of fieldset.querySelectorAll("input")) {
+      input.checked = Number(input.dataset.rating) === chosen;
     }
+    fieldset.querySelector(".chosen").textContent = chosen != null ? q.anchors[chosen - 1] : "";
   }
   const total = prompt.questions.length;
   const done = prompt.questions.filter((q) => app.ratings[q.id] != null).length;
   $("submit").disabled = done < total;
-  $("submit-hint").textContent = done < total ? `${done} of ${total} answered` : "All answered";
+  // The recap: what will be sent, in the anchors' words, just above Submit.
+  const recap = $("recap");
+  recap.hidden = done < total;
+  if (done === total) {
+    recap.replaceChildren(...prompt.questions.map((q) => {
+      const item = el("li", "", q.anchors[app.ratings[q.id] - 1]);
+      item.dataset.questionId = q.id;
+      item.prepend(el("span", "recap-n", String(app.ratings[q.id])));
+      return item;
+    }));
+  }
+  $("submit-hint").textContent = done < total ? `${done} of ${total} answered` : "Your answers:";
 }
 
 function renderConnection() {
@@ -599,7 +631,12 @@ function render() {
   const screen = currentScreen();
   if (screen === "follow") renderFollow();
   if (screen === "prompt") renderPrompt();
-  $("participant").textContent = app.participantId ? `Participant ${app.participantId}` : "";
+  const who = $("participant");
+  who.hidden = !app.participantCode;
+  if (app.participantCode && who.textContent !== app.participantCode) {
+    who.textContent = app.participantCode;
+    who.setAttribute("aria-label", `Participant ${app.participantCode}`);
+  }
   document.body.dataset.screen = screen;
   if (screen === app.screen) return;
   app.screen = screen;
@@ -610,15 +647,32 @@ function render() {
   document.querySelector(`section[data-screen="${screen}"] h1`)?.focus({ preventScroll: true });
 }
 
-// Keep the screen on while the study runs, where the browser allows it.
+// Keep the screen on while the study runs, where the browser allows it: only in a secure context
+// (HTTPS, docs/console.md), and only once the participant has tapped the page. A lock the browser
+// drops (page hidden) is asked for again when the page is visible.
 async function requestWakeLock() {
-  if (!("wakeLock" in navigator) || document.visibilityState !== "visible" || app.stopped) return;
+  if (!app.ready || !("wakeLock" in navigator) || document.visibilityState !== "visible"
+      || app.stopped) return;
   if (app.wakeLock && !app.wakeLock.released) return;
   try {
     app.wakeLock = await navigator.wakeLock.request("screen");
+    app.wakeLock.addEventListener("release", render);
   } catch {
     app.wakeLock = null;
   }
+  render();
+}
+
+// The first tap: from now on the page may buzz (browsers block vibrate until the user has
+// interacted) and hold the wake lock. A tap on a choice counts as well.
+function markReady() {
+  if (app.ready) return;
+  app.ready = true;
+  try {
+    navigator.vibrate?.(40); // a short buzz: the phone confirms it will buzz for questions
+  } catch {}
+  requestWakeLock();
+  render();
 }
 
 // ------------------------------------------------------------------------------------- startup
@@ -634,6 +688,11 @@ function start() {
     connect();
   });
   $("reload").addEventListener("click", () => location.reload());
+  $("ready-button").addEventListener("click", () => {
+    markReady();
+    $("ready-done").focus?.();
+  });
+  document.addEventListener("pointerdown", markReady, { capture: true, once: true });
   document.addEventListener("visibilitychange", () => {
     if (document.visibilityState === "visible") resume({ visible: true });
   });
@@ -644,7 +703,7 @@ function start() {
     render();
   });
   window.addEventListener("hashchange", () => location.reload()); // another join link
-  setInterval(tick, 1000);
+  setInterval(tick, TICK_MS);
 
   if (!app.token) {
     stop("invalid");
