@@ -63,9 +63,18 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     from server.app import create_app
 
+    if (args.tls_cert is None) != (args.tls_key is None):
+        print("error: --tls-cert and --tls-key go together", file=sys.stderr)
+        return 2
+    for path in (args.tls_cert, args.tls_key):
+        if path is not None and not path.is_file():
+            print(f"error: no such file: {path}", file=sys.stderr)
+            return 2
     settings = _settings(args)
+    tls = {} if args.tls_cert is None else {"ssl_certfile": str(args.tls_cert),
+                                            "ssl_keyfile": str(args.tls_key)}
     config = uvicorn.Config(create_app(settings), host=args.host, port=args.port,
-                            ws_max_size=8 * 1024 * 1024, log_level=args.log_level)
+                            ws_max_size=8 * 1024 * 1024, log_level=args.log_level, **tls)
     uvicorn.Server(config).run()
     return 0
 
@@ -136,6 +145,11 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--time-scale", type=float, default=None,
                        help="demos and tests only: run the clock K times faster")
     serve.add_argument("--log-level", default="info")
+    serve.add_argument("--tls-cert", type=Path, default=None, metavar="FILE",
+                       help="serve HTTPS with this certificate (PEM, with its chain), so phones "
+                       "get a secure context (docs/console.md, \"Phones on the lab network\")")
+    serve.add_argument("--tls-key", type=Path, default=None, metavar="FILE",
+                       help="the certificate's private key (PEM)")
     serve.set_defaults(func=cmd_serve)
 
     doctor = sub.add_parser("doctor", help="report a recording's health; --recover repairs it")

@@ -11,24 +11,24 @@ CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networki
                  "--disable-component-update", "--disable-sync", "--no-first-run"]
 
 
-def launch_chromium(playwright):
+def launch_chromium(playwright, args: tuple[str, ...] = ()):
     # A missing browser is a failed set-up, not a reason to skip: make test installs it.
     if not Path(CHROMIUM).exists():
         raise RuntimeError(f"no Chromium at {CHROMIUM}: run `make test`, which installs Debian's "
                            "chromium")
-    return playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+    return playwright.chromium.launch(executable_path=CHROMIUM, args=[*CHROMIUM_ARGS, *args])
 
 
 @contextmanager
-def chromium(expect_timeout_ms: float):
+def chromium(expect_timeout_ms: float, args: tuple[str, ...] = ()):
     """A browser for a test module; `expect()` waits this long by default (its own default is
-    5 s, apart from the page's)."""
+    5 s, apart from the page's). `args`: more Chromium switches (e.g. a trusted certificate)."""
     from playwright.sync_api import expect, sync_playwright
 
     expect.set_options(timeout=expect_timeout_ms)
     try:
         with sync_playwright() as p:
-            browser = launch_chromium(p)
+            browser = launch_chromium(p, args)
             try:
                 yield browser
             finally:
