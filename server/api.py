@@ -13,9 +13,9 @@ from typing import Annotated, Any, Literal
 
 import qrcode
 import qrcode.image.svg
-from fastapi import APIRouter, Body, Depends, Header, HTTPException, Request, Response
+from fastapi import APIRouter, Body, Depends, Header, HTTPException, Query, Request, Response
 from fastapi.responses import FileResponse
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, model_validator
 
 from protocol.engine import (
     AbortSession, EndSession, NextTask, PauseSession, ResumeSession, SkipPrompt, StartSession,
@@ -67,7 +67,16 @@ class SessionCreate(BaseModel):
     mode: Literal["vr", "real"]
     participant_code: str | None = Field(default=None, min_length=1, max_length=64,
                                          pattern=r"^[A-Za-z0-9_.-]+$")
+    participant_id: str | None = Field(default=None, min_length=1, max_length=64,
+                                       description="An existing participant (a second session "
+                                       "of the same person); instead of participant_code.")
     seed: int | None = Field(default=None, ge=0, le=2**63 - 1)
+
+    @model_validator(mode="after")
+    def _one_participant(self) -> "SessionCreate":
+        if self.participant_code is not None and self.participant_id is not None:
+            raise ValueError("give participant_code or participant_id, not both")
+        return self
 
 
 class ParticipantPublic(BaseModel):
@@ -93,6 +102,8 @@ class SessionPublic(BaseModel):
     ended_at: datetime | None
     ended_reason: str | None
     recording: str | None
+    recording_bytes: int | None = Field(default=None, description="The size of the recording, "
+                                        "all its parts, on the server's disk.")
     study_toml: str = Field(description="The study as this session runs it (a snapshot).")
     state: SessionState | None = Field(description="Live state, while the server runs it.")
 
@@ -183,8 +194,18 @@ def _public(hub: Hub, row: SessionRow) -> SessionPublic:
     runner = hub.runner(row.id)
     return SessionPublic(
         **row.model_dump(exclude={"participant_id", "task_index"}),
+        recording_bytes=_recording_bytes(hub, row),
         participant=ParticipantPublic(id=participant.id, code=participant.code),
         state=runner.state_message(Role.CONSOLE) if runner else None)
+
+
+def _recording_bytes(hub: Hub, row: SessionRow) -> int | None:
+    """`<id>.mcap` and its parts after restarts, `<id>.<n>.mcap`."""
+    if row.recording is None:
+        return None
+    directory = hub.settings.recordings_dir
+    parts = [directory / f"{row.id}.mcap", *directory.glob(f"{row.id}.[0-9]*.mcap")]
+    return sum(p.stat().st_size for p in parts if p.is_file())
 
 
 def _row(hub: Hub, session_id: str) -> SessionRow:
@@ -206,9 +227,12 @@ def _runner(hub: Hub, session_id: str) -> SessionRunner:
 async def create_session(body: SessionCreate, hub: HubDep, _: ExperimenterDep) -> Any:
     try:
         runner = hub.create_session(study_id=body.study_id, mode=body.mode,
-                                    participant_code=body.participant_code, seed=body.seed)
+                                    participant_code=body.participant_code, seed=body.seed,
+                                    participant_id=body.participant_id)
     except KeyError:
         raise HTTPException(404, "study_not_found") from None
+    except LookupError:
+        raise HTTPException(404, "participant_not_found") from None
     return _public(hub, _row(hub, runner.id))
 
 
@@ -365,8 +389,11 @@ def _participant(hub: Hub, row) -> ParticipantDetail:
 
 
 @router.get("/participants", response_model=list[ParticipantDetail])
-async def list_participants(hub: HubDep, _: ExperimenterDep) -> Any:
-    return [_participant(hub, p) for p in hub.db.list_participants()]
+async def list_participants(hub: HubDep, _: ExperimenterDep,
+                            code: Annotated[str | None, Query(max_length=64)] = None) -> Any:
+    """All participants, or those with this code (a code is free text: two may share one)."""
+    return [_participant(hub, p) for p in hub.db.list_participants()
+            if code is None or p.code == code]
 
 
 @router.get("/participants/{participant_id}", response_model=ParticipantDetail)

@@ -51,12 +51,19 @@ class Hub:
     # -- sessions -----------------------------------------------------------------------------
 
     def create_session(self, *, study_id: str, mode: str, participant_code: str | None,
-                       seed: int | None) -> SessionRunner:
+                       seed: int | None, participant_id: str | None = None) -> SessionRunner:
+        """A new session, for a new participant (`participant_code`) or for one that exists
+        (`participant_id`: a second session of the same person; LookupError if unknown)."""
         study_row = self.db.get_study(study_id=study_id)
         if study_row is None:
             raise KeyError(study_id)
-        participant = ParticipantRow(id=new_id("pa"),
-                                     code=participant_code or f"P-{secrets.token_hex(2).upper()}")
+        existing = None
+        if participant_id is not None:
+            existing = self.db.get_participant(participant_id=participant_id)
+            if existing is None:
+                raise LookupError(participant_id)
+        participant = existing or ParticipantRow(
+            id=new_id("pa"), code=participant_code or f"P-{secrets.token_hex(2).upper()}")
         row = SessionRow(
             id=new_id("se"), study_id=study_id, study_toml=study_row.toml,
             seed=secrets.randbelow(2**31) if seed is None else seed, mode=mode,
