@@ -28,6 +28,9 @@ from tests.browser import chromium  # noqa: E402
 
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts" / "console"
 DESKTOP = {"viewport": {"width": 1280, "height": 800}}
+WIDE = {"viewport": {"width": 1440, "height": 900}}
+PHONE = {"viewport": {"width": 390, "height": 844}, "device_scale_factor": 2, "is_mobile": True,
+         "has_touch": True}
 TABLET = {"viewport": {"width": 820, "height": 1180}, "device_scale_factor": 2, "has_touch": True}
 
 # Every wait is a multiple of one unit; slow machines scale it with the environment.
@@ -59,9 +62,11 @@ def open_page(browser: Browser):
         page = context.new_page()
         page.on("pageerror", lambda exc: errors.append(f"pageerror: {exc}"))
         # Chromium logs every 4xx as a console error; the expected ones (a refused token, a
-        # rejected study) are checked by the tests themselves, server faults are failures.
+        # rejected study) are checked by the tests themselves, server faults are failures. So
+        # are reconnects to a server a test has stopped (ERR_CONNECTION_REFUSED).
+        expected = ("Failed to load resource", "ERR_CONNECTION_REFUSED")
         page.on("console", lambda msg: errors.append(f"console: {msg.text}")
-                if msg.type == "error" and "Failed to load resource" not in msg.text else None)
+                if msg.type == "error" and not any(e in msg.text for e in expected) else None)
         page.on("response", lambda r: errors.append(f"HTTP {r.status} {r.url}")
                 if r.status >= 500 else None)
         return page
@@ -199,7 +204,7 @@ def test_a_simulated_vr_session_runs_from_the_console_and_its_note_is_recorded(s
     for stream in ("robot_pose", "participant_pose", "pedestrians", "gaze", "face", "goal",
                    "occupancy"):
         expect(page.locator(f"#stream-list tr[data-stream={stream}]")).to_be_attached()
-    expect(world.locator("td.num").nth(1)).to_have_text(re.compile(r"\d+\.\d+ ms"))
+    expect(world.locator("td.num").nth(2)).to_have_text(re.compile(r"\d+\.\d+ ms"))
 
     # The top-down view has drawn the map (black and white), the robot, the participant, the goal.
     page.wait_for_function("() => document.querySelector('#view-status').textContent.includes('Map')")
@@ -282,7 +287,9 @@ def test_a_simulated_vr_session_runs_from_the_console_and_its_note_is_recorded(s
 def test_a_real_world_prompt_is_skipped_and_the_list_shows_every_session(server_factory,
                                                                           open_page):
     # Real mode with no phone connected: a prompt stays open until the experimenter skips it.
-    server = server_factory(time_scale=10.0)
+    # The join links name an address phones could reach (TEST-NET: nothing goes there).
+    server = server_factory(time_scale=10.0,
+                            extra_env={"SEAN_TOGETHER_PUBLIC_URL": "http://192.0.2.10:8000"})
     page = open_page()
     log_in(page, server)
     idle_sid = create_session(page, mode="vr", code="P02")
@@ -304,6 +311,7 @@ def test_a_real_world_prompt_is_skipped_and_the_list_shows_every_session(server_
     expect(page.get_by_role("dialog")).to_be_hidden()
 
     page.get_by_role("button", name="Start").click()
+    page.get_by_role("dialog").get_by_role("button", name="Start anyway").click()
     expect(page.locator("#s-phase")).to_have_text("Running")
     # The countdown: the first pause is 36 s of active time in (nav_stack 40 s, 4 s before).
     readings = page.evaluate("""() => [document.getElementById('s-active').textContent,
@@ -614,3 +622,172 @@ def test_the_device_token_for_the_bridge_is_at_hand_in_the_session_page(server_f
     expect(page.locator("#device-status")).to_have_text("Copied.")
     copied = page.evaluate("navigator.clipboard.readText()")
     assert copied == server.api("GET", f"/api/sessions/{sid}/credentials")["world_token"]
+
+
+# ------------------------------------------------------------------------ the day of a study
+
+
+def in_viewport(page: Page, selector: str) -> bool:
+    box = page.locator(selector).bounding_box()
+    size = page.viewport_size
+    return box is not None and 0 <= box["y"] and box["y"] + box["height"] <= size["height"]
+
+
+def test_a_real_world_session_from_join_to_summary(server_factory, open_page, browser):
+    server = server_factory(time_scale=10.0)
+    page = open_page(WIDE)
+    log_in(page, server)
+    sid = create_session(page, mode="real", code="P40")
+
+    # The server runs on loopback, so the join link is no use to a phone: the card says so and
+    # shows no QR code to scan.
+    warning = page.locator("#join-warning")
+    expect(warning).to_contain_text("No phone can open this link")
+    expect(warning).to_contain_text("SEAN_TOGETHER_PUBLIC_URL")
+    expect(page.locator("#qr")).to_be_hidden()
+
+    # Why the controls that are off are off.
+    why = page.locator("#controls-why")
+    expect(why).to_contain_text("Pause: the session has not started.")
+    expect(why).to_contain_text("Skip prompt: no prompt is open.")
+    expect(page.get_by_role("button", name="Skip prompt")).to_have_attribute(
+        "title", "Skip prompt: no prompt is open")
+    shot(page, "10-join-loopback-wide", full_page=False)
+
+    # Start asks first while the world and the phone are missing; cancelling starts nothing.
+    page.get_by_role("button", name="Start").click()
+    dialog = page.get_by_role("dialog")
+    expect(dialog).to_contain_text("The world and the phone are not connected: start anyway?")
+    dialog.get_by_role("button", name="Cancel").click()
+    expect(page.locator("#s-phase")).to_have_text("Not started")
+
+    # The phone joins: the join card folds to one line.
+    phone_context = browser.new_context(**PHONE)
+    phone = phone_context.new_page()
+    phone.goto(server.api("GET", f"/api/sessions/{sid}/credentials")["join_url"])
+    expect(page.locator("#client-list tr[data-role=phone]")).to_contain_text("connected")
+    expect(page.locator("#join-joined")).to_have_text("The phone has joined.")
+    expect(page.locator("#join-body")).to_be_hidden()
+    page.get_by_role("button", name="Show the join link").click()
+    expect(page.locator("#join-body")).to_be_visible()
+    page.get_by_role("button", name="Hide").click()
+    expect(page.locator("#join-body")).to_be_hidden()
+    heard = page.locator("#client-list tr[data-role=phone] td[data-heard]")
+    expect(heard).to_have_text(re.compile(r"^(–|\d+\.\d s ago)$"))
+
+    page.get_by_role("button", name="Start").click()
+    expect(dialog).to_contain_text("The world is not connected: start anyway?")
+    dialog.get_by_role("button", name="Start anyway").click()
+    expect(page.locator("#s-phase")).to_have_text("Running")
+    expect(why).to_contain_text("Resume: only a pause by the experimenter is resumed here.")
+
+    # A prompt opens: the controls stay in view at 1440x900 with the page at its top.
+    expect(page.locator("#s-phase")).to_have_text("Prompt open: paused", timeout=LONG_WAIT)
+    page.evaluate("window.scrollTo(0, 0)")
+    expect(page.locator("#s-prompt-flag")).to_be_hidden()  # the phone is there
+    expect(why).to_contain_text("Pause: a prompt is open")
+    shot(page, "11-prompt-open-wide", full_page=False)
+    assert in_viewport(page, ".controls") and in_viewport(page, "#s-prompt")
+
+    # The phone goes away while the prompt waits for it: the prompt box says so.
+    phone_context.close()
+    flag = page.locator("#s-prompt-flag")
+    expect(flag).to_have_text("The phone is not connected: this prompt waits for it.")
+    expect(page.locator("#join-body")).to_be_visible()  # it may need to scan again
+    shot(page, "12-prompt-phone-gone-wide", full_page=False)
+
+    # Exporting a running session says what is left out, and shows the export's warnings.
+    page.get_by_role("button", name="Export this session").click()
+    warnings = page.locator("#s-export-warnings li")
+    expect(warnings.first).to_contain_text("leaves out its open part")
+    expect(page.locator("#s-export-status")).to_contain_text("samples exported")
+    assert warnings.count() >= 1
+
+    # The end: a summary, nothing live, the join link expired.
+    page.get_by_role("button", name="End", exact=True).click()
+    page.get_by_role("dialog").get_by_role("button", name="End session").click()
+    summary = page.locator("#s-summary")
+    expect(summary).to_be_visible()
+
+    def check_summary(p: Page) -> None:
+        expect(p.locator("#sum-outcome")).to_have_text("Ended by the experimenter")
+        expect(p.locator("#sum-prompts [data-outcome=skipped]")).to_have_text("1 skipped")  # open at the end
+        expect(p.locator("#sum-prompts [data-outcome=answered]")).to_have_text("0 answered")
+        expect(p.locator("#sum-duration")).to_have_text(re.compile(r"^\d+:\d\d \("))
+        expect(p.locator("#sum-recording")).to_have_text(re.compile(
+            rf"^{sid}\.mcap · \d+(\.\d)? (B|kB|MB)$"))
+        expect(p.locator("#s-health")).to_have_text("Session ended: no live clients or streams.")
+        expect(p.locator("#join-status")).to_contain_text("Expired")
+        expect(p.locator("#qr")).to_be_hidden()
+        expect(p.get_by_role("button", name="Export this session").first).to_be_enabled()
+        expect(p.locator("#controls-why")).to_have_text("The session has ended: no control applies.")
+
+    check_summary(page)
+    page.evaluate("window.scrollTo(0, 0)")
+    shot(page, "13-ended-summary-wide", full_page=False)
+    page.reload()
+    expect(page.locator("#s-summary")).to_be_visible()
+    check_summary(page)
+    expect(page.locator("#s-health")).not_to_contain_text("waiting for the first live update")
+    shot(page, "13b-ended-summary-reloaded-wide")
+
+
+def test_a_console_that_loses_the_server_shows_stale_state(server_factory, open_page):
+    server = server_factory(time_scale=1.0)
+    sid = server.api("POST", "/api/sessions", {"mode": "vr", "participant_code": "P41"})["id"]
+    server.api("POST", f"/api/sessions/{sid}/start")
+    page = open_page(WIDE)
+    log_in(page, server, f"#session/{sid}")
+    expect(page.locator("#s-link")).to_have_text("live")
+    expect(page.locator("#s-active")).not_to_have_text("0:00")  # ticking
+    server.kill()
+    expect(page.locator("#s-stale")).to_contain_text("No connection to the server since")
+    expect(page.locator("#state-card")).to_have_attribute("data-stale", "true")
+    expect(page.locator("#s-link")).to_contain_text("connection lost")
+    frozen = page.locator("#s-active").text_content()
+    page.wait_for_timeout(1500 * SCALE)
+    assert page.locator("#s-active").text_content() == frozen  # the clock does not tick on
+    for button in ("Pause", "End", "Abort"):
+        expect(page.get_by_role("button", name=button, exact=True)).to_be_disabled()
+    expect(page.locator("#controls-why")).to_have_text(
+        "Controls are off until the connection to the server is back.")
+    expect(page.locator("#s-health")).to_contain_text("stale since")
+    shot(page, "14-stale-wide", full_page=False)
+
+
+def test_a_participant_code_that_exists_asks_same_person_or_typo(server_factory, open_page):
+    server = server_factory(time_scale=1.0)
+    page = open_page(WIDE)
+    log_in(page, server)
+    first = create_session(page, mode="vr", code="P50")
+    participant = server.api("GET", f"/api/sessions/{first}")["participant"]
+
+    page.get_by_role("link", name="Sessions", exact=True).click()
+    page.get_by_label("Participant code").fill("P50")
+    page.get_by_role("button", name="Create session").click()
+    dialog = page.get_by_role("dialog")
+    expect(dialog).to_contain_text("P50 already exists. Is this the same person?")
+    expect(dialog).to_contain_text(first)
+    shot(page, "15-code-exists-wide", full_page=False)
+    dialog.get_by_role("button", name="A typo: change the code").click()
+    expect(page.locator("#create-error")).to_contain_text("P50 is taken")
+    expect(page.get_by_label("Participant code")).to_be_focused()
+    assert len(server.api("GET", "/api/sessions")) == 1
+
+    page.get_by_role("button", name="Create session").click()
+    dialog.get_by_role("button", name="Same person: new session for P50").click()
+    expect(page).to_have_url(re.compile(r"#session/se_[0-9a-f]+$"))
+    second = page.url.rsplit("/", 1)[1]
+    assert second != first
+    assert server.api("GET", f"/api/sessions/{second}")["participant"] == participant
+    [listed] = server.api("GET", "/api/participants?code=P50")
+    assert listed["sessions"] == [first, second]
+
+    # A wrong session URL: a clear page, not the dashboard's skeleton.
+    page.goto(f"{server.base_url}/console/#session/se_doesnotexist")
+    expect(page.get_by_role("heading", name="No such session")).to_be_visible()
+    expect(page.locator("#missing-id")).to_have_text("se_doesnotexist")
+    expect(page.locator("#view-session")).to_be_hidden()
+    shot(page, "16-no-such-session-wide", full_page=False)
+    page.get_by_role("link", name="← All sessions").click()
+    expect(page.get_by_role("heading", name="New session")).to_be_visible()

@@ -13,7 +13,7 @@ import { runExport } from "./export.js";
 
 const $ = (id) => document.getElementById(id);
 const S = 1e9;
-const VIEWS = ["login", "sessions", "studies", "session"];
+const VIEWS = ["login", "sessions", "studies", "session", "missing"];
 const ON_CHANGE_KINDS = new Set(["occupancy", "goal"]); // sent once per task or on change
 const PHASE_LABELS = {
   idle: "Not started", running: "Running", prompting: "Prompt open: paused",
@@ -26,6 +26,20 @@ const ALLOWED = {
   end: ["idle", "running", "prompting", "paused", "between_tasks"],
   abort: ["idle", "running", "prompting", "paused", "between_tasks"],
 };
+// Why a control is off, by the phase it would need (shown under the controls and as a tooltip).
+const WHY_DISABLED = {
+  start: { default: "the session has already started" },
+  pause: { idle: "the session has not started", prompting: "a prompt is open: the session is "
+    + "already paused for it", paused: "already paused", between_tasks: "between tasks nothing runs" },
+  resume: { default: "only a pause by the experimenter is resumed here" },
+  skip: { default: "no prompt is open" },
+  "next-task": { idle: "the session has not started" },
+  end: {}, abort: {},
+};
+const ROLE_NAMES = { world: "world", phone: "phone" };
+// A client the server has not heard from for this long (real time) is flagged as quiet.
+const QUIET_MS = 3000;
+const LOOPBACK_HOSTS = new Set(["localhost", "127.0.0.1", "[::1]", "::1", "0.0.0.0"]);
 const ERRORS = {
   prompt_not_open: "No prompt is open.", session_ended: "The session has ended.",
   session_not_found: "No such session.", study_not_found: "No such study.",
@@ -69,6 +83,13 @@ function seconds(ns, digits = 1) {
   return `${(ns / S).toFixed(digits)} s`;
 }
 
+function sizeText(bytes) {
+  if (bytes < 1024) return `${bytes} B`;
+  if (bytes < 1024 ** 2) return `${(bytes / 1024).toFixed(1)} kB`;
+  if (bytes < 1024 ** 3) return `${(bytes / 1024 ** 2).toFixed(1)} MB`;
+  return `${(bytes / 1024 ** 3).toFixed(2)} GB`;
+}
+
 function ms(value, digits = 1) {
   return value === null || value === undefined ? "–" : `${Number(value).toFixed(digits)} ms`;
 }
@@ -85,7 +106,8 @@ function show(view) {
   $("main-nav").hidden = view === "login";
   $("logout").hidden = view === "login";
   for (const a of document.querySelectorAll("[data-nav]")) {
-    const current = a.dataset.nav === view || (view === "session" && a.dataset.nav === "sessions");
+    const current = a.dataset.nav === view
+      || ((view === "session" || view === "missing") && a.dataset.nav === "sessions");
     if (current) a.setAttribute("aria-current", "page"); else a.removeAttribute("aria-current");
   }
 }
@@ -98,6 +120,23 @@ function confirmAction(text, label) {
   return new Promise((resolve) => {
     dialog.returnValue = "cancel";
     dialog.addEventListener("close", () => resolve(dialog.returnValue === "ok"), { once: true });
+    dialog.showModal();
+  });
+}
+
+// A code that exists already: "same" (a second session of that person) or "typo".
+function askAboutCode(code, participant) {
+  const dialog = $("code-dialog");
+  const n = participant.sessions.length;
+  $("code-text").textContent = `${code} already exists. Is this the same person?`;
+  $("code-detail").textContent = `${code} has ${n} session${n === 1 ? "" : "s"} (`
+    + `${participant.sessions.slice(-3).join(", ")}${n > 3 ? ", …" : ""}), first seen `
+    + `${new Date(participant.created_at).toLocaleString()}. The same person gets a new session `
+    + "under the same participant, so the export keeps their sessions together.";
+  $("code-same").textContent = `Same person: new session for ${code}`;
+  return new Promise((resolve) => {
+    dialog.returnValue = "typo";
+    dialog.addEventListener("close", () => resolve(dialog.returnValue || "typo"), { once: true });
     dialog.showModal();
   });
 }
@@ -184,6 +223,20 @@ $("create-form").addEventListener("submit", async (event) => {
   const code = $("create-code").value.trim();
   if (code) body.participant_code = code;
   try {
+    if (code) {
+      const known = await api("GET", `/api/participants?code=${encodeURIComponent(code)}`);
+      if (known.length) {
+        const latest = known.at(-1);
+        if (await askAboutCode(code, latest) !== "same") {
+          $("create-error").textContent = `${code} is taken: type the participant's own code.`;
+          $("create-code").focus();
+          $("create-code").select();
+          return;
+        }
+        delete body.participant_code;
+        body.participant_id = latest.id;
+      }
+    }
     const session = await api("POST", "/api/sessions", body);
     $("create-code").value = "";
     location.hash = `#session/${session.id}`;
@@ -361,10 +414,13 @@ class SessionPage {
     this.timeline = new Timeline({ strip: $("timeline-strip"), axis: $("timeline-axis"),
       list: $("timeline"), derivedNote: $("timeline-derived") });
     this.drawQueued = false;
+    this.stale = false; // the live connection is lost: what is shown is as of `staleSince`
+    this.joinOpen = null; // the experimenter's choice to show or hide the join card, if any
     this.ticker = setInterval(() => this.tick(), 250);
   }
 
   now() {
+    if (this.stale) return this.staleNow;
     if (!this.clock) return null;
     return this.clock.server + (performance.now() - this.clock.local) * 1e6 * this.timeScale;
   }
@@ -386,6 +442,7 @@ class SessionPage {
     } else {
       this.renderEnded(session);
     }
+    $("view-session").dataset.ended = String(session.status === "ended");
     try {
       // The session runs on its own snapshot of the study, whatever became of the study since.
       this.schedule = studySchedule(session.study_toml);
@@ -426,6 +483,15 @@ class SessionPage {
     $("s-health").textContent = "Clients and streams: waiting for the first live update…";
     $("qr").hidden = true; // no broken-image box while the code loads
     $("join-status").textContent = "Loading the join link…";
+    $("join-warning").hidden = true;
+    $("join-card").dataset.state = "loading";
+    $("s-summary").hidden = true;
+    $("s-stale").hidden = true;
+    $("state-card").dataset.stale = "false";
+    $("s-prompt-flag").hidden = true;
+    $("controls-why").textContent = "";
+    for (const id of ["s-export-warnings", "sum-export-warnings"]) $(id).hidden = true;
+    delete $("view-session").dataset.ended;
     this.setLink("connecting", "connecting…");
     this.view.draw();
   }
@@ -526,6 +592,7 @@ class SessionPage {
         h("td", { class: "num" }, took));
     }));
     this.renderPromptBox();
+    this.renderSummary();
   }
 
   // -- live ----------------------------------------------------------------------------------
@@ -549,6 +616,7 @@ class SessionPage {
         this.anchor(msg.server_time);
         this.timeline.liveSince ??= msg.server_time;
         this.setLink("live", "live");
+        this.markLive();
       }
       if (!this.historyLoaded && msg.type === "log") this.pending.push(msg);
       else this.onMessage(msg);
@@ -563,6 +631,7 @@ class SessionPage {
       if (event.code === 4401) { auth.onUnauthorized(); return; }
       const delay = Math.min(5000, 500 * 2 ** this.retry++);
       this.setLink("down", `connection lost: reconnecting in ${Math.round(delay / 1000)} s`);
+      this.markStale();
       setTimeout(() => this.connect(), delay);
     };
   }
@@ -683,9 +752,8 @@ class SessionPage {
     const beh = $("s-behaviour");
     beh.textContent = state.behaviour ?? "–";
     beh.style.setProperty("--c", state.behaviour ? behaviourColour(state.behaviour) : "transparent");
-    for (const button of document.querySelectorAll("[data-action]")) {
-      button.disabled = !ALLOWED[button.dataset.action].includes(phase);
-    }
+    this.renderControls(state);
+    if (ended) this.showSummary();
     const announce = [PHASE_LABELS[phase] ?? phase,
       state.task_index >= 0 ? `task ${state.task_index + 1} of ${state.task_count}` : "",
       state.behaviour ? `behaviour ${state.behaviour}` : "",
@@ -703,8 +771,107 @@ class SessionPage {
     this.state = null;
     $("s-phase").textContent = `Ended (${session.ended_reason ?? session.status})`;
     $("s-phase").dataset.phase = "ended";
-    for (const button of document.querySelectorAll("[data-action]")) button.disabled = true;
+    this.renderControls(null);
     this.setLink("ended", "session ended");
+    this.showSummary();
+  }
+
+  // Which controls the engine accepts now, and why the others are off.
+  renderControls(state) {
+    const phase = state?.phase ?? "ended";
+    const allowed = (action) => (Array.isArray(state?.controls) ? state.controls.includes(action)
+      : ALLOWED[action].includes(phase));
+    const why = [];
+    for (const button of document.querySelectorAll("[data-action]")) {
+      const action = button.dataset.action;
+      const on = phase !== "ended" && !this.stale && allowed(action);
+      button.disabled = !on;
+      const reasons = WHY_DISABLED[action];
+      const reason = on ? "" : phase === "ended" ? "the session has ended"
+        : this.stale ? "no connection to the server" : reasons[phase] ?? reasons.default ?? "";
+      button.title = reason ? `${button.textContent}: ${reason}` : "";
+      if (reason && phase !== "ended" && !this.stale) why.push(`${button.textContent}: ${reason}.`);
+    }
+    $("controls-why").textContent = phase === "ended" ? "The session has ended: no control applies."
+      : this.stale ? "Controls are off until the connection to the server is back."
+      : why.join(" ");
+  }
+
+  markStale() {
+    if (this.stale || !this.state || this.state.phase === "ended") return;
+    this.staleNow = this.now(); // the clocks stop here: nothing newer is known
+    this.stale = true;
+    const at = new Date().toLocaleTimeString();
+    $("s-stale").textContent = `No connection to the server since ${at}: the state below is from `
+      + "then and may be out of date. Reconnecting…";
+    $("s-stale").hidden = false;
+    $("state-card").dataset.stale = "true";
+    $("s-health").replaceChildren(h("span", { class: "badge bad" }, `stale since ${at}`),
+      " clients and streams are not updated while the console is disconnected");
+    this.renderControls(this.state);
+    this.render();
+  }
+
+  markLive() {
+    if (!this.stale) return;
+    this.stale = false;
+    $("s-stale").hidden = true;
+    $("state-card").dataset.stale = "false";
+    if (this.state) this.renderControls(this.state);
+  }
+
+  // An ended session: what it gave, the export at hand, nothing live.
+  async showSummary() {
+    $("view-session").dataset.ended = "true";
+    $("s-summary").hidden = false;
+    $("s-prompt-flag").hidden = true;
+    $("s-health").replaceChildren("Session ended: no live clients or streams.");
+    $("join-card").dataset.state = "expired";
+    $("qr").hidden = true;
+    $("qr-large").hidden = true;
+    $("join-toggle").hidden = true;
+    $("join-joined").hidden = true;
+    $("join-body").hidden = false;
+    $("join-url").removeAttribute("href");
+    $("join-status").textContent = "Expired: the session has ended, its join link opens nothing.";
+    this.renderSummary();
+    if (!this.session?.ended_at && !this.summaryLoading) await this.reloadEnded();
+  }
+
+  async reloadEnded() {
+    this.summaryLoading = true;
+    try {
+      this.session = await api("GET", `/api/sessions/${this.id}`);
+      if (!this.closed) this.renderSummary();
+    } catch (error) {
+      $("action-error").textContent = errorText(error);
+    } finally {
+      this.summaryLoading = false;
+    }
+  }
+
+  renderSummary() {
+    const s = this.session;
+    if (!s || $("s-summary").hidden) return;
+    const reason = this.state?.ended_reason ?? s.ended_reason ?? s.status;
+    $("sum-outcome").textContent = { completed: "Completed: every task done",
+      experimenter: "Ended by the experimenter", aborted: "Aborted" }[reason] ?? `Ended (${reason})`;
+    const counts = {};
+    for (const p of this.prompts) counts[p.outcome ?? "open"] = (counts[p.outcome ?? "open"] ?? 0) + 1;
+    $("sum-prompts").replaceChildren(...["answered", "skipped", "missed", "timed_out"].map((k) =>
+      h("span", { class: `badge outcome-${k}`, dataset: { outcome: k } },
+        `${counts[k] ?? 0} ${k.replace("_", " ")}`)));
+    const started = s.started_at ? new Date(s.started_at) : null;
+    const endedAt = s.ended_at ? new Date(s.ended_at) : null;
+    const scale = this.timeScale !== 1 ? ` at ×${this.timeScale}` : "";
+    const active = this.state ? ` · ${clockText(this.state.active)} active${scale}` : "";
+    $("sum-duration").textContent = started && endedAt
+      ? `${clockText((endedAt - started) * 1e6)} (${started.toLocaleTimeString()} to `
+        + `${endedAt.toLocaleTimeString()})${active}`
+      : started ? "–" : "never started";
+    $("sum-recording").textContent = s.recording
+      ? `${s.recording.split("/").at(-1)}${s.recording_bytes != null ? ` · ${sizeText(s.recording_bytes)}` : ""}`
+      : "none";
   }
 
   answeredText() {
@@ -737,6 +904,35 @@ class SessionPage {
       $("s-prompt-questions").replaceChildren();
     }
     $("s-answered").textContent = this.answeredText();
+    this.renderPromptFlag();
+  }
+
+  // The client that answers the open prompt (the phone in real mode, the headset's world in VR):
+  // flagged in the prompt box when it is not connected or has gone quiet.
+  renderPromptFlag() {
+    const flag = $("s-prompt-flag");
+    const prompt = this.state?.prompt;
+    if (!prompt || this.stale || !this.session) { flag.hidden = true; return; }
+    const role = this.session.mode === "real" ? "phone" : "world";
+    const name = role === "phone" ? "The phone" : "The headset (world)";
+    const c = this.clients.find((x) => x.role === role);
+    const quiet = c ? this.quietMs(c) : null;
+    let text = "";
+    if (!this.healthSeen) text = "";
+    else if (!c) text = `${name} is not connected: this prompt waits for it.`;
+    else if (quiet !== null) {
+      text = `${name} has not been heard from for ${(quiet / 1000).toFixed(1)} s: it may have left `
+        + "the network. The prompt waits for its answer.";
+    }
+    flag.hidden = !text;
+    if (flag.textContent !== text) flag.textContent = text;
+  }
+
+  // Real milliseconds since the server last heard from a client, when over QUIET_MS; else null.
+  quietMs(c) {
+    if (c.last_heard_ms === undefined || c.last_heard_ms === null) return null;
+    const real = c.last_heard_ms / this.timeScale;
+    return real > QUIET_MS ? real : null;
   }
 
   tick() {
@@ -808,13 +1004,20 @@ class SessionPage {
       const label = role === "world" ? (mode === "vr" ? "World (VR)" : "World (robot)") : "Phone";
       if (!c) {
         rows.push(h("tr", { class: "bad", dataset: { role } }, h("th", { scope: "row" }, label),
-          h("td", {}, h("span", { class: "badge bad" }, "not connected")), h("td"), h("td"), h("td")));
+          h("td", {}, h("span", { class: "badge bad" }, "not connected")), h("td"), h("td"), h("td"),
+          h("td")));
         continue;
       }
-      rows.push(h("tr", { class: c.clock_synced ? "ok" : "warn", dataset: { role } },
+      const quiet = this.quietMs(c);
+      const heard = c.last_heard_ms === undefined || c.last_heard_ms === null ? "–"
+        : `${(realMs(c.last_heard_ms) / 1000).toFixed(1)} s ago`;
+      const level = quiet !== null ? "bad" : c.clock_synced ? "ok" : "warn";
+      rows.push(h("tr", { class: level, dataset: { role } },
         h("th", { scope: "row" }, label, h("div", { class: "hint" }, c.client || "")),
-        h("td", {}, h("span", { class: `badge ${c.clock_synced ? "ok" : "warn"}` },
-          c.clock_synced ? "connected" : "connected, clock not synced yet")),
+        h("td", {}, h("span", { class: `badge ${level}` }, quiet !== null
+          ? `quiet for ${(quiet / 1000).toFixed(1)} s`
+          : c.clock_synced ? "connected" : "connected, clock not synced yet")),
+        h("td", { class: "num", dataset: { heard: "" } }, heard),
         h("td", { class: "num" }, c.clock_synced ? ms(c.offset_ms, 2) : "–"),
         h("td", { class: "num" }, ms(realMs(c.rtt_ms), 2)),
         h("td", { class: "num" }, c.clock_synced ? `${c.drift_ppm.toFixed(1)} ppm` : "–")));
@@ -822,7 +1025,7 @@ class SessionPage {
     const consoles = this.clients.filter((c) => c.role === "console").length;
     if (consoles) {
       rows.push(h("tr", { dataset: { role: "console" } }, h("th", { scope: "row" }, "Consoles"),
-        h("td", {}, `${consoles} open`), h("td"), h("td"), h("td")));
+        h("td", {}, `${consoles} open`), h("td"), h("td"), h("td"), h("td")));
     }
     $("client-list").replaceChildren(...rows);
     $("health-note").hidden = k === 1;
@@ -868,11 +1071,33 @@ class SessionPage {
         h("td", { class: "num" }, latency === null ? "–" : ms(latency, latency >= 100 ? 0 : 1)));
     }));
     this.healthSeen = true;
-    this.renderSummary(expected, frozenWorld);
+    this.renderHealthSummary(expected, frozenWorld);
+    this.renderJoinCard();
+    this.renderPromptFlag();
+  }
+
+  // Once the participant's side has joined, the join card folds to one line, so the controls stay
+  // in view while a prompt is open; the experimenter can open it again.
+  renderJoinCard() {
+    if ($("join-card").dataset.state === "expired") return;
+    const role = this.session?.mode === "real" ? "phone" : "world";
+    const joined = this.clients.some((c) => c.role === role);
+    if (this.wasJoined && !joined) this.joinOpen = null; // gone: it may have to join again
+    this.wasJoined = joined;
+    const open = this.joinOpen ?? !joined;
+    $("join-body").hidden = !open;
+    $("join-card").dataset.collapsed = String(!open);
+    $("join-toggle").hidden = !joined && this.joinOpen === null;
+    $("join-toggle").textContent = open ? "Hide" : "Show the join link";
+    $("join-toggle").setAttribute("aria-expanded", String(open));
+    $("join-joined").hidden = !joined;
+    const text = role === "phone" ? "The phone has joined." : "The world has joined.";
+    if ($("join-joined").textContent !== text) $("join-joined").textContent = text;
   }
 
   // At a glance, at the top of the page: who is missing, which streams are in trouble.
-  renderSummary(expected, frozenWorld) {
+  renderHealthSummary(expected, frozenWorld) {
+    if ($("view-session").dataset.ended === "true" || this.stale) return;
     const badges = [];
     for (const role of expected) {
       const c = this.clients.find((x) => x.role === role);
@@ -894,18 +1119,35 @@ class SessionPage {
     } }, "Clients and streams"), ...badges);
   }
 
+  // The clients the session needs that are not connected (as of the last snapshot).
+  missingClients() {
+    const expected = this.session?.mode === "real" ? ["world", "phone"] : ["world"];
+    return expected.filter((role) => !this.clients.some((c) => c.role === role));
+  }
+
   // -- join link ---------------------------------------------------------------------------------
 
   async loadJoin() {
     try {
       const creds = await api("GET", `/api/sessions/${this.id}/credentials`);
       const svg = await api("GET", `/api/sessions/${this.id}/join.svg`, undefined, { blob: true });
-      if (this.closed) return;
+      if (this.closed || $("join-card").dataset.state === "expired") return;
       const url = URL.createObjectURL(svg);
       this.urls.push(url);
       for (const id of ["qr", "print-qr", "qr-big"]) $(id).src = url;
-      $("qr").hidden = false;
       $("join-status").textContent = "";
+      const host = new URL(creds.join_url).hostname;
+      const loopback = LOOPBACK_HOSTS.has(host) || host.startsWith("127.");
+      $("join-card").dataset.state = loopback ? "loopback" : "ok";
+      $("qr").hidden = loopback;
+      $("qr-large").hidden = loopback;
+      $("join-warning").hidden = !loopback;
+      if (loopback) {
+        $("join-warning").replaceChildren(h("strong", {}, "No phone can open this link."),
+          ` It points at ${host}, this computer itself. Set `, h("code", {}, "SEAN_TOGETHER_PUBLIC_URL"),
+          " to the address phones reach on the lab network (for example ",
+          h("code", {}, "https://192.168.1.20:8000"), ") and restart the server (docs/console.md).");
+      }
       $("join-url").href = creds.join_url;
       // The token is the participant's credential: shown shortened, copied and printed in full.
       $("join-url").textContent = creds.join_url.replace(/#t=(.{6}).*$/, "#t=$1…");
@@ -913,9 +1155,11 @@ class SessionPage {
       this.joinUrl = creds.join_url;
       this.deviceToken = creds.world_token;
     } catch (error) {
-      $("join-status").textContent = error instanceof ApiError && error.detail === "session_ended"
-        ? "The session has ended: its join link no longer opens anything."
-        : `The join link could not be loaded: ${errorText(error)}`;
+      if (error instanceof ApiError && error.detail === "session_ended") {
+        this.showSummary();
+      } else {
+        $("join-status").textContent = `The join link could not be loaded: ${errorText(error)}`;
+      }
     }
   }
 }
@@ -927,6 +1171,15 @@ for (const button of document.querySelectorAll("[data-action]")) {
     if (!p) return;
     const { action, confirm: question, confirmLabel } = button.dataset;
     if (question && !(await confirmAction(question, confirmLabel))) return;
+    if (action === "start") {
+      const missing = p.missingClients();
+      if (missing.length) {
+        const who = missing.map((r) => `the ${ROLE_NAMES[r]}`).join(" and ");
+        const are = missing.length > 1 ? "are" : "is";
+        const text = `${who[0].toUpperCase()}${who.slice(1)} ${are} not connected: start anyway?`;
+        if (!(await confirmAction(text, "Start anyway"))) return;
+      }
+    }
     $("action-error").textContent = "";
     try {
       const session = await api("POST", `/api/sessions/${p.id}/${action}`);
@@ -1007,6 +1260,13 @@ async function route() {
       startListPolling();
     }
   } catch (error) {
+    if (match && error instanceof ApiError && error.status === 404) {
+      page?.close();
+      page = null;
+      $("missing-id").textContent = decodeURIComponent(match[1]);
+      show("missing");
+      return;
+    }
     const target = match ? "action-error" : hash === "#studies" ? "study-result" : "create-error";
     $(target).textContent = errorText(error);
   }
@@ -1028,12 +1288,26 @@ route();
 
 $("export-all").addEventListener("click", () => runExport(null, {
   button: $("export-all"), progress: $("export-progress"), status: $("export-status"),
-  link: $("export-download"),
+  link: $("export-download"), warnings: $("export-warnings"),
 }));
-$("s-export").addEventListener("click", () => page && runExport([page.id], {
-  button: $("s-export"), progress: $("s-export-progress"), status: $("s-export-status"),
-  link: $("s-export-download"),
-}));
+for (const prefix of ["s", "sum"]) {
+  $(`${prefix}-export`).addEventListener("click", () => {
+    if (!page) return;
+    const phase = page.state?.phase ?? (page.session?.status === "ended" ? "ended" : "idle");
+    const notes = phase !== "ended" ? ["This session has not ended: the export leaves out its "
+      + "open part (the recording is not finished, the open task and prompt are missing)."] : [];
+    runExport([page.id], {
+      button: $(`${prefix}-export`), progress: $(`${prefix}-export-progress`),
+      status: $(`${prefix}-export-status`), link: $(`${prefix}-export-download`),
+      warnings: $(`${prefix}-export-warnings`),
+    }, notes);
+  });
+}
+$("join-toggle").addEventListener("click", () => {
+  if (!page) return;
+  page.joinOpen = $("join-body").hidden;
+  page.renderJoinCard();
+});
 $("device-copy").addEventListener("click", async () => {
   if (!page || !page.deviceToken) return;
   try {

@@ -3,10 +3,13 @@
 
 import { api, auth } from "./api.js";
 
-export async function runExport(sessions, els) {
-  const { button, progress, status, link } = els;
+// `notes`: what the console knows before the server says anything (e.g. "this session is still
+// running"); they are listed with the export's own warnings.
+export async function runExport(sessions, els, notes = []) {
+  const { button, progress, status, link, warnings } = els;
   button.disabled = true;
   link.hidden = true;
+  showWarnings(warnings, notes);
   progress.hidden = false;
   progress.removeAttribute("value"); // indeterminate until the first figures arrive
   status.textContent = "Exporting…";
@@ -31,12 +34,24 @@ export async function runExport(sessions, els) {
     link.hidden = false;
     progress.max = 1;
     progress.value = 1;
-    const warned = job.warnings.length ? `; ${job.warnings.length} warning(s), see the manifest` : "";
+    const count = job.warnings.length;
+    const warned = count ? `, with ${count} warning${count > 1 ? "s" : ""}` : "";
     status.textContent = `${job.samples} samples exported${warned}.`;
+    showWarnings(warnings, [...notes, ...job.warnings]);
   } catch (error) {
     progress.hidden = true;
     status.textContent = `Export failed: ${error.message}`;
   } finally {
     button.disabled = false;
   }
+}
+
+function showWarnings(list, items) {
+  if (!list) return;
+  list.replaceChildren(...items.map((text) => {
+    const li = document.createElement("li");
+    li.textContent = text;
+    return li;
+  }));
+  list.hidden = items.length === 0;
 }
