@@ -102,13 +102,20 @@ def _json(payload) -> dict:
     return value if isinstance(value, dict) else {}
 
 
-# Records every vibration (the device is the boundary: the call is noted, then passed on).
+# Records every vibration and wake lock request (the device is the boundary: the call is noted,
+# then passed on), and when each ping leaves.
 # And records every screen the page shows, in order, however briefly (it only observes the DOM). The
 # follow screen is noted with the session phase it shows ("follow:running" = "Follow the robot").
 SCREEN_LOG = """
 window.__vibrations = [];
 const vibrate = navigator.vibrate ? navigator.vibrate.bind(navigator) : () => true;
 navigator.vibrate = pattern => { window.__vibrations.push(pattern); return vibrate(pattern); };
+window.__pingTimes = [];
+const send = WebSocket.prototype.send;
+WebSocket.prototype.send = function (data) {
+  if (String(data).includes('"type":"ping"')) window.__pingTimes.push(performance.now());
+  return send.call(this, data);
+};
 window.__wakeLocks = [];
 if (navigator.wakeLock) {
   const request = navigator.wakeLock.request.bind(navigator.wakeLock);
@@ -476,24 +483,11 @@ def test_answer_is_confirmed_after_the_server_acknowledges_it(server_factory, ph
     # Every message the page sent (hello, ping, clock, answer) was valid for the server.
     assert wire.of_type("clock", "sent") and wire.of_type("pong")
     assert wire.of_type("error") == []
-
-
-def test_the_page_pings_at_least_every_two_seconds(live_server, phone):
-    session = new_session(live_server, "P11", start=False)
-    page, wire = open_phone(phone(), session["join_url"])
-    expect(page.locator("#conn")).to_have_attribute("data-conn", "ok")
-    page.evaluate("""() => { window.__pingTimes = [];
-      const send = WebSocket.prototype.send;
-      WebSocket.prototype.send = function (data) {
-        if (String(data).includes('"ping"')) window.__pingTimes.push(performance.now());
-        return send.call(this, data);
-      }; }""")
-    page.wait_for_timeout(7 * UNIT_MS)
+    # A ping at least every 2 s all along (the server drops a client it has not heard from in
+    # about 6 s); a timer may fire a little late, never a tick late.
     times = page.evaluate("window.__pingTimes")
-    assert len(times) >= 3, times
     gaps = [b - a for a, b in zip(times, times[1:])]
-    assert max(gaps) <= 2000 + 100, gaps  # a timer may fire a little late, never a tick late
-    assert len(wire.of_type("pong")) >= len(times)
+    assert len(times) >= 5 and max(gaps) <= 2000 + 100, gaps
 
 
 def test_a_small_phone_answers_with_submit_always_at_hand(live_server, phone):

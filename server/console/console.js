@@ -928,11 +928,11 @@ class SessionPage {
     if (flag.textContent !== text) flag.textContent = text;
   }
 
-  // Real milliseconds since the server last heard from a client, when over QUIET_MS; else null.
+  // Milliseconds since the server last heard from a client (real time, whatever the server
+  // clock's speed), when over QUIET_MS; else null.
   quietMs(c) {
     if (c.last_heard_ms === undefined || c.last_heard_ms === null) return null;
-    const real = c.last_heard_ms / this.timeScale;
-    return real > QUIET_MS ? real : null;
+    return c.last_heard_ms > QUIET_MS ? c.last_heard_ms : null;
   }
 
   tick() {
@@ -1010,7 +1010,7 @@ class SessionPage {
       }
       const quiet = this.quietMs(c);
       const heard = c.last_heard_ms === undefined || c.last_heard_ms === null ? "–"
-        : `${(realMs(c.last_heard_ms) / 1000).toFixed(1)} s ago`;
+        : `${(c.last_heard_ms / 1000).toFixed(1)} s ago`;
       const level = quiet !== null ? "bad" : c.clock_synced ? "ok" : "warn";
       rows.push(h("tr", { class: level, dataset: { role } },
         h("th", { scope: "row" }, label, h("div", { class: "hint" }, c.client || "")),
