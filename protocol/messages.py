@@ -21,7 +21,8 @@ MAX_FRAMES_PER_MESSAGE = 2000
 
 
 class Role(StrEnum):
-    WORLD = "world"  # SEAN via the Unity bridge, the simulator, or a robot adapter
+    WORLD = "world"  # SEAN via the Unity bridge, or the simulator
+    ROBOT = "robot"  # a robot adapter (clients/ros_adapter): behaviours, pauses (docs/robot.md)
     PHONE = "phone"  # the pedestrian's survey page
     CONSOLE = "console"  # the experimenter's console
 
@@ -35,6 +36,7 @@ class ErrorCode(StrEnum):
     NOT_ALLOWED_FOR_ROLE = "not_allowed_for_role"
     MESSAGE_TOO_LARGE = "message_too_large"
     STREAM_NOT_ANNOUNCED = "stream_not_announced"
+    STREAM_TAKEN = "stream_taken"
     INVALID_FRAME = "invalid_frame"
     RATING_OUT_OF_RANGE = "rating_out_of_range"
     BAD_RATINGS = "bad_ratings"
@@ -46,6 +48,7 @@ class ErrorCode(StrEnum):
 
 
 # Websocket close codes (4000-4999 are the application's).
+CLOSE_UNSUPPORTED = 4400  # hello.version is not PROTOCOL_VERSION
 CLOSE_UNAUTHENTICATED = 4401  # missing, malformed or forged token
 CLOSE_FORBIDDEN = 4403  # a valid token that does not grant this role or session
 CLOSE_HELLO_TIMEOUT = 4408  # no hello within the time limit
@@ -205,6 +208,27 @@ class Ping(_Msg):
     t0: int = Field(description="Client clock when sent (ns).")
 
 
+Distance = Annotated[float, Field(ge=0, allow_inf_nan=False, strict=True)]
+
+
+class RobotStatusMsg(_Msg):
+    """What the robot does now (docs/robot.md): at least every second, and at once on every
+    change of light or behaviour. The server keeps the latest and records each on /robot/status."""
+
+    type: Literal["robot_status"] = "robot_status"
+    light: Literal["red", "green"] = Field(description="What the robot's light shows now.")
+    behaviour: str | None = Field(description="The behaviour it executes now (the last "
+                                  "`behaviour` message's), null before the first.")
+    paused: bool = Field(strict=True, description="True between a `pause` and its `resume`.")
+    task_index: int = Field(strict=True, ge=-1, description="The task it has; -1 before the "
+                            "first.")
+    distance_to_start: Distance | None = Field(description="Metres from the task's start; null "
+                                               "when unknown (no pose yet, no task).")
+    distance_to_goal: Distance | None = Field(description="Metres from the task's goal; null "
+                                              "when unknown.")
+    t: int = Field(strict=True, description="Client clock (ns).")
+
+
 class ClockReport(_Msg):
     """The client's current estimate (protocol.clocksync):
     server_time = client_time + offset + drift_ppm * 1e-6 * (client_time - at)."""
@@ -218,7 +242,7 @@ class ClockReport(_Msg):
 
 
 ClientMessage = Annotated[
-    Union[Hello, Announce, Frames, GoalReachedMsg, AnswerMsg, Ping, ClockReport],
+    Union[Hello, Announce, Frames, GoalReachedMsg, AnswerMsg, Ping, ClockReport, RobotStatusMsg],
     Field(discriminator="type"),
 ]
 CLIENT_MESSAGE: TypeAdapter[ClientMessage] = TypeAdapter(ClientMessage)
@@ -226,6 +250,8 @@ CLIENT_MESSAGE: TypeAdapter[ClientMessage] = TypeAdapter(ClientMessage)
 # Which client messages each role may send (after hello).
 ALLOWED: dict[Role, frozenset[str]] = {
     Role.WORLD: frozenset({"announce", "frames", "goal_reached", "answer", "ping", "clock"}),
+    Role.ROBOT: frozenset({"announce", "frames", "goal_reached", "robot_status", "ping",
+                           "clock"}),
     Role.PHONE: frozenset({"answer", "ping", "clock"}),
     Role.CONSOLE: frozenset({"ping"}),
 }
@@ -380,6 +406,8 @@ class WorldSnapshot(_Msg):
                                           description="Connected clients and their clocks.")
     map_version: int = Field(default=0, description="Bumped when a new occupancy map arrives: "
                              "fetch it from GET /api/sessions/{id}/map.")
+    robot: RobotStatusMsg | None = Field(default=None, description="The robot's latest "
+                                         "`robot_status`, while a robot is connected.")
 
 
 ServerMessage = Annotated[

@@ -99,6 +99,7 @@ class SessionPublic(BaseModel):
 
 class Credentials(BaseModel):
     world_token: str
+    robot_token: str = Field(description="The robot adapter's device token (docs/robot.md).")
     phone_token: str
     join_url: str
 

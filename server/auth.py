@@ -29,7 +29,7 @@ def _unb64(text: str) -> bytes:
 
 @dataclass(frozen=True)
 class Claims:
-    role: str  # "world" | "phone"
+    role: str  # "world" | "robot" | "phone"
     session_id: str
     participant_id: str | None = None
 

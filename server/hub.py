@@ -95,9 +95,10 @@ class Hub:
 
     def credentials(self, runner: SessionRunner) -> dict[str, str]:
         world = self.tokens.issue(Claims(role="world", session_id=runner.id))
+        robot = self.tokens.issue(Claims(role="robot", session_id=runner.id))
         phone = self.tokens.issue(Claims(role="phone", session_id=runner.id,
                                          participant_id=runner.row.participant_id))
-        return {"world_token": world, "phone_token": phone}
+        return {"world_token": world, "robot_token": robot, "phone_token": phone}
 
     async def shutdown(self) -> None:
         for runner in self.runners.values():

@@ -24,10 +24,10 @@ from protocol.engine import (
 )
 from protocol.errors import IllegalEvent
 from protocol.messages import (
-    STREAM_DATA, AnswerAck, AnswerMsg, BehaviourMsg, ClockReport, ErrorCode, Frames, LogMsg,
-    PauseMsg, Pose, PromptClosedMsg, PromptMsg, PromptOpen, QuestionMsg, ResumeMsg, Role,
-    SessionEndedMsg, SessionState, StateMsg, StreamKind, TaskEndedMsg, TaskStartedMsg,
-    WorldSnapshot,
+    CLOSE_REPLACED, STREAM_DATA, AnswerAck, AnswerMsg, BehaviourMsg, ClockReport, ErrorCode,
+    Frames, LogMsg, PauseMsg, Pose, PromptClosedMsg, PromptMsg, PromptOpen, QuestionMsg,
+    ResumeMsg, RobotStatusMsg, Role, SessionEndedMsg, SessionState, StateMsg, StreamKind,
+    TaskEndedMsg, TaskStartedMsg, WorldSnapshot,
 )
 from protocol.study import RATING_MAX, RATING_MIN, Study
 from server.clock import ServerClock
@@ -155,7 +155,9 @@ class SessionRunner:
         self.clock = clock
         self.console_period = 1.0 / console_hz
         self.world: Connection | None = None
+        self.robot: Connection | None = None
         self.phone: Connection | None = None
+        self.robot_status: RobotStatusMsg | None = None  # the robot's latest, while connected
         self.consoles: set[Connection] = set()
         self.seq = db.next_seq(session_id=row.id)
         self.answered = {p.prompt_id for p in db.prompts(session_id=row.id)
@@ -327,7 +329,7 @@ class SessionRunner:
         task = self.study.tasks[s.task_index] if s.task_index >= 0 else None
         prompt = s.prompt
         show_prompt = prompt is not None and (
-            role is Role.CONSOLE or (role is Role.WORLD) == (self.mode == "vr"))
+            role is Role.CONSOLE or role is self._answer_role())
         return SessionState(
             session_id=self.id, mode=self.mode, phase=s.phase.value, task_index=s.task_index,
             task_count=len(self.study.tasks), task_name=task.name if task else None,
@@ -338,41 +340,48 @@ class SessionRunner:
         )
 
     def _dispatch(self, effects: list[Effect]) -> None:
-        world, phone = self.world, self.phone
+        world, robot, phone = self.world, self.robot, self.phone
         for effect in effects:
             if isinstance(effect, TaskStarted):
                 msg = TaskStartedMsg(task_index=effect.task_index, name=effect.name,
                                      start=Pose(**effect.start.model_dump()),
                                      goal=Pose(**effect.goal.model_dump()), due=effect.due)
                 self._send(world, msg)
+                self._send(robot, msg)
             elif isinstance(effect, BehaviourSet):
-                self._send(world, BehaviourMsg(task_index=effect.task_index,
-                                               behaviour=effect.behaviour,
-                                               previous=effect.previous, t=effect.t))
+                msg = BehaviourMsg(task_index=effect.task_index, behaviour=effect.behaviour,
+                                   previous=effect.previous, t=effect.t)
+                self._send(world, msg)
+                self._send(robot, msg)
             elif isinstance(effect, Paused):
                 if effect.prompt is None:
-                    self._send(world, PauseMsg(reason="experimenter", due=effect.due))
+                    msg = PauseMsg(reason="experimenter", due=effect.due)
+                    self._send(world, msg)
+                    self._send(robot, msg)
                 else:
                     pmsg = prompt_message(self.study, effect.prompt)
                     self._send(world, PauseMsg(reason="prompt", due=effect.due,
                                                prompt=pmsg if self.mode == "vr" else None))
+                    self._send(robot, PauseMsg(reason="prompt", due=effect.due))
                     if self.mode == "real":
                         self._send(phone, PromptOpen(prompt=pmsg))
             elif isinstance(effect, PromptClosed):
                 if effect.outcome == "answered":
                     self.answered.add(effect.prompt_id)
                 msg = PromptClosedMsg(prompt_id=effect.prompt_id, outcome=effect.outcome)
-                self._send(world, msg)
-                self._send(phone, msg)
+                for conn in (world, robot, phone):
+                    self._send(conn, msg)
             elif isinstance(effect, Resumed):
-                self._send(world, ResumeMsg(due=effect.due))
+                msg = ResumeMsg(due=effect.due)
+                self._send(world, msg)
+                self._send(robot, msg)
             elif isinstance(effect, TaskEnded):
                 msg = TaskEndedMsg(task_index=effect.task_index, reason=effect.reason)
-                self._send(world, msg)
-                self._send(phone, msg)
+                for conn in (world, robot, phone):
+                    self._send(conn, msg)
             elif isinstance(effect, SessionEnded):
                 msg = SessionEndedMsg(reason=effect.reason)
-                for conn in (world, phone, *self.consoles):
+                for conn in (world, robot, phone, *self.consoles):
                     self._send(conn, msg)
             self._to_consoles(LogMsg(at=effect.due, kind=effect.kind,
                                      data=effect.model_dump(mode="json")))
@@ -381,7 +390,7 @@ class SessionRunner:
         if self.consoles:
             self._to_consoles(StateMsg(state=self.state_message(Role.CONSOLE)))
         if self.ended:
-            for conn in (world, phone, *self.consoles):
+            for conn in (world, robot, phone, *self.consoles):
                 if conn is not None:
                     conn.close(1000, "session ended")
 
@@ -404,22 +413,27 @@ class SessionRunner:
                 self._to_consoles(WorldSnapshot(at=self.clock.now(), streams=dict(self.latest),
                                                 health=self.stream_health(),
                                                 clients=self.clients(),
-                                                map_version=self.map_version))
+                                                map_version=self.map_version,
+                                                robot=self.robot_status))
 
     # -- client input -------------------------------------------------------------------------
+
+    def _slot(self, role: Role) -> str:
+        return {Role.WORLD: "world", Role.ROBOT: "robot", Role.PHONE: "phone"}[role]
 
     def attach(self, conn: Connection) -> None:
         if conn.role is Role.CONSOLE:
             self.consoles.add(conn)
             return
-        previous = self.world if conn.role is Role.WORLD else self.phone
+        slot = self._slot(conn.role)
+        previous = getattr(self, slot)
         if previous is not None:
-            previous.close(4409, "replaced by a new connection")
-        if conn.role is Role.WORLD:
-            self.world = conn
+            previous.close(CLOSE_REPLACED, "replaced by a new connection")
+        setattr(self, slot, conn)
+        if conn.role is Role.ROBOT:
+            self.robot_status = None  # the new robot's own status replaces the old one's
+        if conn.role in (Role.WORLD, Role.ROBOT):
             self._catch_up(conn)
-        else:
-            self.phone = conn
         self.note(kind="client_connected", text=f"{conn.role.value} connected ({conn.name})",
                   data={"role": conn.role.value, "client": conn.name})
         if conn.role is self._answer_role() and not self.ended:
@@ -439,8 +453,9 @@ class SessionRunner:
                                previous=s.sequence[s.segment - 1] if s.segment else None,
                                t=s.segment_start))
         if s.phase is Phase.PROMPTING:
+            shows = conn.role is self._answer_role()
             conn.send(PauseMsg(reason="prompt", due=s.prompt.due, prompt=prompt_message(
-                self.study, s.prompt) if self.mode == "vr" else None))
+                self.study, s.prompt) if shows else None))
         elif s.phase is Phase.PAUSED:
             conn.send(PauseMsg(reason="experimenter", due=s.last_at or now))
 
@@ -448,26 +463,35 @@ class SessionRunner:
         if conn.role is Role.CONSOLE:
             self.consoles.discard(conn)
             return
-        if self.world is conn:
-            self.world = None
-        elif self.phone is conn:
-            self.phone = None
-        else:
+        slot = self._slot(conn.role)
+        if getattr(self, slot) is not conn:
             return  # already replaced
+        setattr(self, slot, None)
+        if conn.role is Role.ROBOT:
+            self.robot_status = None
         if not self.ended:
             self.note(kind="client_disconnected", text=f"{conn.role.value} disconnected",
                       data={"role": conn.role.value})
             if conn.role is self._answer_role():
                 self.apply(Presence(at=self.clock.now(), connected=False))
 
-    def announce(self, conn: Connection, streams) -> None:
+    def announce(self, conn: Connection, streams) -> list[ClientError]:
+        """Take the announced streams; a stream another role announced first stays its own
+        (`stream_taken`), the others of the message are taken."""
         if self.ended:
             raise ClientError(ErrorCode.SESSION_NOT_RUNNING, "the session has ended")
+        errors = []
         for info in streams:
+            owner = self.stats.get(info.name)
+            if owner is not None and owner.role is not conn.role:
+                errors.append(ClientError(ErrorCode.STREAM_TAKEN, f"stream {info.name!r} "
+                                          f"belongs to the {owner.role.value} client"))
+                continue
             conn.streams[info.name] = info.kind
             self.recorder.add_stream(info.name, info.kind)
-            if info.name not in self.stats:
+            if owner is None:
                 self.stats[info.name] = StreamStats(info.name, info.kind, conn.role)
+        return errors
 
     def frames(self, conn: Connection, msg: Frames) -> list[ClientError]:
         """The hot path: validate, map the clock, record. Bad frames are reported, good ones kept."""
@@ -515,7 +539,7 @@ class SessionRunner:
         return [{"role": c.role.value, "client": c.name, "clock_synced": c.clock_synced,
                  "offset_ms": c.offset / 1e6, "rtt_ms": None if c.rtt is None else c.rtt / 1e6,
                  "drift_ppm": c.drift * 1e6}
-                for c in (self.world, self.phone, *self.consoles) if c is not None]
+                for c in (self.world, self.robot, self.phone, *self.consoles) if c is not None]
 
     def clock_report(self, conn: Connection, msg: ClockReport) -> None:
         """Adopt a client's clock estimate, and record it so the mapping can be redone offline."""
@@ -545,8 +569,24 @@ class SessionRunner:
         self._engine_call(event, answer=(conn, msg))
         return AnswerAck(prompt_id=msg.prompt_id, duplicate=False)
 
-    def goal_reached(self, task_index: int) -> None:
+    def goal_reached(self, conn: Connection, task_index: int) -> None:
+        """The robot's pose decides: while a robot is connected, only it reports the goal."""
+        if conn.role is Role.WORLD and self.robot is not None:
+            raise ClientError(ErrorCode.NOT_ALLOWED_FOR_ROLE,
+                              "a robot client is connected: the robot reports goal_reached")
         self._engine_call(GoalReached(at=self.clock.now(), task_index=task_index))
+
+    def robot_report(self, conn: Connection, msg: RobotStatusMsg) -> None:
+        """Keep the robot's latest status (for the console) and record every one."""
+        if self.ended:
+            raise ClientError(ErrorCode.SESSION_NOT_RUNNING, "the session has ended")
+        if self.robot is conn:
+            self.robot_status = msg
+        now = self.clock.now()
+        stamp = conn.to_server(msg.t)
+        self.recorder.write("/robot/status", log_time=now,
+                            publish_time=stamp if 0 <= stamp < 2**63 else now,
+                            message={**msg.model_dump(mode="json"), "received_at": now})
 
     def _engine_call(self, event: Event, **kwargs) -> None:
         try:

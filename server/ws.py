@@ -16,8 +16,9 @@ from starlette.websockets import WebSocketDisconnect, WebSocketState
 
 from protocol.messages import (
     ALLOWED, CLIENT_MESSAGE, CLOSE_FORBIDDEN, CLOSE_HELLO_TIMEOUT, CLOSE_UNAUTHENTICATED,
-    MAX_MESSAGE_BYTES, PROTOCOL_VERSION, Announce, AnswerMsg, ClockReport, ErrorCode, ErrorMsg,
-    Frames, GoalReachedMsg, Hello, Ping, Pong, Role, SessionEndedMsg, Welcome,
+    CLOSE_UNSUPPORTED, MAX_MESSAGE_BYTES, PROTOCOL_VERSION, Announce, AnswerMsg, ClockReport,
+    ErrorCode, ErrorMsg, Frames, GoalReachedMsg, Hello, Ping, Pong, RobotStatusMsg, Role,
+    SessionEndedMsg, Welcome,
 )
 from server.hub import Hub
 from server.runner import ClientError, Connection, SessionRunner
@@ -25,7 +26,6 @@ from server.runner import ClientError, Connection, SessionRunner
 log = logging.getLogger("sean_together.ws")
 router = APIRouter()
 
-CLOSE_UNSUPPORTED = 4400
 _CLOSE = object()
 
 
@@ -237,14 +237,17 @@ async def _serve(ws: WebSocket, runner: SessionRunner, conn: Connection) -> None
         await asyncio.sleep(0)
 
 
+def _send_errors(conn: Connection, errors: list[ClientError], ref: str) -> None:
+    seen = set()
+    for error in errors:  # one reply per kind of problem and message, not one per item
+        if (error.code, str(error)) not in seen:
+            seen.add((error.code, str(error)))
+            conn.send(ErrorMsg(code=error.code, message=str(error), ref=ref))
+
+
 def _dispatch(runner: SessionRunner, conn: Connection, msg, received: int) -> None:
     if isinstance(msg, Frames):
-        errors = runner.frames(conn, msg)
-        seen = set()
-        for error in errors:  # one reply per kind of problem and batch, not one per frame
-            if (error.code, str(error)) not in seen:
-                seen.add((error.code, str(error)))
-                conn.send(ErrorMsg(code=error.code, message=str(error), ref="frames"))
+        _send_errors(conn, runner.frames(conn, msg), "frames")
     elif isinstance(msg, Ping):
         clock = runner.clock
         # t2 is read by the writer just before the pong goes out.
@@ -254,7 +257,9 @@ def _dispatch(runner: SessionRunner, conn: Connection, msg, received: int) -> No
         runner.clock_report(conn, msg)
     elif isinstance(msg, AnswerMsg):
         conn.send(runner.answer(conn, msg))
+    elif isinstance(msg, RobotStatusMsg):
+        runner.robot_report(conn, msg)
     elif isinstance(msg, GoalReachedMsg):
-        runner.goal_reached(msg.task_index)
+        runner.goal_reached(conn, msg.task_index)
     elif isinstance(msg, Announce):
-        runner.announce(conn, msg.streams)
+        _send_errors(conn, runner.announce(conn, msg.streams), "announce")

@@ -17,7 +17,9 @@ from mcap.writer import CompressionType, Writer
 from pydantic_core import to_json
 
 from protocol.engine import EFFECT_ADAPTER, EVENT_ADAPTER
-from protocol.messages import STREAM_DATA, AnswerMsg, ClockReport, PromptMsg, StreamKind
+from protocol.messages import (
+    STREAM_DATA, AnswerMsg, ClockReport, PromptMsg, RobotStatusMsg, StreamKind,
+)
 from storage import foxglove
 
 PROFILE = "sean-together"
@@ -46,6 +48,12 @@ PROTOCOL_CHANNELS: dict[str, tuple[str, dict]] = {
             "role": {"type": "string"},
             "duplicate": {"type": "boolean"},
         },
+    }),
+    # Every robot_status of the robot client (docs/robot.md), with the server's receive time.
+    "/robot/status": ("sean_together.RobotStatus", {
+        "type": "object",
+        "properties": {**RobotStatusMsg.model_json_schema()["properties"],
+                       "received_at": {"type": "integer", "description": "server clock (ns)"}},
     }),
     "/session/notes": ("sean_together.Note", {
         "type": "object", "properties": {"text": {"type": "string"}, "kind": {"type": "string"}},

@@ -27,7 +27,8 @@ def test_the_schema_lists_every_message_type_and_the_facial_features():
     schema = json.loads(DOCS.read_text())
     client = set(schema["client_to_server"]["discriminator"]["mapping"])
     server = set(schema["server_to_client"]["discriminator"]["mapping"])
-    assert client == {"hello", "announce", "frames", "goal_reached", "answer", "ping", "clock"}
+    assert client == {"hello", "announce", "frames", "goal_reached", "answer", "ping", "clock",
+                      "robot_status"}
     assert {"welcome", "pause", "resume", "prompt", "answer_ack", "error"} <= server
     assert schema["facial_features"] == list(FACIAL_FEATURES) and len(FACIAL_FEATURES) == 73
 
