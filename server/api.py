@@ -23,7 +23,8 @@ from protocol.engine import (
 from protocol.errors import IllegalEvent, StudyError
 from protocol.messages import Role, SessionState
 from server.hub import Hub
-from server.runner import SessionRunner
+from server.runner import SessionRunner, StorageError
+from server.session_core import refusal
 from storage.db import SessionRow
 
 # ------------------------------------------------------------------------------------- deps
@@ -230,8 +231,9 @@ def _control(hub: Hub, session_id: str, make_event) -> SessionPublic:
     try:
         runner.apply(make_event(hub.clock.now(), runner))
     except IllegalEvent as exc:
-        raise HTTPException(409, exc.code if exc.code != "not_allowed" else
-                            f"not_allowed_while_{exc.phase}") from None
+        raise HTTPException(409, refusal(exc).detail) from None
+    except StorageError:  # logged by the runner; the session is as it was before the control
+        raise HTTPException(503, "storage_unavailable") from None
     return _public(hub, _row(hub, session_id))
 
 
@@ -256,7 +258,7 @@ async def resume_session(session_id: str, hub: HubDep, _: ExperimenterDep) -> An
 async def skip_prompt(session_id: str, hub: HubDep, _: ExperimenterDep,
                 body: SkipRequest | None = None) -> Any:
     def make(at, runner: SessionRunner):
-        prompt = runner.engine.state.prompt
+        prompt = runner.state.prompt
         prompt_id = (body.prompt_id if body and body.prompt_id else
                      prompt.id if prompt else "")
         return SkipPrompt(at=at, prompt_id=prompt_id)
@@ -282,7 +284,10 @@ async def abort_session(session_id: str, hub: HubDep, _: ExperimenterDep) -> Any
 @router.post("/sessions/{session_id}/notes", status_code=201)
 async def add_note(session_id: str, body: NoteCreate, hub: HubDep, _: ExperimenterDep) -> dict:
     runner = _runner(hub, session_id)
-    at = runner.note(kind="note", text=body.text)
+    try:
+        at = runner.note(kind="note", text=body.text)
+    except StorageError:
+        raise HTTPException(503, "storage_unavailable") from None
     return {"at_ns": at, "text": body.text}
 
 

@@ -16,7 +16,7 @@ from fastapi.staticfiles import StaticFiles
 
 from server import api, ws
 from server.auth import setup_auth
-from server.clock import ServerClock
+from server.clock import Clock, ServerClock
 from server.exports import Exports
 from server.hub import Hub
 from server.settings import Settings, get_settings
@@ -30,7 +30,8 @@ PHONE_DIR = ROOT / "clients" / "mobile_survey"
 CONSOLE_DIR = Path(__file__).resolve().parent / "console"
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
+def create_app(settings: Settings | None = None, *, clock: Clock | None = None) -> FastAPI:
+    """`clock`: the sessions' clock (tests pass a `ManualClock`); default the server clock."""
     settings = settings or get_settings()
 
     @asynccontextmanager
@@ -45,8 +46,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             # Printed once: only its hash is stored.
             print(f"experimenter token (shown once, keep it): {generated}", file=sys.stderr,
                   flush=True)
-        hub = Hub(settings=settings, db=db, clock=ServerClock(settings.time_scale, not_before=db.last_event_at()), auth=auth,
-                  tokens=tokens)
+        hub = Hub(settings=settings, db=db, auth=auth, tokens=tokens,
+                  clock=clock or ServerClock(settings.time_scale, not_before=db.last_event_at()))
         hub.ensure_default_study()
         for done in recover_directory(settings.recordings_dir):
             log.warning("recovered unfinished recording %s (%d messages; %s); the original is "

@@ -9,7 +9,7 @@ import secrets
 from protocol.engine import Engine
 from protocol.study import Study, default_study_text, parse_study
 from server.auth import Claims, ExperimenterAuth, Tokens
-from server.clock import ServerClock
+from server.clock import Clock
 from server.runner import SessionRunner, events_from_log, recovery_pause
 from server.settings import Settings
 from storage.db import Database, ParticipantRow, SessionRow
@@ -24,7 +24,7 @@ def new_id(prefix: str) -> str:
 
 
 class Hub:
-    def __init__(self, *, settings: Settings, db: Database, clock: ServerClock,
+    def __init__(self, *, settings: Settings, db: Database, clock: Clock,
                  auth: ExperimenterAuth, tokens: Tokens):
         self.settings = settings
         self.db = db
@@ -66,8 +66,8 @@ class Hub:
 
     def _runner_for(self, row: SessionRow, *, events) -> SessionRunner:
         study = parse_study(row.study_toml, source=f"session {row.id}")
-        engine = Engine.replay(study, row.seed, events)
-        runner = SessionRunner(row=row, study=study, engine=engine, db=self.db, clock=self.clock,
+        state = Engine.replay(study, row.seed, events).state
+        runner = SessionRunner(row=row, study=study, state=state, db=self.db, clock=self.clock,
                                recordings_dir=self.settings.recordings_dir,
                                console_hz=self.settings.console_hz)
         self.runners[row.id] = runner

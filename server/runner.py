@@ -1,9 +1,12 @@
-"""Session runners: one per live session, driving the engine with the server clock.
+"""Session runners: the asyncio shell around the sans-I/O session core (server/session_core.py).
 
-Everything a runner decides happens synchronously on the event loop: engine step, database commit,
-recording, then messages to clients. No await sits between the engine and the commit, so events
-are serialised without a lock, and nothing is acknowledged before it is committed. A timer task
-sleeps until the engine's next deadline (never polls) and feeds it a tick.
+The core decides; the runner does: it commits a step to the database, and only once the commit has
+succeeded makes it the core's state, records it and sends its messages. Everything happens
+synchronously on the event loop, with no await between the decision and the commit, so events are
+serialised without a lock and nothing is acknowledged before it is committed. A commit that fails
+leaves the session exactly as it was before the event (`StorageError`; docs/server.md, "Atomic
+steps"). A timer task sleeps on the clock it was given until the engine's next deadline (never
+polls) and feeds it a tick.
 """
 
 from __future__ import annotations
@@ -13,45 +16,38 @@ import json
 import logging
 from collections import deque
 from dataclasses import dataclass, field
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable
 
 from pydantic import BaseModel, ValidationError
 
 from protocol.engine import (
-    EVENT_ADAPTER, Answer, BehaviourSet, Effect, Engine, Event, GoalReached, Paused, PauseSession,
-    Phase, Presence, PromptClosed, Prompt, Resumed, SessionEnded, TaskEnded, TaskStarted, Tick,
+    EVENT_ADAPTER, Effect, EngineState, Event, PauseSession, Phase, Presence, Tick,
 )
-from protocol.errors import IllegalEvent
 from protocol.messages import (
-    CLOSE_REPLACED, STREAM_DATA, AnswerAck, AnswerMsg, BehaviourMsg, ClockReport, ErrorCode,
-    Frames, LogMsg, PauseMsg, Pose, PromptClosedMsg, PromptMsg, PromptOpen, QuestionMsg,
-    ResumeMsg, RobotStatusMsg, Role, SessionEndedMsg, SessionState, StateMsg, StreamKind,
-    TaskEndedMsg, TaskStartedMsg, WorldSnapshot,
+    CLOSE_REPLACED, STREAM_DATA, AnswerAck, AnswerMsg, ClockReport, ErrorCode, Frames,
+    RobotStatusMsg, Role, SessionState, StreamInfo, StreamKind, WorldSnapshot,
 )
-from protocol.study import RATING_MAX, RATING_MIN, Study
-from server.clock import ServerClock
-from storage.db import AnswerRow, Database, PromptRow, SessionRow
+from protocol.study import Study
+from server.clock import Clock
+from server.session_core import (
+    AnswerInput, ClientError, LogLine, SessionCore, Step,
+)
+from storage.db import Database, SessionRow
 from storage.recorder import Recorder
 
 log = logging.getLogger("sean_together.runner")
 
 SEND_QUEUE = 4096  # messages a client may fall behind before it is dropped
+SILENT_AFTER_NS = 1_000_000_000  # a stream silent this long (session time) is flagged
+RETRY_AFTER_FAILURE_S = 0.05  # a timer step whose commit failed is retried after this (real s)
 
-ENGINE_CODES = {
-    "prompt_not_open": ErrorCode.PROMPT_NOT_OPEN,
-    "rating_out_of_range": ErrorCode.RATING_OUT_OF_RANGE,
-    "bad_ratings": ErrorCode.BAD_RATINGS,
-    "stale_task": ErrorCode.STALE_TASK,
-}
+__all__ = ["ClientError", "Connection", "SessionRunner", "StorageError"]
 
 
-class ClientError(Exception):
-    """A message the session cannot take; becomes an `error` reply, the socket lives on."""
-
-    def __init__(self, code: ErrorCode, message: str):
-        self.code = code
-        super().__init__(message)
+class StorageError(Exception):
+    """The database did not take a step: nothing of it happened (the session goes on)."""
 
 
 @dataclass(eq=False)  # compared and hashed by identity: consoles live in a set
@@ -131,37 +127,24 @@ class StreamStats:
         }
 
 
-SILENT_AFTER_NS = 1_000_000_000  # a stream silent this long (session time) is flagged
-
-
-def prompt_message(study: Study, prompt: Prompt) -> PromptMsg:
-    return PromptMsg(
-        id=prompt.id, task_index=prompt.task_index, phase=prompt.phase,
-        opened_at=prompt.opened_at,
-        questions=[QuestionMsg(id=q.id, text=q.text, anchors=list(q.anchors))
-                   for q in study.questions if q.id in prompt.questions],
-    )
-
-
 class SessionRunner:
-    def __init__(self, *, row: SessionRow, study: Study, engine: Engine, db: Database,
-                 clock: ServerClock, recordings_dir: Path, console_hz: float = 10.0):
+    def __init__(self, *, row: SessionRow, study: Study, state: EngineState, db: Database,
+                 clock: Clock, recordings_dir: Path, console_hz: float = 10.0):
         self.id = row.id
         self.row = row
         self.mode = row.mode
         self.study = study
-        self.engine = engine
         self.db = db
         self.clock = clock
         self.console_period = 1.0 / console_hz
-        self.world: Connection | None = None
-        self.robot: Connection | None = None
-        self.phone: Connection | None = None
-        self.robot_status: RobotStatusMsg | None = None  # the robot's latest, while connected
+        self.core = SessionCore(
+            session_id=row.id, study=study, seed=row.seed, mode=row.mode, state=state,
+            seq=db.next_seq(session_id=row.id),
+            answered={p.prompt_id for p in db.prompts(session_id=row.id)
+                      if p.outcome == "answered"})
+        self.connections: dict[Role, Connection] = {}  # world, robot, phone
         self.consoles: set[Connection] = set()
-        self.seq = db.next_seq(session_id=row.id)
-        self.answered = {p.prompt_id for p in db.prompts(session_id=row.id)
-                         if p.outcome == "answered"}
+        self.robot_status: RobotStatusMsg | None = None  # the robot's latest, while connected
         self.latest: dict[str, dict] = {}  # stream name -> latest data, for the console
         self.stats: dict[str, StreamStats] = {}
         self.occupancy: dict | None = None  # the latest occupancy map, and how often it changed
@@ -184,6 +167,26 @@ class SessionRunner:
             path, n = directory / f"{session_id}.{n}.mcap", n + 1
         return path
 
+    @property
+    def state(self) -> EngineState:
+        return self.core.state
+
+    @property
+    def ended(self) -> bool:
+        return self.core.ended
+
+    @property
+    def world(self) -> Connection | None:
+        return self.connections.get(Role.WORLD)
+
+    @property
+    def robot(self) -> Connection | None:
+        return self.connections.get(Role.ROBOT)
+
+    @property
+    def phone(self) -> Connection | None:
+        return self.connections.get(Role.PHONE)
+
     # -- lifecycle ------------------------------------------------------------------------
 
     def start_tasks(self) -> None:
@@ -198,10 +201,6 @@ class SessionRunner:
             if not self.ended:
                 self.recorder.maybe_flush()
 
-    @property
-    def ended(self) -> bool:
-        return self.engine.state.phase is Phase.ENDED
-
     async def shutdown(self) -> None:
         for task in self._tasks:
             task.cancel()
@@ -215,195 +214,102 @@ class SessionRunner:
     async def _timer(self) -> None:
         while not self.ended:
             self._wake.clear()
-            deadline = self.engine.next_deadline()
+            deadline = self.core.next_deadline()
             if deadline is None:
                 await self._wake.wait()
                 continue
-            delay = self.clock.real_seconds(deadline - self.clock.now())
-            if delay > 0:
-                try:
-                    await asyncio.wait_for(self._wake.wait(), delay)
-                    continue  # something changed the schedule: look again
-                except TimeoutError:
-                    pass
-            now = self.clock.now()
-            if now < deadline:
-                continue
+            if not await self._sleep_until(deadline):
+                continue  # something changed the schedule: look again
             try:
-                self.apply(Tick(at=now))
+                self.apply(Tick(at=self.clock.now()))
+            except StorageError:  # logged; the tick is retried with the engine as it was
+                await asyncio.sleep(RETRY_AFTER_FAILURE_S)
             except Exception:  # noqa: BLE001 - a fault here must not kill the session silently
                 log.exception("session %s: timer step failed", self.id)
-                await asyncio.sleep(0.05)
+                await asyncio.sleep(RETRY_AFTER_FAILURE_S)
 
-    def _answer_role(self) -> Role:
-        return Role.WORLD if self.mode == "vr" else Role.PHONE
+    async def _sleep_until(self, deadline: int) -> bool:
+        """True when the deadline is reached, False when woken first."""
+        sleeper = asyncio.ensure_future(self.clock.sleep_until(deadline))
+        waker = asyncio.ensure_future(self._wake.wait())
+        try:
+            done, _ = await asyncio.wait({sleeper, waker}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            sleeper.cancel()
+            waker.cancel()
+        return sleeper in done and waker not in done
 
-    # -- the one way state changes ----------------------------------------------------------
+    # -- performing steps -------------------------------------------------------------------
 
-    def apply(self, event: Event, *, answer: tuple[Connection, AnswerMsg] | None = None) -> list[Effect]:
-        """Step the engine, commit the event and its consequences, record, then notify clients.
-        Raises IllegalEvent (nothing is stored) when the engine refuses the event."""
-        effects = self.engine.handle(event)
-        if isinstance(event, Tick) and not effects:
-            return effects
-        # A tick acknowledges nothing a client sent, and its effects follow from the log: a
-        # replay after a crash decides the same pause with the same prompt id. So the world
-        # hears of a due pause before the commit, not after it (the commit is most of the wait).
-        early = isinstance(event, Tick)
-        if early:
-            self._dispatch(effects)
-        opened, closed = [], []
-        for effect in effects:
-            if isinstance(effect, Paused) and effect.prompt is not None:
-                p = effect.prompt
-                opened.append(PromptRow(
-                    session_id=self.id, prompt_id=p.id, task_index=p.task_index, phase=p.phase,
-                    from_behaviour=p.from_behaviour, to_behaviour=p.to_behaviour,
-                    switch_at_ns=p.switch_at, t_ns=p.t, active_ns=p.active, due_ns=p.due,
-                    opened_at_ns=p.opened_at))
-            elif isinstance(effect, PromptClosed):
-                closed.append((effect.prompt_id, effect.due, effect.outcome))
-        answers = []
-        if answer is not None:
-            conn, msg = answer
-            for qid, rating in msg.ratings.items():
-                answers.append(AnswerRow(
-                    session_id=self.id, prompt_id=msg.prompt_id, question_id=qid, rating=rating,
-                    tapped_at_client_ns=msg.tapped_at, tapped_at_ns=conn.to_server(msg.tapped_at),
-                    received_at_ns=event.at, active_ns=self.engine.state.active, role=conn.role))
-        state = self.engine.state
-        values: dict[str, Any] = {"status": state.phase.value, "task_index": state.task_index}
-        if any(isinstance(e, SessionEnded) for e in effects):
-            values["ended_reason"] = state.ended_reason
-        self.db.commit_step(
-            session_id=self.id, seq=self.seq, kind=event.kind, at_ns=event.at,
-            payload=EVENT_ADAPTER.dump_python(event, mode="json"), engine_event=True,
-            opened=opened, closed=closed, answers=answers, session_values=values)
-        self.seq += 1
-        self._record(event, effects, answer)
-        self.recorder.flush()  # protocol events are rare and precious: on disk at once
-        if not early:
-            self._dispatch(effects)
-        if self.ended:
+    def perform(self, step: Step) -> None:
+        """Commit a step; if the database takes it, make it the session's, record it, and send
+        its messages. Raises StorageError (logged, nothing done) when the commit fails."""
+        commit = step.commit
+        if commit is not None:
+            try:
+                self.db.commit_step(
+                    session_id=self.id, seq=commit.seq, kind=commit.kind, at_ns=commit.at_ns,
+                    payload=commit.payload, engine_event=commit.engine_event,
+                    opened=list(commit.opened), closed=list(commit.closed),
+                    answers=list(commit.answers), session_values=commit.session_values)
+            except Exception as exc:  # noqa: BLE001 - any storage fault; the session goes on
+                log.exception("session %s: the commit of %s (seq %d) failed; the session is as "
+                              "it was before it", self.id, commit.kind, commit.seq)
+                raise StorageError(f"{commit.kind} not stored: {type(exc).__name__}") from exc
+        self.core.accept(step)
+        rec = self.recorder
+        for item in step.records:
+            if isinstance(item, LogLine):
+                rec.write_log(item.text, log_time=item.log_time, stamp=item.stamp)
+            else:
+                rec.write(item.topic, log_time=item.log_time, message=item.message,
+                          publish_time=item.publish_time)
+        if commit is not None and step.records:
+            rec.flush()  # protocol events are rare and precious: on disk at once
+        for send in step.sends:
+            if send.to is Role.CONSOLE:
+                self._to_consoles(send.message)
+            elif (conn := self.connections.get(send.to)) is not None:
+                conn.send(send.message)
+        for close in step.closes:
+            targets = self.consoles if close.to is Role.CONSOLE else [self.connections.get(close.to)]
+            for conn in list(targets):
+                if conn is not None:
+                    conn.close(close.code, close.reason)
+        if step.ended:
             self.recorder.close()  # complete the file now: it is ready for export at once
-            self.db.update_session(session_id=self.id, ended_at=_utcnow())
-        self._wake.set()
-        return effects
+            try:
+                self.db.update_session(session_id=self.id, ended_at=datetime.now(timezone.utc))
+            except Exception:  # noqa: BLE001 - the end itself is committed; this is a detail
+                log.exception("session %s: storing ended_at failed", self.id)
+        if step.state is not None:
+            self._wake.set()
+
+    def apply(self, event: Event) -> list[Effect]:
+        """Step the engine with an event and perform it. Raises IllegalEvent (nothing changes)
+        when the engine refuses the event, StorageError when the commit fails."""
+        step = self.core.event(event)
+        if step is None:
+            return []
+        self.perform(step)
+        return list(step.effects)
 
     def note(self, *, kind: str, text: str, data: dict | None = None) -> int:
         """A server note in the event log and the recording (not replayed by the engine)."""
         at = self.clock.now()
-        payload = {"text": text, "kind": kind, **(data or {})}
-        self.db.commit_step(session_id=self.id, seq=self.seq, kind=kind, at_ns=at,
-                            payload=payload, engine_event=False)
-        self.seq += 1
-        self.recorder.write("/session/notes", log_time=at, message=payload)
-        self.recorder.write_log(f"{kind}: {text}", log_time=at)
-        self._to_consoles(LogMsg(at=at, kind=kind, data=payload))
+        self.perform(self.core.note(kind=kind, text=text, at=at, data=data))
         return at
-
-    def _record(self, event: Event, effects: list[Effect], answer) -> None:
-        rec = self.recorder
-        rec.write("/protocol/events", log_time=event.at,
-                  message=EVENT_ADAPTER.dump_python(event, mode="json"))
-        for effect in effects:
-            rec.write("/protocol/effects", log_time=event.at, publish_time=effect.due,
-                      message=effect.model_dump(mode="json"))
-            rec.write_log(_describe(effect), log_time=event.at, stamp=effect.due)
-            if isinstance(effect, Paused) and effect.prompt is not None:
-                rec.write("/protocol/prompts", log_time=event.at, publish_time=effect.due,
-                          message=prompt_message(self.study, effect.prompt).model_dump(mode="json"))
-        if answer is not None:
-            conn, msg = answer
-            rec.write("/protocol/answers", log_time=event.at,
-                      publish_time=conn.to_server(msg.tapped_at), message={
-                          **msg.model_dump(mode="json"), "tapped_at_server": conn.to_server(msg.tapped_at),
-                          "received_at": event.at, "role": conn.role.value, "duplicate": False})
-            rec.write_log(f"answer {msg.prompt_id}: " + ", ".join(
-                f"{q} {r}" for q, r in msg.ratings.items()), log_time=event.at)
-
-    # -- messages to clients ----------------------------------------------------------------
-
-    def state_message(self, role: Role) -> SessionState:
-        s, now = self.engine.state, self.clock.now()
-        task = self.study.tasks[s.task_index] if s.task_index >= 0 else None
-        prompt = s.prompt
-        show_prompt = prompt is not None and (
-            role is Role.CONSOLE or role is self._answer_role())
-        return SessionState(
-            session_id=self.id, mode=self.mode, phase=s.phase.value, task_index=s.task_index,
-            task_count=len(self.study.tasks), task_name=task.name if task else None,
-            behaviour=s.behaviour if role is not Role.PHONE and s.task_index >= 0 else None,
-            active=s.active_at(now), at=now,
-            prompt=prompt_message(self.study, prompt) if show_prompt else None,
-            prompts_answered=len(self.answered), ended_reason=s.ended_reason,
-        )
-
-    def _dispatch(self, effects: list[Effect]) -> None:
-        world, robot, phone = self.world, self.robot, self.phone
-        for effect in effects:
-            if isinstance(effect, TaskStarted):
-                msg = TaskStartedMsg(task_index=effect.task_index, name=effect.name,
-                                     start=Pose(**effect.start.model_dump()),
-                                     goal=Pose(**effect.goal.model_dump()), due=effect.due)
-                self._send(world, msg)
-                self._send(robot, msg)
-            elif isinstance(effect, BehaviourSet):
-                msg = BehaviourMsg(task_index=effect.task_index, behaviour=effect.behaviour,
-                                   previous=effect.previous, t=effect.t)
-                self._send(world, msg)
-                self._send(robot, msg)
-            elif isinstance(effect, Paused):
-                if effect.prompt is None:
-                    msg = PauseMsg(reason="experimenter", due=effect.due)
-                    self._send(world, msg)
-                    self._send(robot, msg)
-                else:
-                    pmsg = prompt_message(self.study, effect.prompt)
-                    self._send(world, PauseMsg(reason="prompt", due=effect.due,
-                                               prompt=pmsg if self.mode == "vr" else None))
-                    self._send(robot, PauseMsg(reason="prompt", due=effect.due))
-                    if self.mode == "real":
-                        self._send(phone, PromptOpen(prompt=pmsg))
-            elif isinstance(effect, PromptClosed):
-                if effect.outcome == "answered":
-                    self.answered.add(effect.prompt_id)
-                msg = PromptClosedMsg(prompt_id=effect.prompt_id, outcome=effect.outcome)
-                for conn in (world, robot, phone):
-                    self._send(conn, msg)
-            elif isinstance(effect, Resumed):
-                msg = ResumeMsg(due=effect.due)
-                self._send(world, msg)
-                self._send(robot, msg)
-            elif isinstance(effect, TaskEnded):
-                msg = TaskEndedMsg(task_index=effect.task_index, reason=effect.reason)
-                for conn in (world, robot, phone):
-                    self._send(conn, msg)
-            elif isinstance(effect, SessionEnded):
-                msg = SessionEndedMsg(reason=effect.reason)
-                for conn in (world, robot, phone, *self.consoles):
-                    self._send(conn, msg)
-            self._to_consoles(LogMsg(at=effect.due, kind=effect.kind,
-                                     data=effect.model_dump(mode="json")))
-        if phone is not None:
-            self._send(phone, StateMsg(state=self.state_message(Role.PHONE)))
-        if self.consoles:
-            self._to_consoles(StateMsg(state=self.state_message(Role.CONSOLE)))
-        if self.ended:
-            for conn in (world, robot, phone, *self.consoles):
-                if conn is not None:
-                    conn.close(1000, "session ended")
-
-    @staticmethod
-    def _send(conn: Connection | None, message: BaseModel) -> None:
-        if conn is not None:
-            conn.send(message)
 
     def _to_consoles(self, message: BaseModel) -> None:
         if self.consoles:
             text = message.model_dump_json()
             for conn in list(self.consoles):
                 conn.send_text(text)
+
+    # -- messages to clients ----------------------------------------------------------------
+
+    def state_message(self, role: Role) -> SessionState:
+        return self.core.state_for(role, self.clock.now())
 
     async def _console_loop(self) -> None:
         """Throttled world snapshots for consoles: ingest never waits for a viewer."""
@@ -418,78 +324,57 @@ class SessionRunner:
 
     # -- client input -------------------------------------------------------------------------
 
-    def _slot(self, role: Role) -> str:
-        return {Role.WORLD: "world", Role.ROBOT: "robot", Role.PHONE: "phone"}[role]
-
     def attach(self, conn: Connection) -> None:
         if conn.role is Role.CONSOLE:
             self.consoles.add(conn)
             return
-        slot = self._slot(conn.role)
-        previous = getattr(self, slot)
+        previous = self.connections.get(conn.role)
         if previous is not None:
             previous.close(CLOSE_REPLACED, "replaced by a new connection")
-        setattr(self, slot, conn)
+        self.connections[conn.role] = conn
+        self.core.connected.add(conn.role)
         if conn.role is Role.ROBOT:
             self.robot_status = None  # the new robot's own status replaces the old one's
-        if conn.role in (Role.WORLD, Role.ROBOT):
-            self._catch_up(conn)
-        self.note(kind="client_connected", text=f"{conn.role.value} connected ({conn.name})",
-                  data={"role": conn.role.value, "client": conn.name})
-        if conn.role is self._answer_role() and not self.ended:
-            self.apply(Presence(at=self.clock.now(), connected=True))
-
-    def _catch_up(self, conn: Connection) -> None:
-        """A world that (re)connects mid-task learns where things are: the task, the current
-        behaviour and, if the interaction is paused, the pause."""
-        s, now = self.engine.state, self.clock.now()
-        if s.phase not in (Phase.RUNNING, Phase.PROMPTING, Phase.PAUSED):
-            return
-        task = self.study.tasks[s.task_index]
-        conn.send(TaskStartedMsg(task_index=s.task_index, name=task.name,
-                                 start=Pose(**task.start.model_dump()),
-                                 goal=Pose(**task.goal.model_dump()), t=s.task_time_at(now)))
-        conn.send(BehaviourMsg(task_index=s.task_index, behaviour=s.behaviour,
-                               previous=s.sequence[s.segment - 1] if s.segment else None,
-                               t=s.segment_start))
-        if s.phase is Phase.PROMPTING:
-            shows = conn.role is self._answer_role()
-            conn.send(PauseMsg(reason="prompt", due=s.prompt.due, prompt=prompt_message(
-                self.study, s.prompt) if shows else None))
-        elif s.phase is Phase.PAUSED:
-            conn.send(PauseMsg(reason="experimenter", due=s.last_at or now))
+        for message in self.core.catch_up(conn.role, self.clock.now()):
+            conn.send(message)
+        self._presence(conn, connected=True,
+                       text=f"{conn.role.value} connected ({conn.name})",
+                       data={"role": conn.role.value, "client": conn.name})
 
     def detach(self, conn: Connection) -> None:
         if conn.role is Role.CONSOLE:
             self.consoles.discard(conn)
             return
-        slot = self._slot(conn.role)
-        if getattr(self, slot) is not conn:
+        if self.connections.get(conn.role) is not conn:
             return  # already replaced
-        setattr(self, slot, None)
+        del self.connections[conn.role]
+        self.core.connected.discard(conn.role)
         if conn.role is Role.ROBOT:
             self.robot_status = None
         if not self.ended:
-            self.note(kind="client_disconnected", text=f"{conn.role.value} disconnected",
-                      data={"role": conn.role.value})
-            if conn.role is self._answer_role():
-                self.apply(Presence(at=self.clock.now(), connected=False))
+            self._presence(conn, connected=False, text=f"{conn.role.value} disconnected",
+                           data={"role": conn.role.value})
 
-    def announce(self, conn: Connection, streams) -> list[ClientError]:
+    def _presence(self, conn: Connection, *, connected: bool, text: str, data: dict) -> None:
+        """Log a client's coming or going, and tell the engine if it is the answering client.
+        A storage fault here is logged and does not cost the client its connection."""
+        kind = "client_connected" if connected else "client_disconnected"
+        try:
+            self.note(kind=kind, text=text, data=data)
+            step = self.core.presence(conn.role, connected=connected, at=self.clock.now())
+            if step is not None:
+                self.perform(step)
+        except StorageError:
+            pass  # logged by perform
+
+    def announce(self, conn: Connection, streams: list[StreamInfo]) -> list[ClientError]:
         """Take the announced streams; a stream another role announced first stays its own
         (`stream_taken`), the others of the message are taken."""
-        if self.ended:
-            raise ClientError(ErrorCode.SESSION_NOT_RUNNING, "the session has ended")
-        errors = []
-        for info in streams:
-            owner = self.stats.get(info.name)
-            if owner is not None and owner.role is not conn.role:
-                errors.append(ClientError(ErrorCode.STREAM_TAKEN, f"stream {info.name!r} "
-                                          f"belongs to the {owner.role.value} client"))
-                continue
+        taken, errors = self.core.announce(conn.role, streams)
+        for info in taken:
             conn.streams[info.name] = info.kind
             self.recorder.add_stream(info.name, info.kind)
-            if owner is None:
+            if info.name not in self.stats:
                 self.stats[info.name] = StreamStats(info.name, info.kind, conn.role)
         return errors
 
@@ -551,30 +436,16 @@ class SessionRunner:
                                       message=msg.model_dump(mode="json"))
 
     def answer(self, conn: Connection, msg: AnswerMsg) -> AnswerAck:
-        expected_role = self._answer_role()
-        if conn.role is not expected_role:
-            raise ClientError(ErrorCode.NOT_ALLOWED_FOR_ROLE,
-                              f"in {self.mode} mode the {expected_role.value} client answers")
-        for qid, rating in msg.ratings.items():
-            if not RATING_MIN <= rating <= RATING_MAX:
-                raise ClientError(ErrorCode.RATING_OUT_OF_RANGE,
-                                  f"{qid}: rating {rating} is outside 1-5")
-        if msg.prompt_id in self.answered:
-            now = self.clock.now()
-            self.recorder.write("/protocol/answers", log_time=now, message={
-                **msg.model_dump(mode="json"), "tapped_at_server": conn.to_server(msg.tapped_at),
-                "received_at": now, "role": conn.role.value, "duplicate": True})
-            return AnswerAck(prompt_id=msg.prompt_id, duplicate=True)
-        event = Answer(at=self.clock.now(), prompt_id=msg.prompt_id, ratings=msg.ratings)
-        self._engine_call(event, answer=(conn, msg))
-        return AnswerAck(prompt_id=msg.prompt_id, duplicate=False)
+        """Commit an answer, then acknowledge it (ClientError for a refusal, StorageError when
+        the database did not take it: nothing is acknowledged, the client sends it again)."""
+        step = self.core.answer(AnswerInput(role=conn.role, msg=msg,
+                                            tapped_at_server=conn.to_server(msg.tapped_at)),
+                                at=self.clock.now())
+        self.perform(step)
+        return step.reply
 
     def goal_reached(self, conn: Connection, task_index: int) -> None:
-        """The robot's pose decides: while a robot is connected, only it reports the goal."""
-        if conn.role is Role.WORLD and self.robot is not None:
-            raise ClientError(ErrorCode.NOT_ALLOWED_FOR_ROLE,
-                              "a robot client is connected: the robot reports goal_reached")
-        self._engine_call(GoalReached(at=self.clock.now(), task_index=task_index))
+        self.perform(self.core.goal_reached(conn.role, task_index, at=self.clock.now()))
 
     def robot_report(self, conn: Connection, msg: RobotStatusMsg) -> None:
         """Keep the robot's latest status (for the console) and record every one."""
@@ -588,42 +459,6 @@ class SessionRunner:
                             publish_time=stamp if 0 <= stamp < 2**63 else now,
                             message={**msg.model_dump(mode="json"), "received_at": now})
 
-    def _engine_call(self, event: Event, **kwargs) -> None:
-        try:
-            self.apply(event, **kwargs)
-        except IllegalEvent as exc:
-            code = ENGINE_CODES.get(exc.code)
-            if code is None:
-                code = (ErrorCode.SESSION_NOT_RUNNING if exc.phase in ("idle", "ended")
-                        else ErrorCode.NOT_ALLOWED_NOW)
-            raise ClientError(code, exc.reason) from None
-
-
-def _describe(effect: Effect) -> str:
-    """One line per engine effect, for Foxglove's Log panel."""
-    if isinstance(effect, BehaviourSet):
-        return f"task {effect.task_index + 1}: behaviour {effect.behaviour}"
-    if isinstance(effect, Paused):
-        if effect.prompt is None:
-            return "paused by the experimenter"
-        p = effect.prompt
-        return (f"pause {p.phase} switch {p.from_behaviour} -> {p.to_behaviour}: prompt {p.id}")
-    if isinstance(effect, PromptClosed):
-        return f"prompt {effect.prompt_id} {effect.outcome}"
-    if isinstance(effect, Resumed):
-        return "resumed"
-    if isinstance(effect, TaskStarted):
-        return f"task {effect.task_index + 1} ({effect.name}) started"
-    if isinstance(effect, TaskEnded):
-        return f"task {effect.task_index + 1} ended: {effect.reason}"
-    return f"session ended: {effect.reason}"
-
-
-def _utcnow():
-    from datetime import datetime, timezone
-
-    return datetime.now(timezone.utc)
-
 
 def _first_error(exc: ValidationError) -> str:
     err = exc.errors()[0]
@@ -634,13 +469,13 @@ def _first_error(exc: ValidationError) -> str:
 def recovery_pause(runner: SessionRunner) -> None:
     """After a restart, a session that was running is paused at its last logged event: the
     experimenter resumes it (or ends it) from the console."""
-    state = runner.engine.state
+    state = runner.state
     if state.phase is Phase.RUNNING:
         runner.apply(PauseSession(at=state.last_at))
-    if runner.engine.state.answerer_connected:  # nobody is connected to a fresh server
+    if runner.state.answerer_connected:  # nobody is connected to a fresh server
         runner.apply(Presence(at=runner.clock.now(), connected=False))
     runner.note(kind="recovered", text="server restarted; session rebuilt from its event log",
-                data={"phase": runner.engine.state.phase.value})
+                data={"phase": runner.state.phase.value})
 
 
 def events_from_log(db: Database, session_id: str) -> list[Event]:

@@ -21,7 +21,7 @@ from protocol.messages import (
     SessionEndedMsg, Welcome,
 )
 from server.hub import Hub
-from server.runner import ClientError, Connection, SessionRunner
+from server.runner import ClientError, Connection, SessionRunner, StorageError
 
 log = logging.getLogger("sean_together.ws")
 router = APIRouter()
@@ -122,7 +122,7 @@ async def websocket_endpoint(ws: WebSocket) -> None:
                       time_scale=hub.clock.time_scale, server_time=hub.clock.now(),
                       state=runner.state_message(hello.role)))
     if runner.ended:
-        conn.send(SessionEndedMsg(reason=runner.engine.state.ended_reason or "ended"))
+        conn.send(SessionEndedMsg(reason=runner.state.ended_reason or "ended"))
         conn.close(1000, "session ended")
         await sock.stop()
         return
@@ -232,6 +232,9 @@ async def _serve(ws: WebSocket, runner: SessionRunner, conn: Connection) -> None
             _dispatch(runner, conn, msg, received)
         except ClientError as exc:
             conn.send(ErrorMsg(code=exc.code, message=str(exc), ref=msg.type))
+        except StorageError as exc:  # logged by the runner; nothing of the message happened
+            conn.send(ErrorMsg(code=ErrorCode.INTERNAL, ref=msg.type,
+                               message=f"{exc}; nothing was stored, send it again"))
         # receive() does not suspend while messages are queued: yield, so that one busy client
         # cannot starve the others, the timers and the flusher.
         await asyncio.sleep(0)
