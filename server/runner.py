@@ -361,11 +361,14 @@ class SessionRunner:
         kind = "client_connected" if connected else "client_disconnected"
         try:
             self.note(kind=kind, text=text, data=data)
+        except StorageError:
+            pass  # logged by perform; the presence below is the engine's and matters more
+        try:
             step = self.core.presence(conn.role, connected=connected, at=self.clock.now())
             if step is not None:
                 self.perform(step)
         except StorageError:
-            pass  # logged by perform
+            pass
 
     def announce(self, conn: Connection, streams: list[StreamInfo]) -> list[ClientError]:
         """Take the announced streams; a stream another role announced first stays its own
