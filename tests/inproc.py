@@ -113,7 +113,9 @@ class App:
         return self.client.app.state.hub
 
     def api(self, method: str, path: str, body: Any = None, *, status: int | None = None,
-            token: str | None = EXPERIMENTER_TOKEN, text: str | None = None):
+            token: str | None = EXPERIMENTER_TOKEN, text: str | None = None, raw: bool = False):
+        """One request; asserts its status (any 2xx by default); the JSON body, or the response
+        itself with `raw`."""
         headers = {"Authorization": f"Bearer {token}"} if token else {}
         if text is not None:
             response = self.client.request(method, path, content=text, headers={
@@ -124,7 +126,7 @@ class App:
             assert response.status_code == status, (response.status_code, response.text)
         else:
             assert response.is_success, (response.status_code, response.text)
-        return response.json()
+        return response if raw else response.json()
 
     def session(self, mode: str, **body) -> tuple[str, dict]:
         sid = self.api("POST", "/api/sessions", {"mode": mode, **body})["id"]
@@ -154,6 +156,17 @@ class App:
         step = max(0, deadline - self.clock.now())
         self.clock.advance(step)
         return step
+
+    def tick(self, sid: str) -> int:
+        """Jump to the session's next scheduled point and wait until the runner has taken it;
+        return the point's time."""
+        runner = self.hub.runner(sid)
+        deadline = runner.core.next_deadline()
+        assert deadline is not None, "nothing is scheduled"
+        self.clock.advance(max(0, deadline - self.clock.now()))
+        self.wait_for(lambda: (runner.state.last_at or 0) >= deadline,
+                      what=f"the tick at {deadline}")
+        return deadline
 
     def wait_for(self, condition: Callable[[], Any], seconds: float = 5.0,
                  what: str = "the condition"):

@@ -1,46 +1,69 @@
-"""Prompt outcomes decided by the server: timed out, and missed while the participant was away."""
+"""Prompt outcomes decided by the server: timed out, and missed while the participant was away.
+
+In-process (tests/inproc.py): the prompt's time limit runs out when the test moves the clock."""
 
 from __future__ import annotations
 
-import asyncio
+import pytest
 
 from protocol.study import default_study_text
-from tests.wsclient import Client
+from tests.inproc import running_app
 
 
-def study_with_timeout(server, seconds: float) -> str:
-    text = default_study_text().replace("timeout_s = 0.0", f"timeout_s = {seconds}")
-    return server.api("POST", "/api/studies", text_body=text)["id"]
+@pytest.fixture
+def app(tmp_path):
+    with running_app(tmp_path / "data") as app:
+        yield app
 
 
-async def wait_for_outcome(server, sid, count, seconds=20.0):
-    for _ in range(int(seconds / 0.05)):
-        prompts = server.api("GET", f"/api/sessions/{sid}/prompts")
-        if len([p for p in prompts if p["outcome"]]) >= count:
-            return prompts
-        await asyncio.sleep(0.05)
-    raise AssertionError(f"fewer than {count} closed prompts: {prompts}")
+def study_with_timeout(app, seconds: float) -> str:
+    text = default_study_text()
+    assert "timeout_s = 0.0" in text
+    return app.api("POST", "/api/studies",
+                   text=text.replace("timeout_s = 0.0", f"timeout_s = {seconds}"))["id"]
 
 
-async def test_an_unanswered_prompt_times_out_while_the_phone_is_connected(live_server):
-    study = study_with_timeout(live_server, 20.0)  # 0.5 s at 40x
-    sid = live_server.api("POST", "/api/sessions", {"mode": "real", "study_id": study})["id"]
-    creds = live_server.api("GET", f"/api/sessions/{sid}/credentials")
-    phone = await Client.open(live_server.ws_url, role="phone", token=creds["phone_token"])
-    live_server.api("POST", f"/api/sessions/{sid}/start")
-    prompt = (await phone.expect("prompt", 10))["prompt"]
-    closed = await phone.expect("prompt_closed", 10, prompt_id=prompt["id"])
-    assert closed["outcome"] == "timed_out"
-    prompts = await wait_for_outcome(live_server, sid, 1)
-    assert prompts[0]["outcome"] == "timed_out" and prompts[0]["answers"] == []
+def closed(app, sid) -> list[dict]:
+    return [p for p in app.api("GET", f"/api/sessions/{sid}/prompts") if p["outcome"]]
 
 
-async def test_a_prompt_whose_time_runs_out_while_the_phone_is_away_is_missed(live_server):
-    study = study_with_timeout(live_server, 20.0)
-    sid = live_server.api("POST", "/api/sessions", {"mode": "real", "study_id": study})["id"]
-    live_server.api("POST", f"/api/sessions/{sid}/start")  # no phone ever connects
-    prompts = await wait_for_outcome(live_server, sid, 2)
-    assert [p["outcome"] for p in prompts[:2]] == ["missed", "missed"]
+def test_an_unanswered_prompt_times_out_while_the_phone_is_connected(app):
+    sid, creds = app.session("real", study_id=study_with_timeout(app, 20.0))
+    phone = app.connect("phone", creds["phone_token"])
+    app.api("POST", f"/api/sessions/{sid}/start")
+    app.tick(sid)
+    prompt = phone.expect("prompt")["prompt"]
+    opened = app.clock.now()
+    assert app.tick(sid) == opened + 20 * 10**9  # the time limit, to the nanosecond
+    outcome = phone.expect("prompt_closed", prompt_id=prompt["id"])["outcome"]
+    assert outcome == "timed_out"
+    (p,) = closed(app, sid)
+    assert (p["outcome"], p["answers"], p["closed_at_ns"]) == ("timed_out", [], opened + 20 * 10**9)
+
+
+def test_a_prompt_whose_time_runs_out_while_the_phone_is_away_is_missed(app):
+    sid, _ = app.session("real", study_id=study_with_timeout(app, 20.0))
+    app.api("POST", f"/api/sessions/{sid}/start")  # no phone ever connects
+    while len(closed(app, sid)) < 2:
+        app.tick(sid)
+    prompts = closed(app, sid)
+    assert [p["outcome"] for p in prompts] == ["missed", "missed"]
     # A missed prompt is never a rating, and the schedule went on.
     assert all(p["answers"] == [] for p in prompts)
-    assert live_server.api("GET", f"/api/sessions/{sid}")["state"]["phase"] != "ended"
+    assert app.state(sid)["phase"] != "ended"
+
+
+def test_a_phone_that_leaves_mid_prompt_makes_it_missed_and_one_that_returns_sees_it(app):
+    sid, creds = app.session("real", study_id=study_with_timeout(app, 20.0))
+    phone = app.connect("phone", creds["phone_token"])
+    app.api("POST", f"/api/sessions/{sid}/start")
+    app.tick(sid)
+    prompt = phone.expect("prompt")["prompt"]
+    phone.close()
+    app.wait_for(lambda: not app.hub.runner(sid).state.answerer_connected, what="phone away")
+    again = app.connect("phone", creds["phone_token"])
+    assert again.welcome["state"]["prompt"]["id"] == prompt["id"]  # shown again
+    again.close()
+    app.wait_for(lambda: not app.hub.runner(sid).state.answerer_connected, what="phone away")
+    app.tick(sid)
+    assert [p["outcome"] for p in closed(app, sid)] == ["missed"]
