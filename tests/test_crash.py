@@ -28,7 +28,11 @@ async def test_kill_9_loses_at_most_a_second_of_frames_and_no_acknowledged_answe
     creds = server.api("GET", f"/api/sessions/{sid}/credentials")
     simulation = asyncio.create_task(run_simulation(
         server.ws_url, world_token=creds["world_token"], mode="vr", seed=2))
-    await asyncio.sleep(0.5)
+    deadline = time.monotonic() + 20  # until the world has connected (no fixed sleep)
+    while not any(c["role"] == "world" for c in server.api(
+            "GET", f"/api/sessions/{sid}/streams")["clients"]):
+        assert not simulation.done() and time.monotonic() < deadline, "the world did not connect"
+        await asyncio.sleep(0.01)
     server.api("POST", f"/api/sessions/{sid}/start")
     deadline = time.monotonic() + 60
     while len(answered_before := [p["prompt_id"] for p in server.api(
