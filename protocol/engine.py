@@ -585,6 +585,9 @@ class Engine:
     def next_deadline(self) -> int | None:
         return next_deadline(self.study, self.state)
 
+    def next_point(self) -> "SchedulePoint | None":
+        return next_point(self.study, self.state)
+
     @classmethod
     def replay(cls, study: Study, seed: int, events: list[Event]) -> "Engine":
         """Rebuild an engine from a session's event log (the events it accepted, in order)."""
@@ -592,3 +595,46 @@ class Engine:
         for event in events:
             engine.handle(event)
         return engine
+
+
+# ---------------------------------------------------------------------------- schedule queries
+
+SchedulePointKind = Literal["pause", "resume", "switch", "task_limit", "prompt_timeout"]
+_POINT_KINDS: dict[str, SchedulePointKind] = {
+    "before": "pause", "after": "pause", "switch": "switch", "limit": "task_limit",
+}
+
+
+@dataclass(frozen=True)
+class SchedulePoint:
+    """The next thing that will happen without any input (what `next_deadline` times).
+
+    `at_active` is session active time (ns); `due` the wall time at which it falls if nothing
+    else happens first. A prompt's timeout falls in wall time while active time stands still, so
+    its `at_active` is the frozen active time. "resume" is never scheduled by this engine (a
+    prompt closes by an answer, a skip or its timeout); the name is reserved for clients."""
+
+    kind: SchedulePointKind
+    at_active: int
+    due: int
+    task_index: int
+
+
+def next_point(study: Study, state: EngineState) -> SchedulePoint | None:
+    """The next scheduled point and its kind, or None when nothing is scheduled (idle, paused by
+    the experimenter, between tasks with manual advance, waiting for an answer, ended)."""
+    if state.phase is Phase.RUNNING:
+        run = _Step(study, 0, state, "tick")
+        point, kind = run.next_point()
+        return SchedulePoint(kind=_POINT_KINDS[kind], at_active=state.task_start + point,
+                             due=run.wall_of(point), task_index=state.task_index)
+    if state.phase is Phase.PROMPTING and study.prompt.timeout_s > 0 and state.prompt:
+        return SchedulePoint(kind="prompt_timeout", at_active=state.active,
+                             due=state.prompt.opened_at + seconds_to_ns(study.prompt.timeout_s),
+                             task_index=state.task_index)
+    return None
+
+
+def allowed_events(phase: Phase) -> frozenset[str]:
+    """The event kinds the transition table takes in `phase`."""
+    return frozenset(kind for (p, kind) in TRANSITIONS if p is phase)

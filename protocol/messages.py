@@ -53,6 +53,7 @@ CLOSE_UNAUTHENTICATED = 4401  # missing, malformed or forged token
 CLOSE_FORBIDDEN = 4403  # a valid token that does not grant this role or session
 CLOSE_HELLO_TIMEOUT = 4408  # no hello within the time limit
 CLOSE_REPLACED = 4409  # another connection took this client's place
+CLOSE_SILENT = 4410  # nothing received from the client for the client timeout (default 6 s)
 
 
 class _Msg(BaseModel):
@@ -275,6 +276,23 @@ class PromptMsg(_Msg):
     opened_at: int
 
 
+class NextPoint(_Msg):
+    """Console only: the next scheduled point of the session, as the engine computes it."""
+
+    kind: Literal["pause", "resume", "switch", "task_limit", "prompt_timeout"] = Field(
+        description="pause: a prompt's pause begins; switch: the behaviour changes; task_limit: "
+        "the task's time limit; prompt_timeout: the open prompt times out. (resume: reserved, "
+        "never scheduled today: a prompt closes by an answer, a skip or its timeout.)")
+    at_active: int = Field(description="Session active time (ns) of the point; for "
+                           "prompt_timeout the frozen active time (the timeout is wall time).")
+    due: int = Field(description="Server time (ns) at which it falls if nothing else happens "
+                     "first.")
+    task_index: int
+
+
+CONTROLS = ("start", "pause", "resume", "skip", "next-task", "end", "abort")  # REST route names
+
+
 class SessionState(_Msg):
     session_id: str
     mode: Literal["vr", "real"]
@@ -289,6 +307,11 @@ class SessionState(_Msg):
     prompt: PromptMsg | None = None
     prompts_answered: int = 0
     ended_reason: str | None = None
+    next: NextPoint | None = Field(default=None, description="Console only: the next scheduled "
+                                   "point, or null when nothing is scheduled.")
+    controls: list[str] = Field(default_factory=list, description="Console only: the "
+                                "experimenter controls (REST routes POST /api/sessions/{id}/<c>) "
+                                "the engine takes in this phase.")
 
 
 class Welcome(_Msg):
@@ -394,16 +417,48 @@ class LogMsg(_Msg):
     data: dict[str, Any]
 
 
+class StreamHealth(_Msg):
+    """Live health of one stream (GET /api/sessions/{id}/streams, the console's snapshots)."""
+
+    stream: str
+    kind: StreamKind
+    client: Role = Field(description="The role that announced the stream (and owns it).")
+    count: int
+    rate_hz: float = Field(description="Frames per second over the last 2 s (session time).")
+    last_age_ms: float | None = Field(description="Since the last frame (session time), or "
+                                      "null before the first.")
+    silent: bool = Field(description="No frame for more than 1 s (session time).")
+    gaps: int = Field(description="Jumps in `seq`.")
+    missing: int = Field(description="Frames the jumps skipped.")
+    latency_ms_median: float | None = Field(description="Receive time minus capture time "
+                                            "mapped to the server clock, median of the last 512.")
+    latency_ms_p99: float | None
+
+
+class ClientInfo(_Msg):
+    """One connected client and its clock."""
+
+    role: Role
+    client: str = Field(description="The name the client gave in its hello.")
+    clock_synced: bool = Field(description="It has sent a `clock` report.")
+    offset_ms: float
+    rtt_ms: float | None
+    drift_ppm: float
+    last_heard_ms: float = Field(description="Real ms since the server last received anything "
+                                 "from it (world, robot and phone are closed with 4410 past the "
+                                 "client timeout).")
+
+
 class WorldSnapshot(_Msg):
     """Console only, throttled: the latest value of each stream."""
 
     type: Literal["world"] = "world"
     at: int
     streams: dict[str, dict[str, Any]]
-    health: list[dict[str, Any]] = Field(default_factory=list,
-                                         description="Per stream: rate, age, gaps, latency.")
-    clients: list[dict[str, Any]] = Field(default_factory=list,
-                                          description="Connected clients and their clocks.")
+    health: list[StreamHealth] = Field(default_factory=list,
+                                       description="Per stream: rate, age, gaps, latency.")
+    clients: list[ClientInfo] = Field(default_factory=list,
+                                      description="Connected clients and their clocks.")
     map_version: int = Field(default=0, description="Bumped when a new occupancy map arrives: "
                              "fetch it from GET /api/sessions/{id}/map.")
     robot: RobotStatusMsg | None = Field(default=None, description="The robot's latest "

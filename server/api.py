@@ -21,7 +21,7 @@ from protocol.engine import (
     AbortSession, EndSession, NextTask, PauseSession, ResumeSession, SkipPrompt, StartSession,
 )
 from protocol.errors import IllegalEvent, StudyError
-from protocol.messages import Role, SessionState
+from protocol.messages import ClientInfo, Role, SessionState, StreamHealth
 from server.hub import Hub
 from server.runner import SessionRunner, StorageError
 from server.session_core import refusal
@@ -289,29 +289,6 @@ async def add_note(session_id: str, body: NoteCreate, hub: HubDep, _: Experiment
     except StorageError:
         raise HTTPException(503, "storage_unavailable") from None
     return {"at_ns": at, "text": body.text}
-
-
-class StreamHealth(BaseModel):
-    stream: str
-    kind: str
-    client: str
-    count: int
-    rate_hz: float
-    last_age_ms: float | None
-    silent: bool = Field(description="No message for more than 1 s (session time).")
-    gaps: int
-    missing: int
-    latency_ms_median: float | None
-    latency_ms_p99: float | None
-
-
-class ClientInfo(BaseModel):
-    role: str
-    client: str
-    clock_synced: bool
-    offset_ms: float
-    rtt_ms: float | None
-    drift_ppm: float
 
 
 class RecorderHealth(BaseModel):

@@ -14,6 +14,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import time
 from collections import deque
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -26,8 +27,9 @@ from protocol.engine import (
     EVENT_ADAPTER, Effect, EngineState, Event, PauseSession, Phase, Presence, Tick,
 )
 from protocol.messages import (
-    CLOSE_REPLACED, STREAM_DATA, AnswerAck, AnswerMsg, ClockReport, ErrorCode, Frames,
-    RobotStatusMsg, Role, SessionState, StreamInfo, StreamKind, WorldSnapshot,
+    CLOSE_REPLACED, STREAM_DATA, AnswerAck, AnswerMsg, ClientInfo, ClockReport, ErrorCode,
+    Frames, RobotStatusMsg, Role, SessionState, StreamHealth, StreamInfo, StreamKind,
+    WorldSnapshot,
 )
 from protocol.study import Study
 from server.clock import Clock
@@ -66,6 +68,8 @@ class Connection:
     rtt: int | None = None
     clock_synced: bool = False
     dropped: bool = False
+    last_heard: int = field(default_factory=time.monotonic_ns)  # real time of the last receive
+    expired: bool = False  # closed for silence: what it sends from now on is dropped
 
     def to_server(self, client_time: int) -> int:
         if self.drift:
@@ -111,20 +115,19 @@ class StreamStats:
         self.recent.append(received)
         self.latencies.append(received - captured)
 
-    def report(self, now: int, window: int = 2_000_000_000) -> dict:
+    def report(self, now: int, window: int = 2_000_000_000) -> StreamHealth:
         recent = [t for t in self.recent if now - t <= window]
         age = None if self.last_at is None else now - self.last_at
         ordered = sorted(self.latencies)
-        return {
-            "stream": self.name, "kind": self.kind.value, "client": self.role.value,
-            "count": self.count, "rate_hz": round(len(recent) / (window / 1e9), 2),
-            "last_age_ms": None if age is None else round(age / 1e6, 1),
-            "silent": age is None or age > SILENT_AFTER_NS,
-            "gaps": self.gaps, "missing": self.missing,
-            "latency_ms_median": round(ordered[len(ordered) // 2] / 1e6, 3) if ordered else None,
-            "latency_ms_p99": round(ordered[int(0.99 * (len(ordered) - 1))] / 1e6, 3)
+        return StreamHealth(
+            stream=self.name, kind=self.kind, client=self.role, count=self.count,
+            rate_hz=round(len(recent) / (window / 1e9), 2),
+            last_age_ms=None if age is None else round(age / 1e6, 1),
+            silent=age is None or age > SILENT_AFTER_NS, gaps=self.gaps, missing=self.missing,
+            latency_ms_median=round(ordered[len(ordered) // 2] / 1e6, 3) if ordered else None,
+            latency_ms_p99=round(ordered[int(0.99 * (len(ordered) - 1))] / 1e6, 3)
             if ordered else None,
-        }
+        )
 
 
 class SessionRunner:
@@ -419,14 +422,16 @@ class SessionRunner:
                 if waits else None,
                 "disk_wait_ms_max": round(waits[-1] / 1e6, 1) if waits else None}
 
-    def stream_health(self) -> list[dict]:
+    def stream_health(self) -> list[StreamHealth]:
         now = self.clock.now()
         return [stats.report(now) for stats in self.stats.values()]
 
-    def clients(self) -> list[dict]:
-        return [{"role": c.role.value, "client": c.name, "clock_synced": c.clock_synced,
-                 "offset_ms": c.offset / 1e6, "rtt_ms": None if c.rtt is None else c.rtt / 1e6,
-                 "drift_ppm": c.drift * 1e6}
+    def clients(self) -> list[ClientInfo]:
+        real_now = time.monotonic_ns()
+        return [ClientInfo(role=c.role, client=c.name, clock_synced=c.clock_synced,
+                           offset_ms=c.offset / 1e6, rtt_ms=None if c.rtt is None else c.rtt / 1e6,
+                           drift_ppm=c.drift * 1e6,
+                           last_heard_ms=round((real_now - c.last_heard) / 1e6, 1))
                 for c in (self.world, self.robot, self.phone, *self.consoles) if c is not None]
 
     def clock_report(self, conn: Connection, msg: ClockReport) -> None:

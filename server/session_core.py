@@ -39,18 +39,36 @@ from pydantic import BaseModel
 from protocol.engine import (
     EVENT_ADAPTER, Answer, BehaviourSet, Effect, EngineState, Event, GoalReached, Paused, Phase,
     Presence, Prompt, PromptClosed, Resumed, SessionEnded, TaskEnded, TaskStarted, Tick,
-    next_deadline, step as engine_step,
+    allowed_events, next_deadline, next_point, step as engine_step,
 )
 from protocol.errors import IllegalEvent
 from protocol.messages import (
-    AnswerAck, AnswerMsg, BehaviourMsg, ErrorCode, LogMsg, PauseMsg, Pose, PromptClosedMsg,
-    PromptMsg, PromptOpen, QuestionMsg, ResumeMsg, Role, SessionEndedMsg, SessionState, StateMsg,
-    StreamInfo, TaskEndedMsg, TaskStartedMsg,
+    CONTROLS, AnswerAck, AnswerMsg, BehaviourMsg, ErrorCode, LogMsg, NextPoint, PauseMsg, Pose,
+    PromptClosedMsg, PromptMsg, PromptOpen, QuestionMsg, ResumeMsg, Role, SessionEndedMsg,
+    SessionState, StateMsg, StreamInfo, TaskEndedMsg, TaskStartedMsg,
 )
 from protocol.study import RATING_MAX, RATING_MIN, Study
 from storage.db import AnswerRow, PromptRow
 
 PARTICIPANT_ROLES = (Role.WORLD, Role.ROBOT, Role.PHONE)  # one connection each; consoles: many
+# The experimenter's controls: REST route name -> the engine event kind it sends.
+CONTROL_EVENTS = {"start": "start", "pause": "pause", "resume": "resume", "skip": "skip",
+                  "next-task": "next_task", "end": "end", "abort": "abort"}
+assert tuple(CONTROL_EVENTS) == CONTROLS
+
+
+def controls(phase: Phase) -> list[str]:
+    """The controls the engine's transition table takes in `phase`, in CONTROLS order."""
+    allowed = allowed_events(phase)
+    return [route for route, kind in CONTROL_EVENTS.items() if kind in allowed]
+
+
+def next_point_message(study: Study, state: EngineState) -> NextPoint | None:
+    point = next_point(study, state)
+    if point is None:
+        return None
+    return NextPoint(kind=point.kind, at_active=point.at_active, due=point.due,
+                     task_index=point.task_index)
 
 # ----------------------------------------------------------------------------------- refusals
 
@@ -445,6 +463,7 @@ class SessionCore:
     def _state(self, s: EngineState, role: Role, now: int, answered: int) -> SessionState:
         task = self.study.tasks[s.task_index] if s.task_index >= 0 else None
         show_prompt = s.prompt is not None and role in (Role.CONSOLE, self.answerer)
+        console = role is Role.CONSOLE  # the schedule is the experimenter's, never a client's
         return SessionState(
             session_id=self.session_id, mode=self.mode, phase=s.phase.value,
             task_index=s.task_index, task_count=len(self.study.tasks),
@@ -453,6 +472,8 @@ class SessionCore:
             active=s.active_at(now), at=now,
             prompt=prompt_message(self.study, s.prompt) if show_prompt else None,
             prompts_answered=answered, ended_reason=s.ended_reason,
+            next=next_point_message(self.study, s) if console else None,
+            controls=controls(s.phase) if console else [],
         )
 
     def catch_up(self, role: Role, now: int) -> list[BaseModel]:

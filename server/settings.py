@@ -22,6 +22,10 @@ class Settings(BaseSettings):
     public_url: str | None = Field(default=None, description="Base URL that phones can reach, "
                                    "for join links; default: the URL of the request.")
     hello_timeout_s: float = 10.0
+    client_timeout_s: float = Field(default=6.0, gt=0, description="A world, robot or phone "
+                                    "connection the server has heard nothing from for this long "
+                                    "(real seconds) is closed with 4410 and its client marked "
+                                    "away. Clients send something (a ping) at least every 2 s.")
     console_hz: float = 10.0
 
     @property

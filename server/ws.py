@@ -9,14 +9,15 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import time
 
 from fastapi import APIRouter, WebSocket
 from pydantic import ValidationError
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
 from protocol.messages import (
-    ALLOWED, CLIENT_MESSAGE, CLOSE_FORBIDDEN, CLOSE_HELLO_TIMEOUT, CLOSE_UNAUTHENTICATED,
-    CLOSE_UNSUPPORTED, MAX_MESSAGE_BYTES, PROTOCOL_VERSION, Announce, AnswerMsg, ClockReport,
+    ALLOWED, CLIENT_MESSAGE, CLOSE_FORBIDDEN, CLOSE_HELLO_TIMEOUT, CLOSE_SILENT,
+    CLOSE_UNAUTHENTICATED, CLOSE_UNSUPPORTED, MAX_MESSAGE_BYTES, PROTOCOL_VERSION, Announce, AnswerMsg, ClockReport,
     ErrorCode, ErrorMsg, Frames, GoalReachedMsg, Hello, Ping, Pong, RobotStatusMsg, Role,
     SessionEndedMsg, Welcome,
 )
@@ -64,6 +65,12 @@ class Socket:
         self.conn = conn
         self._writer = asyncio.create_task(self._write(conn))
 
+    def close_now(self, code: int, reason: str) -> None:
+        """Close without draining the queue (the peer may be gone: nothing would drain it)."""
+        if self._writer:
+            self._writer.cancel()
+        asyncio.create_task(self._close(code, reason))
+
     def request_close(self, code: int, reason: str) -> None:
         conn = self.conn
         try:
@@ -88,7 +95,7 @@ class Socket:
         if self.ws.client_state is WebSocketState.CONNECTED:
             try:
                 await self.ws.close(code, reason)
-            except RuntimeError:
+            except (RuntimeError, OSError, WebSocketDisconnect):  # already closing, or gone
                 pass
 
     async def stop(self) -> None:
@@ -126,6 +133,9 @@ async def websocket_endpoint(ws: WebSocket) -> None:
         conn.close(1000, "session ended")
         await sock.stop()
         return
+    watchdog = None
+    if conn.role is not Role.CONSOLE:
+        watchdog = asyncio.create_task(_watch(runner, conn, sock, hub.settings.client_timeout_s))
     try:
         runner.attach(conn)
         await _serve(ws, runner, conn)
@@ -135,8 +145,27 @@ async def websocket_endpoint(ws: WebSocket) -> None:
         log.exception("session %s: %s connection failed", runner.id, conn.role.value)
         conn.close(1011, "internal error")
     finally:
+        if watchdog is not None:
+            watchdog.cancel()
         runner.detach(conn)
         await sock.stop()
+
+
+async def _watch(runner: SessionRunner, conn: Connection, sock: Socket, timeout: float) -> None:
+    """Close a connection the server has heard nothing from for `timeout` real seconds, and mark
+    its client away at once: a phone that silently left the Wi-Fi may never close its socket."""
+    limit = int(timeout * 1e9)
+    while True:
+        left = conn.last_heard + limit - time.monotonic_ns()
+        if left > 0:
+            await asyncio.sleep(left / 1e9)
+            continue
+        conn.expired = True
+        log.warning("session %s: nothing from the %s client for %.1f s; closing it",
+                    runner.id, conn.role.value, timeout)
+        runner.detach(conn)
+        sock.close_now(CLOSE_SILENT, f"nothing received for {timeout:g} s")
+        return
 
 
 async def _receive_hello(ws: WebSocket, timeout: float) -> Hello | None:
@@ -205,8 +234,9 @@ async def _serve(ws: WebSocket, runner: SessionRunner, conn: Connection) -> None
     clock = runner.clock
     while True:
         message = await ws.receive()
-        if message["type"] == "websocket.disconnect":
+        if message["type"] == "websocket.disconnect" or conn.expired:
             return
+        conn.last_heard = time.monotonic_ns()
         received = clock.now()
         raw = message.get("text")
         if raw is None:

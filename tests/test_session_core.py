@@ -16,8 +16,9 @@ from protocol.errors import IllegalEvent
 from protocol.messages import AnswerMsg, ErrorCode, Role, StreamInfo
 from protocol.study import Pose2D, default_study_text, parse_study
 from server.clock import ManualClock
+from protocol.engine import next_point
 from server.session_core import (
-    REFUSALS, AnswerInput, ClientError, SessionCore, Step, fan_out, refusal,
+    REFUSALS, AnswerInput, ClientError, SessionCore, Step, controls, fan_out, refusal,
 )
 
 STUDY = parse_study(default_study_text())
@@ -242,3 +243,29 @@ async def test_the_manual_clock_wakes_sleepers_only_when_told_and_never_goes_bac
     with pytest.raises(asyncio.CancelledError):
         await cancelled
     assert clock.next_wakeup is None
+
+
+@pytest.mark.parametrize("mode", ["vr", "real"])
+def test_the_next_point_is_what_the_timer_waits_for_at_every_step(mode):
+    core, steps = run_session(mode)
+    study_core = new_core(mode)
+    kinds = set()
+    for step in steps:
+        study_core.accept(step)
+        point = next_point(STUDY, study_core.state)
+        assert (point.due if point else None) == study_core.next_deadline()
+        if point is not None:
+            kinds.add(point.kind)
+            assert point.task_index == study_core.state.task_index
+            if point.kind != "prompt_timeout":  # active time runs until the point
+                assert point.at_active >= study_core.state.active
+    assert kinds == {"pause", "switch", "task_limit"}
+
+
+def test_controls_are_the_transition_tables():
+    assert controls(Phase.IDLE) == ["start", "end", "abort"]
+    assert controls(Phase.RUNNING) == ["pause", "next-task", "end", "abort"]
+    assert controls(Phase.PROMPTING) == ["skip", "next-task", "end", "abort"]
+    assert controls(Phase.PAUSED) == ["resume", "next-task", "end", "abort"]
+    assert controls(Phase.BETWEEN_TASKS) == ["next-task", "end", "abort"]
+    assert controls(Phase.ENDED) == []

@@ -53,9 +53,11 @@ def test_a_console_connects_and_gets_state_and_live_snapshots(app):
     assert console.welcome["role"] == "console" and console.welcome["state"]["phase"] == "idle"
     snapshot = console.expect("world")  # ten times a second, even with nothing streaming
     assert snapshot["map_version"] == 0 and snapshot["robot"] is None
-    assert snapshot["clients"] == [
-        {"role": "console", "client": "inproc", "clock_synced": False, "offset_ms": 0.0,
-         "rtt_ms": None, "drift_ppm": 0.0}]
+    (console_info,) = snapshot["clients"]
+    heard = console_info.pop("last_heard_ms")
+    assert console_info == {"role": "console", "client": "inproc", "clock_synced": False,
+                            "offset_ms": 0.0, "rtt_ms": None, "drift_ppm": 0.0}
+    assert 0 <= heard < 5000  # real ms since its hello
     app.api("POST", f"/api/sessions/{sid}/start")
     assert console.expect("log", kind="task_started")["data"]["task_index"] == 0
     assert console.expect("state")["state"]["phase"] == "running"

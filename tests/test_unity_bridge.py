@@ -220,6 +220,9 @@ def test_the_csharp_messages_match_the_servers_models(build, tmp_path):
         kind = original.pop("type")
         if kind == "world":  # console-only; the world client keeps the raw snapshot
             original = {k: original[k] for k in ("at", "streams")}
+        if kind in ("welcome", "state"):  # the schedule is the console's (null/[] for a world)
+            original["state"] = {k: v for k, v in original["state"].items()
+                                 if k not in ("next", "controls")}
         _same(got, original, kind)
     refused = [json.loads(line) for line in (tmp_path / "refused.jsonl").read_text(encoding="utf-8").splitlines()]
     assert [r["refused"] for r in refused] == [True] * len(invalid), list(zip(invalid, refused))

@@ -26,7 +26,7 @@ from clients.simulator.rater import Rater
 from clients.simulator.world import World
 from protocol.clocksync import ClockEstimator, Probe
 from protocol.messages import (
-    MAX_MESSAGE_BYTES, MAX_FRAMES_PER_MESSAGE, PROTOCOL_VERSION, SERVER_MESSAGE, Announce,
+    CLOSE_FORBIDDEN, CLOSE_REPLACED, CLOSE_UNAUTHENTICATED, CLOSE_UNSUPPORTED, MAX_MESSAGE_BYTES, MAX_FRAMES_PER_MESSAGE, PROTOCOL_VERSION, SERVER_MESSAGE, Announce,
     AnswerAck, AnswerMsg, BehaviourMsg, ClockReport, ErrorMsg, Frames, GoalReachedMsg, Hello,
     LogMsg, PauseMsg, Ping, Pong, PromptClosedMsg, PromptMsg, PromptOpen, ResumeMsg, Role,
     SessionEndedMsg, SessionState, StateMsg, StreamInfo, StreamKind, TaskEndedMsg, TaskStartedMsg,
@@ -50,6 +50,9 @@ LAG_WARN_S = 3.0  # real seconds the world may stay behind before we say so
 RATING_WINDOW_S = 8.0  # the participant judges the last 8 s of active time (the sample window)
 CLOCK_PROBES = 5
 CLOCK_RESYNC_S = 10.0
+# The server closes a connection it hears nothing from for 6 s (docs/wire-protocol.md): a link
+# that has sent nothing for this long sends a ping (a phone between prompts, a frozen world).
+KEEPALIVE_S = 1.0
 PONG_TIMEOUT_S = 2.0
 MAX_DRIFT_PPM = 1000.0  # the most ClockReport accepts; more means a jump, not a drift
 BACKOFF_MIN_S, BACKOFF_MAX_S = 0.25, 5.0
@@ -73,11 +76,10 @@ _EVERY_OTHER_STEP = (
 
 # Close codes after which reconnecting cannot help.
 FATAL_CLOSE = {
-    4400: "the server does not speak protocol version 1",
-    4401: "the server refused the token",
-    4403: "the token does not grant this role for this session",
+    CLOSE_UNSUPPORTED: "the server does not speak protocol version 1",
+    CLOSE_UNAUTHENTICATED: "the server refused the token",
+    CLOSE_FORBIDDEN: "the token does not grant this role for this session",
 }
-CLOSE_REPLACED = 4409
 
 
 class SimulatorError(Exception):
@@ -168,6 +170,7 @@ class _Link:
         self._ping_id = 0
         self.pongs: dict[int, asyncio.Future] = {}
         self.estimator = ClockEstimator()
+        self.last_sent = time.monotonic()
 
     async def send(self, message: BaseModel | str) -> bool:
         """Send if connected; False if not (the caller keeps what must be sent again)."""
@@ -178,6 +181,7 @@ class _Link:
         try:
             async with self._lock:
                 await ws.send(text)
+            self.last_sent = time.monotonic()
             return True
         except ConnectionClosed:
             return False
@@ -324,6 +328,7 @@ class Simulation:
         await ws.send(Hello(version=PROTOCOL_VERSION, role=link.role, token=link.token, client=CLIENT_NAME)
                       .model_dump_json())
         sync_task: asyncio.Task | None = None
+        keepalive = asyncio.create_task(self._keepalive(link))
         try:
             async for raw in ws:
                 try:
@@ -343,10 +348,21 @@ class Simulation:
                     await ws.close()
                     return
         finally:
-            if sync_task is not None:
-                sync_task.cancel()
-                with contextlib.suppress(asyncio.CancelledError):
-                    await sync_task
+            for task in (sync_task, keepalive):
+                if task is not None:
+                    task.cancel()
+                    with contextlib.suppress(asyncio.CancelledError):
+                        await task
+
+    async def _keepalive(self, link: _Link) -> None:
+        """A ping whenever the link has sent nothing for KEEPALIVE_S (its pong is not awaited)."""
+        while True:
+            idle = time.monotonic() - link.last_sent
+            if idle < KEEPALIVE_S:
+                await asyncio.sleep(KEEPALIVE_S - idle)
+                continue
+            if not await link.send(Ping(id=link.next_ping_id(), t0=self.clock.now())):
+                await asyncio.sleep(KEEPALIVE_S)  # not welcomed (yet): nothing to keep alive
 
     # ---------------------------------------------------------------------------- messages in
 
