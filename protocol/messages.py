@@ -47,7 +47,10 @@ class ErrorCode(StrEnum):
     INTERNAL = "internal"
 
 
-# Websocket close codes (4000-4999 are the application's).
+# Websocket close codes (4000-4999 are the application's; docs/wire-protocol.md has the table).
+CLOSE_SESSION_ENDED = 1000  # normal closure: the session ended
+CLOSE_TOO_SLOW = 1008  # policy violation: the client fell too far behind reading its messages
+CLOSE_INTERNAL = 1011  # an unexpected server fault on this one connection (it is logged)
 CLOSE_UNSUPPORTED = 4400  # hello.version is not PROTOCOL_VERSION
 CLOSE_UNAUTHENTICATED = 4401  # missing, malformed or forged token
 CLOSE_FORBIDDEN = 4403  # a valid token that does not grant this role or session

@@ -22,7 +22,7 @@ from protocol.engine import (
 )
 from protocol.errors import IllegalEvent, StudyError
 from protocol.messages import ClientInfo, Role, SessionState, StreamHealth
-from server.hub import Hub
+from server.hub import Hub, StudyNotFound
 from server.runner import SessionRunner, StorageError
 from server.session_core import refusal
 from storage.db import SessionRow
@@ -209,7 +209,7 @@ async def create_session(body: SessionCreate, hub: HubDep, _: ExperimenterDep) -
     try:
         runner = hub.create_session(study_id=body.study_id, mode=body.mode,
                                     participant_code=body.participant_code, seed=body.seed)
-    except KeyError:
+    except StudyNotFound:
         raise HTTPException(404, "study_not_found") from None
     return _public(hub, _row(hub, runner.id))
 

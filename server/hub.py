@@ -19,6 +19,14 @@ log = logging.getLogger("sean_together.hub")
 DEFAULT_STUDY_ID = "default"
 
 
+class StudyNotFound(LookupError):
+    """No study with this id (a 404 for the API)."""
+
+    def __init__(self, study_id: str):
+        self.study_id = study_id
+        super().__init__(f"no study {study_id!r}")
+
+
 def new_id(prefix: str) -> str:
     return f"{prefix}_{secrets.token_hex(6)}"
 
@@ -54,7 +62,7 @@ class Hub:
                        seed: int | None) -> SessionRunner:
         study_row = self.db.get_study(study_id=study_id)
         if study_row is None:
-            raise KeyError(study_id)
+            raise StudyNotFound(study_id)
         participant = ParticipantRow(id=new_id("pa"),
                                      code=participant_code or f"P-{secrets.token_hex(2).upper()}")
         row = SessionRow(

@@ -27,8 +27,8 @@ from protocol.engine import (
     EVENT_ADAPTER, Effect, EngineState, Event, PauseSession, Phase, Presence, Tick,
 )
 from protocol.messages import (
-    CLOSE_REPLACED, STREAM_DATA, AnswerAck, AnswerMsg, ClientInfo, ClockReport, ErrorCode,
-    Frames, RobotStatusMsg, Role, SessionState, StreamHealth, StreamInfo, StreamKind,
+    CLOSE_REPLACED, CLOSE_TOO_SLOW, STREAM_DATA, AnswerAck, AnswerMsg, ClientInfo, ClockReport,
+    ErrorCode, Frames, RobotStatusMsg, Role, SessionState, StreamHealth, StreamInfo, StreamKind,
     WorldSnapshot,
 )
 from protocol.study import Study
@@ -88,7 +88,7 @@ class Connection:
         except asyncio.QueueFull:
             self.dropped = True
             log.warning("dropping slow %s client of session %s", self.role, self.session_id)
-            self.close(1008, "client too slow")
+            self.close(CLOSE_TOO_SLOW, "client too slow")
 
 
 class StreamStats:
@@ -275,8 +275,11 @@ class SessionRunner:
             elif (conn := self.connections.get(send.to)) is not None:
                 conn.send(send.message)
         for close in step.closes:
-            targets = self.consoles if close.to is Role.CONSOLE else [self.connections.get(close.to)]
-            for conn in list(targets):
+            if close.to is Role.CONSOLE:
+                targets = list(self.consoles)
+            else:
+                targets = [self.connections.get(close.to)]
+            for conn in targets:
                 if conn is not None:
                     conn.close(close.code, close.reason)
         if step.ended:
@@ -385,7 +388,8 @@ class SessionRunner:
         return errors
 
     def frames(self, conn: Connection, msg: Frames) -> list[ClientError]:
-        """The hot path: validate, map the clock, record. Bad frames are reported, good ones kept."""
+        """The hot path: validate, map the clock, record. Bad frames are reported, good ones
+        kept."""
         if self.ended:
             raise ClientError(ErrorCode.SESSION_NOT_RUNNING, "the session has ended")
         now = self.clock.now()

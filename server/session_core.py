@@ -43,9 +43,9 @@ from protocol.engine import (
 )
 from protocol.errors import IllegalEvent
 from protocol.messages import (
-    CONTROLS, AnswerAck, AnswerMsg, BehaviourMsg, ErrorCode, LogMsg, NextPoint, PauseMsg, Pose,
-    PromptClosedMsg, PromptMsg, PromptOpen, QuestionMsg, ResumeMsg, Role, SessionEndedMsg,
-    SessionState, StateMsg, StreamInfo, TaskEndedMsg, TaskStartedMsg,
+    CLOSE_SESSION_ENDED, CONTROLS, AnswerAck, AnswerMsg, BehaviourMsg, ErrorCode, LogMsg,
+    NextPoint, PauseMsg, Pose, PromptClosedMsg, PromptMsg, PromptOpen, QuestionMsg, ResumeMsg,
+    Role, SessionEndedMsg, SessionState, StateMsg, StreamInfo, TaskEndedMsg, TaskStartedMsg,
 )
 from protocol.study import RATING_MAX, RATING_MIN, Study
 from storage.db import AnswerRow, PromptRow
@@ -358,7 +358,7 @@ class SessionCore:
                                                                    len(after)))))
         closes = ()
         if state.phase is Phase.ENDED:
-            closes = tuple(Close(role, 1000, "session ended")
+            closes = tuple(Close(role, CLOSE_SESSION_ENDED, "session ended")
                            for role in (*PARTICIPANT_ROLES, Role.CONSOLE))
         reply = None
         if answer is not None:

@@ -16,10 +16,10 @@ from pydantic import ValidationError
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
 from protocol.messages import (
-    ALLOWED, CLIENT_MESSAGE, CLOSE_FORBIDDEN, CLOSE_HELLO_TIMEOUT, CLOSE_SILENT,
-    CLOSE_UNAUTHENTICATED, CLOSE_UNSUPPORTED, MAX_MESSAGE_BYTES, PROTOCOL_VERSION, Announce, AnswerMsg, ClockReport,
-    ErrorCode, ErrorMsg, Frames, GoalReachedMsg, Hello, Ping, Pong, RobotStatusMsg, Role,
-    SessionEndedMsg, Welcome,
+    ALLOWED, CLIENT_MESSAGE, CLOSE_FORBIDDEN, CLOSE_HELLO_TIMEOUT, CLOSE_INTERNAL,
+    CLOSE_SESSION_ENDED, CLOSE_SILENT, CLOSE_UNAUTHENTICATED, CLOSE_UNSUPPORTED,
+    MAX_MESSAGE_BYTES, PROTOCOL_VERSION, Announce, AnswerMsg, ClockReport, ErrorCode, ErrorMsg,
+    Frames, GoalReachedMsg, Hello, Ping, Pong, RobotStatusMsg, Role, SessionEndedMsg, Welcome,
 )
 from server.hub import Hub
 from server.runner import ClientError, Connection, SessionRunner, StorageError
@@ -130,7 +130,7 @@ async def websocket_endpoint(ws: WebSocket) -> None:
                       state=runner.state_message(hello.role)))
     if runner.ended:
         conn.send(SessionEndedMsg(reason=runner.state.ended_reason or "ended"))
-        conn.close(1000, "session ended")
+        conn.close(CLOSE_SESSION_ENDED, "session ended")
         await sock.stop()
         return
     watchdog = None
@@ -143,7 +143,7 @@ async def websocket_endpoint(ws: WebSocket) -> None:
         pass
     except Exception:  # noqa: BLE001
         log.exception("session %s: %s connection failed", runner.id, conn.role.value)
-        conn.close(1011, "internal error")
+        conn.close(CLOSE_INTERNAL, "internal error")
     finally:
         if watchdog is not None:
             watchdog.cancel()
@@ -214,7 +214,8 @@ async def _authenticate(ws: WebSocket, hub: Hub, hello: Hello):
             await ws.close(CLOSE_UNAUTHENTICATED, "invalid token")
             return None, None
         if claims.role != hello.role.value:
-            await ws.close(CLOSE_FORBIDDEN, f"this token does not grant the {hello.role.value} role")
+            await ws.close(CLOSE_FORBIDDEN,
+                           f"this token does not grant the {hello.role.value} role")
             return None, None
         session_id, participant_id = claims.session_id, claims.participant_id
     runner = hub.runner(session_id)
@@ -224,7 +225,7 @@ async def _authenticate(ws: WebSocket, hub: Hub, hello: Hello):
             await ws.close(CLOSE_FORBIDDEN, "no such session")
         else:  # ended before this server started: nothing more will happen in it
             await _send_now(ws, SessionEndedMsg(reason=row.ended_reason or "ended"))
-            await ws.close(1000, "session ended")
+            await ws.close(CLOSE_SESSION_ENDED, "session ended")
         return None, None
     return runner, participant_id
 

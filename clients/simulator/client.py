@@ -26,11 +26,11 @@ from clients.simulator.rater import Rater
 from clients.simulator.world import World
 from protocol.clocksync import ClockEstimator, Probe
 from protocol.messages import (
-    CLOSE_FORBIDDEN, CLOSE_REPLACED, CLOSE_UNAUTHENTICATED, CLOSE_UNSUPPORTED, MAX_MESSAGE_BYTES, MAX_FRAMES_PER_MESSAGE, PROTOCOL_VERSION, SERVER_MESSAGE, Announce,
-    AnswerAck, AnswerMsg, BehaviourMsg, ClockReport, ErrorMsg, Frames, GoalReachedMsg, Hello,
-    LogMsg, PauseMsg, Ping, Pong, PromptClosedMsg, PromptMsg, PromptOpen, ResumeMsg, Role,
-    SessionEndedMsg, SessionState, StateMsg, StreamInfo, StreamKind, TaskEndedMsg, TaskStartedMsg,
-    Welcome, WorldSnapshot,
+    CLOSE_FORBIDDEN, CLOSE_REPLACED, CLOSE_UNAUTHENTICATED, CLOSE_UNSUPPORTED, MAX_MESSAGE_BYTES,
+    MAX_FRAMES_PER_MESSAGE, PROTOCOL_VERSION, SERVER_MESSAGE, Announce, AnswerAck, AnswerMsg,
+    BehaviourMsg, ClockReport, ErrorMsg, Frames, GoalReachedMsg, Hello, LogMsg, PauseMsg, Ping,
+    Pong, PromptClosedMsg, PromptMsg, PromptOpen, ResumeMsg, Role, SessionEndedMsg, SessionState,
+    StateMsg, StreamInfo, StreamKind, TaskEndedMsg, TaskStartedMsg, Welcome, WorldSnapshot,
 )
 
 log = logging.getLogger("sean_together.simulator")
