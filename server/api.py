@@ -131,6 +131,8 @@ class PromptPublic(BaseModel):
     phase: str
     from_behaviour: str
     to_behaviour: str
+    switch_at_ns: int = Field(description="Task active time (ns) of the switch this prompt "
+                              "brackets: t_ns minus switch_at_ns is the pause's distance to it.")
     t_ns: int
     active_ns: int
     due_ns: int
