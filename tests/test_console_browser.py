@@ -25,6 +25,7 @@ from clients.simulator.client import run_simulation
 from playwright.sync_api import Browser, Page, expect  # noqa: E402
 
 from tests.browser import chromium  # noqa: E402
+from tests.test_phone_browser import Relay  # noqa: E402
 
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts" / "console"
 DESKTOP = {"viewport": {"width": 1280, "height": 800}}
@@ -237,19 +238,18 @@ def test_a_simulated_vr_session_runs_from_the_console_and_its_note_is_recorded(s
     # Opened mid-session, it shows the earlier note and prompts from the server's record.
     expect(tablet.locator("#timeline li.note")).to_contain_text("poster")
     expect(tablet.locator("#client-list tr[data-role=console]")).to_contain_text("2 open")
-    # ...and works out the countdown from the prompts and the event log.
-    expect(tablet.locator("#s-next")).to_have_text(re.compile(r"^(\d+(\.\d)? s|now)$"))
-    # The tablet rebuilt the current segment from the prompts; the desktop saw it start live. The
-    # two agree to the nanosecond (read again if a switch fell between the two readings).
+    # ...and counts down to the same next point as the desktop: the engine's, from the state.
+    expect(tablet.locator("#s-next")).to_have_text(re.compile(r"^(\d+(\.\d)? s|now|none)$"))
+
     def basis(p: Page):
         return p.evaluate("() => ({...document.getElementById('s-next').dataset})")
 
     for _ in range(20):
-        live, rebuilt = basis(page), basis(tablet)
-        if live == rebuilt and live:
+        live, other = basis(page), basis(tablet)
+        if live == other and live.get("at"):
             break
-        page.wait_for_timeout(100)
-    assert live == rebuilt and live.get("taskStart") is not None, (live, rebuilt)
+        page.wait_for_timeout(100)  # a state message may fall between the two readings
+    assert live == other and live.get("kind") in ("pause", "switch", "task_limit"), (live, other)
     tablet.wait_for_timeout(500)
     tablet.evaluate("window.scrollTo(0, 0)")
     shot(tablet, "04-session-tablet", full_page=False)
@@ -320,7 +320,8 @@ def test_a_real_world_prompt_is_skipped_and_the_list_shows_every_session(server_
     active = int(m) * 60 + int(s)
     left = float(readings[1].removesuffix(" s"))
     assert 34.5 <= active + left <= 37.5, readings
-    expect(page.locator("#s-next-detail")).to_contain_text("Before the switch out of nav_stack")
+    expect(page.locator("#s-next-detail")).to_contain_text("A pause for a prompt (now nav_stack)")
+    expect(page.locator("#s-next")).to_have_attribute("data-kind", "pause")
 
     expect(page.locator("#s-phase")).to_have_text("Prompt open: paused", timeout=LONG_WAIT)
     expect(page.locator("#s-prompt")).to_have_attribute("data-open", "true")
@@ -344,8 +345,9 @@ def test_a_real_world_prompt_is_skipped_and_the_list_shows_every_session(server_
     expect(row).to_have_attribute("data-outcome", "skipped")
     expect(page.locator("#timeline li[data-kind=closed-skipped]")).to_contain_text("p0001 skipped")
     assert server.api("GET", f"/api/sessions/{sid}/prompts")[0]["outcome"] == "skipped"
-    # The next pause is the after-pause, 8 s after the switch at 40 s.
-    expect(page.locator("#s-next-detail")).to_contain_text("After the next switch", timeout=WAIT)
+    # Next comes the switch at 40 s (its after-pause 8 s later), as the engine schedules it.
+    expect(page.locator("#s-next")).to_have_attribute("data-kind", "switch", timeout=WAIT)
+    expect(page.locator("#s-next-detail")).to_contain_text("The behaviour switches (out of nav_stack)")
 
     # The printable join sheet: only the sheet, with the QR code, is printed.
     page.emulate_media(media="print")
@@ -440,38 +442,24 @@ def test_a_study_with_mistakes_shows_each_issue_at_its_line(server_factory, open
     expect(page.locator("#s-meta")).to_contain_text(f"study {study_id}")
 
 
-def test_the_console_modules_compute_lines_and_the_schedule(server_factory, open_page):
+def test_the_console_modules_find_study_lines_and_running_time(server_factory, open_page):
     """The pure helpers, run in the browser as the console runs them."""
     server = server_factory(time_scale=1.0)
     page = open_page()
     page.goto(f"{server.base_url}/console/")
     result = page.evaluate("""async () => {
-      const toml = await import('/console/toml.js');
-      const sched = await import('/console/schedule.js');
+      const toml = await import('/console/study-lines.js');
       const tl = await import('/console/timeline.js');
       const text = 'name = "x"\\n[pauses]\\nbefore_s = 2 # soon\\n[[tasks]]\\nname = "a"\\n'
         + 'start = { x = 1.0, y = 2 }\\n[[tasks]]\\nname = "b"\\n'
         + 'anchors = [\\n  "one",\\n  "two",\\n]\\n[behaviours.nav_stack]\\nduration_s = 40\\n';
       const { lines, values } = toml.scanToml(text);
-      const s = { firstBehaviour: 'nav_stack', behaviours: { nav_stack: 40, spinning: 20 },
-        transitions: { nav_stack: ['spinning'], spinning: ['nav_stack'] }, beforeS: 4, afterS: 8,
-        tasks: [{ max_duration_s: 240 }, { max_duration_s: 30 }] };
-      const S = 1e9;
-      const seg0 = { taskIndex: 0, taskStartActive: 0, segmentStart: 0, behaviour: 'nav_stack',
-        afterPending: false, beforePending: true };
-      const seg1 = sched.segmentFromBehaviour({ task_index: 0, segment: 1, behaviour: 'spinning',
-        previous: 'nav_stack', t: 40 * S, active: 40 * S });
       return {
         before: lines.get('pauses.before_s'), beforeValue: values.get('pauses.before_s'),
         task1: lines.get('tasks[1]'), startY: lines.get('tasks[0].start.y'),
         anchor1: lines.get('tasks[1].anchors[1]'), duration: values.get('behaviours.nav_stack.duration_s'),
         missing: toml.issueLine('tasks[1].goal', '', lines),
         file: toml.issueLine('(file)', 'not valid TOML: oops (at line 7, column 2)', lines),
-        p0: sched.nextPause(s, seg0, 10 * S),
-        p0done: sched.nextPause(s, { ...seg0, beforePending: false }, 37 * S),
-        p1: sched.nextPause(s, seg1, 41 * S),
-        p1after: sched.nextPause(s, sched.afterPause(seg1, { task_index: 0, phase: 'after' }), 49 * S),
-        limit: sched.nextPause(s, { ...seg0, taskIndex: 1 }, 10 * S),
         forward: tl.runningForward(100, 50, [[120, 200], [210, 220]]),
         back: tl.runningBack(300, 50, [[120, 200], [260, 280]]),
       };
@@ -481,16 +469,13 @@ def test_the_console_modules_compute_lines_and_the_schedule(server_factory, open
     assert result["duration"] == 40
     assert result["missing"] == {"line": 7, "exact": False}
     assert result["file"] == {"line": 7, "exact": True}
-    S = 1e9
-    assert result["p0"] == {"kind": "before", "at": 36 * S}
-    assert result["p0done"] == {"kind": "after", "at": 48 * S, "nextSegment": True}
-    assert result["p1"] == {"kind": "after", "at": 48 * S}
-    assert result["p1after"] == {"kind": "before", "at": 56 * S}
-    assert result["limit"] == {"kind": "limit", "at": 30 * S}
     # 100 + 20 running, frozen 120-200, 10 more by 210, frozen to 220, 20 more: 240.
     assert result["forward"] == 240
     # Back from 300: 20 running to 280, frozen 280-260, 30 more: 230.
     assert result["back"] == 230
+    # The console keeps no copy of the engine: the countdown and the controls come from the state.
+    for gone in ("schedule.js", "toml.js"):
+        assert page.request.get(f"{server.base_url}/console/{gone}").status == 404
 
 
 def test_after_a_server_restart_the_console_resumes_the_session_and_shows_its_record(
@@ -510,8 +495,8 @@ def test_after_a_server_restart_the_console_resumes_the_session_and_shows_its_re
     expect(page.locator("#s-phase")).to_have_text("Paused: the server restarted")
     expect(page.locator("#timeline li.server").filter(has_text="server restarted")).to_be_visible()
     expect(page.locator("#timeline li.note")).to_contain_text("before the crash")
-    expect(page.locator("#s-next")).to_have_text(re.compile(r"^\d+(\.\d)? s$"))
-    expect(page.locator("#s-next-detail")).to_contain_text("frozen while paused")
+    expect(page.locator("#s-next")).to_have_text("–")  # the engine schedules nothing while paused
+    expect(page.locator("#s-next-detail")).to_contain_text("nothing is scheduled until Resume")
     page.wait_for_function("() => document.getElementById('qr').naturalWidth > 0")
     shot(page, "08-recovered-desktop", full_page=False)
     page.get_by_role("button", name="Resume").click()
@@ -661,10 +646,11 @@ def test_a_real_world_session_from_join_to_summary(server_factory, open_page, br
     dialog.get_by_role("button", name="Cancel").click()
     expect(page.locator("#s-phase")).to_have_text("Not started")
 
-    # The phone joins: the join card folds to one line.
+    # The phone joins (through a relay that can drop its network): the join card folds up.
+    relay = Relay(server.port)
     phone_context = browser.new_context(**PHONE)
     phone = phone_context.new_page()
-    phone.goto(server.api("GET", f"/api/sessions/{sid}/credentials")["join_url"])
+    phone.goto(relay.url(server.api("GET", f"/api/sessions/{sid}/credentials")["join_url"]))
     expect(page.locator("#client-list tr[data-role=phone]")).to_contain_text("connected")
     expect(page.locator("#join-joined")).to_have_text("The phone has joined.")
     expect(page.locator("#join-body")).to_be_hidden()
@@ -673,7 +659,7 @@ def test_a_real_world_session_from_join_to_summary(server_factory, open_page, br
     page.get_by_role("button", name="Hide").click()
     expect(page.locator("#join-body")).to_be_hidden()
     heard = page.locator("#client-list tr[data-role=phone] td[data-heard]")
-    expect(heard).to_have_text(re.compile(r"^(–|\d+\.\d s ago)$"))
+    expect(heard).to_have_text(re.compile(r"^[0-2]\.\d s ago$"))  # it pings every 1.5 s
 
     page.get_by_role("button", name="Start").click()
     expect(dialog).to_contain_text("The world is not connected: start anyway?")
@@ -689,12 +675,21 @@ def test_a_real_world_session_from_join_to_summary(server_factory, open_page, br
     shot(page, "11-prompt-open-wide", full_page=False)
     assert in_viewport(page, ".controls") and in_viewport(page, "#s-prompt")
 
-    # The phone goes away while the prompt waits for it: the prompt box says so.
-    phone_context.close()
+    # The phone leaves the Wi-Fi without a word while the prompt waits for it: after 3 s the
+    # console flags it as quiet, and once the server gives it up (6 s), as gone.
+    relay.lose()
     flag = page.locator("#s-prompt-flag")
-    expect(flag).to_have_text("The phone is not connected: this prompt waits for it.")
+    expect(flag).to_contain_text("The phone has not been heard from for", timeout=LONG_WAIT)
+    expect(page.locator("#client-list tr[data-role=phone] .badge")).to_contain_text("quiet for")
+    expect(page.locator("#s-health")).to_contain_text("phone quiet for")
+    shot(page, "12a-prompt-phone-quiet-wide", full_page=False)
+    assert in_viewport(page, ".controls")  # the flag does not push them out of view
+    expect(flag).to_have_text("The phone is not connected: this prompt waits for it.",
+                              timeout=LONG_WAIT)
     expect(page.locator("#join-body")).to_be_visible()  # it may need to scan again
     shot(page, "12-prompt-phone-gone-wide", full_page=False)
+    phone_context.close()
+    relay.close()
 
     # Exporting a running session says what is left out, and shows the export's warnings.
     page.get_by_role("button", name="Export this session").click()
@@ -740,6 +735,15 @@ def test_a_console_that_loses_the_server_shows_stale_state(server_factory, open_
     log_in(page, server, f"#session/{sid}")
     expect(page.locator("#s-link")).to_have_text("live")
     expect(page.locator("#s-active")).not_to_have_text("0:00")  # ticking
+    # Paused, the engine schedules nothing; the console keeps the point it saw, frozen.
+    expect(page.locator("#s-next")).to_have_attribute("data-kind", "pause")
+    at = page.locator("#s-next").get_attribute("data-at")
+    page.get_by_role("button", name="Pause").click()
+    expect(page.locator("#s-phase")).to_have_text("Paused by the experimenter")
+    expect(page.locator("#s-next-detail")).to_contain_text("frozen while paused")
+    expect(page.locator("#s-next")).to_have_attribute("data-at", at)
+    page.get_by_role("button", name="Resume").click()
+    expect(page.locator("#s-phase")).to_have_text("Running")
     server.kill()
     expect(page.locator("#s-stale")).to_contain_text("No connection to the server since")
     expect(page.locator("#state-card")).to_have_attribute("data-stale", "true")

@@ -3,11 +3,8 @@
 // 10 Hz world snapshot (docs/wire-protocol.md). Plain ES modules, no build step, no third-party code.
 
 import { api, ApiError, auth } from "./api.js";
-import {
-  afterPause, experimenterPauses, nextPause, segmentFromBehaviour, segmentFromPrompts, taskStartWall,
-} from "./schedule.js";
-import { issueLine, scanToml, studySchedule } from "./toml.js";
-import { Timeline, behaviourColour, clockText, runningBetween } from "./timeline.js";
+import { issueLine, scanToml } from "./study-lines.js";
+import { Timeline, behaviourColour, clockText } from "./timeline.js";
 import { TopDownView } from "./topdown.js";
 import { runExport } from "./export.js";
 
@@ -19,14 +16,8 @@ const PHASE_LABELS = {
   idle: "Not started", running: "Running", prompting: "Prompt open: paused",
   paused: "Paused by the experimenter", between_tasks: "Between tasks", ended: "Ended",
 };
-// Which controls the engine accepts in which phase (protocol/engine.py TRANSITIONS).
-const ALLOWED = {
-  start: ["idle"], pause: ["running"], resume: ["paused"], skip: ["prompting"],
-  "next-task": ["running", "prompting", "paused", "between_tasks"],
-  end: ["idle", "running", "prompting", "paused", "between_tasks"],
-  abort: ["idle", "running", "prompting", "paused", "between_tasks"],
-};
-// Why a control is off, by the phase it would need (shown under the controls and as a tooltip).
+// Which controls the engine takes now comes from the server (`state.controls`); here only why the
+// others are off, by phase, in words (shown under the controls and as a tooltip).
 const WHY_DISABLED = {
   start: { default: "the session has already started" },
   pause: { idle: "the session has not started", prompting: "a prompt is open: the session is "
@@ -393,9 +384,7 @@ class SessionPage {
     this.ws = null;
     this.retry = 0;
     this.session = null;
-    this.schedule = null;
     this.state = null;
-    this.segment = null; // the current behaviour segment, for the countdown
     this.prompts = [];
     this.clients = [];
     this.health = [];
@@ -443,12 +432,6 @@ class SessionPage {
       this.renderEnded(session);
     }
     $("view-session").dataset.ended = String(session.status === "ended");
-    try {
-      // The session runs on its own snapshot of the study, whatever became of the study since.
-      this.schedule = studySchedule(session.study_toml);
-    } catch (error) {
-      $("s-next-detail").textContent = `No countdown: the study could not be read (${errorText(error)}).`;
-    }
     if (session.state) this.connect();
     await Promise.all([this.loadJoin(), this.loadHistory()]);
   }
@@ -520,7 +503,8 @@ class SessionPage {
     const [events, prompts] = await Promise.all([
       api("GET", `/api/sessions/${this.id}/events`), api("GET", `/api/sessions/${this.id}/prompts`)]);
     if (this.closed) return;
-    this.timeline.loadHistory(events, prompts, this.schedule);
+    this.timeline.loadHistory(events, prompts, { behaviour: this.state?.behaviour ?? null,
+      taskIndex: this.state?.task_index ?? null });
     // A server restart pauses a running session (docs/server.md, "Restarts"): say so.
     const lastPause = events.filter((e) => e.kind === "pause").at(-1);
     const lastRecovered = events.filter((e) => e.kind === "recovered").at(-1);
@@ -536,25 +520,6 @@ class SessionPage {
     this.setPrompts(prompts);
     this.historyLoaded = true;
     for (const msg of this.pending.splice(0)) this.onMessage(msg);
-    const s = this.state;
-    if (this.segment && s && (this.segment.taskIndex !== s.task_index
-        || (s.behaviour && this.segment.behaviour !== s.behaviour))) this.segment = null;
-    if (!this.segment && this.schedule && s && s.task_index >= 0
-        && s.phase !== "between_tasks" && s.phase !== "ended") {
-      this.segment = segmentFromPrompts(this.schedule, prompts, s.task_index,
-        (taskStart) => this.activeNow() - taskStart);
-      if (!this.segment && s.task_index > 0) {
-        // No prompt yet in this task: when it began comes from the event log.
-        const started = taskStartWall(events, prompts, s.task_index);
-        if (started !== null && started <= s.at) {
-          const taskStartActive = s.active - runningBetween(started, s.at, experimenterPauses(events));
-          this.segment = { taskIndex: s.task_index, taskStartActive, segmentStart: 0,
-            behaviour: this.schedule.firstBehaviour, afterPending: false, beforePending: true };
-        }
-      }
-      // A reconstruction that disagrees with the engine's own state is not shown.
-      if (this.segment && s.behaviour && this.segment.behaviour !== s.behaviour) this.segment = null;
-    }
     this.render();
   }
 
@@ -659,9 +624,6 @@ class SessionPage {
     this.timeline.live(msg);
     const d = msg.data || {};
     if (msg.kind === "pause" || msg.kind === "resume") this.pausedByRestart = false;
-    if (msg.kind === "behaviour") this.segment = segmentFromBehaviour(d);
-    else if (msg.kind === "pause" && d.prompt) this.segment = afterPause(this.segment, d.prompt);
-    else if (msg.kind === "task_ended" || msg.kind === "session_ended") this.segment = null;
     if (["pause", "prompt_closed", "task_ended", "session_ended"].includes(msg.kind)) this.refreshPrompts();
     this.render();
   }
@@ -779,8 +741,7 @@ class SessionPage {
   // Which controls the engine accepts now, and why the others are off.
   renderControls(state) {
     const phase = state?.phase ?? "ended";
-    const allowed = (action) => (Array.isArray(state?.controls) ? state.controls.includes(action)
-      : ALLOWED[action].includes(phase));
+    const allowed = (action) => (state?.controls ?? []).includes(action);
     const why = [];
     for (const button of document.querySelectorAll("[data-action]")) {
       const action = button.dataset.action;
@@ -922,7 +883,7 @@ class SessionPage {
     else if (!c) text = `${name} is not connected: this prompt waits for it.`;
     else if (quiet !== null) {
       text = `${name} has not been heard from for ${(quiet / 1000).toFixed(1)} s: it may have left `
-        + "the network. The prompt waits for its answer.";
+        + "the network.";
     }
     flag.hidden = !text;
     if (flag.textContent !== text) flag.textContent = text;
@@ -955,39 +916,49 @@ class SessionPage {
     this.timeline.render(this.now() ?? this.timeline.end);
   }
 
+  // The next scheduled point as the engine computes it (`state.next`), counted down here only.
   renderCountdown(active) {
     const s = this.state;
     const out = $("s-next");
     const detail = $("s-next-detail");
-    for (const key of ["task", "taskStart", "segmentStart", "behaviour"]) delete out.dataset[key];
-    if (!this.schedule) { out.textContent = "–"; return; }
+    // While the experimenter pauses, the engine schedules nothing: the point seen last while
+    // running is still where the session will pick up (active time stands still meanwhile).
+    if (s.phase === "running") this.lastNext = s.next ?? null;
+    const next = s.next ?? (s.phase === "paused" && this.lastNext?.task_index === s.task_index
+      ? this.lastNext : null);
+    out.dataset.kind = next?.kind ?? "";
+    out.dataset.at = next ? String(next.at_active) : "";
     if (s.phase === "idle") { out.textContent = "–"; detail.textContent = "Starts with the session."; return; }
     if (s.phase === "ended") { out.textContent = "–"; detail.textContent = ""; return; }
     if (s.phase === "between_tasks") { out.textContent = "–"; detail.textContent = "Between tasks: press Next task to go on."; return; }
+    const real = (left) => (this.timeScale !== 1
+      ? ` (${(left / S / this.timeScale).toFixed(1)} s real at ×${this.timeScale})` : "");
     if (s.phase === "prompting") {
-      out.textContent = "now";
-      detail.textContent = `Prompt ${s.prompt?.id ?? ""} is open; active time is frozen until it is answered or skipped.`;
+      const open = `Prompt ${s.prompt?.id ?? ""} is open; active time is frozen until it is answered or skipped`;
+      if (next?.kind === "prompt_timeout") {
+        const left = Math.max(0, next.due - (this.now() ?? next.due));
+        out.textContent = seconds(left, left >= 10 * S ? 0 : 1);
+        detail.textContent = `${open}, or it times out then${real(left)}.`;
+      } else {
+        out.textContent = "now";
+        detail.textContent = `${open}.`;
+      }
       return;
     }
-    if (!this.segment || this.segment.taskIndex !== s.task_index) {
-      out.textContent = "?";
-      detail.textContent = "Not known yet: this console opened mid-task; known from the next switch or prompt.";
+    if (!next && s.phase === "paused") {
+      out.textContent = "–";
+      detail.textContent = "Paused: nothing is scheduled until Resume; the countdown comes back then.";
       return;
     }
-    // What the countdown is computed from, for anyone checking it (and the tests).
-    Object.assign(out.dataset, { task: this.segment.taskIndex, taskStart: this.segment.taskStartActive,
-      segmentStart: this.segment.segmentStart, behaviour: this.segment.behaviour });
-    const taskNow = active - this.segment.taskStartActive;
-    const next = nextPause(this.schedule, this.segment, taskNow);
-    if (!next) { out.textContent = "none"; detail.textContent = "No further pause in this task."; return; }
-    const left = Math.max(0, next.at - taskNow);
-    const real = this.timeScale !== 1 ? ` (${(left / S / this.timeScale).toFixed(1)} s real at ×${this.timeScale})` : "";
+    if (!next) { out.textContent = "none"; detail.textContent = "Nothing more is scheduled in this task."; return; }
+    const left = Math.max(0, next.at_active - active);
     out.textContent = left >= 10 * S ? seconds(left, 0) : seconds(left, 1);
-    const what = next.kind === "limit" ? "The task's time limit comes first: the task ends then"
-      : next.kind === "before" ? `Before the switch out of ${this.segment.behaviour}`
-      : next.nextSegment ? `After the next switch (out of ${this.segment.behaviour})`
-      : `After the switch into ${this.segment.behaviour}`;
-    detail.textContent = `${what}. Counted in active time${s.phase === "paused" ? ", frozen while paused" : ""}${real}.`;
+    const what = {
+      pause: `A pause for a prompt (${s.behaviour ? `now ${s.behaviour}` : "the robot stops"})`,
+      switch: `The behaviour switches (out of ${s.behaviour ?? "the current one"})`,
+      task_limit: "The task's time limit comes first: the task ends then",
+    }[next.kind] ?? `Next: ${next.kind}`;
+    detail.textContent = `${what}. Counted in active time${s.phase === "paused" ? ", frozen while paused" : ""}${real(left)}.`;
   }
 
   renderHealth() {
@@ -1101,8 +1072,10 @@ class SessionPage {
     const badges = [];
     for (const role of expected) {
       const c = this.clients.find((x) => x.role === role);
-      badges.push(h("span", { class: `badge ${c ? "ok" : "bad"}` },
-        `${role === "world" ? "world" : "phone"} ${c ? "connected" : "not connected"}`));
+      const quiet = c ? this.quietMs(c) : null;
+      badges.push(h("span", { class: `badge ${c && quiet === null ? "ok" : "bad"}` },
+        `${role === "world" ? "world" : "phone"} ${!c ? "not connected"
+          : quiet !== null ? `quiet for ${(quiet / 1000).toFixed(1)} s` : "connected"}`));
     }
     const rows = [...$("stream-list").rows];
     const bad = rows.filter((r) => r.dataset.level === "bad").length;

@@ -50,16 +50,24 @@ export class Timeline {
 
   // -- history (REST) -------------------------------------------------------------------------
 
-  loadHistory(events, prompts, schedule) {
+  // `now`: { behaviour, taskIndex } of the live state, if any (the behaviour of a task that has
+  // had no prompt yet). Everything else comes from the server's records: each prompt carries the
+  // task time of the switch it brackets (`switch_at_ns`) and the behaviours on either side.
+  loadHistory(events, prompts, now = {}) {
     const frozen = [];
+    const goals = new Map(); // task index -> server time its goal was reached
     let xpStart = null;
+    const firstPrompt = [...prompts].filter((p) => p.task_index === 0)
+      .sort((a, b) => a.due_ns - b.due_ns)[0];
+    const firstBehaviour = firstPrompt?.from_behaviour
+      ?? (now.taskIndex === 0 ? now.behaviour : null);
     for (const e of events) {
       const p = e.payload || {};
       switch (e.kind) {
         case "start":
           this.start ??= e.at_ns;
           this.item(`task:0`, e.at_ns, "task", "Session started: task 1");
-          if (schedule) this.segment(`seg:0:0`, e.at_ns, 0, schedule.firstBehaviour, false);
+          if (firstBehaviour) this.segment(`seg:0:0`, e.at_ns, 0, firstBehaviour, false);
           break;
         case "pause":
           xpStart = e.at_ns;
@@ -78,6 +86,7 @@ export class Timeline {
           this.item(`next:${e.at_ns}`, e.at_ns, "control", "Next task (experimenter)");
           break;
         case "goal_reached":
+          goals.set(p.task_index, e.at_ns);
           this.item(`goal:${p.task_index}`, e.at_ns, "task", `Goal of task ${p.task_index + 1} reached`);
           break;
         case "end": case "abort":
@@ -97,7 +106,7 @@ export class Timeline {
       this.prompt(p);
       frozen.push([p.due_ns, p.closed_at_ns ?? Infinity]);
     }
-    if (schedule) this.reconstructSwitches(prompts, schedule, frozen);
+    this.reconstructSwitches(prompts, frozen, goals);
   }
 
   prompt(p) {
@@ -112,30 +121,27 @@ export class Timeline {
     }
   }
 
-  reconstructSwitches(prompts, schedule, frozen) {
+  reconstructSwitches(prompts, frozen, goals) {
     frozen.sort((a, b) => a[0] - b[0]);
     const seen = new Set();
+    const byDue = [...prompts].sort((a, b) => a.due_ns - b.due_ns);
     const firstOfTask = new Map();
-    for (const p of [...prompts].sort((a, b) => a.due_ns - b.due_ns)) {
-      if (!firstOfTask.has(p.task_index)) firstOfTask.set(p.task_index, p);
+    for (const p of byDue) if (!firstOfTask.has(p.task_index)) firstOfTask.set(p.task_index, p);
+    // A later task began where its first prompt's task time runs back to, with the behaviour that
+    // prompt switches out of (every switch has a before-pause: the first prompt is the first
+    // switch's). The task before it stopped when its goal was reached, or then.
+    for (const [task, p] of firstOfTask) {
+      if (task === 0) continue;
+      const at = runningBack(p.due_ns, p.t_ns, frozen);
+      this.stops.set(`derived-stop:${task - 1}`, Math.min(at, goals.get(task - 1) ?? at));
+      this.segment(`derived:${task}:start`, at, task, p.from_behaviour, true);
     }
-    // A later task began with first_behaviour where its first prompt's task time runs back to
-    // (with "auto" advance tasks follow each other without a gap; "manual" leaves an unknown one).
-    if (schedule.advance === "auto") {
-      for (const [task, p] of firstOfTask) {
-        if (task === 0) continue;
-        const at = runningBack(p.due_ns, p.t_ns, frozen);
-        this.stops.set(`derived-stop:${task - 1}`, at);
-        this.segment(`derived:${task}:start`, at, task, schedule.firstBehaviour, true);
-      }
-    }
-    for (const p of [...prompts].sort((a, b) => a.due_ns - b.due_ns)) {
-      const key = `${p.task_index}:${p.phase === "after" ? p.t_ns - schedule.afterS * S
-        : p.t_ns + schedule.beforeS * S}`;
+    for (const p of byDue) {
+      const key = `${p.task_index}:${p.switch_at_ns}`;
       if (seen.has(key)) continue;
       let at;
-      if (p.phase === "after") at = runningBack(p.due_ns, schedule.afterS * S, frozen);
-      else if (p.closed_at_ns) at = runningForward(p.closed_at_ns, schedule.beforeS * S, frozen);
+      if (p.phase === "after") at = runningBack(p.due_ns, p.t_ns - p.switch_at_ns, frozen);
+      else if (p.closed_at_ns) at = runningForward(p.closed_at_ns, p.switch_at_ns - p.t_ns, frozen);
       else continue; // the switch is still ahead
       if (!Number.isFinite(at)) continue; // it comes after a pause that is still open
       seen.add(key);
@@ -331,11 +337,4 @@ export function runningBack(to, active, frozen) {
     t = Math.min(t, a);
   }
   return t - left;
-}
-
-// Running (unfrozen) time between two wall times.
-export function runningBetween(from, to, frozen) {
-  let total = Math.max(0, to - from);
-  for (const [a, b] of frozen) total -= Math.max(0, Math.min(b, to) - Math.max(a, from));
-  return total;
 }

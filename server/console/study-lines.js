@@ -1,7 +1,8 @@
-// A small TOML scanner for the console: where each field of a study file is (for showing the
-// server's validation issues next to their line), and the few values the console needs (durations,
-// pauses, transitions) for its countdown. It is not a validating parser: the server is the
-// authority on what a study means; this only has to find fields in files the server has seen.
+// The study editor's line finder: where each field of a study file is, so that the server's
+// validation issues (which name fields, not lines: tomllib gives no positions) show next to their
+// line. It is not a validating parser and reads no schedule: the server is the authority on what
+// a study means (the countdown comes from the session state's `next`); this only has to find
+// fields in files the server has seen.
 
 // Field paths are spelled as the server names them (protocol/study.py):
 // `behaviours.nav_stack.duration_s`, `transitions.nav_stack[0].to`, `questions[1].anchors`.
@@ -183,30 +184,4 @@ export function issueLine(field, message, lines) {
     path = cut > 0 ? path.slice(0, cut) : "";
   }
   return { line: 1, exact: false };
-}
-
-// The numbers the countdown needs, with the server's defaults (protocol/study.py) where absent.
-export function studySchedule(text) {
-  const { values } = scanToml(text);
-  const behaviours = {};
-  const transitions = {};
-  const tasks = [];
-  for (const [path, value] of values) {
-    let m = /^behaviours\.([^.[]+)\.duration_s$/.exec(path);
-    if (m) { behaviours[m[1]] = value; continue; }
-    m = /^transitions\.([^.[]+)\[(\d+)\]\.to$/.exec(path);
-    if (m) { (transitions[m[1]] ??= [])[Number(m[2])] = value; continue; }
-    m = /^tasks\[(\d+)\]\.(name|max_duration_s)$/.exec(path);
-    if (m) (tasks[Number(m[1])] ??= {})[m[2]] = value;
-  }
-  return {
-    firstBehaviour: values.get("first_behaviour") ?? "nav_stack",
-    advance: values.get("advance") ?? "auto",
-    behaviours,
-    transitions,
-    beforeS: values.get("pauses.before_s") ?? 4.0,
-    afterS: values.get("pauses.after_s") ?? 8.0,
-    timeoutS: values.get("prompt.timeout_s") ?? 0,
-    tasks,
-  };
 }
