@@ -630,13 +630,15 @@ def test_offline_answer_to_a_prompt_skipped_meanwhile_is_dropped(live_server, ph
     live_server.api("POST", f"/api/sessions/{session['id']}/skip", {"prompt_id": prompt_id})
     relay.restore()
 
-    # Delivered, refused as prompt_not_open, dropped: the page moves on to the current prompt.
+    # Delivered, refused (another prompt is open, or none is yet), dropped: the page moves on to
+    # the current prompt.
     expect(page.locator("#conn")).to_have_attribute("data-conn", "ok")
-    expect(page.locator("#screen-prompt")).to_be_visible()
-    expect(page.locator("#prompt-form")).not_to_have_attribute("data-prompt-id", prompt_id)
-    assert [m["code"] for m in wire.of_type("error")] == ["prompt_not_open"]
     page.wait_for_function("() => !Object.keys(localStorage).some("
                            "k => k.startsWith('sean-together/answer/'))")
+    [refused] = [m["code"] for m in wire.of_type("error")]
+    assert refused in ("prompt_not_open", "not_allowed_now")
+    expect(page.locator("#screen-prompt")).to_be_visible(timeout=PROMPT_WAIT)
+    expect(page.locator("#prompt-form")).not_to_have_attribute("data-prompt-id", prompt_id)
     row = prompts(live_server, session["id"])[prompt_id]
     assert row["outcome"] == "skipped" and row["answers"] == []
     expect(page.get_by_text("Thank you — saved")).to_be_hidden()

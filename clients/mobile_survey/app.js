@@ -381,6 +381,11 @@ function acknowledged(promptId) {
   setTimeout(render, THANKS_MIN_MS + 50);
 }
 
+// An answer refused because its prompt is no longer open: another prompt is (prompt_not_open),
+// none is (not_allowed_now), or the session is over (session_not_running). A duplicate of an
+// answer the server has gets an ack instead, so nothing is lost by dropping these.
+const GONE = new Set(["prompt_not_open", "not_allowed_now", "session_not_running"]);
+
 function serverError(msg) {
   if (msg.ref !== "answer") {
     console.warn("server error", msg.code, msg.message);
@@ -389,7 +394,7 @@ function serverError(msg) {
   // Errors carry no prompt id; the server answers in order, so it is the oldest answer in flight.
   const promptId = app.inflight.shift();
   if (promptId == null) return;
-  if (msg.code === "prompt_not_open") {
+  if (GONE.has(msg.code)) {
     store.remove(answerKey(app.sessionId, promptId)); // skipped or closed meanwhile: not needed
   } else if (msg.code === "bad_ratings" || msg.code === "rating_out_of_range" || msg.code === "invalid_message") {
     app.rejected.add(promptId); // kept, but ask again: a new submit replaces it
