@@ -74,7 +74,7 @@ class SessionCreate(BaseModel):
     seed: int | None = Field(default=None, ge=0, le=2**63 - 1)
 
     @model_validator(mode="after")
-    def _one_participant(self) -> "SessionCreate":
+    def _one_participant(self) -> SessionCreate:
         if self.participant_code is not None and self.participant_id is not None:
             raise ValueError("give participant_code or participant_id, not both")
         return self

@@ -347,7 +347,8 @@ def test_a_real_world_prompt_is_skipped_and_the_list_shows_every_session(server_
     assert server.api("GET", f"/api/sessions/{sid}/prompts")[0]["outcome"] == "skipped"
     # Next comes the switch at 40 s (its after-pause 8 s later), as the engine schedules it.
     expect(page.locator("#s-next")).to_have_attribute("data-kind", "switch", timeout=WAIT)
-    expect(page.locator("#s-next-detail")).to_contain_text("The behaviour switches (out of nav_stack)")
+    expect(page.locator("#s-next-detail")).to_contain_text(
+        "The behaviour switches (out of nav_stack)")
 
     # The printable join sheet: only the sheet, with the QR code, is printed.
     page.emulate_media(media="print")
@@ -706,7 +707,8 @@ def test_a_real_world_session_from_join_to_summary(server_factory, open_page, br
 
     def check_summary(p: Page) -> None:
         expect(p.locator("#sum-outcome")).to_have_text("Ended by the experimenter")
-        expect(p.locator("#sum-prompts [data-outcome=skipped]")).to_have_text("1 skipped")  # open at the end
+        # The prompt open at the end counts as skipped.
+        expect(p.locator("#sum-prompts [data-outcome=skipped]")).to_have_text("1 skipped")
         expect(p.locator("#sum-prompts [data-outcome=answered]")).to_have_text("0 answered")
         expect(p.locator("#sum-duration")).to_have_text(re.compile(r"^\d+:\d\d \("))
         expect(p.locator("#sum-recording")).to_have_text(re.compile(
@@ -715,7 +717,8 @@ def test_a_real_world_session_from_join_to_summary(server_factory, open_page, br
         expect(p.locator("#join-status")).to_contain_text("Expired")
         expect(p.locator("#qr")).to_be_hidden()
         expect(p.get_by_role("button", name="Export this session").first).to_be_enabled()
-        expect(p.locator("#controls-why")).to_have_text("The session has ended: no control applies.")
+        expect(p.locator("#controls-why")).to_have_text(
+            "The session has ended: no control applies.")
 
     check_summary(page)
     page.evaluate("window.scrollTo(0, 0)")

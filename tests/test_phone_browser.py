@@ -16,6 +16,7 @@ Page visibility is emulated (see SET_VISIBILITY): headless Chromium has no lock 
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import re
@@ -486,13 +487,13 @@ def test_answer_is_confirmed_after_the_server_acknowledges_it(server_factory, ph
     # A ping at least every 2 s all along (the server drops a client it has not heard from in
     # about 6 s); a timer may fire a little late, never a tick late.
     times = page.evaluate("window.__pingTimes")
-    gaps = [b - a for a, b in zip(times, times[1:])]
+    gaps = [b - a for a, b in itertools.pairwise(times)]
     assert len(times) >= 5 and max(gaps) <= 2000 + 100, gaps
 
 
 def test_a_small_phone_answers_with_submit_always_at_hand(live_server, phone):
     session = new_session(live_server, "P12")
-    page, wire = open_phone(phone(SMALL_PHONE), session["join_url"])
+    page, _ = open_phone(phone(SMALL_PHONE), session["join_url"])
     expect(page.locator("#participant")).to_have_text("P12")
     wait_for_prompt(page)
     assert_touch_targets(page)

@@ -70,12 +70,12 @@ class TlsServer:
         env = {k: v for k, v in os.environ.items() if not k.startswith("SEAN_TOGETHER_")}
         env["SEAN_TOGETHER_EXPERIMENTER_TOKEN"] = TOKEN
         env["SEAN_TOGETHER_PUBLIC_URL"] = f"https://{LAB_HOST}:{self.port}"
-        self.log = open(tmp_path / "tls-server.log", "wb")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "server.cli", "serve", "--port", str(self.port),
-             "--data-dir", str(tmp_path / "data"), "--time-scale", "40", "--log-level",
-             "warning", "--tls-cert", str(cert), "--tls-key", str(key)],
-            env=env, stdout=self.log, stderr=subprocess.STDOUT)
+        with open(tmp_path / "tls-server.log", "wb") as log:  # the child keeps its own copy
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "server.cli", "serve", "--port", str(self.port),
+                 "--data-dir", str(tmp_path / "data"), "--time-scale", "40", "--log-level",
+                 "warning", "--tls-cert", str(cert), "--tls-key", str(key)],
+                env=env, stdout=log, stderr=subprocess.STDOUT)
         deadline = time.monotonic() + 20 * SCALE
         while True:
             try:
@@ -98,7 +98,6 @@ class TlsServer:
     def stop(self) -> None:
         self.proc.terminate()
         self.proc.wait(timeout=10)
-        self.log.close()
 
 
 @pytest.fixture

@@ -92,10 +92,11 @@ def test_the_installed_wheel_serves_the_console_the_phone_page_and_the_openapi_p
 
     port = free_port()
     env["SEAN_TOGETHER_EXPERIMENTER_TOKEN"] = TOKEN
-    log = open(tmp_path / "server.log", "wb")
-    server = subprocess.Popen([venv / "bin" / "sean-together", "serve", "--port", str(port),
-                               "--data-dir", str(elsewhere / "data"), "--log-level", "warning"],
-                              cwd=elsewhere, env=env, stdout=log, stderr=subprocess.STDOUT)
+    with open(tmp_path / "server.log", "wb") as log:  # the child keeps its own descriptor
+        server = subprocess.Popen([venv / "bin" / "sean-together", "serve", "--port", str(port),
+                                   "--data-dir", str(elsewhere / "data"), "--log-level",
+                                   "warning"],
+                                  cwd=elsewhere, env=env, stdout=log, stderr=subprocess.STDOUT)
     base = f"http://127.0.0.1:{port}"
     try:
         deadline = time.monotonic() + 20 * SCALE
@@ -130,7 +131,6 @@ def test_the_installed_wheel_serves_the_console_the_phone_page_and_the_openapi_p
     finally:
         server.terminate()
         server.wait(timeout=10)
-        log.close()
 
 
 def _get_or_none(url: str):

@@ -20,8 +20,12 @@ const PHASE_LABELS = {
 // others are off, by phase, in words (shown under the controls and as a tooltip).
 const WHY_DISABLED = {
   start: { default: "the session has already started" },
-  pause: { idle: "the session has not started", prompting: "a prompt is open: the session is "
-    + "already paused for it", paused: "already paused", between_tasks: "between tasks nothing runs" },
+  pause: {
+    idle: "the session has not started",
+    prompting: "a prompt is open: the session is already paused for it",
+    paused: "already paused",
+    between_tasks: "between tasks nothing runs",
+  },
   resume: { default: "only a pause by the experimenter is resumed here" },
   skip: { default: "no prompt is open" },
   "next-task": { idle: "the session has not started" },
@@ -815,10 +819,11 @@ class SessionPage {
     const s = this.session;
     if (!s || $("s-summary").hidden) return;
     const reason = this.state?.ended_reason ?? s.ended_reason ?? s.status;
-    $("sum-outcome").textContent = { completed: "Completed: every task done",
-      experimenter: "Ended by the experimenter", aborted: "Aborted" }[reason] ?? `Ended (${reason})`;
+    const outcomes = { completed: "Completed: every task done",
+      experimenter: "Ended by the experimenter", aborted: "Aborted" };
+    $("sum-outcome").textContent = outcomes[reason] ?? `Ended (${reason})`;
     const counts = {};
-    for (const p of this.prompts) counts[p.outcome ?? "open"] = (counts[p.outcome ?? "open"] ?? 0) + 1;
+    for (const p of this.prompts) counts[p.outcome] = (counts[p.outcome] ?? 0) + 1;
     $("sum-prompts").replaceChildren(...["answered", "skipped", "missed", "timed_out"].map((k) =>
       h("span", { class: `badge outcome-${k}`, dataset: { outcome: k } },
         `${counts[k] ?? 0} ${k.replace("_", " ")}`)));
@@ -830,9 +835,8 @@ class SessionPage {
       ? `${clockText((endedAt - started) * 1e6)} (${started.toLocaleTimeString()} to `
         + `${endedAt.toLocaleTimeString()})${active}`
       : started ? "–" : "never started";
-    $("sum-recording").textContent = s.recording
-      ? `${s.recording.split("/").at(-1)}${s.recording_bytes != null ? ` · ${sizeText(s.recording_bytes)}` : ""}`
-      : "none";
+    const size = s.recording_bytes != null ? ` · ${sizeText(s.recording_bytes)}` : "";
+    $("sum-recording").textContent = s.recording ? `${s.recording.split("/").at(-1)}${size}` : "none";
   }
 
   answeredText() {
@@ -934,7 +938,8 @@ class SessionPage {
     const real = (left) => (this.timeScale !== 1
       ? ` (${(left / S / this.timeScale).toFixed(1)} s real at ×${this.timeScale})` : "");
     if (s.phase === "prompting") {
-      const open = `Prompt ${s.prompt?.id ?? ""} is open; active time is frozen until it is answered or skipped`;
+      const open = `Prompt ${s.prompt?.id ?? ""} is open; active time is frozen until it is `
+        + "answered or skipped";
       if (next?.kind === "prompt_timeout") {
         const left = Math.max(0, next.due - (this.now() ?? next.due));
         out.textContent = seconds(left, left >= 10 * S ? 0 : 1);
@@ -947,10 +952,15 @@ class SessionPage {
     }
     if (!next && s.phase === "paused") {
       out.textContent = "–";
-      detail.textContent = "Paused: nothing is scheduled until Resume; the countdown comes back then.";
+      detail.textContent = "Paused: nothing is scheduled until Resume; the countdown comes back "
+        + "then.";
       return;
     }
-    if (!next) { out.textContent = "none"; detail.textContent = "Nothing more is scheduled in this task."; return; }
+    if (!next) {
+      out.textContent = "none";
+      detail.textContent = "Nothing more is scheduled in this task.";
+      return;
+    }
     const left = Math.max(0, next.at_active - active);
     out.textContent = left >= 10 * S ? seconds(left, 0) : seconds(left, 1);
     const what = {
@@ -958,7 +968,8 @@ class SessionPage {
       switch: `The behaviour switches (out of ${s.behaviour ?? "the current one"})`,
       task_limit: "The task's time limit comes first: the task ends then",
     }[next.kind] ?? `Next: ${next.kind}`;
-    detail.textContent = `${what}. Counted in active time${s.phase === "paused" ? ", frozen while paused" : ""}${real(left)}.`;
+    const frozen = s.phase === "paused" ? ", frozen while paused" : "";
+    detail.textContent = `${what}. Counted in active time${frozen}${real(left)}.`;
   }
 
   renderHealth() {
@@ -975,8 +986,8 @@ class SessionPage {
       const label = role === "world" ? (mode === "vr" ? "World (VR)" : "World (robot)") : "Phone";
       if (!c) {
         rows.push(h("tr", { class: "bad", dataset: { role } }, h("th", { scope: "row" }, label),
-          h("td", {}, h("span", { class: "badge bad" }, "not connected")), h("td"), h("td"), h("td"),
-          h("td")));
+          h("td", {}, h("span", { class: "badge bad" }, "not connected")),
+          h("td"), h("td"), h("td"), h("td")));
         continue;
       }
       const quiet = this.quietMs(c);
@@ -1117,9 +1128,11 @@ class SessionPage {
       $("join-warning").hidden = !loopback;
       if (loopback) {
         $("join-warning").replaceChildren(h("strong", {}, "No phone can open this link."),
-          ` It points at ${host}, this computer itself. Set `, h("code", {}, "SEAN_TOGETHER_PUBLIC_URL"),
+          ` It points at ${host}, this computer itself. Set `,
+          h("code", {}, "SEAN_TOGETHER_PUBLIC_URL"),
           " to the address phones reach on the lab network (for example ",
-          h("code", {}, "https://192.168.1.20:8000"), ") and restart the server (docs/console.md).");
+          h("code", {}, "https://192.168.1.20:8000"),
+          ") and restart the server (docs/console.md).");
       }
       $("join-url").href = creds.join_url;
       // The token is the participant's credential: shown shortened, copied and printed in full.
