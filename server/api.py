@@ -13,17 +13,18 @@ from typing import Annotated, Any, Literal
 
 import qrcode
 import qrcode.image.svg
-from fastapi import APIRouter, Body, Depends, Header, HTTPException, Request, Response
+from fastapi import APIRouter, Body, Depends, Header, HTTPException, Query, Request, Response
 from fastapi.responses import FileResponse
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, model_validator
 
 from protocol.engine import (
     AbortSession, EndSession, NextTask, PauseSession, ResumeSession, SkipPrompt, StartSession,
 )
 from protocol.errors import IllegalEvent, StudyError
-from protocol.messages import Role, SessionState
-from server.hub import Hub
-from server.runner import SessionRunner
+from protocol.messages import ClientInfo, Role, SessionState, StreamHealth
+from server.hub import Hub, ParticipantNotFound, StudyNotFound
+from server.runner import SessionRunner, StorageError
+from server.session_core import refusal
 from storage.db import SessionRow
 
 # ------------------------------------------------------------------------------------- deps
@@ -67,7 +68,16 @@ class SessionCreate(BaseModel):
     mode: Literal["vr", "real"]
     participant_code: str | None = Field(default=None, min_length=1, max_length=64,
                                          pattern=r"^[A-Za-z0-9_.-]+$")
+    participant_id: str | None = Field(default=None, min_length=1, max_length=64,
+                                       description="An existing participant (a second session "
+                                       "of the same person); instead of participant_code.")
     seed: int | None = Field(default=None, ge=0, le=2**63 - 1)
+
+    @model_validator(mode="after")
+    def _one_participant(self) -> SessionCreate:
+        if self.participant_code is not None and self.participant_id is not None:
+            raise ValueError("give participant_code or participant_id, not both")
+        return self
 
 
 class ParticipantPublic(BaseModel):
@@ -93,12 +103,15 @@ class SessionPublic(BaseModel):
     ended_at: datetime | None
     ended_reason: str | None
     recording: str | None
+    recording_bytes: int | None = Field(default=None, description="The size of the recording, "
+                                        "all its parts, on the server's disk.")
     study_toml: str = Field(description="The study as this session runs it (a snapshot).")
     state: SessionState | None = Field(description="Live state, while the server runs it.")
 
 
 class Credentials(BaseModel):
     world_token: str
+    robot_token: str = Field(description="The robot adapter's device token (docs/robot.md).")
     phone_token: str
     join_url: str
 
@@ -118,6 +131,8 @@ class PromptPublic(BaseModel):
     phase: str
     from_behaviour: str
     to_behaviour: str
+    switch_at_ns: int = Field(description="Task active time (ns) of the switch this prompt "
+                              "brackets: t_ns minus switch_at_ns is the pause's distance to it.")
     t_ns: int
     active_ns: int
     due_ns: int
@@ -183,8 +198,18 @@ def _public(hub: Hub, row: SessionRow) -> SessionPublic:
     runner = hub.runner(row.id)
     return SessionPublic(
         **row.model_dump(exclude={"participant_id", "task_index"}),
+        recording_bytes=_recording_bytes(hub, row),
         participant=ParticipantPublic(id=participant.id, code=participant.code),
         state=runner.state_message(Role.CONSOLE) if runner else None)
+
+
+def _recording_bytes(hub: Hub, row: SessionRow) -> int | None:
+    """`<id>.mcap` and its parts after restarts, `<id>.<n>.mcap`."""
+    if row.recording is None:
+        return None
+    directory = hub.settings.recordings_dir
+    parts = [directory / f"{row.id}.mcap", *directory.glob(f"{row.id}.[0-9]*.mcap")]
+    return sum(p.stat().st_size for p in parts if p.is_file())
 
 
 def _row(hub: Hub, session_id: str) -> SessionRow:
@@ -206,9 +231,12 @@ def _runner(hub: Hub, session_id: str) -> SessionRunner:
 async def create_session(body: SessionCreate, hub: HubDep, _: ExperimenterDep) -> Any:
     try:
         runner = hub.create_session(study_id=body.study_id, mode=body.mode,
-                                    participant_code=body.participant_code, seed=body.seed)
-    except KeyError:
+                                    participant_code=body.participant_code, seed=body.seed,
+                                    participant_id=body.participant_id)
+    except StudyNotFound:
         raise HTTPException(404, "study_not_found") from None
+    except ParticipantNotFound:
+        raise HTTPException(404, "participant_not_found") from None
     return _public(hub, _row(hub, runner.id))
 
 
@@ -229,8 +257,9 @@ def _control(hub: Hub, session_id: str, make_event) -> SessionPublic:
     try:
         runner.apply(make_event(hub.clock.now(), runner))
     except IllegalEvent as exc:
-        raise HTTPException(409, exc.code if exc.code != "not_allowed" else
-                            f"not_allowed_while_{exc.phase}") from None
+        raise HTTPException(409, refusal(exc).detail) from None
+    except StorageError:  # logged by the runner; the session is as it was before the control
+        raise HTTPException(503, "storage_unavailable") from None
     return _public(hub, _row(hub, session_id))
 
 
@@ -255,7 +284,7 @@ async def resume_session(session_id: str, hub: HubDep, _: ExperimenterDep) -> An
 async def skip_prompt(session_id: str, hub: HubDep, _: ExperimenterDep,
                 body: SkipRequest | None = None) -> Any:
     def make(at, runner: SessionRunner):
-        prompt = runner.engine.state.prompt
+        prompt = runner.state.prompt
         prompt_id = (body.prompt_id if body and body.prompt_id else
                      prompt.id if prompt else "")
         return SkipPrompt(at=at, prompt_id=prompt_id)
@@ -281,31 +310,11 @@ async def abort_session(session_id: str, hub: HubDep, _: ExperimenterDep) -> Any
 @router.post("/sessions/{session_id}/notes", status_code=201)
 async def add_note(session_id: str, body: NoteCreate, hub: HubDep, _: ExperimenterDep) -> dict:
     runner = _runner(hub, session_id)
-    at = runner.note(kind="note", text=body.text)
+    try:
+        at = runner.note(kind="note", text=body.text)
+    except StorageError:
+        raise HTTPException(503, "storage_unavailable") from None
     return {"at_ns": at, "text": body.text}
-
-
-class StreamHealth(BaseModel):
-    stream: str
-    kind: str
-    client: str
-    count: int
-    rate_hz: float
-    last_age_ms: float | None
-    silent: bool = Field(description="No message for more than 1 s (session time).")
-    gaps: int
-    missing: int
-    latency_ms_median: float | None
-    latency_ms_p99: float | None
-
-
-class ClientInfo(BaseModel):
-    role: str
-    client: str
-    clock_synced: bool
-    offset_ms: float
-    rtt_ms: float | None
-    drift_ppm: float
 
 
 class RecorderHealth(BaseModel):
@@ -365,8 +374,11 @@ def _participant(hub: Hub, row) -> ParticipantDetail:
 
 
 @router.get("/participants", response_model=list[ParticipantDetail])
-async def list_participants(hub: HubDep, _: ExperimenterDep) -> Any:
-    return [_participant(hub, p) for p in hub.db.list_participants()]
+async def list_participants(hub: HubDep, _: ExperimenterDep,
+                            code: Annotated[str | None, Query(max_length=64)] = None) -> Any:
+    """All participants, or those with this code (a code is free text: two may share one)."""
+    return [_participant(hub, p) for p in hub.db.list_participants()
+            if code is None or p.code == code]
 
 
 @router.get("/participants/{participant_id}", response_model=ParticipantDetail)

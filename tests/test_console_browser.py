@@ -25,9 +25,13 @@ from clients.simulator.client import run_simulation
 from playwright.sync_api import Browser, Page, expect  # noqa: E402
 
 from tests.browser import chromium  # noqa: E402
+from tests.test_phone_browser import Relay  # noqa: E402
 
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts" / "console"
 DESKTOP = {"viewport": {"width": 1280, "height": 800}}
+WIDE = {"viewport": {"width": 1440, "height": 900}}
+PHONE = {"viewport": {"width": 390, "height": 844}, "device_scale_factor": 2, "is_mobile": True,
+         "has_touch": True}
 TABLET = {"viewport": {"width": 820, "height": 1180}, "device_scale_factor": 2, "has_touch": True}
 
 # Every wait is a multiple of one unit; slow machines scale it with the environment.
@@ -59,9 +63,11 @@ def open_page(browser: Browser):
         page = context.new_page()
         page.on("pageerror", lambda exc: errors.append(f"pageerror: {exc}"))
         # Chromium logs every 4xx as a console error; the expected ones (a refused token, a
-        # rejected study) are checked by the tests themselves, server faults are failures.
+        # rejected study) are checked by the tests themselves, server faults are failures. So
+        # are reconnects to a server a test has stopped (ERR_CONNECTION_REFUSED).
+        expected = ("Failed to load resource", "ERR_CONNECTION_REFUSED")
         page.on("console", lambda msg: errors.append(f"console: {msg.text}")
-                if msg.type == "error" and "Failed to load resource" not in msg.text else None)
+                if msg.type == "error" and not any(e in msg.text for e in expected) else None)
         page.on("response", lambda r: errors.append(f"HTTP {r.status} {r.url}")
                 if r.status >= 500 else None)
         return page
@@ -199,7 +205,7 @@ def test_a_simulated_vr_session_runs_from_the_console_and_its_note_is_recorded(s
     for stream in ("robot_pose", "participant_pose", "pedestrians", "gaze", "face", "goal",
                    "occupancy"):
         expect(page.locator(f"#stream-list tr[data-stream={stream}]")).to_be_attached()
-    expect(world.locator("td.num").nth(1)).to_have_text(re.compile(r"\d+\.\d+ ms"))
+    expect(world.locator("td.num").nth(2)).to_have_text(re.compile(r"\d+\.\d+ ms"))
 
     # The top-down view has drawn the map (black and white), the robot, the participant, the goal.
     page.wait_for_function("() => document.querySelector('#view-status').textContent.includes('Map')")
@@ -232,19 +238,18 @@ def test_a_simulated_vr_session_runs_from_the_console_and_its_note_is_recorded(s
     # Opened mid-session, it shows the earlier note and prompts from the server's record.
     expect(tablet.locator("#timeline li.note")).to_contain_text("poster")
     expect(tablet.locator("#client-list tr[data-role=console]")).to_contain_text("2 open")
-    # ...and works out the countdown from the prompts and the event log.
-    expect(tablet.locator("#s-next")).to_have_text(re.compile(r"^(\d+(\.\d)? s|now)$"))
-    # The tablet rebuilt the current segment from the prompts; the desktop saw it start live. The
-    # two agree to the nanosecond (read again if a switch fell between the two readings).
+    # ...and counts down to the same next point as the desktop: the engine's, from the state.
+    expect(tablet.locator("#s-next")).to_have_text(re.compile(r"^(\d+(\.\d)? s|now|none)$"))
+
     def basis(p: Page):
         return p.evaluate("() => ({...document.getElementById('s-next').dataset})")
 
     for _ in range(20):
-        live, rebuilt = basis(page), basis(tablet)
-        if live == rebuilt and live:
+        live, other = basis(page), basis(tablet)
+        if live == other and live.get("at"):
             break
-        page.wait_for_timeout(100)
-    assert live == rebuilt and live.get("taskStart") is not None, (live, rebuilt)
+        page.wait_for_timeout(100)  # a state message may fall between the two readings
+    assert live == other and live.get("kind") in ("pause", "switch", "task_limit"), (live, other)
     tablet.wait_for_timeout(500)
     tablet.evaluate("window.scrollTo(0, 0)")
     shot(tablet, "04-session-tablet", full_page=False)
@@ -282,7 +287,9 @@ def test_a_simulated_vr_session_runs_from_the_console_and_its_note_is_recorded(s
 def test_a_real_world_prompt_is_skipped_and_the_list_shows_every_session(server_factory,
                                                                           open_page):
     # Real mode with no phone connected: a prompt stays open until the experimenter skips it.
-    server = server_factory(time_scale=10.0)
+    # The join links name an address phones could reach (TEST-NET: nothing goes there).
+    server = server_factory(time_scale=10.0,
+                            extra_env={"SEAN_TOGETHER_PUBLIC_URL": "http://192.0.2.10:8000"})
     page = open_page()
     log_in(page, server)
     idle_sid = create_session(page, mode="vr", code="P02")
@@ -304,6 +311,7 @@ def test_a_real_world_prompt_is_skipped_and_the_list_shows_every_session(server_
     expect(page.get_by_role("dialog")).to_be_hidden()
 
     page.get_by_role("button", name="Start").click()
+    page.get_by_role("dialog").get_by_role("button", name="Start anyway").click()
     expect(page.locator("#s-phase")).to_have_text("Running")
     # The countdown: the first pause is 36 s of active time in (nav_stack 40 s, 4 s before).
     readings = page.evaluate("""() => [document.getElementById('s-active').textContent,
@@ -312,7 +320,8 @@ def test_a_real_world_prompt_is_skipped_and_the_list_shows_every_session(server_
     active = int(m) * 60 + int(s)
     left = float(readings[1].removesuffix(" s"))
     assert 34.5 <= active + left <= 37.5, readings
-    expect(page.locator("#s-next-detail")).to_contain_text("Before the switch out of nav_stack")
+    expect(page.locator("#s-next-detail")).to_contain_text("A pause for a prompt (now nav_stack)")
+    expect(page.locator("#s-next")).to_have_attribute("data-kind", "pause")
 
     expect(page.locator("#s-phase")).to_have_text("Prompt open: paused", timeout=LONG_WAIT)
     expect(page.locator("#s-prompt")).to_have_attribute("data-open", "true")
@@ -336,8 +345,10 @@ def test_a_real_world_prompt_is_skipped_and_the_list_shows_every_session(server_
     expect(row).to_have_attribute("data-outcome", "skipped")
     expect(page.locator("#timeline li[data-kind=closed-skipped]")).to_contain_text("p0001 skipped")
     assert server.api("GET", f"/api/sessions/{sid}/prompts")[0]["outcome"] == "skipped"
-    # The next pause is the after-pause, 8 s after the switch at 40 s.
-    expect(page.locator("#s-next-detail")).to_contain_text("After the next switch", timeout=WAIT)
+    # Next comes the switch at 40 s (its after-pause 8 s later), as the engine schedules it.
+    expect(page.locator("#s-next")).to_have_attribute("data-kind", "switch", timeout=WAIT)
+    expect(page.locator("#s-next-detail")).to_contain_text(
+        "The behaviour switches (out of nav_stack)")
 
     # The printable join sheet: only the sheet, with the QR code, is printed.
     page.emulate_media(media="print")
@@ -432,38 +443,24 @@ def test_a_study_with_mistakes_shows_each_issue_at_its_line(server_factory, open
     expect(page.locator("#s-meta")).to_contain_text(f"study {study_id}")
 
 
-def test_the_console_modules_compute_lines_and_the_schedule(server_factory, open_page):
+def test_the_console_modules_find_study_lines_and_running_time(server_factory, open_page):
     """The pure helpers, run in the browser as the console runs them."""
     server = server_factory(time_scale=1.0)
     page = open_page()
     page.goto(f"{server.base_url}/console/")
     result = page.evaluate("""async () => {
-      const toml = await import('/console/toml.js');
-      const sched = await import('/console/schedule.js');
+      const toml = await import('/console/study-lines.js');
       const tl = await import('/console/timeline.js');
       const text = 'name = "x"\\n[pauses]\\nbefore_s = 2 # soon\\n[[tasks]]\\nname = "a"\\n'
         + 'start = { x = 1.0, y = 2 }\\n[[tasks]]\\nname = "b"\\n'
         + 'anchors = [\\n  "one",\\n  "two",\\n]\\n[behaviours.nav_stack]\\nduration_s = 40\\n';
       const { lines, values } = toml.scanToml(text);
-      const s = { firstBehaviour: 'nav_stack', behaviours: { nav_stack: 40, spinning: 20 },
-        transitions: { nav_stack: ['spinning'], spinning: ['nav_stack'] }, beforeS: 4, afterS: 8,
-        tasks: [{ max_duration_s: 240 }, { max_duration_s: 30 }] };
-      const S = 1e9;
-      const seg0 = { taskIndex: 0, taskStartActive: 0, segmentStart: 0, behaviour: 'nav_stack',
-        afterPending: false, beforePending: true };
-      const seg1 = sched.segmentFromBehaviour({ task_index: 0, segment: 1, behaviour: 'spinning',
-        previous: 'nav_stack', t: 40 * S, active: 40 * S });
       return {
         before: lines.get('pauses.before_s'), beforeValue: values.get('pauses.before_s'),
         task1: lines.get('tasks[1]'), startY: lines.get('tasks[0].start.y'),
         anchor1: lines.get('tasks[1].anchors[1]'), duration: values.get('behaviours.nav_stack.duration_s'),
         missing: toml.issueLine('tasks[1].goal', '', lines),
         file: toml.issueLine('(file)', 'not valid TOML: oops (at line 7, column 2)', lines),
-        p0: sched.nextPause(s, seg0, 10 * S),
-        p0done: sched.nextPause(s, { ...seg0, beforePending: false }, 37 * S),
-        p1: sched.nextPause(s, seg1, 41 * S),
-        p1after: sched.nextPause(s, sched.afterPause(seg1, { task_index: 0, phase: 'after' }), 49 * S),
-        limit: sched.nextPause(s, { ...seg0, taskIndex: 1 }, 10 * S),
         forward: tl.runningForward(100, 50, [[120, 200], [210, 220]]),
         back: tl.runningBack(300, 50, [[120, 200], [260, 280]]),
       };
@@ -473,16 +470,13 @@ def test_the_console_modules_compute_lines_and_the_schedule(server_factory, open
     assert result["duration"] == 40
     assert result["missing"] == {"line": 7, "exact": False}
     assert result["file"] == {"line": 7, "exact": True}
-    S = 1e9
-    assert result["p0"] == {"kind": "before", "at": 36 * S}
-    assert result["p0done"] == {"kind": "after", "at": 48 * S, "nextSegment": True}
-    assert result["p1"] == {"kind": "after", "at": 48 * S}
-    assert result["p1after"] == {"kind": "before", "at": 56 * S}
-    assert result["limit"] == {"kind": "limit", "at": 30 * S}
     # 100 + 20 running, frozen 120-200, 10 more by 210, frozen to 220, 20 more: 240.
     assert result["forward"] == 240
     # Back from 300: 20 running to 280, frozen 280-260, 30 more: 230.
     assert result["back"] == 230
+    # The console keeps no copy of the engine: the countdown and the controls come from the state.
+    for gone in ("schedule.js", "toml.js"):
+        assert page.request.get(f"{server.base_url}/console/{gone}").status == 404
 
 
 def test_after_a_server_restart_the_console_resumes_the_session_and_shows_its_record(
@@ -502,8 +496,8 @@ def test_after_a_server_restart_the_console_resumes_the_session_and_shows_its_re
     expect(page.locator("#s-phase")).to_have_text("Paused: the server restarted")
     expect(page.locator("#timeline li.server").filter(has_text="server restarted")).to_be_visible()
     expect(page.locator("#timeline li.note")).to_contain_text("before the crash")
-    expect(page.locator("#s-next")).to_have_text(re.compile(r"^\d+(\.\d)? s$"))
-    expect(page.locator("#s-next-detail")).to_contain_text("frozen while paused")
+    expect(page.locator("#s-next")).to_have_text("–")  # the engine schedules nothing while paused
+    expect(page.locator("#s-next-detail")).to_contain_text("nothing is scheduled until Resume")
     page.wait_for_function("() => document.getElementById('qr').naturalWidth > 0")
     shot(page, "08-recovered-desktop", full_page=False)
     page.get_by_role("button", name="Resume").click()
@@ -614,3 +608,193 @@ def test_the_device_token_for_the_bridge_is_at_hand_in_the_session_page(server_f
     expect(page.locator("#device-status")).to_have_text("Copied.")
     copied = page.evaluate("navigator.clipboard.readText()")
     assert copied == server.api("GET", f"/api/sessions/{sid}/credentials")["world_token"]
+
+
+# ------------------------------------------------------------------------ the day of a study
+
+
+def in_viewport(page: Page, selector: str) -> bool:
+    box = page.locator(selector).bounding_box()
+    size = page.viewport_size
+    return box is not None and 0 <= box["y"] and box["y"] + box["height"] <= size["height"]
+
+
+def test_a_real_world_session_from_join_to_summary(server_factory, open_page, browser):
+    server = server_factory(time_scale=10.0)
+    page = open_page(WIDE)
+    log_in(page, server)
+    sid = create_session(page, mode="real", code="P40")
+
+    # The server runs on loopback, so the join link is no use to a phone: the card says so and
+    # shows no QR code to scan.
+    warning = page.locator("#join-warning")
+    expect(warning).to_contain_text("No phone can open this link")
+    expect(warning).to_contain_text("SEAN_TOGETHER_PUBLIC_URL")
+    expect(page.locator("#qr")).to_be_hidden()
+
+    # Why the controls that are off are off.
+    why = page.locator("#controls-why")
+    expect(why).to_contain_text("Pause: the session has not started.")
+    expect(why).to_contain_text("Skip prompt: no prompt is open.")
+    expect(page.get_by_role("button", name="Skip prompt")).to_have_attribute(
+        "title", "Skip prompt: no prompt is open")
+    shot(page, "10-join-loopback-wide", full_page=False)
+
+    # Start asks first while the world and the phone are missing; cancelling starts nothing.
+    page.get_by_role("button", name="Start").click()
+    dialog = page.get_by_role("dialog")
+    expect(dialog).to_contain_text("The world and the phone are not connected: start anyway?")
+    dialog.get_by_role("button", name="Cancel").click()
+    expect(page.locator("#s-phase")).to_have_text("Not started")
+
+    # The phone joins (through a relay that can drop its network): the join card folds up.
+    relay = Relay(server.port)
+    phone_context = browser.new_context(**PHONE)
+    phone = phone_context.new_page()
+    phone.goto(relay.url(server.api("GET", f"/api/sessions/{sid}/credentials")["join_url"]))
+    expect(page.locator("#client-list tr[data-role=phone]")).to_contain_text("connected")
+    expect(page.locator("#join-joined")).to_have_text("The phone has joined.")
+    expect(page.locator("#join-body")).to_be_hidden()
+    page.get_by_role("button", name="Show the join link").click()
+    expect(page.locator("#join-body")).to_be_visible()
+    page.get_by_role("button", name="Hide").click()
+    expect(page.locator("#join-body")).to_be_hidden()
+    heard = page.locator("#client-list tr[data-role=phone] td[data-heard]")
+    expect(heard).to_have_text(re.compile(r"^[0-2]\.\d s ago$"))  # it pings every 1.5 s
+
+    page.get_by_role("button", name="Start").click()
+    expect(dialog).to_contain_text("The world is not connected: start anyway?")
+    dialog.get_by_role("button", name="Start anyway").click()
+    expect(page.locator("#s-phase")).to_have_text("Running")
+    expect(why).to_contain_text("Resume: only a pause by the experimenter is resumed here.")
+
+    # A prompt opens: the controls stay in view at 1440x900 with the page at its top.
+    expect(page.locator("#s-phase")).to_have_text("Prompt open: paused", timeout=LONG_WAIT)
+    page.evaluate("window.scrollTo(0, 0)")
+    expect(page.locator("#s-prompt-flag")).to_be_hidden()  # the phone is there
+    expect(why).to_contain_text("Pause: a prompt is open")
+    shot(page, "11-prompt-open-wide", full_page=False)
+    assert in_viewport(page, ".controls") and in_viewport(page, "#s-prompt")
+
+    # The phone leaves the Wi-Fi without a word while the prompt waits for it: after 3 s the
+    # console flags it as quiet, and once the server gives it up (6 s), as gone.
+    relay.lose()
+    flag = page.locator("#s-prompt-flag")
+    expect(flag).to_contain_text("The phone has not been heard from for", timeout=LONG_WAIT)
+    expect(page.locator("#client-list tr[data-role=phone] .badge")).to_contain_text("quiet for")
+    expect(page.locator("#s-health")).to_contain_text("phone quiet for")
+    shot(page, "12a-prompt-phone-quiet-wide", full_page=False)
+    assert in_viewport(page, ".controls")  # the flag does not push them out of view
+    expect(flag).to_have_text("The phone is not connected: this prompt waits for it.",
+                              timeout=LONG_WAIT)
+    expect(page.locator("#join-body")).to_be_visible()  # it may need to scan again
+    shot(page, "12-prompt-phone-gone-wide", full_page=False)
+    phone_context.close()
+    relay.close()
+
+    # Exporting a running session says what is left out, and shows the export's warnings.
+    page.get_by_role("button", name="Export this session").click()
+    warnings = page.locator("#s-export-warnings li")
+    expect(warnings.first).to_contain_text("leaves out its open part")
+    expect(page.locator("#s-export-status")).to_contain_text("samples exported")
+    assert warnings.count() >= 1
+
+    # The end: a summary, nothing live, the join link expired.
+    page.get_by_role("button", name="End", exact=True).click()
+    page.get_by_role("dialog").get_by_role("button", name="End session").click()
+    summary = page.locator("#s-summary")
+    expect(summary).to_be_visible()
+
+    def check_summary(p: Page) -> None:
+        expect(p.locator("#sum-outcome")).to_have_text("Ended by the experimenter")
+        # The prompt open at the end counts as skipped.
+        expect(p.locator("#sum-prompts [data-outcome=skipped]")).to_have_text("1 skipped")
+        expect(p.locator("#sum-prompts [data-outcome=answered]")).to_have_text("0 answered")
+        expect(p.locator("#sum-duration")).to_have_text(re.compile(r"^\d+:\d\d \("))
+        expect(p.locator("#sum-recording")).to_have_text(re.compile(
+            rf"^{sid}\.mcap · \d+(\.\d)? (B|kB|MB)$"))
+        expect(p.locator("#s-health")).to_have_text("Session ended: no live clients or streams.")
+        expect(p.locator("#join-status")).to_contain_text("Expired")
+        expect(p.locator("#qr")).to_be_hidden()
+        expect(p.get_by_role("button", name="Export this session").first).to_be_enabled()
+        expect(p.locator("#controls-why")).to_have_text(
+            "The session has ended: no control applies.")
+
+    check_summary(page)
+    page.evaluate("window.scrollTo(0, 0)")
+    shot(page, "13-ended-summary-wide", full_page=False)
+    page.reload()
+    expect(page.locator("#s-summary")).to_be_visible()
+    check_summary(page)
+    expect(page.locator("#s-health")).not_to_contain_text("waiting for the first live update")
+    shot(page, "13b-ended-summary-reloaded-wide")
+
+
+def test_a_console_that_loses_the_server_shows_stale_state(server_factory, open_page):
+    server = server_factory(time_scale=1.0)
+    sid = server.api("POST", "/api/sessions", {"mode": "vr", "participant_code": "P41"})["id"]
+    server.api("POST", f"/api/sessions/{sid}/start")
+    page = open_page(WIDE)
+    log_in(page, server, f"#session/{sid}")
+    expect(page.locator("#s-link")).to_have_text("live")
+    expect(page.locator("#s-active")).not_to_have_text("0:00")  # ticking
+    # Paused, the engine schedules nothing; the console keeps the point it saw, frozen.
+    expect(page.locator("#s-next")).to_have_attribute("data-kind", "pause")
+    at = page.locator("#s-next").get_attribute("data-at")
+    page.get_by_role("button", name="Pause").click()
+    expect(page.locator("#s-phase")).to_have_text("Paused by the experimenter")
+    expect(page.locator("#s-next-detail")).to_contain_text("frozen while paused")
+    expect(page.locator("#s-next")).to_have_attribute("data-at", at)
+    page.get_by_role("button", name="Resume").click()
+    expect(page.locator("#s-phase")).to_have_text("Running")
+    server.kill()
+    expect(page.locator("#s-stale")).to_contain_text("No connection to the server since")
+    expect(page.locator("#state-card")).to_have_attribute("data-stale", "true")
+    expect(page.locator("#s-link")).to_contain_text("connection lost")
+    frozen = page.locator("#s-active").text_content()
+    page.wait_for_timeout(1500 * SCALE)
+    assert page.locator("#s-active").text_content() == frozen  # the clock does not tick on
+    for button in ("Pause", "End", "Abort"):
+        expect(page.get_by_role("button", name=button, exact=True)).to_be_disabled()
+    expect(page.locator("#controls-why")).to_have_text(
+        "Controls are off until the connection to the server is back.")
+    expect(page.locator("#s-health")).to_contain_text("stale since")
+    shot(page, "14-stale-wide", full_page=False)
+
+
+def test_a_participant_code_that_exists_asks_same_person_or_typo(server_factory, open_page):
+    server = server_factory(time_scale=1.0)
+    page = open_page(WIDE)
+    log_in(page, server)
+    first = create_session(page, mode="vr", code="P50")
+    participant = server.api("GET", f"/api/sessions/{first}")["participant"]
+
+    page.get_by_role("link", name="Sessions", exact=True).click()
+    page.get_by_label("Participant code").fill("P50")
+    page.get_by_role("button", name="Create session").click()
+    dialog = page.get_by_role("dialog")
+    expect(dialog).to_contain_text("P50 already exists. Is this the same person?")
+    expect(dialog).to_contain_text(first)
+    shot(page, "15-code-exists-wide", full_page=False)
+    dialog.get_by_role("button", name="A typo: change the code").click()
+    expect(page.locator("#create-error")).to_contain_text("P50 is taken")
+    expect(page.get_by_label("Participant code")).to_be_focused()
+    assert len(server.api("GET", "/api/sessions")) == 1
+
+    page.get_by_role("button", name="Create session").click()
+    dialog.get_by_role("button", name="Same person: new session for P50").click()
+    expect(page).to_have_url(re.compile(r"#session/se_[0-9a-f]+$"))
+    second = page.url.rsplit("/", 1)[1]
+    assert second != first
+    assert server.api("GET", f"/api/sessions/{second}")["participant"] == participant
+    [listed] = server.api("GET", "/api/participants?code=P50")
+    assert listed["sessions"] == [first, second]
+
+    # A wrong session URL: a clear page, not the dashboard's skeleton.
+    page.goto(f"{server.base_url}/console/#session/se_doesnotexist")
+    expect(page.get_by_role("heading", name="No such session")).to_be_visible()
+    expect(page.locator("#missing-id")).to_have_text("se_doesnotexist")
+    expect(page.locator("#view-session")).to_be_hidden()
+    shot(page, "16-no-such-session-wide", full_page=False)
+    page.get_by_role("link", name="← All sessions").click()
+    expect(page.get_by_role("heading", name="New session")).to_be_visible()
