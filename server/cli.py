@@ -101,6 +101,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
                     seed=args.seed, keep_serving=args.keep_serving, port=args.port)
 
 
+def cmd_ros_adapter(args: argparse.Namespace) -> int:
+    from clients.ros_adapter.cli import run
+
+    return run(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sean-together", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -152,6 +158,13 @@ def build_parser() -> argparse.ArgumentParser:
                               "and a pedestrian's phone with --mode real)")
     add_arguments(simulate)
     simulate.set_defaults(func=cmd_simulate)
+
+    from clients.ros_adapter.cli import add_arguments as add_ros_arguments
+
+    ros_adapter = sub.add_parser("ros-adapter", help="make a ROS 2 robot perform a session "
+                                 "(the robot role; needs the [ros] extra)")
+    add_ros_arguments(ros_adapter)
+    ros_adapter.set_defaults(func=cmd_ros_adapter)
 
     demo = sub.add_parser("demo", help="run a complete simulated session on a fresh server")
     demo.add_argument("--data-dir", type=Path, default=Path("data/demo"))

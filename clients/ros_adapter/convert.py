@@ -1,0 +1,47 @@
+"""Conversions between ROS message fields and the wire's stream data; pure, no ROS imports."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+
+def yaw_from_quaternion(x: float, y: float, z: float, w: float) -> float:
+    """The heading about +z (radians, counter-clockwise from +x) of an orientation."""
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def quaternion_from_yaw(yaw: float) -> tuple[float, float, float, float]:
+    """(x, y, z, w) of a rotation by `yaw` about +z."""
+    return 0.0, 0.0, math.sin(yaw / 2.0), math.cos(yaw / 2.0)
+
+
+def stamp_to_ns(sec: int, nanosec: int) -> int:
+    return sec * 1_000_000_000 + nanosec
+
+
+def occupancy(resolution: float, width: int, height: int, origin: tuple[float, float, float],
+              cells: Sequence[int], max_cells: int) -> dict:
+    """`occupancy` stream data from a nav_msgs/OccupancyGrid, coarser if it has more than
+    `max_cells` cells: each block of f x f cells becomes one, its most occupied (an unknown cell,
+    -1, counts only when the whole block is unknown), so no obstacle disappears."""
+    if len(cells) != width * height:
+        raise ValueError(f"the map has {len(cells)} cells, not {width} x {height}")
+    factor = 1
+    while math.ceil(width / factor) * math.ceil(height / factor) > max_cells:
+        factor += 1
+    data = list(cells)
+    if factor > 1:
+        w, h = math.ceil(width / factor), math.ceil(height / factor)
+        coarse = [-1] * (w * h)
+        for row in range(height):
+            base, out = row * width, (row // factor) * w
+            for col in range(width):
+                value = data[base + col]
+                index = out + col // factor
+                if value > coarse[index]:
+                    coarse[index] = value
+        data, width, height, resolution = coarse, w, h, resolution * factor
+    x, y, yaw = origin
+    return {"resolution": resolution, "width": width, "height": height,
+            "origin": {"x": x, "y": y, "yaw": yaw}, "data": data}
