@@ -88,6 +88,15 @@ def test_wrong_way_per_task_goals_and_a_fixed_distance():
     assert (at_goal.x, at_goal.y) == pytest.approx((10.0, -2.0))  # behind the robot
 
 
+def test_the_stack_goal_is_there_to_send_again_only_while_the_stack_drives():
+    ex = running("wrong_way")
+    (sent,) = of(ex.stack_goal(), SendGoal)
+    assert sent.pose.x < 0  # the wrong goal, as sent at the switch
+    ex.behaviour_changed(0, "spinning", now=1.0)
+    assert ex.stack_goal() == []
+    assert of(ex.behaviour_changed(0, "nav_stack", now=2.0), SendGoal) == ex.stack_goal()
+
+
 def test_back_to_nav_stack_after_wrong_way_sends_the_real_goal_again():
     ex = running("wrong_way")
     assert of(ex.behaviour_changed(0, "nav_stack", now=1.0), SendGoal) == [SendGoal(GOAL)]

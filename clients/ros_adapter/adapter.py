@@ -58,6 +58,7 @@ MAX_DRIFT_PPM = 1000.0
 MAX_STAMP_AGE_S = 5.0  # an older (or future) stamp comes from another clock: use the arrival
 BACKOFF_MIN_S, BACKOFF_MAX_S = 0.25, 5.0
 MAX_OUTBOX = 20_000
+MATCH_CHECK_S = 0.5  # how often the outputs' subscriber counts are looked at
 FATAL_CLOSE = {
     4400: "the server does not speak protocol version 1",
     4401: "the server refused the token",
@@ -559,10 +560,28 @@ class Adapter:
 
     async def _control_loop(self) -> None:
         period = 1.0 / self.params.motion.control_rate_hz
+        matched = {"base": 0, "goal": 0, "light": 0}
+        next_check = 0.0
         while True:
             await asyncio.sleep(period)
+            now = time.monotonic()
             with self._lock:
-                self._apply(self.executor.tick(time.monotonic()))
+                self._apply(self.executor.tick(now))
+            if now < next_check:
+                continue
+            next_check = now + MATCH_CHECK_S
+            counts = self._ros.subscribers()
+            if counts != matched:
+                self.events.write("subscribers", **counts)
+                for output, count in counts.items():
+                    if count != matched[output]:
+                        log.info("%s: %d subscriber(s)", output, count)
+                with self._lock:
+                    if counts["goal"] > matched["goal"]:  # a stack that came late
+                        self._apply(self.executor.stack_goal())
+                    if counts["light"] > matched["light"]:
+                        self._ros.publish_light(self.executor.status().light == "red")
+                matched = counts
 
     async def _send_loop(self) -> None:
         loop = asyncio.get_running_loop()

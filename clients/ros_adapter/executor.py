@@ -132,6 +132,7 @@ class Executor:
         self._stack_live = False  # the last velocity the base got came from the stack
         self._last_command_at = -math.inf
         self._last = ZERO
+        self._stack_goal: Pose2D | None = None  # the goal the stack was last sent
         self._light_red: bool | None = None
         self._status: Status | None = None
 
@@ -144,6 +145,13 @@ class Executor:
     @property
     def passes_stack(self) -> bool:
         return self.moving_allowed and self.execution in (Execution.NAVIGATE, Execution.WRONG_WAY)
+
+    def stack_goal(self) -> list[Effect]:
+        """The stack's current goal again (for a stack that subscribed late), if it has one."""
+        if self.in_task and self._stack_goal is not None and self.execution in (
+                Execution.NAVIGATE, Execution.WRONG_WAY):
+            return [SendGoal(self._stack_goal)]
+        return []
 
     def status(self) -> Status:
         in_task = self.task_index >= 0 and self.pose is not None
@@ -249,11 +257,13 @@ class Executor:
         if not self.in_task or self.goal is None:
             return []
         if self.execution is Execution.NAVIGATE:
-            return [SendGoal(self.goal)]
-        if self.execution is Execution.WRONG_WAY:
+            self._stack_goal = self.goal
+        elif self.execution is Execution.WRONG_WAY:
             robot = self.pose or self.start or self.goal
-            return [SendGoal(wrong_way_goal(self.params, self.task_index, robot, self.goal))]
-        return []
+            self._stack_goal = wrong_way_goal(self.params, self.task_index, robot, self.goal)
+        else:
+            return []
+        return [SendGoal(self._stack_goal)]
 
     def _settle(self, now: float) -> list[Effect]:
         """After any change of state: stop at once if the robot must not move; light; status."""

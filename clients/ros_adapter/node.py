@@ -100,6 +100,12 @@ class RosSide:
         """ROS time: /clock with use_sim_time, the system clock otherwise."""
         return self.node.get_clock().now().nanoseconds
 
+    def subscribers(self) -> dict[str, int]:
+        """How many subscriptions each output has matched (DDS discovery can take seconds)."""
+        return {"base": self._base.get_subscription_count(),
+                "goal": self._goal.get_subscription_count(),
+                "light": self._light.get_subscription_count()}
+
     # -------------------------------------------------------------------------------- out
 
     def publish_velocity(self, velocity: Velocity) -> None:
