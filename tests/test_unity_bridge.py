@@ -25,7 +25,7 @@ from mcap.reader import make_reader
 
 from protocol.features import FACIAL_FEATURES
 from protocol.messages import (
-    CLIENT_MESSAGE, SERVER_MESSAGE, STREAM_DATA, AnswerAck, BehaviourMsg, ErrorCode, ErrorMsg,
+    ALLOWED, CLIENT_MESSAGE, SERVER_MESSAGE, STREAM_DATA, AnswerAck, BehaviourMsg, ErrorCode, ErrorMsg,
     LogMsg, PauseMsg, Pong, Pose, PromptClosedMsg, PromptMsg, PromptOpen, QuestionMsg, ResumeMsg,
     Role, SessionEndedMsg, SessionState, StateMsg, StreamKind, TaskEndedMsg, TaskStartedMsg, Welcome,
     WorldSnapshot, json_schema,
@@ -227,7 +227,10 @@ def test_the_csharp_messages_match_the_servers_models(build, tmp_path):
     # Client to server: what C# sends, validated by the server's own models (extra fields forbidden).
     lines = (tmp_path / "client.jsonl").read_text(encoding="utf-8").splitlines()
     messages = [CLIENT_MESSAGE.validate_json(line) for line in lines]
-    assert {m.type for m in messages} == set(json_schema()["client_to_server"]["discriminator"]["mapping"])
+    # Every message a world may send (robot_status is the robot role's: the ROS adapter's).
+    world_sends = set(json_schema()["client_to_server"]["discriminator"]["mapping"]) & (
+        ALLOWED[Role.WORLD] | {"hello"})
+    assert {m.type for m in messages} == world_sends
     by_type = {m.type: m for m in messages}
     assert by_type["hello"].version == 1 and by_type["hello"].role is Role.WORLD
     kinds = {s.name: s.kind for s in by_type["announce"].streams}

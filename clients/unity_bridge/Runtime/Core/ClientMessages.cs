@@ -77,6 +77,19 @@ namespace SeanTogether.Protocol
                 new StreamInfo("goal", StreamKind.Goal),
             };
         }
+
+        /// <summary>The bridge's streams when a robot client (the ROS adapter) is in the session:
+        /// the participant only. The robot, the pedestrians, the map and the goal are the robot's
+        /// (docs/robot.md: a stream belongs to the role that announces it first).</summary>
+        public static List<StreamInfo> ParticipantOnly()
+        {
+            return new List<StreamInfo>
+            {
+                new StreamInfo("participant_pose", StreamKind.ParticipantPose, 60),
+                new StreamInfo("gaze", StreamKind.Gaze, 120),
+                new StreamInfo("face", StreamKind.Face, 60),
+            };
+        }
     }
 
     public struct PedestrianPose

@@ -7,6 +7,8 @@
 // it as a define constraint), so the package builds in projects without the SDK. The SDK must be
 // in an assembly named ViveSR (see the package README).
 #if SEAN_TOGETHER_SRANIPAL
+using System;
+using System.Runtime.InteropServices;
 using SeanTogether.Protocol;
 using UnityEngine;
 using ViveSR;
@@ -36,10 +38,46 @@ namespace SeanTogether.Unity
         private float _lastFaceAt = float.NegativeInfinity;
         private bool _warnedEye, _warnedLip;
 
+        // The lip camera's image, 8-bit grey: GetLipData_v2 copies it into `image`, so the buffer
+        // must exist before the first call (the SDK's own SRanipal_Lip_v2 allocates it the same
+        // way); a null pointer makes the native side write through it.
+        private const int LipImageWidth = 800, LipImageHeight = 400;
+        private bool _eyeV2, _lipV2;
+
         private void Awake()
         {
-            // The SDK marshals into this array; it must exist before the first call.
+            // The SDK marshals into these; they must exist before the first call.
             _lip.prediction_data.blend_shape_weight = new float[60];
+            _lip.image = Marshal.AllocCoTaskMem(LipImageWidth * LipImageHeight);
+        }
+
+        private void OnDestroy()
+        {
+            if (_lip.image != IntPtr.Zero)
+            {
+                Marshal.FreeCoTaskMem(_lip.image);
+                _lip.image = IntPtr.Zero;
+            }
+        }
+
+        private void Start()
+        {
+            // The *_v2 calls need the frameworks set to version 2 (the Vive Pro Eye's eye data v2,
+            // LipShape_v2): with version 1 they fail or fill nothing. Say so once, and skip them.
+            SRanipal_Eye_Framework eye = SRanipal_Eye_Framework.Instance;
+            SRanipal_Lip_Framework lip = SRanipal_Lip_Framework.Instance;
+            _eyeV2 = eye != null && eye.EnableEyeVersion == SRanipal_Eye_Framework.SupportedEyeVersion.version2;
+            _lipV2 = lip != null && lip.EnableLipVersion == SRanipal_Lip_Framework.SupportedLipVersion.version2;
+            if (!_eyeV2)
+                Debug.LogError(eye == null
+                    ? "sean-together: no SRanipal Eye Framework in the scene: no gaze and no eye features"
+                    : "sean-together: set the SRanipal Eye Framework's Enable Eye Version to version 2 (it is " +
+                      eye.EnableEyeVersion + "): no gaze and no eye features until then");
+            if (!_lipV2)
+                Debug.LogError(lip == null
+                    ? "sean-together: no SRanipal Lip Framework in the scene: no lip features"
+                    : "sean-together: set the SRanipal Lip Framework's Enable Lip Version to version 2 (it is " +
+                      lip.EnableLipVersion + "): no lip features until then");
         }
 
         // Polled once per rendered frame: the gaze is turned into the map frame with the head's
@@ -53,23 +91,23 @@ namespace SeanTogether.Unity
             double scale = client.Clock.TimeScale;
 
             bool eyeNew = false, eyeOk = false;
-            if (SRanipal_Eye_Framework.Status == SRanipal_Eye_Framework.FrameworkStatus.WORKING)
+            if (_eyeV2 && SRanipal_Eye_Framework.Status == SRanipal_Eye_Framework.FrameworkStatus.WORKING)
             {
                 eyeOk = SRanipal_Eye_API.GetEyeData_v2(ref _eye) == Error.WORK && !_eye.no_user;
                 eyeNew = eyeOk && _eye.frame_sequence != _lastEyeFrame;
             }
-            else if (!_warnedEye)
+            else if (_eyeV2 && !_warnedEye)
             {
                 _warnedEye = true;
                 Debug.LogWarning("sean-together: SRanipal eye framework is not WORKING (" + SRanipal_Eye_Framework.Status + ")");
             }
             bool lipNew = false, lipOk = false;
-            if (SRanipal_Lip_Framework.Status == SRanipal_Lip_Framework.FrameworkStatus.WORKING)
+            if (_lipV2 && SRanipal_Lip_Framework.Status == SRanipal_Lip_Framework.FrameworkStatus.WORKING)
             {
                 lipOk = SRanipal_Lip_API.GetLipData_v2(ref _lip) == Error.WORK;
                 lipNew = lipOk && _lip.frame != _lastLipFrame;
             }
-            else if (!_warnedLip)
+            else if (_lipV2 && !_warnedLip)
             {
                 _warnedLip = true;
                 Debug.LogWarning("sean-together: SRanipal lip framework is not WORKING (" + SRanipal_Lip_Framework.Status + ")");

@@ -1,6 +1,7 @@
 // Connects a SEAN scene to a sean-together session: streams the robot, the participant and the
 // other pedestrians in the map frame, freezes the simulation while the protocol pauses (and
-// shows the prompt), and tells SEAN's robot controller when to switch behaviour.
+// shows the prompt), and raises the behaviour switches as events (with SEAN, the ROS adapter
+// executes them on the robot: docs/robot.md, Robot Adapter below).
 // Thin on purpose: the protocol lives in SeanTogether.Core (SessionClient), which is tested
 // under Mono against a real server; this class only moves data between it and the scene.
 using System;
@@ -30,6 +31,13 @@ namespace SeanTogether.Unity
         [SerializeField] private bool connectOnStart = true;
         [Tooltip("Frames batches sent per second.")]
         [SerializeField] private float batchesPerSecond = 20f;
+
+        [Header("Division of work (docs/robot.md)")]
+        [Tooltip("The ROS adapter (sean-together ros-adapter) is the session's robot: it executes the " +
+                 "behaviours on SEAN's robot through ROS, streams the robot, the pedestrians, the map " +
+                 "and the goal, and reports goal_reached. The bridge then streams the participant only " +
+                 "(pose, gaze, face) and still freezes the simulation and shows the overlay.")]
+        [SerializeField] private bool robotAdapter = false;
 
         [Header("Scene (map frame: x = Unity z, y = -Unity x, yaw CCW)")]
         [Tooltip("Optional: where the map's origin lies in the Unity world (its +z is map +x). Empty: the world origin.")]
@@ -81,6 +89,8 @@ namespace SeanTogether.Unity
         public string CurrentBehaviour { get; private set; }
         public string Status { get; private set; }
         public MapFrame Frame { get; private set; }
+        /// <summary>True when the ROS adapter is the session's robot (see the field's tooltip).</summary>
+        public bool RobotAdapter { get { return robotAdapter; } }
 
         private float _savedTimeScale = 1f;
         private float _lastPoseAt = float.NegativeInfinity;
@@ -119,7 +129,7 @@ namespace SeanTogether.Unity
                 ServerUrl = serverUrl,
                 Token = deviceToken,
                 FlushHz = batchesPerSecond > 0 ? batchesPerSecond : 20,
-                Streams = StreamInfo.Standard(),
+                Streams = robotAdapter ? StreamInfo.ParticipantOnly() : StreamInfo.Standard(),
             });
             Client.Start();
             Status = "connecting to " + Client.ServerUri;
@@ -161,7 +171,7 @@ namespace SeanTogether.Unity
         private void CapturePoses(long t)
         {
             MapFrame frame = Frame;
-            if (robot != null)
+            if (robot != null && !robotAdapter)
             {
                 MapPose p = frame.ToMap(ToVec(robot.position), ToQuat(robot.rotation));
                 Client.Capture("robot_pose", t, FrameData.RobotPose(p.X, p.Y, p.Yaw));
@@ -174,7 +184,7 @@ namespace SeanTogether.Unity
                 double? headYaw = participantHead != null ? frame.HeadYaw(ToQuat(participantHead.rotation)) : (double?)null;
                 Client.Capture("participant_pose", t, FrameData.ParticipantPose(p.X, p.Y, yaw, headYaw));
             }
-            if (pedestriansRoot != null || !string.IsNullOrEmpty(pedestrianTag))
+            if (!robotAdapter && (pedestriansRoot != null || !string.IsNullOrEmpty(pedestrianTag)))
             {
                 CollectPedestrians(frame);
                 Client.Capture("pedestrians", t, FrameData.Pedestrians(_agents));
@@ -206,7 +216,7 @@ namespace SeanTogether.Unity
 
         private void CheckGoal(long t)
         {
-            if (!_taskRunning || _goalSent || !_goal.HasValue || goalRadius <= 0 || robot == null) return;
+            if (robotAdapter || !_taskRunning || _goalSent || !_goal.HasValue || goalRadius <= 0 || robot == null) return;
             MapPose p = Frame.ToMap(ToVec(robot.position), ToQuat(robot.rotation));
             double dx = p.X - _goal.Value.X, dy = p.Y - _goal.Value.Y;
             if (dx * dx + dy * dy <= goalRadius * goalRadius) SendGoalReached(t);
@@ -216,6 +226,11 @@ namespace SeanTogether.Unity
         /// logic may call this instead of relying on goalRadius).</summary>
         public void ReportGoalReached()
         {
+            if (robotAdapter)
+            {
+                Debug.LogWarning("sean-together: the ROS adapter reports goal_reached in this session (Robot Adapter is on)");
+                return;
+            }
             if (Client != null && TaskIndex >= 0) SendGoalReached(Client.Clock.NowNs());
         }
 
@@ -230,6 +245,11 @@ namespace SeanTogether.Unity
         public void SendOccupancy(double resolution, int width, int height, MapPose origin, sbyte[] cells)
         {
             if (Client == null) return;
+            if (robotAdapter)
+            {
+                Debug.LogWarning("sean-together: the ROS adapter sends the map in this session (Robot Adapter is on)");
+                return;
+            }
             Client.Capture("occupancy", Client.Clock.NowNs(),
                 FrameData.Occupancy(resolution, width, height, origin.X, origin.Y, origin.Yaw, cells));
         }
@@ -331,7 +351,7 @@ namespace SeanTogether.Unity
             _taskRunning = true;
             if (!sameTask) _goalSent = false;
             long t = Client.Clock.NowNs();
-            Client.Capture("goal", t, FrameData.Goal(m.Goal.X, m.Goal.Y));
+            if (!robotAdapter) Client.Capture("goal", t, FrameData.Goal(m.Goal.X, m.Goal.Y));
             Vec3 position;
             Quat rotation;
             if (goalMarker != null)

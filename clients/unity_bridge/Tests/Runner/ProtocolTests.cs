@@ -40,6 +40,15 @@ namespace SeanTogether.Tests
         }
 
         [Test]
+        public void With_a_robot_adapter_the_bridge_announces_the_participant_only()
+        {
+            JsonObject o = JsonParser.Parse(ClientMessages.Announce(StreamInfo.ParticipantOnly())).AsObject();
+            var names = new List<string>();
+            foreach (JsonValue s in o["streams"].AsArray()) names.Add(s.AsObject()["name"].AsString());
+            Check.Equal("participant_pose,gaze,face", string.Join(",", names), "names");
+        }
+
+        [Test]
         public void Answers_keep_question_order_and_refuse_a_question_twice()
         {
             var ratings = new List<KeyValuePair<string, int>>

@@ -93,7 +93,10 @@ namespace ViveSR.anipal.Eye
     public class SRanipal_Eye_Framework : MonoBehaviour
     {
         public enum FrameworkStatus { STOP, START, WORKING, ERROR, NOT_SUPPORT }
+        public enum SupportedEyeVersion { version1, version2 }
         public static FrameworkStatus Status { get; protected set; }
+        public static SRanipal_Eye_Framework Instance { get { return null; } }
+        public SupportedEyeVersion EnableEyeVersion = SupportedEyeVersion.version1;
     }
 }
 
@@ -123,6 +126,9 @@ namespace ViveSR.anipal.Lip
     public class SRanipal_Lip_Framework : MonoBehaviour
     {
         public enum FrameworkStatus { STOP, START, WORKING, ERROR }
+        public enum SupportedLipVersion { version1, version2 }
         public static FrameworkStatus Status { get; protected set; }
+        public static SRanipal_Lip_Framework Instance { get { return null; } }
+        public SupportedLipVersion EnableLipVersion = SupportedLipVersion.version1;
     }
 }

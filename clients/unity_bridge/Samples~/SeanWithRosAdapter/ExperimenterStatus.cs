@@ -17,7 +17,8 @@ namespace SeanTogether.Samples
             if (session == null) return;
             string text = "sean-together: " + session.Status +
                           (session.TaskIndex >= 0 ? " | task " + (session.TaskIndex + 1) : "") +
-                          (session.IsFrozen ? " | PAUSED" : "");
+                          (session.IsFrozen ? " | PAUSED" : "") +
+                          (session.RobotAdapter ? " | robot: ROS adapter" : "");
             GUI.Label(new Rect(10, 10, 900, 24), text);
         }
     }
