@@ -25,8 +25,8 @@ from mcap.reader import make_reader
 
 from protocol.features import FACIAL_FEATURES
 from protocol.messages import (
-    ALLOWED, CLIENT_MESSAGE, SERVER_MESSAGE, STREAM_DATA, AnswerAck, BehaviourMsg, ErrorCode, ErrorMsg,
-    LogMsg, PauseMsg, Pong, Pose, PromptClosedMsg, PromptMsg, PromptOpen, QuestionMsg, ResumeMsg,
+    ALLOWED, CLIENT_MESSAGE, SERVER_MESSAGE, STREAM_DATA, AnswerAck, BehaviourMsg, ErrorCode,
+    ErrorMsg, LogMsg, PauseMsg, Pong, Pose, PromptClosedMsg, PromptMsg, PromptOpen, QuestionMsg, ResumeMsg,
     Role, SessionEndedMsg, SessionState, StateMsg, StreamKind, TaskEndedMsg, TaskStartedMsg, Welcome,
     WorldSnapshot, json_schema,
 )
