@@ -26,9 +26,9 @@ from mcap.reader import make_reader
 from protocol.features import FACIAL_FEATURES
 from protocol.messages import (
     ALLOWED, CLIENT_MESSAGE, SERVER_MESSAGE, STREAM_DATA, AnswerAck, BehaviourMsg, ErrorCode,
-    ErrorMsg, LogMsg, PauseMsg, Pong, Pose, PromptClosedMsg, PromptMsg, PromptOpen, QuestionMsg, ResumeMsg,
-    Role, SessionEndedMsg, SessionState, StateMsg, StreamKind, TaskEndedMsg, TaskStartedMsg, Welcome,
-    WorldSnapshot, json_schema,
+    ErrorMsg, LogMsg, PauseMsg, Pong, Pose, PromptClosedMsg, PromptMsg, PromptOpen, QuestionMsg,
+    ResumeMsg, Role, SessionEndedMsg, SessionState, StateMsg, StreamKind, TaskEndedMsg,
+    TaskStartedMsg, Welcome, WorldSnapshot, json_schema,
 )
 from protocol.study import default_study_text
 from tests.conftest import timeout
