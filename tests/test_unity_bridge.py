@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import json
+import importlib.util
 import queue
 import re
 import shutil
@@ -408,3 +409,12 @@ def test_the_csharp_client_runs_a_live_session_through_two_server_restarts(build
     assert any(a["duplicate"] and a["prompt_id"] == "p0001" for a in answers)
     # Its clock reports, on every connection.
     assert len(clocks) >= 6 and all(abs(c["offset"] + CLOCK_OFFSET_NS) < 20_000_000 for c in clocks)
+
+
+def test_every_asset_of_the_package_has_its_meta_file_for_a_git_url_install():
+    spec = importlib.util.spec_from_file_location("unity_meta", BRIDGE / "Tests" / "unity_meta.py")
+    unity_meta = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(unity_meta)
+    assert unity_meta.problems() == [], "run: python clients/unity_bridge/Tests/unity_meta.py"
+    guids = [unity_meta.guid(p.relative_to(BRIDGE).as_posix()) for p in unity_meta.assets()]
+    assert len(set(guids)) == len(guids) > 30
