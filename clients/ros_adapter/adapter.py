@@ -481,14 +481,15 @@ class Adapter:
     def _client_time(self, stamp: int, received: int) -> int:
         """The client time of a ROS stamp (see the module's docstring)."""
         now = self.clock.now()
-        age = received - stamp
-        if stamp <= 0 or abs(age) > MAX_STAMP_AGE_S * NS_PER_S:
+        t = convert.client_time(now, received, stamp, self.clock.scale,
+                                round(MAX_STAMP_AGE_S * NS_PER_S))
+        if t is None:
             if stamp > 0:
                 self._warn_once("stamp", "header stamps are %.1f s off ROS's clock: using "
                                 "arrival times (use_sim_time must match the publisher's)",
-                                age / NS_PER_S)
+                                (received - stamp) / NS_PER_S)
             return now
-        return now - round(age * self.clock.scale)
+        return t
 
     def _due(self, stream: str, rate_hz: float) -> bool:
         now = time.monotonic()

@@ -20,6 +20,18 @@ def stamp_to_ns(sec: int, nanosec: int) -> int:
     return sec * 1_000_000_000 + nanosec
 
 
+def client_time(client_now: int, ros_now: int, stamp: int, scale: float,
+                max_age_ns: int) -> int | None:
+    """The client time of a header `stamp`: its age on ROS's clock (`ros_now`, the system clock
+    or /clock) taken off the client clock's `client_now`, at the client clock's rate `scale`.
+    None when the stamp is unset or further than `max_age_ns` from ROS's clock either way (it
+    comes from another clock): the caller then uses the arrival time."""
+    age = ros_now - stamp
+    if stamp <= 0 or abs(age) > max_age_ns:
+        return None
+    return client_now - round(age * scale)
+
+
 def occupancy(resolution: float, width: int, height: int, origin: tuple[float, float, float],
               cells: Sequence[int], max_cells: int) -> dict:
     """`occupancy` stream data from a nav_msgs/OccupancyGrid, coarser if it has more than
