@@ -111,8 +111,16 @@ def test_pause_stops_at_once_blocks_the_stack_and_resume_goes_on():
     assert ex.stack_velocity(Velocity(0.3, 0.0), now=0.25) == []
     assert ex.tick(0.31) == [ZERO]
     effects = ex.resume(now=1.0)
-    assert SetLight(red=False) in effects and of(effects, SendGoal) == []  # the goal stands
+    assert SetLight(red=False) in effects
+    assert of(effects, SendGoal) == [SendGoal(GOAL)]  # in case the stack gave up during the pause
     assert ex.stack_velocity(Velocity(0.3, 0.0), now=1.1) == [Velocity(0.3, 0.0)]
+
+
+def test_resume_can_leave_the_stacks_goal_alone():
+    ex = running(params_text="[goal]\nresend_on_resume = false\n")
+    ex.pause(now=0.1)
+    assert of(ex.resume(now=0.2), SendGoal) == []
+    assert of(ex.resume(now=0.3), SendGoal) == []  # a resume without a pause sends nothing
 
 
 def test_a_pause_while_spinning_stops_the_spin_and_resume_restarts_it():

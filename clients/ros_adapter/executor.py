@@ -194,8 +194,10 @@ class Executor:
         return self._settle(now)
 
     def resume(self, now: float) -> list[Effect]:
-        self.paused = False
+        was_paused, self.paused = self.paused, False
         effects = self._settle(now)
+        if was_paused and self.params.goal.resend_on_resume:
+            effects += self.stack_goal()  # the stack may have given up on it during the pause
         return effects + self._check_goal()
 
     def task_ended(self, task_index: int, now: float) -> list[Effect]:

@@ -70,6 +70,7 @@ class Motion(_Strict):
 
 class Goal(_Strict):
     tolerance_m: Positive = 1.2
+    resend_on_resume: StrictBool = True
 
 
 class XY(_Strict):
