@@ -219,3 +219,13 @@ def test_the_default_parameters_fit_nav2():
     assert params.goal.tolerance_m == 1.2
     assert params.behaviours == {"nav_stack": Execution.NAVIGATE, "spinning": Execution.SPIN,
                                  "wrong_way": Execution.WRONG_WAY}
+
+
+def test_after_a_dropped_connection_the_catch_up_sends_the_goal_again():
+    ex = running()
+    assert ex.stop(now=1.0)[0] == ZERO  # stop_on_disconnect
+    assert ex.stack_velocity(Velocity(0.3, 0.0), now=1.1) == []
+    ex.catch_up(in_task=True, paused=False, now=2.0)
+    ex.task_started(0, START, GOAL, now=2.0)  # what the server sends a robot that reconnects
+    assert of(ex.behaviour_changed(0, "nav_stack", now=2.0), SendGoal) == [SendGoal(GOAL)]
+    assert ex.stack_velocity(Velocity(0.3, 0.0), now=2.1) == [Velocity(0.3, 0.0)]

@@ -1,4 +1,4 @@
-"""`sean-together ros-adapter`: run the adapter against a session (clients/ros_adapter/README.md)."""
+"""`sean-together ros-adapter`: run the adapter against a session (see its README.md)."""
 
 from __future__ import annotations
 

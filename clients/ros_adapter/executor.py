@@ -166,7 +166,8 @@ class Executor:
 
     # ------------------------------------------------------------------------ server messages
 
-    def task_started(self, task_index: int, start: Pose2D, goal: Pose2D, now: float) -> list[Effect]:
+    def task_started(self, task_index: int, start: Pose2D, goal: Pose2D,
+                     now: float) -> list[Effect]:
         """A task begins (or is repeated to a robot that reconnected mid-task)."""
         same = task_index == self.task_index and self.in_task
         self.task_index, self.start, self.goal, self.in_task = task_index, start, goal, True
