@@ -131,7 +131,6 @@ class Executor:
         self._last_stack_at: float | None = None
         self._stack_live = False  # the last velocity the base got came from the stack
         self._last_command_at = -math.inf
-        self._last = ZERO
         self._stack_goal: Pose2D | None = None  # the goal the stack was last sent
         self._light_red: bool | None = None
         self._status: Status | None = None
@@ -154,14 +153,14 @@ class Executor:
         return []
 
     def status(self) -> Status:
-        in_task = self.task_index >= 0 and self.pose is not None
+        known = self.task_index >= 0 and self.pose is not None
         return Status(
             light="green" if self.moving_allowed else "red",
             behaviour=self.behaviour,
             paused=self.paused,
             task_index=self.task_index,
-            distance_to_start=self.pose.distance_to(self.start) if in_task and self.start else None,
-            distance_to_goal=self.pose.distance_to(self.goal) if in_task and self.goal else None,
+            distance_to_start=self.pose.distance_to(self.start) if known and self.start else None,
+            distance_to_goal=self.pose.distance_to(self.goal) if known and self.goal else None,
         )
 
     # ------------------------------------------------------------------------ server messages
@@ -252,7 +251,7 @@ class Executor:
     # -------------------------------------------------------------------------------- internals
 
     def _command(self, velocity: Velocity, now: float) -> Velocity:
-        self._last_command_at, self._last = now, velocity
+        self._last_command_at = now
         return velocity
 
     def _enter(self, now: float) -> list[Effect]:
