@@ -26,10 +26,10 @@ from mcap.reader import make_reader
 
 from protocol.features import FACIAL_FEATURES
 from protocol.messages import (
-    ALLOWED, CLIENT_MESSAGE, SERVER_MESSAGE, STREAM_DATA, AnswerAck, BehaviourMsg, ErrorCode,
-    ErrorMsg, LogMsg, PauseMsg, Pong, Pose, PromptClosedMsg, PromptMsg, PromptOpen, QuestionMsg,
-    ResumeMsg, Role, SessionEndedMsg, SessionState, StateMsg, StreamKind, TaskEndedMsg,
-    TaskStartedMsg, Welcome, WorldSnapshot, json_schema,
+    ALLOWED, CLIENT_MESSAGE, SERVER_MESSAGE, STREAM_DATA, AnswerAck, BehaviourMsg, ErrorCode, ErrorMsg,
+    LogMsg, PauseMsg, Pong, Pose, PromptClosedMsg, PromptMsg, PromptOpen, QuestionMsg, ResumeMsg,
+    Role, SessionEndedMsg, SessionState, StateMsg, StreamKind, TaskEndedMsg, TaskStartedMsg, Welcome,
+    WorldSnapshot, json_schema,
 )
 from protocol.study import default_study_text
 from tests.conftest import timeout
@@ -221,6 +221,9 @@ def test_the_csharp_messages_match_the_servers_models(build, tmp_path):
         kind = original.pop("type")
         if kind == "world":  # console-only; the world client keeps the raw snapshot
             original = {k: original[k] for k in ("at", "streams")}
+        if kind in ("welcome", "state"):  # the schedule is the console's (null/[] for a world)
+            original["state"] = {k: v for k, v in original["state"].items()
+                                 if k not in ("next", "controls")}
         _same(got, original, kind)
     refused = [json.loads(line) for line in (tmp_path / "refused.jsonl").read_text(encoding="utf-8").splitlines()]
     assert [r["refused"] for r in refused] == [True] * len(invalid), list(zip(invalid, refused))
@@ -228,10 +231,10 @@ def test_the_csharp_messages_match_the_servers_models(build, tmp_path):
     # Client to server: what C# sends, validated by the server's own models (extra fields forbidden).
     lines = (tmp_path / "client.jsonl").read_text(encoding="utf-8").splitlines()
     messages = [CLIENT_MESSAGE.validate_json(line) for line in lines]
-    # Every message a world may send (robot_status is the robot role's: the ROS adapter's).
-    world_sends = set(json_schema()["client_to_server"]["discriminator"]["mapping"]) & (
+    # Every message a world may send (robot_status is the robot role's: docs/robot.md).
+    world_types = set(json_schema()["client_to_server"]["discriminator"]["mapping"]) & (
         ALLOWED[Role.WORLD] | {"hello"})
-    assert {m.type for m in messages} == world_sends
+    assert {m.type for m in messages} == world_types
     by_type = {m.type: m for m in messages}
     assert by_type["hello"].version == 1 and by_type["hello"].role is Role.WORLD
     kinds = {s.name: s.kind for s in by_type["announce"].streams}
