@@ -19,6 +19,7 @@ import json
 import logging
 import math
 import random
+import signal
 import threading
 import time
 import urllib.parse
@@ -195,6 +196,11 @@ class Adapter:
 
         self._loop = asyncio.get_running_loop()
         self._loop_thread = threading.get_ident()
+        signals = []
+        for sig in (signal.SIGINT, signal.SIGTERM):  # a launch file's or systemd's stop
+            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+                self._loop.add_signal_handler(sig, self._finish, "interrupted")
+                signals.append(sig)
         self._ros = RosSide(self.params, Callbacks(
             stack_velocity=self._on_stack_velocity, pose=self._on_pose, people=self._on_people,
             map=self._on_map, frame_warning=self._on_frame_warning))
@@ -215,10 +221,12 @@ class Adapter:
                     task.cancel()
                 await asyncio.gather(*tasks, done_wait, return_exceptions=True)
         finally:
-            with self._lock:
+            with self._lock:  # whatever ended the run: the robot stands
                 self._apply(self.executor.stop(time.monotonic()))
             self._ros.close()
             self.events.close()
+            for sig in signals:
+                self._loop.remove_signal_handler(sig)
         if self._fatal is not None:
             raise self._fatal
         return self.result

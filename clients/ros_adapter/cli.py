@@ -108,7 +108,8 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result.as_dict()))
     else:
-        print(f"session ended: {result.session_ended or '-'}; tasks {result.tasks_started}, "
+        print(f"stopped ({result.stop_reason}); session ended: {result.session_ended or '-'}; "
+              f"tasks {result.tasks_started}, "
               f"goals reached {result.goals_reached}, pauses {result.pauses}; faults "
               f"{len(result.faults)}; frames sent {result.frames_sent}")
     return 0 if not result.faults else 1

@@ -17,6 +17,7 @@ from nav_msgs.msg import OccupancyGrid, Odometry
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.signals import SignalHandlerOptions
 from rclpy.qos import (
     DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data,
 )
@@ -59,7 +60,9 @@ class RosSide:
         self.params = params
         self._cb = callbacks
         self.context = rclpy.Context()
-        rclpy.init(context=self.context)
+        # No ROS signal handlers: on Ctrl-C the adapter itself publishes the last zero velocity,
+        # which rclpy's handler would prevent by shutting the context down first.
+        rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
         try:
             self.node = Node(NODE_NAME, context=self.context, parameter_overrides=[
                 Parameter("use_sim_time", Parameter.Type.BOOL, params.use_sim_time)])
