@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+import numpy as np
+
 
 def yaw_from_quaternion(x: float, y: float, z: float, w: float) -> float:
     """The heading about +z (radians, counter-clockwise from +x) of an orientation."""
@@ -42,18 +44,13 @@ def occupancy(resolution: float, width: int, height: int, origin: tuple[float, f
     factor = 1
     while math.ceil(width / factor) * math.ceil(height / factor) > max_cells:
         factor += 1
-    data = list(cells)
+    grid = np.asarray(cells, dtype=np.int16).reshape(height, width)
     if factor > 1:
-        w, h = math.ceil(width / factor), math.ceil(height / factor)
-        coarse = [-1] * (w * h)
-        for row in range(height):
-            base, out = row * width, (row // factor) * w
-            for col in range(width):
-                value = data[base + col]
-                index = out + col // factor
-                if value > coarse[index]:
-                    coarse[index] = value
-        data, width, height, resolution = coarse, w, h, resolution * factor
+        h, w = math.ceil(height / factor), math.ceil(width / factor)
+        padded = np.full((h * factor, w * factor), -1, dtype=np.int16)
+        padded[:height, :width] = grid
+        grid = padded.reshape(h, factor, w, factor).max(axis=(1, 3))
+        width, height, resolution = w, h, resolution * factor
     x, y, yaw = origin
     return {"resolution": resolution, "width": width, "height": height,
-            "origin": {"x": x, "y": y, "yaw": yaw}, "data": data}
+            "origin": {"x": x, "y": y, "yaw": yaw}, "data": grid.ravel().tolist()}
