@@ -1,11 +1,13 @@
 """The adapter across a server crash: the robot holds while the server is gone and goes on after
 the experimenter resumes the rebuilt session (real DDS between processes, a real server killed
-with SIGKILL and started again on the same port and data)."""
+with SIGKILL and started again on the same port and data); a SIGTERM then stops the adapter and
+leaves the robot standing."""
 
 from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -81,8 +83,11 @@ def test_the_robot_holds_through_a_server_crash_and_goes_on_after_the_resume(tmp
         wait_for(lambda: any(e["event"] == "cmd" and e["linear"] > 0.1
                              and e["wall_ns"] > rejoined["wall_ns"]
                              for e in events(base_log)), 15, "the robot driving again")
-        second.api("POST", f"/api/sessions/{sid}/end")
+        time.sleep(0.3)
+        stopped = time.time_ns()
+        adapter.send_signal(signal.SIGTERM)  # as a launch file or systemd stops it
         out, _ = adapter.communicate(timeout=timeout(20))
+        time.sleep(0.3)
     finally:
         for proc in (adapter, nodes):
             if proc.poll() is None:
@@ -95,6 +100,7 @@ def test_the_robot_holds_through_a_server_crash_and_goes_on_after_the_resume(tmp
     assert adapter.returncode == 0, (tmp_path / "adapter.err").read_text()[-2000:]
     result = json.loads(out.decode().strip().splitlines()[-1])
     assert result["reconnects"] >= 1 and result["faults"] == []
+    assert result["stop_reason"] == "interrupted"
     log = events(adapter_log)
     resumed = next(e["arrived_ns"] for e in log if e["event"] == "resume"
                    and e["wall_ns"] > rejoined["wall_ns"])
@@ -105,7 +111,9 @@ def test_the_robot_holds_through_a_server_crash_and_goes_on_after_the_resume(tmp
     assert len(outage) >= 10 * (resumed - killed - 10**8) / 1e9 * 0.5
     lights = [e for e in base if e["event"] == "light"]
     assert any(not e["g"] and killed <= e["wall_ns"] < resumed for e in lights)  # red
-    assert lights[-1]["r"] == 1.0  # and red again when the session ended
+    assert lights[-1]["r"] == 1.0 and lights[-1]["wall_ns"] >= stopped  # red at the stop
+    last = [e for e in base if e["event"] == "cmd" and e["wall_ns"] >= stopped]
+    assert last and last[-1]["linear"] == last[-1]["angular"] == 0  # the robot left standing
     assert any(e["g"] == 1.0 and e["wall_ns"] >= resumed for e in lights)  # green after it
     # The planner got its goal again after the rejoin (the adapter had stopped the robot).
     goals = [e for e in log if e["event"] == "goal" and e["wall_ns"] > rejoined["wall_ns"]]
