@@ -218,18 +218,30 @@ async def test_a_short_study_runs_on_a_ros_base_through_the_adapter(server_facto
     pauses = intervals(adapter_log, "pause", "resume")
     assert len(pauses) == answered == result["pauses"] >= 6
 
-    # Every pause: a zero velocity at once, nothing else until the resume; red, then green.
+    # Every pause, as the base saw it: the first command after the pause's arrival that is not a
+    # planner command already on its way (published before it) is a zero, and no planner command
+    # that reached the base was forwarded during a pause. Then the light: red after the pause,
+    # green after the resume. (How fast the zero comes is bench/robot_pause.py's business.)
+    forwarded = {(e["linear"], e["angular"]): e["wall_ns"] for e in adapter_log
+                 if e["event"] == "cmd_vel" and e["linear"] not in (0.0,)}
+    planner_sent = {(e["linear"], e["angular"]): e["wall_ns"] for e in stack_log
+                    if e["event"] == "out"}
+    assert len(planner_sent) == sum(1 for e in stack_log if e["event"] == "out")  # unique
+    passed = [(c, planner_sent.get((c["linear"], c["angular"]))) for c in cmds]
+    adapters_own = {(0.0, 0.0), (0.0, 0.9)}  # the hold and the spin (spin_angular)
+    assert all(sent is not None for c, sent in passed
+               if (c["linear"], c["angular"]) not in adapters_own), "a command from nowhere"
+    light_at = 0
     for p, r in pauses:
-        during = [c for c in cmds if p <= c["wall_ns"] < r]
-        zero = [i for i, c in enumerate(during) if c["linear"] == 0 and c["angular"] == 0]
-        assert zero and during[zero[0]]["wall_ns"] - p < 0.2 * NS, "the first zero came late"
-        # Commands the adapter published before the pause may still be on their way (one
-        # publisher: they arrive in order, before the zero); after the zero, only zeros.
-        assert all(c["linear"] == 0 and c["angular"] == 0 for c in during[zero[0]:]), during
-        assert any(not light["g"] and light["r"] == 1.0 and p <= light["wall_ns"] < r
-                   for light in lights)
-        assert any(light["g"] == 1.0 and r <= light["wall_ns"] < r + 0.5 * NS
-                   for light in lights)
+        after = [(c, sent) for c, sent in passed if c["wall_ns"] >= p
+                 and not (sent is not None and sent < p)]
+        assert after and after[0][0]["linear"] == after[0][0]["angular"] == 0
+        assert not [c for c, sent in passed if sent is not None
+                    and p <= forwarded[(c["linear"], c["angular"])] < r], (p, r)
+        red = next(i for i in range(light_at, len(lights))
+                   if lights[i]["wall_ns"] >= p and lights[i]["r"] == 1.0)
+        light_at = next(i for i in range(red, len(lights))
+                        if lights[i]["wall_ns"] >= r and lights[i]["g"] == 1.0)
 
     # The adapter's own log: from each pause's arrival to its resume, only zeros went out.
     for i, e in enumerate(adapter_log):

@@ -7,7 +7,8 @@
   pose it publishes.
 * `planner`: a minimal navigation stack: turns toward the latest /goal_pose and drives to it,
   publishing on /cmd_vel_stack at 20 Hz; it never publishes an exact zero (so a zero at the base
-  is the adapter's), and falls silent within 0.05 m of the goal.
+  is the adapter's), marks each command so that it is unique, logs it, and falls silent within
+  0.05 m of the goal.
 * `scene`: two people walking (geometry_msgs/PoseArray on /people, 10 Hz) and a 10 x 8 m map
   (nav_msgs/OccupancyGrid on /map, latched).
 * `listener`: logs /cmd_vel arrivals only (for bench/robot_pause.py).
@@ -101,6 +102,7 @@ class Planner(Node):
         self.log = log
         self.goal: tuple[float, float] | None = None
         self.pose: tuple[float, float, float] | None = None
+        self.seq = 0
         self.out = self.create_publisher(Twist, "/cmd_vel_stack", RELIABLE)
         self.create_subscription(PoseStamped, "/goal_pose", self.on_goal, RELIABLE)
         self.create_subscription(Odometry, "/odom", self.on_odom, RELIABLE)
@@ -127,7 +129,12 @@ class Planner(Node):
         msg.angular.z = max(-self.TURN, min(self.TURN, 4.0 * error)) or 1e-3
         msg.linear.x = self.SPEED * max(0.0, math.cos(error)) ** 4 if abs(error) < 1.2 else 0.0
         msg.linear.x = min(msg.linear.x, distance * 2.0) or 1e-3  # never an exact zero
+        # A mark in the last digits (at most 1e-7 m/s) makes every command unique, so that the
+        # base's log says which of the planner's commands reached it.
+        self.seq += 1
+        msg.linear.x += (self.seq % 100_000) * 1e-12
         self.out.publish(msg)
+        self.log.write("out", linear=msg.linear.x, angular=msg.angular.z)
 
 
 class Scene(Node):
