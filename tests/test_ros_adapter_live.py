@@ -223,7 +223,7 @@ async def test_a_short_study_runs_on_a_ros_base_through_the_adapter(server_facto
     # that reached the base was forwarded during a pause. Then the light: red after the pause,
     # green after the resume. (How fast the zero comes is bench/robot_pause.py's business.)
     forwarded = {(e["linear"], e["angular"]): e["wall_ns"] for e in adapter_log
-                 if e["event"] == "cmd_vel" and e["linear"] not in (0.0,)}
+                 if e["event"] == "cmd_vel" and e["linear"] != 0.0}
     planner_sent = {(e["linear"], e["angular"]): e["wall_ns"] for e in stack_log
                     if e["event"] == "out"}
     assert len(planner_sent) == sum(1 for e in stack_log if e["event"] == "out")  # unique
