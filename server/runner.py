@@ -260,15 +260,8 @@ class SessionRunner:
                               "it was before it", self.id, commit.kind, commit.seq)
                 raise StorageError(f"{commit.kind} not stored: {type(exc).__name__}") from exc
         self.core.accept(step)
-        rec = self.recorder
-        for item in step.records:
-            if isinstance(item, LogLine):
-                rec.write_log(item.text, log_time=item.log_time, stamp=item.stamp)
-            else:
-                rec.write(item.topic, log_time=item.log_time, message=item.message,
-                          publish_time=item.publish_time)
-        if commit is not None and step.records:
-            rec.flush()  # protocol events are rare and precious: on disk at once
+        # Committed: queue the messages (the writers send them once this call returns), then
+        # record.
         for send in step.sends:
             if send.to is Role.CONSOLE:
                 self._to_consoles(send.message)
@@ -282,6 +275,17 @@ class SessionRunner:
             for conn in targets:
                 if conn is not None:
                     conn.close(close.code, close.reason)
+        rec = self.recorder
+        for item in step.records:
+            if isinstance(item, LogLine):
+                rec.write_log(item.text, log_time=item.log_time, stamp=item.stamp)
+            else:
+                rec.write(item.topic, log_time=item.log_time, message=item.message,
+                          publish_time=item.publish_time)
+        if commit is not None and step.records:
+            # Protocol events are rare and precious: on disk at once, but after the writers
+            # that this step woke have sent its messages (their callbacks are queued first).
+            asyncio.get_running_loop().call_soon(rec.flush)
         if step.ended:
             self.recorder.close()  # complete the file now: it is ready for export at once
             try:
