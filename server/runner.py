@@ -245,8 +245,8 @@ class SessionRunner:
     # -- performing steps -------------------------------------------------------------------
 
     def perform(self, step: Step) -> None:
-        """Commit a step; if the database takes it, make it the session's, record it, and send
-        its messages. Raises StorageError (logged, nothing done) when the commit fails."""
+        """Commit a step; if the database takes it, make it the session's, send its messages
+        and record it. Raises StorageError (logged, nothing done) when the commit fails."""
         commit = step.commit
         if commit is not None:
             try:
