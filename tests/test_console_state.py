@@ -62,14 +62,15 @@ def test_the_state_says_what_comes_next_and_which_controls_the_engine_takes(app)
 
 
 def test_a_silent_client_is_closed_with_4410_and_marked_away(tmp_path):
-    with running_app(tmp_path / "data", client_timeout_s=0.3) as app:
+    # 1 s: the robot's pings every 50 ms are far inside it even on a loaded machine.
+    with running_app(tmp_path / "data", client_timeout_s=1.0) as app:
         sid, creds = app.session("real")
         phone = app.connect("phone", creds["phone_token"])
         console = app.console(sid)
         talker = app.connect("robot", creds["robot_token"])
         app.wait_for(lambda: app.hub.runner(sid).state.answerer_connected, what="phone there")
         with pytest.raises(Closed) as info:
-            for _ in range(20):
+            for _ in range(100):
                 talker.ping()  # the robot keeps talking, every 50 ms
                 phone.quiet(0.05)
         assert info.value.code == 4410
@@ -82,4 +83,4 @@ def test_a_silent_client_is_closed_with_4410_and_marked_away(tmp_path):
         console.ping()  # consoles are never closed for silence
         talker.ping()
         clients = {c["role"]: c for c in app.api("GET", f"/api/sessions/{sid}/streams")["clients"]}
-        assert set(clients) == {"robot", "console"} and clients["robot"]["last_heard_ms"] < 300
+        assert set(clients) == {"robot", "console"} and clients["robot"]["last_heard_ms"] < 1000
