@@ -11,6 +11,7 @@ from mcap.reader import make_reader
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed
 
+from protocol.study import default_study_text
 from tests.conftest import LiveServer, timeout
 from tests.wsclient import RATINGS, Client, now_ns
 
@@ -26,8 +27,25 @@ def server(tmp_path_factory):
     live.stop()
 
 
-def new_session(server, mode: str) -> tuple[str, dict]:
-    sid = server.api("POST", "/api/sessions", {"mode": mode, "seed": 5})["id"]
+def study(server, **changes: tuple[str, str]) -> str:
+    text = default_study_text()
+    for old, new in changes.values():
+        assert old in text, old
+        text = text.replace(old, new)
+    return server.api("POST", "/api/studies", text_body=text)["id"]
+
+
+def new_session(server, mode: str, *, slow: bool = False) -> tuple[str, dict]:
+    """At x40 the first pause comes 0.9 s after the start; the next one 0.85 s after its resume
+    (a 30 s after-pause), or, `slow`, not for 10 s (what a test must do in between is not a race
+    on a loaded machine)."""
+    if slow:
+        study_id = study(server, nav=("duration_s = 40.0", "duration_s = 400.0"))
+    else:
+        study_id = study(server, others=("duration_s = 20.0", "duration_s = 60.0"),
+                         after=("after_s = 8.0", "after_s = 30.0"))
+    sid = server.api("POST", "/api/sessions", {"mode": mode, "seed": 5,
+                                               "study_id": study_id})["id"]
     return sid, server.api("GET", f"/api/sessions/{sid}/credentials")
 
 
@@ -153,7 +171,7 @@ async def test_a_robot_that_connects_mid_prompt_catches_up_without_the_prompt(se
 
 
 async def test_while_a_robot_is_connected_only_the_robot_reports_the_goal(server):
-    sid, creds = new_session(server, "vr")
+    sid, creds = new_session(server, "vr", slow=True)
     world = await Client.open(server.ws_url, role="world", token=creds["world_token"])
     robot = await Client.open(server.ws_url, role="robot", token=creds["robot_token"])
     server.api("POST", f"/api/sessions/{sid}/start")
