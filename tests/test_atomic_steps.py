@@ -121,3 +121,23 @@ def test_a_client_whose_connection_note_fails_keeps_its_connection(app):
     world.ping()  # still served
     app.api("POST", f"/api/sessions/{sid}/start")
     assert world.expect("task_started")["task_index"] == 0
+
+
+def test_a_value_the_database_cannot_hold_fails_the_commit_not_the_session(app):
+    """A real commit failure, no injected fault: a tap time beyond SQLite's int64. (Stricter
+    parsing may refuse it before it reaches the database: `invalid_message`; either way the
+    connection lives, nothing is stored and the prompt stays open for the good answer.)"""
+    sid, creds = app.session("vr", seed=4)
+    world = app.connect("world", creds["world_token"])
+    app.api("POST", f"/api/sessions/{sid}/start")
+    app.tick(sid)
+    prompt = world.expect("pause")["prompt"]
+    world.send({"type": "answer", "prompt_id": prompt["id"], "ratings": RATINGS,
+                "tapped_at": 2**70})
+    assert world.expect("error")["code"] in ("internal", "invalid_message")
+    assert app.hub.runner(sid).state.prompt.id == prompt["id"]
+    world.send({"type": "answer", "prompt_id": prompt["id"], "ratings": RATINGS,
+                "tapped_at": app.clock.now()})
+    assert world.expect("answer_ack", prompt_id=prompt["id"])["duplicate"] is False
+    (stored,) = app.api("GET", f"/api/sessions/{sid}/prompts")
+    assert stored["outcome"] == "answered" and len(stored["answers"]) == 3
