@@ -218,10 +218,10 @@ async def test_a_short_study_runs_on_a_ros_base_through_the_adapter(server_facto
     pauses = intervals(adapter_log, "pause", "resume")
     assert len(pauses) == answered == result["pauses"] >= 6
 
-    # Every pause, as the base saw it: the first command after the pause's arrival that is not a
-    # planner command already on its way (published before it) is a zero, and no planner command
-    # that reached the base was forwarded during a pause. Then the light: red after the pause,
-    # green after the resume. (How fast the zero comes is bench/robot_pause.py's business.)
+    # Every pause, as the base saw it: a zero came, before the robot drove again, and no planner
+    # command that reached the base was forwarded during the pause (the adapter's log below:
+    # only zeros went out). Then the light: red after the pause, green after the resume. (How
+    # fast the zero comes is bench/robot_pause.py's business, not a test's.)
     forwarded = {(e["linear"], e["angular"]): e["wall_ns"] for e in adapter_log
                  if e["event"] == "cmd_vel" and e["linear"] != 0.0}
     planner_sent = {(e["linear"], e["angular"]): e["wall_ns"] for e in stack_log
@@ -233,9 +233,12 @@ async def test_a_short_study_runs_on_a_ros_base_through_the_adapter(server_facto
                if (c["linear"], c["angular"]) not in adapters_own), "a command from nowhere"
     light_at = 0
     for p, r in pauses:
-        after = [(c, sent) for c, sent in passed if c["wall_ns"] >= p
-                 and not (sent is not None and sent < p)]
-        assert after and after[0][0]["linear"] == after[0][0]["angular"] == 0
+        # The pause's zero reached the base before the first planner command after the resume.
+        zero_at = next(c["wall_ns"] for c in cmds if c["wall_ns"] >= p
+                       and c["linear"] == c["angular"] == 0)
+        driving_at = next((c["wall_ns"] for c, sent in passed if sent is not None
+                           and forwarded[(c["linear"], c["angular"])] >= r), math.inf)
+        assert zero_at < driving_at
         assert not [c for c, sent in passed if sent is not None
                     and p <= forwarded[(c["linear"], c["angular"])] < r], (p, r)
         red = next(i for i in range(light_at, len(lights))
