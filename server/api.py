@@ -207,9 +207,8 @@ def _recording_bytes(hub: Hub, row: SessionRow) -> int | None:
     """`<id>.mcap` and its parts after restarts, `<id>.<n>.mcap`."""
     if row.recording is None:
         return None
-    directory = hub.settings.recordings_dir
-    parts = [directory / f"{row.id}.mcap", *directory.glob(f"{row.id}.[0-9]*.mcap")]
-    return sum(p.stat().st_size for p in parts if p.is_file())
+    return sum(p.stat().st_size for p in hub.settings.layout.recording_parts(row.id)
+               if p.is_file())
 
 
 def _row(hub: Hub, session_id: str) -> SessionRow:

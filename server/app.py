@@ -49,7 +49,7 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
         hub = Hub(settings=settings, db=db, auth=auth, tokens=tokens,
                   clock=clock or ServerClock(settings.time_scale, not_before=db.last_event_at()))
         hub.ensure_default_study()
-        for done in recover_directory(settings.recordings_dir):
+        for done in recover_directory(settings.layout):
             log.warning("recovered unfinished recording %s (%d messages; %s); the original is "
                         "kept as %s", done.path, done.messages, done.damage, done.damaged)
         hub.recover()

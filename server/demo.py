@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 from server.launcher import ServerProcess
+from storage.layout import DataLayout
 
 
 async def run_simulated_session(server: ServerProcess, *, mode: str, code: str, seed: int,
@@ -78,7 +79,7 @@ def run_demo(*, data_dir: Path, time_scale: float, mode: str, seed: int | None, 
               f"({final['ended_reason']}); {result.tasks_finished} tasks, goals reached "
               f"{result.goals_reached}; {answered}/{len(prompts)} prompts answered; "
               f"{frames} frames sent, {result.errors_received} errors")
-        print(f"database: {data_dir / 'sean-together.db'}")
+        print(f"database: {DataLayout(data_dir).database_file}")
         print(f"recording: {final['recording']}")
         if final["status"] != "ended" or result.errors_received:
             return 1

@@ -37,7 +37,7 @@ class ExportJob:
 class Exports:
     def __init__(self, settings: Settings):
         self.settings = settings
-        self.directory = settings.data_dir / "exports"
+        self.directory = settings.layout.exports_dir
         self.jobs: dict[str, ExportJob] = {}
 
     def start(self, sessions: list[str] | None) -> ExportJob:

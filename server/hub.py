@@ -91,7 +91,7 @@ class Hub:
         study = parse_study(row.study_toml, source=f"session {row.id}")
         state = Engine.replay(study, row.seed, events).state
         runner = SessionRunner(row=row, study=study, state=state, db=self.db, clock=self.clock,
-                               recordings_dir=self.settings.recordings_dir,
+                               layout=self.settings.layout,
                                console_hz=self.settings.console_hz)
         self.runners[row.id] = runner
         runner.start_tasks()

@@ -18,7 +18,6 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
-from pathlib import Path
 from typing import Any, Callable
 
 from pydantic import BaseModel, ValidationError
@@ -37,6 +36,7 @@ from server.session_core import (
     AnswerInput, ClientError, LogLine, SessionCore, Step,
 )
 from storage.db import Database, SessionRow
+from storage.layout import DataLayout
 from storage.recorder import Recorder
 
 log = logging.getLogger("sean_together.runner")
@@ -132,7 +132,7 @@ class StreamStats:
 
 class SessionRunner:
     def __init__(self, *, row: SessionRow, study: Study, state: EngineState, db: Database,
-                 clock: Clock, recordings_dir: Path, console_hz: float = 10.0):
+                 clock: Clock, layout: DataLayout, console_hz: float = 10.0):
         self.id = row.id
         self.row = row
         self.mode = row.mode
@@ -154,21 +154,13 @@ class SessionRunner:
         self.map_version = 0
         self._wake = asyncio.Event()
         self._tasks: list[asyncio.Task] = []
-        self.recorder = Recorder(self._recording_path(recordings_dir, row.id), metadata={
+        self.recorder = Recorder(layout.next_recording_part(row.id), metadata={
             "session_id": row.id, "study_id": row.study_id, "mode": row.mode,
             "seed": row.seed, "time_scale": row.time_scale, "participant_id": row.participant_id,
             "study_toml": row.study_toml,
         })
         if row.recording is None:
             db.update_session(session_id=row.id, recording=str(self.recorder.path))
-
-    @staticmethod
-    def _recording_path(directory: Path, session_id: str) -> Path:
-        """`<id>.mcap`, or `<id>.<n>.mcap` for the n-th part after a restart."""
-        path, n = directory / f"{session_id}.mcap", 1
-        while path.exists():
-            path, n = directory / f"{session_id}.{n}.mcap", n + 1
-        return path
 
     @property
     def state(self) -> EngineState:

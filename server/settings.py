@@ -8,6 +8,8 @@ from pathlib import Path
 from pydantic import Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from storage.layout import DataLayout
+
 
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="SEAN_TOGETHER_")
@@ -29,12 +31,17 @@ class Settings(BaseSettings):
     console_hz: float = 10.0
 
     @property
+    def layout(self) -> DataLayout:
+        """The data folder's layout (storage/layout.py): the one place that names its files."""
+        return DataLayout(self.data_dir, self.database_url)
+
+    @property
     def db_url(self) -> str:
-        return self.database_url or f"sqlite:///{self.data_dir / 'sean-together.db'}"
+        return self.layout.url
 
     @property
     def recordings_dir(self) -> Path:
-        return self.data_dir / "recordings"
+        return self.layout.recordings_dir
 
 
 @lru_cache
