@@ -1,14 +1,24 @@
-"""Prompt latency and pause timing error on loopback, with 1 and with 10 concurrent sessions.
+"""Pause timing and answer acknowledgement under load, against a bare baseline in the same run.
 
-  prompt latency  = phone receives the prompt - the engine opened it (server clock)
-  pause error     = world receives the pause  - the pause was due (scheduled active time)
-  engine lateness = the engine opened it      - it was due (timer wake-up only)
+N sessions (10 by default) in real mode, each with a world client streaming VR-shaped frames at
+the VR rate (60 Hz: robot, participant, pedestrians, face, gaze at 120 Hz; one batch per tick)
+and a phone that answers every prompt at once. The same clients run against two servers:
 
-The server runs at real speed (time scale 1) on a study with short behaviours so that many pauses
-happen in a few seconds; phones answer at once. Targets: p99 latency < 20 ms, p99 error < 5 ms.
-Receive times are mapped to the server's clock with a ping burst (protocol.clocksync) first.
+  bare           a plain `websockets` server doing only the hot path: parse each batch, write
+                 its frames to a zstd MCAP file, commit answers to SQLite (WAL, as ours), send a
+                 pause from a timer
+  sean-together  the real server (`sean-together serve`, time scale 1), on a study with short
+                 behaviours so that many pauses happen in a few seconds
 
-Run: .venv/bin/python bench/prompt_latency.py [--prompts N] [--sessions 1,10]
+Measured, in ms:
+  pause late     = the world receives the pause - the pause was due
+  answer-to-ack  = the phone receives `answer_ack` - it sent the answer (the phone's clock)
+  prompt latency = the phone receives the prompt - the engine opened it (ours only)
+Receive times are mapped to each server's clock with a ping burst (protocol.clocksync) first.
+Goals: p99 pause lateness and p99 answer-to-ack each within 1.25x of the bare server's, no frame
+lost. `--load K` streams K times the VR rate.
+
+Run: .venv/bin/python bench/prompt_latency.py [--sessions 10] [--prompts 30] [--load 1]
 """
 
 from __future__ import annotations
@@ -16,7 +26,11 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import os
+import signal
+import sqlite3
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -25,33 +39,29 @@ from pathlib import Path
 from websockets.asyncio.client import connect
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from bench.ingest import STREAMS, TICK_NS, tick_frames  # noqa: E402
 from protocol.clocksync import ClockEstimator, Estimate, Probe  # noqa: E402
 from protocol.study import default_study_text  # noqa: E402
-from server.launcher import ServerProcess  # noqa: E402
+from server.launcher import ServerProcess, free_port  # noqa: E402
 
 TOKEN = "bench-token"
+GOAL = 1.25  # ours / bare, for the p99 of pause lateness and of answer-to-ack
+BARE_GAPS_S = (0.7, 0.4)  # active time between a resume and the next pause, alternating
 
 
 def fast_study() -> str:
     text = default_study_text()
-    for old, new in [("duration_s = 40.0", "duration_s = 1.2"), ("duration_s = 20.0", "duration_s = 1.0"),
+    for old, new in [("duration_s = 40.0", "duration_s = 1.2"),
+                     ("duration_s = 20.0", "duration_s = 1.0"),
                      ("before_s = 4.0", "before_s = 0.3"), ("after_s = 8.0", "after_s = 0.4"),
                      ("max_duration_s = 240.0", "max_duration_s = 100000.0"),
                      ('name = "sean-together-default"', 'name = "bench-fast-switching"')]:
+        assert old in text, old
         text = text.replace(old, new)
     return text
 
 
-async def open_session(server: ServerProcess, study_id: str):
-    session = server.api("POST", "/api/sessions", {"mode": "real", "study_id": study_id})
-    creds = server.api("GET", f"/api/sessions/{session['id']}/credentials")
-    world = await connect(server.ws_url)
-    phone = await connect(server.ws_url)
-    for ws, role, token in ((world, "world", creds["world_token"]),
-                            (phone, "phone", creds["phone_token"])):
-        await ws.send(json.dumps({"type": "hello", "version": 1, "role": role, "token": token}))
-        assert json.loads(await ws.recv())["type"] == "welcome"
-    return session["id"], world, phone, await server_clock(world)
+# ------------------------------------------------------------------------------ the clients
 
 
 async def server_clock(ws) -> Estimate:
@@ -62,63 +72,291 @@ async def server_clock(ws) -> Estimate:
     for i in range(16):
         t0 = time.time_ns()
         await ws.send(json.dumps({"type": "ping", "id": i, "t0": t0}))
-        pong = json.loads(await ws.recv())
+        while (pong := json.loads(await ws.recv()))["type"] != "pong":
+            pass
         probes.append(Probe(t0, pong["t1"], pong["t2"], time.time_ns()))
     return ClockEstimator().add_burst(probes)
 
 
-async def run_session(world, phone, clock: Estimate, prompts: int) -> dict[str, list[float]]:
-    pauses: list[tuple[int, int]] = []  # (due, received)
-    opened: list[tuple[int, int]] = []  # (opened_at, received)
+class Session:
+    """One session's world and phone: the world streams frames and notes pauses, the phone
+    answers each prompt at once and notes how long the acknowledgement took."""
 
-    async def world_loop():
-        async for raw in world:
-            received = clock.to_server(time.time_ns())
+    def __init__(self, world, phone, clock: Estimate, *, prompts: int, load: float):
+        self.world, self.phone, self.clock = world, phone, clock
+        self.prompts, self.period = prompts, TICK_NS / 1e9 / load
+        self.pauses: list[tuple[int, int]] = []  # (due, received), server clock
+        self.opened: list[tuple[int, int]] = []  # (opened_at, received), server clock
+        self.acks: list[float] = []  # ms, phone clock
+        self.sent = 0
+        self.streaming = True
+        self.drained = asyncio.Event()  # the world's last ping is answered
+
+    async def run(self) -> None:
+        """Until the last prompt is answered; then every frame sent has been handled."""
+        self.reader = asyncio.create_task(self._world_reader())
+        streamer = asyncio.create_task(self._stream())
+        await self._phone()
+        self.streaming = False
+        await streamer
+        await self.world.send(json.dumps({"type": "ping", "id": -1, "t0": 0}))
+        await asyncio.wait_for(self.drained.wait(), 30)  # the pong follows every frame
+
+    async def _stream(self) -> None:
+        seqs = {name: 0 for name, _ in STREAMS}
+        t = time.time_ns()
+        loop = asyncio.get_running_loop()
+        next_at = loop.time()
+        while self.streaming:
+            frames = tick_frames(seqs, t)
+            t += TICK_NS
+            await self.world.send(json.dumps({"type": "frames", "frames": frames}))
+            self.sent += len(frames)
+            next_at += self.period
+            await asyncio.sleep(max(0.0, next_at - loop.time()))
+
+    async def _world_reader(self) -> None:
+        async for raw in self.world:
+            received = self.clock.to_server(time.time_ns())
             msg = json.loads(raw)
             if msg["type"] == "pause":
-                pauses.append((msg["due"], received))
-            if msg["type"] == "session_ended":
+                self.pauses.append((msg["due"], received))
+            elif msg["type"] == "pong" and msg["id"] == -1:
+                self.drained.set()
+            elif msg["type"] == "session_ended":
                 return
 
-    async def phone_loop():
-        async for raw in phone:
-            received = clock.to_server(time.time_ns())
+    async def _phone(self) -> None:
+        sent_at = None
+        async for raw in self.phone:
+            now = time.time_ns()
             msg = json.loads(raw)
             if msg["type"] == "prompt":
                 prompt = msg["prompt"]
-                opened.append((prompt["opened_at"], received))
-                await phone.send(json.dumps({
-                    "type": "answer", "prompt_id": prompt["id"], "tapped_at": time.time_ns(),
+                self.opened.append((prompt["opened_at"], self.clock.to_server(now)))
+                sent_at = time.time_ns()
+                await self.phone.send(json.dumps({
+                    "type": "answer", "prompt_id": prompt["id"], "tapped_at": sent_at,
                     "ratings": {q["id"]: 3 for q in prompt["questions"]}}))
-                if len(opened) >= prompts:
+            elif msg["type"] == "answer_ack" and sent_at is not None:
+                self.acks.append((now - sent_at) / 1e6)
+                sent_at = None
+                if len(self.acks) >= self.prompts:
                     return
 
-    world_task = asyncio.create_task(world_loop())
-    await phone_loop()
-    n = min(len(pauses), len(opened))
-    return world_task, {
-        "latency": [(r - o) / 1e6 for o, r in opened[:n]],
-        "error": [(r - d) / 1e6 for d, r in pauses[:n]],
-        "lateness": [(o - d) / 1e6 for (d, _), (o, _) in zip(pauses[:n], opened[:n])],
+
+async def hello(ws, role: str, token: str) -> None:
+    await ws.send(json.dumps({"type": "hello", "version": 1, "role": role, "token": token}))
+    assert json.loads(await ws.recv())["type"] == "welcome"
+
+
+# -------------------------------------------------------------------------------- the targets
+
+
+class Ours:
+    name = "sean-together"
+
+    def __init__(self, tmp: Path):
+        self.server = ServerProcess(tmp / "ours", time_scale=1.0, token=TOKEN)
+        self.server.data_dir.mkdir(parents=True)
+
+    def __enter__(self) -> "Ours":
+        self.server.start()
+        self.study_id = self.server.api("POST", "/api/studies", text_body=fast_study())["id"]
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.server.stop()
+
+    async def open(self) -> tuple[str, object, object]:
+        api = self.server.api
+        sid = api("POST", "/api/sessions", {"mode": "real", "study_id": self.study_id})["id"]
+        creds = api("GET", f"/api/sessions/{sid}/credentials")
+        world = await connect(self.server.ws_url, max_size=None)
+        phone = await connect(self.server.ws_url)
+        await hello(world, "world", creds["world_token"])
+        await hello(phone, "phone", creds["phone_token"])
+        await world.send(json.dumps({"type": "announce", "streams": [
+            {"name": n, "kind": k} for n, k in STREAMS]}))
+        return sid, world, phone
+
+    async def start(self, sid: str) -> None:
+        await asyncio.to_thread(self.server.api, "POST", f"/api/sessions/{sid}/start")
+
+    async def end(self, sid: str) -> int:
+        """Ends the session; the frames it recorded."""
+        api = self.server.api
+        health = await asyncio.to_thread(api, "GET", f"/api/sessions/{sid}/streams")
+        await asyncio.to_thread(api, "POST", f"/api/sessions/{sid}/end")
+        return sum(s["count"] for s in health["streams"])
+
+
+class Bare:
+    name = "bare"
+
+    def __init__(self, tmp: Path):
+        self.dir = tmp / "bare"
+        self.dir.mkdir()
+        self.port = free_port()
+
+    def __enter__(self) -> "Bare":
+        self.proc = subprocess.Popen([sys.executable, __file__, "--bare-server", str(self.port),
+                                      str(self.dir)], stdout=subprocess.PIPE, text=True)
+        assert self.proc.stdout.readline().strip() == "ready"
+        self.count = 0
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.proc.send_signal(signal.SIGTERM)
+        self.proc.wait(timeout=30)
+
+    async def open(self) -> tuple[str, object, object]:
+        sid = str(self.count)
+        self.count += 1
+        url = f"ws://127.0.0.1:{self.port}"
+        world = await connect(url, max_size=None)
+        phone = await connect(url)
+        await hello(world, "world", sid)
+        await hello(phone, "phone", sid)
+        return sid, world, phone
+
+    async def start(self, sid: str) -> None:
+        async with connect(f"ws://127.0.0.1:{self.port}") as ws:
+            await ws.send(json.dumps({"type": "start", "session": sid}))
+            await ws.recv()
+
+    async def end(self, sid: str) -> int:
+        async with connect(f"ws://127.0.0.1:{self.port}") as ws:
+            await ws.send(json.dumps({"type": "end", "session": sid}))
+            return json.loads(await ws.recv())["frames"]
+
+
+async def measure(target, sessions: int, prompts: int, load: float) -> dict:
+    """Steady state: every session is created and connected first, then all start together and
+    stream until their last prompt is answered; then the frames are counted and the sessions
+    ended (creating or ending a session takes the loop for a few ms: not what this measures)."""
+    opened = [await target.open() for _ in range(sessions)]
+    runs = []
+    for _, world, phone in opened:
+        clock = await server_clock(world)
+        runs.append(Session(world, phone, clock, prompts=prompts, load=load))
+    tasks = [asyncio.create_task(run.run()) for run in runs]
+    for sid, _, _ in opened:
+        await target.start(sid)
+    await asyncio.gather(*tasks)
+    recorded = 0
+    for sid, _, _ in opened:
+        recorded += await target.end(sid)
+    for run, (_, world, phone) in zip(runs, opened):
+        await asyncio.wait_for(run.reader, 10)
+        await world.close()
+        await phone.close()
+    n = [min(len(r.pauses), len(r.opened)) for r in runs]
+    return {
+        "late": [(rec - due) / 1e6 for r in runs for due, rec in r.pauses],
+        "ack": [a for r in runs for a in r.acks],
+        "latency": [(rec - o) / 1e6 for r, k in zip(runs, n) for o, rec in r.opened[:k]],
+        "sent": sum(r.sent for r in runs), "recorded": recorded,
     }
 
 
-async def measure(server: ServerProcess, study_id: str, sessions: int, prompts: int) -> dict:
-    """Steady state: every session is created and connected first, then all start together;
-    they are ended after the last prompt (creating or ending a session takes the event loop for
-    a few ms, which is not what this measures)."""
-    opened = [await open_session(server, study_id) for _ in range(sessions)]
-    runs = [asyncio.create_task(run_session(w, p, c, prompts)) for _, w, p, c in opened]
-    for sid, _, _, _ in opened:
-        await asyncio.to_thread(server.api, "POST", f"/api/sessions/{sid}/start")
-    results = await asyncio.gather(*runs)
-    for sid, _, _, _ in opened:
-        await asyncio.to_thread(server.api, "POST", f"/api/sessions/{sid}/end")
-    for (world_task, _), (_, world, phone, _) in zip(results, opened):
-        await asyncio.wait_for(world_task, 10)
-        await world.close()
-        await phone.close()
-    return {k: [v for _, r in results for v in r[k]] for k in ("latency", "error", "lateness")}
+# ------------------------------------------------------------------------------- the bare server
+
+
+async def bare_server(port: int, directory: Path) -> None:
+    """The baseline: the hot path and nothing else."""
+    from mcap.writer import Writer
+    from websockets.asyncio.server import serve
+
+    db = sqlite3.connect(directory / "bare.db", isolation_level=None)
+    db.execute("PRAGMA journal_mode=WAL")
+    db.execute("PRAGMA synchronous=NORMAL")
+    db.execute("CREATE TABLE answer (session TEXT, prompt TEXT, question TEXT, rating INTEGER,"
+               " tapped_at INTEGER, received_at INTEGER)")
+    sessions: dict[str, dict] = {}
+
+    def session(sid: str) -> dict:
+        if sid not in sessions:
+            out = open(directory / f"{sid}.mcap", "wb")
+            writer = Writer(out)
+            writer.start(profile="", library="baseline")
+            sessions[sid] = {"out": out, "writer": writer, "channels": {}, "frames": 0,
+                             "world": None, "phone": None, "answered": asyncio.Event(),
+                             "schema": writer.register_schema(name="frame", encoding="jsonschema",
+                                                              data=b"{}"), "timer": None}
+        return sessions[sid]
+
+    async def timer(s: dict, sid: str) -> None:
+        due, n = time.time_ns() + int(BARE_GAPS_S[0] * 1e9), 0
+        while True:
+            await asyncio.sleep(max(0.0, (due - time.time_ns()) / 1e9))
+            now = time.time_ns()
+            s["answered"].clear()
+            prompt_id = f"{sid}-{n}"
+            await s["world"].send(json.dumps({"type": "pause", "reason": "prompt", "due": due}))
+            await s["phone"].send(json.dumps({"type": "prompt", "prompt": {
+                "id": prompt_id, "opened_at": now,
+                "questions": [{"id": q} for q in ("q1", "q2", "q3")]}}))
+            await s["answered"].wait()
+            await s["world"].send(json.dumps({"type": "resume", "due": time.time_ns()}))
+            n += 1
+            due = time.time_ns() + int(BARE_GAPS_S[n % 2] * 1e9)
+
+    async def handler(ws) -> None:
+        first = json.loads(await ws.recv())
+        if first["type"] in ("start", "end"):
+            s = sessions[first["session"]]
+            if first["type"] == "start":
+                s["timer"] = asyncio.create_task(timer(s, first["session"]))
+                await ws.send(json.dumps({"type": "started"}))
+            else:
+                s["timer"].cancel()
+                for peer in (s["world"], s["phone"]):
+                    await peer.send(json.dumps({"type": "session_ended"}))
+                await ws.send(json.dumps({"type": "ended", "frames": s["frames"]}))
+            return
+        sid, role = first["token"], first["role"]
+        s = session(sid)
+        s[role] = ws
+        await ws.send(json.dumps({"type": "welcome"}))
+        writer, channels = s["writer"], s["channels"]
+        async for raw in ws:
+            now = time.time_ns()
+            msg = json.loads(raw)
+            kind = msg["type"]
+            if kind == "frames":
+                for frame in msg["frames"]:
+                    cid = channels.get(frame["stream"])
+                    if cid is None:
+                        cid = channels[frame["stream"]] = writer.register_channel(
+                            topic=frame["stream"], message_encoding="json", schema_id=s["schema"])
+                    writer.add_message(cid, log_time=now, data=json.dumps(frame["data"]).encode(),
+                                       publish_time=frame["t"], sequence=frame["seq"])
+                    s["frames"] += 1
+            elif kind == "ping":
+                await ws.send(json.dumps({"type": "pong", "id": msg["id"], "t0": msg["t0"],
+                                          "t1": now, "t2": time.time_ns()}))
+            elif kind == "answer":
+                with db:
+                    db.executemany("INSERT INTO answer VALUES (?, ?, ?, ?, ?, ?)", [
+                        (sid, msg["prompt_id"], q, r, msg["tapped_at"], now)
+                        for q, r in msg["ratings"].items()])
+                await ws.send(json.dumps({"type": "answer_ack", "prompt_id": msg["prompt_id"],
+                                          "duplicate": False}))
+                s["answered"].set()
+
+    stop = asyncio.Event()
+    asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, stop.set)
+    async with serve(handler, "127.0.0.1", port, max_size=None):
+        print("ready", flush=True)
+        await stop.wait()
+    for s in sessions.values():
+        s["writer"].finish()
+        s["out"].close()
+    db.close()
+
+
+# ------------------------------------------------------------------------------------ the report
 
 
 def p99(values: list[float]) -> float:
@@ -126,31 +364,45 @@ def p99(values: list[float]) -> float:
     return ordered[min(len(ordered) - 1, int(round(0.99 * (len(ordered) - 1))))]
 
 
+def row(name: str, values: list[float]) -> str:
+    if not values:
+        return f"{name:>15} {'-':>8} {'-':>8} {'-':>8}"
+    return (f"{name:>15} {statistics.median(values):>8.2f} {p99(values):>8.2f}"
+            f" {max(values):>8.2f}")
+
+
 def main() -> int:
+    if len(sys.argv) > 1 and sys.argv[1] == "--bare-server":
+        asyncio.run(bare_server(int(sys.argv[2]), Path(sys.argv[3])))
+        return 0
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--prompts", type=int, default=40, help="prompts per session")
-    parser.add_argument("--sessions", default="1,10")
+    parser.add_argument("--sessions", type=int, default=10)
+    parser.add_argument("--prompts", type=int, default=30, help="prompts per session")
+    parser.add_argument("--load", type=float, default=1.0, help="frame rate, x the VR rate")
     args = parser.parse_args()
+    results = {}
     with tempfile.TemporaryDirectory() as tmp:
-        server = ServerProcess(Path(tmp), time_scale=1.0, token=TOKEN).start()
-        try:
-            study_id = server.api("POST", "/api/studies", text_body=fast_study())["id"]
-            print(f"{'sessions':>8} {'prompts':>7} | {'latency ms':>21} | {'pause error ms':>21} |"
-                  f" {'engine late ms':>21}")
-            print(f"{'':>8} {'':>7} | {'median':>10} {'p99':>10} | {'median':>10} {'p99':>10} |"
-                  f" {'median':>10} {'p99':>10}")
-            ok = True
-            for count in (int(x) for x in args.sessions.split(",")):
-                m = asyncio.run(measure(server, study_id, count, args.prompts))
-                print(f"{count:>8} {len(m['latency']):>7} | "
-                      f"{statistics.median(m['latency']):>10.3f} {p99(m['latency']):>10.3f} | "
-                      f"{statistics.median(m['error']):>10.3f} {p99(m['error']):>10.3f} | "
-                      f"{statistics.median(m['lateness']):>10.3f} {p99(m['lateness']):>10.3f}")
-                ok &= p99(m["latency"]) < 20 and p99(m["error"]) < 5
-            print(f"targets (p99 latency < 20 ms, p99 pause error < 5 ms): "
-                  f"{'met' if ok else 'NOT met'}")
-        finally:
-            server.stop()
+        for target in (Bare(Path(tmp)), Ours(Path(tmp))):
+            with target:
+                results[target.name] = asyncio.run(
+                    measure(target, args.sessions, args.prompts, args.load))
+    rate = 6 * 60 * args.load
+    print(f"{args.sessions} sessions, {args.prompts} prompts each, {rate:.0f} frames/s per "
+          f"session (cores: {os.cpu_count()}, load average {os.getloadavg()[0]:.2f})")
+    print(f"{'ms':>15} {'median':>8} {'p99':>8} {'max':>8}")
+    for name, m in results.items():
+        lost = m["sent"] - m["recorded"]
+        print(f"{name} (frames sent {m['sent']}, recorded {m['recorded']}, lost {lost})")
+        print(row("pause late", m["late"]))
+        print(row("answer-to-ack", m["ack"]))
+        if m["latency"]:
+            print(row("prompt latency", m["latency"]))
+    bare, ours = results["bare"], results["sean-together"]
+    late, ack = p99(ours["late"]) / p99(bare["late"]), p99(ours["ack"]) / p99(bare["ack"])
+    lost = ours["sent"] - ours["recorded"]
+    ok = late <= GOAL and ack <= GOAL and lost == 0
+    print(f"ours / bare at p99: pause late {late:.2f}, answer-to-ack {ack:.2f} (goal <= {GOAL},"
+          f" nothing lost): {'met' if ok else 'NOT met'}")
     return 0
 
 
