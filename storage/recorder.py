@@ -1,19 +1,39 @@
 """The session recording: one MCAP file per session with every frame, event, prompt and answer.
 
-The `mcap` writer has no context manager and a forgotten `finish()` leaves a file without its
-summary, so `Recorder` is one. Times are integer nanoseconds on the server's reference clock:
-`log_time` = when the server received the message, `publish_time` = the client's capture time
-mapped to the server clock. Channel list: docs/recording.md.
+A `Recorder` is a context manager (a file left without its summary is what `close()` prevents).
+Times are integer nanoseconds on the server's reference clock: `log_time` = when the server
+received the message, `publish_time` = the client's capture time mapped to the server clock.
+Channel list, flushing and crash safety: docs/recording.md.
+
+The caller's thread (the server's event loop) only appends records to the open chunk, a few
+microseconds each. Chunks are compressed and written by one writer thread per recorder: zstd and
+file writes release the GIL, so the loop runs while a chunk is being compressed. The records are
+MCAP's (the `mcap` package's record types for everything but the per-message ones, which are
+packed here in bulk: its `Writer` spends about 4 us of Python per message on the loop).
 """
 
 from __future__ import annotations
 
 import json
+import struct
+import sys
+import threading
 import time
+import zlib
+from array import array
+from concurrent.futures import Future
 from pathlib import Path
+from queue import SimpleQueue
 from typing import Any
 
-from mcap.writer import CompressionType, Writer
+import zstandard
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import (
+    Channel, ChunkIndex, Footer, Header, Metadata, MetadataIndex, Schema, Statistics,
+    SummaryOffset,
+)
+from mcap.writer import MCAP0_MAGIC
 from pydantic_core import to_json
 
 from protocol.engine import EFFECT_ADAPTER, EVENT_ADAPTER
@@ -69,47 +89,120 @@ _FOXGLOVE_CHILD = {StreamKind.ROBOT_POSE: "robot", StreamKind.PARTICIPANT_POSE: 
 # smooth to the eye and keeps the copies off the ingest budget. Our own channels keep every frame.
 FOXGLOVE_PERIOD_NS = 33_000_000
 
+# Chunks handed to the writer thread and not yet written, in bytes: past this the loop waits
+# (a disk that cannot keep up slows ingest down rather than filling the memory).
+MAX_PENDING_BYTES = 64 * 1024 * 1024
+
+# A message record's opcode, length, channel id, sequence, log time and publish time (MCAP spec).
+_MESSAGE = struct.Struct("<BQHIQQ")
+_MESSAGE_FIXED = 22  # the record length without the data
+# A chunk record up to its compressed records: opcode, length, start, end, uncompressed size,
+# uncompressed CRC, compression ("zstd"), compressed size.
+_CHUNK = struct.Struct("<BQQQQII4sQ")
+_MESSAGE_INDEX = struct.Struct("<BQHI")
+_DATA_END = struct.pack("<BQI", Opcode.DATA_END, 4, 0)
+_LITTLE = sys.byteorder == "little"
+
 
 def stream_topic(name: str) -> str:
     return f"/world/{name}"
 
 
+class RecorderError(Exception):
+    """The recording could not be written (the writer thread's error is the cause)."""
+
+
 class Recorder:
-    """Writes one session's MCAP file. Use as a context manager, or call `close()`."""
+    """Writes one session's MCAP file. Use as a context manager, or call `close()`; what is
+    written after `close()` is not part of the recording and is dropped."""
 
     def __init__(self, path: Path, *, metadata: dict[str, str], chunk_size: int = 256 * 1024,
                  flush_interval_s: float = 0.25):
-        """`flush_interval_s`: the longest a message waits in memory before it is in the file
-        (real seconds): a crash (kill -9) loses at most this much of what reached the server.
-        The writer keeps its open chunk in memory; `flush()` closes it and writes it out."""
+        """`flush_interval_s`: the longest a message waits in memory before `maybe_flush` hands
+        it to the writer thread (real seconds); a crash (kill -9) loses at most about this much
+        of what reached the server. `flush()` writes everything so far and waits for it."""
         self.path = Path(path)
         self._flush_interval = flush_interval_s
+        self._chunk_size = chunk_size
         self._last_flush = time.monotonic()
-        self._dirty = False
-        self._oldest: int | None = None  # monotonic ns of the oldest message not yet on disk
-        self.flush_latencies: list[int] = []  # per flush: oldest message's wait, ns
         self._kinds: dict[str, StreamKind] = {}
         self._foxglove_last: dict[str, int] = {}
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.path, "wb")
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
-        self._writer.start(profile=PROFILE, library=f"sean-together/{FORMAT_VERSION}")
-        self._writer.add_metadata("session", {k: str(v) for k, v in metadata.items()})
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._closed = False
         self.messages = 0
+        self.flush_latencies: list[int] = []  # per chunk: its oldest message's wait for disk, ns
+        self._new_chunk()
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._writer = _WriterThread(open(self.path, "wb"), self.flush_latencies,
+                                     name=f"recorder-{self.path.name}")
+        self._writer.header(_record(Header(profile=PROFILE,
+                                           library=f"sean-together/{FORMAT_VERSION}")))
+        self._writer.metadata("session", _record(Metadata(
+            name="session", metadata={k: str(v) for k, v in metadata.items()})))
         for topic, (schema_name, schema) in PROTOCOL_CHANNELS.items():
             self._channels[topic] = self._channel(topic, schema_name, schema)
+
+    # -- the open chunk (the caller's thread) ---------------------------------------------------
+
+    def _new_chunk(self) -> None:
+        self._parts: list[bytes] = []
+        self._size = 0  # bytes of records in the open chunk
+        self._index: dict[int, list[int]] = {}  # channel id -> [log_time, offset, ...]
+        self._start = self._end = 0
+        self._count = 0
+        self._oldest: int | None = None  # monotonic ns of its first message
+
+    def _add(self, channel_id: int, log_time: int, publish_time: int, sequence: int,
+             data: bytes) -> None:
+        index = self._index.get(channel_id)
+        if index is None:
+            index = self._index[channel_id] = []
+        index += (log_time, self._size)
+        self._parts += (_MESSAGE.pack(Opcode.MESSAGE, _MESSAGE_FIXED + len(data), channel_id,
+                                      sequence, log_time, publish_time), data)
+        self._size += _MESSAGE.size + len(data)
+        if self._count:
+            if log_time < self._start:
+                self._start = log_time
+            elif log_time > self._end:
+                self._end = log_time
+        else:
+            self._start = self._end = log_time
+            self._oldest = time.monotonic_ns()
+        self._count += 1
+        self.messages += 1
+        if self._size > self._chunk_size:
+            self._hand_off()
+
+    def _hand_off(self) -> None:
+        """The open chunk goes to the writer thread; a new one opens."""
+        if self._count:
+            self._writer.chunk(_ChunkJob(self._parts, self._size, self._start, self._end,
+                                         self._index, self._oldest))
+            self._new_chunk()
+        self._last_flush = time.monotonic()
 
     def _channel(self, topic: str, schema_name: str, schema: dict) -> int:
         schema_id = self._schemas.get(schema_name)
         if schema_id is None:
-            schema_id = self._writer.register_schema(
-                name=schema_name, encoding="jsonschema", data=_schema_bytes(schema))
-            self._schemas[schema_name] = schema_id
-        return self._writer.register_channel(topic=topic, message_encoding="json",
-                                             schema_id=schema_id)
+            schema_id = self._schemas[schema_name] = len(self._schemas) + 1
+            self._definition(_record(Schema(id=schema_id, name=schema_name,
+                                            encoding="jsonschema", data=_schema_bytes(schema))),
+                             schema=True)
+        channel_id = len(self._channels) + 1
+        self._definition(_record(Channel(id=channel_id, topic=topic, message_encoding="json",
+                                         schema_id=schema_id, metadata={})), schema=False)
+        return channel_id
+
+    def _definition(self, record: bytes, *, schema: bool) -> None:
+        """A schema or channel: in the open chunk (so it precedes its messages in the file) and
+        in the summary."""
+        self._parts.append(record)
+        self._size += len(record)
+        self._writer.definition(record, schema=schema)
+
+    # -- the interface ---------------------------------------------------------------------------
 
     def add_stream(self, name: str, kind: StreamKind) -> None:
         topic = stream_topic(name)
@@ -121,39 +214,32 @@ class Recorder:
 
     def write_frame(self, name: str, *, seq: int, log_time: int, publish_time: int,
                     data: dict[str, Any]) -> None:
-        add = self._writer.add_message
-        add(self._channels[stream_topic(name)], log_time=log_time, data=_DUMPS(data),
-            publish_time=publish_time, sequence=seq)
-        self.messages += 1
+        if self._closed:
+            return
+        channels = self._channels
+        self._add(channels[stream_topic(name)], log_time, publish_time, seq, _DUMPS(data))
         kind = self._kinds[name]
         if kind in _FOXGLOVE_CHILD or kind is StreamKind.PEDESTRIANS:
-            if publish_time - self._foxglove_last.get(name, -FOXGLOVE_PERIOD_NS) >= FOXGLOVE_PERIOD_NS:
+            last = self._foxglove_last.get(name, -FOXGLOVE_PERIOD_NS)
+            if publish_time - last >= FOXGLOVE_PERIOD_NS:
                 self._foxglove_last[name] = publish_time
                 if kind is StreamKind.PEDESTRIANS:
-                    message, topic = foxglove.poses_in_frame(data["agents"], publish_time), "/foxglove/pedestrians"
+                    topic = "/foxglove/pedestrians"
+                    message = foxglove.poses_in_frame(data["agents"], publish_time)
                 else:
-                    message = foxglove.frame_transform(_FOXGLOVE_CHILD[kind], data, publish_time)
                     topic = "/foxglove/tf"
-                add(self._channels[topic], log_time=log_time, data=_DUMPS(message),
-                    publish_time=publish_time, sequence=seq)
+                    message = foxglove.frame_transform(_FOXGLOVE_CHILD[kind], data, publish_time)
+                self._add(channels[topic], log_time, publish_time, seq, _DUMPS(message))
         elif kind is StreamKind.OCCUPANCY:
-            add(self._channels["/foxglove/occupancy"], log_time=log_time,
-                data=_DUMPS(foxglove.grid(data, publish_time)), publish_time=publish_time,
-                sequence=seq)
-        self._mark()
-
-    def _mark(self) -> None:
-        if not self._dirty:
-            self._dirty = True
-            self._oldest = time.monotonic_ns()
+            self._add(channels["/foxglove/occupancy"], log_time, publish_time, seq,
+                      _DUMPS(foxglove.grid(data, publish_time)))
 
     def write(self, topic: str, *, log_time: int, message: dict[str, Any],
               publish_time: int | None = None) -> None:
-        self._writer.add_message(self._channels[topic], log_time=log_time,
-                                 data=_DUMPS(message),
-                                 publish_time=log_time if publish_time is None else publish_time)
-        self.messages += 1
-        self._mark()
+        if self._closed:
+            return
+        self._add(self._channels[topic], log_time,
+                  log_time if publish_time is None else publish_time, 0, _DUMPS(message))
 
     def write_log(self, text: str, *, log_time: int, stamp: int | None = None,
                   warning: bool = False) -> None:
@@ -166,36 +252,240 @@ class Recorder:
     def write_clock(self, client: str, *, log_time: int, message: dict[str, Any]) -> None:
         """Each clock estimate of a client, on /clock/<client>, so mapping can be redone offline."""
         topic = f"/clock/{client}"
+        if self._closed:
+            return
         if topic not in self._channels:
-            self._channels[topic] = self._channel(topic, "sean_together.ClockEstimate", CLOCK_SCHEMA)
+            self._channels[topic] = self._channel(topic, "sean_together.ClockEstimate",
+                                                  CLOCK_SCHEMA)
         self.write(topic, log_time=log_time, message={**message, "received_at": log_time})
 
     def maybe_flush(self) -> bool:
-        """Flush when the oldest unflushed message has waited `flush_interval_s`."""
-        if self._dirty and time.monotonic() - self._last_flush >= self._flush_interval:
-            self.flush()
+        """Hand the open chunk to the writer thread when its oldest message has waited
+        `flush_interval_s`; does not wait for the write."""
+        if self._count and time.monotonic() - self._last_flush >= self._flush_interval:
+            self._hand_off()
             return True
         return False
 
-    def flush(self) -> None:
+    def flush_nowait(self) -> Future[None]:
+        """Hand everything recorded so far to the writer thread; the future is done once it is
+        in the file (or fails with a RecorderError). For an asyncio caller that wants to await
+        the disk: `await asyncio.wrap_future(recorder.flush_nowait())`."""
         if self._closed:
-            return
-        self._writer.flush()
-        self._last_flush = time.monotonic()
-        if self._dirty and self._oldest is not None:
-            self.flush_latencies.append(time.monotonic_ns() - self._oldest)
-            del self.flush_latencies[:-4096]
-        self._dirty = False
+            done: Future[None] = Future()
+            done.set_result(None)
+            return done
+        self._hand_off()
+        return self._writer.barrier()
+
+    def flush(self) -> None:
+        """Everything recorded so far is in the file when this returns (the caller waits for the
+        writer thread: the compression of the open chunk, typically well under a millisecond)."""
+        self.flush_nowait().result()
 
     def close(self) -> None:
+        """Writes the last chunk and the summary, and closes the file; waits for both."""
         if self._closed:
             return
         self._closed = True
+        self._hand_off()
         self._writer.finish()
-        self._file.close()
 
     def __enter__(self) -> "Recorder":
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _record(record) -> bytes:
+    builder = RecordBuilder()
+    record.write(builder)
+    return builder.end()
+
+
+class _ChunkJob:
+    __slots__ = ("parts", "size", "start", "end", "index", "oldest")
+
+    def __init__(self, parts: list[bytes], size: int, start: int, end: int,
+                 index: dict[int, list[int]], oldest: int | None):
+        self.parts, self.size, self.start, self.end = parts, size, start, end
+        self.index, self.oldest = index, oldest
+
+
+class _WriterThread:
+    """Owns the file: writes records in the order they were handed over, one job at a time, and
+    the summary at the end. The Python work per chunk is a few small packs; compression, the CRC
+    and the writes run without the GIL."""
+
+    def __init__(self, file, latencies: list[int], *, name: str):
+        self._file = file
+        self._latencies = latencies
+        self._jobs: SimpleQueue = SimpleQueue()
+        self._pending = 0  # bytes handed over and not yet written
+        self._room = threading.Condition()
+        self._error: BaseException | None = None
+        self._offset = 0
+        self._compressor = zstandard.ZstdCompressor()
+        # The summary, built up as the file is written.
+        self._schemas: list[bytes] = []
+        self._channels: list[bytes] = []
+        self._chunk_indexes: list[bytes] = []
+        self._metadata_indexes: list[bytes] = []
+        self._stats = Statistics(
+            attachment_count=0, channel_count=0, channel_message_counts={}, chunk_count=0,
+            message_count=0, message_end_time=0, message_start_time=0, metadata_count=0,
+            schema_count=0)
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+        self._put(("raw", MCAP0_MAGIC), 0)
+
+    # -- the caller's side -----------------------------------------------------------------------
+
+    def _put(self, job, size: int) -> None:
+        if size:
+            with self._room:
+                while self._pending > MAX_PENDING_BYTES and self._thread.is_alive():
+                    self._room.wait(0.1)
+                self._pending += size
+        self._jobs.put(job)
+
+    def header(self, record: bytes) -> None:
+        self._put(("raw", record), 0)
+
+    def metadata(self, name: str, record: bytes) -> None:
+        self._put(("metadata", name, record), 0)
+
+    def definition(self, record: bytes, *, schema: bool) -> None:
+        (self._schemas if schema else self._channels).append(record)  # only read at finish
+
+    def chunk(self, job: _ChunkJob) -> None:
+        self._put(("chunk", job), job.size)
+
+    def barrier(self) -> Future[None]:
+        future: Future[None] = Future()
+        self._put(("barrier", future), 0)
+        return future
+
+    def finish(self) -> None:
+        future: Future[None] = Future()
+        self._put(("finish", future), 0)
+        try:
+            future.result()
+        finally:
+            self._thread.join()
+
+    # -- the writer thread ------------------------------------------------------------------------
+
+    def _run(self) -> None:
+        while True:
+            job = self._jobs.get()
+            kind = job[0]
+            try:
+                if self._error is None and kind != "barrier":
+                    getattr(self, f"_do_{kind}")(*job[1:])
+                if kind in ("barrier", "finish") or self._jobs.empty():
+                    if self._error is None:
+                        self._file.flush()
+            except BaseException as exc:  # noqa: BLE001 - reported to whoever waits next
+                self._error = exc
+            if kind == "chunk":
+                with self._room:
+                    self._pending -= job[1].size
+                    self._room.notify_all()
+            elif kind in ("barrier", "finish"):
+                future = job[1]
+                if self._error is None:
+                    future.set_result(None)
+                else:
+                    error = RecorderError(f"writing {self._file.name} failed: {self._error!r}")
+                    error.__cause__ = self._error
+                    future.set_exception(error)
+                if kind == "finish":
+                    try:
+                        self._file.close()
+                    except OSError:
+                        pass
+                    return
+
+    def _write(self, *data: bytes) -> None:
+        for part in data:
+            self._file.write(part)
+            self._offset += len(part)
+
+    def _do_raw(self, data: bytes) -> None:
+        self._write(data)
+
+    def _do_metadata(self, name: str, record: bytes) -> None:
+        self._metadata_indexes.append(_record(MetadataIndex(
+            offset=self._offset, length=len(record), name=name)))
+        self._stats.metadata_count += 1
+        self._write(record)
+
+    def _do_chunk(self, job: _ChunkJob) -> None:
+        raw = b"".join(job.parts)
+        compressed = self._compressor.compress(raw)
+        start = self._offset
+        self._write(_CHUNK.pack(Opcode.CHUNK, 44 + len(compressed), job.start, job.end,
+                                len(raw), zlib.crc32(raw), 4, b"zstd", len(compressed)),
+                    compressed)
+        chunk_length = self._offset - start
+        index_offsets: dict[int, int] = {}
+        index_start = self._offset
+        counts = self._stats.channel_message_counts
+        for channel_id, entries in job.index.items():
+            packed = array("Q", entries)
+            if not _LITTLE:
+                packed.byteswap()
+            index_offsets[channel_id] = self._offset
+            self._write(_MESSAGE_INDEX.pack(Opcode.MESSAGE_INDEX, 6 + 8 * len(entries),
+                                            channel_id, 8 * len(entries)), packed.tobytes())
+            counts[channel_id] = counts.get(channel_id, 0) + len(entries) // 2
+        self._chunk_indexes.append(_record(ChunkIndex(
+            message_start_time=job.start, message_end_time=job.end, chunk_start_offset=start,
+            chunk_length=chunk_length, message_index_offsets=index_offsets,
+            message_index_length=self._offset - index_start, compression="zstd",
+            compressed_size=len(compressed), uncompressed_size=len(raw))))
+        stats = self._stats
+        messages = sum(len(entries) for entries in job.index.values()) // 2
+        stats.message_start_time = (job.start if not stats.message_count
+                                    else min(stats.message_start_time, job.start))
+        stats.message_end_time = max(stats.message_end_time, job.end)
+        stats.message_count += messages
+        stats.chunk_count += 1
+        if job.oldest is not None:
+            self._file.flush()  # on disk now: the wait below is the real one
+            self._latencies.append(time.monotonic_ns() - job.oldest)
+            del self._latencies[:-4096]
+
+    def _do_finish(self, _future: Future) -> None:
+        """Data end, then the summary (schemas, channels, statistics, chunk and metadata
+        indexes), its offsets and the footer, as the `mcap` package's writer lays them out."""
+        self._write(_DATA_END)
+        summary_start = self._offset
+        stats = self._stats
+        stats.schema_count, stats.channel_count = len(self._schemas), len(self._channels)
+        # Every channel, those without messages too (0), in channel id order.
+        counts = stats.channel_message_counts
+        stats.channel_message_counts = {i: counts.get(i, 0)
+                                        for i in range(1, len(self._channels) + 1)}
+        groups = [(Opcode.SCHEMA, self._schemas), (Opcode.CHANNEL, self._channels),
+                  (Opcode.STATISTICS, [_record(stats)]),
+                  (Opcode.CHUNK_INDEX, self._chunk_indexes),
+                  (Opcode.METADATA_INDEX, self._metadata_indexes)]
+        summary, offsets = bytearray(), bytearray()
+        for opcode, records in groups:
+            if records:
+                group = b"".join(records)
+                offsets += _record(SummaryOffset(group_opcode=opcode,
+                                                 group_start=summary_start + len(summary),
+                                                 group_length=len(group)))
+                summary += group
+        summary_offset_start = summary_start + len(summary)
+        summary += offsets
+        footer_head = struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start,
+                                  summary_offset_start)
+        crc = zlib.crc32(footer_head, zlib.crc32(summary))
+        self._write(bytes(summary), _record(Footer(summary_start=summary_start,
+                                                   summary_offset_start=summary_offset_start,
+                                                   summary_crc=crc)), MCAP0_MAGIC)

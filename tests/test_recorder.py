@@ -1,0 +1,169 @@
+"""The recorder: valid MCAP for both readers, and `flush()` means in the file when it returns.
+
+The recorder writes from a thread of its own, so these tests read the file the way a crash
+would leave it: a copy of its bytes taken while the recorder is still open.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import shutil
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from mcap.exceptions import EndOfFile
+from mcap.reader import make_reader
+from mcap.records import Channel, Message
+from mcap.stream_reader import StreamReader
+
+from protocol.messages import StreamKind
+from storage.recorder import Recorder, RecorderError
+from tests.conftest import timeout
+from tests.mcap_node import assert_node_reads_it_all
+
+T0 = 1_760_000_000_000_000_000
+MS = 1_000_000
+FACE = {"values": [round(0.01 * i, 3) for i in range(73)]}
+
+
+def pose(i: int) -> dict:
+    return {"x": 0.1 * i, "y": 2.0, "yaw": 0.01 * i}
+
+
+def messages_in_copy(path: Path, tmp: Path) -> list[tuple[str, Message]]:
+    """(topic, message) as a crash right now would leave them: the file's bytes so far, read in
+    order until they end (no footer, perhaps a record cut short)."""
+    copy = tmp / f"copy-{time.monotonic_ns()}.mcap"
+    shutil.copyfile(path, copy)
+    topics: dict[int, str] = {}
+    found = []
+    with open(copy, "rb") as handle:
+        try:
+            for record in StreamReader(handle, validate_crcs=True).records:
+                if isinstance(record, Channel):
+                    topics[record.id] = record.topic
+                elif isinstance(record, Message):
+                    found.append((topics[record.channel_id], record))
+        except (EndOfFile, EOFError):
+            pass
+    return found
+
+
+def recorder_threads() -> list[threading.Thread]:
+    return [t for t in threading.enumerate() if t.name.startswith("recorder-")]
+
+
+def test_a_recording_reads_back_whole_in_python_and_in_mcap_core(tmp_path):
+    path = tmp_path / "se_x.mcap"
+    written: dict[str, list[tuple[int, int, dict]]] = {}  # topic -> (seq, publish_time, data)
+    # Small chunks and flushes of every kind in between, as a live session makes them.
+    with Recorder(path, metadata={"session_id": "se_x", "seed": 7}, chunk_size=4096) as rec:
+        for name, kind in (("robot_pose", StreamKind.ROBOT_POSE), ("face", StreamKind.FACE),
+                           ("pedestrians", StreamKind.PEDESTRIANS)):
+            rec.add_stream(name, kind)
+        for i in range(600):
+            t = T0 + i * 17 * MS
+            frames = {"robot_pose": pose(i), "face": FACE,
+                      "pedestrians": {"agents": [{"id": "p1", **pose(i)}]}}
+            for name, data in frames.items():
+                rec.write_frame(name, seq=i, log_time=t + 3 * MS, publish_time=t, data=data)
+                written.setdefault(f"/world/{name}", []).append((i, t, data))
+            if i % 97 == 0:
+                rec.write("/protocol/events", log_time=t, message={"kind": "tick", "at": t})
+                rec.write_log(f"event {i}", log_time=t)
+                rec.flush()
+            elif i % 31 == 0:
+                rec.maybe_flush()
+        rec.add_stream("occupancy", StreamKind.OCCUPANCY)
+        rec.write_frame("occupancy", seq=0, log_time=T0, publish_time=T0, data={
+            "resolution": 0.5, "width": 2, "height": 1, "origin": {"x": 0, "y": 0},
+            "data": [0, -1]})
+        rec.write_clock("world", log_time=T0, message={"offset": 5, "rtt": 10})
+
+    with open(path, "rb") as handle:
+        reader = make_reader(handle)
+        summary = reader.get_summary()
+        assert [m.name for m in reader.iter_metadata()] == ["session"]
+        by_topic: dict[str, list[tuple[int, int, dict]]] = {}
+        for _, channel, message in reader.iter_messages(log_time_order=False):
+            by_topic.setdefault(channel.topic, []).append(
+                (message.sequence, message.publish_time, json.loads(message.data)))
+    for topic, expected in written.items():
+        assert by_topic[topic] == expected, topic
+    assert len(summary.chunk_indexes) > 10
+    assert summary.statistics.message_count == sum(map(len, by_topic.values()))
+    assert len(by_topic["/foxglove/occupancy"]) == 1 and len(by_topic["/clock/world"]) == 1
+    # Foxglove copies of the poses at most every 33 ms of capture time: every other one here.
+    assert len(by_topic["/foxglove/tf"]) == 300
+    assert_node_reads_it_all(path)
+
+
+def test_flush_puts_everything_so_far_in_the_file_before_it_returns(tmp_path):
+    path = tmp_path / "se_f.mcap"
+    with Recorder(path, metadata={}, flush_interval_s=3600) as rec:
+        rec.add_stream("robot_pose", StreamKind.ROBOT_POSE)
+        for round_ in range(5):
+            for i in range(50):
+                t = T0 + (round_ * 50 + i) * MS
+                rec.write_frame("robot_pose", seq=round_ * 50 + i, log_time=t, publish_time=t,
+                                data=pose(i))
+            rec.write("/protocol/answers", log_time=t, message={"prompt_id": f"p{round_}"})
+            rec.flush()
+            on_disk = messages_in_copy(path, tmp_path)
+            answers = [json.loads(m.data)["prompt_id"] for topic, m in on_disk
+                       if topic == "/protocol/answers"]
+            assert answers == [f"p{r}" for r in range(round_ + 1)]
+            assert sum(topic == "/world/robot_pose" for topic, _ in on_disk) == 50 * (round_ + 1)
+
+
+async def test_flush_nowait_is_awaitable_and_done_once_in_the_file(tmp_path):
+    path = tmp_path / "se_a.mcap"
+    with Recorder(path, metadata={}) as rec:
+        rec.write("/protocol/events", log_time=T0, message={"kind": "start"})
+        await asyncio.wait_for(asyncio.wrap_future(rec.flush_nowait()), timeout(5))
+        assert [(topic, json.loads(m.data)) for topic, m in messages_in_copy(path, tmp_path)] == [
+            ("/protocol/events", {"kind": "start"})]
+
+
+def test_maybe_flush_hands_the_chunk_over_and_the_thread_writes_it(tmp_path):
+    path = tmp_path / "se_m.mcap"
+    with Recorder(path, metadata={}, flush_interval_s=0.0) as rec:
+        rec.add_stream("face", StreamKind.FACE)
+        assert not rec.maybe_flush()  # nothing to write
+        rec.write_frame("face", seq=0, log_time=T0, publish_time=T0, data=FACE)
+        assert rec.maybe_flush()
+        deadline = time.monotonic() + timeout(5)
+        while not messages_in_copy(path, tmp_path):
+            assert time.monotonic() < deadline, "the handed-over chunk never reached the file"
+            time.sleep(0.01)
+        assert len(rec.flush_latencies) == 1 and rec.flush_latencies[0] > 0
+
+
+def test_a_disk_error_is_raised_by_the_next_flush_and_by_close(tmp_path):
+    rec = Recorder(Path("/dev/full"), metadata={})  # every write fails: no space left
+    rec.write("/protocol/events", log_time=T0, message={"kind": "start"})
+    with pytest.raises(RecorderError, match="failed") as failed:
+        rec.flush()
+    assert isinstance(failed.value.__cause__, OSError)
+    rec.write("/protocol/events", log_time=T0, message={"kind": "more"})  # does not hang
+    with pytest.raises(RecorderError):
+        rec.close()
+    assert not any(t.name == "recorder-full" for t in recorder_threads())
+
+
+def test_close_waits_for_the_file_and_what_comes_after_is_dropped(tmp_path):
+    path = tmp_path / "se_c.mcap"
+    rec = Recorder(path, metadata={})
+    rec.add_stream("gaze", StreamKind.GAZE)
+    rec.write_frame("gaze", seq=0, log_time=T0, publish_time=T0, data={"yaw": 0.1})
+    rec.close()
+    assert not any(t.name == f"recorder-{path.name}" for t in recorder_threads())
+    rec.write_frame("gaze", seq=1, log_time=T0, publish_time=T0, data={"yaw": 0.2})
+    rec.write_clock("phone", log_time=T0, message={"offset": 1})
+    rec.flush()
+    rec.close()
+    with open(path, "rb") as handle:
+        assert [m.sequence for _, _, m in make_reader(handle).iter_messages()] == [0]
