@@ -163,6 +163,7 @@ class Ours:
     def __enter__(self) -> "Ours":
         self.server.start()
         self.study_id = self.server.api("POST", "/api/studies", text_body=fast_study())["id"]
+        self.pid = self.server.proc.pid
         return self
 
     def __exit__(self, *exc) -> None:
@@ -203,6 +204,7 @@ class Bare:
         self.proc = subprocess.Popen([sys.executable, __file__, "--bare-server", str(self.port),
                                       str(self.dir)], stdout=subprocess.PIPE, text=True)
         assert self.proc.stdout.readline().strip() == "ready"
+        self.pid = self.proc.pid
         self.count = 0
         return self
 
@@ -236,6 +238,7 @@ async def measure(target, sessions: int, prompts: int, load: float) -> dict:
     stream until their last prompt is answered; then the frames are counted and the sessions
     ended (creating or ending a session takes the loop for a few ms: not what this measures)."""
     opened = [await target.open() for _ in range(sessions)]
+    cpu = cpu_seconds(target.pid)
     runs = []
     for _, world, phone in opened:
         clock = await server_clock(world)
@@ -244,6 +247,7 @@ async def measure(target, sessions: int, prompts: int, load: float) -> dict:
     for sid, _, _ in opened:
         await target.start(sid)
     await asyncio.gather(*tasks)
+    cpu = cpu_seconds(target.pid) - cpu
     recorded = 0
     for sid, _, _ in opened:
         recorded += await target.end(sid)
@@ -256,7 +260,7 @@ async def measure(target, sessions: int, prompts: int, load: float) -> dict:
         "late": [(rec - due) / 1e6 for r in runs for due, rec in r.pauses],
         "ack": [a for r in runs for a in r.acks],
         "latency": [(rec - o) / 1e6 for r, k in zip(runs, n) for o, rec in r.opened[:k]],
-        "sent": sum(r.sent for r in runs), "recorded": recorded,
+        "sent": sum(r.sent for r in runs), "recorded": recorded, "cpu": cpu,
     }
 
 
@@ -359,6 +363,12 @@ async def bare_server(port: int, directory: Path) -> None:
 # ------------------------------------------------------------------------------------ the report
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process so far (Linux)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def p99(values: list[float]) -> float:
     ordered = sorted(values)
     return ordered[min(len(ordered) - 1, int(round(0.99 * (len(ordered) - 1))))]
@@ -371,6 +381,17 @@ def row(name: str, values: list[float]) -> str:
             f" {max(values):>8.2f}")
 
 
+def report(m: dict) -> None:
+    lost = m["sent"] - m["recorded"]
+    per_frame = m["cpu"] / max(m["recorded"], 1) * 1e6
+    print(f"  {m['name']}: frames sent {m['sent']}, recorded {m['recorded']}, lost {lost}; "
+          f"server CPU {m['cpu']:.1f} s ({per_frame:.0f} us per frame)")
+    print(row("pause late", m["late"]))
+    print(row("answer-to-ack", m["ack"]))
+    if m["latency"]:
+        print(row("prompt latency", m["latency"]))
+
+
 def main() -> int:
     if len(sys.argv) > 1 and sys.argv[1] == "--bare-server":
         asyncio.run(bare_server(int(sys.argv[2]), Path(sys.argv[3])))
@@ -379,30 +400,36 @@ def main() -> int:
     parser.add_argument("--sessions", type=int, default=10)
     parser.add_argument("--prompts", type=int, default=30, help="prompts per session")
     parser.add_argument("--load", type=float, default=1.0, help="frame rate, x the VR rate")
+    parser.add_argument("--rounds", type=int, default=3,
+                        help="bare and ours this many times, in alternating order")
     args = parser.parse_args()
-    results = {}
-    with tempfile.TemporaryDirectory() as tmp:
-        for target in (Bare(Path(tmp)), Ours(Path(tmp))):
-            with target:
-                results[target.name] = asyncio.run(
-                    measure(target, args.sessions, args.prompts, args.load))
-    rate = 6 * 60 * args.load
-    print(f"{args.sessions} sessions, {args.prompts} prompts each, {rate:.0f} frames/s per "
-          f"session (cores: {os.cpu_count()}, load average {os.getloadavg()[0]:.2f})")
+    print(f"{args.sessions} sessions, {args.prompts} prompts each, {360 * args.load:.0f} "
+          f"frames/s per session (cores: {os.cpu_count()})")
     print(f"{'ms':>15} {'median':>8} {'p99':>8} {'max':>8}")
-    for name, m in results.items():
-        lost = m["sent"] - m["recorded"]
-        print(f"{name} (frames sent {m['sent']}, recorded {m['recorded']}, lost {lost})")
-        print(row("pause late", m["late"]))
-        print(row("answer-to-ack", m["ack"]))
-        if m["latency"]:
-            print(row("prompt latency", m["latency"]))
-    bare, ours = results["bare"], results["sean-together"]
-    late, ack = p99(ours["late"]) / p99(bare["late"]), p99(ours["ack"]) / p99(bare["ack"])
-    lost = ours["sent"] - ours["recorded"]
+    ratios: list[tuple[float, float]] = []
+    lost = 0
+    for n in range(args.rounds):
+        results = {}
+        targets = (Bare, Ours) if n % 2 == 0 else (Ours, Bare)
+        with tempfile.TemporaryDirectory() as tmp:
+            for make in targets:
+                with make(Path(tmp)) as target:
+                    results[target.name] = asyncio.run(
+                        measure(target, args.sessions, args.prompts, args.load))
+                    results[target.name]["name"] = target.name
+        bare, ours = results["bare"], results["sean-together"]
+        ratios.append((p99(ours["late"]) / p99(bare["late"]), p99(ours["ack"]) / p99(bare["ack"])))
+        lost += ours["sent"] - ours["recorded"]
+        print(f"round {n + 1} (load average {os.getloadavg()[0]:.1f}): ours / bare at p99: "
+              f"pause late {ratios[-1][0]:.2f}, answer-to-ack {ratios[-1][1]:.2f}")
+        report(bare)
+        report(ours)
+    late = statistics.median(r[0] for r in ratios)
+    ack = statistics.median(r[1] for r in ratios)
     ok = late <= GOAL and ack <= GOAL and lost == 0
-    print(f"ours / bare at p99: pause late {late:.2f}, answer-to-ack {ack:.2f} (goal <= {GOAL},"
-          f" nothing lost): {'met' if ok else 'NOT met'}")
+    print(f"median over {args.rounds} rounds, ours / bare at p99: pause late {late:.2f}, "
+          f"answer-to-ack {ack:.2f}; frames lost {lost} (goal <= {GOAL}, nothing lost): "
+          f"{'met' if ok else 'NOT met'}")
     return 0
 
 

@@ -21,9 +21,9 @@ import threading
 import time
 import zlib
 from array import array
+from collections import deque
 from concurrent.futures import Future
 from pathlib import Path
-from queue import SimpleQueue
 from typing import Any
 
 import zstandard
@@ -134,7 +134,7 @@ class Recorder:
         self.flush_latencies: list[int] = []  # per chunk: its oldest message's wait for disk, ns
         self._new_chunk()
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._writer = _WriterThread(open(self.path, "wb"), self.flush_latencies,
+        self._writer = _Writer(open(self.path, "wb"), self.flush_latencies,
                                      name=f"recorder-{self.path.name}")
         self._writer.header(_record(Header(profile=PROFILE,
                                            library=f"sean-together/{FORMAT_VERSION}")))
@@ -175,11 +175,11 @@ class Recorder:
         if self._size > self._chunk_size:
             self._hand_off()
 
-    def _hand_off(self) -> None:
-        """The open chunk goes to the writer thread; a new one opens."""
+    def _hand_off(self, *, wake: bool = True) -> None:
+        """The open chunk goes to the writer (and wakes its thread); a new one opens."""
         if self._count:
             self._writer.chunk(_ChunkJob(self._parts, self._size, self._start, self._end,
-                                         self._index, self._oldest))
+                                         self._index, self._oldest), wake=wake)
             self._new_chunk()
         self._last_flush = time.monotonic()
 
@@ -279,9 +279,14 @@ class Recorder:
         return self._writer.barrier()
 
     def flush(self) -> None:
-        """Everything recorded so far is in the file when this returns (the caller waits for the
-        writer thread: the compression of the open chunk, typically well under a millisecond)."""
-        self.flush_nowait().result()
+        """Everything recorded so far is in the file when this returns. The caller writes what
+        the thread has not yet taken itself: compressing the open chunk (at most
+        `flush_interval_s` of frames when `maybe_flush` is called regularly) is typically well
+        under a millisecond, less than waking the thread would cost on a busy machine."""
+        if self._closed:
+            return
+        self._hand_off(wake=False)  # the thread would only race us for the file lock
+        self._writer.drain()
 
     def close(self) -> None:
         """Writes the last chunk and the summary, and closes the file; waits for both."""
@@ -313,18 +318,24 @@ class _ChunkJob:
         self.index, self.oldest = index, oldest
 
 
-class _WriterThread:
-    """Owns the file: writes records in the order they were handed over, one job at a time, and
-    the summary at the end. The Python work per chunk is a few small packs; compression, the CRC
-    and the writes run without the GIL."""
+class _Writer:
+    """Owns the file: writes the jobs handed over in order, one at a time, and the summary at
+    the end. A thread of its own does them as they come; a caller that must wait for the disk
+    anyway (`drain`) does what is left itself, which saves waking the thread and waiting for
+    the OS to run it. Whoever writes holds `_file_lock`; jobs are only taken under it, so the
+    order holds. The Python work per chunk is a few small packs; zstd, the CRC and the writes
+    run without the GIL."""
 
     def __init__(self, file, latencies: list[int], *, name: str):
         self._file = file
         self._latencies = latencies
-        self._jobs: SimpleQueue = SimpleQueue()
-        self._pending = 0  # bytes handed over and not yet written
+        self._jobs: deque = deque()
+        self._wake = threading.Event()
+        self._file_lock = threading.Lock()
+        self._pending = 0  # bytes of chunks handed over and not yet written
         self._room = threading.Condition()
         self._error: BaseException | None = None
+        self._finished = False
         self._offset = 0
         self._compressor = zstandard.ZstdCompressor()
         # The summary, built up as the file is written.
@@ -336,77 +347,103 @@ class _WriterThread:
             attachment_count=0, channel_count=0, channel_message_counts={}, chunk_count=0,
             message_count=0, message_end_time=0, message_start_time=0, metadata_count=0,
             schema_count=0)
+        self._put(("raw", MCAP0_MAGIC))
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
-        self._put(("raw", MCAP0_MAGIC), 0)
 
     # -- the caller's side -----------------------------------------------------------------------
 
-    def _put(self, job, size: int) -> None:
+    def _put(self, job, size: int = 0, *, wake: bool = True) -> None:
         if size:
             with self._room:
                 while self._pending > MAX_PENDING_BYTES and self._thread.is_alive():
                     self._room.wait(0.1)
                 self._pending += size
-        self._jobs.put(job)
+        self._jobs.append(job)
+        if wake:
+            self._wake.set()
 
     def header(self, record: bytes) -> None:
-        self._put(("raw", record), 0)
+        self._put(("raw", record))
 
     def metadata(self, name: str, record: bytes) -> None:
-        self._put(("metadata", name, record), 0)
+        self._put(("metadata", name, record))
 
     def definition(self, record: bytes, *, schema: bool) -> None:
         (self._schemas if schema else self._channels).append(record)  # only read at finish
 
-    def chunk(self, job: _ChunkJob) -> None:
-        self._put(("chunk", job), job.size)
+    def chunk(self, job: _ChunkJob, *, wake: bool = True) -> None:
+        self._put(("chunk", job), job.size, wake=wake)
 
     def barrier(self) -> Future[None]:
         future: Future[None] = Future()
-        self._put(("barrier", future), 0)
+        self._put(("barrier", future))
         return future
 
+    def drain(self) -> None:
+        """Everything handed over is in the file when this returns (or RecorderError)."""
+        with self._file_lock:
+            self._work()
+        self._raise()
+
     def finish(self) -> None:
-        future: Future[None] = Future()
-        self._put(("finish", future), 0)
+        self._put(("finish",), wake=False)
         try:
-            future.result()
+            self.drain()
         finally:
+            self._wake.set()
             self._thread.join()
 
-    # -- the writer thread ------------------------------------------------------------------------
+    def _raise(self) -> None:
+        if self._error is not None:
+            error = RecorderError(f"writing {self._file.name} failed: {self._error!r}")
+            error.__cause__ = self._error
+            raise error
+
+    # -- whoever holds the file lock -------------------------------------------------------------
 
     def _run(self) -> None:
-        while True:
-            job = self._jobs.get()
+        while not self._finished:
+            self._wake.wait()
+            self._wake.clear()
+            with self._file_lock:
+                self._work()
+
+    def _work(self) -> None:
+        """Every job handed over so far, then the file's buffer to the OS."""
+        jobs, done = self._jobs, []
+        while jobs:
+            job = jobs.popleft()
             kind = job[0]
-            try:
-                if self._error is None and kind != "barrier":
+            if self._error is None and kind != "barrier":
+                try:
                     getattr(self, f"_do_{kind}")(*job[1:])
-                if kind in ("barrier", "finish") or self._jobs.empty():
-                    if self._error is None:
-                        self._file.flush()
-            except BaseException as exc:  # noqa: BLE001 - reported to whoever waits next
-                self._error = exc
+                except BaseException as exc:  # noqa: BLE001 - raised to whoever waits next
+                    self._error = exc
             if kind == "chunk":
                 with self._room:
                     self._pending -= job[1].size
                     self._room.notify_all()
-            elif kind in ("barrier", "finish"):
-                future = job[1]
+            elif kind == "barrier":
+                done.append(job[1])
+            elif kind == "finish":
+                self._finished = True
+        if not self._file.closed:
+            try:
                 if self._error is None:
-                    future.set_result(None)
-                else:
-                    error = RecorderError(f"writing {self._file.name} failed: {self._error!r}")
-                    error.__cause__ = self._error
+                    self._file.flush()
+                if self._finished:
+                    self._file.close()
+            except OSError as exc:
+                self._error = self._error or exc
+        for future in done:
+            if self._error is None:
+                future.set_result(None)
+            else:
+                try:
+                    self._raise()
+                except RecorderError as error:
                     future.set_exception(error)
-                if kind == "finish":
-                    try:
-                        self._file.close()
-                    except OSError:
-                        pass
-                    return
 
     def _write(self, *data: bytes) -> None:
         for part in data:
@@ -458,7 +495,7 @@ class _WriterThread:
             self._latencies.append(time.monotonic_ns() - job.oldest)
             del self._latencies[:-4096]
 
-    def _do_finish(self, _future: Future) -> None:
+    def _do_finish(self) -> None:
         """Data end, then the summary (schemas, channels, statistics, chunk and metadata
         indexes), its offsets and the footer, as the `mcap` package's writer lays them out."""
         self._write(_DATA_END)
