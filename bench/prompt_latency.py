@@ -19,6 +19,7 @@ Goals: p99 pause lateness and p99 answer-to-ack each within 1.25x of the bare se
 lost. `--load K` streams K times the VR rate.
 
 Run: .venv/bin/python bench/prompt_latency.py [--sessions 10] [--prompts 30] [--load 1]
+         [--rounds 3] [--also ../main]   (--also: the server of another checkout, before/after)
 """
 
 from __future__ import annotations
@@ -156,12 +157,24 @@ async def hello(ws, role: str, token: str) -> None:
 class Ours:
     name = "sean-together"
 
-    def __init__(self, tmp: Path):
-        self.server = ServerProcess(tmp / "ours", time_scale=1.0, token=TOKEN)
+    def __init__(self, tmp: Path, checkout: Path | None = None):
+        """`checkout`: run the server from that source tree instead (to compare branches)."""
+        self.checkout = checkout
+        if checkout is not None:
+            self.name = f"sean-together at {checkout}"
+        env = {"PYTHONPATH": str(checkout)} if checkout else None
+        self.server = ServerProcess(tmp / self.name.replace("/", "_"), time_scale=1.0,
+                                    token=TOKEN, extra_env=env)
         self.server.data_dir.mkdir(parents=True)
 
     def __enter__(self) -> "Ours":
-        self.server.start()
+        here = os.getcwd()
+        if self.checkout is not None:
+            os.chdir(self.checkout)  # `python -m` puts the working directory first on the path
+        try:
+            self.server.start()
+        finally:
+            os.chdir(here)
         self.study_id = self.server.api("POST", "/api/studies", text_body=fast_study())["id"]
         self.pid = self.server.proc.pid
         return self
@@ -402,34 +415,39 @@ def main() -> int:
     parser.add_argument("--load", type=float, default=1.0, help="frame rate, x the VR rate")
     parser.add_argument("--rounds", type=int, default=3,
                         help="bare and ours this many times, in alternating order")
+    parser.add_argument("--also", type=Path, action="append", default=[], metavar="CHECKOUT",
+                        help="also measure the server of another source tree (before/after)")
     args = parser.parse_args()
     print(f"{args.sessions} sessions, {args.prompts} prompts each, {360 * args.load:.0f} "
           f"frames/s per session (cores: {os.cpu_count()})")
     print(f"{'ms':>15} {'median':>8} {'p99':>8} {'max':>8}")
-    ratios: list[tuple[float, float]] = []
-    lost = 0
+    makers = [Bare, Ours] + [lambda tmp, c=c.resolve(): Ours(tmp, c) for c in args.also]
+    ratios: dict[str, list[tuple[float, float]]] = {}
+    lost: dict[str, int] = {}
     for n in range(args.rounds):
         results = {}
-        targets = (Bare, Ours) if n % 2 == 0 else (Ours, Bare)
         with tempfile.TemporaryDirectory() as tmp:
-            for make in targets:
+            for make in makers if n % 2 == 0 else makers[::-1]:
                 with make(Path(tmp)) as target:
                     results[target.name] = asyncio.run(
                         measure(target, args.sessions, args.prompts, args.load))
                     results[target.name]["name"] = target.name
-        bare, ours = results["bare"], results["sean-together"]
-        ratios.append((p99(ours["late"]) / p99(bare["late"]), p99(ours["ack"]) / p99(bare["ack"])))
-        lost += ours["sent"] - ours["recorded"]
-        print(f"round {n + 1} (load average {os.getloadavg()[0]:.1f}): ours / bare at p99: "
-              f"pause late {ratios[-1][0]:.2f}, answer-to-ack {ratios[-1][1]:.2f}")
+        bare = results.pop("bare")
+        print(f"round {n + 1} (load average {os.getloadavg()[0]:.1f})")
         report(bare)
-        report(ours)
-    late = statistics.median(r[0] for r in ratios)
-    ack = statistics.median(r[1] for r in ratios)
-    ok = late <= GOAL and ack <= GOAL and lost == 0
-    print(f"median over {args.rounds} rounds, ours / bare at p99: pause late {late:.2f}, "
-          f"answer-to-ack {ack:.2f}; frames lost {lost} (goal <= {GOAL}, nothing lost): "
-          f"{'met' if ok else 'NOT met'}")
+        for name, ours in results.items():
+            ratio = p99(ours["late"]) / p99(bare["late"]), p99(ours["ack"]) / p99(bare["ack"])
+            ratios.setdefault(name, []).append(ratio)
+            lost[name] = lost.get(name, 0) + ours["sent"] - ours["recorded"]
+            report(ours)
+            print(f"    ours / bare at p99: pause late {ratio[0]:.2f}, answer-to-ack {ratio[1]:.2f}")
+    for name, values in ratios.items():
+        late = statistics.median(r[0] for r in values)
+        ack = statistics.median(r[1] for r in values)
+        ok = late <= GOAL and ack <= GOAL and lost[name] == 0
+        print(f"{name}, median over {args.rounds} rounds, ours / bare at p99: pause late "
+              f"{late:.2f}, answer-to-ack {ack:.2f}; frames lost {lost[name]} (goal <= {GOAL}, "
+              f"nothing lost): {'met' if ok else 'NOT met'}")
     return 0
 
 
