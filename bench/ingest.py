@@ -5,20 +5,23 @@ versus a plain `websockets` server that only parses the JSON and writes each fra
 Both are fed by the same clients, in client processes of their own, in the same run: VR-shaped
 frames (robot, participant, pedestrians, gaze x2, face with 73 values) sent as fast as the server
 takes them. Printed: frames per second for both and their ratio, frames lost, the receive-to-disk
-wait (p99 over flushes), and the real server's rate with 20 console viewers connected.
-Goal: ratio >= 0.5, nothing lost.
+wait (p99 over flushes), the server's CPU time per frame, and the real server's rate with 20
+console viewers connected. Goal: ratio >= 0.8, nothing lost.
 
-Run: .venv/bin/python bench/ingest.py [--clients 8] [--seconds 10]
+Run: .venv/bin/python bench/ingest.py [--clients 8] [--seconds 10] [--rounds 3] [--also ../main]
+(--also: the server of another checkout too, for before/after in the same run)
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import functools
 import json
 import multiprocessing
 import os
 import signal
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -144,23 +147,42 @@ asyncio.run(main())
 '''
 
 
-def run_baseline(clients: int, seconds: float, tmp: Path) -> tuple[int, int, float]:
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process so far (Linux): on a shared machine, CPU per frame
+    says more about the cost of the hot path than frames per second."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def run_baseline(clients: int, seconds: float, tmp: Path) -> dict:
     port = free_port()
     proc = subprocess.Popen([sys.executable, "-c", BASELINE, str(port), str(tmp / "base.mcap")],
                             stdout=subprocess.PIPE, text=True)
     assert proc.stdout.readline().strip() == "ready"
+    cpu = cpu_seconds(proc.pid)
     sent, took = drive(f"ws://127.0.0.1:{port}", [None] * clients, seconds)
     time.sleep(0.5)
+    cpu = cpu_seconds(proc.pid) - cpu
     proc.send_signal(signal.SIGTERM)
     received = int(proc.stdout.readline())
     proc.wait(timeout=30)
-    return sent, received, took
+    return {"sent": sent, "recorded": received, "took": took, "cpu": cpu}
 
 
-def run_real(clients: int, seconds: float, tmp: Path, consoles: int = 0) -> dict:
-    server = ServerProcess(tmp / f"real{consoles}", time_scale=1.0, token=TOKEN)
+def run_real(clients: int, seconds: float, tmp: Path, consoles: int = 0,
+             checkout: Path | None = None) -> dict:
+    """`checkout`: the server of another source tree (to compare branches)."""
+    server = ServerProcess(tmp / f"real{consoles}-{checkout is not None}", time_scale=1.0,
+                           token=TOKEN, extra_env={"PYTHONPATH": str(checkout)} if checkout
+                           else None)
     server.data_dir.mkdir(parents=True)
-    server.start()
+    here = os.getcwd()
+    if checkout is not None:
+        os.chdir(checkout)  # `python -m` puts the working directory first on the path
+    try:
+        server.start()
+    finally:
+        os.chdir(here)
     try:
         sessions = [server.api("POST", "/api/sessions", {"mode": "vr"})["id"]
                     for _ in range(clients)]
@@ -168,7 +190,9 @@ def run_real(clients: int, seconds: float, tmp: Path, consoles: int = 0) -> dict
                   for sid in sessions]
         viewers = subprocess.Popen([sys.executable, __file__, "--viewers", server.ws_url,
                                     ",".join(sessions), str(consoles)]) if consoles else None
+        cpu = cpu_seconds(server.proc.pid)
         sent, took = drive(server.ws_url, tokens, seconds)
+        cpu = cpu_seconds(server.proc.pid) - cpu
         health = [server.api("GET", f"/api/sessions/{sid}/streams") for sid in sessions]
         recorded = sum(s["count"] for h in health for s in h["streams"])
         waits = [h["recorder"]["disk_wait_ms_p99"] for h in health if h["recorder"]["flushes"]]
@@ -177,7 +201,7 @@ def run_real(clients: int, seconds: float, tmp: Path, consoles: int = 0) -> dict
         if viewers:
             viewers.terminate()
             viewers.wait()
-        return {"sent": sent, "recorded": recorded, "took": took,
+        return {"sent": sent, "recorded": recorded, "took": took, "cpu": cpu,
                 "disk_wait_p99_ms": max(waits) if waits else None}
     finally:
         server.stop()
@@ -203,25 +227,46 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--clients", type=int, default=8)
     parser.add_argument("--seconds", type=float, default=10.0)
+    parser.add_argument("--rounds", type=int, default=1,
+                        help="measure everything this many times, in alternating order")
+    parser.add_argument("--also", type=Path, action="append", default=[], metavar="CHECKOUT",
+                        help="also measure the server of another source tree (before/after)")
+    parser.add_argument("--no-consoles", action="store_true", help="skip the run with consoles")
     args = parser.parse_args()
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
-        b_sent, b_received, b_took = run_baseline(args.clients, args.seconds, tmp)
-        real = run_real(args.clients, args.seconds, tmp)
-        viewed = run_real(args.clients, args.seconds, tmp, consoles=20)
-    base_fps = b_received / b_took
-    real_fps = real["recorded"] / real["took"]
-    viewed_fps = viewed["recorded"] / viewed["took"]
-    print(f"{args.clients} clients, {args.seconds:.0f} s each, VR-shaped frames "
-          f"(cores: {os.cpu_count()})")
-    print(f"bare baseline : {base_fps:>9.0f} frames/s  (sent {b_sent}, received {b_received})")
-    print(f"sean-together : {real_fps:>9.0f} frames/s  (sent {real['sent']}, recorded "
-          f"{real['recorded']}, lost {real['sent'] - real['recorded']}); receive-to-disk p99 "
-          f"{real['disk_wait_p99_ms']} ms")
-    print(f"  + 20 consoles: {viewed_fps:>8.0f} frames/s  (lost {viewed['sent'] - viewed['recorded']})")
-    ratio = real_fps / base_fps
-    print(f"ratio {ratio:.2f} (goal >= 0.5: {'met' if ratio >= 0.5 else 'NOT met'}); with consoles "
-          f"{viewed_fps / base_fps:.2f}")
+    n, secs = args.clients, args.seconds
+    runs = [("bare baseline", lambda tmp: run_baseline(n, secs, tmp)),
+            ("sean-together", lambda tmp: run_real(n, secs, tmp))]
+    if not args.no_consoles:
+        runs.append(("  + 20 consoles", lambda tmp: run_real(n, secs, tmp, consoles=20)))
+    for checkout in args.also:
+        runs.append((f"at {checkout}", functools.partial(run_real, n, secs,
+                                                           checkout=checkout.resolve())))
+    print(f"{n} clients, {secs:.0f} s each, VR-shaped frames (cores: {os.cpu_count()})")
+    ratios: dict[str, list[float]] = {}
+    lost = 0
+    for r in range(args.rounds):
+        results = {}
+        with tempfile.TemporaryDirectory() as tmp:
+            for name, run in runs if r % 2 == 0 else runs[::-1]:
+                results[name] = run(Path(tmp))
+        print(f"round {r + 1} (load average {os.getloadavg()[0]:.1f})")
+        base = results["bare baseline"]
+        base_fps = base["recorded"] / base["took"]
+        for name, m in results.items():
+            fps, lost_here = m["recorded"] / m["took"], m["sent"] - m["recorded"]
+            per_frame = m["cpu"] / max(m["recorded"], 1) * 1e6
+            wait = (f"; receive-to-disk p99 {m['disk_wait_p99_ms']} ms"
+                    if m.get("disk_wait_p99_ms") is not None else "")
+            print(f"{name:>15}: {fps:>7.0f} frames/s, ratio {fps / base_fps:.2f} (sent "
+                  f"{m['sent']}, recorded {m['recorded']}, lost {lost_here}); server CPU "
+                  f"{per_frame:.1f} us per frame{wait}")
+            if name != "bare baseline":
+                ratios.setdefault(name, []).append(fps / base_fps)
+                lost += lost_here
+    for name, values in ratios.items():
+        ratio = statistics.median(values)
+        print(f"{name.strip()}: median ratio {ratio:.2f} over {args.rounds} round(s) "
+              f"(goal >= 0.8, nothing lost: {'met' if ratio >= 0.8 and not lost else 'NOT met'})")
     return 0
 
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import functools
 import json
 import os
 import signal
@@ -167,7 +168,7 @@ class Ours:
                                     token=TOKEN, extra_env=env)
         self.server.data_dir.mkdir(parents=True)
 
-    def __enter__(self) -> "Ours":
+    def __enter__(self) -> Ours:
         here = os.getcwd()
         if self.checkout is not None:
             os.chdir(self.checkout)  # `python -m` puts the working directory first on the path
@@ -213,7 +214,7 @@ class Bare:
         self.dir.mkdir()
         self.port = free_port()
 
-    def __enter__(self) -> "Bare":
+    def __enter__(self) -> Bare:
         self.proc = subprocess.Popen([sys.executable, __file__, "--bare-server", str(self.port),
                                       str(self.dir)], stdout=subprocess.PIPE, text=True)
         assert self.proc.stdout.readline().strip() == "ready"
@@ -421,7 +422,7 @@ def main() -> int:
     print(f"{args.sessions} sessions, {args.prompts} prompts each, {360 * args.load:.0f} "
           f"frames/s per session (cores: {os.cpu_count()})")
     print(f"{'ms':>15} {'median':>8} {'p99':>8} {'max':>8}")
-    makers = [Bare, Ours] + [lambda tmp, c=c.resolve(): Ours(tmp, c) for c in args.also]
+    makers = [Bare, Ours] + [functools.partial(Ours, checkout=c.resolve()) for c in args.also]
     ratios: dict[str, list[tuple[float, float]]] = {}
     lost: dict[str, int] = {}
     for n in range(args.rounds):

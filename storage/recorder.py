@@ -30,7 +30,14 @@ import zstandard
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
 from mcap.records import (
-    Channel, ChunkIndex, Footer, Header, Metadata, MetadataIndex, Schema, Statistics,
+    Channel,
+    ChunkIndex,
+    Footer,
+    Header,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
     SummaryOffset,
 )
 from mcap.writer import MCAP0_MAGIC
@@ -296,7 +303,7 @@ class Recorder:
         self._hand_off()
         self._writer.finish()
 
-    def __enter__(self) -> "Recorder":
+    def __enter__(self) -> Recorder:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -310,7 +317,7 @@ def _record(record) -> bytes:
 
 
 class _ChunkJob:
-    __slots__ = ("parts", "size", "start", "end", "index", "oldest")
+    __slots__ = ("end", "index", "oldest", "parts", "size", "start")
 
     def __init__(self, parts: list[bytes], size: int, start: int, end: int,
                  index: dict[int, list[int]], oldest: int | None):
