@@ -141,7 +141,7 @@ class Recorder:
         self.flush_latencies: list[int] = []  # per chunk: its oldest message's wait for disk, ns
         self._new_chunk()
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._writer = _Writer(open(self.path, "wb"), self.flush_latencies,
+        self._writer = _Writer(open(self.path, "wb", buffering=0), self.flush_latencies,
                                      name=f"recorder-{self.path.name}")
         self._writer.header(_record(Header(profile=PROFILE,
                                            library=f"sean-together/{FORMAT_VERSION}")))
@@ -310,6 +310,15 @@ class Recorder:
         self.close()
 
 
+def _crc32(data: bytes, piece: int = 4096) -> int:
+    """zlib's CRC-32 in pieces small enough that zlib keeps the GIL (it lets go above 5 KB):
+    20-odd microseconds for a 64 KB chunk, cheaper on a busy loop than getting the GIL back."""
+    crc, view = 0, memoryview(data)
+    for at in range(0, len(view), piece):
+        crc = zlib.crc32(view[at:at + piece], crc)
+    return crc
+
+
 def _record(record) -> bytes:
     builder = RecordBuilder()
     record.write(builder)
@@ -453,9 +462,13 @@ class _Writer:
                     future.set_exception(error)
 
     def _write(self, *data: bytes) -> None:
-        for part in data:
-            self._file.write(part)
-            self._offset += len(part)
+        """One system call for all of `data` (the file is unbuffered): each call that releases
+        the GIL is a wait to get it back while the loop is busy, so a chunk makes two (zstd and
+        this), not one per record."""
+        view = memoryview(b"".join(data) if len(data) > 1 else data[0])
+        self._offset += len(view)
+        while view:
+            view = view[self._file.write(view):]
 
     def _do_raw(self, data: bytes) -> None:
         self._write(data)
@@ -468,27 +481,29 @@ class _Writer:
 
     def _do_chunk(self, job: _ChunkJob) -> None:
         raw = b"".join(job.parts)
-        compressed = self._compressor.compress(raw)
+        crc = _crc32(raw)
+        compressed = self._compressor.compress(raw)  # without the GIL
         start = self._offset
-        self._write(_CHUNK.pack(Opcode.CHUNK, 44 + len(compressed), job.start, job.end,
-                                len(raw), zlib.crc32(raw), 4, b"zstd", len(compressed)),
-                    compressed)
-        chunk_length = self._offset - start
+        chunk_length = _CHUNK.size + len(compressed)
+        records = [_CHUNK.pack(Opcode.CHUNK, chunk_length - 9, job.start, job.end, len(raw), crc,
+                               4, b"zstd", len(compressed)), compressed]
         index_offsets: dict[int, int] = {}
-        index_start = self._offset
+        offset = index_start = start + chunk_length
         counts = self._stats.channel_message_counts
         for channel_id, entries in job.index.items():
             packed = array("Q", entries)
             if not _LITTLE:
                 packed.byteswap()
-            index_offsets[channel_id] = self._offset
-            self._write(_MESSAGE_INDEX.pack(Opcode.MESSAGE_INDEX, 6 + 8 * len(entries),
+            index_offsets[channel_id] = offset
+            records += (_MESSAGE_INDEX.pack(Opcode.MESSAGE_INDEX, 6 + 8 * len(entries),
                                             channel_id, 8 * len(entries)), packed.tobytes())
+            offset += _MESSAGE_INDEX.size + 8 * len(entries)
             counts[channel_id] = counts.get(channel_id, 0) + len(entries) // 2
+        self._write(*records)
         self._chunk_indexes.append(_record(ChunkIndex(
             message_start_time=job.start, message_end_time=job.end, chunk_start_offset=start,
             chunk_length=chunk_length, message_index_offsets=index_offsets,
-            message_index_length=self._offset - index_start, compression="zstd",
+            message_index_length=offset - index_start, compression="zstd",
             compressed_size=len(compressed), uncompressed_size=len(raw))))
         stats = self._stats
         messages = sum(len(entries) for entries in job.index.values()) // 2
@@ -497,8 +512,7 @@ class _Writer:
         stats.message_end_time = max(stats.message_end_time, job.end)
         stats.message_count += messages
         stats.chunk_count += 1
-        if job.oldest is not None:
-            self._file.flush()  # on disk now: the wait below is the real one
+        if job.oldest is not None:  # in the file now: this is the real wait
             self._latencies.append(time.monotonic_ns() - job.oldest)
             del self._latencies[:-4096]
 
