@@ -423,7 +423,7 @@ def main() -> int:
           f"frames/s per session (cores: {os.cpu_count()})")
     print(f"{'ms':>15} {'median':>8} {'p99':>8} {'max':>8}")
     makers = [Bare, Ours] + [functools.partial(Ours, checkout=c.resolve()) for c in args.also]
-    ratios: dict[str, list[tuple[float, float]]] = {}
+    ratios: dict[str, list[tuple[float, ...]]] = {}
     lost: dict[str, int] = {}
     for n in range(args.rounds):
         results = {}
@@ -437,18 +437,21 @@ def main() -> int:
         print(f"round {n + 1} (load average {os.getloadavg()[0]:.1f})")
         report(bare)
         for name, ours in results.items():
-            ratio = p99(ours["late"]) / p99(bare["late"]), p99(ours["ack"]) / p99(bare["ack"])
+            ratio = tuple(pick(ours[k]) / pick(bare[k]) for pick in (p99, statistics.median)
+                          for k in ("late", "ack"))
             ratios.setdefault(name, []).append(ratio)
             lost[name] = lost.get(name, 0) + ours["sent"] - ours["recorded"]
             report(ours)
-            print(f"    ours / bare at p99: pause late {ratio[0]:.2f}, answer-to-ack {ratio[1]:.2f}")
+            print(f"    ours / bare at p99: pause late {ratio[0]:.2f}, answer-to-ack "
+                  f"{ratio[1]:.2f} (at the median: {ratio[2]:.2f}, {ratio[3]:.2f})")
     for name, values in ratios.items():
-        late = statistics.median(r[0] for r in values)
-        ack = statistics.median(r[1] for r in values)
+        late, ack, late_median, ack_median = (statistics.median(r[i] for r in values)
+                                              for i in range(4))
         ok = late <= GOAL and ack <= GOAL and lost[name] == 0
         print(f"{name}, median over {args.rounds} rounds, ours / bare at p99: pause late "
               f"{late:.2f}, answer-to-ack {ack:.2f}; frames lost {lost[name]} (goal <= {GOAL}, "
-              f"nothing lost): {'met' if ok else 'NOT met'}")
+              f"nothing lost): {'met' if ok else 'NOT met'}; at the median: pause late "
+              f"{late_median:.2f}, answer-to-ack {ack_median:.2f}")
     return 0
 
 
