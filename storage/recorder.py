@@ -6,8 +6,8 @@ received the message, `publish_time` = the client's capture time mapped to the s
 Channel list, flushing and crash safety: docs/recording.md.
 
 The caller's thread (the server's event loop) only appends records to the open chunk, a few
-microseconds each. Chunks are compressed and written by one writer thread per recorder: zstd and
-file writes release the GIL, so the loop runs while a chunk is being compressed. The records are
+microseconds each. Chunks are compressed and written by a writer thread that serves every
+recorder: zstd and file writes release the GIL, so the loop runs while a chunk is compressed. The records are
 MCAP's (the `mcap` package's record types for everything but the per-message ones, which are
 packed here in bulk: its `Writer` spends about 4 us of Python per message on the loop).
 """
@@ -141,8 +141,7 @@ class Recorder:
         self.flush_latencies: list[int] = []  # per chunk: its oldest message's wait for disk, ns
         self._new_chunk()
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._writer = _Writer(open(self.path, "wb", buffering=0), self.flush_latencies,
-                                     name=f"recorder-{self.path.name}")
+        self._writer = _Writer(open(self.path, "wb", buffering=0), self.flush_latencies)
         self._writer.header(_record(Header(profile=PROFILE,
                                            library=f"sean-together/{FORMAT_VERSION}")))
         self._writer.metadata("session", _record(Metadata(
@@ -334,20 +333,55 @@ class _ChunkJob:
         self.index, self.oldest = index, oldest
 
 
-class _Writer:
-    """Owns the file: writes the jobs handed over in order, one at a time, and the summary at
-    the end. A thread of its own does them as they come; a caller that must wait for the disk
-    anyway (`drain`) does what is left itself, which saves waking the thread and waiting for
-    the OS to run it. Whoever writes holds `_file_lock`; jobs are only taken under it, so the
-    order holds. The Python work per chunk is a few small packs; zstd, the CRC and the writes
-    run without the GIL."""
+class _WriterThread:
+    """The one thread that writes for every recorder of the process, in the order each
+    recorder's jobs were handed over. One thread, not one per session: the loop then shares the
+    GIL with a single other thread, and each chunk costs it at most two hand-backs."""
 
-    def __init__(self, file, latencies: list[int], *, name: str):
+    _shared: _WriterThread | None = None
+    _create = threading.Lock()
+
+    def __init__(self) -> None:
+        self._ready: deque[_Writer] = deque()  # writers with jobs (perhaps already done)
+        self._wake = threading.Event()
+        self.thread = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
+        self.thread.start()
+
+    @classmethod
+    def shared(cls) -> _WriterThread:
+        with cls._create:
+            if cls._shared is None or not cls._shared.thread.is_alive():
+                cls._shared = cls()
+            return cls._shared
+
+    def notify(self, writer: _Writer) -> None:
+        self._ready.append(writer)
+        self._wake.set()
+
+    def _run(self) -> None:
+        while True:
+            self._wake.wait()
+            self._wake.clear()
+            while self._ready:
+                writer = self._ready.popleft()
+                with writer.file_lock:
+                    writer.work()
+
+
+class _Writer:
+    """One recording's file: the jobs handed over, written in order one at a time, and the
+    summary at the end. The writer thread does them as they come; a caller that must wait for
+    the disk anyway (`drain`) does what is left itself, which saves waiting for the OS to run
+    the thread. Whoever writes holds `file_lock`, and jobs are only taken under it, so the
+    order holds. The Python work per chunk is a few small packs; zstd and the write run
+    without the GIL."""
+
+    def __init__(self, file, latencies: list[int]):
         self._file = file
         self._latencies = latencies
         self._jobs: deque = deque()
-        self._wake = threading.Event()
-        self._file_lock = threading.Lock()
+        self._thread = _WriterThread.shared()
+        self.file_lock = threading.Lock()
         self._pending = 0  # bytes of chunks handed over and not yet written
         self._room = threading.Condition()
         self._error: BaseException | None = None
@@ -364,20 +398,18 @@ class _Writer:
             message_count=0, message_end_time=0, message_start_time=0, metadata_count=0,
             schema_count=0)
         self._put(("raw", MCAP0_MAGIC))
-        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
-        self._thread.start()
 
     # -- the caller's side -----------------------------------------------------------------------
 
     def _put(self, job, size: int = 0, *, wake: bool = True) -> None:
         if size:
             with self._room:
-                while self._pending > MAX_PENDING_BYTES and self._thread.is_alive():
+                while self._pending > MAX_PENDING_BYTES and self._thread.thread.is_alive():
                     self._room.wait(0.1)
                 self._pending += size
         self._jobs.append(job)
         if wake:
-            self._wake.set()
+            self._thread.notify(self)
 
     def header(self, record: bytes) -> None:
         self._put(("raw", record))
@@ -398,17 +430,14 @@ class _Writer:
 
     def drain(self) -> None:
         """Everything handed over is in the file when this returns (or RecorderError)."""
-        with self._file_lock:
-            self._work()
+        with self.file_lock:
+            self.work()
         self._raise()
 
     def finish(self) -> None:
+        """The summary and the footer, and the file closed, when this returns."""
         self._put(("finish",), wake=False)
-        try:
-            self.drain()
-        finally:
-            self._wake.set()
-            self._thread.join()
+        self.drain()
 
     def _raise(self) -> None:
         if self._error is not None:
@@ -418,14 +447,7 @@ class _Writer:
 
     # -- whoever holds the file lock -------------------------------------------------------------
 
-    def _run(self) -> None:
-        while not self._finished:
-            self._wake.wait()
-            self._wake.clear()
-            with self._file_lock:
-                self._work()
-
-    def _work(self) -> None:
+    def work(self) -> None:
         """Every job handed over so far, then the file's buffer to the OS."""
         jobs, done = self._jobs, []
         while jobs:

@@ -9,7 +9,6 @@ from __future__ import annotations
 import asyncio
 import json
 import shutil
-import threading
 import time
 from pathlib import Path
 
@@ -50,10 +49,6 @@ def messages_in_copy(path: Path, tmp: Path) -> list[tuple[str, Message]]:
         except (EndOfFile, EOFError):
             pass
     return found
-
-
-def recorder_threads() -> list[threading.Thread]:
-    return [t for t in threading.enumerate() if t.name.startswith("recorder-")]
 
 
 def test_a_recording_reads_back_whole_in_python_and_in_mcap_core(tmp_path):
@@ -151,7 +146,7 @@ def test_a_disk_error_is_raised_by_the_next_flush_and_by_close(tmp_path):
     rec.write("/protocol/events", log_time=T0, message={"kind": "more"})  # does not hang
     with pytest.raises(RecorderError):
         rec.close()
-    assert not any(t.name == "recorder-full" for t in recorder_threads())
+    rec.flush()  # closed: nothing more to write, nothing raised twice
 
 
 def test_close_waits_for_the_file_and_what_comes_after_is_dropped(tmp_path):
@@ -160,7 +155,7 @@ def test_close_waits_for_the_file_and_what_comes_after_is_dropped(tmp_path):
     rec.add_stream("gaze", StreamKind.GAZE)
     rec.write_frame("gaze", seq=0, log_time=T0, publish_time=T0, data={"yaw": 0.1})
     rec.close()
-    assert not any(t.name == f"recorder-{path.name}" for t in recorder_threads())
+    assert path.read_bytes().endswith(b"\x89MCAP0\r\n")  # the footer's magic: complete
     rec.write_frame("gaze", seq=1, log_time=T0, publish_time=T0, data={"yaw": 0.2})
     rec.write_clock("phone", log_time=T0, message={"offset": 1})
     rec.flush()
