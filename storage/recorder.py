@@ -299,7 +299,7 @@ class Recorder:
         if self._closed:
             return
         self._closed = True
-        self._hand_off()
+        self._hand_off(wake=False)
         self._writer.finish()
 
     def __enter__(self) -> Recorder:

@@ -162,3 +162,26 @@ def test_close_waits_for_the_file_and_what_comes_after_is_dropped(tmp_path):
     rec.close()
     with open(path, "rb") as handle:
         assert [m.sequence for _, _, m in make_reader(handle).iter_messages()] == [0]
+
+
+def test_recorders_sharing_the_writer_thread_each_get_their_own_messages_in_order(tmp_path):
+    paths = [tmp_path / f"se_{i}.mcap" for i in range(3)]
+    recorders = [Recorder(p, metadata={}, flush_interval_s=0.0) for p in paths]
+    for rec in recorders:
+        rec.add_stream("robot_pose", StreamKind.ROBOT_POSE)
+    for i in range(300):
+        for n, rec in enumerate(recorders):
+            rec.write_frame("robot_pose", seq=i, log_time=T0 + i, publish_time=T0 + i,
+                            data=pose(n))
+            if i % 7 == n:
+                rec.maybe_flush()  # handed over, written by the thread while others write
+        if i % 50 == 0:
+            recorders[i % 3].flush()
+    for rec in recorders:
+        rec.close()
+    for n, path in enumerate(paths):
+        with open(path, "rb") as handle:
+            found = [(m.sequence, json.loads(m.data)["x"]) for _, channel, m in
+                     make_reader(handle).iter_messages(log_time_order=False)
+                     if channel.topic == "/world/robot_pose"]
+        assert found == [(i, pose(n)["x"]) for i in range(300)]
