@@ -1,6 +1,6 @@
 """The recorder: valid MCAP for both readers, and `flush()` means in the file when it returns.
 
-The recorder writes from a thread of its own, so these tests read the file the way a crash
+The recorder writes from a writer thread, so these tests read the file the way a crash
 would leave it: a copy of its bytes taken while the recorder is still open.
 """
 
