@@ -7,8 +7,12 @@ would leave it: a copy of its bytes taken while the recorder is still open.
 from __future__ import annotations
 
 import asyncio
+import io
 import json
+import os
+import random
 import shutil
+import threading
 import time
 from pathlib import Path
 
@@ -18,6 +22,7 @@ from mcap.reader import make_reader
 from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
 
+import storage.recorder
 from protocol.messages import StreamKind
 from storage.recorder import Recorder, RecorderError
 from tests.conftest import timeout
@@ -185,3 +190,49 @@ def test_recorders_sharing_the_writer_thread_each_get_their_own_messages_in_orde
                      make_reader(handle).iter_messages(log_time_order=False)
                      if channel.topic == "/world/robot_pose"]
         assert found == [(i, pose(n)["x"]) for i in range(300)]
+
+
+def test_a_disk_that_cannot_keep_up_makes_the_writer_wait_instead_of_filling_memory(
+        tmp_path, monkeypatch):
+    limit, chunk = 64 * 1024, 16 * 1024
+    monkeypatch.setattr(storage.recorder, "MAX_PENDING_BYTES", limit)
+    pipe = tmp_path / "slow.mcap"
+    os.mkfifo(pipe)  # a "disk" that takes nothing until it is read
+    received, go = bytearray(), threading.Event()
+
+    def disk():
+        with open(pipe, "rb") as handle:
+            go.wait()
+            while block := handle.read(65536):
+                received.extend(block)
+
+    reader = threading.Thread(target=disk)
+    reader.start()
+    rec = Recorder(pipe, metadata={}, chunk_size=chunk)
+    rec.add_stream("face", StreamKind.FACE)
+    written, peak = [0], [0]
+
+    noise = random.Random(5)  # frames that do not compress away: the pipe fills up
+    frames = [{"values": [noise.random() for _ in range(73)]} for _ in range(2000)]
+
+    def produce():
+        for i, data in enumerate(frames):  # about 3 MB of records
+            rec.write_frame("face", seq=i, log_time=T0 + i, publish_time=T0 + i, data=data)
+            peak[0] = max(peak[0], rec._writer._pending)
+            written[0] = i + 1
+        rec.close()
+
+    producer = threading.Thread(target=produce)
+    producer.start()
+    deadline, last = time.monotonic() + timeout(10), -1
+    while written[0] == 0 or written[0] != last:  # until the producer stops making progress
+        assert time.monotonic() < deadline and producer.is_alive(), "never held back"
+        last = written[0]
+        time.sleep(0.3)
+    assert 0 < written[0] < 2000 and peak[0] <= limit + 2 * chunk
+    go.set()
+    producer.join(timeout(20))
+    reader.join(timeout(20))
+    assert not producer.is_alive() and peak[0] <= limit + 2 * chunk
+    found = [m.sequence for _, _, m in make_reader(io.BytesIO(bytes(received))).iter_messages()]
+    assert found == list(range(2000))
