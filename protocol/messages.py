@@ -11,13 +11,37 @@ from __future__ import annotations
 from enum import StrEnum
 from typing import Annotated, Any, Literal, Union
 
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
+from pydantic import BaseModel, ConfigDict, Field, Strict, TypeAdapter, model_validator
 
 from protocol.features import FACIAL_FEATURES
 
 PROTOCOL_VERSION = 1
 MAX_MESSAGE_BYTES = 2 * 1024 * 1024  # larger messages get `message_too_large`; the socket lives on
 MAX_FRAMES_PER_MESSAGE = 2000
+
+# ------------------------------------------------------ strictness and ranges of client input
+# What every number, flag and id a client sends must be (docs/wire-protocol.md, "Field ranges
+# and strictness"). Numbers are strict: a JSON bool or string is never a number, a JSON float is
+# never an integer (3.0 is refused where an integer is expected); a JSON integer is a fine float.
+# Floats are finite: NaN, Infinity and overflowing literals (1e400) are refused.
+INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
+UINT32_MAX = 2**32 - 1
+CLOCK_OFFSET_MAX = 2**62  # ns, about 146 years: a client clock may count from any epoch
+CLOCK_RTT_MAX = 3_600 * 10**9  # ns: a probe slower than an hour measures nothing
+MAX_TASK_INDEX = 65_535
+
+Int64 = Annotated[int, Strict(), Field(ge=INT64_MIN, le=INT64_MAX)]
+ClientTime = Annotated[int, Strict(), Field(ge=0, le=INT64_MAX,
+                                            description="Client clock (ns), 0 to 2^63-1.")]
+Finite = Annotated[float, Strict(), Field(allow_inf_nan=False)]
+Flag = Annotated[bool, Strict()]
+Rating = Annotated[int, Strict(), Field(ge=1, le=5)]
+Count = Annotated[int, Strict(), Field(gt=0, le=100_000)]
+Cell = Annotated[int, Strict(), Field(ge=-1, le=100)]
+TaskIndex = Annotated[int, Strict(), Field(ge=0, le=MAX_TASK_INDEX)]
+Id = Annotated[str, Field(pattern=r"^[A-Za-z0-9_.:-]{1,64}$")]
+StreamName = Annotated[str, Field(pattern=r"^[a-z][a-z0-9_]{0,47}$")]
+QuestionId = Annotated[str, Field(pattern=r"^[a-z][a-z0-9_]{0,63}$")]
 
 
 class Role(StrEnum):
@@ -57,9 +81,9 @@ class _Msg(BaseModel):
 
 
 class Pose(_Msg):
-    x: float
-    y: float
-    yaw: float = 0.0
+    x: Finite
+    y: Finite
+    yaw: Finite = 0.0
 
 
 # ------------------------------------------------------------------------- sensor stream payloads
@@ -78,66 +102,74 @@ class StreamKind(StrEnum):
 class RobotPoseData(_Msg):
     """The robot's base in the map frame: metres, radians (counter-clockwise from +x)."""
 
-    x: float
-    y: float
-    yaw: float
+    x: Finite
+    y: Finite
+    yaw: Finite
 
 
 class ParticipantPoseData(_Msg):
     """The participant (the follower) in the map frame; `yaw` is the body's and `head_yaw` the
     head's heading, both in the map frame (radians CCW from +x), not relative to each other."""
 
-    x: float
-    y: float
-    yaw: float
-    head_yaw: float | None = None
+    x: Finite
+    y: Finite
+    yaw: Finite
+    head_yaw: Finite | None = None
 
 
 class Agent(_Msg):
-    id: str
-    x: float
-    y: float
-    yaw: float
+    id: str = Field(min_length=1, max_length=128)
+    x: Finite
+    y: Finite
+    yaw: Finite
 
 
 class PedestriansData(_Msg):
     """Every other pedestrian the world knows about, in the map frame."""
 
-    agents: list[Agent]
+    agents: list[Agent] = Field(max_length=10_000)
 
 
 class GazeData(_Msg):
     """The participant's combined gaze direction in the map frame (yaw) and its pitch, radians."""
 
-    yaw: float
-    pitch: float = 0.0
-    valid: bool = True
+    yaw: Finite
+    pitch: Finite = 0.0
+    valid: Flag = True
 
 
 class FaceData(_Msg):
     """The 73 facial features in the order of protocol.features.FACIAL_FEATURES."""
 
-    values: list[float] = Field(min_length=len(FACIAL_FEATURES), max_length=len(FACIAL_FEATURES))
-    eye_valid: bool = True
-    lip_valid: bool = True
+    values: list[Finite] = Field(min_length=len(FACIAL_FEATURES),
+                                 max_length=len(FACIAL_FEATURES))
+    eye_valid: Flag = True
+    lip_valid: Flag = True
 
 
 class OccupancyData(_Msg):
     """An occupancy grid as in nav_msgs/OccupancyGrid: row-major from `origin`, cells 0 (free)
     to 100 (occupied), -1 unknown."""
 
-    resolution: float = Field(gt=0, description="Metres per cell.")
-    width: int = Field(gt=0)
-    height: int = Field(gt=0)
+    resolution: Finite = Field(gt=0, le=1000, description="Metres per cell.")
+    width: Count
+    height: Count
     origin: Pose
-    data: list[int]
+    data: list[Cell] = Field(description="width * height cells.")
+
+    @model_validator(mode="after")
+    def _size(self) -> "OccupancyData":
+        if len(self.data) != self.width * self.height:
+            raise ValueError(f"data has {len(self.data)} cells; width * height is "
+                             f"{self.width * self.height}")
+        return self
 
 
 class GoalData(_Msg):
     """The current task's destination, map frame."""
 
-    x: float
-    y: float
+    x: Finite
+    y: Finite
 
 
 STREAM_DATA: dict[StreamKind, type[_Msg]] = {
@@ -155,30 +187,33 @@ STREAM_DATA: dict[StreamKind, type[_Msg]] = {
 
 class Hello(_Msg):
     type: Literal["hello"] = "hello"
-    version: int = Field(description="The protocol version the client speaks.")
+    version: Int64 = Field(description="The protocol version the client speaks.")
     role: Role
-    token: str
-    client: str = Field(default="", description="Client name and version, for logs.")
+    token: str = Field(max_length=4096)
+    client: str = Field(default="", max_length=200,
+                        description="Client name and version, for logs.")
 
 
 class StreamInfo(_Msg):
-    name: str = Field(pattern=r"^[a-z][a-z0-9_]{0,47}$")
+    name: StreamName
     kind: StreamKind
-    rate_hz: float | None = Field(default=None, gt=0, description="Nominal rate, if any.")
+    rate_hz: Finite | None = Field(default=None, gt=0, le=100_000,
+                                   description="Nominal rate, if any.")
 
 
 class Announce(_Msg):
     """Declares the streams the world will send; frames of other streams are refused."""
 
     type: Literal["announce"] = "announce"
-    streams: list[StreamInfo] = Field(min_length=1)
+    streams: list[StreamInfo] = Field(min_length=1, max_length=64)
 
 
 class Frame(_Msg):
-    stream: str
-    seq: int = Field(ge=0, description="Per-stream sequence number, +1 per frame.")
-    t: int = Field(description="Capture time on the client's clock (ns).")
-    data: dict[str, Any]
+    stream: StreamName
+    seq: int = Field(strict=True, ge=0, le=UINT32_MAX,
+                     description="Per-stream sequence number, +1 per frame (MCAP's uint32).")
+    t: ClientTime = Field(description="Capture time on the client's clock (ns).")
+    data: dict[str, Any] = Field(description="Checked against the stream kind's model.")
 
 
 class Frames(_Msg):
@@ -188,21 +223,22 @@ class Frames(_Msg):
 
 class GoalReachedMsg(_Msg):
     type: Literal["goal_reached"] = "goal_reached"
-    task_index: int
-    t: int = Field(description="Client clock (ns).")
+    task_index: TaskIndex
+    t: ClientTime
 
 
 class AnswerMsg(_Msg):
     type: Literal["answer"] = "answer"
-    prompt_id: str
-    ratings: dict[str, int] = Field(description="A rating 1-5 for every question of the prompt.")
-    tapped_at: int = Field(description="When the participant submitted, client clock (ns).")
+    prompt_id: Id
+    ratings: dict[QuestionId, Rating] = Field(
+        max_length=64, description="A rating 1-5 for every question of the prompt.")
+    tapped_at: ClientTime = Field(description="When the participant submitted, client clock (ns).")
 
 
 class Ping(_Msg):
     type: Literal["ping"] = "ping"
-    id: int
-    t0: int = Field(description="Client clock when sent (ns).")
+    id: Int64
+    t0: Int64 = Field(description="Client clock when sent (ns).")
 
 
 class ClockReport(_Msg):
@@ -210,11 +246,11 @@ class ClockReport(_Msg):
     server_time = client_time + offset + drift_ppm * 1e-6 * (client_time - at)."""
 
     type: Literal["clock"] = "clock"
-    offset: int
-    rtt: int = Field(ge=0)
-    drift_ppm: float = Field(default=0.0, ge=-1000, le=1000)
-    at: int | None = Field(default=None, description="Client time at which `offset` holds (ns); "
-                           "without it drift is not applied.")
+    offset: int = Field(strict=True, ge=-CLOCK_OFFSET_MAX, le=CLOCK_OFFSET_MAX)
+    rtt: int = Field(strict=True, ge=0, le=CLOCK_RTT_MAX)
+    drift_ppm: Finite = Field(default=0.0, ge=-1000, le=1000)
+    at: ClientTime | None = Field(default=None, description="Client time at which `offset` "
+                                  "holds (ns); without it drift is not applied.")
 
 
 ClientMessage = Annotated[

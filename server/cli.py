@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 from pathlib import Path
 
@@ -58,6 +59,15 @@ def _settings(args: argparse.Namespace):
     return Settings(**overrides)
 
 
+def _client_fault_without_traceback(record: logging.LogRecord) -> bool:
+    """uvicorn logs a text frame that is not UTF-8 (a client's fault, closed with 1007) with a
+    traceback; one warning line says it all, and a traceback in the log means a server fault."""
+    if record.exc_info and record.getMessage().startswith("Invalid UTF-8"):
+        record.exc_info, record.exc_text, record.levelno, record.levelname = (
+            None, None, logging.WARNING, "WARNING")
+    return True
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -66,6 +76,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     settings = _settings(args)
     config = uvicorn.Config(create_app(settings), host=args.host, port=args.port,
                             ws_max_size=8 * 1024 * 1024, log_level=args.log_level)
+    logging.getLogger("uvicorn.error").addFilter(_client_fault_without_traceback)
     uvicorn.Server(config).run()
     return 0
 

@@ -30,6 +30,7 @@ from protocol.messages import (
     WorldSnapshot,
 )
 from protocol.study import RATING_MAX, RATING_MIN, Study
+from protocol.wire import mapped_time_problem
 from server.clock import ServerClock
 from storage.db import AnswerRow, Database, PromptRow, SessionRow
 from storage.recorder import Recorder
@@ -489,6 +490,11 @@ class SessionRunner:
                                           f"{frame.seq}: {_first_error(exc)}"))
                 continue
             captured = to_server(frame.t)
+            problem = mapped_time_problem("t", captured, now)
+            if problem is not None:
+                errors.append(ClientError(ErrorCode.INVALID_FRAME,
+                                          f"{frame.stream} seq {frame.seq}: {problem}"))
+                continue
             rec.write_frame(frame.stream, seq=frame.seq, log_time=now, publish_time=captured,
                             data=frame.data)
             stats[frame.stream].add(frame.seq, now, captured)
@@ -535,6 +541,9 @@ class SessionRunner:
             if not RATING_MIN <= rating <= RATING_MAX:
                 raise ClientError(ErrorCode.RATING_OUT_OF_RANGE,
                                   f"{qid}: rating {rating} is outside 1-5")
+        problem = mapped_time_problem("tapped_at", conn.to_server(msg.tapped_at), self.clock.now())
+        if problem is not None:
+            raise ClientError(ErrorCode.INVALID_MESSAGE, problem)
         if msg.prompt_id in self.answered:
             now = self.clock.now()
             self.recorder.write("/protocol/answers", log_time=now, message={

@@ -7,18 +7,17 @@ unexpected exception closes that one socket with 1011 and is logged; `finally` a
 from __future__ import annotations
 
 import asyncio
-import json
 import logging
 
 from fastapi import APIRouter, WebSocket
-from pydantic import ValidationError
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
 from protocol.messages import (
-    ALLOWED, CLIENT_MESSAGE, CLOSE_FORBIDDEN, CLOSE_HELLO_TIMEOUT, CLOSE_UNAUTHENTICATED,
-    MAX_MESSAGE_BYTES, PROTOCOL_VERSION, Announce, AnswerMsg, ClockReport, ErrorCode, ErrorMsg,
+    ALLOWED, CLOSE_FORBIDDEN, CLOSE_HELLO_TIMEOUT, CLOSE_UNAUTHENTICATED,
+    PROTOCOL_VERSION, Announce, AnswerMsg, ClockReport, ErrorCode, ErrorMsg,
     Frames, GoalReachedMsg, Hello, Ping, Pong, Role, SessionEndedMsg, Welcome,
 )
+from protocol.wire import WireError, parse_client_message
 from server.hub import Hub
 from server.runner import ClientError, Connection, SessionRunner
 
@@ -27,29 +26,6 @@ router = APIRouter()
 
 CLOSE_UNSUPPORTED = 4400
 _CLOSE = object()
-
-
-def classify(exc: ValidationError) -> tuple[ErrorCode, str]:
-    err = exc.errors()[0]
-    kind = err["type"]
-    if kind == "json_invalid":
-        return ErrorCode.MALFORMED_JSON, "the message is not valid JSON"
-    if kind == "union_tag_invalid":
-        return ErrorCode.UNKNOWN_TYPE, f"unknown message type {err['input'].get('type')!r}" if \
-            isinstance(err.get("input"), dict) else "unknown message type"
-    if kind in ("union_tag_not_found", "model_attributes_type", "model_type"):
-        return ErrorCode.INVALID_MESSAGE, "a message is a JSON object with a 'type'"
-    loc = ".".join(str(p) for p in err["loc"][1:])
-    return ErrorCode.INVALID_MESSAGE, f"{loc}: {err['msg']}" if loc else err["msg"]
-
-
-def _ref(raw: str) -> str | None:
-    # Cheap look at the type for error replies, without trusting the message.
-    try:
-        value = json.loads(raw)
-        return value.get("type") if isinstance(value, dict) else None
-    except ValueError:
-        return None
 
 
 class Socket:
@@ -150,12 +126,11 @@ async def _receive_hello(ws: WebSocket, timeout: float) -> Hello | None:
             return None
         if message["type"] == "websocket.disconnect":
             return None
-        raw = message.get("text") or (message.get("bytes") or b"").decode("utf-8", "replace")
+        raw = message.get("text")
         try:
-            parsed = CLIENT_MESSAGE.validate_json(raw)
-        except ValidationError as exc:
-            code, reason = classify(exc)
-            await _send_now(ws, ErrorMsg(code=code, message=reason, ref=_ref(raw)))
+            parsed = parse_client_message((message.get("bytes") or b"") if raw is None else raw)
+        except WireError as exc:
+            await _send_now(ws, exc.reply())
             continue
         if not isinstance(parsed, Hello):
             await _send_now(ws, ErrorMsg(code=ErrorCode.HELLO_REQUIRED,
@@ -209,20 +184,10 @@ async def _serve(ws: WebSocket, runner: SessionRunner, conn: Connection) -> None
             return
         received = clock.now()
         raw = message.get("text")
-        if raw is None:
-            raw = (message.get("bytes") or b"").decode("utf-8", "replace")
-        if len(raw) > MAX_MESSAGE_BYTES:
-            conn.send(ErrorMsg(code=ErrorCode.MESSAGE_TOO_LARGE, ref=None,
-                               message=f"{len(raw)} bytes; the limit is {MAX_MESSAGE_BYTES}"))
-            continue
-        try:
-            msg = CLIENT_MESSAGE.validate_json(raw)
-        except ValidationError as exc:
-            code, reason = classify(exc)
-            if code is ErrorCode.INVALID_MESSAGE and _ref(raw) == "frames" and \
-                    any(e["type"] == "too_long" for e in exc.errors()):
-                code = ErrorCode.MESSAGE_TOO_LARGE
-            conn.send(ErrorMsg(code=code, message=reason, ref=_ref(raw)))
+        try:  # the one strict parse (protocol/wire.py): every refusal is an error reply
+            msg = parse_client_message((message.get("bytes") or b"") if raw is None else raw)
+        except WireError as exc:
+            conn.send(exc.reply())
             continue
         if msg.type not in allowed:
             conn.send(ErrorMsg(code=ErrorCode.NOT_ALLOWED_FOR_ROLE, ref=msg.type,

@@ -36,9 +36,8 @@ def assert_node_reads_it_all(path: Path) -> dict:
     assert streamed["footer"] and streamed["done"], "the file is not complete"
     counts = python_counts(path)
     assert {t: c["count"] for t, c in indexed["channels"].items() if c["count"]} == counts
-    assert indexed["statistics"]["channelMessageCounts"] == {
-        t: n for t, n in counts.items()} | {t: 0 for t, c in indexed["channels"].items()
-                                           if not c["count"]}
+    # The summary may leave out channels without messages, or list them with 0.
+    assert {t: n for t, n in indexed["statistics"]["channelMessageCounts"].items() if n} == counts
     for topic, channel in indexed["channels"].items():
         assert channel["schemaEncoding"] == "jsonschema" and channel["schemaName"], topic
         assert channel["messageEncoding"] == "json" and channel["badJson"] == 0, topic

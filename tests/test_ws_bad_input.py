@@ -28,7 +28,7 @@ async def world_and_bystander(server):
     return world, bystander
 
 
-FRAME = {"stream": "robot_pose", "seq": 0, "t": 1, "data": {"x": 1.0, "y": 2.0, "yaw": 0.1}}
+FRAME = {"stream": "robot_pose", "seq": 0, "t": now_ns(), "data": {"x": 1.0, "y": 2.0, "yaw": 0.1}}
 
 CASES = [
     ("{not json", "malformed_json"),
@@ -44,7 +44,7 @@ CASES = [
                                                                  "pad": "x" * MAX_MESSAGE_BYTES}}]}),
      "message_too_large"),
     (json.dumps({"type": "answer", "prompt_id": "p0001", "ratings": {"competence": 3,
-                 "surprise": 3, "intention": 3}, "tapped_at": 1}), "session_not_running"),
+                 "surprise": 3, "intention": 3}, "tapped_at": now_ns()}), "session_not_running"),
     (json.dumps({"type": "answer", "prompt_id": "p0001", "ratings": {"competence": 9,
                  "surprise": 3, "intention": 3}, "tapped_at": 1}), "rating_out_of_range"),
     (json.dumps({"type": "goal_reached", "task_index": 0, "t": 1}), "session_not_running"),
@@ -152,3 +152,93 @@ async def test_a_phone_token_only_joins_its_own_session(live_server):
     phone = await Client.open(live_server.ws_url, role="phone", token=creds_a["phone_token"])
     assert phone.welcome["session_id"] == a["id"] != b["id"]
     assert phone.welcome["participant_id"] == a["participant"]["id"]
+
+
+# ---------------------------------------------------------------- hostile input (issue 10)
+# Each of these closed the socket with 1011, or was accepted and stored, before the strict
+# parse (protocol/wire.py). All on one socket: after each, the same socket answers a ping.
+
+NAN_POSE = '{"type":"frames","frames":[{"stream":"robot_pose","seq":5,"t":%d,' \
+    '"data":{"x":%s,"y":2.0,"yaw":0.1}}]}'
+ANSWER = {"type": "answer", "prompt_id": "p0001", "tapped_at": now_ns(),
+          "ratings": {"competence": 3, "surprise": 3, "intention": 3}}
+CLOCK = {"type": "clock", "offset": 0, "rtt": 1000, "drift_ppm": 0.0, "at": now_ns()}
+
+HOSTILE = [
+    (json.dumps({"type": 5}), "invalid_message"),
+    (json.dumps({"type": ["frames"], "frames": []}), "invalid_message"),
+    (json.dumps({"type": None}), "invalid_message"),
+    ("[" * 300_000 + "]" * 300_000, "malformed_json"),
+    ('{"type":"ping","id":' + "[" * 300_000 + "]" * 300_000 + ',"t0":1}', "malformed_json"),
+    (NAN_POSE % (now_ns(), "NaN"), "invalid_frame"),
+    (NAN_POSE % (now_ns(), "Infinity"), "invalid_frame"),
+    (NAN_POSE % (now_ns(), "-Infinity"), "invalid_frame"),
+    (NAN_POSE % (now_ns(), "1e400"), "invalid_frame"),
+    (json.dumps({**CLOCK, "drift_ppm": "NaN"}).replace('"NaN"', "NaN"), "invalid_message"),
+    (json.dumps({**CLOCK, "offset": 2**80}), "invalid_message"),
+    (json.dumps({**CLOCK, "rtt": True}), "invalid_message"),
+    (json.dumps({"type": "frames", "frames": [{**FRAME, "t": 2**70}]}), "invalid_message"),
+    (json.dumps({"type": "frames", "frames": [{**FRAME, "t": -1}]}), "invalid_message"),
+    (json.dumps({"type": "frames", "frames": [{**FRAME, "seq": 2**40}]}), "invalid_message"),
+    (json.dumps({"type": "frames", "frames": [{**FRAME, "seq": 1.0}]}), "invalid_message"),
+    (json.dumps({"type": "frames", "frames": [{**FRAME, "t": 1}]}), "invalid_frame"),  # 1970
+    (json.dumps({"type": "frames", "frames": [{**FRAME, "data": {"x": True, "y": 2, "yaw": 0}}]}),
+     "invalid_frame"),
+    (json.dumps({**ANSWER, "ratings": {**ANSWER["ratings"], "competence": True}}),
+     "rating_out_of_range"),
+    (json.dumps({**ANSWER, "ratings": {**ANSWER["ratings"], "competence": "3"}}),
+     "rating_out_of_range"),
+    (json.dumps({**ANSWER, "ratings": {**ANSWER["ratings"], "competence": 3.0}}),
+     "rating_out_of_range"),
+    (json.dumps({**ANSWER, "tapped_at": 2**70}), "invalid_message"),
+    (json.dumps({**ANSWER, "tapped_at": 1}), "invalid_message"),  # maps to 1970
+    (json.dumps({"type": "goal_reached", "task_index": True, "t": 1}), "invalid_message"),
+    (json.dumps({"type": "goal_reached", "task_index": 2**64, "t": 1}), "invalid_message"),
+    (json.dumps({"type": "ping", "id": 2**64, "t0": 1}), "invalid_message"),
+    (json.dumps({"type": "ping", "id": "1", "t0": 1}), "invalid_message"),
+]
+
+
+async def test_hostile_input_gets_an_error_the_socket_lives_and_nothing_bad_is_stored(
+        server_factory):
+    from tests.mcap_node import assert_node_reads_it_all
+
+    server = server_factory(time_scale=1.0)
+    session, creds = new_session(server)
+    world = await Client.open(server.ws_url, role="world", token=creds["world_token"])
+    await world.send(CLOCK)
+    await world.send({"type": "announce", "streams": [
+        {"name": "robot_pose", "kind": "robot_pose", "rate_hz": 60}]})
+    for i, (raw, code) in enumerate(HOSTILE):
+        await world.send(raw)
+        error = await world.expect("error")
+        assert error["code"] == code, (raw[:200], error)
+        await world.send({"type": "ping", "id": i, "t0": now_ns()})
+        assert (await world.expect("pong"))["id"] == i
+    # Binary frames, even of valid JSON: the protocol is UTF-8 JSON text.
+    for raw in (json.dumps({"type": "ping", "id": 1, "t0": 1}).encode(), b"\xff\xfe\x00"):
+        await world.ws.send(raw)
+        error = await world.expect("error")
+        assert error["code"] == "malformed_json" and "binary" in error["message"]
+    await world.send({"type": "frames", "frames": [FRAME]})  # a good frame is still kept
+    await world.send({"type": "ping", "id": -1, "t0": now_ns()})
+    assert (await world.expect("pong"))["id"] == -1
+    # Before hello, too; and hello still works after.
+    client = await Client.open(server.ws_url, role="phone", token="", hello=False)
+    await client.ws.send(b"\xc3\x28")
+    assert (await client.expect("error"))["code"] == "malformed_json"
+    await client.send({"type": "hello", "version": 1, "role": "world",
+                       "token": creds["world_token"]})
+    assert (await client.expect("welcome"))["role"] == "world"  # replaces the first world
+    # A text frame that is not UTF-8 is the websocket layer's to refuse: 1007, never 1011.
+    await client.ws.send(b'{"type":"ping","id":1,"t0":1,"x":"\xff"}', text=True)
+    with pytest.raises(ConnectionClosed) as info:
+        await client.expect("never")
+    assert info.value.rcvd.code == 1007
+    await world.close()
+    server.stop()
+    log = server.log_path.read_text()
+    assert "Traceback" not in log and "1011" not in log, log[-3000:]
+    recording = server.data_dir / "recordings" / f"{session['id']}.mcap"
+    result = assert_node_reads_it_all(recording)  # every message strict JSON (no NaN, no inf)
+    assert result["indexed"]["channels"]["/world/robot_pose"]["count"] == 1
