@@ -1,13 +1,17 @@
 """Foxglove's well-known message shapes (JSON encoding), so a recording opens in Foxglove usefully.
 
 Our own pydantic models with Foxglove's field names; the MCAP schema *name* (`foxglove.Grid`, ...)
-is what makes Foxglove's panels recognise a channel. Converters turn our frames into them.
+is what makes Foxglove's panels recognise a channel. Converters turn our frames into them. Every
+message they make validates against the published JSON Schemas of the `@foxglove/schemas` npm
+package, all required fields included (tests/test_foxglove_schemas.py checks it under Node).
 """
 
 from __future__ import annotations
 
 import base64
 import math
+
+from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -61,7 +65,8 @@ class PosesInFrame(_M):
 class PackedElementField(_M):
     name: str
     offset: int = Field(ge=0)
-    type: int = Field(description="foxglove.NumericType: 1 UINT8, 2 INT8, ... 7 FLOAT32, 8 FLOAT64")
+    type: Literal[0, 1, 2, 3, 4, 5, 6, 7, 8] = Field(
+        description="foxglove.NumericType: 1 UINT8, 2 INT8, ... 7 FLOAT32, 8 FLOAT64")
 
 
 class Grid(_M):
@@ -78,11 +83,12 @@ class Grid(_M):
 
 class Log(_M):
     timestamp: Time
-    level: int = Field(description="foxglove.LogLevel: 1 DEBUG, 2 INFO, 3 WARNING, 4 ERROR, 5 FATAL")
+    level: Literal[0, 1, 2, 3, 4, 5] = Field(
+        description="foxglove.LogLevel: 1 DEBUG, 2 INFO, 3 WARNING, 4 ERROR, 5 FATAL")
     message: str
     name: str
-    file: str = ""
-    line: int = 0
+    file: str = Field(description="Source file; empty: the line is a session event, not code.")
+    line: int = Field(ge=0, description="Line in `file`; 0 with an empty `file`.")
 
 
 SCHEMAS: dict[str, type[BaseModel]] = {
@@ -134,4 +140,5 @@ def grid(occupancy: dict, at: int) -> dict:
 
 
 def log(message: str, at: int, *, name: str = "sean-together", level: int = INFO) -> dict:
-    return {"timestamp": time_of(at), "level": level, "message": message, "name": name}
+    return {"timestamp": time_of(at), "level": level, "message": message, "name": name,
+            "file": "", "line": 0}
