@@ -434,9 +434,17 @@ def json_schema() -> dict:
         "$schema": "https://json-schema.org/draft/2020-12/schema",
         "title": "sean-together wire protocol",
         "version": PROTOCOL_VERSION,
-        "client_to_server": CLIENT_MESSAGE.json_schema(),
-        "server_to_client": SERVER_MESSAGE.json_schema(),
+        "client_to_server": _type_required(CLIENT_MESSAGE.json_schema()),
+        "server_to_client": _type_required(SERVER_MESSAGE.json_schema()),
         "stream_data": {kind.value: model.model_json_schema() for kind, model in STREAM_DATA.items()},
         "facial_features": list(FACIAL_FEATURES),
         "error_codes": [code.value for code in ErrorCode],
     }
+
+
+def _type_required(schema: dict) -> dict:
+    """`type` has a default in Python (so code can omit it) but is required on the wire."""
+    for definition in schema.get("$defs", {}).values():
+        if "const" in definition.get("properties", {}).get("type", {}):
+            definition["required"] = ["type", *definition.get("required", [])]
+    return schema

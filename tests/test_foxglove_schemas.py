@@ -43,7 +43,7 @@ def test_every_foxglove_message_of_a_recording_validates_against_foxglove_schema
                       warning=True)
         rec.write_clock("world", log_time=T0, message={"offset": 5, "rtt": 10, "drift_ppm": 0.0,
                                                        "at": T0})
-    channels = assert_strict_and_foxglove_valid(path)
+    channels = assert_strict_and_foxglove_valid(path)[str(path)]
     foxglove = {topic for topic, (name, _) in PROTOCOL_CHANNELS.items()
                 if name.startswith("foxglove.")}
     assert foxglove == {"/foxglove/tf", "/foxglove/pedestrians", "/foxglove/occupancy",

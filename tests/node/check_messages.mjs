@@ -2,7 +2,8 @@
 // each message parses with JSON.parse (strict JSON: no NaN, no Infinity), and each message of a
 // channel whose schema is a `foxglove.*` one validates against that schema as published in the
 // @foxglove/schemas npm package (with Ajv), so Foxglove's panels can read it.
-// Prints a JSON summary per channel: {schemaName, count, badJson, foxglove, invalid, errors}.
+// Takes one or more files; prints {file: {topic: {schemaName, count, badJson, foxglove, invalid,
+// errors}}}.
 import { open } from "node:fs/promises";
 import { McapIndexedReader } from "@mcap/core";
 import { decompress } from "fzstd";
@@ -23,49 +24,54 @@ function validatorFor(schemaName) {
   return validators.get(schemaName);
 }
 
-const path = process.argv[2];
-const handle = await open(path, "r");
-try {
-  const readable = {
-    size: async () => BigInt((await handle.stat()).size),
-    read: async (offset, length) => {
-      const buffer = new Uint8Array(Number(length));
-      await handle.read(buffer, 0, Number(length), Number(offset));
-      return buffer;
-    },
-  };
-  const reader = await McapIndexedReader.Initialize({ readable, decompressHandlers });
-  const channels = {};
-  for (const [id, channel] of reader.channelsById) {
-    const schema = reader.schemasById.get(channel.schemaId);
-    const schemaName = schema ? schema.name : null;
-    const validate = validatorFor(schemaName);
-    channels[id] = {
-      topic: channel.topic, schemaName, count: 0, badJson: 0,
-      // null: not a foxglove schema; false: a foxglove.* name that the package does not have
-      foxglove: validate === null ? null : validate !== undefined, invalid: 0, errors: [],
-      validate,
+async function check(path) {
+  const handle = await open(path, "r");
+  try {
+    const readable = {
+      size: async () => BigInt((await handle.stat()).size),
+      read: async (offset, length) => {
+        const buffer = new Uint8Array(Number(length));
+        await handle.read(buffer, 0, Number(length), Number(offset));
+        return buffer;
+      },
     };
-  }
-  const decoder = new TextDecoder("utf-8", { fatal: true });
-  for await (const message of reader.readMessages()) {
-    const entry = channels[message.channelId];
-    entry.count += 1;
-    let value;
-    try {
-      value = JSON.parse(decoder.decode(message.data));
-    } catch {
-      entry.badJson += 1;
-      continue;
+    const reader = await McapIndexedReader.Initialize({ readable, decompressHandlers });
+    const channels = {};
+    for (const [id, channel] of reader.channelsById) {
+      const schema = reader.schemasById.get(channel.schemaId);
+      const schemaName = schema ? schema.name : null;
+      const validate = validatorFor(schemaName);
+      channels[id] = {
+        topic: channel.topic, schemaName, count: 0, badJson: 0,
+        // null: not a foxglove schema; false: a foxglove.* name the package does not have
+        foxglove: validate === null ? null : validate !== undefined, invalid: 0, errors: [],
+        validate,
+      };
     }
-    if (entry.validate && !entry.validate(value)) {
-      entry.invalid += 1;
-      if (entry.errors.length < 3) entry.errors.push(ajv.errorsText(entry.validate.errors));
+    const decoder = new TextDecoder("utf-8", { fatal: true });
+    for await (const message of reader.readMessages()) {
+      const entry = channels[message.channelId];
+      entry.count += 1;
+      let value;
+      try {
+        value = JSON.parse(decoder.decode(message.data));
+      } catch {
+        entry.badJson += 1;
+        continue;
+      }
+      if (entry.validate && !entry.validate(value)) {
+        entry.invalid += 1;
+        if (entry.errors.length < 3) entry.errors.push(ajv.errorsText(entry.validate.errors));
+      }
     }
+    const byTopic = {};
+    for (const { validate, topic, ...entry } of Object.values(channels)) byTopic[topic] = entry;
+    return byTopic;
+  } finally {
+    await handle.close();
   }
-  const byTopic = {};
-  for (const { validate, topic, ...entry } of Object.values(channels)) byTopic[topic] = entry;
-  process.stdout.write(JSON.stringify(byTopic));
-} finally {
-  await handle.close();
 }
+
+const result = {};
+for (const path of process.argv.slice(2)) result[path] = await check(path);
+process.stdout.write(JSON.stringify(result));
