@@ -154,7 +154,24 @@ async def health(hub: HubDep) -> dict[str, Any]:
             "sessions_live": sum(not r.ended for r in hub.runners.values())}
 
 
-@router.post("/studies", status_code=201, response_model=StudyPublic)
+class StudyProblem(BaseModel):
+    field: str
+    message: str
+
+
+class InvalidStudy(BaseModel):
+    error: Literal["invalid_study"]
+    issues: list[StudyProblem]
+
+
+class StudyRejected(BaseModel):
+    """422 from POST /studies: a study file with problems, or FastAPI's own body errors."""
+
+    detail: InvalidStudy | list[dict[str, Any]]
+
+
+@router.post("/studies", status_code=201, response_model=StudyPublic,
+             responses={422: {"model": StudyRejected, "description": "Not a valid study"}})
 async def upload_study(hub: HubDep, _: ExperimenterDep,
                  toml: Annotated[str, Body(media_type="text/plain")]) -> Any:
     try:
