@@ -8,7 +8,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 NODE_DEPS := tests/node/node_modules/.package-lock.json
 
-.PHONY: test demo setup system-deps clean bench
+.PHONY: test demo setup system-deps clean bench fuzz soak
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -33,7 +33,19 @@ demo: $(STAMP)
 	$(VENV)/bin/sean-together demo --data-dir data/demo
 
 bench: $(STAMP)
-	@for b in bench/[a-z]*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+	@for b in bench/[a-z]*.py; do [ $$b = bench/soak.py ] && continue; \
+		echo "== $$b"; $(PY) $$b || exit 1; done
+
+# The fuzz tests with many more examples than `make test` runs (minutes, not seconds).
+fuzz: $(STAMP) system-deps
+	@$(MAKE) --no-print-directory $(NODE_DEPS)
+	SEAN_TOGETHER_FUZZ_EXAMPLES=2000 SEAN_TOGETHER_REST_FUZZ_EXAMPLES=100 \
+		$(PY) -m pytest tests/test_fuzz_ws.py tests/test_rest_fuzz.py tests/test_wire_strict.py
+
+# 20 concurrent sessions at realistic rates for 10 minutes (bench/soak.py; MINUTES=3 for less).
+MINUTES ?= 10
+soak: $(STAMP)
+	$(PY) bench/soak.py --minutes $(MINUTES) --sessions 20
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis data
