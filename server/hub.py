@@ -9,7 +9,7 @@ import secrets
 from protocol.engine import Engine
 from protocol.study import Study, default_study_text, parse_study
 from server.auth import Claims, ExperimenterAuth, Tokens
-from server.clock import ServerClock
+from server.clock import Clock
 from server.runner import SessionRunner, events_from_log, recovery_pause
 from server.settings import Settings
 from storage.db import Database, ParticipantRow, SessionRow
@@ -19,12 +19,20 @@ log = logging.getLogger("sean_together.hub")
 DEFAULT_STUDY_ID = "default"
 
 
+class StudyNotFound(LookupError):
+    """No study with this id (a 404 for the API)."""
+
+    def __init__(self, study_id: str):
+        self.study_id = study_id
+        super().__init__(f"no study {study_id!r}")
+
+
 def new_id(prefix: str) -> str:
     return f"{prefix}_{secrets.token_hex(6)}"
 
 
 class Hub:
-    def __init__(self, *, settings: Settings, db: Database, clock: ServerClock,
+    def __init__(self, *, settings: Settings, db: Database, clock: Clock,
                  auth: ExperimenterAuth, tokens: Tokens):
         self.settings = settings
         self.db = db
@@ -54,7 +62,7 @@ class Hub:
                        seed: int | None) -> SessionRunner:
         study_row = self.db.get_study(study_id=study_id)
         if study_row is None:
-            raise KeyError(study_id)
+            raise StudyNotFound(study_id)
         participant = ParticipantRow(id=new_id("pa"),
                                      code=participant_code or f"P-{secrets.token_hex(2).upper()}")
         row = SessionRow(
@@ -66,8 +74,8 @@ class Hub:
 
     def _runner_for(self, row: SessionRow, *, events) -> SessionRunner:
         study = parse_study(row.study_toml, source=f"session {row.id}")
-        engine = Engine.replay(study, row.seed, events)
-        runner = SessionRunner(row=row, study=study, engine=engine, db=self.db, clock=self.clock,
+        state = Engine.replay(study, row.seed, events).state
+        runner = SessionRunner(row=row, study=study, state=state, db=self.db, clock=self.clock,
                                recordings_dir=self.settings.recordings_dir,
                                console_hz=self.settings.console_hz)
         self.runners[row.id] = runner
@@ -95,9 +103,10 @@ class Hub:
 
     def credentials(self, runner: SessionRunner) -> dict[str, str]:
         world = self.tokens.issue(Claims(role="world", session_id=runner.id))
+        robot = self.tokens.issue(Claims(role="robot", session_id=runner.id))
         phone = self.tokens.issue(Claims(role="phone", session_id=runner.id,
                                          participant_id=runner.row.participant_id))
-        return {"world_token": world, "phone_token": phone}
+        return {"world_token": world, "robot_token": robot, "phone_token": phone}
 
     async def shutdown(self) -> None:
         for runner in self.runners.values():

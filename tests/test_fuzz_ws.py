@@ -30,8 +30,9 @@ ROLES = [role.value for role in Role]  # the robot too, once the server has the 
 CODES = {code.value for code in ErrorCode}
 PARSE_CODES = {"malformed_json", "unknown_type", "hello_required"}  # never for a valid message
 # Closes a client can cause (docs/wire-protocol.md): 1000 the session ended (a fuzzed
-# goal_reached can finish the last task), 1007 a text frame that is not UTF-8, 4409 replaced.
-DOCUMENTED_CLOSES = {1000, 1007, 4409}
+# goal_reached can finish the last task), 1007 a text frame that is not UTF-8, 4409 replaced,
+# 4410 silent too long (a slow shrink).
+DOCUMENTED_CLOSES = {1000, 1007, 4409, 4410}
 STREAMS = {kind.value: from_schema(SCHEMA["stream_data"][kind.value]) for kind in StreamKind}
 
 

@@ -46,6 +46,9 @@ VALID_MESSAGES = {
                "ratings": {"competence": 4, "surprise": 2, "intention": 5}, "tapped_at": T},
     "ping": {"type": "ping", "id": 7, "t0": T},
     "clock": {"type": "clock", "offset": -12_345, "rtt": 900_000, "drift_ppm": 1.5, "at": T},
+    "robot_status": {"type": "robot_status", "light": "green", "behaviour": "nav_stack",
+                     "paused": False, "task_index": 0, "distance_to_start": 0.5,
+                     "distance_to_goal": 12.25, "t": T},
 }
 
 
@@ -166,7 +169,7 @@ def test_every_float_of_every_stream_payload_refuses_non_finite_numbers(kind, li
 
 @pytest.mark.parametrize("literal", ["NaN", "Infinity", "-Infinity", "1e400"])
 def test_non_finite_numbers_in_client_messages_are_refused(literal):
-    for name in ("announce", "clock"):
+    for name in ("announce", "clock", "robot_status"):
         message = VALID_MESSAGES[name]
         for path, leaf in paths(message):
             if isinstance(leaf, float):
@@ -188,7 +191,7 @@ def int_and_float_leaves():
                 yield kind.value, ("frames", 0, "data", *path), leaf
 
 
-OPTIONAL = {"rate_hz", "head_yaw", "at"}  # may be null
+OPTIONAL = {"rate_hz", "head_yaw", "at", "distance_to_start", "distance_to_goal"}  # nullable
 
 
 @pytest.mark.parametrize("name, path, leaf", list(int_and_float_leaves()),
@@ -253,6 +256,8 @@ RANGES = [  # message, path, lowest allowed, highest allowed (None: unbounded on
     ("clock", ("rtt",), 0, CLOCK_RTT_MAX),
     ("clock", ("at",), 0, INT64_MAX),
     ("hello", ("version",), -(2**63), INT64_MAX),
+    ("robot_status", ("task_index",), -1, MAX_TASK_INDEX),
+    ("robot_status", ("t",), 0, INT64_MAX),
 ]
 
 
