@@ -29,6 +29,7 @@ UINT32_MAX = 2**32 - 1
 CLOCK_OFFSET_MAX = 2**62  # ns, about 146 years: a client clock may count from any epoch
 CLOCK_RTT_MAX = 3_600 * 10**9  # ns: a probe slower than an hour measures nothing
 MAX_TASK_INDEX = 65_535
+MAX_STREAMS = 64  # streams a session's clients may announce in all (each is an MCAP channel)
 
 Int64 = Annotated[int, Strict(), Field(ge=INT64_MIN, le=INT64_MAX)]
 ClientTime = Annotated[int, Strict(), Field(ge=0, le=INT64_MAX,
@@ -212,7 +213,7 @@ class Announce(_Msg):
     """Declares the streams the world will send; frames of other streams are refused."""
 
     type: Literal["announce"] = "announce"
-    streams: list[StreamInfo] = Field(min_length=1, max_length=64)
+    streams: list[StreamInfo] = Field(min_length=1, max_length=MAX_STREAMS)
 
 
 class Frame(_Msg):

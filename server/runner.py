@@ -27,9 +27,9 @@ from protocol.engine import (
     EVENT_ADAPTER, Effect, EngineState, Event, PauseSession, Phase, Presence, Tick,
 )
 from protocol.messages import (
-    CLOSE_REPLACED, CLOSE_TOO_SLOW, STREAM_DATA, AnswerAck, AnswerMsg, ClientInfo, ClockReport,
-    ErrorCode, Frames, RobotStatusMsg, Role, SessionState, StreamHealth, StreamInfo, StreamKind,
-    WorldSnapshot,
+    CLOSE_REPLACED, CLOSE_TOO_SLOW, MAX_STREAMS, STREAM_DATA, AnswerAck, AnswerMsg, ClientInfo,
+    ClockReport, ErrorCode, Frames, RobotStatusMsg, Role, SessionState, StreamHealth, StreamInfo,
+    StreamKind, WorldSnapshot,
 )
 from protocol.study import Study
 from protocol.wire import mapped_time_problem
@@ -380,6 +380,10 @@ class SessionRunner:
     def announce(self, conn: Connection, streams: list[StreamInfo]) -> list[ClientError]:
         """Take the announced streams; a stream another role announced first stays its own
         (`stream_taken`), the others of the message are taken."""
+        added = {info.name for info in streams} - self.stats.keys()
+        if len(self.stats) + len(added) > MAX_STREAMS:  # each one is a channel of the recording
+            raise ClientError(ErrorCode.INVALID_MESSAGE, f"a session has at most {MAX_STREAMS} "
+                              f"streams; {len(self.stats)} are announced")
         taken, errors = self.core.announce(conn.role, streams)
         for info in taken:
             conn.streams[info.name] = info.kind

@@ -8,7 +8,7 @@ import json
 import pytest
 from websockets.exceptions import ConnectionClosed
 
-from protocol.messages import MAX_FRAMES_PER_MESSAGE, MAX_MESSAGE_BYTES
+from protocol.messages import MAX_FRAMES_PER_MESSAGE, MAX_MESSAGE_BYTES, MAX_STREAMS
 from tests.wsclient import Client, now_ns
 
 
@@ -215,6 +215,12 @@ async def test_hostile_input_gets_an_error_the_socket_lives_and_nothing_bad_is_s
         assert error["code"] == code, (raw[:200], error)
         await world.send({"type": "ping", "id": i, "t0": now_ns()})
         assert (await world.expect("pong"))["id"] == i
+    # Streams are channels of the recording: a session has at most MAX_STREAMS of them.
+    await world.send({"type": "announce", "streams": [
+        {"name": f"s{i}", "kind": "gaze"} for i in range(MAX_STREAMS - 1)]})
+    await world.send({"type": "announce", "streams": [{"name": "one_more", "kind": "gaze"}]})
+    error = await world.expect("error")
+    assert error["code"] == "invalid_message" and f"at most {MAX_STREAMS}" in error["message"]
     # Binary frames, even of valid JSON: the protocol is UTF-8 JSON text.
     for raw in (json.dumps({"type": "ping", "id": 1, "t0": 1}).encode(), b"\xff\xfe\x00"):
         await world.ws.send(raw)
