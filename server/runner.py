@@ -26,11 +26,12 @@ from protocol.engine import (
     EVENT_ADAPTER, Effect, EngineState, Event, PauseSession, Phase, Presence, Tick,
 )
 from protocol.messages import (
-    CLOSE_REPLACED, CLOSE_TOO_SLOW, STREAM_DATA, AnswerAck, AnswerMsg, ClientInfo, ClockReport,
-    ErrorCode, Frames, RobotStatusMsg, Role, SessionState, StreamHealth, StreamInfo, StreamKind,
-    WorldSnapshot,
+    CLOSE_REPLACED, CLOSE_TOO_SLOW, MAX_STREAMS, STREAM_DATA, AnswerAck, AnswerMsg, ClientInfo,
+    ClockReport, ErrorCode, Frames, RobotStatusMsg, Role, SessionState, StreamHealth, StreamInfo,
+    StreamKind, WorldSnapshot,
 )
 from protocol.study import Study
+from protocol.wire import mapped_time_problem
 from server.clock import Clock
 from server.session_core import (
     AnswerInput, ClientError, LogLine, SessionCore, Step,
@@ -375,6 +376,10 @@ class SessionRunner:
     def announce(self, conn: Connection, streams: list[StreamInfo]) -> list[ClientError]:
         """Take the announced streams; a stream another role announced first stays its own
         (`stream_taken`), the others of the message are taken."""
+        added = {info.name for info in streams} - self.stats.keys()
+        if len(self.stats) + len(added) > MAX_STREAMS:  # each one is a channel of the recording
+            raise ClientError(ErrorCode.INVALID_MESSAGE, f"a session has at most {MAX_STREAMS} "
+                              f"streams; {len(self.stats)} are announced")
         taken, errors = self.core.announce(conn.role, streams)
         for info in taken:
             conn.streams[info.name] = info.kind
@@ -404,6 +409,11 @@ class SessionRunner:
                                           f"{frame.seq}: {_first_error(exc)}"))
                 continue
             captured = to_server(frame.t)
+            problem = mapped_time_problem("t", captured, now)
+            if problem is not None:
+                errors.append(ClientError(ErrorCode.INVALID_FRAME,
+                                          f"{frame.stream} seq {frame.seq}: {problem}"))
+                continue
             rec.write_frame(frame.stream, seq=frame.seq, log_time=now, publish_time=captured,
                             data=frame.data)
             stats[frame.stream].add(frame.seq, now, captured)
@@ -446,9 +456,12 @@ class SessionRunner:
     def answer(self, conn: Connection, msg: AnswerMsg) -> AnswerAck:
         """Commit an answer, then acknowledge it (ClientError for a refusal, StorageError when
         the database did not take it: nothing is acknowledged, the client sends it again)."""
-        step = self.core.answer(AnswerInput(role=conn.role, msg=msg,
-                                            tapped_at_server=conn.to_server(msg.tapped_at)),
-                                at=self.clock.now())
+        now, tapped = self.clock.now(), conn.to_server(msg.tapped_at)
+        problem = mapped_time_problem("tapped_at", tapped, now)
+        if problem is not None:  # nothing outside what storage holds (protocol/wire.py)
+            raise ClientError(ErrorCode.INVALID_MESSAGE, problem)
+        step = self.core.answer(AnswerInput(role=conn.role, msg=msg, tapped_at_server=tapped),
+                                at=now)
         self.perform(step)
         return step.reply
 
