@@ -603,9 +603,9 @@ def test_the_device_token_for_the_bridge_is_at_hand_in_the_session_page(server_f
     page.context.grant_permissions(["clipboard-read", "clipboard-write"])
     log_in(page, server)
     sid = create_session(page, mode="vr", code="P04")
-    page.get_by_text("Device token for the Unity bridge or a robot").click()
-    page.get_by_role("button", name="Copy device token").click()
-    expect(page.locator("#device-status")).to_have_text("Copied.")
+    page.get_by_text("Device tokens for the Unity bridge and the robot").click()
+    page.get_by_role("button", name="Copy the world token").click()
+    expect(page.locator("#device-status")).to_have_text("The world token is copied.")
     copied = page.evaluate("navigator.clipboard.readText()")
     assert copied == server.api("GET", f"/api/sessions/{sid}/credentials")["world_token"]
 

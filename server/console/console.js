@@ -7,6 +7,7 @@ import { issueLine, scanToml } from "./study-lines.js";
 import { Timeline, behaviourColour, clockText } from "./timeline.js";
 import { TopDownView } from "./topdown.js";
 import { runExport } from "./export.js";
+import { RobotCard } from "./robot.js";
 
 const $ = (id) => document.getElementById(id);
 const S = 1e9;
@@ -31,7 +32,7 @@ const WHY_DISABLED = {
   "next-task": { idle: "the session has not started" },
   end: {}, abort: {},
 };
-const ROLE_NAMES = { world: "world", phone: "phone" };
+const ROLE_NAMES = { world: "world", phone: "phone", robot: "robot" };
 // A client the server has not heard from for this long (real time) is flagged as quiet.
 const QUIET_MS = 3000;
 const LOOPBACK_HOSTS = new Set(["localhost", "127.0.0.1", "[::1]", "::1", "0.0.0.0"]);
@@ -409,6 +410,7 @@ class SessionPage {
     this.drawQueued = false;
     this.stale = false; // the live connection is lost: what is shown is as of `staleSince`
     this.joinOpen = null; // the experimenter's choice to show or hide the join card, if any
+    this.robot = new RobotCard();
     this.ticker = setInterval(() => this.tick(), 250);
   }
 
@@ -473,6 +475,9 @@ class SessionPage {
     $("join-warning").hidden = true;
     $("join-card").dataset.state = "loading";
     $("s-summary").hidden = true;
+    $("robot-card").hidden = false;
+    this.robot.update(null, false);
+    this.robot.render(null);
     $("s-stale").hidden = true;
     $("state-card").dataset.stale = "false";
     $("s-prompt-flag").hidden = true;
@@ -636,6 +641,7 @@ class SessionPage {
     this.anchor(msg.at);
     this.health = msg.health;
     this.clients = msg.clients;
+    this.robot.update(msg.robot, msg.clients.some((c) => c.role === "robot"));
     const kindOf = Object.fromEntries(msg.health.map((s) => [s.stream, s.kind]));
     const byKind = {};
     for (const [name, data] of Object.entries(msg.streams)) {
@@ -790,6 +796,7 @@ class SessionPage {
     $("view-session").dataset.ended = "true";
     $("s-summary").hidden = false;
     $("s-prompt-flag").hidden = true;
+    $("robot-card").hidden = true; // nothing live after the end
     $("s-health").replaceChildren("Session ended: no live clients or streams.");
     $("join-card").dataset.state = "expired";
     $("qr").hidden = true;
@@ -902,6 +909,7 @@ class SessionPage {
 
   tick() {
     if (this.state) this.render();
+    if (this.state && !this.stale) this.robot.render(this.state.phase); // its age ticks on
   }
 
   render() {
@@ -979,14 +987,22 @@ class SessionPage {
     // The server measures in its own clock; with a sped-up clock (demos, tests) waits are shown
     // in real time, which is what "silent for more than 1 s" means to the person watching.
     const realMs = (sessionMs) => (sessionMs === null || sessionMs === undefined ? null : sessionMs / k);
-    const expected = mode === "real" ? ["world", "phone"] : ["world"];
+    const expected = this.expectedRoles();
+    const labels = { world: mode === "vr" ? "World (VR)" : "World (simulator or tracker)",
+      robot: "Robot", phone: "Phone" };
+    // The robot is optional: its row is there when it is connected, or as a note.
+    const shown = ["world", "robot", "phone"].filter((role) => expected.includes(role)
+      || role === "robot" || this.clients.some((x) => x.role === role));
     const rows = [];
-    for (const role of expected) {
+    for (const role of shown) {
       const c = this.clients.find((x) => x.role === role);
-      const label = role === "world" ? (mode === "vr" ? "World (VR)" : "World (robot)") : "Phone";
+      const label = labels[role];
       if (!c) {
-        rows.push(h("tr", { class: "bad", dataset: { role } }, h("th", { scope: "row" }, label),
-          h("td", {}, h("span", { class: "badge bad" }, "not connected")),
+        const needed = expected.includes(role);
+        rows.push(h("tr", { class: needed ? "bad" : "", dataset: { role } },
+          h("th", { scope: "row" }, label),
+          h("td", {}, h("span", { class: `badge ${needed ? "bad" : "note"}` },
+            needed ? "not connected" : "not connected (optional)")),
           h("td"), h("td"), h("td"), h("td")));
         continue;
       }
@@ -1056,6 +1072,7 @@ class SessionPage {
     this.renderHealthSummary(expected, frozenWorld);
     this.renderJoinCard();
     this.renderPromptFlag();
+    this.robot.render(phase);
   }
 
   // Once the participant's side has joined, the join card folds to one line, so the controls stay
@@ -1081,11 +1098,13 @@ class SessionPage {
   renderHealthSummary(expected, frozenWorld) {
     if ($("view-session").dataset.ended === "true" || this.stale) return;
     const badges = [];
-    for (const role of expected) {
+    // The clients the session needs, and the robot when it is there (it is optional).
+    const listed = this.clients.some((x) => x.role === "robot") ? [...expected, "robot"] : expected;
+    for (const role of listed) {
       const c = this.clients.find((x) => x.role === role);
       const quiet = c ? this.quietMs(c) : null;
       badges.push(h("span", { class: `badge ${c && quiet === null ? "ok" : "bad"}` },
-        `${role === "world" ? "world" : "phone"} ${!c ? "not connected"
+        `${ROLE_NAMES[role]} ${!c ? "not connected"
           : quiet !== null ? `quiet for ${(quiet / 1000).toFixed(1)} s` : "connected"}`));
     }
     const rows = [...$("stream-list").rows];
@@ -1103,10 +1122,16 @@ class SessionPage {
     } }, "Clients and streams"), ...badges);
   }
 
+  // The clients the session needs: in VR the world (the headset answers); in real mode the
+  // phone and a world side, which a connected robot is (docs/robot.md, "Who is who").
+  expectedRoles() {
+    if (this.session?.mode !== "real") return ["world"];
+    return this.clients.some((c) => c.role === "robot") ? ["phone"] : ["world", "phone"];
+  }
+
   // The clients the session needs that are not connected (as of the last snapshot).
   missingClients() {
-    const expected = this.session?.mode === "real" ? ["world", "phone"] : ["world"];
-    return expected.filter((role) => !this.clients.some((c) => c.role === role));
+    return this.expectedRoles().filter((role) => !this.clients.some((c) => c.role === role));
   }
 
   // -- join link ---------------------------------------------------------------------------------
@@ -1140,6 +1165,7 @@ class SessionPage {
       $("print-url").textContent = creds.join_url;
       this.joinUrl = creds.join_url;
       this.deviceToken = creds.world_token;
+      this.robotToken = creds.robot_token;
     } catch (error) {
       if (error instanceof ApiError && error.detail === "session_ended") {
         this.showSummary();
@@ -1294,13 +1320,17 @@ $("join-toggle").addEventListener("click", () => {
   page.joinOpen = $("join-body").hidden;
   page.renderJoinCard();
 });
-$("device-copy").addEventListener("click", async () => {
-  if (!page || !page.deviceToken) return;
-  try {
-    await navigator.clipboard.writeText(page.deviceToken);
-    $("device-status").textContent = "Copied.";
-  } catch {
-    // No clipboard (plain http on another host): show it to copy by hand.
-    $("device-status").textContent = page.deviceToken;
-  }
-});
+for (const [button, which, name] of [["device-copy", "deviceToken", "world"],
+  ["robot-copy", "robotToken", "robot"]]) {
+  $(button).addEventListener("click", async () => {
+    const token = page?.[which];
+    if (!token) return;
+    try {
+      await navigator.clipboard.writeText(token);
+      $("device-status").textContent = `The ${name} token is copied.`;
+    } catch {
+      // No clipboard (plain http on another host): show it to copy by hand.
+      $("device-status").textContent = `The ${name} token: ${token}`;
+    }
+  });
+}
