@@ -15,8 +15,10 @@ from playwright.sync_api import Page, expect
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
-from tests.test_console_browser import (  # noqa: F401 - browser, open_page: fixtures
-    ARTIFACTS, WAIT, WIDE, browser, log_in, open_page, shot)
+from tests import test_console_browser as console_tests
+from tests.test_console_browser import ARTIFACTS, WAIT, WIDE, log_in, shot
+
+browser, open_page = console_tests.browser, console_tests.open_page  # their fixtures
 
 # The robot stands this far from the task's start and its goal (the default study's first task
 # runs from (2, 0) to (26, 0)).
