@@ -132,10 +132,11 @@ GROUPINGS = {"code": "participant_code", "participant": "participant_id",
              "session": "session_id"}
 
 
-def fold_groups(ds: Dataset, group_by: str = "code") -> tuple[np.ndarray, str]:
-    """Who is held out together. A participant code names a person across sessions (the server
-    makes a participant row per session); when every sample has the same code (the demo's
-    "DEMO"), there is no one to leave out, so each session's participant counts as one."""
+def fold_groups(ds: Dataset, group_by: str = "participant") -> tuple[np.ndarray, str]:
+    """Who is held out together. A participant id is one person: a second session of the same
+    person shares it, and two people typed with the same code have two (docs/dataset.md). By
+    "code", the free-text code instead; when every sample has the same code (the demo's
+    "DEMO"), there is no one to leave out, so each participant id counts as one."""
     if group_by not in GROUPINGS:
         raise BaselineError(f"group_by must be one of {', '.join(GROUPINGS)}")
     groups = ds.meta[GROUPINGS[group_by]]
@@ -150,7 +151,7 @@ def fold_groups(ds: Dataset, group_by: str = "code") -> tuple[np.ndarray, str]:
 
 def evaluate(ds: Dataset, *, seed: int = 0, n_estimators: int = 100, n_jobs: int | None = None,
              feature_sets: list[str] | None = None, questions: list[str] | None = None,
-             group_by: str = "code", progress=None) -> Results:
+             group_by: str = "participant", progress=None) -> Results:
     """Leave-one-participant-out: for each participant, train on everyone else, test on them."""
     try:
         from sklearn.ensemble import RandomForestClassifier

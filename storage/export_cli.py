@@ -95,9 +95,9 @@ def add_parsers(subparsers) -> None:
     baseline.add_argument("--feature-sets", default=None,
                           help="comma-separated, from facial, nav, nav+facial (default: all)")
     baseline.add_argument("--group-by", choices=("code", "participant", "session"),
-                          default="code", help="who is left out together: a participant code "
-                          "(default; the same person across sessions), a participant id or a "
-                          "session")
+                          default="participant", help="who is left out together: a "
+                          "participant (default: meta/participant_id, one person across "
+                          "sessions), a participant code (free text) or a session")
     baseline.add_argument("--seed", type=int, default=0)
     baseline.add_argument("--jobs", type=int, default=None,
                           help="parallel jobs per forest (default 1)")

@@ -54,6 +54,7 @@ def _wall(active_s: float, pauses: list[Pause]) -> int:
 
 def build_session(data_dir: Path, *, pauses: list[Pause], end_s: float,
                   streams: dict[str, Frame], sid: str = "se_hand", code: str = "P1",
+                  participant_id: str | None = None,
                   in_pause: dict[str, Frame] | None = None, state: dict[str, dict] | None = None,
                   raw: list[tuple[str, float, dict]] = (), split_at_s: float | None = None
                   ) -> list[Path]:
@@ -63,13 +64,15 @@ def build_session(data_dir: Path, *, pauses: list[Pause], end_s: float,
     `streams` give frames at RATE over active time; `in_pause` frames during the pauses (as a
     real-world session, where the world goes on); `state` one message each at the start
     (occupancy, goal); `raw` extra messages written as they are (damaged ones); `split_at_s`
-    starts a second part there, as a server restart does."""
+    starts a second part there, as a server restart does. `participant_id`: the participant
+    (made with `code` unless it exists: a second session of that person); default pa_<code>."""
     (data_dir / "recordings").mkdir(parents=True, exist_ok=True)
     study_text = default_study_text()
     db = Database(f"sqlite:///{data_dir / 'sean-together.db'}")
     db.add_study(study_id="default", name="default", toml=study_text,
                  sha256=hashlib.sha256(study_text.encode()).hexdigest())
-    participant = ParticipantRow(id=f"pa_{code}", code=code)
+    pid = participant_id or f"pa_{code}"
+    participant = db.get_participant(participant_id=pid) or ParticipantRow(id=pid, code=code)
     db.create_session(session=SessionRow(
         id=sid, study_id="default", study_toml=study_text, seed=0, mode="vr", time_scale=1.0,
         participant_id=participant.id, status="ended"), participant=participant)

@@ -20,7 +20,7 @@ class Stats:
         self.hist = {q: [0] * 5 for q in question_ids}
         self.low = {q: 0 for q in question_ids}
         self.masks = {name: [0, 0] for name, spec in layout.items() if name.endswith("_mask")}
-        self.participants: set[str] = set()
+        self.participants: dict[str, dict] = {}  # participant id -> its code and sessions
         self.sessions: set[str] = set()
         self.phases: dict[str, int] = {}
 
@@ -34,7 +34,12 @@ class Stats:
             m = sample.arrays[name]
             self.masks[name][0] += int(m.sum())
             self.masks[name][1] += int(m.size)
-        self.participants.add(sample.meta["participant_code"] or sample.meta["participant_id"])
+        # One person is one participant id (a second session shares it); the code is a label.
+        who = self.participants.setdefault(sample.meta["participant_id"], {
+            "participant_id": sample.meta["participant_id"],
+            "participant_code": sample.meta["participant_code"], "sessions": []})
+        if sample.meta["session_id"] not in who["sessions"]:
+            who["sessions"].append(sample.meta["session_id"])
         self.sessions.add(sample.meta["session_id"])
         phase = sample.meta["phase"]
         self.phases[phase] = self.phases.get(phase, 0) + 1
@@ -105,6 +110,7 @@ def build_manifest(exporter: Exporter, layout: dict, stats: Stats, count: int) -
                         "dtype": "text" if kind == "U" else kind} for name, kind in
                  META_FIELDS.items()},
         "studies": list(studies.values()),
+        "participants": [stats.participants[p] for p in sorted(stats.participants)],
         "counts": {
             "samples": count,
             "sessions": len(stats.sessions),
