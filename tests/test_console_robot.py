@@ -199,6 +199,7 @@ def test_the_robot_card_shows_the_light_the_behaviour_and_the_distances(server_f
         expect(card).to_have_attribute("data-state", "stale", timeout=6000)
         expect(console.locator("#robot-flag")).to_contain_text("No status from the robot for")
         expect(console.locator("#robot-age")).to_have_text(re.compile(r"^status [3-9]\.\d s old$"))
+        shot(console, "22-robot-stale-wide")
         robot.reporting = True
         robot.changed.set()
         expect(card).to_have_attribute("data-state", "ok")
