@@ -44,6 +44,7 @@ class Robot:
         self.ws.send(json.dumps({"type": "clock", "offset": 0, "rtt": 1_000_000}))
         self.task_index, self.behaviour, self.paused = -1, None, False
         self.reporting = True
+        self.obeys = True  # False: a faulty robot that keeps its light green in a pause
         self.heard: queue.Queue[dict] = queue.Queue()
         self.changed = threading.Event()
         self.changed.set()
@@ -67,7 +68,7 @@ class Robot:
         elif kind == "behaviour":
             self.behaviour = message["behaviour"]
         elif kind in ("pause", "resume"):
-            self.paused = kind == "pause"
+            self.paused = kind == "pause" and self.obeys
         else:
             return
         self.heard.put(message)
@@ -203,6 +204,15 @@ def test_the_robot_card_shows_the_light_the_behaviour_and_the_distances(server_f
         robot.reporting = True
         robot.changed.set()
         expect(card).to_have_attribute("data-state", "ok")
+
+        # A robot whose light stays green while the session is paused is flagged.
+        robot.obeys = False
+        console.get_by_role("button", name="Pause").click()
+        robot.expect("pause")
+        expect(console.locator("#robot-flag")).to_have_text(
+            "The session is paused but the robot's light is green.")
+        console.get_by_role("button", name="Resume").click()
+        expect(console.locator("#robot-flag")).to_be_hidden()
     finally:
         robot.close()
     # Gone: its status goes with it.
