@@ -149,6 +149,9 @@ def fold_groups(ds: Dataset, group_by: str = "participant") -> tuple[np.ndarray,
     return groups, ""
 
 
+participant_groups = fold_groups  # the name storage.evaluation gives it
+
+
 def evaluate(ds: Dataset, *, seed: int = 0, n_estimators: int = 100, n_jobs: int | None = None,
              feature_sets: list[str] | None = None, questions: list[str] | None = None,
              group_by: str = "participant", progress=None) -> Results:

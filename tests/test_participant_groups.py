@@ -4,7 +4,7 @@ typed with the same code have two."""
 
 from __future__ import annotations
 
-from storage.baseline import fold_groups
+from storage.baseline import participant_groups
 from tests.test_export import STATE, Pause, build_session, export, moving_world
 
 # (session, code, participant): Anna twice, Ben also typed P07, and Cleo.
@@ -31,11 +31,11 @@ def test_samples_are_grouped_by_participant_id_and_the_code_is_a_label(tmp_path)
     assert of_session == {sid: pid for sid, _, pid in SESSIONS}
 
     # The baseline's folds: one per person; Anna's two sessions are held out together.
-    groups, note = fold_groups(ds)
+    groups, note = participant_groups(ds)
     assert note == ""
     group_of = dict(zip(ds.meta["session_id"].tolist(), groups.tolist()))
     assert group_of["se_a1"] == group_of["se_a2"]
     assert len({group_of["se_a1"], group_of["se_b1"], group_of["se_c1"]}) == 3
     # By the code, Anna and Ben would be one participant: what the default avoids.
-    by_code, _ = fold_groups(ds, "code")
+    by_code, _ = participant_groups(ds, "code")
     assert sorted(set(by_code.tolist())) == ["P07", "P08"]
