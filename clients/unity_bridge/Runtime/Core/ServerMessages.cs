@@ -166,6 +166,8 @@ namespace SeanTogether.Protocol
         public string Role;
         public string SessionId;
         public string ParticipantId;
+        /// <summary>The participant's code as the experimenter typed it (e.g. P07), or null.</summary>
+        public string ParticipantCode;
         public double TimeScale;
         public long ServerTime;
         public SessionState State;
@@ -178,6 +180,7 @@ namespace SeanTogether.Protocol
                 Role = o.OneOf("role", "world", "phone", "console"),
                 SessionId = o.Str("session_id"),
                 ParticipantId = o.NullableStr("participant_id"),
+                ParticipantCode = o.NullableStr("participant_code"),
                 TimeScale = o.Num("time_scale"),
                 ServerTime = o.Long("server_time"),
                 State = ParseState(o.Obj("state")),
