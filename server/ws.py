@@ -9,23 +9,24 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import time
 
 from fastapi import APIRouter, WebSocket
 from pydantic import ValidationError
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
 from protocol.messages import (
-    ALLOWED, CLIENT_MESSAGE, CLOSE_FORBIDDEN, CLOSE_HELLO_TIMEOUT, CLOSE_UNAUTHENTICATED,
+    ALLOWED, CLIENT_MESSAGE, CLOSE_FORBIDDEN, CLOSE_HELLO_TIMEOUT, CLOSE_INTERNAL,
+    CLOSE_SESSION_ENDED, CLOSE_SILENT, CLOSE_UNAUTHENTICATED, CLOSE_UNSUPPORTED,
     MAX_MESSAGE_BYTES, PROTOCOL_VERSION, Announce, AnswerMsg, ClockReport, ErrorCode, ErrorMsg,
-    Frames, GoalReachedMsg, Hello, Ping, Pong, Role, SessionEndedMsg, Welcome,
+    Frames, GoalReachedMsg, Hello, Ping, Pong, RobotStatusMsg, Role, SessionEndedMsg, Welcome,
 )
 from server.hub import Hub
-from server.runner import ClientError, Connection, SessionRunner
+from server.runner import ClientError, Connection, SessionRunner, StorageError
 
 log = logging.getLogger("sean_together.ws")
 router = APIRouter()
 
-CLOSE_UNSUPPORTED = 4400
 _CLOSE = object()
 
 
@@ -64,6 +65,12 @@ class Socket:
         self.conn = conn
         self._writer = asyncio.create_task(self._write(conn))
 
+    def close_now(self, code: int, reason: str) -> None:
+        """Close without draining the queue (the peer may be gone: nothing would drain it)."""
+        if self._writer:
+            self._writer.cancel()
+        asyncio.create_task(self._close(code, reason))
+
     def request_close(self, code: int, reason: str) -> None:
         conn = self.conn
         try:
@@ -88,7 +95,7 @@ class Socket:
         if self.ws.client_state is WebSocketState.CONNECTED:
             try:
                 await self.ws.close(code, reason)
-            except RuntimeError:
+            except (RuntimeError, OSError, WebSocketDisconnect):  # already closing, or gone
                 pass
 
     async def stop(self) -> None:
@@ -122,10 +129,13 @@ async def websocket_endpoint(ws: WebSocket) -> None:
                       time_scale=hub.clock.time_scale, server_time=hub.clock.now(),
                       state=runner.state_message(hello.role)))
     if runner.ended:
-        conn.send(SessionEndedMsg(reason=runner.engine.state.ended_reason or "ended"))
-        conn.close(1000, "session ended")
+        conn.send(SessionEndedMsg(reason=runner.state.ended_reason or "ended"))
+        conn.close(CLOSE_SESSION_ENDED, "session ended")
         await sock.stop()
         return
+    watchdog = None
+    if conn.role is not Role.CONSOLE:
+        watchdog = asyncio.create_task(_watch(runner, conn, sock, hub.settings.client_timeout_s))
     try:
         runner.attach(conn)
         await _serve(ws, runner, conn)
@@ -133,10 +143,29 @@ async def websocket_endpoint(ws: WebSocket) -> None:
         pass
     except Exception:  # noqa: BLE001
         log.exception("session %s: %s connection failed", runner.id, conn.role.value)
-        conn.close(1011, "internal error")
+        conn.close(CLOSE_INTERNAL, "internal error")
     finally:
+        if watchdog is not None:
+            watchdog.cancel()
         runner.detach(conn)
         await sock.stop()
+
+
+async def _watch(runner: SessionRunner, conn: Connection, sock: Socket, timeout: float) -> None:
+    """Close a connection the server has heard nothing from for `timeout` real seconds, and mark
+    its client away at once: a phone that silently left the Wi-Fi may never close its socket."""
+    limit = int(timeout * 1e9)
+    while True:
+        left = conn.last_heard + limit - time.monotonic_ns()
+        if left > 0:
+            await asyncio.sleep(left / 1e9)
+            continue
+        conn.expired = True
+        log.warning("session %s: nothing from the %s client for %.1f s; closing it",
+                    runner.id, conn.role.value, timeout)
+        runner.detach(conn)
+        sock.close_now(CLOSE_SILENT, f"nothing received for {timeout:g} s")
+        return
 
 
 async def _receive_hello(ws: WebSocket, timeout: float) -> Hello | None:
@@ -185,7 +214,8 @@ async def _authenticate(ws: WebSocket, hub: Hub, hello: Hello):
             await ws.close(CLOSE_UNAUTHENTICATED, "invalid token")
             return None, None
         if claims.role != hello.role.value:
-            await ws.close(CLOSE_FORBIDDEN, f"this token does not grant the {hello.role.value} role")
+            await ws.close(CLOSE_FORBIDDEN,
+                           f"this token does not grant the {hello.role.value} role")
             return None, None
         session_id, participant_id = claims.session_id, claims.participant_id
     runner = hub.runner(session_id)
@@ -195,7 +225,7 @@ async def _authenticate(ws: WebSocket, hub: Hub, hello: Hello):
             await ws.close(CLOSE_FORBIDDEN, "no such session")
         else:  # ended before this server started: nothing more will happen in it
             await _send_now(ws, SessionEndedMsg(reason=row.ended_reason or "ended"))
-            await ws.close(1000, "session ended")
+            await ws.close(CLOSE_SESSION_ENDED, "session ended")
         return None, None
     return runner, participant_id
 
@@ -205,8 +235,9 @@ async def _serve(ws: WebSocket, runner: SessionRunner, conn: Connection) -> None
     clock = runner.clock
     while True:
         message = await ws.receive()
-        if message["type"] == "websocket.disconnect":
+        if message["type"] == "websocket.disconnect" or conn.expired:
             return
+        conn.last_heard = time.monotonic_ns()
         received = clock.now()
         raw = message.get("text")
         if raw is None:
@@ -232,19 +263,25 @@ async def _serve(ws: WebSocket, runner: SessionRunner, conn: Connection) -> None
             _dispatch(runner, conn, msg, received)
         except ClientError as exc:
             conn.send(ErrorMsg(code=exc.code, message=str(exc), ref=msg.type))
+        except StorageError as exc:  # logged by the runner; nothing of the message happened
+            conn.send(ErrorMsg(code=ErrorCode.INTERNAL, ref=msg.type,
+                               message=f"{exc}; nothing was stored, send it again"))
         # receive() does not suspend while messages are queued: yield, so that one busy client
         # cannot starve the others, the timers and the flusher.
         await asyncio.sleep(0)
 
 
+def _send_errors(conn: Connection, errors: list[ClientError], ref: str) -> None:
+    seen = set()
+    for error in errors:  # one reply per kind of problem and message, not one per item
+        if (error.code, str(error)) not in seen:
+            seen.add((error.code, str(error)))
+            conn.send(ErrorMsg(code=error.code, message=str(error), ref=ref))
+
+
 def _dispatch(runner: SessionRunner, conn: Connection, msg, received: int) -> None:
     if isinstance(msg, Frames):
-        errors = runner.frames(conn, msg)
-        seen = set()
-        for error in errors:  # one reply per kind of problem and batch, not one per frame
-            if (error.code, str(error)) not in seen:
-                seen.add((error.code, str(error)))
-                conn.send(ErrorMsg(code=error.code, message=str(error), ref="frames"))
+        _send_errors(conn, runner.frames(conn, msg), "frames")
     elif isinstance(msg, Ping):
         clock = runner.clock
         # t2 is read by the writer just before the pong goes out.
@@ -254,7 +291,9 @@ def _dispatch(runner: SessionRunner, conn: Connection, msg, received: int) -> No
         runner.clock_report(conn, msg)
     elif isinstance(msg, AnswerMsg):
         conn.send(runner.answer(conn, msg))
+    elif isinstance(msg, RobotStatusMsg):
+        runner.robot_report(conn, msg)
     elif isinstance(msg, GoalReachedMsg):
-        runner.goal_reached(msg.task_index)
+        runner.goal_reached(conn, msg.task_index)
     elif isinstance(msg, Announce):
-        runner.announce(conn, msg.streams)
+        _send_errors(conn, runner.announce(conn, msg.streams), "announce")
