@@ -1,4 +1,5 @@
-"""The `export` and `baseline` subcommands of `sean-together` (added by server/cli.py)."""
+"""The `export` and `baseline` subcommands of `sean-together` (added by server/cli.py); the
+`baseline` one is defined in storage/evaluation/cli.py."""
 
 from __future__ import annotations
 
@@ -29,12 +30,6 @@ def cmd_export(args: argparse.Namespace) -> int:
           + (f"; {len(skipped)} sessions skipped" if skipped else "")
           + (f"; {len(report.warnings)} warnings (in the manifest)" if report.warnings else ""))
     return 0
-
-
-def cmd_baseline(args: argparse.Namespace) -> int:
-    from storage.baseline import run
-
-    return run(args)
 
 
 def add_parsers(subparsers) -> None:
@@ -73,20 +68,6 @@ def add_parsers(subparsers) -> None:
     export.add_argument("--quiet", action="store_true", help="no progress bar")
     export.set_defaults(func=cmd_export)
 
-    baseline = subparsers.add_parser(
-        "baseline", help="random forest vs random baseline on an export, leave-one-participant-"
-        "out, as the paper's Table 1 (needs the baseline extra)")
-    baseline.add_argument("dataset", type=Path, help="an export folder")
-    baseline.add_argument("--feature-sets", default=None,
-                          help="comma-separated, from facial, nav, nav+facial (default: all)")
-    baseline.add_argument("--group-by", choices=("code", "participant", "session"),
-                          default="code", help="who is left out together: a participant code "
-                          "(default; the same person across sessions), a participant id or a "
-                          "session")
-    baseline.add_argument("--seed", type=int, default=0)
-    baseline.add_argument("--jobs", type=int, default=None,
-                          help="parallel jobs per forest (default 1)")
-    baseline.add_argument("--json", type=Path, default=None, metavar="FILE",
-                          help="also write every score (per fold) as JSON")
-    baseline.add_argument("--quiet", action="store_true", help="no progress on stderr")
-    baseline.set_defaults(func=cmd_baseline)
+    from storage.evaluation.cli import add_parser as add_baseline_parser
+
+    add_baseline_parser(subparsers)
