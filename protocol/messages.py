@@ -452,6 +452,41 @@ class ClientInfo(_Msg):
                                  "client timeout).")
 
 
+class LivePrediction(_Msg):
+    """The live model's prediction of one question from the window ending at `window_end`
+    (docs/prediction.md)."""
+
+    rating: int = Field(ge=1, le=5)
+    p_low: float = Field(ge=0.0, le=1.0, description="Probability of a rating the study calls "
+                         "low.")
+    low: bool = Field(description="Whether the predicted rating is a low one.")
+    probabilities: dict[str, float] = Field(description="Rating '1'..'5' -> probability.")
+    window_end: int = Field(description="The window's end, server clock (ns).")
+    window_active: int = Field(description="The window's end, session active time (ns).")
+
+
+class PromptMark(_Msg):
+    """A prompt on the console's prediction strip: when it opened (session active time), what
+    the model predicted from the window ending there, and the answer once given."""
+
+    prompt_id: str
+    active: int
+    predicted: dict[str, LivePrediction] = Field(default_factory=dict)
+    answers: dict[str, int] = Field(default_factory=dict)
+
+
+class Predictions(_Msg):
+    """Live prediction in a session created with a model: the latest per question, the prompts
+    so far, and the session active time of every pause."""
+
+    model: str = Field(description="The model file's name.")
+    questions: list[str]
+    latest: dict[str, LivePrediction] = Field(default_factory=dict)
+    prompts: list[PromptMark] = Field(default_factory=list)
+    pauses: list[int] = Field(default_factory=list, description="Session active time (ns) at "
+                              "each pause.")
+
+
 class WorldSnapshot(_Msg):
     """Console only, throttled: the latest value of each stream."""
 
@@ -466,6 +501,8 @@ class WorldSnapshot(_Msg):
                              "fetch it from GET /api/sessions/{id}/map.")
     robot: RobotStatusMsg | None = Field(default=None, description="The robot's latest "
                                          "`robot_status`, while a robot is connected.")
+    predictions: Predictions | None = Field(default=None, description="Live prediction, in a "
+                                            "session created with a model.")
 
 
 ServerMessage = Annotated[

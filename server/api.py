@@ -6,9 +6,11 @@ short, stable `detail` strings (docs/server.md).
 
 from __future__ import annotations
 
+import asyncio
 import io
 import json
 from datetime import datetime
+from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import qrcode
@@ -22,10 +24,13 @@ from protocol.engine import (
 )
 from protocol.errors import IllegalEvent, StudyError
 from protocol.messages import ClientInfo, Role, SessionState, StreamHealth
+from protocol.study import parse_study
 from server.hub import Hub, StudyNotFound
+from server.prediction import ModelError, load_for_session
 from server.runner import SessionRunner, StorageError
 from server.session_core import refusal
 from storage.db import SessionRow
+from storage.model import LiveModel
 
 # ------------------------------------------------------------------------------------- deps
 # Routes are `async def` on purpose: the session runners live on the event loop and are not
@@ -69,6 +74,9 @@ class SessionCreate(BaseModel):
     participant_code: str | None = Field(default=None, min_length=1, max_length=64,
                                          pattern=r"^[A-Za-z0-9_.-]+$")
     seed: int | None = Field(default=None, ge=0, le=2**63 - 1)
+    model: str | None = Field(default=None, min_length=1, max_length=4096,
+                              description="A model file on the server machine (sean-together "
+                              "train) to predict the answers live; default: serve --model.")
 
 
 class ParticipantPublic(BaseModel):
@@ -114,6 +122,14 @@ class AnswerPublic(BaseModel):
     role: str
 
 
+class PredictionPublic(BaseModel):
+    rating: int
+    p_low: float
+    probabilities: dict[str, float]
+    window_end_ns: int
+    window_active_ns: int
+
+
 class PromptPublic(BaseModel):
     prompt_id: str
     task_index: int
@@ -127,6 +143,9 @@ class PromptPublic(BaseModel):
     closed_at_ns: int | None
     outcome: str | None
     answers: list[AnswerPublic]
+    prediction: dict[str, PredictionPublic] | None = Field(
+        default=None, description="The live model's prediction at the prompt's opening, per "
+        "question (sessions created with a model).")
 
 
 class EventPublic(BaseModel):
@@ -206,12 +225,32 @@ def _runner(hub: Hub, session_id: str) -> SessionRunner:
 
 @router.post("/sessions", status_code=201, response_model=SessionPublic)
 async def create_session(body: SessionCreate, hub: HubDep, _: ExperimenterDep) -> Any:
+    model_path = body.model or (str(hub.settings.model) if hub.settings.model else None)
+    model = None
+    if model_path is not None:
+        model = await _session_model(hub, body, Path(model_path))
     try:
         runner = hub.create_session(study_id=body.study_id, mode=body.mode,
                                     participant_code=body.participant_code, seed=body.seed)
     except StudyNotFound:
         raise HTTPException(404, "study_not_found") from None
+    if model is not None:
+        runner.start_prediction(model, Path(model_path))
     return _public(hub, _row(hub, runner.id))
+
+
+async def _session_model(hub: Hub, body: SessionCreate, path: Path) -> LiveModel:
+    """The model a new session predicts with, checked against its study and mode (422)."""
+    study_row = hub.db.get_study(study_id=body.study_id)
+    if study_row is None:
+        raise HTTPException(404, "study_not_found")
+    study = parse_study(study_row.toml, source=body.study_id)
+    questions = [{"id": q.id, "low_ratings": list(q.low_ratings)} for q in study.questions]
+    try:  # off the loop: reading a forest takes a moment
+        return await asyncio.to_thread(load_for_session, path, study_questions=questions,
+                                       mode=body.mode)
+    except ModelError as exc:
+        raise HTTPException(422, {"error": "model_unusable", "message": str(exc)}) from None
 
 
 @router.get("/sessions", response_model=list[SessionPublic])
@@ -330,7 +369,13 @@ async def list_prompts(session_id: str, hub: HubDep, _: ExperimenterDep) -> Any:
     answers: dict[str, list] = {}
     for a in hub.db.answers(session_id=session_id):
         answers.setdefault(a.prompt_id, []).append(AnswerPublic(**a.model_dump()))
-    return [PromptPublic(**p.model_dump(), answers=answers.get(p.prompt_id, []))
+    predicted: dict[str, dict] = {}
+    for r in hub.db.prompt_predictions(session_id=session_id):
+        predicted.setdefault(r.prompt_id, {})[r.question_id] = PredictionPublic(
+            rating=r.rating, p_low=r.p_low, probabilities=json.loads(r.probabilities),
+            window_end_ns=r.window_end_ns, window_active_ns=r.window_active_ns)
+    return [PromptPublic(**p.model_dump(), answers=answers.get(p.prompt_id, []),
+                         prediction=predicted.get(p.prompt_id))
             for p in hub.db.prompts(session_id=session_id)]
 
 

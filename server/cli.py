@@ -55,6 +55,8 @@ def _settings(args: argparse.Namespace):
         overrides["data_dir"] = args.data_dir
     if getattr(args, "time_scale", None):
         overrides["time_scale"] = args.time_scale
+    if getattr(args, "model", None):
+        overrides["model"] = args.model
     return Settings(**overrides)
 
 
@@ -64,9 +66,38 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from server.app import create_app
 
     settings = _settings(args)
+    if settings.model is not None:  # fail at start, not at the first session
+        from storage.model import ModelError, load_model
+
+        try:
+            load_model(settings.model)
+        except ModelError as exc:
+            print(f"error: --model: {exc}", file=sys.stderr)
+            return 2
     config = uvicorn.Config(create_app(settings), host=args.host, port=args.port,
                             ws_max_size=8 * 1024 * 1024, log_level=args.log_level)
     uvicorn.Server(config).run()
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from storage.dataset import DatasetError, load_dataset
+    from storage.model import ModelError, train
+
+    try:
+        ds = load_dataset(args.dataset)
+        model = train(ds, feature_set=args.feature_set, seed=args.seed)
+    except (DatasetError, ModelError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except ImportError as exc:
+        print(f"error: training needs scikit-learn and skops: pip install "
+              f"'sean-together[baseline]' ({exc})", file=sys.stderr)
+        return 2
+    path = model.save(args.out)
+    t = model.trained_on
+    print(f"trained {model.feature_set} forests for {', '.join(model.question_ids)} on "
+          f"{t['samples']} samples of {t['sessions']} sessions; wrote {path}")
     return 0
 
 
@@ -136,6 +167,8 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--time-scale", type=float, default=None,
                        help="demos and tests only: run the clock K times faster")
     serve.add_argument("--log-level", default="info")
+    serve.add_argument("--model", type=Path, default=None,
+                       help="a model file (sean-together train) that new sessions predict with")
     serve.set_defaults(func=cmd_serve)
 
     doctor = sub.add_parser("doctor", help="report a recording's health; --recover repairs it")
@@ -152,6 +185,15 @@ def build_parser() -> argparse.ArgumentParser:
                               "and a pedestrian's phone with --mode real)")
     add_arguments(simulate)
     simulate.set_defaults(func=cmd_simulate)
+
+    fit = sub.add_parser("train", help="train the live model: the paper's random forest per "
+                         "question on an export (docs/prediction.md)")
+    fit.add_argument("dataset", type=Path, help="an export folder (sean-together export)")
+    fit.add_argument("--out", type=Path, required=True, help="the model file to write")
+    fit.add_argument("--feature-set", choices=("nav", "facial", "nav+facial"),
+                     default="nav+facial")
+    fit.add_argument("--seed", type=int, default=0)
+    fit.set_defaults(func=cmd_train)
 
     demo = sub.add_parser("demo", help="run a complete simulated session on a fresh server")
     demo.add_argument("--data-dir", type=Path, default=Path("data/demo"))

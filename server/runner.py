@@ -33,10 +33,12 @@ from protocol.messages import (
 )
 from protocol.study import Study
 from server.clock import Clock
+from server.prediction import SessionPrediction
 from server.session_core import (
     AnswerInput, ClientError, LogLine, SessionCore, Step,
 )
 from storage.db import Database, SessionRow
+from storage.model import LiveModel
 from storage.recorder import Recorder
 
 log = logging.getLogger("sean_together.runner")
@@ -154,6 +156,7 @@ class SessionRunner:
         self.map_version = 0
         self._wake = asyncio.Event()
         self._tasks: list[asyncio.Task] = []
+        self.prediction: SessionPrediction | None = None  # live prediction (server/prediction.py)
         self.recorder = Recorder(self._recording_path(recordings_dir, row.id), metadata={
             "session_id": row.id, "study_id": row.study_id, "mode": row.mode,
             "seed": row.seed, "time_scale": row.time_scale, "participant_id": row.participant_id,
@@ -204,7 +207,19 @@ class SessionRunner:
             if not self.ended:
                 self.recorder.maybe_flush()
 
+    def start_prediction(self, model: LiveModel, path: Path) -> None:
+        """Predict the study's questions live with `model` (checked to fit by the caller)."""
+        self.prediction = SessionPrediction(self, model, path)
+        self.prediction.start()
+
+    def _stop_prediction(self) -> None:
+        if self.prediction is not None:
+            self.prediction.stop()
+
     async def shutdown(self) -> None:
+        if self.prediction is not None:  # the worker's last windows, then record them here
+            await asyncio.to_thread(self.prediction.predictor.stop)
+            self.prediction.stop()
         for task in self._tasks:
             task.cancel()
         for task in self._tasks:
@@ -282,11 +297,17 @@ class SessionRunner:
             else:
                 rec.write(item.topic, log_time=item.log_time, message=item.message,
                           publish_time=item.publish_time)
+                if self.prediction is not None and item.topic == "/protocol/effects":
+                    self.prediction.effect(item.message)
+        if self.prediction is not None and commit is not None:
+            for row in commit.answers:
+                self.prediction.answered(row.prompt_id, {row.question_id: row.rating})
         if commit is not None and step.records:
             # Protocol events are rare and precious: on disk at once, but after the writers
             # that this step woke have sent its messages (their callbacks are queued first).
             asyncio.get_running_loop().call_soon(rec.flush)
         if step.ended:
+            self._stop_prediction()  # its last records go in before the file is completed
             self.recorder.close()  # complete the file now: it is ready for export at once
             try:
                 self.db.update_session(session_id=self.id, ended_at=datetime.now(timezone.utc))
@@ -330,7 +351,9 @@ class SessionRunner:
                                                 health=self.stream_health(),
                                                 clients=self.clients(),
                                                 map_version=self.map_version,
-                                                robot=self.robot_status))
+                                                robot=self.robot_status,
+                                                predictions=self.prediction.snapshot()
+                                                if self.prediction else None))
 
     # -- client input -------------------------------------------------------------------------
 
@@ -399,6 +422,7 @@ class SessionRunner:
         now = self.clock.now()
         errors: list[ClientError] = []
         rec, latest, to_server, stats = self.recorder, self.latest, conn.to_server, self.stats
+        predict = self.prediction.predictor.frame if self.prediction is not None else None
         for frame in msg.frames:
             kind = conn.streams.get(frame.stream)
             if kind is None:
@@ -415,6 +439,8 @@ class SessionRunner:
             rec.write_frame(frame.stream, seq=frame.seq, log_time=now, publish_time=captured,
                             data=frame.data)
             stats[frame.stream].add(frame.seq, now, captured)
+            if predict is not None:
+                predict(kind.value, captured, frame.data)
             if kind is StreamKind.OCCUPANCY:  # large and rare: consoles fetch it by REST
                 self.occupancy = frame.data
                 self.map_version += 1

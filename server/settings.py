@@ -27,6 +27,8 @@ class Settings(BaseSettings):
                                     "(real seconds) is closed with 4410 and its client marked "
                                     "away. Clients send something (a ping) at least every 2 s.")
     console_hz: float = 10.0
+    model: Path | None = Field(default=None, description="A model file (sean-together train) "
+                               "that new sessions predict with unless they name another.")
 
     @property
     def db_url(self) -> str:

@@ -110,6 +110,25 @@ class EventRow(SQLModel, table=True):
     engine: bool = True  # False for server notes that the engine does not replay
 
 
+class PredictionRow(SQLModel, table=True):
+    """The live model's prediction made at a prompt's opening (docs/prediction.md): a table of
+    its own, so that a database made before it gains it by create_all, on SQLite and PostgreSQL."""
+
+    __tablename__ = "prompt_prediction"
+    __table_args__ = (UniqueConstraint("session_id", "prompt_id", "question_id"),)
+    id: int | None = Field(default=None, primary_key=True)
+    session_id: str = Field(foreign_key="session.id", index=True)
+    prompt_id: str
+    question_id: str
+    rating: int
+    p_low: float
+    probabilities: str  # JSON: {"1": p, ..., "5": p}
+    window_end_ns: int = Field(sa_type=BigInteger)  # the window's end, server clock
+    window_active_ns: int = Field(sa_type=BigInteger)  # and in session active time
+    predicted_at_ns: int = Field(sa_type=BigInteger)
+    model_sha256: str
+
+
 # ---------------------------------------------------------------------------------- the database
 
 
@@ -300,6 +319,22 @@ class Database:
         with self.session() as s:
             return list(s.exec(select(PromptRow).where(PromptRow.session_id == session_id)
                                .order_by(PromptRow.opened_at_ns)))
+
+    def add_prompt_predictions(self, *, rows: list[PredictionRow]) -> None:
+        """Store a prompt's predictions; one already stored for a question is kept (the first
+        window is the prompt's)."""
+        with self.session() as s:
+            for row in rows:
+                s.add(row)
+                try:
+                    s.commit()
+                except IntegrityError:
+                    s.rollback()
+
+    def prompt_predictions(self, *, session_id: str) -> list[PredictionRow]:
+        with self.session() as s:
+            return list(s.exec(select(PredictionRow).where(PredictionRow.session_id == session_id)
+                               .order_by(PredictionRow.id)))
 
     def answers(self, *, session_id: str, prompt_id: str | None = None) -> list[AnswerRow]:
         with self.session() as s:

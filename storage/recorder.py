@@ -119,6 +119,15 @@ class Recorder:
         return self._writer.register_channel(topic=topic, message_encoding="json",
                                              schema_id=schema_id)
 
+    def add_channel(self, topic: str, schema_name: str, schema: dict) -> None:
+        """A JSON channel of the server's own (live prediction's /prediction/*)."""
+        if topic not in self._channels:
+            self._channels[topic] = self._channel(topic, schema_name, schema)
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
     def add_stream(self, name: str, kind: StreamKind) -> None:
         topic = stream_topic(name)
         self._kinds[name] = kind

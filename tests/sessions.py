@@ -16,12 +16,14 @@ def one_task_study() -> str:
     return (head + "[[tasks]]" + first).replace("max_duration_s = 240.0", "max_duration_s = 72.0")
 
 
-async def run_session(server, study_id: str, *, mode: str = "vr", seed: int = 5) -> str:
-    """One session of `study_id`, started once the world is connected; its id when it ended."""
+async def run_session(server, study_id: str, *, mode: str = "vr", seed: int = 5,
+                      code: str = "P01", **create) -> str:
+    """One session of `study_id` (more of POST /api/sessions' body in `create`), started once
+    the world is connected; its id when it ended."""
     from clients.simulator.client import run_simulation
 
     session = await asyncio.to_thread(server.api, "POST", "/api/sessions", {
-        "mode": mode, "study_id": study_id, "participant_code": "P01", "seed": seed})
+        "mode": mode, "study_id": study_id, "participant_code": code, "seed": seed, **create})
     sid = session["id"]
     creds = await asyncio.to_thread(server.api, "GET", f"/api/sessions/{sid}/credentials")
     simulation = asyncio.create_task(run_simulation(

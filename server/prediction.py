@@ -1,0 +1,340 @@
+"""Live prediction in a session (docs/prediction.md): the export's features of the last window of
+active time, the live model's forest on them, at a steady rate, off the event loop.
+
+The ingest path only puts (kind, publish time, data) on a queue (`LivePredictor.frame`: one
+C-level put, no parsing). A worker thread owns the session's `LiveBuffer`: it takes what the
+queue holds, and whenever a window is due (every `PERIOD_NS` of active time, and at every
+prompt's opening) and its frames are all in (`LiveBuffer.ready`), computes the window's
+features and the model's predictions; numpy and scikit-learn release the GIL for much of that.
+Outcomes go back to the event loop (`call_soon_threadsafe`), which records them on
+`/prediction/<question>`, keeps the latest for the console, and stores the prediction at each
+prompt's opening next to its answers.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import hashlib
+import json
+import logging
+import queue
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from protocol.messages import LivePrediction, Predictions, PromptMark
+from server.clock import Clock
+from storage.db import PredictionRow
+from storage.export.live import LiveBuffer
+from storage.model import LiveModel, ModelError, Prediction, load_model
+
+if TYPE_CHECKING:
+    from server.runner import SessionRunner
+
+log = logging.getLogger("sean_together.prediction")
+
+PERIOD_NS = 500_000_000  # 2 Hz of active time
+MAX_BURST = 1  # a worker that fell behind predicts the latest window only
+DUTY = 0.5  # periodic windows take at most this share of a core (faster clocks: fewer windows)
+IDLE_S = 0.05  # the worker looks at the clock at least this often (real seconds)
+_EFFECT, _STOP = "effect", "stop"
+
+# The /prediction/<question> channel: a Foxglove Plot panel draws `.rating` and `.p_low`
+# (and `.probabilities.1` ..) against the window's end (the message's publish time).
+PREDICTION_SCHEMA = {
+    "type": "object",
+    "title": "sean_together.LivePrediction",
+    "properties": {
+        "question": {"type": "string"},
+        "window_end": {"type": "integer", "description": "server clock, ns"},
+        "window_active_s": {"type": "number", "description": "session active time, s"},
+        "rating": {"type": "integer", "minimum": 1, "maximum": 5},
+        "p_low": {"type": "number", "minimum": 0, "maximum": 1},
+        "low": {"type": "boolean"},
+        "probabilities": {"type": "object", "properties": {
+            str(r): {"type": "number"} for r in range(1, 6)}},
+        "prompt_id": {"type": ["string", "null"],
+                      "description": "set on the window that ends at a prompt's opening"},
+        "latency_ms": {"type": "number", "description": "window end to this record"},
+    },
+    "required": ["question", "window_end", "rating", "p_low", "probabilities"],
+}
+# The model's input at each prompt's opening, for audits and the equivalence test: every array
+# of the window (storage.export.features.group_layout), raw little-endian bytes in base64.
+INPUTS_TOPIC = "/prediction/inputs"
+INPUTS_SCHEMA = {
+    "type": "object",
+    "title": "sean_together.PredictionInputs",
+    "properties": {
+        "prompt_id": {"type": "string"},
+        "window_end": {"type": "integer"},
+        "window_active": {"type": "integer"},
+        "arrays": {"type": "object", "additionalProperties": {
+            "type": "object", "properties": {"dtype": {"type": "string"},
+                                             "shape": {"type": "array"},
+                                             "base64": {"type": "string"}}}},
+    },
+}
+
+
+def encode_arrays(arrays: dict[str, np.ndarray]) -> dict[str, dict]:
+    return {name: {"dtype": a.dtype.str, "shape": list(a.shape),
+                   "base64": base64.b64encode(np.ascontiguousarray(a).tobytes()).decode()}
+            for name, a in arrays.items()}
+
+
+def decode_arrays(encoded: dict[str, dict]) -> dict[str, np.ndarray]:
+    return {name: np.frombuffer(base64.b64decode(e["base64"]), dtype=np.dtype(e["dtype"]))
+            .reshape(e["shape"]) for name, e in encoded.items()}
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """One window's predictions."""
+
+    end: int  # active time
+    end_wall: int
+    prompt_id: str | None
+    predictions: dict[str, Prediction]
+    arrays: dict[str, np.ndarray] | None  # the window's features, at a prompt's opening
+
+
+class LivePredictor:
+    """The worker: a session's live buffer and model on a thread of its own."""
+
+    def __init__(self, model: LiveModel, *, clock: Clock, deliver: Callable[[Outcome], None],
+                 period_ns: int = PERIOD_NS):
+        self.model = model
+        self.clock = clock
+        self.buffer = LiveBuffer(model.options)
+        self._deliver = deliver
+        self._period = period_ns
+        self._next = period_ns  # the next periodic window's end, active time
+        self._prompts: list[tuple[str, int, int]] = []  # (id, active, due) still to predict
+        self._inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name="live-prediction", daemon=True)
+        self.skipped = 0  # periodic windows left out by a worker that fell behind
+        self._rest_until = 0  # perf_counter_ns: no periodic window before (the duty cycle)
+        self.failures = 0
+        self.compute_ns: deque[int] = deque(maxlen=4096)
+
+    # -- from the event loop --------------------------------------------------------------
+
+    def frame(self, kind: str, publish_time: int, data: Any) -> None:
+        self._inbox.put((kind, publish_time, data))
+
+    def effect(self, effect: dict) -> None:
+        self._inbox.put((_EFFECT, 0, effect))
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Predict the prompts still waiting with the frames there are, then end the thread."""
+        if self._thread.is_alive():
+            self._inbox.put((_STOP, 0, None))
+            self._thread.join(timeout_s)
+
+    # -- the worker thread ----------------------------------------------------------------
+
+    def _run(self) -> None:
+        while True:
+            try:
+                items = [self._inbox.get(timeout=IDLE_S)]
+            except queue.Empty:
+                items = []
+            while True:
+                try:
+                    items.append(self._inbox.get_nowait())
+                except queue.Empty:
+                    break
+            stop = False
+            for kind, publish_time, data in items:
+                if kind is _EFFECT:
+                    self.buffer.add_effect(data)
+                    if data.get("kind") == "pause" and data.get("prompt"):
+                        self._prompts.append((data["prompt"]["id"], int(data["active"]),
+                                              int(data["due"])))
+                elif kind is _STOP:
+                    stop = True
+                else:
+                    self.buffer.add_frame(kind, publish_time, data)
+            try:
+                self._due(final=stop)
+            except Exception:  # noqa: BLE001 - a model fault must not end the session's worker
+                self.failures += 1
+                log.exception("live prediction failed")
+            if stop:
+                return
+
+    def _due(self, *, final: bool) -> None:
+        buffer = self.buffer
+        timeline = buffer.timeline
+        if not timeline.segments:
+            return
+        now = self.clock.now()
+        for prompt in list(self._prompts):
+            prompt_id, active, due = prompt
+            if final or (due <= now and buffer.ready(due)):
+                self._prompts.remove(prompt)
+                self._emit(active, due, prompt_id)
+        if final:
+            return
+        ready: list[tuple[int, int]] = []
+        while len(ready) < 10_000:
+            wall, seg = timeline.to_wall(np.array([self._next]))
+            end_wall = int(wall[0])
+            if seg[0] < 0 or end_wall > now or not buffer.ready(end_wall):
+                break
+            ready.append((self._next, end_wall))
+            self._next += self._period
+        if time.perf_counter_ns() < self._rest_until:  # resting: these are left out
+            self.skipped += len(ready)
+            return
+        self.skipped += max(0, len(ready) - MAX_BURST)
+        for end, end_wall in ready[-MAX_BURST:]:
+            spent = self._emit(end, end_wall, None)
+            self._rest_until = time.perf_counter_ns() + round(spent * (1 - DUTY) / DUTY)
+
+    def _emit(self, end: int, end_wall: int, prompt_id: str | None) -> int:
+        """Predict one window and hand it over; the time it took (ns)."""
+        started = time.perf_counter_ns()
+        window = self.buffer.window(end, end_wall)
+        predictions = self.model.predict(window)
+        spent = time.perf_counter_ns() - started
+        self.compute_ns.append(spent)
+        self._deliver(Outcome(end, end_wall, prompt_id, predictions,
+                              window if prompt_id is not None else None))
+        return spent
+
+
+def model_sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def load_for_session(path: str | Path, *, study_questions: list[dict], mode: str) -> LiveModel:
+    """The model file for a new session, or ModelError saying why it does not fit."""
+    model = load_model(path)
+    model.check_fits(study_questions=study_questions, mode=mode)
+    return model
+
+
+class SessionPrediction:
+    """A session runner's side of live prediction (on the event loop): records each outcome,
+    keeps what the console shows, stores the predictions at prompts' openings."""
+
+    def __init__(self, runner: SessionRunner, model: LiveModel, path: Path):
+        self.runner = runner
+        self.model = model
+        self.path = Path(path)
+        self.sha256 = model_sha256(path)
+        self._loop = asyncio.get_running_loop()
+        self._outbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.predictor = LivePredictor(model, clock=runner.clock, deliver=self._from_worker)
+        self.latest: dict[str, LivePrediction] = {}
+        self.marks: dict[str, PromptMark] = {}
+        self.pauses: list[int] = []
+        self.latencies: deque[int] = deque(maxlen=4096)  # window end to record, server clock
+        self.recorded = 0
+        rec = runner.recorder
+        for question in model.question_ids:
+            rec.add_channel(f"/prediction/{question}", "sean_together.LivePrediction",
+                            PREDICTION_SCHEMA)
+        rec.add_channel(INPUTS_TOPIC, "sean_together.PredictionInputs", INPUTS_SCHEMA)
+
+    def start(self) -> None:
+        self.predictor.start()
+
+    def stop(self) -> None:
+        """At the session's end, before the recording closes: the last outcomes recorded."""
+        self.predictor.stop()
+        self._drain()
+
+    # -- hooks of the runner ----------------------------------------------------------------
+
+    def effect(self, effect: dict) -> None:
+        self.predictor.effect(effect)
+        if effect.get("kind") == "pause":
+            self.pauses.append(int(effect["active"]))
+            if effect.get("prompt"):
+                pid = effect["prompt"]["id"]
+                self.marks.setdefault(pid, PromptMark(prompt_id=pid, active=int(effect["active"])))
+
+    def answered(self, prompt_id: str, ratings: dict[str, int]) -> None:
+        mark = self.marks.get(prompt_id)
+        if mark is not None:
+            mark.answers.update(ratings)
+
+    def snapshot(self) -> Predictions:
+        return Predictions(model=self.path.name, questions=self.model.question_ids,
+                           latest=dict(self.latest), prompts=list(self.marks.values()),
+                           pauses=list(self.pauses))
+
+    # -- outcomes -----------------------------------------------------------------------------
+
+    def _from_worker(self, outcome: Outcome) -> None:
+        self._outbox.put(outcome)
+        try:
+            self._loop.call_soon_threadsafe(self._drain)
+        except RuntimeError:  # the loop is closing: stop() drains what is left
+            pass
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                outcome = self._outbox.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                self._record(outcome)
+            except Exception:  # noqa: BLE001 - recording a prediction must not stop the session
+                log.exception("session %s: recording a prediction failed", self.runner.id)
+
+    def _record(self, outcome: Outcome) -> None:
+        runner = self.runner
+        if runner.recorder.closed:
+            return
+        now = runner.clock.now()
+        latency = now - outcome.end_wall
+        self.latencies.append(latency)
+        rows = []
+        for question, p in outcome.predictions.items():
+            live = LivePrediction(rating=p.rating, p_low=p.p_low, low=p.low,
+                                  probabilities={str(k): v for k, v in p.probabilities.items()},
+                                  window_end=outcome.end_wall, window_active=outcome.end)
+            runner.recorder.write(f"/prediction/{question}", log_time=now,
+                                  publish_time=outcome.end_wall, message={
+                                      "question": question, "window_end": outcome.end_wall,
+                                      "window_active_s": outcome.end / 1e9,
+                                      "prompt_id": outcome.prompt_id,
+                                      "latency_ms": round(latency / 1e6, 3), **p.as_dict()})
+            self.recorded += 1
+            if outcome.prompt_id is None:
+                self.latest[question] = live
+            else:
+                mark = self.marks.get(outcome.prompt_id)
+                if mark is not None:
+                    mark.predicted[question] = live
+                rows.append(PredictionRow(
+                    session_id=runner.id, prompt_id=outcome.prompt_id, question_id=question,
+                    rating=p.rating, p_low=p.p_low,
+                    probabilities=json.dumps(live.probabilities), window_end_ns=outcome.end_wall,
+                    window_active_ns=outcome.end, predicted_at_ns=now, model_sha256=self.sha256))
+        if outcome.arrays is not None:
+            runner.recorder.write(INPUTS_TOPIC, log_time=now, publish_time=outcome.end_wall,
+                                  message={"prompt_id": outcome.prompt_id,
+                                           "window_end": outcome.end_wall,
+                                           "window_active": outcome.end,
+                                           "arrays": encode_arrays(outcome.arrays)})
+        if rows:
+            runner.db.add_prompt_predictions(rows=rows)
+
+
+__all__ = ["LivePredictor", "ModelError", "SessionPrediction", "load_for_session"]

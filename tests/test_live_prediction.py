@@ -1,0 +1,130 @@
+"""Live prediction (issue 13, docs/prediction.md) on a real server: a model trained on one
+simulated session's export predicts the next session live; the features the server computed at
+every prompt's opening are the export's features of that prompt, number for number; the
+predictions are on /prediction/<question> in the recording and next to the answers."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from server.launcher import HTTPError
+from server.prediction import decode_arrays
+from storage.dataset import load_dataset
+from storage.export import export_dataset
+from storage.mcapfile import read_records
+from storage.model import TRUSTED_TYPES, ModelError, load_model, train
+from tests.sessions import one_task_study, run_session
+from tests.synthetic_export import write_synthetic_export
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory):
+    out = tmp_path_factory.mktemp("synthetic") / "export"
+    return load_dataset(write_synthetic_export(out, participants=3, per_participant=8))
+
+
+def test_a_model_file_round_trips_and_predicts_what_it_learned(synthetic, tmp_path):
+    model = train(synthetic, feature_set="nav+facial")
+    path = model.save(tmp_path / "m.skops")
+    loaded = load_model(path)
+    assert loaded.question_ids == ["competence", "surprise", "intention"]
+    assert loaded.questions[0]["low_ratings"] == [1, 2]
+    window = {name: a[0] for name, a in synthetic.features.items()}
+    got = loaded.predict(window)
+    want = model.predict(window)
+    assert got == want
+    truth = int(synthetic.ratings("competence")[0])
+    assert got["competence"].rating == truth  # a training sample with a planted signal
+    p = got["competence"]
+    assert abs(sum(p.probabilities.values()) - 1) < 1e-5
+    assert p.p_low == pytest.approx(p.probabilities[1] + p.probabilities[2], abs=1e-5)
+
+
+def test_a_model_file_with_code_in_it_is_refused(tmp_path):
+    import skops.io as sio
+
+    path = tmp_path / "evil.skops"
+    sio.dump({"format": "sean-together-model/1", "x": print}, path)  # a function to call
+    with pytest.raises(ModelError, match="refused, it holds types a model file does not: "
+                                         "builtins.print"):
+        load_model(path)
+    (tmp_path / "junk.skops").write_bytes(b"not a zip")
+    with pytest.raises(ModelError, match="not a model file"):
+        load_model(tmp_path / "junk.skops")
+    with pytest.raises(ModelError, match="no such model file"):
+        load_model(tmp_path / "missing.skops")
+    assert "builtins.eval" not in TRUSTED_TYPES
+
+
+def test_a_model_that_does_not_fit_the_session_is_refused(synthetic):
+    model = train(synthetic, feature_set="nav+facial")
+    questions = [{"id": q["id"], "low_ratings": q["low_ratings"]} for q in model.questions]
+    with pytest.raises(ModelError, match="which the session's study does not ask"):
+        model.check_fits(study_questions=questions[:2], mode="vr")
+    other = [dict(q, low_ratings=[1]) if q["id"] == "surprise" else q for q in questions]
+    with pytest.raises(ModelError, match="question surprise: the model was trained with low"):
+        model.check_fits(study_questions=other, mode="vr")
+    with pytest.raises(ModelError, match="facial stream"):
+        model.check_fits(study_questions=questions, mode="real")
+    # The synthetic export's crops are 9 px; a live session's (the model's options) 72 px.
+    with pytest.raises(ModelError, match="window array occupancy"):
+        model.check_fits(study_questions=questions, mode="vr")
+
+
+async def test_the_server_predicts_live_with_the_exports_own_features(server_factory, tmp_path):
+    server = server_factory(time_scale=40.0)
+    study = server.api("POST", "/api/studies", text_body=one_task_study())
+    first = await run_session(server, study["id"], seed=11, code="P01")
+    export_dataset(server.data_dir, tmp_path / "train", sessions=[first], progress=False,
+                   warn=lambda _m: None)
+    model_path = train(load_dataset(tmp_path / "train")).save(tmp_path / "model.skops")
+
+    # Refused at creation, with a clear message: a missing file, a nav+facial model outside VR.
+    for body, needle in (({"model": str(tmp_path / "nope.skops"), "mode": "vr"}, "no such"),
+                         ({"model": str(model_path), "mode": "real"}, "facial stream")):
+        with pytest.raises(HTTPError) as refused:
+            server.api("POST", "/api/sessions", {"study_id": study["id"], **body})
+        assert refused.value.status == 422, refused.value
+        assert refused.value.body["detail"]["error"] == "model_unusable"
+        assert needle in refused.value.body["detail"]["message"]
+
+    sid = await run_session(server, study["id"], seed=12, code="P02", model=str(model_path))
+    prompts = server.api("GET", f"/api/sessions/{sid}/prompts")
+    server.stop()
+    answered = [p for p in prompts if p["outcome"] == "answered"]
+    assert len(answered) >= 3
+    for p in answered:  # each answer next to the prediction made at the prompt's opening
+        assert set(p["prediction"]) == {"competence", "surprise", "intention"}, p
+        assert p["prediction"]["competence"]["window_active_ns"] == p["active_ns"]
+        assert 1 <= p["prediction"]["surprise"]["rating"] <= 5
+
+    export_dataset(server.data_dir, tmp_path / "out", sessions=[sid], progress=False,
+                   warn=lambda _m: None)
+    ds = load_dataset(tmp_path / "out")
+    inputs, series = {}, {}
+    _, stream = read_records(server.data_dir / "recordings" / f"{sid}.mcap")
+    for channel, message in stream:
+        if channel.topic == "/prediction/inputs":
+            record = json.loads(message.data)
+            inputs[record["prompt_id"]] = decode_arrays(record["arrays"])
+        elif channel.topic.startswith("/prediction/"):
+            series.setdefault(channel.topic, []).append(json.loads(message.data))
+    assert set(series) == {f"/prediction/{q}" for q in ("competence", "surprise", "intention")}
+    # Every 0.5 s of active time, thinned at a clock 40 times too fast for one core.
+    periodic = [m for m in series["/prediction/competence"] if m["prompt_id"] is None]
+    ends = [m["window_active_s"] for m in periodic]
+    assert len(periodic) >= 5 and ends == sorted(set(ends)), ends
+    assert all(round(e * 2) == e * 2 for e in ends)
+    assert all(1 <= m["rating"] <= 5 and 0 <= m["p_low"] <= 1 for m in periodic)
+
+    # The equivalence: the server's live features at each prompt are the exported sample's.
+    assert ds.features["robot_pose_mask"].sum() >= 40 and ds.features["facial_mask"].any()
+    for i, prompt_id in enumerate(ds.meta["prompt_id"].tolist()):
+        live = inputs[prompt_id]
+        assert set(live) == set(ds.features)
+        for name, exported in ds.features.items():
+            assert live[name].dtype == exported.dtype, name
+            np.testing.assert_array_equal(live[name], exported[i], err_msg=f"{prompt_id} {name}")
