@@ -63,6 +63,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--feature-sets", type=_sets, default=None, metavar="LIST",
                    help="comma-separated, from facial, nav, nav+facial (default: the paper's: "
                    "all three for Table 1, nav+facial for Fig. 6, nav for Table 3)")
+    p.add_argument("--questions", type=lambda t: [q.strip() for q in t.split(",") if q.strip()],
+                   default=None, metavar="LIST",
+                   help="comma-separated question ids (default: every question of the export)")
     p.add_argument("--seeds", type=_positive, default=None, metavar="N",
                    help="train every model with seeds 0..N-1 (default: 10 for the annotation "
                    "split, as the paper; 1 for lopo and transfer)")
@@ -71,6 +74,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--group-by", choices=("code", "participant", "session"), default="code",
                    help="who is one participant: a participant code (default; the same person "
                    "across sessions), a participant id or a session")
+    p.add_argument("--mode", choices=("vr", "real", "all"), default=None,
+                   help="which samples by meta/mode (default: the paper's: VR for the annotation "
+                   "split and lopo when there are VR samples; transfer uses both)")
     p.add_argument("--resnet-weights", type=Path, default=None, metavar="FILE",
                    help="torchvision's ImageNet ResNet-18 state_dict, to encode the occupancy "
                    "crops (default: the export's map_resnet18, else the file at "
@@ -106,8 +112,9 @@ def run_command(args: argparse.Namespace) -> int:
                                   "split's scores; the transfer protocol is a table")
         ds = load_dataset(args.dataset, mmap=True)
         config = Config(protocol=args.protocol, models=args.models,
-                        feature_sets=args.feature_sets, seeds=args.seeds,
-                        split_seed=args.split_seed, group_by=args.group_by,
+                        feature_sets=args.feature_sets, questions=args.questions,
+                        seeds=args.seeds,
+                        split_seed=args.split_seed, group_by=args.group_by, mode=args.mode,
                         resnet_weights=args.resnet_weights,
                         pooled_occupancy=args.pooled_occupancy, threads=args.threads)
         results = run(ds, config, progress=progress)

@@ -269,9 +269,12 @@ def build_inputs(ds: Dataset, feature_set: str, *, occupancy: OccupancyEncoding 
         columns += [name] if d == 1 else [f"{name}[{i}]" for i in range(d)]
         is_mask += [mask] * d
         is_node += [node] * d
+    # GNN nodes: the participant, then as many pedestrian slots as the data ever fills (the
+    # export pads to --max-people; slots nobody is ever in would only cost time).
+    used = max(1, int(agents_ok.sum(-1).max(initial=0)))
     nodes = np.concatenate([np.nan_to_num(participant[:, :, None, :]),
-                            np.nan_to_num(agents)], axis=2)
-    node_mask = np.concatenate([participant_ok[:, :, None], agents_ok], axis=2)
+                            np.nan_to_num(agents[:, :, :used])], axis=2)
+    node_mask = np.concatenate([participant_ok[:, :, None], agents_ok[:, :, :used]], axis=2)
     if steps.shape[:2] != (n, t):
         raise EvaluationError(f"inputs have shape {steps.shape[:2]}, expected {(n, t)}")
     return Inputs(feature_set, steps, columns, np.array(is_mask), nodes, node_mask,

@@ -114,47 +114,61 @@ def build_model(name: str, *, steps: int, step_dim: int, global_dim: int = 0, no
         return nn.Sequential(nn.Linear(inputs, 64), nn.ReLU(), nn.Linear(64, outputs))
 
     class MessagePassing(nn.Module):
-        """One graph-network block: edges from (edge, sender, receiver), nodes from (node, sum
-        of incoming edges). Absent nodes send and receive nothing."""
+        """One graph-network block (Battaglia et al. 2018) on an edge list: each edge updated
+        from itself and its two nodes, each node from itself and the sum of its incoming edges.
+
+        The edge update's first layer is linear in [edge, sender, receiver]; it is computed as
+        three products summed, the node terms once per node rather than once per edge: the same
+        function as the concatenated form."""
 
         def __init__(self):
             super().__init__()
-            self.edge = ffn(3 * 64)
+            self.edge_in = nn.Linear(64, 64)
+            self.sender = nn.Linear(64, 64, bias=False)
+            self.receiver = nn.Linear(64, 64, bias=False)
+            self.edge_out = nn.Linear(64, 64)
             self.node = ffn(2 * 64)
 
-        def forward(self, h, e, adjacency):
-            m = h.shape[-2]
-            send = h[..., None, :, :].expand(*h.shape[:-2], m, m, 64)  # [.., i, j] = h_j
-            receive = h[..., :, None, :].expand(*h.shape[:-2], m, m, 64)  # [.., i, j] = h_i
-            e = self.edge(torch.cat([e, send, receive], -1)) * adjacency[..., None]
-            h = self.node(torch.cat([h, e.sum(-2)], -1))
-            return h, e
+        def forward(self, h, e, send, receive):
+            """h (nodes, 64); e (edges, 64); send, receive (edges,) node indices."""
+            hidden = torch.relu(self.edge_in(e) + self.sender(h)[send]
+                                + self.receiver(h)[receive])
+            e = self.edge_out(hidden)
+            incoming = torch.zeros_like(h).index_add_(0, receive, e)
+            return self.node(torch.cat([h, incoming], -1)), e
 
     class GNN(nn.Module):
+        """Per step, a fully connected bidirectional graph over the people present: absent slots
+        are no nodes (their representation stays 0) and have no edges."""
+
         def __init__(self):
             super().__init__()
-            self.node_encoder = ffn(5)  # x, y, cos, sin and presence
-            self.edge_encoder = ffn(1)
+            self.node_encoder = ffn(4)  # x, y, cos, sin relative to the robot
+            self.edge_encoder = ffn(1)  # the distance between the two nodes
             self.global_encoder = ffn(global_dim) if global_dim else None
             self.blocks = nn.ModuleList([MessagePassing(), MessagePassing()])
             self.drop = nn.Dropout(dropout)
             self.head = head(steps * (nodes + (1 if global_dim else 0)) * 64)
 
         def forward(self, x, nodes_in, node_mask):
-            present = node_mask.to(x.dtype)
-            h = self.node_encoder(torch.cat([nodes_in, present[..., None]], -1))
-            h = h * present[..., None]
-            xy = nodes_in[..., :2]
-            distance = torch.linalg.vector_norm(xy[..., :, None, :] - xy[..., None, :, :],
-                                                dim=-1)
-            m = present.shape[-1]
-            adjacency = present[..., :, None] * present[..., None, :] * (
-                1 - torch.eye(m, dtype=x.dtype))
-            e = self.edge_encoder(distance[..., None]) * adjacency[..., None]
+            b, t, m = node_mask.shape
+            present = node_mask.reshape(-1)
+            flat = nodes_in.reshape(-1, nodes_in.shape[-1])
+            ids = torch.nonzero(present).squeeze(1)
+            pairs = node_mask[..., :, None] & node_mask[..., None, :] & ~torch.eye(
+                m, dtype=torch.bool)
+            bi, ti, i, j = torch.nonzero(pairs, as_tuple=True)  # the edge from j to i
+            base = (bi * t + ti) * m
+            receive, send = base + i, base + j
+            h = torch.zeros(len(present), 64, dtype=x.dtype)
+            h[ids] = self.node_encoder(flat[ids])
+            distance = torch.linalg.vector_norm(flat[receive, :2] - flat[send, :2], dim=-1)
+            e = self.edge_encoder(distance[:, None])
+            keep = present[:, None].to(x.dtype)
             for block in self.blocks:
-                h, e = block(h, e, adjacency)
-                h = self.drop(h) * present[..., None]
-            parts = [h.flatten(2)]
+                h, e = block(h, e, send, receive)
+                h = self.drop(h) * keep
+            parts = [h.reshape(b, t, m * 64)]
             if self.global_encoder is not None:
                 parts.append(self.global_encoder(x))
             return self.head(torch.cat(parts, -1).flatten(1))

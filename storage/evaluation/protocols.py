@@ -38,6 +38,7 @@ class Config:
     seeds: int | None = None
     split_seed: int = 0
     group_by: str = "code"
+    mode: str | None = None  # vr, real or all; None: the paper's (VR for Table 1 and Fig. 6)
     resnet_weights: Path | None = None
     pooled_occupancy: bool = False
     hyperparameters: dict[str, Hyper] | None = None  # default: Table A2 for the protocol
@@ -62,10 +63,14 @@ class Config:
         seeds = DEFAULT_SEEDS[self.protocol] if self.seeds is None else self.seeds
         if isinstance(seeds, bool) or not isinstance(seeds, int) or not 1 <= seeds <= 1000:
             raise EvaluationError("seeds must be an integer from 1 to 1000")
+        if self.mode not in (None, "vr", "real", "all"):
+            raise EvaluationError(f"mode must be vr, real or all, not {self.mode!r}")
+        if self.protocol == "transfer" and self.mode not in (None, "all"):
+            raise EvaluationError("the transfer protocol uses both modes (VR and real)")
         hyper = dict(PAPER_HYPERPARAMETERS[self.protocol])
         hyper.update(self.hyperparameters or {})
         return Config(self.protocol, tuple(dict.fromkeys(self.models)), list(sets),
-                      self.questions, seeds, self.split_seed, self.group_by,
+                      self.questions, seeds, self.split_seed, self.group_by, self.mode,
                       self.resnet_weights, self.pooled_occupancy, hyper, self.threads)
 
 
@@ -164,8 +169,11 @@ def _low_rules(ds: Dataset, question: str) -> list[set[int]]:
     return [by_session.get(str(s), set()) for s in np.asarray(ds.meta["session_id"]).tolist()]
 
 
-def _predict(model: str, inputs: Inputs, split: splitting.Split, y: np.ndarray, seed: int,
-             config: Config) -> tuple[np.ndarray, dict]:
+def fit_predict(model: str, inputs: Inputs, split: splitting.Split, y: np.ndarray, seed: int,
+                config: Config) -> tuple[np.ndarray, dict]:
+    """Train `model` on the split's training (and, for early stopping, validation) samples with
+    this seed; its 5-point predictions for the test samples, and what training did. `config`
+    must be resolved (its hyperparameters filled in)."""
     if model == "random":  # a draw from the training labels, so from their distribution
         rng = np.random.default_rng([seed, 7])
         return rng.choice(y[split.train], size=len(split.test), replace=True), {}
@@ -203,14 +211,22 @@ def run(ds: Dataset, config: Config | None = None, *, progress=None) -> Results:
                               f"{', '.join(ds.question_ids)}")
     groups, note = splitting.participant_groups(ds, config.group_by)
     notes = [note] if note else []
+    modes = set(np.asarray(ds.meta["mode"]).astype(str)[splitting.labelled(ds)].tolist())
+    mode = config.mode
+    if mode is None:  # the paper's Table 1 and Fig. 6 are on its VR data
+        mode = "vr" if config.protocol != "transfer" and "vr" in modes else "all"
+        if mode == "vr" and modes - {"vr"}:
+            notes.append("VR samples only, as the paper's Table 1 and Fig. 6 (--mode all pools "
+                         "the real-world ones in)")
+    rows = splitting.labelled(ds, mode)
     if config.protocol == "annotation-split":
-        split = splitting.annotation_split(ds, groups, split_seed=config.split_seed)
+        split = splitting.annotation_split(ds, groups, rows=rows, split_seed=config.split_seed)
         plan = {"": [split]}
         if split.info["participants_without_test_samples"]:
             notes.append(f"{len(split.info['participants_without_test_samples'])} participants "
                          f"lack a before or an after sample and have no test sample")
     elif config.protocol == "lopo":
-        plan = {"": splitting.lopo_splits(ds, groups, split_seed=config.split_seed)}
+        plan = {"": splitting.lopo_splits(ds, groups, rows=rows, split_seed=config.split_seed)}
     else:
         plan = splitting.transfer_splits(ds, groups, split_seed=config.split_seed)
         notes.append("pedestrians restricted to the robot's 120° front and back fields of view "
@@ -244,15 +260,15 @@ def run(ds: Dataset, config: Config | None = None, *, progress=None) -> Results:
                                       f"{feature_set} seed {seed}".strip())
         t0 = time.monotonic()
         y = y_by_q[question]
-        y_pred, training = _predict(model, inputs[feature_set], split, y, seed, config)
+        y_pred, training = fit_predict(model, inputs[feature_set], split, y, seed, config)
         test = split.test
         scores = _scores(y[test], y_pred, low_by_q[question][test],
                          [rules_by_q[question][i] for i in test])
         runs.append(Run(direction, split.name, question, model, feature_set, seed, scores,
                         len(test), time.monotonic() - t0, training))
-    participants = sorted(set(groups[splitting.labelled(ds)].tolist()))
+    participants = sorted(set(groups[rows].tolist()))
     dataset = {"path": str(ds.path), "manifest_sha256": manifest_sha256(ds),
-               "samples": len(ds), "labelled_samples": int(len(splitting.labelled(ds))),
+               "samples": len(ds), "labelled_samples": int(len(rows)), "mode": mode,
                "participants": participants,
                "modes": sorted(set(np.asarray(ds.meta["mode"]).astype(str).tolist()))}
     split_info = {d: [sp.as_dict(ds) for sp in sps] for d, sps in plan.items()}

@@ -24,8 +24,9 @@ def _fmt(cell) -> str:
 
 def _header(results: Results) -> list[str]:
     c, d = results.config, results.dataset
-    lines = [f"{len(d['participants'])} participants, {d['labelled_samples']} labelled samples "
-             f"({d['path']}, manifest sha256 {d['manifest_sha256'][:12]})."]
+    which = {"vr": "VR ", "real": "real-world "}.get(d["mode"], "")
+    lines = [f"{len(d['participants'])} participants, {d['labelled_samples']} labelled "
+             f"{which}samples ({d['path']}, manifest sha256 {d['manifest_sha256'][:12]})."]
     models = ", ".join(f"{MODEL_NAMES[m]} {m}" for m in c.models)
     lines.append(f"Models: {models}. R draws from the training labels; RF has {FOREST_TREES} trees grown "
                  f"until leaves have fewer than 2 samples; F1 is macro-averaged.")

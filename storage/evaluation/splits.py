@@ -52,10 +52,12 @@ def participant_groups(ds: Dataset, group_by: str = "code") -> tuple[np.ndarray,
     return groups, ""
 
 
-def labelled(ds: Dataset) -> np.ndarray:
-    """Samples with a 1-5 rating for every question."""
-    ratings = np.asarray(ds.labels["ratings"])
-    return np.flatnonzero((ratings > 0).all(axis=1))
+def labelled(ds: Dataset, mode: str = "all") -> np.ndarray:
+    """Samples with a 1-5 rating for every question (and of this `meta/mode`, unless "all")."""
+    ok = (np.asarray(ds.labels["ratings"]) > 0).all(axis=1)
+    if mode != "all":
+        ok &= np.asarray(ds.meta["mode"]).astype(str) == mode
+    return np.flatnonzero(ok)
 
 
 def train_validation(rows: np.ndarray, rng: np.random.Generator,
@@ -66,13 +68,14 @@ def train_validation(rows: np.ndarray, rng: np.random.Generator,
     return np.sort(rows[n_val:]), np.sort(rows[:n_val])
 
 
-def annotation_split(ds: Dataset, groups: np.ndarray, *, split_seed: int = 0) -> Split:
+def annotation_split(ds: Dataset, groups: np.ndarray, *, rows: np.ndarray | None = None,
+                     split_seed: int = 0) -> Split:
     """The paper's Table 1: the test set is two random samples per participant, one taken before
     and one after a behaviour change (the 120 samples its human annotators saw); the rest is
     split 80/20 into training and validation. A participant without both a before and an after
     sample has no test sample (their samples are all training data), and the split says so."""
     rng = np.random.default_rng([split_seed, 1])
-    rows = labelled(ds)
+    rows = labelled(ds) if rows is None else rows
     phase = np.asarray(ds.meta["phase"]).astype(str)
     test, without = [], []
     for person in sorted(set(groups[rows].tolist())):
