@@ -1,9 +1,11 @@
-"""`sean-together baseline` on an export of simulated sessions: the random forest beats the random
-baseline, leave-one-participant-out, and the table is laid out like the paper's Table 1."""
+"""`sean-together baseline` on a real export of simulated sessions (a live server, the simulator
+over websockets, `export_dataset`): the forest beats the random baseline leave-one-participant-
+out, the Nav. features carry the participant's gaze, and the tables come out in the paper's
+layouts. The models and protocols in depth: tests/test_evaluation.py (synthetic exports)."""
 
 from __future__ import annotations
 
-import argparse
+import json
 import re
 
 import numpy as np
@@ -11,14 +13,14 @@ import pytest
 
 import sklearn  # noqa: F401 - in the test extra: a missing install must fail, not skip
 
-from storage.baseline import FEATURE_SETS, evaluate, feature_matrix, format_table
-from storage.dataset import load_dataset  # noqa: E402
-from storage.export import ExportOptions, export_dataset  # noqa: E402
-from storage.export_cli import add_parsers  # noqa: E402
-from tests.test_export import SIM_PARTICIPANTS, simulated_study  # noqa: E402
+from server.cli import main
+from storage.baseline import FEATURE_SETS, Config, build_inputs, run
+from storage.dataset import load_dataset
+from storage.export import ExportOptions, export_dataset
+from tests.test_export import SIM_PARTICIPANTS, simulated_study
 
 
-@pytest.fixture
+@pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     data = simulated_study(tmp_path_factory)
     out = tmp_path_factory.mktemp("baseline-export")
@@ -26,51 +28,50 @@ def exported(tmp_path_factory):
     return load_dataset(out, mmap=True)
 
 
-def test_the_forest_beats_the_random_baseline_on_binary_competence(exported):
+def test_the_forest_beats_the_random_baseline_leave_one_participant_out(exported):
     ds = exported
     assert len(set(ds.meta["participant_code"].tolist())) == len(SIM_PARTICIPANTS) >= 3
-    results = evaluate(ds, questions=["competence"])
-    assert results.folds == len(SIM_PARTICIPANTS)
+    config = Config(protocol="lopo", models=("random", "rf"), questions=["competence"])
+    results = run(ds, config)  # Fig. 6's protocol: Nav.+Facial features
+    assert len(results.splits[""]) == len(SIM_PARTICIPANTS)
     # The simulated participants rate what the robot did, and react to it in their faces.
-    for feature_set in ("nav+facial", "facial"):
-        forest = results.get("competence", "RF", feature_set, "binary_f1")
-        random = results.get("competence", "R", feature_set, "binary_f1")
-        assert len(forest.values) == results.folds
-        assert forest.mean > random.mean, (feature_set, forest.values, random.values)
-    # Seeds are fixed: the same export gives the same scores.
-    again = evaluate(ds, questions=["competence"], feature_sets=["facial"])
-    assert again.get("competence", "RF", "facial", "f1").values == \
-        results.get("competence", "RF", "facial", "f1").values
-    assert again.get("competence", "R", "facial", "mae").values == \
-        results.get("competence", "R", "facial", "mae").values
+    forest = results.cell("competence", "rf", "nav+facial", "binary_f1")
+    random = results.cell("competence", "random", "nav+facial", "binary_f1")
+    assert len(forest.values) == len(SIM_PARTICIPANTS)
+    assert forest.mean > random.mean, (forest.values, random.values)
+    again = run(ds, config)  # seeds are fixed: the same export gives the same scores
+    assert [r.scores for r in again.runs] == [r.scores for r in results.runs]
 
 
-def test_the_feature_sets_are_built_from_the_documented_groups(exported):
+def test_the_nav_features_are_what_the_navigation_rendering_showed(exported):
     ds = exported
-    n, t = len(ds), 40
-    facial = feature_matrix(ds, "facial")
-    nav = feature_matrix(ds, "nav")
-    both = feature_matrix(ds, "nav+facial")
-    assert facial.shape == (n, t * 73 + t * 2)  # values, then eye and lip validity per step
-    assert both.shape[1] == nav.shape[1] + facial.shape[1]
-    assert np.isfinite(both).all()  # masked NaNs become 0, with the mask beside them
-    assert set(FEATURE_SETS) == {"facial", "nav", "nav+facial"}
+    assert FEATURE_SETS["nav"] == ("spatial", "goal", "occupancy", "gaze")
+    nav, facial = build_inputs(ds, "nav"), build_inputs(ds, "facial")
+    gaze = [i for i, c in enumerate(nav.columns) if c.startswith("gaze_direction[")]
+    assert len(gaze) == 3
+    valid = np.asarray(ds.features["gaze_direction_mask"])
+    assert valid.any()  # the simulator sends gaze, so the column holds data
+    assert np.allclose(nav.steps[..., gaze][valid],
+                       np.asarray(ds.features["gaze_direction"])[valid])
+    assert facial.steps.shape == (len(ds), 40, 73 + 2)  # values, then eye and lip validity
+    assert np.isfinite(nav.flat()).all()  # masked NaNs become 0 for the forest
 
 
-def test_the_baseline_command_prints_a_table_like_the_papers(exported, capsys, tmp_path):
-    parser = argparse.ArgumentParser()
-    add_parsers(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(["baseline", str(exported.path), "--feature-sets", "facial",
-                              "--quiet", "--json", str(tmp_path / "scores.json")])
-    assert args.func(args) == 0
-    out = capsys.readouterr().out
-    assert "F1-Score" in out and "Accuracy" in out and "Mean Absolute Error" in out
-    assert "Facial" in out and "Binary" in out
-    for question in ("competence", "surprise", "intention"):
-        assert question in out
-    rows = [line for line in out.splitlines() if re.match(r"^\w*\s+(R|RF)\s+\d\.\d\d ± ", line)]
+def test_the_command_prints_table1_from_a_real_export(exported, capsys, tmp_path):
+    out = tmp_path / "scores.json"
+    assert main(["baseline", str(exported.path), "--models", "random,rf", "--seeds", "1",
+                 "--feature-sets", "facial,nav", "--quiet", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "Table 1 protocol" in printed and "one before and one after" in printed
+    assert "F1-Score" in printed and "Accuracy" in printed and "Mean Absolute Error" in printed
+    for question in ("Competence", "Surprise", "Intention"):
+        assert question in printed
+    rows = [line for line in printed.splitlines()
+            if re.match(r"^\w*\s+(R|RF)\s+\d\.\d\d ± ", line)]
     assert len(rows) == 12  # R and RF per question, 5-class and binary
-    assert (tmp_path / "scores.json").exists()
-    table = format_table(evaluate(exported, questions=["competence"], feature_sets=["facial"]))
-    cells = re.findall(r"\d\.\d\d ± \d\.\d\d", table)
-    assert len(cells) == 2 * 5  # R and RF x (F1, accuracy, MAE, binary F1, binary accuracy)
+    report = json.loads(out.read_text())
+    assert report["dataset"]["manifest_sha256"] and report["seeds"] == [0]
+    assert report["feature_sets"]["nav"]["occupancy"]["kind"] == "pooled-9x9"
+    assert report["feature_sets"]["facial"]["occupancy"] is None
+    test = report["splits"][""][0]["test_samples"]
+    assert len(test) == 2 * len(SIM_PARTICIPANTS)

@@ -248,7 +248,7 @@ def test_the_command_writes_every_number_as_json_and_draws_fig6(tmp_path, capsys
                                   per_participant=10)
     out, png = tmp_path / "scores.json", tmp_path / "fig6.png"
     code = main(["baseline", str(path), "--protocol", "lopo", "--models", "random,rf,mlp",
-                 "--seeds", "2", "--questions", "competence", "--quiet",
+                 "--seeds", "2", "--questions", "competence", "--max-epochs", "20", "--quiet",
                  "--json", str(out), "--plot", str(png)])
     printed = capsys.readouterr()
     assert code == 0, printed.err
@@ -261,6 +261,7 @@ def test_the_command_writes_every_number_as_json_and_draws_fig6(tmp_path, capsys
     assert report["feature_sets"]["nav+facial"]["occupancy"]["kind"] == "pooled-9x9"
     assert report["hyperparameters"]["mlp"]["learning_rate"] == 0.001  # Table A2, leave-one-out
     assert report["hyperparameters"]["mlp"]["batch_size"] == 512
+    assert report["hyperparameters"]["mlp"]["max_epochs"] == 20  # --max-epochs
     assert len(report["runs"]) == 4 * 1 * 3 * 2  # folds x questions x models x seeds
     assert {s["name"] for s in report["splits"][""]} == {"P00", "P01", "P02", "P03"}
     cell = next(c for c in report["cells"] if (c["question"], c["model"], c["metric"]) ==

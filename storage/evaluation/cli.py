@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from storage.evaluation.features import FEATURE_SETS
@@ -84,6 +85,11 @@ def add_parser(subparsers) -> None:
                    "the 9x9 pooled crop)")
     p.add_argument("--pooled-occupancy", action="store_true",
                    help="use the 9x9 mean-pooled crop even when ResNet-18 is available")
+    p.add_argument("--max-epochs", type=_positive, default=None, metavar="N",
+                   help="the networks' epoch limit (default 100)")
+    p.add_argument("--patience", type=_positive, default=None, metavar="N",
+                   help="stop a network after N epochs without a better validation loss "
+                   "(default 10)")
     p.add_argument("--threads", type=_positive, default=None,
                    help="CPU threads for the forest and torch (default: torch's, forest 1)")
     p.add_argument("--json", type=Path, default=None, metavar="FILE",
@@ -98,6 +104,7 @@ def add_parser(subparsers) -> None:
 def run_command(args: argparse.Namespace) -> int:
     from storage.dataset import DatasetError, load_dataset
     from storage.evaluation.features import EvaluationError
+    from storage.evaluation.neural import PAPER_HYPERPARAMETERS
     from storage.evaluation.protocols import Config, run
     from storage.evaluation.report import as_json, format_results
 
@@ -111,7 +118,10 @@ def run_command(args: argparse.Namespace) -> int:
             raise EvaluationError("--plot draws Fig. 6 (--protocol lopo) or the annotation "
                                   "split's scores; the transfer protocol is a table")
         ds = load_dataset(args.dataset, mmap=True)
-        config = Config(protocol=args.protocol, models=args.models,
+        hyper = {m: replace(h, max_epochs=args.max_epochs or h.max_epochs,
+                            patience=args.patience or h.patience)
+                 for m, h in PAPER_HYPERPARAMETERS[args.protocol].items()}
+        config = Config(protocol=args.protocol, hyperparameters=hyper, models=args.models,
                         feature_sets=args.feature_sets, questions=args.questions,
                         seeds=args.seeds,
                         split_seed=args.split_seed, group_by=args.group_by, mode=args.mode,
