@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from storage.evaluation.features import FEATURE_SETS
@@ -63,6 +64,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--feature-sets", type=_sets, default=None, metavar="LIST",
                    help="comma-separated, from facial, nav, nav+facial (default: the paper's: "
                    "all three for Table 1, nav+facial for Fig. 6, nav for Table 3)")
+    p.add_argument("--questions", type=lambda t: [q.strip() for q in t.split(",") if q.strip()],
+                   default=None, metavar="LIST",
+                   help="comma-separated question ids (default: every question of the export)")
     p.add_argument("--seeds", type=_positive, default=None, metavar="N",
                    help="train every model with seeds 0..N-1 (default: 10 for the annotation "
                    "split, as the paper; 1 for lopo and transfer)")
@@ -71,6 +75,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--group-by", choices=("code", "participant", "session"), default="code",
                    help="who is one participant: a participant code (default; the same person "
                    "across sessions), a participant id or a session")
+    p.add_argument("--mode", choices=("vr", "real", "all"), default=None,
+                   help="which samples by meta/mode (default: the paper's: VR for the annotation "
+                   "split and lopo when there are VR samples; transfer uses both)")
     p.add_argument("--resnet-weights", type=Path, default=None, metavar="FILE",
                    help="torchvision's ImageNet ResNet-18 state_dict, to encode the occupancy "
                    "crops (default: the export's map_resnet18, else the file at "
@@ -78,6 +85,11 @@ def add_parser(subparsers) -> None:
                    "the 9x9 pooled crop)")
     p.add_argument("--pooled-occupancy", action="store_true",
                    help="use the 9x9 mean-pooled crop even when ResNet-18 is available")
+    p.add_argument("--max-epochs", type=_positive, default=None, metavar="N",
+                   help="the networks' epoch limit (default 100)")
+    p.add_argument("--patience", type=_positive, default=None, metavar="N",
+                   help="stop a network after N epochs without a better validation loss "
+                   "(default 10)")
     p.add_argument("--threads", type=_positive, default=None,
                    help="CPU threads for the forest and torch (default: torch's, forest 1)")
     p.add_argument("--json", type=Path, default=None, metavar="FILE",
@@ -92,6 +104,7 @@ def add_parser(subparsers) -> None:
 def run_command(args: argparse.Namespace) -> int:
     from storage.dataset import DatasetError, load_dataset
     from storage.evaluation.features import EvaluationError
+    from storage.evaluation.neural import PAPER_HYPERPARAMETERS
     from storage.evaluation.protocols import Config, run
     from storage.evaluation.report import as_json, format_results
 
@@ -105,9 +118,13 @@ def run_command(args: argparse.Namespace) -> int:
             raise EvaluationError("--plot draws Fig. 6 (--protocol lopo) or the annotation "
                                   "split's scores; the transfer protocol is a table")
         ds = load_dataset(args.dataset, mmap=True)
-        config = Config(protocol=args.protocol, models=args.models,
-                        feature_sets=args.feature_sets, seeds=args.seeds,
-                        split_seed=args.split_seed, group_by=args.group_by,
+        hyper = {m: replace(h, max_epochs=args.max_epochs or h.max_epochs,
+                            patience=args.patience or h.patience)
+                 for m, h in PAPER_HYPERPARAMETERS[args.protocol].items()}
+        config = Config(protocol=args.protocol, hyperparameters=hyper, models=args.models,
+                        feature_sets=args.feature_sets, questions=args.questions,
+                        seeds=args.seeds,
+                        split_seed=args.split_seed, group_by=args.group_by, mode=args.mode,
                         resnet_weights=args.resnet_weights,
                         pooled_occupancy=args.pooled_occupancy, threads=args.threads)
         results = run(ds, config, progress=progress)
