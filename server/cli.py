@@ -66,11 +66,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from server.app import create_app
 
     settings = _settings(args)
-    if settings.model is not None:  # fail at start, not at the first session
-        from storage.model import ModelError, load_model
+    if settings.model is not None:  # fail at start, not at the first session (and read it once)
+        from server.prediction import ModelError, cached_model
 
         try:
-            load_model(settings.model)
+            cached_model(settings.model)
         except ModelError as exc:
             print(f"error: --model: {exc}", file=sys.stderr)
             return 2

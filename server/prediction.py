@@ -219,9 +219,33 @@ def model_sha256(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
+_MODELS: dict[tuple[str, int, int], LiveModel] = {}  # by path, mtime and size
+_MODELS_LOCK = threading.Lock()
+
+
+def cached_model(path: str | Path) -> LiveModel:
+    """A model file, read once per version of it (a forest takes seconds to read; sessions
+    share it: predicting only reads it)."""
+    path = Path(path).resolve()
+    try:
+        stat = path.stat()
+    except OSError:
+        raise ModelError(f"{path}: no such model file") from None
+    key = (str(path), stat.st_mtime_ns, stat.st_size)
+    with _MODELS_LOCK:
+        model = _MODELS.get(key)
+    if model is None:
+        model = load_model(path)
+        with _MODELS_LOCK:
+            if len(_MODELS) >= 4:
+                _MODELS.clear()
+            _MODELS[key] = model
+    return model
+
+
 def load_for_session(path: str | Path, *, study_questions: list[dict], mode: str) -> LiveModel:
     """The model file for a new session, or ModelError saying why it does not fit."""
-    model = load_model(path)
+    model = cached_model(path)
     model.check_fits(study_questions=study_questions, mode=mode)
     return model
 

@@ -126,9 +126,10 @@ class LiveModel:
     def predict(self, window: dict[str, np.ndarray]) -> dict[str, Prediction]:
         x = self.inputs(window)
         out = {}
+        x = np.ascontiguousarray(x, dtype=np.float32)  # what the trees compare in
         for question in self.questions:
             forest = self.forests[question["id"]]
-            proba = forest.predict_proba(x)[0]
+            proba = _forest_proba(forest, x)
             classes = [int(c) for c in forest.classes_]
             probabilities = {r: 0.0 for r in range(1, 6)}
             for c, p in zip(classes, proba.tolist()):
@@ -188,15 +189,24 @@ class LiveModel:
                 "options": self.options.as_dict(), "trained_on": self.trained_on}
 
 
+def _forest_proba(forest, x: np.ndarray) -> np.ndarray:
+    """`forest.predict_proba(x)[0]` for one row, without a joblib dispatch per tree (which costs
+    more than the tree): the mean of the trees' probabilities, as the forest computes it."""
+    total = np.zeros(forest.n_classes_, dtype=np.float64)
+    for tree in forest.estimators_:
+        total += tree.predict_proba(x, check_input=False)[0]
+    return total / len(forest.estimators_)
+
+
 def load_model(path: str | Path) -> LiveModel:
     """Read a model file; ModelError (never code run) for anything but a model file of ours."""
-    try:
-        import skops.io as sio
-    except ImportError:  # pragma: no cover - depends on the environment
-        raise ModelError("live models need skops: pip install 'sean-together[baseline]'") from None
     path = Path(path)
     if not path.is_file():
         raise ModelError(f"{path}: no such model file")
+    try:
+        import skops.io as sio  # seconds: it imports every type it could trust
+    except ImportError:  # pragma: no cover - depends on the environment
+        raise ModelError("live models need skops: pip install 'sean-together[baseline]'") from None
     try:
         untrusted = set(sio.get_untrusted_types(file=path)) - set(TRUSTED_TYPES)
     except Exception as exc:  # noqa: BLE001 - not a skops archive at all
@@ -221,8 +231,9 @@ def load_model(path: str | Path) -> LiveModel:
 
 
 def train(ds: Dataset, *, feature_set: str = "nav+facial", seed: int = 0,
-          threads: int | None = None) -> LiveModel:
-    """The paper's random forest per question on every labelled sample of the export."""
+          threads: int | None = None, trees: int = FOREST_TREES) -> LiveModel:
+    """The paper's random forest per question on every labelled sample of the export (`trees`:
+    the paper's 100; fewer only where a model's quality does not matter, in tests)."""
     from sklearn.ensemble import RandomForestClassifier
 
     if feature_set not in FEATURE_SETS:
@@ -243,7 +254,7 @@ def train(ds: Dataset, *, feature_set: str = "nav+facial", seed: int = 0,
         rows = y >= 1  # an unanswered question (-1) is no label
         if rows.sum() < 2:
             raise ModelError(f"question {question['id']}: fewer than two labelled samples")
-        forest = RandomForestClassifier(n_estimators=FOREST_TREES, min_samples_split=2,
+        forest = RandomForestClassifier(n_estimators=trees, min_samples_split=2,
                                         random_state=seed, n_jobs=threads)
         forest.fit(x[rows], y[rows])
         forest.n_jobs = None  # one thread when predicting one row: no pool per call

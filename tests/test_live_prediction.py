@@ -6,18 +6,37 @@ predictions are on /prediction/<question> in the recording and next to the answe
 from __future__ import annotations
 
 import json
+import urllib.error
+import urllib.request
 
 import numpy as np
 import pytest
 
-from server.launcher import HTTPError
 from server.prediction import decode_arrays
 from storage.dataset import load_dataset
 from storage.export import export_dataset
 from storage.mcapfile import read_records
 from storage.model import TRUSTED_TYPES, ModelError, load_model, train
+from tests.conftest import timeout
 from tests.sessions import one_task_study, run_session
 from tests.synthetic_export import write_synthetic_export
+
+
+TREES = 10  # the paper's 100 where the model's quality matters; here its plumbing does
+
+
+def post(server, path: str, body: dict) -> tuple[int, dict]:
+    """POST with time for the server's first model file: reading it imports skops and the
+    types it trusts, seconds on a busy machine."""
+    request = urllib.request.Request(server.base_url + path, data=json.dumps(body).encode(),
+                                     method="POST", headers={
+                                         "Content-Type": "application/json",
+                                         "Authorization": f"Bearer {server.token}"})
+    try:
+        with urllib.request.urlopen(request, timeout=timeout(60)) as response:
+            return response.status, json.loads(response.read())
+    except urllib.error.HTTPError as exc:
+        return exc.code, json.loads(exc.read())
 
 
 @pytest.fixture(scope="module")
@@ -26,8 +45,12 @@ def synthetic(tmp_path_factory):
     return load_dataset(write_synthetic_export(out, participants=3, per_participant=8))
 
 
-def test_a_model_file_round_trips_and_predicts_what_it_learned(synthetic, tmp_path):
-    model = train(synthetic, feature_set="nav+facial")
+@pytest.fixture(scope="module")
+def model(synthetic):
+    return train(synthetic, feature_set="nav+facial", trees=TREES)
+
+
+def test_a_model_file_round_trips_and_predicts_what_it_learned(synthetic, model, tmp_path):
     path = model.save(tmp_path / "m.skops")
     loaded = load_model(path)
     assert loaded.question_ids == ["competence", "surprise", "intention"]
@@ -41,6 +64,10 @@ def test_a_model_file_round_trips_and_predicts_what_it_learned(synthetic, tmp_pa
     p = got["competence"]
     assert abs(sum(p.probabilities.values()) - 1) < 1e-5
     assert p.p_low == pytest.approx(p.probabilities[1] + p.probabilities[2], abs=1e-5)
+    forest = loaded.forests["surprise"]  # the one-row fast path is the forest's own answer
+    proba = forest.predict_proba(loaded.inputs(window))[0]
+    assert [got["surprise"].probabilities[int(c)] for c in forest.classes_] == \
+        pytest.approx(proba.tolist(), abs=1e-6)
 
 
 def test_a_model_file_with_code_in_it_is_refused(tmp_path):
@@ -59,8 +86,7 @@ def test_a_model_file_with_code_in_it_is_refused(tmp_path):
     assert "builtins.eval" not in TRUSTED_TYPES
 
 
-def test_a_model_that_does_not_fit_the_session_is_refused(synthetic):
-    model = train(synthetic, feature_set="nav+facial")
+def test_a_model_that_does_not_fit_the_session_is_refused(model):
     questions = [{"id": q["id"], "low_ratings": q["low_ratings"]} for q in model.questions]
     with pytest.raises(ModelError, match="which the session's study does not ask"):
         model.check_fits(study_questions=questions[:2], mode="vr")
@@ -80,16 +106,14 @@ async def test_the_server_predicts_live_with_the_exports_own_features(server_fac
     first = await run_session(server, study["id"], seed=11, code="P01")
     export_dataset(server.data_dir, tmp_path / "train", sessions=[first], progress=False,
                    warn=lambda _m: None)
-    model_path = train(load_dataset(tmp_path / "train")).save(tmp_path / "model.skops")
+    model_path = train(load_dataset(tmp_path / "train"), trees=TREES).save(tmp_path / "m.skops")
 
     # Refused at creation, with a clear message: a missing file, a nav+facial model outside VR.
     for body, needle in (({"model": str(tmp_path / "nope.skops"), "mode": "vr"}, "no such"),
                          ({"model": str(model_path), "mode": "real"}, "facial stream")):
-        with pytest.raises(HTTPError) as refused:
-            server.api("POST", "/api/sessions", {"study_id": study["id"], **body})
-        assert refused.value.status == 422, refused.value
-        assert refused.value.body["detail"]["error"] == "model_unusable"
-        assert needle in refused.value.body["detail"]["message"]
+        status, reply = post(server, "/api/sessions", {"study_id": study["id"], **body})
+        assert status == 422 and reply["detail"]["error"] == "model_unusable", reply
+        assert needle in reply["detail"]["message"]
 
     sid = await run_session(server, study["id"], seed=12, code="P02", model=str(model_path))
     prompts = server.api("GET", f"/api/sessions/{sid}/prompts")

@@ -10,6 +10,7 @@ import { issueLine, scanToml, studySchedule } from "./toml.js";
 import { Timeline, behaviourColour, clockText, runningBetween } from "./timeline.js";
 import { TopDownView } from "./topdown.js";
 import { runExport } from "./export.js";
+import { PredictionStrip } from "./prediction.js";
 
 const $ = (id) => document.getElementById(id);
 const S = 1e9;
@@ -356,6 +357,7 @@ class SessionPage {
     this.historyLoaded = false;
     this.announced = "";
     this.view = new TopDownView($("topdown"));
+    this.prediction = new PredictionStrip($("prediction"));
     this.view.span = Number($("view-span").value);
     this.view.headingUp = $("view-heading").checked;
     this.timeline = new Timeline({ strip: $("timeline-strip"), axis: $("timeline-axis"),
@@ -608,6 +610,7 @@ class SessionPage {
       if (!(kind in byKind)) byKind[kind] = data; // the first stream of each kind is shown
     }
     this.view.setWorld(byKind);
+    this.prediction.update(msg.predictions);
     if (msg.map_version !== this.mapVersion) this.loadMap(msg.map_version);
     this.queueDraw();
     this.renderHealth();
