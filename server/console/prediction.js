@@ -5,7 +5,7 @@
 
 const S = 1e9;
 const SVG = "http://www.w3.org/2000/svg";
-const W = 720, H = 92, PAD_L = 34, PAD_R = 40, PAD_T = 8, PAD_B = 18;
+const W = 720, H = 92, PAD_L = 34, PAD_R = 64, PAD_T = 8, PAD_B = 18;
 const RATING = "#0a3d91", LOW = "#b3121b", PAUSE = "#8a8a84", ANSWER = "#0b6b2f";
 
 function el(name, attrs = {}, text = null) {

@@ -1,0 +1,78 @@
+"""The console's live prediction strip (server/console/prediction.js) in Debian's Chromium, against
+a real server started with a default model (`serve --model`, here SEAN_TOGETHER_MODEL) and the
+simulator as SEAN and its participant. Screenshot: test-artifacts/console/prediction.png."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import threading
+from pathlib import Path
+
+from playwright.sync_api import expect
+
+from clients.simulator.client import run_simulation
+from tests.browser import chromium
+from tests.conftest import timeout
+from tests.live_model import synthetic_live_model
+from tests.sessions import one_task_study
+
+ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts" / "console"
+WAIT = 40_000 * float(os.environ.get("SEAN_TOGETHER_TEST_TIMEOUT_SCALE", "1"))  # ms
+
+
+def test_the_console_draws_each_questions_predictions_pauses_and_answers(server_factory,
+                                                                         tmp_path):
+    model = synthetic_live_model(tmp_path / "model")
+    server = server_factory(time_scale=10.0, extra_env={"SEAN_TOGETHER_MODEL": str(model)})
+    study = server.api("POST", "/api/studies", text_body=one_task_study())
+    session = server.api("POST", "/api/sessions", {"mode": "vr", "study_id": study["id"],
+                                                   "participant_code": "P01", "seed": 4})
+    sid = session["id"]
+    creds = server.api("GET", f"/api/sessions/{sid}/credentials")
+    errors: list[BaseException] = []
+
+    def simulate() -> None:
+        try:
+            asyncio.run(run_simulation(server.ws_url, world_token=creds["world_token"],
+                                       phone_token=creds["phone_token"], mode="vr", seed=4))
+        except BaseException as exc:  # noqa: BLE001 - reported below
+            errors.append(exc)
+
+    thread = threading.Thread(target=simulate, daemon=True)
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    with chromium(WAIT) as browser:
+        page = browser.new_context(viewport={"width": 1280, "height": 900}).new_page()
+        page_errors: list[str] = []
+        page.on("pageerror", lambda exc: page_errors.append(str(exc)))
+        page.goto(f"{server.base_url}/console/#session/{sid}")
+        page.get_by_label("Experimenter token").fill(server.token)
+        page.get_by_role("button", name="Log in").click()
+        expect(page.locator("#s-id")).to_have_text(sid)
+        thread.start()
+        world = page.locator("#client-list tr[data-role=world]")
+        expect(world.locator(".badge")).to_have_text("connected")
+        page.get_by_role("button", name="Start").click()
+
+        card = page.locator("#prediction")
+        expect(card).to_be_visible()
+        strips = card.locator("svg.prediction-strip")
+        expect(strips).to_have_count(3)
+        # Two answered prompts: their answers and the predictions at their openings are drawn.
+        competence = card.locator("svg[data-question=competence]")
+        for mark in ("circle.answer", "circle.predicted", "line.pause"):
+            expect(competence.locator(mark).nth(1)).to_be_attached()
+        for question in ("competence", "surprise", "intention"):
+            strip = card.locator(f"svg[data-question={question}]")
+            expect(strip.locator("polyline.rating")).to_be_attached()
+            expect(strip.locator("polyline.p-low")).to_be_attached()
+            assert int(strip.get_attribute("data-points")) >= 3
+        expect(card.locator(".prediction-head").first).to_contain_text(
+            "competence: predicted")
+        card.scroll_into_view_if_needed()
+        page.screenshot(path=str(ARTIFACTS / "prediction.png"), full_page=True)
+        card.screenshot(path=str(ARTIFACTS / "prediction-card.png"))
+        assert not page_errors, page_errors
+    server.api("POST", f"/api/sessions/{sid}/end")
+    thread.join(timeout(30))
+    assert not errors, errors
