@@ -104,6 +104,7 @@ class LiveModel:
         self.questions = questions  # [{"id", "text", "low_ratings"}] in the study's order
         self.forests = forests
         self.trained_on = trained_on
+        self._packed: dict[str, PackedForest] | None = None  # built at the first prediction
 
     @property
     def question_ids(self) -> list[str]:
@@ -126,10 +127,11 @@ class LiveModel:
     def predict(self, window: dict[str, np.ndarray]) -> dict[str, Prediction]:
         x = self.inputs(window)
         out = {}
-        x = np.ascontiguousarray(x, dtype=np.float32)  # what the trees compare in
+        if self._packed is None:
+            self._packed = {q: PackedForest(f) for q, f in self.forests.items()}
         for question in self.questions:
             forest = self.forests[question["id"]]
-            proba = _forest_proba(forest, x)
+            proba = self._packed[question["id"]].proba(x[0])
             classes = [int(c) for c in forest.classes_]
             probabilities = {r: 0.0 for r in range(1, 6)}
             for c, p in zip(classes, proba.tolist()):
@@ -189,13 +191,44 @@ class LiveModel:
                 "options": self.options.as_dict(), "trained_on": self.trained_on}
 
 
-def _forest_proba(forest, x: np.ndarray) -> np.ndarray:
-    """`forest.predict_proba(x)[0]` for one row, without a joblib dispatch per tree (which costs
-    more than the tree): the mean of the trees' probabilities, as the forest computes it."""
-    total = np.zeros(forest.n_classes_, dtype=np.float64)
-    for tree in forest.estimators_:
-        total += tree.predict_proba(x, check_input=False)[0]
-    return total / len(forest.estimators_)
+class PackedForest:
+    """A fitted forest's trees as flat arrays, walked all at once for one row.
+
+    `forest.predict_proba` costs a Python call (and a joblib dispatch) per tree, ~100 times what a
+    tree's few comparisons cost; a live session asks for one row twice a second per question.
+    This gives the same numbers (the test compares them): each tree's leaf by its own rule
+    (float32 feature <= float64 threshold goes left), the leaf's class fractions normalised as
+    `DecisionTreeClassifier.predict_proba` does, and their mean over the trees."""
+
+    def __init__(self, forest):
+        trees = [estimator.tree_ for estimator in forest.estimators_]
+        sizes = [t.node_count for t in trees]
+        offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        self.roots = offsets
+        self.left = np.concatenate([np.where(t.children_left >= 0, t.children_left + o, -1)
+                                    for t, o in zip(trees, offsets)])
+        self.right = np.concatenate([np.where(t.children_right >= 0, t.children_right + o, -1)
+                                     for t, o in zip(trees, offsets)])
+        self.feature = np.concatenate([np.maximum(t.feature, 0) for t in trees])
+        self.threshold = np.concatenate([t.threshold for t in trees])
+        n = forest.n_classes_
+        value = np.concatenate([t.value[:, 0, :n] for t in trees]).astype(np.float64)
+        total = value.sum(axis=1, keepdims=True)
+        total[total == 0.0] = 1.0
+        self.value = value / total
+        self.leaf = self.left < 0
+
+    def proba(self, row: np.ndarray) -> np.ndarray:
+        """Class probabilities (the forest's classes_ order) of one float32 row."""
+        x = np.asarray(row, dtype=np.float32).astype(np.float64)
+        node = self.roots.copy()
+        inner = np.flatnonzero(~self.leaf[node])
+        while inner.size:
+            at = node[inner]
+            left = x[self.feature[at]] <= self.threshold[at]
+            node[inner] = np.where(left, self.left[at], self.right[at])
+            inner = inner[~self.leaf[node[inner]]]
+        return self.value[node].mean(axis=0)
 
 
 def load_model(path: str | Path) -> LiveModel:

@@ -1,0 +1,161 @@
+"""The cost of live prediction: ingest throughput with prediction on versus off, and its latency.
+
+Two real servers in one run, the same VR-shaped clients of bench/ingest.py (frames as fast as the
+server takes them), each client a session that has been started (so its tasks run and windows
+come due): one server without a model, one started with `--model` (the paper's 100 trees per
+question, trained on a synthetic export shaped as live windows are). Printed: frames per second
+on both and their ratio (goal: within 10 %), and the prediction latency, the window's end to its
+record on /prediction/<question> (server clock), p50/p99 under that load and with one session
+whose world sends in real time (60 Hz) on an otherwise idle server (goal: p99 < 100 ms).
+
+Run: .venv/bin/python bench/live_prediction.py [--clients 4] [--seconds 10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+from websockets.asyncio.client import connect
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from bench.ingest import STREAMS, TICK_NS, TOKEN, drive, tick_frames  # noqa: E402
+from server.launcher import ServerProcess  # noqa: E402
+from storage.mcapfile import read_records  # noqa: E402
+
+
+def start_when_connected(server: ServerProcess, sessions: list[str], deadline_s: float) -> None:
+    """Start each session once its world has connected (as an experimenter would)."""
+    waiting, deadline = set(sessions), time.monotonic() + deadline_s
+    while waiting and time.monotonic() < deadline:
+        for sid in list(waiting):
+            events = server.api("GET", f"/api/sessions/{sid}/events")
+            if any(e["kind"] == "client_connected" for e in events):
+                server.api("POST", f"/api/sessions/{sid}/start")
+                waiting.discard(sid)
+        time.sleep(0.05)
+
+
+def latencies(recordings: Path) -> list[float]:
+    """latency_ms of every periodic prediction recorded under `recordings`."""
+    out = []
+    for path in sorted(recordings.glob("*.mcap")):
+        _, stream = read_records(path)
+        for channel, message in stream:
+            if channel.topic.startswith("/prediction/") and channel.topic != "/prediction/inputs":
+                record = json.loads(message.data)
+                if record["prompt_id"] is None:
+                    out.append(record["latency_ms"])
+    return out
+
+
+def run(tmp: Path, name: str, clients: int, seconds: float, model: Path | None) -> dict:
+    env = {"SEAN_TOGETHER_MODEL": str(model)} if model else {}
+    server = ServerProcess(tmp / name, time_scale=1.0, token=TOKEN, extra_env=env,
+                           timeout_scale=6.0)
+    server.data_dir.mkdir(parents=True)
+    server.start()
+    try:
+        sessions = [server.api("POST", "/api/sessions", {"mode": "vr"})["id"]
+                    for _ in range(clients)]
+        tokens = [server.api("GET", f"/api/sessions/{sid}/credentials")["world_token"]
+                  for sid in sessions]
+        starter = threading.Thread(target=start_when_connected, args=(server, sessions, 30))
+        starter.start()
+        sent, took = drive(server.ws_url, tokens, seconds)
+        starter.join()
+        health = [server.api("GET", f"/api/sessions/{sid}/streams") for sid in sessions]
+        recorded = sum(s["count"] for h in health for s in h["streams"])
+        for sid in sessions:
+            server.api("POST", f"/api/sessions/{sid}/end")
+    finally:
+        server.stop()
+    return {"sent": sent, "recorded": recorded, "fps": recorded / took,
+            "latency_ms": latencies(server.data_dir / "recordings") if model else []}
+
+
+async def paced_world(ws_url: str, token: str, seconds: float) -> None:
+    """A world sending a VR session's frames in real time: a 60 Hz tick stamped with now."""
+    async with connect(ws_url, max_size=None) as ws:
+        await ws.send(json.dumps({"type": "hello", "version": 1, "role": "world",
+                                  "token": token, "client": "paced-bench"}))
+        await ws.recv()
+        await ws.send(json.dumps({"type": "announce", "streams": [
+            {"name": n, "kind": k} for n, k in STREAMS]}))
+        seqs = {name: 0 for name, _ in STREAMS}
+        started = time.monotonic()
+        n = 0
+        while time.monotonic() - started < seconds:
+            await ws.send(json.dumps({"type": "frames", "frames": tick_frames(seqs,
+                                                                               time.time_ns())}))
+            n += 1
+            await asyncio.sleep(max(0.0, started + n * TICK_NS / 1e9 - time.monotonic()))
+
+
+def run_paced(tmp: Path, seconds: float, model: Path) -> list[float]:
+    server = ServerProcess(tmp / "paced", time_scale=1.0, token=TOKEN,
+                           extra_env={"SEAN_TOGETHER_MODEL": str(model)}, timeout_scale=6.0)
+    server.data_dir.mkdir(parents=True)
+    server.start()
+    try:
+        sid = server.api("POST", "/api/sessions", {"mode": "vr"})["id"]
+        token = server.api("GET", f"/api/sessions/{sid}/credentials")["world_token"]
+        starter = threading.Thread(target=start_when_connected, args=(server, [sid], 30))
+        starter.start()
+        asyncio.run(paced_world(server.ws_url, token, seconds))
+        starter.join()
+        server.api("POST", f"/api/sessions/{sid}/end")
+    finally:
+        server.stop()
+    return latencies(server.data_dir / "recordings")
+
+
+def percentile(values: list[float], q: float) -> float:
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, int(q * (len(ordered) - 1) + 0.5))]
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--clients", type=int, default=4)
+    parser.add_argument("--seconds", type=float, default=10.0)
+    args = parser.parse_args()
+    from tests.live_model import synthetic_live_model
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        started = time.monotonic()
+        model = synthetic_live_model(tmp / "model", trees=100)
+        print(f"model: nav+facial, 100 trees x 3 questions ({model.stat().st_size / 1e6:.1f} MB, "
+              f"made in {time.monotonic() - started:.0f} s)", flush=True)
+        off = run(tmp, "off", args.clients, args.seconds, None)
+        on = run(tmp, "on", args.clients, args.seconds, model)
+        paced = run_paced(tmp, args.seconds, model)
+    print(f"{args.clients} sessions, {args.seconds:.0f} s, VR-shaped frames as fast as taken "
+          f"(cores: {os.cpu_count()})")
+    for label, r in (("prediction off", off), ("prediction on ", on)):
+        print(f"{label}: {r['fps']:>8.0f} frames/s  (sent {r['sent']}, recorded {r['recorded']}, "
+              f"lost {r['sent'] - r['recorded']})")
+    ratio = on["fps"] / off["fps"]
+    print(f"ratio on/off {ratio:.3f} (goal >= 0.90: {'met' if ratio >= 0.9 else 'NOT met'})")
+    for label, lat in (("under that load", on["latency_ms"]),
+                       ("one real-time session", paced)):
+        if not lat:
+            print(f"latency {label}: no predictions recorded")
+            continue
+        p99 = percentile(lat, 0.99)
+        print(f"latency {label}: {len(lat)} predictions, window end to record p50 "
+              f"{percentile(lat, 0.5):.1f} ms, p99 {p99:.1f} ms, max {max(lat):.1f} ms "
+              f"(goal p99 < 100 ms: {'met' if p99 < 100 else 'NOT met'})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
