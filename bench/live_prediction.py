@@ -8,7 +8,7 @@ on both and their ratio (goal: within 10 %), and the prediction latency, the win
 record on /prediction/<question> (server clock), p50/p99 under that load and with one session
 whose world sends in real time (60 Hz) on an otherwise idle server (goal: p99 < 100 ms).
 
-Run: .venv/bin/python bench/live_prediction.py [--clients 4] [--seconds 10]
+Run: .venv/bin/python bench/live_prediction.py [--clients 4] [--seconds 8] [--rounds 2]
 """
 
 from __future__ import annotations
@@ -117,6 +117,14 @@ def run_paced(tmp: Path, seconds: float, model: Path) -> list[float]:
     return latencies(server.data_dir / "recordings")
 
 
+def merged(results: list[dict]) -> dict:
+    fps = sorted(r["fps"] for r in results)
+    return {"sent": sum(r["sent"] for r in results),
+            "recorded": sum(r["recorded"] for r in results),
+            "fps": sum(fps) / len(fps), "runs": [round(f) for f in fps],
+            "latency_ms": [x for r in results for x in r["latency_ms"]]}
+
+
 def percentile(values: list[float], q: float) -> float:
     ordered = sorted(values)
     return ordered[min(len(ordered) - 1, int(q * (len(ordered) - 1) + 0.5))]
@@ -125,7 +133,8 @@ def percentile(values: list[float], q: float) -> float:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--clients", type=int, default=4)
-    parser.add_argument("--seconds", type=float, default=10.0)
+    parser.add_argument("--seconds", type=float, default=8.0)
+    parser.add_argument("--rounds", type=int, default=2, help="off/on pairs (default 2)")
     args = parser.parse_args()
     from tests.live_model import synthetic_live_model
 
@@ -135,14 +144,18 @@ def main() -> int:
         model = synthetic_live_model(tmp / "model", trees=100)
         print(f"model: nav+facial, 100 trees x 3 questions ({model.stat().st_size / 1e6:.1f} MB, "
               f"made in {time.monotonic() - started:.0f} s)", flush=True)
-        off = run(tmp, "off", args.clients, args.seconds, None)
-        on = run(tmp, "on", args.clients, args.seconds, model)
+        # Off and on alternate, so that a neighbour's load on this machine falls on both.
+        runs = {"off": [], "on": []}
+        for i in range(args.rounds):
+            runs["off"].append(run(tmp, f"off{i}", args.clients, args.seconds, None))
+            runs["on"].append(run(tmp, f"on{i}", args.clients, args.seconds, model))
+        off, on = (merged(runs[k]) for k in ("off", "on"))
         paced = run_paced(tmp, args.seconds, model)
-    print(f"{args.clients} sessions, {args.seconds:.0f} s, VR-shaped frames as fast as taken "
-          f"(cores: {os.cpu_count()})")
+    print(f"{args.clients} sessions, {args.rounds} x {args.seconds:.0f} s each way, VR-shaped "
+          f"frames as fast as taken (cores: {os.cpu_count()})")
     for label, r in (("prediction off", off), ("prediction on ", on)):
-        print(f"{label}: {r['fps']:>8.0f} frames/s  (sent {r['sent']}, recorded {r['recorded']}, "
-              f"lost {r['sent'] - r['recorded']})")
+        print(f"{label}: {r['fps']:>8.0f} frames/s, mean of {r['runs']}  (sent {r['sent']}, "
+              f"recorded {r['recorded']}, lost {r['sent'] - r['recorded']})")
     ratio = on["fps"] / off["fps"]
     print(f"ratio on/off {ratio:.3f} (goal >= 0.90: {'met' if ratio >= 0.9 else 'NOT met'})")
     for label, lat in (("under that load", on["latency_ms"]),

@@ -6,7 +6,7 @@ C-level put, no parsing). A worker thread owns the session's `LiveBuffer`: it ta
 queue holds, and whenever a window is due (every `PERIOD_NS` of active time, and at every
 prompt's opening) and its frames are all in (`LiveBuffer.ready`), computes the window's
 features and the model's predictions; numpy and scikit-learn release the GIL for much of that.
-Outcomes go back to the event loop (`call_soon_threadsafe`), which records them on
+The worker wakes every `TICK_S` rather than on each frame. Outcomes go back to the event loop (`call_soon_threadsafe`), which records them on
 `/prediction/<question>`, keeps the latest for the console, and stores the prediction at each
 prompt's opening next to its answers.
 """
@@ -43,7 +43,10 @@ log = logging.getLogger("sean_together.prediction")
 PERIOD_NS = 500_000_000  # 2 Hz of active time
 MAX_BURST = 1  # a worker that fell behind predicts the latest window only
 DUTY = 0.5  # periodic windows take at most this share of a core (faster clocks: fewer windows)
-IDLE_S = 0.05  # the worker looks at the clock at least this often (real seconds)
+# The worker wakes this often (real seconds) and takes everything queued since. It never waits
+# on the queue itself: a waiting reader is woken by every put, thousands of thread switches a
+# second that the event loop pays for in GIL hand-overs.
+TICK_S = 0.02
 _EFFECT, _STOP = "effect", "stop"
 
 # The /prediction/<question> channel: a Foxglove Plot panel draws `.rating` and `.p_low`
@@ -146,10 +149,8 @@ class LivePredictor:
 
     def _run(self) -> None:
         while True:
-            try:
-                items = [self._inbox.get(timeout=IDLE_S)]
-            except queue.Empty:
-                items = []
+            time.sleep(TICK_S)
+            items = []
             while True:
                 try:
                     items.append(self._inbox.get_nowait())
