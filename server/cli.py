@@ -129,7 +129,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from server.demo import run_demo
 
     return run_demo(data_dir=args.data_dir, time_scale=args.time_scale, mode=args.mode,
-                    seed=args.seed, keep_serving=args.keep_serving, port=args.port)
+                    seed=args.seed, keep_serving=args.keep_serving, port=args.port,
+                    predict=args.predict)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -205,6 +206,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--port", type=int, default=None, help="default: a free port")
     demo.add_argument("--keep-serving", action="store_true",
                       help="keep the server up after the session, to look at it in the console")
+    demo.add_argument("--predict", action="store_true",
+                      help="train the live model on the folder's earlier sessions (at least "
+                      "three) and predict this one live (docs/prediction.md)")
     demo.set_defaults(func=cmd_demo)
 
     from storage.export_cli import add_parsers as add_dataset_parsers

@@ -43,14 +43,67 @@ async def run_simulated_session(server: ServerProcess, *, mode: str, code: str, 
     return sid, await simulation
 
 
+def train_on_earlier_sessions(data_dir: Path, mode: str) -> Path | None:
+    """`demo --predict`: export the folder's ended sessions and train the live model on them
+    (docs/prediction.md); None, said why, when there are fewer than three."""
+    from server.settings import Settings
+    from storage.dataset import load_dataset
+    from storage.db import Database
+    from storage.export import export_dataset
+    from storage.model import train
+
+    settings = Settings(data_dir=data_dir)
+    if not (data_dir / "sean-together.db").exists():
+        ended = []
+    else:
+        db = Database(settings.db_url)
+        ended = [r.id for r in db.list_sessions() if r.status == "ended"]
+        db.close()
+    if len(ended) < 3:
+        print(f"error: demo --predict trains on the folder's earlier sessions and needs at least "
+              f"three; {data_dir} has {len(ended)}: run `sean-together demo --data-dir "
+              f"{data_dir}` {3 - len(ended)} more time(s) first", file=sys.stderr)
+        return None
+    out = data_dir / "exports" / "demo-predict"
+    print(f"training the live model on {len(ended)} earlier sessions ...", flush=True)
+    export_dataset(data_dir, out, sessions=ended, progress=False, force=True,
+                   warn=lambda _m: None)
+    model = train(load_dataset(out), feature_set="nav+facial" if mode == "vr" else "nav")
+    path = model.save(data_dir / "models" / "demo.skops")
+    print(f"model:    {path} ({model.feature_set}, {model.trained_on['samples']} samples)")
+    return path
+
+
+def report_predictions(prompts: list[dict]) -> None:
+    """How the live model did: per question, the answers it predicted exactly."""
+    answered = [p for p in prompts if p["outcome"] == "answered" and p.get("prediction")]
+    if not answered:
+        print("predicted: no answered prompt has a live prediction")
+        return
+    parts = []
+    for question in answered[0]["prediction"]:
+        hits = sum(a["rating"] == p["prediction"][question]["rating"]
+                   for p in answered for a in p["answers"] if a["question_id"] == question)
+        parts.append(f"{question} {hits}/{len(answered)}")
+    print(f"predicted at the prompts' openings, exactly right: {', '.join(parts)} (GET "
+          f"/api/sessions/<id>/prompts; /prediction/* in the recording)")
+
+
 def run_demo(*, data_dir: Path, time_scale: float, mode: str, seed: int | None, keep_serving: bool,
-             port: int | None = None) -> int:
+             port: int | None = None, predict: bool = False) -> int:
     from clients.simulator.client import SimulatorError
 
     data_dir = data_dir.resolve()
     data_dir.mkdir(parents=True, exist_ok=True)
     token = os.environ.get("SEAN_TOGETHER_EXPERIMENTER_TOKEN") or secrets.token_urlsafe(18)
-    server = ServerProcess(data_dir, time_scale=time_scale, token=token, port=port)
+    env = {}
+    if predict:
+        model = train_on_earlier_sessions(data_dir, mode)
+        if model is None:
+            return 2
+        env["SEAN_TOGETHER_MODEL"] = str(model)
+    server = ServerProcess(data_dir, time_scale=time_scale, token=token, port=port,
+                           extra_env=env)
     started = time.monotonic()
     server.start()
     try:
@@ -80,6 +133,8 @@ def run_demo(*, data_dir: Path, time_scale: float, mode: str, seed: int | None, 
               f"{frames} frames sent, {result.errors_received} errors")
         print(f"database: {data_dir / 'sean-together.db'}")
         print(f"recording: {final['recording']}")
+        if predict:
+            report_predictions(prompts)
         if final["status"] != "ended" or result.errors_received:
             return 1
         if keep_serving:
