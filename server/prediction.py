@@ -5,10 +5,10 @@ The ingest path only puts (kind, publish time, data) on a queue (`LivePredictor.
 C-level put, no parsing). A worker thread owns the session's `LiveBuffer`: it takes what the
 queue holds, and whenever a window is due (every `PERIOD_NS` of active time, and at every
 prompt's opening) and its frames are all in (`LiveBuffer.ready`), computes the window's
-features and the model's predictions; numpy and scikit-learn release the GIL for much of that.
-The worker wakes every `TICK_S` rather than on each frame. Outcomes go back to the event loop (`call_soon_threadsafe`), which records them on
-`/prediction/<question>`, keeps the latest for the console, and stores the prediction at each
-prompt's opening next to its answers.
+features and the model's predictions; numpy releases the GIL for much of that. The worker wakes
+every `TICK_S` rather than on each frame. Outcomes go back to the event loop
+(`call_soon_threadsafe`), which records them on `/prediction/<question>`, keeps the latest for
+the console, and stores the prediction at each prompt's opening next to its answers.
 """
 
 from __future__ import annotations

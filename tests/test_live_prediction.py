@@ -21,7 +21,6 @@ from tests.conftest import timeout
 from tests.sessions import one_task_study, run_session
 from tests.synthetic_export import write_synthetic_export
 
-
 TREES = 10  # the paper's 100 where the model's quality matters; here its plumbing does
 
 
@@ -152,3 +151,37 @@ async def test_the_server_predicts_live_with_the_exports_own_features(server_fac
         for name, exported in ds.features.items():
             assert live[name].dtype == exported.dtype, name
             np.testing.assert_array_equal(live[name], exported[i], err_msg=f"{prompt_id} {name}")
+
+
+@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
+def test_prompt_predictions_are_a_table_an_existing_database_gains(backend, tmp_path, request):
+    """Made by create_all next to tables that are already there (no migration), on both."""
+    from sqlalchemy import inspect
+
+    from storage.db import Database, ParticipantRow, PredictionRow, SessionRow, make_engine
+
+    if backend == "sqlite":
+        url = f"sqlite:///{tmp_path / 'db.sqlite'}"
+    else:
+        url = request.getfixturevalue("postgres").url
+    db = Database(url)
+    db.add_study(study_id=f"st_{backend}", name="s", toml="", sha256="0")
+    participant = ParticipantRow(id=f"pa_{backend}", code="P01")
+    session = SessionRow(id=f"se_{backend}", study_id=f"st_{backend}", study_toml="", seed=1,
+                         mode="vr", time_scale=1.0, participant_id=participant.id)
+    db.create_session(session=session, participant=participant)
+    with db.engine.begin() as connection:  # a database from before the table
+        PredictionRow.__table__.drop(connection)
+    assert "prompt_prediction" not in inspect(db.engine).get_table_names()
+    db.close()
+    db = Database(url)
+    assert "prompt_prediction" in inspect(make_engine(url, create=False)).get_table_names()
+    row = {"session_id": f"se_{backend}", "prompt_id": "p0001", "question_id": "competence",
+           "rating": 4, "p_low": 0.25, "probabilities": '{"1": 0.05}', "window_end_ns": 2**62,
+           "window_active_ns": 8_000_000_000, "predicted_at_ns": 2**62 + 5,
+           "model_sha256": "ab"}
+    db.add_prompt_predictions(rows=[PredictionRow(**row)])
+    db.add_prompt_predictions(rows=[PredictionRow(**{**row, "rating": 1})])  # kept: the first
+    stored = db.prompt_predictions(session_id=f"se_{backend}")
+    assert [(r.rating, r.window_end_ns) for r in stored] == [(4, 2**62)]
+    db.close()
