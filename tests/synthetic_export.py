@@ -28,7 +28,7 @@ def write_synthetic_export(out: Path, *, participants: int = 8, per_participant:
     t, k = steps, people
     r = rng.integers(1, 6, size=n)  # the latent rating, shared by the three questions
     z = (r - 3.0) / 2.0  # -1 .. 1
-    noise = lambda *shape: rng.normal(0, 1, size=(n,) + shape).astype(np.float32)  # noqa: E731
+    noise = lambda *shape: rng.normal(0, 1, size=(n,) + shape).astype(np.float32)
     s = signal
     facial = (0.3 * noise(t, 73)).astype(np.float32)
     facial[:, :, 48] += (s * z)[:, None]  # mouth_smile_right

@@ -10,7 +10,6 @@ import re
 
 import numpy as np
 import pytest
-
 import sklearn  # noqa: F401 - in the test extra: a missing install must fail, not skip
 
 from server.cli import main

@@ -11,16 +11,25 @@ import matplotlib  # noqa: F401 - in the test extra: a missing install must fail
 import numpy as np
 import pytest
 import sklearn  # noqa: F401
-import torch  # noqa: F401
+import torch
 
 from server.cli import main
 from storage.dataset import load_dataset
 from storage.evaluation import PAPER_HYPERPARAMETERS, Config, Hyper, build_inputs, run
-from storage.evaluation.features import (RESNET_ENV, EvaluationError, choose_occupancy,
-                                         restrict_field_of_view)
+from storage.evaluation.features import (
+    RESNET_ENV,
+    EvaluationError,
+    choose_occupancy,
+    restrict_field_of_view,
+)
 from storage.evaluation.protocols import fit_predict
-from storage.evaluation.splits import (Split, annotation_split, labelled, lopo_splits,
-                                       participant_groups, transfer_splits)
+from storage.evaluation.splits import (
+    Split,
+    annotation_split,
+    lopo_splits,
+    participant_groups,
+    transfer_splits,
+)
 from tests.synthetic_export import write_synthetic_export
 
 STEPS = 4  # the models take any number of steps; 4 instead of 40 keeps training to seconds
@@ -82,7 +91,6 @@ def test_a_seed_gives_the_same_model(signal, model):
 def test_the_gnn_message_passing_is_the_graph_network_block():
     """A block on the edge list is the plain graph-network block on the dense graph: edges from
     [edge, sender, receiver], nodes from [node, sum of incoming edges], absent nodes left out."""
-    import torch
 
     from storage.evaluation.neural import build_model
 
@@ -210,7 +218,8 @@ def test_the_nav_features_include_gaze_and_the_transfer_inputs_five_people(tmp_p
     assert not any(c.startswith("facial") for c in nav.columns)
     assert any(c.startswith("facial") for c in build_inputs(ds, "nav+facial").columns)
     # the participant, then the pedestrian slots anyone is ever in (the export pads to 8)
-    assert nav.nodes.shape[2] == 1 + int(np.asarray(ds.features["nearby_agents_mask"]).sum(-1).max())
+    filled = int(np.asarray(ds.features["nearby_agents_mask"]).sum(-1).max())
+    assert nav.nodes.shape[2] == 1 + filled
     limited = build_inputs(ds, "nav", field_of_view=True)
     assert limited.nodes.shape[2] == 1 + 5
     assert np.isfinite(nav.flat()).all()

@@ -10,9 +10,14 @@ methods (random, random forest, MLP, GNN, Transformer). docs/dataset.md, "The ev
 Only numpy is needed to import this package; scikit-learn, torch and matplotlib are loaded when
 used (the `baseline` extra)."""
 
-from storage.evaluation.features import (FEATURE_SETS, EvaluationError, Inputs,
-                                         OccupancyEncoding, build_inputs,
-                                         restrict_field_of_view)
+from storage.evaluation.features import (
+                                         FEATURE_SETS,
+                                         EvaluationError,
+                                         Inputs,
+                                         OccupancyEncoding,
+                                         build_inputs,
+                                         restrict_field_of_view,
+)
 from storage.evaluation.neural import PAPER_HYPERPARAMETERS, Hyper, NeuralClassifier
 from storage.evaluation.protocols import MODELS, PROTOCOLS, Config, Results, run
 from storage.evaluation.report import as_json, format_results

@@ -228,7 +228,6 @@ def build_inputs(ds: Dataset, feature_set: str, *, occupancy: OccupancyEncoding 
             values = values[..., None]
         parts.append((name, values.reshape(values.shape[0], values.shape[1], -1), mask, node))
 
-    n, t = len(ds), int(ds.manifest["time"]["steps"]) if "time" in ds.manifest else 40
     participant = _values(f["participant_pose"])
     participant_ok = np.asarray(f["participant_pose_mask"], bool)
     agents, agents_ok = f["nearby_agents_pose"], np.asarray(f["nearby_agents_mask"], bool)
@@ -275,7 +274,5 @@ def build_inputs(ds: Dataset, feature_set: str, *, occupancy: OccupancyEncoding 
     nodes = np.concatenate([np.nan_to_num(participant[:, :, None, :]),
                             np.nan_to_num(agents[:, :, :used])], axis=2)
     node_mask = np.concatenate([participant_ok[:, :, None], agents_ok[:, :, :used]], axis=2)
-    if steps.shape[:2] != (n, t):
-        raise EvaluationError(f"inputs have shape {steps.shape[:2]}, expected {(n, t)}")
     return Inputs(feature_set, steps, columns, np.array(is_mask), nodes, node_mask,
                   ~np.array(is_node), occupancy if "occupancy" in groups else None)

@@ -187,7 +187,7 @@ class Standardiser:
     std: np.ndarray
 
     @classmethod
-    def fit(cls, x: np.ndarray, valid: np.ndarray | None) -> "Standardiser":
+    def fit(cls, x: np.ndarray, valid: np.ndarray | None) -> Standardiser:
         flat = np.nan_to_num(x.reshape(-1, x.shape[-1]).astype(np.float64))
         if valid is None:
             mean, std = flat.mean(0), flat.std(0)
@@ -232,7 +232,7 @@ class NeuralClassifier:
         ns = torch.from_numpy(net.node_scale(nodes, node_mask[..., None]))
         return xs, ns, torch.from_numpy(np.asarray(node_mask, bool))
 
-    def fit(self, train: dict, validation: dict) -> "NeuralClassifier":
+    def fit(self, train: dict, validation: dict) -> NeuralClassifier:
         torch = _torch()
         hyper = self.hyper
         with torch.random.fork_rng(devices=[]):

@@ -12,9 +12,16 @@ import numpy as np
 
 from storage.dataset import Dataset
 from storage.evaluation import splits as splitting
-from storage.evaluation.features import (FEATURE_SETS, EvaluationError, Inputs,
-                                         OccupancyEncoding, build_inputs, choose_occupancy,
-                                         manifest_sha256, resnet_occupancy)
+from storage.evaluation.features import (
+    FEATURE_SETS,
+    EvaluationError,
+    Inputs,
+    OccupancyEncoding,
+    build_inputs,
+    choose_occupancy,
+    manifest_sha256,
+    resnet_occupancy,
+)
 from storage.evaluation.neural import PAPER_HYPERPARAMETERS, Hyper, NeuralClassifier
 
 PROTOCOLS = ("annotation-split", "lopo", "transfer")
@@ -44,7 +51,7 @@ class Config:
     hyperparameters: dict[str, Hyper] | None = None  # default: Table A2 for the protocol
     threads: int | None = None
 
-    def resolved(self) -> "Config":
+    def resolved(self) -> Config:
         if self.protocol not in PROTOCOLS:
             raise EvaluationError(f"unknown protocol {self.protocol!r}; choose from "
                                   f"{', '.join(PROTOCOLS)}")
@@ -268,7 +275,7 @@ def run(ds: Dataset, config: Config | None = None, *, progress=None) -> Results:
                         len(test), time.monotonic() - t0, training))
     participants = sorted(set(groups[rows].tolist()))
     dataset = {"path": str(ds.path), "manifest_sha256": manifest_sha256(ds),
-               "samples": len(ds), "labelled_samples": int(len(rows)), "mode": mode,
+               "samples": len(ds), "labelled_samples": len(rows), "mode": mode,
                "participants": participants,
                "modes": sorted(set(np.asarray(ds.meta["mode"]).astype(str).tolist()))}
     split_info = {d: [sp.as_dict(ds) for sp in sps] for d, sps in plan.items()}

@@ -25,11 +25,12 @@ def _fmt(cell) -> str:
 def _header(results: Results) -> list[str]:
     c, d = results.config, results.dataset
     which = {"vr": "VR ", "real": "real-world "}.get(d["mode"], "")
-    lines = [f"{len(d['participants'])} participants, {d['labelled_samples']} labelled "
-             f"{which}samples ({d['path']}, manifest sha256 {d['manifest_sha256'][:12]})."]
+    data = (f"{len(d['participants'])} participants, {d['labelled_samples']} labelled "
+            f"{which}samples ({d['path']}, manifest sha256 {d['manifest_sha256'][:12]}).")
+    lines = [data]
     models = ", ".join(f"{MODEL_NAMES[m]} {m}" for m in c.models)
-    lines.append(f"Models: {models}. R draws from the training labels; RF has {FOREST_TREES} trees grown "
-                 f"until leaves have fewer than 2 samples; F1 is macro-averaged.")
+    lines.append(f"Models: {models}. R draws from the training labels; RF has {FOREST_TREES} "
+                 f"trees grown until leaves have fewer than 2 samples; F1 is macro-averaged.")
     if results.occupancy is not None:
         sets = [TABLE_NAMES[s] for s in c.feature_sets if "occupancy" in FEATURE_SETS[s]]
         lines.append(f"Occupancy ({', '.join(sets)}): {results.occupancy.description}.")
@@ -44,10 +45,11 @@ def table1(results: Results) -> str:
     split = results.splits[""][0]
     sets, names = c.feature_sets, [TABLE_NAMES[s] for s in c.feature_sets]
     width = max(13, max(len(n) for n in names) + 2)
-    lines = [f"Table 1 protocol (annotation split): a test set of {len(split['test_samples'])} "
+    title = (f"Table 1 protocol (annotation split): a test set of {len(split['test_samples'])} "
              f"samples, one before and one after a behaviour change per participant; "
              f"{split['train']} training and {split['validation']} validation samples; "
-             f"mean ± std over {c.seeds} seed{'s' if c.seeds != 1 else ''}."]
+             f"mean ± std over {c.seeds} seed{'s' if c.seeds != 1 else ''}.")
+    lines = [title]
     lines += _header(results)
 
     def block(title: str, metrics: list[tuple[str, str]]) -> list[str]:
@@ -93,8 +95,9 @@ def fig6(results: Results) -> str:
              + (f" (each fold the mean of {c.seeds} seeds)" if c.seeds > 1 else "") + "."]
     lines += _header(results)
     for s in c.feature_sets:
-        lines += ["", f"Features: {TABLE_NAMES[s]}", f"{'':16}{'Multiclass F1':>15}"
-                  f"{'Binary F1':>15}{'Accuracy':>15}{'MAE':>15}"]
+        head = f"{'':16}" + "".join(f"{h:>15}" for h in ("Multiclass F1", "Binary F1",
+                                                            "Accuracy", "MAE"))
+        lines += ["", f"Features: {TABLE_NAMES[s]}", head]
         for question in c.questions or _questions(results):
             lines.append("-" * 76)
             for i, model in enumerate(c.models):
@@ -114,10 +117,11 @@ def table3(results: Results) -> str:
     c = results.config
     directions = list(results.splits)
     counts = ", ".join(f"{d} {len(results.splits[d])} folds" for d in directions)
-    lines = ["Table 3 protocol (transfer by meta/mode), Nav. features: VR→VR and Real→Real "
+    title = ("Table 3 protocol (transfer by meta/mode), Nav. features: VR→VR and Real→Real "
              "leave one participant out within the mode; VR→Real trains on all VR data and "
              f"tests on each real-world participant ({counts}); F1 mean ± std over the test "
-             "participants."]
+             "participants.")
+    lines = [title]
     lines += _header(results)
     width = 16
     head = f"{'':20}" + "".join(f"{d:>{width}}" for d in directions)
@@ -142,8 +146,6 @@ def format_results(results: Results) -> str:
 
 def as_json(results: Results) -> dict:
     """Every number, with the protocol, seeds, feature encoding and the dataset's manifest hash."""
-    from storage.evaluation.neural import CLASSES  # noqa: F401 - the 5 classes of the outputs
-
     c = results.config
     sets = {s: {"groups": list(FEATURE_SETS[s]),
                 "occupancy": (results.occupancy.as_dict()

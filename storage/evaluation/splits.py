@@ -64,7 +64,7 @@ def train_validation(rows: np.ndarray, rng: np.random.Generator,
                      fraction: float = VALIDATION_FRACTION) -> tuple[np.ndarray, np.ndarray]:
     """A random 80/20 split of `rows` (by sample, as the paper did)."""
     rows = rng.permutation(np.asarray(rows))
-    n_val = int(round(len(rows) * fraction)) if len(rows) > 1 else 0
+    n_val = round(len(rows) * fraction) if len(rows) > 1 else 0
     return np.sort(rows[n_val:]), np.sort(rows[:n_val])
 
 
