@@ -9,8 +9,8 @@ import numpy as np
 from storage.evaluation.features import TABLE_NAMES, EvaluationError
 from storage.evaluation.protocols import MODEL_NAMES, Results
 
-COLOURS = {"random": "#9e9e9e", "rf": "#1f77b4", "mlp": "#ff7f0e", "gnn": "#2ca02c",
-           "transformer": "#d62728"}
+COLOURS = {"random": "#999999", "rf": "#0072B2", "mlp": "#E69F00", "gnn": "#009E73",  # Okabe-Ito
+           "transformer": "#D55E00"}
 
 
 def plot_fig6(results: Results, path: Path, *, feature_set: str | None = None) -> Path:
