@@ -66,8 +66,9 @@ def test_the_command_prints_table1_from_a_real_export(exported, capsys, tmp_path
     for question in ("Competence", "Surprise", "Intention"):
         assert question in printed
     rows = [line for line in printed.splitlines()
-            if re.match(r"^\w*\s+(R|RF)\s+\d\.\d\d ± ", line)]
+            if re.match(r"^\w*\s+(R|RF)\s+\d\.\d\d ", line)]
     assert len(rows) == 12  # R and RF per question, 5-class and binary
+    assert not any("±" in row for row in rows)  # one seed: no spread to show
     report = json.loads(out.read_text())
     assert report["dataset"]["manifest_sha256"] and report["seeds"] == [0]
     assert report["feature_sets"]["nav"]["occupancy"]["kind"] == "pooled-9x9"

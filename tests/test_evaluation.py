@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 
 import matplotlib  # noqa: F401 - in the test extra: a missing install must fail, not skip
 import numpy as np
@@ -288,6 +289,7 @@ def test_table1_and_table3_layouts(tmp_path, capsys):
                  "--quiet"]) == 0
     out = capsys.readouterr().out
     assert "Table 1 protocol" in out and "mean ± std over 2 seeds" in out
+    assert re.search(r"RF\s+\d\.\d\d ± \d\.\d\d", out)
     # VR samples only, as the paper's Table 1: 3 VR participants, 2 test samples each
     assert "a test set of 6 samples" in out and "VR samples only" in out
     for name in ("Facial", "Nav.", "Nav.+Facial", "Competence", "Surprise", "Intention",

@@ -110,11 +110,12 @@ class Cell:
 
     @property
     def error(self) -> float:
-        if not self.values:
+        """NaN for fewer than two values: one seed or one fold has no spread to show."""
+        n = len(self.values)
+        if n < 2:
             return math.nan
         if self.spread == "se":
-            n = len(self.values)
-            return float(np.std(self.values, ddof=1) / math.sqrt(n)) if n > 1 else math.nan
+            return float(np.std(self.values, ddof=1) / math.sqrt(n))
         return float(np.std(self.values))
 
 

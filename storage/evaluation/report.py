@@ -144,6 +144,10 @@ def format_results(results: Results) -> str:
     return text + f"\n\n{len(results.runs)} trainings in {results.seconds:.1f} s."
 
 
+def _number(value: float) -> float | None:
+    return None if math.isnan(value) else value  # JSON has no NaN
+
+
 def as_json(results: Results) -> dict:
     """Every number, with the protocol, seeds, feature encoding and the dataset's manifest hash."""
     c = results.config
@@ -161,8 +165,8 @@ def as_json(results: Results) -> dict:
                     for metric in ("f1", "accuracy", "mae", "binary_f1", "binary_accuracy"):
                         cell = results.cell(q, m, s, metric, d)
                         cells.append({"direction": d or None, "question": q, "model": m,
-                                      "feature_set": s, "metric": metric, "mean": cell.mean,
-                                      "error": cell.error, "error_kind": cell.spread,
+                                      "feature_set": s, "metric": metric, "mean": _number(cell.mean),
+                                      "error": _number(cell.error), "error_kind": cell.spread,
                                       "n": len(cell.values), "values": cell.values})
     return {
         "format": "sean-together-evaluation", "format_version": "1",
