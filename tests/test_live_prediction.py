@@ -19,6 +19,7 @@ from storage.mcapfile import read_records
 from storage.model import TRUSTED_TYPES, ModelError, load_model, train
 from tests.conftest import timeout
 from tests.sessions import one_task_study, run_session
+from tests.live_model import synthetic_live_model
 from tests.synthetic_export import write_synthetic_export
 
 TREES = 10  # the paper's 100 where the model's quality matters; here its plumbing does
@@ -185,3 +186,32 @@ def test_prompt_predictions_are_a_table_an_existing_database_gains(backend, tmp_
     stored = db.prompt_predictions(session_id=f"se_{backend}")
     assert [(r.rating, r.window_end_ns) for r in stored] == [(4, 2**62)]
     db.close()
+
+
+def test_session_creation_checks_the_model_strictly(tmp_path):
+    """In-process (tests/inproc.py): `model` is a string or nothing; a model that does not fit
+    the study is refused before a session exists; one that fits starts the session's worker,
+    which the session's end stops."""
+    from protocol.study import default_study_text
+    from tests.inproc import running_app
+
+    path = synthetic_live_model(tmp_path / "model", trees=TREES)
+    with running_app(tmp_path / "data") as app:
+        for bad in (5, True, "", ["x"]):
+            app.api("POST", "/api/sessions", {"mode": "vr", "model": bad}, status=422)
+        other = default_study_text().replace("low_ratings = [4, 5]", "low_ratings = [5]")
+        study = app.api("POST", "/api/studies", text=other, status=201)
+        before = len(app.api("GET", "/api/sessions"))
+        reply = app.api("POST", "/api/sessions", {"mode": "vr", "study_id": study["id"],
+                                                  "model": str(path)}, status=422)
+        assert reply["detail"]["error"] == "model_unusable"
+        assert "question surprise: the model was trained with low ratings [4, 5]" in \
+            reply["detail"]["message"]
+        assert len(app.api("GET", "/api/sessions")) == before  # nothing was created
+        sid, _ = app.session("vr", model=str(path))
+        prediction = app.hub.runner(sid).prediction
+        assert prediction is not None and prediction.predictor._thread.is_alive()
+        app.api("POST", f"/api/sessions/{sid}/abort")
+        assert not prediction.predictor._thread.is_alive()
+        without, _ = app.session("vr")
+        assert app.hub.runner(without).prediction is None
