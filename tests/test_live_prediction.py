@@ -20,6 +20,7 @@ from storage.model import TRUSTED_TYPES, ModelError, load_model, train
 from tests.conftest import timeout
 from tests.sessions import one_task_study, run_session
 from tests.live_model import synthetic_live_model
+from tests.mcap_node import read_with_node
 from tests.synthetic_export import write_synthetic_export
 
 TREES = 10  # the paper's 100 where the model's quality matters; here its plumbing does
@@ -129,7 +130,8 @@ async def test_the_server_predicts_live_with_the_exports_own_features(server_fac
                    warn=lambda _m: None)
     ds = load_dataset(tmp_path / "out")
     inputs, series = {}, {}
-    _, stream = read_records(server.data_dir / "recordings" / f"{sid}.mcap")
+    recording = server.data_dir / "recordings" / f"{sid}.mcap"
+    _, stream = read_records(recording)
     for channel, message in stream:
         if channel.topic == "/prediction/inputs":
             record = json.loads(message.data)
@@ -143,6 +145,12 @@ async def test_the_server_predicts_live_with_the_exports_own_features(server_fac
     assert len(periodic) >= 5 and ends == sorted(set(ends)), ends
     assert all(round(e * 2) == e * 2 for e in ends)
     assert all(1 <= m["rating"] <= 5 and 0 <= m["p_low"] <= 1 for m in periodic)
+    # An independent reader (@mcap/core under Node) finds the channels, schemas and valid JSON.
+    channels = read_with_node(recording)["indexed"]["channels"]
+    for topic in [*series, "/prediction/inputs"]:
+        c = channels[topic]
+        assert c["schemaEncoding"] == "jsonschema" and c["messageEncoding"] == "json", topic
+        assert c["badJson"] == 0 and c["count"] > 0, topic
 
     # The equivalence: the server's live features at each prompt are the exported sample's.
     assert ds.features["robot_pose_mask"].sum() >= 40 and ds.features["facial_mask"].any()
