@@ -56,6 +56,8 @@ def _settings(args: argparse.Namespace):
         overrides["data_dir"] = args.data_dir
     if getattr(args, "time_scale", None):
         overrides["time_scale"] = args.time_scale
+    if getattr(args, "model", None):
+        overrides["model"] = args.model
     return Settings(**overrides)
 
 
@@ -83,10 +85,39 @@ def cmd_serve(args: argparse.Namespace) -> int:
     settings = _settings(args)
     tls = {} if args.tls_cert is None else {"ssl_certfile": str(args.tls_cert),
                                             "ssl_keyfile": str(args.tls_key)}
+    if settings.model is not None:  # fail at start, not at the first session (and read it once)
+        from server.prediction import ModelError, cached_model
+
+        try:
+            cached_model(settings.model)
+        except ModelError as exc:
+            print(f"error: --model: {exc}", file=sys.stderr)
+            return 2
     config = uvicorn.Config(create_app(settings), host=args.host, port=args.port,
                             ws_max_size=8 * 1024 * 1024, log_level=args.log_level, **tls)
     logging.getLogger("uvicorn.error").addFilter(_client_fault_without_traceback)
     uvicorn.Server(config).run()
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from storage.dataset import DatasetError, load_dataset
+    from storage.model import ModelError, train
+
+    try:
+        ds = load_dataset(args.dataset)
+        model = train(ds, feature_set=args.feature_set, seed=args.seed)
+    except (DatasetError, ModelError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except ImportError as exc:
+        print(f"error: training needs scikit-learn and skops: pip install "
+              f"'sean-together[baseline]' ({exc})", file=sys.stderr)
+        return 2
+    path = model.save(args.out)
+    t = model.trained_on
+    print(f"trained {model.feature_set} forests for {', '.join(model.question_ids)} on "
+          f"{t['samples']} samples of {t['sessions']} sessions; wrote {path}")
     return 0
 
 
@@ -118,7 +149,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from server.demo import run_demo
 
     return run_demo(data_dir=args.data_dir, time_scale=args.time_scale, mode=args.mode,
-                    seed=args.seed, keep_serving=args.keep_serving, port=args.port)
+                    seed=args.seed, keep_serving=args.keep_serving, port=args.port,
+                    predict=args.predict)
 
 
 def cmd_ros_adapter(args: argparse.Namespace) -> int:
@@ -167,6 +199,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "get a secure context (docs/console.md, \"Phones on the lab network\")")
     serve.add_argument("--tls-key", type=Path, default=None, metavar="FILE",
                        help="the certificate's private key (PEM)")
+    serve.add_argument("--model", type=Path, default=None,
+                       help="a model file (sean-together train) that new sessions predict with")
     serve.set_defaults(func=cmd_serve)
 
     doctor = sub.add_parser("doctor", help="report a recording's health; --recover repairs it")
@@ -190,6 +224,14 @@ def build_parser() -> argparse.ArgumentParser:
                                  "(the robot role; needs the [ros] extra)")
     add_ros_arguments(ros_adapter)
     ros_adapter.set_defaults(func=cmd_ros_adapter)
+    fit = sub.add_parser("train", help="train the live model: the paper's random forest per "
+                         "question on an export (docs/prediction.md)")
+    fit.add_argument("dataset", type=Path, help="an export folder (sean-together export)")
+    fit.add_argument("--out", type=Path, required=True, help="the model file to write")
+    fit.add_argument("--feature-set", choices=("nav", "facial", "nav+facial"),
+                     default="nav+facial")
+    fit.add_argument("--seed", type=int, default=0)
+    fit.set_defaults(func=cmd_train)
 
     demo = sub.add_parser("demo", help="run a complete simulated session on a fresh server")
     demo.add_argument("--data-dir", type=Path, default=Path("data/demo"))
@@ -201,6 +243,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--port", type=int, default=None, help="default: a free port")
     demo.add_argument("--keep-serving", action="store_true",
                       help="keep the server up after the session, to look at it in the console")
+    demo.add_argument("--predict", action="store_true",
+                      help="train the live model on the folder's earlier sessions (at least "
+                      "three) and predict this one live (docs/prediction.md)")
     demo.set_defaults(func=cmd_demo)
 
     from storage.export_cli import add_parsers as add_dataset_parsers
