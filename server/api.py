@@ -17,7 +17,7 @@ import qrcode
 import qrcode.image.svg
 from fastapi import APIRouter, Body, Depends, Header, HTTPException, Query, Request, Response
 from fastapi.responses import FileResponse
-from pydantic import BaseModel, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from protocol.engine import (
     AbortSession, EndSession, NextTask, PauseSession, ResumeSession, SkipPrompt, StartSession,
@@ -68,7 +68,14 @@ class StudyDetail(StudyPublic):
     toml: str
 
 
-class SessionCreate(BaseModel):
+class _Body(BaseModel):
+    """A request body: checked strictly, as every value from outside is (no "5" or true for a
+    number, no unknown field); a refusal is a 422 that names the field."""
+
+    model_config = ConfigDict(strict=True, extra="forbid")
+
+
+class SessionCreate(_Body):
     study_id: str = "default"
     mode: Literal["vr", "real"]
     participant_code: str | None = Field(default=None, min_length=1, max_length=64,
@@ -169,11 +176,11 @@ class EventPublic(BaseModel):
     payload: dict[str, Any]
 
 
-class NoteCreate(BaseModel):
+class NoteCreate(_Body):
     text: str = Field(min_length=1, max_length=2000)
 
 
-class SkipRequest(BaseModel):
+class SkipRequest(_Body):
     prompt_id: str | None = None
 
 
@@ -450,7 +457,7 @@ async def show_participant(participant_id: str, hub: HubDep, _: ExperimenterDep)
     return _participant(hub, row)
 
 
-class ExportCreate(BaseModel):
+class ExportCreate(_Body):
     sessions: list[str] | None = Field(default=None, description="Session ids; all when absent.")
 
 

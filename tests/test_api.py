@@ -156,3 +156,29 @@ def test_without_a_configured_token_one_is_generated_printed_once_and_stored_has
     again = server_factory(token=None, data_dir=tmp_path / "gen")  # appends to the same log
     assert again.log().count("experimenter token") == 1, "printed again on the second start"
     assert again.api("GET", "/api/sessions", auth=token) == []
+
+
+@pytest.mark.parametrize("body, field", [
+    ({"mode": "vr", "seed": "5"}, "seed"),  # a string is not a number
+    ({"mode": "vr", "seed": True}, "seed"),  # nor is a boolean
+    ({"mode": "vr", "seed": 5.0}, "seed"),  # an integer is written as one
+    ({"mode": "vr", "seed": -1}, "seed"),
+    ({"mode": "vr", "seed": 2**63}, "seed"),
+    ({"mode": "VR"}, "mode"),
+    ({"mode": "vr", "participant_code": 7}, "participant_code"),
+    ({"mode": "vr", "participant": "P07"}, "participant"),  # a typo is not silently dropped
+])
+def test_a_session_body_is_checked_strictly_and_nothing_is_created(app, body, field):
+    before = app.api("GET", "/api/sessions")
+    detail = app.api("POST", "/api/sessions", body, status=422)["detail"]
+    assert any(field in [str(p) for p in issue["loc"]] for issue in detail), detail
+    assert app.api("GET", "/api/sessions") == before
+
+
+def test_note_skip_and_export_bodies_are_strict(app):
+    sid, _ = app.session("vr")
+    app.api("POST", f"/api/sessions/{sid}/notes", {"text": 5}, status=422)
+    app.api("POST", f"/api/sessions/{sid}/notes", {"text": "ok", "at": 1}, status=422)
+    app.api("POST", f"/api/sessions/{sid}/skip", {"prompt_id": 1}, status=422)
+    app.api("POST", "/api/exports", {"sessions": "all"}, status=422)
+    assert app.api("GET", f"/api/sessions/{sid}/events") is not None
