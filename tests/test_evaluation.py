@@ -148,8 +148,8 @@ def test_a_participant_without_an_after_sample_has_no_test_sample(tmp_path):
     ds = load_dataset(path)
     groups, _ = participant_groups(ds)
     split = annotation_split(ds, groups)
-    assert split.info["participants_without_test_samples"] == ["P00"]
-    assert len(split.test) == 4 and "P00" not in set(groups[split.test].tolist())
+    assert split.info["participants_without_test_samples"] == ["pa_0000"]  # P00's id
+    assert len(split.test) == 4 and "pa_0000" not in set(groups[split.test].tolist())
 
 
 def test_leave_one_participant_out_never_trains_on_the_held_out_participant(tmp_path):
@@ -157,7 +157,7 @@ def test_leave_one_participant_out_never_trains_on_the_held_out_participant(tmp_
                                              per_participant=10))
     groups, _ = participant_groups(ds)
     folds = lopo_splits(ds, groups)
-    assert [f.name for f in folds] == ["P00", "P01", "P02", "P03", "P04"]
+    assert [f.name for f in folds] == [f"pa_000{i}" for i in range(5)]  # participant ids
     for fold in folds:
         assert set(groups[fold.test].tolist()) == {fold.name}
         assert fold.name not in set(groups[fold.train].tolist())
@@ -273,7 +273,7 @@ def test_the_command_writes_every_number_as_json_and_draws_fig6(tmp_path, capsys
     assert report["hyperparameters"]["mlp"]["batch_size"] == 512
     assert report["hyperparameters"]["mlp"]["max_epochs"] == 20  # --max-epochs
     assert len(report["runs"]) == 4 * 1 * 3 * 2  # folds x questions x models x seeds
-    assert {s["name"] for s in report["splits"][""]} == {"P00", "P01", "P02", "P03"}
+    assert {s["name"] for s in report["splits"][""]} == {f"pa_000{i}" for i in range(4)}
     cell = next(c for c in report["cells"] if (c["question"], c["model"], c["metric"]) ==
                 ("competence", "rf", "binary_f1"))
     assert cell["error_kind"] == "se" and cell["n"] == 4

@@ -72,9 +72,10 @@ def add_parser(subparsers) -> None:
                    "split, as the paper; 1 for lopo and transfer)")
     p.add_argument("--split-seed", type=_seed, default=0,
                    help="seed of the test and train/validation splits (default 0)")
-    p.add_argument("--group-by", choices=("code", "participant", "session"), default="code",
-                   help="who is one participant: a participant code (default; the same person "
-                   "across sessions), a participant id or a session")
+    p.add_argument("--group-by", choices=("participant", "code", "session"),
+                   default="participant",
+                   help="who is one participant: the participant id (default: one person across "
+                   "sessions, docs/dataset.md), the free-text participant code, or a session")
     p.add_argument("--mode", choices=("vr", "real", "all"), default=None,
                    help="which samples by meta/mode (default: the paper's: VR for the annotation "
                    "split and lopo when there are VR samples; transfer uses both)")

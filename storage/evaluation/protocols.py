@@ -44,7 +44,7 @@ class Config:
     questions: list[str] | None = None
     seeds: int | None = None
     split_seed: int = 0
-    group_by: str = "code"
+    group_by: str = "participant"
     mode: str | None = None  # vr, real or all; None: the paper's (VR for Table 1 and Fig. 6)
     resnet_weights: Path | None = None
     pooled_occupancy: bool = False

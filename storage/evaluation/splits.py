@@ -36,10 +36,12 @@ class Split:
                 "test_samples": [str(ids[i]) for i in self.test], **self.info}
 
 
-def participant_groups(ds: Dataset, group_by: str = "code") -> tuple[np.ndarray, str]:
-    """Who is one participant. A participant code names a person across sessions (the server
-    makes a participant row per session); when every sample has the same code, there is no one
-    to tell apart, so each session's participant counts as one."""
+def participant_groups(ds: Dataset, group_by: str = "participant") -> tuple[np.ndarray, str]:
+    """Who is one participant. By default the participant id (`meta/participant_id`): the server's
+    participant row, which a second session of the same person shares, so one person's sessions
+    are one group and two people typed with the same code are two. `code` groups by the free-text
+    code instead; when every sample has the same code there is no one to tell apart, so each
+    participant id counts as one. `session` makes each session a group."""
     if group_by not in GROUPINGS:
         raise EvaluationError(f"group_by must be one of {', '.join(GROUPINGS)}")
     groups = np.asarray(ds.meta[GROUPINGS[group_by]]).astype(str)
