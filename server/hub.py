@@ -48,6 +48,7 @@ class Hub:
         self.auth = auth
         self.tokens = tokens
         self.runners: dict[str, SessionRunner] = {}
+        self.unrecoverable: dict[str, str] = {}  # session id -> why it could not be rebuilt
 
     # -- studies ------------------------------------------------------------------------------
 
@@ -98,13 +99,23 @@ class Hub:
         return runner
 
     def recover(self) -> list[str]:
-        """Rebuild every unfinished session from its event log (after a crash or restart)."""
+        """Rebuild every unfinished session from its event log (after a crash or restart).
+
+        A session that cannot be rebuilt (its study no longer parses, its log does not replay)
+        is left exactly as stored, named in the log and in `unrecoverable`, and the server starts
+        with every other session: one bad row must not keep a lab from its other sessions."""
         recovered = []
         for row in self.db.list_sessions():
             if row.status == "ended" or row.id in self.runners:
                 continue
-            events = events_from_log(self.db, row.id)
-            runner = self._runner_for(row, events=events)
+            try:
+                events = events_from_log(self.db, row.id)
+                runner = self._runner_for(row, events=events)
+            except Exception as exc:  # noqa: BLE001 - any reason; the data stays as it is
+                self.unrecoverable[row.id] = f"{type(exc).__name__}: {exc}"
+                log.error("session %s cannot be rebuilt and is left as stored: %s", row.id,
+                          self.unrecoverable[row.id])
+                continue
             if events:
                 recovery_pause(runner)
                 recovered.append(row.id)

@@ -54,6 +54,17 @@ class PostgresCluster:
     def url(self) -> str:
         return f"postgresql+psycopg://postgres@127.0.0.1:{self.port}/sean_together"
 
+    def fresh_database(self, name: str) -> str:
+        """The URL of a new, empty database of that name in this cluster: tests that leave
+        sessions behind keep them to themselves (a server rebuilds every session it finds)."""
+        if not name.isidentifier():
+            raise ValueError(f"database name {name!r}")
+        self._run(_bin("dropdb"), "-h", "127.0.0.1", "-p", str(self.port), "-U", "postgres",
+                  "--if-exists", name)
+        self._run(_bin("createdb"), "-h", "127.0.0.1", "-p", str(self.port), "-U", "postgres",
+                  name)
+        return self.url.rsplit("/", 1)[0] + f"/{name}"
+
     def stop(self) -> None:
         try:
             self._run(_bin("pg_ctl"), "-D", str(self.dir / "data"), "-m", "immediate", "stop")

@@ -172,7 +172,7 @@ def test_prompt_predictions_are_a_table_an_existing_database_gains(backend, tmp_
     if backend == "sqlite":
         url = f"sqlite:///{tmp_path / 'db.sqlite'}"
     else:
-        url = request.getfixturevalue("postgres").url
+        url = request.getfixturevalue("postgres").fresh_database("prediction_table")
     db = Database(url)
     db.add_study(study_id=f"st_{backend}", name="s", toml="", sha256="0")
     participant = ParticipantRow(id=f"pa_{backend}", code="P01")

@@ -8,7 +8,8 @@ from tests.wsclient import Client, answer_prompts
 
 
 async def test_a_session_on_postgresql_stores_prompts_answers_and_events(server_factory, postgres):
-    server = server_factory(extra_env={"SEAN_TOGETHER_DATABASE_URL": postgres.url})
+    url = postgres.fresh_database("live_session")
+    server = server_factory(extra_env={"SEAN_TOGETHER_DATABASE_URL": url})
     sid = server.api("POST", "/api/sessions", {"mode": "vr", "seed": 2**40})["id"]
     creds = server.api("GET", f"/api/sessions/{sid}/credentials")
     world = await Client.open(server.ws_url, role="world", token=creds["world_token"])
@@ -17,7 +18,7 @@ async def test_a_session_on_postgresql_stores_prompts_answers_and_events(server_
     server.api("POST", f"/api/sessions/{sid}/end")
     assert not (server.data_dir / "sean-together.db").exists(), "SQLite was used instead"
 
-    dsn = postgres.url.replace("postgresql+psycopg", "postgresql")
+    dsn = url.replace("postgresql+psycopg", "postgresql")
     with psycopg.connect(dsn) as conn:
         rows = conn.execute("SELECT prompt_id, question_id, rating, received_at_ns FROM answer "
                             "WHERE session_id = %s ORDER BY id", (sid,)).fetchall()

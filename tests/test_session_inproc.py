@@ -163,3 +163,31 @@ def test_a_stopped_server_rebuilds_the_session_from_its_log_and_it_goes_on(tmp_p
         again.api("POST", f"/api/sessions/{sid}/end")
     parts = sorted(p.name for p in (data / "recordings").glob(f"{sid}*.mcap"))
     assert parts == [f"{sid}.1.mcap", f"{sid}.mcap"]
+
+
+def test_a_session_that_cannot_be_rebuilt_keeps_its_data_and_the_others_come_back(tmp_path,
+                                                                                   caplog):
+    """One damaged row (here: its study text no longer parses) must not stop the server."""
+    from sqlalchemy import update
+
+    from storage.db import Database, SessionRow
+
+    data = tmp_path / "data"
+    with running_app(data) as first:
+        good, _ = first.session("vr", seed=3)
+        bad, _ = first.session("vr", seed=4)
+        first.api("POST", f"/api/sessions/{good}/start")
+    db = Database(f"sqlite:///{data / 'sean-together.db'}")
+    with db.engine.begin() as connection:
+        connection.execute(update(SessionRow).where(SessionRow.id == bad)
+                           .values(study_toml="not = [a study"))
+    db.close()
+    with caplog.at_level("ERROR", logger="sean_together.hub"), running_app(data) as again:
+        assert again.state(good)["phase"] == "paused"  # rebuilt and paused for the experimenter
+        assert again.api("GET", f"/api/sessions/{bad}")["id"] == bad  # its record is there
+        again.api("POST", f"/api/sessions/{bad}/start", status=409)  # but it does not run
+    assert any(bad in r.getMessage() and "cannot be rebuilt" in r.getMessage()
+               for r in caplog.records)
+    db = Database(f"sqlite:///{data / 'sean-together.db'}")
+    assert db.get_session(session_id=bad).study_toml == "not = [a study"  # left as stored
+    db.close()
