@@ -211,6 +211,18 @@ class StudyRejected(BaseModel):
     detail: InvalidStudy | list[dict[str, Any]]
 
 
+class UnusableModel(BaseModel):
+    error: Literal["model_unusable"]
+    message: str
+
+
+class SessionRejected(BaseModel):
+    """422 from POST /sessions: a model that cannot predict this session, or FastAPI's own body
+    errors."""
+
+    detail: UnusableModel | list[dict[str, Any]]
+
+
 @router.post("/studies", status_code=201, response_model=StudyPublic,
              responses={422: {"model": StudyRejected, "description": "Not a valid study"}})
 async def upload_study(hub: HubDep, _: ExperimenterDep,
@@ -269,7 +281,9 @@ def _runner(hub: Hub, session_id: str) -> SessionRunner:
     return runner
 
 
-@router.post("/sessions", status_code=201, response_model=SessionPublic)
+@router.post("/sessions", status_code=201, response_model=SessionPublic,
+             responses={422: {"model": SessionRejected, "description": "Not a session to start: "
+                              "a body error, or a model that does not fit"}})
 async def create_session(body: SessionCreate, hub: HubDep, _: ExperimenterDep) -> Any:
     model_path = body.model or (str(hub.settings.model) if hub.settings.model else None)
     model = None
