@@ -54,3 +54,11 @@ def postgres():
     cluster = PostgresCluster().start()
     yield cluster
     cluster.stop()
+
+
+def ros_domain(slot: int) -> int:
+    """A ROS_DOMAIN_ID of its own for each test that starts ROS (slot 0-9), and for each pytest
+    worker (pytest -n): no two tests running at once share a DDS domain."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0")
+    index = int(worker[2:]) if worker[2:].isdigit() else 0
+    return 20 + 10 * (index % 8) + slot

@@ -25,7 +25,7 @@ import numpy as np
 from mcap.reader import make_reader
 
 from protocol.study import default_study_text
-from tests.conftest import timeout
+from tests.conftest import ros_domain, timeout
 from tests.wsclient import Client, now_ns
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -164,7 +164,7 @@ async def test_a_short_study_runs_on_a_ros_base_through_the_adapter(server_facto
                                                    "participant_code": "ROS", "seed": 5})
     sid = session["id"]
     creds = server.api("GET", f"/api/sessions/{sid}/credentials")
-    env = ros_env(tmp_path, 30 + os.getpid() % 60)
+    env = ros_env(tmp_path, ros_domain(0))
     logs = {name: tmp_path / f"{name}.jsonl" for name in ("base", "stack", "adapter")}
     procs = []
     try:

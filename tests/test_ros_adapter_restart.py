@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 from server.launcher import ServerProcess, free_port
-from tests.conftest import EXPERIMENTER_TOKEN, TIMEOUT_SCALE, timeout
+from tests.conftest import EXPERIMENTER_TOKEN, TIMEOUT_SCALE, ros_domain, timeout
 
 ROOT = Path(__file__).resolve().parent.parent
 PARAMS = '[topics]\npose = "/odom"\npose_type = "odometry"\n'
@@ -48,7 +48,7 @@ def test_the_robot_holds_through_a_server_crash_and_goes_on_after_the_resume(tmp
     token = first.api("GET", f"/api/sessions/{sid}/credentials")["robot_token"]
     (tmp_path / "params.toml").write_text(PARAMS)
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               ROS_DOMAIN_ID=str(30 + (os.getpid() + 41) % 60),
+               ROS_DOMAIN_ID=str(ros_domain(1)),
                ROS_LOG_DIR=str(tmp_path / "roslog"), PYTHONPATH=str(ROOT))
     base_log, adapter_log = tmp_path / "base.jsonl", tmp_path / "adapter.jsonl"
     nodes = subprocess.Popen([sys.executable, "-m", "tests.ros_nodes", "base", "planner",

@@ -15,6 +15,7 @@ import pytest
 from clients.ros_adapter.convert import (
     client_time, occupancy, quaternion_from_yaw, yaw_from_quaternion,
 )
+from tests.conftest import ros_domain
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -83,7 +84,7 @@ def test_with_use_sim_time_the_adapters_ros_clock_follows_clock(tmp_path, monkey
     from clients.ros_adapter.node import Callbacks, RosSide
     from clients.ros_adapter.params import parse_params
 
-    domain = str(30 + (os.getpid() + 7) % 60)
+    domain = str(ros_domain(2))
     for name, value in (("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST"),
                         ("ROS_DOMAIN_ID", domain), ("ROS_LOG_DIR", str(tmp_path / "roslog"))):
         monkeypatch.setenv(name, value)
