@@ -14,7 +14,7 @@ from __future__ import annotations
 import random
 from dataclasses import dataclass, replace
 from enum import StrEnum
-from typing import Annotated, Callable, Literal, Union
+from typing import Annotated, Any, Callable, Literal, NoReturn, Union
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
 
@@ -117,10 +117,13 @@ EVENT_ADAPTER: TypeAdapter[Event] = TypeAdapter(Event)
 # --------------------------------------------------------------------------------------- effects
 
 
+PromptPhase = Literal["before", "after"]
+
+
 class Prompt(_Frozen):
     id: str
     task_index: int
-    phase: Literal["before", "after"]
+    phase: PromptPhase
     from_behaviour: str
     to_behaviour: str
     switch_at: int = Field(description="Task active time of the switch this prompt brackets (ns).")
@@ -259,6 +262,9 @@ def draw_next(study: Study, seed: int, task_index: int, segment: int, current: s
 
 # ------------------------------------------------------------------------------------ transitions
 
+# What can come next in a segment: the task's time limit, a pause around a switch, the switch.
+_PointKind = Literal["limit", "before", "after", "switch"]
+
 
 class _Step:
     """One event being applied: the evolving state and the effects produced so far."""
@@ -270,17 +276,25 @@ class _Step:
         self.kind = event_kind
         self.effects: list[Effect] = []
 
-    def fail(self, code: str, reason: str) -> None:
+    def fail(self, code: str, reason: str) -> NoReturn:
         raise IllegalEvent(code, self.s.phase.value, self.kind, reason)
+
+    def behaviour(self) -> str:
+        """The current segment's behaviour: asked only inside a task, where one is always set."""
+        behaviour = self.s.behaviour
+        assert behaviour is not None, "no behaviour outside a task"
+        return behaviour
 
     # -- schedule -------------------------------------------------------------------------
 
-    def _points(self) -> list[tuple[int, int, str]]:
+    def _points(self) -> list[tuple[int, int, _PointKind]]:
         """(task time, priority, kind) of what can happen next in the current segment."""
         s, study = self.s, self.study
         task = study.tasks[s.task_index]
-        points = [(seconds_to_ns(task.max_duration_s), 0, "limit")]
-        end = s.segment_start + seconds_to_ns(study.behaviours[s.behaviour].duration_s)
+        points: list[tuple[int, int, _PointKind]] = [
+            (seconds_to_ns(task.max_duration_s), 0, "limit")
+        ]
+        end = s.segment_start + seconds_to_ns(study.behaviours[self.behaviour()].duration_s)
         has_next = s.segment + 1 < len(s.sequence)
         if s.after_pending:
             points.append((s.segment_start + seconds_to_ns(study.pauses.after_s), 1, "after"))
@@ -290,7 +304,7 @@ class _Step:
             points.append((end, 2, "switch"))
         return points
 
-    def next_point(self) -> tuple[int, str]:
+    def next_point(self) -> tuple[int, _PointKind]:
         point, _, kind = min(self._points())
         return point, kind
 
@@ -347,7 +361,7 @@ class _Step:
             )
         )
 
-    def open_prompt(self, due: int, now: int, point: int, phase: str) -> None:
+    def open_prompt(self, due: int, now: int, point: int, phase: PromptPhase) -> None:
         s = self.s
         if phase == "after":
             frm, to = s.sequence[s.segment - 1], s.sequence[s.segment]
@@ -355,7 +369,7 @@ class _Step:
         else:
             frm, to = s.sequence[s.segment], s.sequence[s.segment + 1]
             switch_at = s.segment_start + seconds_to_ns(
-                self.study.behaviours[s.behaviour].duration_s
+                self.study.behaviours[self.behaviour()].duration_s
             )
         count = s.prompt_count + 1
         prompt = Prompt(
@@ -394,7 +408,7 @@ class _Step:
         s, study = self.s, self.study
         task = study.tasks[index]
         first = study.first_behaviour
-        sequence = (first,)
+        sequence: tuple[str, ...] = (first,)
         upcoming = draw_next(study, self.seed, index, 0, first)
         if upcoming is not None:
             sequence += (upcoming,)
@@ -528,7 +542,9 @@ def _on_abort(step: _Step, event: AbortSession) -> None:
 _LIVE = (Phase.IDLE, Phase.RUNNING, Phase.PROMPTING, Phase.PAUSED, Phase.BETWEEN_TASKS)
 _IN_TASK = (Phase.RUNNING, Phase.PROMPTING, Phase.PAUSED)
 
-TRANSITIONS: dict[tuple[Phase, str], Callable[[_Step, object], None]] = {
+# A handler takes the event class its key's kind names: the table holds that pairing, which a
+# Callable type cannot state, so the event parameter is typed Any here.
+TRANSITIONS: dict[tuple[Phase, str], Callable[[_Step, Any], None]] = {
     **{(phase, "tick"): _on_tick for phase in Phase},
     **{(phase, "presence"): _on_presence for phase in Phase},
     (Phase.IDLE, "start"): _on_start,
@@ -600,7 +616,7 @@ class Engine:
 # ---------------------------------------------------------------------------- schedule queries
 
 SchedulePointKind = Literal["pause", "resume", "switch", "task_limit", "prompt_timeout"]
-_POINT_KINDS: dict[str, SchedulePointKind] = {
+_POINT_KINDS: dict[_PointKind, SchedulePointKind] = {
     "before": "pause", "after": "pause", "switch": "switch", "limit": "task_limit",
 }
 

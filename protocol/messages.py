@@ -554,7 +554,7 @@ ServerMessage = Annotated[
 SERVER_MESSAGE: TypeAdapter[ServerMessage] = TypeAdapter(ServerMessage)
 
 
-def json_schema() -> dict:
+def json_schema() -> dict[str, Any]:
     """The JSON Schema of both directions, for client authors (C#, JavaScript)."""
     return {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
@@ -568,7 +568,7 @@ def json_schema() -> dict:
     }
 
 
-def _type_required(schema: dict) -> dict:
+def _type_required(schema: dict[str, Any]) -> dict[str, Any]:
     """`type` has a default in Python (so code can omit it) but is required on the wire."""
     for definition in schema.get("$defs", {}).values():
         if "const" in definition.get("properties", {}).get("type", {}):

@@ -9,10 +9,13 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 from protocol.engine import (
-    Answer, BehaviourSet, Engine, GoalReached, Paused, PromptClosed, Resumed, StartSession,
+    Answer, BehaviourSet, Effect, Engine, GoalReached, Paused, PromptClosed, Resumed, StartSession,
     TaskEnded, Tick,
 )
 from protocol.study import NS_PER_S, Study, seconds_to_ns
+
+# One row of the schedule: `t`, `kind` and the keys of that kind (docs/protocol.md).
+PreviewRow = dict[str, object]
 
 _T0 = 1_700_000_000 * NS_PER_S  # an arbitrary wall-clock origin; only differences are shown
 
@@ -24,7 +27,7 @@ def preview_rows(
     task_duration_s: float | None = None,
     answer_delay_s: float = 0.0,
     rating: int = 3,
-) -> Iterator[dict]:
+) -> Iterator[PreviewRow]:
     """Yield the schedule of the first task; the goal is reached at `task_duration_s` active
     seconds (None: the task runs to its time limit). Prompts are answered `answer_delay_s` wall
     seconds after they open."""
@@ -45,6 +48,7 @@ def preview_rows(
         deadline = engine.next_deadline()
         assert deadline is not None, "a running task always has a next point (its time limit)"
         if goal_at is not None:
+            assert state.anchor is not None, "running, so active time grows from an anchor"
             goal_wall = state.anchor + (state.task_start + goal_at - state.active)
             if goal_wall <= deadline:
                 effects = engine.handle(GoalReached(at=goal_wall, task_index=state.task_index))
@@ -52,7 +56,7 @@ def preview_rows(
         effects = engine.handle(Tick(at=deadline))
 
 
-def _rows(effects: list, engine: Engine) -> Iterator[dict]:
+def _rows(effects: list[Effect], engine: Engine) -> Iterator[PreviewRow]:
     for effect in effects:
         wall = round((effect.due - _T0) / NS_PER_S, 9)
         if isinstance(effect, BehaviourSet):
@@ -77,7 +81,7 @@ def _task_t(active: int, engine: Engine) -> float:
     return (active - engine.state.task_start) / NS_PER_S
 
 
-def format_row(row: dict) -> str:
+def format_row(row: PreviewRow) -> str:
     t = f"{row['t']:8.3f} s"
     kind = row["kind"]
     if kind == "behaviour":
