@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -64,7 +65,7 @@ def load_dataset(path: str | Path, *, mmap: bool = False) -> Dataset:
         raise DatasetError(f"{manifest_path}: format version {manifest.get('format_version')!r} "
                            f"is not one of {', '.join(SUPPORTED_VERSIONS)}")
     n = int(manifest["samples"])
-    mode = "r" if mmap else None
+    mode: Literal["r"] | None = "r" if mmap else None
 
     def read(entry: dict, name: str) -> np.ndarray:
         file = root / entry["file"]

@@ -7,20 +7,25 @@ arguments and commit before they return: a caller may acknowledge what they stor
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from datetime import datetime, timezone
 
-from sqlalchemy import BigInteger, UniqueConstraint, event, insert, update
+from sqlalchemy import BigInteger, Table, UniqueConstraint, event, insert, update
 from sqlalchemy.engine import Engine
 from sqlalchemy.exc import IntegrityError
-from sqlmodel import Field, Session, SQLModel, create_engine, select
+from sqlmodel import Field, Session, SQLModel, col, create_engine, select
 
 # ------------------------------------------------------------------------------------- tables
 
 
 def _now() -> datetime:
     return datetime.now(timezone.utc)
+
+
+def _table(model: type[SQLModel]) -> Table:
+    """A table model's Core table, which SQLAlchemy sets on the class and SQLModel's types omit."""
+    return model.__table__  # type: ignore[attr-defined]
 
 
 class ServerSecret(SQLModel, table=True):
@@ -191,7 +196,9 @@ class Database:
                 s.commit()
             except IntegrityError:  # another process won the race
                 s.rollback()
-                return s.get(ServerSecret, key).value
+                stored = s.get(ServerSecret, key)
+                assert stored is not None, "the conflict means another process stored it"
+                return stored.value
             return value
 
     # -- studies ----------------------------------------------------------------------------
@@ -212,7 +219,7 @@ class Database:
 
     def list_studies(self) -> list[StudyRow]:
         with self.session() as s:
-            return list(s.exec(select(StudyRow).order_by(StudyRow.created_at)))
+            return list(s.exec(select(StudyRow).order_by(col(StudyRow.created_at))))
 
     # -- sessions ---------------------------------------------------------------------------
 
@@ -229,7 +236,7 @@ class Database:
 
     def list_sessions(self) -> list[SessionRow]:
         with self.session() as s:
-            return list(s.exec(select(SessionRow).order_by(SessionRow.created_at.desc())))
+            return list(s.exec(select(SessionRow).order_by(col(SessionRow.created_at).desc())))
 
     def get_participant(self, *, participant_id: str) -> ParticipantRow | None:
         with self.session() as s:
@@ -237,12 +244,12 @@ class Database:
 
     def list_participants(self) -> list[ParticipantRow]:
         with self.session() as s:
-            return list(s.exec(select(ParticipantRow).order_by(ParticipantRow.created_at)))
+            return list(s.exec(select(ParticipantRow).order_by(col(ParticipantRow.created_at))))
 
     def sessions_of(self, *, participant_id: str) -> list[SessionRow]:
         with self.session() as s:
             return list(s.exec(select(SessionRow).where(SessionRow.participant_id == participant_id)
-                               .order_by(SessionRow.created_at)))
+                               .order_by(col(SessionRow.created_at))))
 
     def update_session(self, *, session_id: str, **values) -> None:
         with self.session() as s:
@@ -258,7 +265,7 @@ class Database:
         with self.session() as s:
             last = s.exec(
                 select(EventRow.seq).where(EventRow.session_id == session_id)
-                .order_by(EventRow.seq.desc()).limit(1)
+                .order_by(col(EventRow.seq).desc()).limit(1)
             ).first()
             return 0 if last is None else last + 1
 
@@ -271,9 +278,9 @@ class Database:
         at_ns: int,
         payload: dict,
         engine_event: bool,
-        opened: list[PromptRow] = (),
-        closed: list[tuple[str, int, str]] = (),
-        answers: list[AnswerRow] = (),
+        opened: Sequence[PromptRow] = (),
+        closed: Sequence[tuple[str, int, str]] = (),
+        answers: Sequence[AnswerRow] = (),
         session_values: dict | None = None,
     ) -> None:
         """One transaction: the event, the prompts it opened or closed, the answers it carried,
@@ -281,24 +288,24 @@ class Database:
 
         SQLAlchemy Core rather than the ORM: this runs on the prompt path, at every pause."""
         with self.engine.begin() as conn:
-            conn.execute(insert(EventRow.__table__), [{
+            conn.execute(insert(_table(EventRow)), [{
                 "session_id": session_id, "seq": seq, "kind": kind, "at_ns": at_ns,
                 "payload": json.dumps(payload, separators=(",", ":")), "engine": engine_event}])
             if opened:
-                conn.execute(insert(PromptRow.__table__),
+                conn.execute(insert(_table(PromptRow)),
                              [row.model_dump(exclude={"id"}) for row in opened])
-            prompts = PromptRow.__table__.c
+            prompts = _table(PromptRow).c
             for prompt_id, closed_at, outcome in closed:
-                conn.execute(update(PromptRow.__table__)
+                conn.execute(update(_table(PromptRow))
                              .where(prompts.session_id == session_id,
                                     prompts.prompt_id == prompt_id)
                              .values(closed_at_ns=closed_at, outcome=outcome))
             if answers:
-                conn.execute(insert(AnswerRow.__table__),
+                conn.execute(insert(_table(AnswerRow)),
                              [row.model_dump(exclude={"id"}) for row in answers])
             if session_values:
-                conn.execute(update(SessionRow.__table__)
-                             .where(SessionRow.__table__.c.id == session_id)
+                conn.execute(update(_table(SessionRow))
+                             .where(_table(SessionRow).c.id == session_id)
                              .values(**session_values))
 
     def last_event_at(self) -> int:
@@ -313,12 +320,12 @@ class Database:
             query = select(EventRow).where(EventRow.session_id == session_id)
             if engine_only:
                 query = query.where(EventRow.engine == True)  # noqa: E712
-            return list(s.exec(query.order_by(EventRow.seq)))
+            return list(s.exec(query.order_by(col(EventRow.seq))))
 
     def prompts(self, *, session_id: str) -> list[PromptRow]:
         with self.session() as s:
             return list(s.exec(select(PromptRow).where(PromptRow.session_id == session_id)
-                               .order_by(PromptRow.opened_at_ns)))
+                               .order_by(col(PromptRow.opened_at_ns))))
 
     def add_prompt_predictions(self, *, rows: list[PredictionRow]) -> None:
         """Store a prompt's predictions; one already stored for a question is kept (the first
@@ -334,11 +341,11 @@ class Database:
     def prompt_predictions(self, *, session_id: str) -> list[PredictionRow]:
         with self.session() as s:
             return list(s.exec(select(PredictionRow).where(PredictionRow.session_id == session_id)
-                               .order_by(PredictionRow.id)))
+                               .order_by(col(PredictionRow.id))))
 
     def answers(self, *, session_id: str, prompt_id: str | None = None) -> list[AnswerRow]:
         with self.session() as s:
             query = select(AnswerRow).where(AnswerRow.session_id == session_id)
             if prompt_id is not None:
                 query = query.where(AnswerRow.prompt_id == prompt_id)
-            return list(s.exec(query.order_by(AnswerRow.id)))
+            return list(s.exec(query.order_by(col(AnswerRow.id))))

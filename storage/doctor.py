@@ -15,11 +15,13 @@ NS = 1_000_000_000
 
 @dataclass
 class ChannelHealth:
+    """One channel's messages; made at its first message, so its first and last times exist."""
+
     topic: str
     schema: str
+    first: int
+    last: int
     count: int = 0
-    first: int | None = None
-    last: int | None = None
     seqs: list[int] = field(default_factory=list)
     latencies: list[int] = field(default_factory=list)  # log_time - publish_time
 
@@ -45,15 +47,15 @@ def diagnose(path: Path) -> dict:
     pauses: list[dict] = []
     open_pause: dict | None = None
     for channel, message in stream:
+        t = message.log_time
         health = channels.get(channel.id)
         if health is None:
             schema = info.schemas.get(channel.schema_id)
-            health = channels[channel.id] = ChannelHealth(channel.topic,
-                                                          schema.name if schema else "")
+            health = channels[channel.id] = ChannelHealth(
+                channel.topic, schema.name if schema else "", first=t, last=t)
         health.count += 1
-        t = message.log_time
-        health.first = t if health.first is None else min(health.first, t)
-        health.last = t if health.last is None else max(health.last, t)
+        health.first = min(health.first, t)
+        health.last = max(health.last, t)
         if channel.topic.startswith("/world/"):
             health.seqs.append(message.sequence)
             health.latencies.append(message.log_time - message.publish_time)

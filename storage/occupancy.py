@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -33,11 +34,11 @@ class Grid:
     @classmethod
     def from_message(cls, message: dict) -> "Grid":
         width, height = int(message["width"]), int(message["height"])
-        data = np.asarray(message["data"], dtype=np.int16)
-        if data.size != width * height:
-            raise ValueError(f"occupancy data has {data.size} cells, width x height is "
+        cells = np.asarray(message["data"], dtype=np.int16)
+        if cells.size != width * height:
+            raise ValueError(f"occupancy data has {cells.size} cells, width x height is "
                              f"{width * height}")
-        data = np.clip(data, UNKNOWN, 100).astype(np.int8).reshape(height, width)
+        data = np.clip(cells, UNKNOWN, 100).astype(np.int8).reshape(height, width)
         origin = message.get("origin") or {}
         return cls(data, float(message["resolution"]), float(origin.get("x", 0.0)),
                    float(origin.get("y", 0.0)), float(origin.get("yaw", 0.0)))
@@ -122,7 +123,7 @@ def _torch():
 def build_resnet18():
     """ResNet-18 (He et al. 2016) with torchvision's module names, so its state_dict keys match."""
     torch = _torch()
-    nn = torch.nn
+    nn: Any = torch.nn  # torch is optional and imported here, so its types are not checked
 
     class BasicBlock(nn.Module):
         def __init__(self, inplanes: int, planes: int, stride: int = 1):

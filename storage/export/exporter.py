@@ -300,7 +300,7 @@ class Exporter:
         db = self._database()  # the one the sessions came from, whichever it is
         try:
             engine = Engine(self._study(info), info.seed)
-            out = []
+            out: list[dict[str, Any]] = []
             for row in db.events(session_id=info.id, engine_only=True):
                 event = EVENT_ADAPTER.validate_python(json.loads(row.payload))
                 out.extend(effect.model_dump() for effect in engine.handle(event))

@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -21,11 +22,11 @@ N_EYE = len(EYE_FEATURES)
 N_FACE = len(FACIAL_FEATURES)
 
 
-def group_layout(options: ExportOptions, *, resnet: bool) -> dict[str, dict]:
+def group_layout(options: ExportOptions, *, resnet: bool) -> dict[str, dict[str, Any]]:
     """Every feature array: per-sample shape, dtype, names, units and frame (for the manifest)."""
     t, k, px = options.steps, options.max_people, options.occupancy_px
     pose = ["x", "y", "cos_theta", "sin_theta"]
-    layout = {
+    layout: dict[str, dict[str, Any]] = {
         "step_wall_ns": {"shape": [t], "dtype": "int64", "units": "ns, server clock",
                          "frame": None, "names": None,
                          "description": "wall time of each step; -1 where the step has no "
@@ -192,7 +193,7 @@ def reference(window: Window) -> tuple[dict[str, np.ndarray], RobotFrame]:
         robot[:, :2] = lerp(v[:, :2], br)
         robot[:, 2] = lerp_angle(v[:, 2], br)
     robot[~br.ok] = np.nan
-    arrays = {"step_wall_ns": window.wall.astype(np.int64),
+    arrays: dict[str, np.ndarray] = {"step_wall_ns": window.wall.astype(np.int64),
               "robot_pose": robot.astype(np.float32), "robot_pose_mask": br.ok.copy()}
     return arrays, RobotFrame(robot, br.ok.copy())
 

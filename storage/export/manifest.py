@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import hashlib
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from storage.export.features import FEATURE_GROUPS
 from storage.export.options import FORMAT_VERSION
@@ -47,7 +47,7 @@ class Stats:
 
 def build_manifest(exporter: Exporter, layout: dict, stats: Stats, count: int) -> dict:
     options = exporter.options
-    studies = {}
+    studies: dict[str, dict[str, Any]] = {}
     for info in exporter.session_infos:
         study = exporter._study(info)
         key = hashlib.sha256(info.study_toml.encode()).hexdigest()

@@ -214,8 +214,8 @@ class Recording:
             number, chunk = self.chunks[rank]
             if chunk.end < wall_lo - early:
                 continue
-            todo = [(k, self._channel_of(k).get(number)) for k in sorted(pending)]
-            todo = [(k, cid) for k, cid in todo if cid is not None and chunk.has(cid)]
+            channels = [(k, self._channel_of(k).get(number)) for k in sorted(pending)]
+            todo = [(k, cid) for k, cid in channels if cid is not None and chunk.has(cid)]
             if not todo:
                 continue
             loaded = self._load(number, chunk)
