@@ -6,14 +6,13 @@ from __future__ import annotations
 import asyncio
 import time
 
-from protocol.study import default_study_text
 from tests.conftest import timeout
+from tests.studies import default_study_data, study_toml
 
 
 def one_task_study() -> str:
     """The paper's protocol cut to its first task of at most 72 s: four prompts."""
-    head, first, *_ = default_study_text().split("[[tasks]]")
-    return (head + "[[tasks]]" + first).replace("max_duration_s = 240.0", "max_duration_s = 72.0")
+    return study_toml({"tasks": default_study_data()["tasks"][:1], "tasks.*.max_duration_s": 72.0})
 
 
 async def run_session(server, study_id: str, *, mode: str = "vr", seed: int = 5,

@@ -12,8 +12,8 @@ import re
 import pytest
 from PIL import Image
 
-from protocol.study import default_study_text
 from tests.inproc import running_app
+from tests.studies import study_toml
 
 
 @pytest.fixture
@@ -34,9 +34,7 @@ def test_health_and_openapi_are_public(app):
 
 def test_the_default_study_is_there_and_a_study_can_be_uploaded(app):
     assert [s["id"] for s in app.api("GET", "/api/studies")] == ["default"]
-    text = default_study_text()
-    assert 'name = "sean-together-default"' in text
-    text = text.replace('name = "sean-together-default"', 'name = "pilot"')
+    text = study_toml(name="pilot")
     uploaded = app.api("POST", "/api/studies", text=text, status=201)
     assert uploaded["name"] == "pilot" and uploaded["id"].startswith("st_")
     assert app.api("GET", f"/api/studies/{uploaded['id']}")["toml"] == text
@@ -45,11 +43,8 @@ def test_the_default_study_is_there_and_a_study_can_be_uploaded(app):
 
 
 def test_an_invalid_study_upload_names_each_field(app):
-    text = default_study_text()
-    assert "duration_s = 40.0" in text
-    detail = app.api("POST", "/api/studies", text=text.replace("duration_s = 40.0",
-                                                               "duration_s = -4"),
-                     status=422)["detail"]
+    text = study_toml({"behaviours.nav_stack.duration_s": -4}, check=False)
+    detail = app.api("POST", "/api/studies", text=text, status=422)["detail"]
     assert detail["error"] == "invalid_study"
     assert {"field": "behaviours.nav_stack.duration_s",
             "message": "Input should be greater than 0"} in detail["issues"]

@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import pytest
 
-from protocol.study import default_study_text
 from tests.inproc import SECOND, Closed, running_app
+from tests.studies import study_toml
 
 
 @pytest.fixture
@@ -21,10 +21,7 @@ def console_state(app, sid) -> dict:
 
 
 def test_the_state_says_what_comes_next_and_which_controls_the_engine_takes(app):
-    text = default_study_text()
-    assert "timeout_s = 0.0" in text
-    study = app.api("POST", "/api/studies", text=text.replace("timeout_s = 0.0",
-                                                              "timeout_s = 30.0"))["id"]
+    study = app.api("POST", "/api/studies", text=study_toml(prompt={"timeout_s": 30.0}))["id"]
     sid, creds = app.session("real", study_id=study)
     phone = app.connect("phone", creds["phone_token"])
     state = console_state(app, sid)

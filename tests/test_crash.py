@@ -9,15 +9,15 @@ import time
 from mcap.reader import make_reader
 
 from clients.simulator.client import run_simulation
-from protocol.study import default_study_text
 from storage.recovery import is_complete
 from tests.mcap_node import assert_node_reads_it_all
+from tests.studies import study_toml
 
 # Real time (clock x1), so "at most 1 s lost" means one real second; behaviours are short so that
 # prompts come within seconds.
-FAST = (default_study_text()
-        .replace("duration_s = 40.0", "duration_s = 3.0").replace("duration_s = 20.0", "duration_s = 2.0")
-        .replace("before_s = 4.0", "before_s = 0.5").replace("after_s = 8.0", "after_s = 1.0"))
+FAST = study_toml(behaviours={"nav_stack": {"duration_s": 3.0}, "spinning": {"duration_s": 2.0},
+                              "wrong_way": {"duration_s": 2.0}},
+                  pauses={"before_s": 0.5, "after_s": 1.0})
 
 
 async def test_kill_9_loses_at_most_a_second_of_frames_and_no_acknowledged_answer(server_factory, tmp_path):

@@ -9,7 +9,8 @@ from protocol.engine import (
     PauseSession, Phase, Presence, PromptClosed, Resumed, ResumeSession, SkipPrompt,
     StartSession, TaskStarted, Tick,
 )
-from protocol.study import default_study, default_study_text, parse_study
+from protocol.study import default_study
+from tests.studies import make_study
 
 S = 1_000_000_000
 T0 = 5_000 * S
@@ -78,8 +79,7 @@ def test_goal_reached_while_a_prompt_is_open_keeps_the_prompt_and_ends_the_task_
 
 
 def test_a_task_ends_at_its_time_limit_and_the_last_task_ends_the_session():
-    study = parse_study(default_study_text().replace("max_duration_s = 240.0",
-                                                     "max_duration_s = 30.0"))
+    study = make_study({"tasks.*.max_duration_s": 30.0})
     engine = started(study=study)
     now = T0
     for task in range(4):
@@ -92,8 +92,7 @@ def test_a_task_ends_at_its_time_limit_and_the_last_task_ends_the_session():
 
 
 def test_manual_advance_waits_between_tasks_for_the_experimenter():
-    text = default_study_text().replace('advance = "auto"', 'advance = "manual"')
-    engine = started(study=parse_study(text))
+    engine = started(study=make_study(advance="manual"))
     engine.handle(GoalReached(at=T0 + 10 * S, task_index=0))
     assert engine.state.phase is Phase.BETWEEN_TASKS and engine.next_deadline() is None
     effects = engine.handle(NextTask(at=T0 + 70 * S))
@@ -118,7 +117,7 @@ def test_a_skipped_prompt_is_recorded_as_skipped_never_as_a_rating():
 
 
 def test_a_prompt_timeout_closes_it_as_timed_out():
-    study = parse_study(default_study_text().replace("timeout_s = 0.0", "timeout_s = 20.0"))
+    study = make_study(prompt={"timeout_s": 20.0})
     engine = started(study=study)
     engine.handle(Presence(at=T0 + S, connected=True))
     engine.handle(Tick(at=T0 + 36 * S))
@@ -128,7 +127,7 @@ def test_a_prompt_timeout_closes_it_as_timed_out():
 
 
 def test_a_prompt_that_times_out_while_the_answering_client_is_away_is_missed():
-    study = parse_study(default_study_text().replace("timeout_s = 0.0", "timeout_s = 20.0"))
+    study = make_study(prompt={"timeout_s": 20.0})
     engine = started(study=study)
     engine.handle(Presence(at=T0 + S, connected=True))
     engine.handle(Tick(at=T0 + 36 * S))

@@ -25,6 +25,7 @@ from storage.db import AnswerRow, Database, ParticipantRow, PromptRow, SessionRo
 from storage.export import ExportOptions, export_dataset
 from storage.recorder import Recorder
 from tests.conftest import LiveServer, timeout
+from tests.studies import default_study_data, study_toml
 
 NS = 1_000_000_000
 W0 = 1_800_000_000 * NS  # wall time of the session start in the hand-built recordings
@@ -466,10 +467,8 @@ _SIMULATED: dict[str, Path] = {}  # one simulated study per test run, shared wit
 def short_study() -> str:
     """The paper's protocol with two tasks of at most 72 s: four prompts each, in half the time
     of the full four-task session."""
-    head, *tasks = default_study_text().split("[[tasks]]")
-    text = head + "[[tasks]]" + "[[tasks]]".join(tasks[:2])
-    return (text.replace("max_duration_s = 240.0", "max_duration_s = 72.0")
-            .replace('name = "sean-together-default"', 'name = "export-test-two-tasks"'))
+    return study_toml({"tasks": default_study_data()["tasks"][:2], "tasks.*.max_duration_s": 72.0},
+                      name="export-test-two-tasks")
 
 
 async def _run_sessions(server: LiveServer, study_id: str) -> list[str]:

@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import pytest
 
-from protocol.study import default_study_text
 from tests.inproc import running_app
+from tests.studies import study_toml
 
 
 @pytest.fixture
@@ -17,10 +17,7 @@ def app(tmp_path):
 
 
 def study_with_timeout(app, seconds: float) -> str:
-    text = default_study_text()
-    assert "timeout_s = 0.0" in text
-    return app.api("POST", "/api/studies",
-                   text=text.replace("timeout_s = 0.0", f"timeout_s = {seconds}"))["id"]
+    return app.api("POST", "/api/studies", text=study_toml(prompt={"timeout_s": seconds}))["id"]
 
 
 def closed(app, sid) -> list[dict]:

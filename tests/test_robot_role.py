@@ -11,8 +11,8 @@ from mcap.reader import make_reader
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed
 
-from protocol.study import default_study_text
 from tests.conftest import LiveServer, timeout
+from tests.studies import study_toml
 from tests.wsclient import RATINGS, Client, now_ns
 
 NEVER_TO_ROBOT = {"prompt", "answer_ack", "state"}
@@ -27,12 +27,8 @@ def server(tmp_path_factory):
     live.stop()
 
 
-def study(server, **changes: tuple[str, str]) -> str:
-    text = default_study_text()
-    for old, new in changes.values():
-        assert old in text, old
-        text = text.replace(old, new)
-    return server.api("POST", "/api/studies", text_body=text)["id"]
+def study(server, overrides: dict[str, object]) -> str:
+    return server.api("POST", "/api/studies", text_body=study_toml(overrides))["id"]
 
 
 def new_session(server, mode: str, *, slow: bool = False) -> tuple[str, dict]:
@@ -40,10 +36,11 @@ def new_session(server, mode: str, *, slow: bool = False) -> tuple[str, dict]:
     (a 30 s after-pause), or, `slow`, not for 10 s (what a test must do in between is not a race
     on a loaded machine)."""
     if slow:
-        study_id = study(server, nav=("duration_s = 40.0", "duration_s = 400.0"))
+        study_id = study(server, {"behaviours.nav_stack.duration_s": 400.0})
     else:
-        study_id = study(server, others=("duration_s = 20.0", "duration_s = 60.0"),
-                         after=("after_s = 8.0", "after_s = 30.0"))
+        study_id = study(server, {"behaviours.spinning.duration_s": 60.0,
+                                  "behaviours.wrong_way.duration_s": 60.0,
+                                  "pauses.after_s": 30.0})
     sid = server.api("POST", "/api/sessions", {"mode": mode, "seed": 5,
                                                "study_id": study_id})["id"]
     return sid, server.api("GET", f"/api/sessions/{sid}/credentials")

@@ -9,6 +9,7 @@ import pytest
 
 from protocol.errors import StudyError
 from protocol.study import default_study, default_study_text, parse_study
+from tests.studies import New, make_study, study_toml
 
 
 def test_the_default_study_is_the_papers_protocol():
@@ -43,45 +44,52 @@ def issues_of(text: str) -> list[str]:
 BASE = default_study_text()
 
 
+COMPETENCE_ANCHORS = ["Incompetent", "Somewhat incompetent", "Neither competent nor incompetent",
+                      "Somewhat competent", "Competent"]
+FOUR_ANCHORS = COMPETENCE_ANCHORS[:3] + COMPETENCE_ANCHORS[4:]
+
+
 @pytest.mark.parametrize(
-    "old, new, expected",
+    "overrides, expected",
     [
-        ("duration_s = 20.0\ndescription = \"Rotate", "duration_s = -20.0\ndescription = \"Rotate",
+        ({"behaviours.spinning.duration_s": -20.0},
          "behaviours.spinning.duration_s: Input should be greater than 0"),
-        ('wrong_way = [{ to = "nav_stack"', 'wrong_way = [{ to = "nav_stak"',
+        ({"transitions.wrong_way.0.to": "nav_stak"},
          "transitions.wrong_way[0].to: unknown behaviour 'nav_stak'"),
-        ("[transitions]\n", "[transitions]\ndancing = [{ to = \"nav_stack\" }]\n",
+        ({"transitions.dancing": New([{"to": "nav_stack"}])},
          "transitions.dancing: unknown behaviour 'dancing'"),
-        ('"Somewhat competent", "Competent"]', '"Competent"]',
+        ({"questions.0.anchors": FOUR_ANCHORS},
          "questions[0].anchors: needs exactly 5 anchor labels (ratings 1-5), got 4"),
-        ("after_s = 8.0", "after_s = 17.0",
+        ({"pauses.after_s": 17.0},
          "pauses.after_s: the after-pause (17.0 s) of the switch into 'spinning' falls on or past "
          "the before-pause (4.0 s) of the next switch: spinning lasts 20.0 s, which must exceed "
          "21.0 s"),
-        ("after_s = 8.0", "after_s = 16.0", "pauses.after_s: the after-pause (16.0 s) of the switch"),
-        ('nav_stack = [{ to = "spinning", weight = 1.0 }, ', "nav_stack = [",
+        ({"pauses.after_s": 16.0}, "pauses.after_s: the after-pause (16.0 s) of the switch"),
+        ({"transitions.nav_stack": [{"to": "wrong_way", "weight": 1.0}]},
          "behaviours.spinning: can never be reached from first_behaviour 'nav_stack'"),
-        ("before_s = 4.0", "before_s = 40.0", "pauses.before_s: 40.0 s before the first switch"),
-        ('first_behaviour = "nav_stack"', 'first_behaviour = "dance"',
-         "first_behaviour: unknown behaviour 'dance'"),
-        ("low_ratings = [4, 5]", "low_ratings = [4, 6]",
+        ({"pauses.before_s": 40.0}, "pauses.before_s: 40.0 s before the first switch"),
+        ({"first_behaviour": "dance"}, "first_behaviour: unknown behaviour 'dance'"),
+        ({"questions.1.low_ratings": [4, 6]},
          "questions[1].low_ratings: rating 6 is outside 1-5"),
-        ('id = "intention"', 'id = "surprise"', "questions[2].id: duplicate question id 'surprise'"),
-        ("max_duration_s = 240.0", "max_duration_s = 0", "tasks[0].max_duration_s: Input should be"),
-        ('name = "sean-together-default"', 'name = "x"\ncolour = "red"', "colour: Extra inputs"),
-        ("[pauses]", "[pauses", "(file): not valid TOML"),
+        ({"questions.2.id": "surprise"}, "questions[2].id: duplicate question id 'surprise'"),
+        ({"tasks.0.max_duration_s": 0}, "tasks[0].max_duration_s: Input should be"),
+        ({"name": "x", "colour": New("red")}, "colour: Extra inputs"),
     ],
 )
-def test_a_bad_study_gets_an_error_naming_the_field(old, new, expected):
-    assert old in BASE, old
-    messages = issues_of(BASE.replace(old, new, 1))
+def test_a_bad_study_gets_an_error_naming_the_field(overrides, expected):
+    messages = issues_of(study_toml(overrides, check=False))
     assert any(m.startswith(expected) for m in messages), messages
+
+
+def test_a_study_that_is_not_toml_gets_an_error_saying_so():
+    assert "[pauses]" in BASE
+    messages = issues_of(BASE.replace("[pauses]", "[pauses", 1))
+    assert any(m.startswith("(file): not valid TOML") for m in messages), messages
 
 
 def test_a_spinning_to_nothing_study_is_reported_as_unreachable_not_crashed():
     # spinning has no successor: nav_stack can still reach it, so this one is valid.
-    text = BASE.replace('spinning = [{ to = "nav_stack", weight = 1.0 }]', "spinning = []")
-    study = parse_study(text)
+    study = make_study({"transitions.spinning": []})
     assert study.transitions["spinning"] == ()
 
 
@@ -102,8 +110,8 @@ def test_study_show_default_prints_toml_that_checks(tmp_path):
 
 def test_study_check_reports_every_problem_and_fails(tmp_path):
     path = tmp_path / "bad.toml"
-    path.write_text(BASE.replace("duration_s = 40.0", "duration_s = -1").replace(
-        '"Somewhat competent", "Competent"]', '"Competent"]'))
+    path.write_text(study_toml({"behaviours.nav_stack.duration_s": -1,
+                                "questions.0.anchors": FOUR_ANCHORS}, check=False))
     checked = run_cli("study", "check", str(path))
     assert checked.returncode == 2
     assert "behaviours.nav_stack.duration_s: Input should be greater than 0" in checked.stderr

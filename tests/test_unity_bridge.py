@@ -31,8 +31,8 @@ from protocol.messages import (
     Role, SessionEndedMsg, SessionState, StateMsg, StreamKind, TaskEndedMsg, TaskStartedMsg, Welcome,
     WorldSnapshot, json_schema,
 )
-from protocol.study import default_study_text
 from tests.conftest import timeout
+from tests.studies import default_study_data, study_toml
 
 BRIDGE = Path(__file__).resolve().parent.parent / "clients" / "unity_bridge"
 MCS, MONO = shutil.which("mcs"), shutil.which("mono")
@@ -257,12 +257,11 @@ def test_the_csharp_messages_match_the_servers_models(build, tmp_path):
 
 def _fast_two_task_study() -> str:
     """The default protocol, quicker (first prompt 3.5 s into a task) and with two tasks."""
-    text = (default_study_text()
-            .replace("duration_s = 40.0", "duration_s = 4.0").replace("duration_s = 20.0", "duration_s = 3.0")
-            .replace("before_s = 4.0", "before_s = 0.5").replace("after_s = 8.0", "after_s = 1.5")
-            .replace('name = "sean-together-default"', 'name = "unity-bridge-test"'))
-    starts = [m.start() for m in re.finditer(r"^\[\[tasks\]\]", text, flags=re.MULTILINE)]
-    return text[:starts[2]]
+    return study_toml(
+        {"tasks": default_study_data()["tasks"][:2]}, name="unity-bridge-test",
+        behaviours={"nav_stack": {"duration_s": 4.0}, "spinning": {"duration_s": 3.0},
+                    "wrong_way": {"duration_s": 3.0}},
+        pauses={"before_s": 0.5, "after_s": 1.5})
 
 
 class _Transcript:
