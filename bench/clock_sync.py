@@ -24,9 +24,8 @@ from pathlib import Path
 from mcap.reader import make_reader
 from websockets.asyncio.client import connect
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from protocol.clocksync import ClockEstimator, Probe  # noqa: E402
-from server.launcher import ServerProcess  # noqa: E402
+from protocol.clocksync import ClockEstimator, Probe
+from server.launcher import ServerProcess
 
 OFFSET_NS = 3_217_000_000
 DRIFT = 50e-6
@@ -44,8 +43,9 @@ class SkewedClock:
         return true + self.offset + round((true - self._origin) * self.drift)
 
 
-async def run_skewed_client(ws_url: str, token: str, *, seconds: float, burst_every_s: float = 1.0,
-                            probes: int = 8, spike_rate: float = 0.1, seed: int = 0) -> dict[int, int]:
+async def run_skewed_client(ws_url: str, token: str, *, seconds: float,
+                            burst_every_s: float = 1.0, probes: int = 8, spike_rate: float = 0.1,
+                            seed: int = 0) -> dict[int, int]:
     """Stream frames for `seconds`; return {seq: true capture time} of the frames sent after the
     first clock estimate."""
     rng = random.Random(seed)
@@ -118,7 +118,7 @@ def mapping_errors(recording: Path, truth: dict[int, int]) -> list[float]:
     """|mapped - true| capture time (ms) for every frame in the recording."""
     errors = []
     with open(recording, "rb") as handle:
-        for _, channel, message in make_reader(handle).iter_messages(topics=["/world/robot_pose"]):
+        for _, _, message in make_reader(handle).iter_messages(topics=["/world/robot_pose"]):
             errors.append(abs(message.publish_time - truth[message.sequence]) / 1e6)
     return errors
 

@@ -25,9 +25,8 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from server.demo import run_simulated_session  # noqa: E402
-from server.launcher import ServerProcess  # noqa: E402
+from server.demo import run_simulated_session
+from server.launcher import ServerProcess
 
 GOAL = 0.3
 LAYER_GOAL = 0.5

@@ -30,31 +30,11 @@ from pathlib import Path
 
 from websockets.asyncio.client import connect
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from server.launcher import ServerProcess, free_port  # noqa: E402
+from clients.simulator.load import STREAMS, TICK_NS, tick_frames
+from server.launcher import ServerProcess, free_port
 
 TOKEN = "bench-token"
-STREAMS = [("robot_pose", "robot_pose"), ("participant_pose", "participant_pose"),
-           ("pedestrians", "pedestrians"), ("gaze", "gaze"), ("face", "face")]
-TICK_NS = 16_666_667  # one 60 Hz step of simulated time
-
-
-def tick_frames(seqs: dict[str, int], t: int) -> list[dict]:
-    """One 60 Hz step of a VR session: 6 frames (gaze at 120 Hz)."""
-    frames = []
-
-    def add(stream, data):
-        frames.append({"stream": stream, "seq": seqs[stream], "t": t, "data": data})
-        seqs[stream] += 1
-
-    add("robot_pose", {"x": 1.25, "y": 3.5, "yaw": 0.3})
-    add("participant_pose", {"x": 0.5, "y": 3.0, "yaw": 0.2, "head_yaw": 0.4})
-    add("pedestrians", {"agents": [{"id": f"p{i}", "x": i * 1.5, "y": 2.0, "yaw": 0.1}
-                                   for i in range(5)]})
-    add("gaze", {"yaw": 0.31, "pitch": -0.05, "valid": True})
-    add("gaze", {"yaw": 0.32, "pitch": -0.04, "valid": True})
-    add("face", {"values": [round(0.01 * i, 3) for i in range(73)]})
-    return frames
+__all__ = ["STREAMS", "TICK_NS", "TOKEN", "drive", "tick_frames"]  # what other benchmarks use
 
 
 async def one_client(ws_url: str, token: str | None, seconds: float, batch_ticks: int) -> int:

@@ -40,11 +40,10 @@ from pathlib import Path
 
 from websockets.asyncio.client import connect
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from bench.ingest import STREAMS, TICK_NS, tick_frames  # noqa: E402
-from protocol.clocksync import ClockEstimator, Estimate, Probe  # noqa: E402
-from protocol.study import default_study_text  # noqa: E402
-from server.launcher import ServerProcess, free_port  # noqa: E402
+from clients.simulator.load import STREAMS, TICK_NS, tick_frames
+from protocol.clocksync import ClockEstimator, Estimate, Probe
+from protocol.study import default_study_text
+from server.launcher import ServerProcess, free_port
 
 TOKEN = "bench-token"
 GOAL = 1.25  # ours / bare, for the p99 of pause lateness and of answer-to-ack

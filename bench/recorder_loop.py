@@ -31,10 +31,9 @@ from pathlib import Path
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from bench.ingest import STREAMS, TICK_NS, tick_frames  # noqa: E402
-from protocol.messages import StreamKind  # noqa: E402
-from storage.recorder import PROTOCOL_CHANNELS, Recorder  # noqa: E402
+from clients.simulator.load import STREAMS, TICK_NS, tick_frames
+from protocol.messages import StreamKind
+from storage.recorder import PROTOCOL_CHANNELS, Recorder
 
 BATCH_TICKS = 3  # 50 ms of frames per batch, as the simulator sends them
 EVENT_EVERY_S = 1.0

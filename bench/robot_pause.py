@@ -30,9 +30,10 @@ import time
 from collections import Counter
 from pathlib import Path
 
+from server.launcher import ServerProcess
+
+# The checkout: the test helpers (tests.ros_nodes) are not installed, so their processes run here.
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-from server.launcher import ServerProcess  # noqa: E402
 
 TOKEN = "bench-token"
 NS_PER_MS = 1_000_000

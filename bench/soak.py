@@ -36,10 +36,9 @@ from pathlib import Path
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from protocol.clocksync import ClockEstimator, Estimate, Probe  # noqa: E402
-from protocol.features import FACIAL_FEATURES  # noqa: E402
-from server.launcher import ServerProcess  # noqa: E402
+from protocol.clocksync import ClockEstimator, Estimate, Probe
+from protocol.features import FACIAL_FEATURES
+from server.launcher import ServerProcess
 
 TOKEN = "soak-token"
 TICK_HZ = 60
