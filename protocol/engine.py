@@ -12,9 +12,10 @@ exactly at its scheduled point, and the engine resumes when the prompt is answer
 from __future__ import annotations
 
 import random
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from enum import StrEnum
-from typing import Annotated, Any, Callable, Literal, NoReturn, Union
+from typing import Annotated, Any, Literal, NoReturn
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
 
@@ -106,10 +107,8 @@ class AbortSession(_Frozen):
 
 
 Event = Annotated[
-    Union[
-        StartSession, Tick, Answer, SkipPrompt, Presence, PauseSession, ResumeSession,
-        GoalReached, NextTask, EndSession, AbortSession,
-    ],
+    (StartSession | Tick | Answer | SkipPrompt | Presence | PauseSession | ResumeSession
+     | GoalReached | NextTask | EndSession | AbortSession),
     Field(discriminator="kind"),
 ]
 EVENT_ADAPTER: TypeAdapter[Event] = TypeAdapter(Event)
@@ -201,7 +200,7 @@ class SessionEnded(_Frozen):
 
 
 Effect = Annotated[
-    Union[TaskStarted, BehaviourSet, Paused, PromptClosed, Resumed, TaskEnded, SessionEnded],
+    TaskStarted | BehaviourSet | Paused | PromptClosed | Resumed | TaskEnded | SessionEnded,
     Field(discriminator="kind"),
 ]
 EFFECT_ADAPTER: TypeAdapter[Effect] = TypeAdapter(Effect)
@@ -559,7 +558,9 @@ TRANSITIONS: dict[tuple[Phase, str], Callable[[_Step, Any], None]] = {
 }
 
 
-def step(study: Study, seed: int, state: EngineState, event: Event) -> tuple[EngineState, list[Effect]]:
+def step(
+    study: Study, seed: int, state: EngineState, event: Event
+) -> tuple[EngineState, list[Effect]]:
     """Apply one event; return the new state and the effects, or raise IllegalEvent."""
     run = _Step(study, seed, state, event.kind)
     if state.last_at is not None and event.at < state.last_at:
@@ -601,11 +602,11 @@ class Engine:
     def next_deadline(self) -> int | None:
         return next_deadline(self.study, self.state)
 
-    def next_point(self) -> "SchedulePoint | None":
+    def next_point(self) -> SchedulePoint | None:
         return next_point(self.study, self.state)
 
     @classmethod
-    def replay(cls, study: Study, seed: int, events: list[Event]) -> "Engine":
+    def replay(cls, study: Study, seed: int, events: list[Event]) -> Engine:
         """Rebuild an engine from a session's event log (the events it accepted, in order)."""
         engine = cls(study, seed)
         for event in events:

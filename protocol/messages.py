@@ -9,7 +9,7 @@ the server's on the server's reference clock.
 from __future__ import annotations
 
 from enum import StrEnum
-from typing import Annotated, Any, Literal, Union
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, Strict, TypeAdapter, model_validator
 
@@ -166,7 +166,7 @@ class OccupancyData(_Msg):
     data: list[Cell] = Field(description="width * height cells.")
 
     @model_validator(mode="after")
-    def _size(self) -> "OccupancyData":
+    def _size(self) -> OccupancyData:
         if len(self.data) != self.width * self.height:
             raise ValueError(f"data has {len(self.data)} cells; width * height is "
                              f"{self.width * self.height}")
@@ -283,7 +283,7 @@ class ClockReport(_Msg):
 
 
 ClientMessage = Annotated[
-    Union[Hello, Announce, Frames, GoalReachedMsg, AnswerMsg, Ping, ClockReport, RobotStatusMsg],
+    Hello | Announce | Frames | GoalReachedMsg | AnswerMsg | Ping | ClockReport | RobotStatusMsg,
     Field(discriminator="type"),
 ]
 CLIENT_MESSAGE: TypeAdapter[ClientMessage] = TypeAdapter(ClientMessage)
@@ -545,10 +545,9 @@ class WorldSnapshot(_Msg):
 
 
 ServerMessage = Annotated[
-    Union[
-        Welcome, StateMsg, TaskStartedMsg, BehaviourMsg, PauseMsg, PromptOpen, PromptClosedMsg,
-        ResumeMsg, TaskEndedMsg, SessionEndedMsg, AnswerAck, Pong, ErrorMsg, LogMsg, WorldSnapshot,
-    ],
+    (Welcome | StateMsg | TaskStartedMsg | BehaviourMsg | PauseMsg | PromptOpen | PromptClosedMsg
+     | ResumeMsg | TaskEndedMsg | SessionEndedMsg | AnswerAck | Pong | ErrorMsg | LogMsg
+     | WorldSnapshot),
     Field(discriminator="type"),
 ]
 SERVER_MESSAGE: TypeAdapter[ServerMessage] = TypeAdapter(ServerMessage)
@@ -562,7 +561,8 @@ def json_schema() -> dict[str, Any]:
         "version": PROTOCOL_VERSION,
         "client_to_server": _type_required(CLIENT_MESSAGE.json_schema()),
         "server_to_client": _type_required(SERVER_MESSAGE.json_schema()),
-        "stream_data": {kind.value: model.model_json_schema() for kind, model in STREAM_DATA.items()},
+        "stream_data": {kind.value: model.model_json_schema()
+                        for kind, model in STREAM_DATA.items()},
         "facial_features": list(FACIAL_FEATURES),
         "error_codes": [code.value for code in ErrorCode],
     }

@@ -9,8 +9,17 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 from protocol.engine import (
-    Answer, BehaviourSet, Effect, Engine, GoalReached, Paused, PromptClosed, Resumed, StartSession,
-    TaskEnded, Tick,
+    Answer,
+    BehaviourSet,
+    Effect,
+    Engine,
+    GoalReached,
+    Paused,
+    PromptClosed,
+    Resumed,
+    StartSession,
+    TaskEnded,
+    Tick,
 )
 from protocol.study import NS_PER_S, Study, seconds_to_ns
 

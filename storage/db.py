@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 
 from sqlalchemy import BigInteger, Table, UniqueConstraint, event, insert, update
 from sqlalchemy.engine import Engine
@@ -20,7 +20,7 @@ from sqlmodel import Field, Session, SQLModel, col, create_engine, select
 
 
 def _now() -> datetime:
-    return datetime.now(timezone.utc)
+    return datetime.now(UTC)
 
 
 def _table(model: type[SQLModel]) -> Table:

@@ -32,7 +32,7 @@ class Grid:
     origin_yaw: float
 
     @classmethod
-    def from_message(cls, message: dict) -> "Grid":
+    def from_message(cls, message: dict) -> Grid:
         width, height = int(message["width"]), int(message["height"])
         cells = np.asarray(message["data"], dtype=np.int16)
         if cells.size != width * height:

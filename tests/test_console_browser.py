@@ -18,13 +18,12 @@ from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
+from playwright.sync_api import Browser, Page, expect  # noqa: E402
 from websockets.sync.client import connect
 
 from clients.simulator.client import run_simulation
-
-from playwright.sync_api import Browser, Page, expect  # noqa: E402
-
 from tests.browser import chromium  # noqa: E402
+from tests.studies import DELETE, study_toml  # noqa: E402
 from tests.test_phone_browser import Relay  # noqa: E402
 
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts" / "console"
@@ -96,7 +95,7 @@ class Simulator:
         except BaseException as exc:  # noqa: BLE001 - reported by join()
             self.error = exc
 
-    def start(self) -> "Simulator":
+    def start(self) -> Simulator:
         self.thread.start()
         return self
 
@@ -137,7 +136,8 @@ def canvas_colours(page: Page) -> dict:
     return page.evaluate("""() => {
       const c = document.getElementById('topdown');
       const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
-      const near = (i, r, g, b) => Math.abs(d[i]-r) < 12 && Math.abs(d[i+1]-g) < 12 && Math.abs(d[i+2]-b) < 12;
+      const near = (i, r, g, b) =>
+        Math.abs(d[i]-r) < 12 && Math.abs(d[i+1]-g) < 12 && Math.abs(d[i+2]-b) < 12;
       const n = {robot: 0, participant: 0, gaze: 0, goal: 0, pedestrian: 0, black: 0, white: 0};
       for (let i = 0; i < d.length; i += 4) {
         if (near(i, 0x0a, 0x3d, 0x91)) n.robot++;
@@ -196,7 +196,8 @@ def test_a_simulated_vr_session_runs_from_the_console_and_its_note_is_recorded(s
     expect(first.locator(".ratings li")).to_have_count(3)
     expect(first).to_contain_text("competence")
     expect(page.locator("#timeline li[data-kind=behaviour]").first).to_contain_text("→")
-    expect(page.locator("#timeline li[data-kind=closed-answered]").first).to_contain_text("answered:")
+    expect(page.locator("#timeline li[data-kind=closed-answered]").first).to_contain_text(
+        "answered:")
     expect(page.locator("#timeline-strip .seg").nth(1)).to_be_attached()
     expect(page.locator("#s-answered")).to_contain_text("answered")
     expect(page.locator("#s-health")).to_contain_text(re.compile(r"world connected.*7 streams"))
@@ -208,7 +209,8 @@ def test_a_simulated_vr_session_runs_from_the_console_and_its_note_is_recorded(s
     expect(world.locator("td.num").nth(2)).to_have_text(re.compile(r"\d+\.\d+ ms"))
 
     # The top-down view has drawn the map (black and white), the robot, the participant, the goal.
-    page.wait_for_function("() => document.querySelector('#view-status').textContent.includes('Map')")
+    page.wait_for_function(
+        "() => document.querySelector('#view-status').textContent.includes('Map')")
     page.wait_for_timeout(300)
     colours = canvas_colours(page)
     expect(page.locator("#topdown")).to_have_attribute("aria-label", re.compile(
@@ -388,11 +390,8 @@ def test_a_study_with_mistakes_shows_each_issue_at_its_line(server_factory, open
     log_in(page, server, "#studies")
     editor = page.get_by_label("Study TOML")
     expect(editor).to_have_value(re.compile(r"name = \"sean-together-default\""))
-    text = editor.input_value()
-    broken = (text.replace('name = "sean-together-default"', 'name = "corridor-pilot"')
-              .replace("before_s = 4.0", "before_s = -1")
-              .replace('{ to = "spinning", weight = 1.0 }', '{ to = "spinning", weight = 0 }')
-              .replace("max_duration_s = 240.0\n", "", 1))
+    broken = study_toml({"pauses.before_s": -1, "transitions.nav_stack.0.weight": 0,
+                         "tasks.0.max_duration_s": DELETE}, name="corridor-pilot", check=False)
     editor.fill(broken)
     page.get_by_role("button", name="Upload study").click()
     issues = page.locator("#study-issues li")
@@ -426,11 +425,10 @@ def test_a_study_with_mistakes_shows_each_issue_at_its_line(server_factory, open
     shot(page, "07-study-errors-tablet")
     page.set_viewport_size(DESKTOP["viewport"])
 
-    fixed = broken.replace("before_s = -1", "before_s = 4.0").replace("weight = 0 }", "weight = 1.0 }") \
-        .replace('name = "task-1"\n', 'name = "task-1"\nmax_duration_s = 240.0\n', 1)
-    editor.fill(fixed)
+    editor.fill(study_toml(name="corridor-pilot"))
     page.get_by_role("button", name="Upload study").click()
-    expect(page.get_by_role("status").filter(has_text="Uploaded as")).to_contain_text("corridor-pilot")
+    expect(page.get_by_role("status").filter(has_text="Uploaded as")).to_contain_text(
+        "corridor-pilot")
     expect(page.locator("#study-issues-box")).to_be_hidden()
     expect(page.locator("#study-list li")).to_have_count(2)
     # The new study can run a session.
@@ -458,7 +456,8 @@ def test_the_console_modules_find_study_lines_and_running_time(server_factory, o
       return {
         before: lines.get('pauses.before_s'), beforeValue: values.get('pauses.before_s'),
         task1: lines.get('tasks[1]'), startY: lines.get('tasks[0].start.y'),
-        anchor1: lines.get('tasks[1].anchors[1]'), duration: values.get('behaviours.nav_stack.duration_s'),
+        anchor1: lines.get('tasks[1].anchors[1]'),
+        duration: values.get('behaviours.nav_stack.duration_s'),
         missing: toml.issueLine('tasks[1].goal', '', lines),
         file: toml.issueLine('(file)', 'not valid TOML: oops (at line 7, column 2)', lines),
         forward: tl.runningForward(100, 50, [[120, 200], [210, 220]]),
@@ -568,10 +567,9 @@ def test_the_export_button_shows_progress_and_downloads_the_dataset(server_facto
     import io
     import json
     import zipfile
+    from concurrent.futures import ThreadPoolExecutor
 
     from server.demo import run_simulated_session
-
-    from concurrent.futures import ThreadPoolExecutor
 
     server = server_factory(time_scale=60.0)
     with ThreadPoolExecutor(1) as pool:  # Playwright's sync API holds this thread's loop

@@ -20,7 +20,8 @@ FAST = study_toml(behaviours={"nav_stack": {"duration_s": 3.0}, "spinning": {"du
                   pauses={"before_s": 0.5, "after_s": 1.0})
 
 
-async def test_kill_9_loses_at_most_a_second_of_frames_and_no_acknowledged_answer(server_factory, tmp_path):
+async def test_kill_9_loses_at_most_a_second_of_frames_and_no_acknowledged_answer(
+        server_factory, tmp_path):
     data = tmp_path / "data"
     server = server_factory(time_scale=1.0, data_dir=data)
     study = server.api("POST", "/api/studies", text_body=FAST)["id"]

@@ -5,9 +5,24 @@ from __future__ import annotations
 import pytest
 
 from protocol.engine import (
-    Answer, BehaviourSet, EndSession, Engine, GoalReached, IllegalEvent, NextTask, Paused,
-    PauseSession, Phase, Presence, PromptClosed, Resumed, ResumeSession, SkipPrompt,
-    StartSession, TaskStarted, Tick,
+    Answer,
+    BehaviourSet,
+    EndSession,
+    Engine,
+    GoalReached,
+    IllegalEvent,
+    NextTask,
+    Paused,
+    PauseSession,
+    Phase,
+    Presence,
+    PromptClosed,
+    Resumed,
+    ResumeSession,
+    SkipPrompt,
+    StartSession,
+    TaskStarted,
+    Tick,
 )
 from protocol.study import default_study
 from tests.studies import make_study
@@ -82,7 +97,7 @@ def test_a_task_ends_at_its_time_limit_and_the_last_task_ends_the_session():
     study = make_study({"tasks.*.max_duration_s": 30.0})
     engine = started(study=study)
     now = T0
-    for task in range(4):
+    for _ in range(4):
         now += 30 * S
         effects = engine.handle(Tick(at=now))
         assert effects[0].kind == "task_ended" and effects[0].reason == "time_limit"

@@ -8,15 +8,23 @@ import hashlib
 import math
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import pytest
 
-from protocol.engine import (BehaviourSet, Paused, Prompt, PromptClosed, Resumed, SessionEnded,
-                             TaskEnded, TaskStarted)
+from protocol.engine import (
+    BehaviourSet,
+    Paused,
+    Prompt,
+    PromptClosed,
+    Resumed,
+    SessionEnded,
+    TaskEnded,
+    TaskStarted,
+)
 from protocol.features import EYE_FEATURES, FACIAL_FEATURES
 from protocol.messages import StreamKind
 from protocol.study import Pose2D, default_study_text
@@ -432,6 +440,7 @@ def test_the_export_command_writes_the_dataset_and_refuses_to_overwrite_it(tmp_p
 
 def test_the_occupancy_embedding_uses_a_local_resnet18_state_dict(tmp_path):
     import torch  # the resnet extra is in the test extra: a missing install fails here
+
     from storage.occupancy import ResNet18Encoder, build_resnet18, save_random_weights
 
     # torchvision's resnet18 layout: 122 entries, e.g. the projection shortcut of layer 2.

@@ -10,8 +10,8 @@ finishes both tasks; then the recording must hold its frames at their true captu
 from __future__ import annotations
 
 import csv
-import json
 import importlib.util
+import json
 import queue
 import re
 import shutil
@@ -26,10 +26,33 @@ from mcap.reader import make_reader
 
 from protocol.features import FACIAL_FEATURES
 from protocol.messages import (
-    ALLOWED, CLIENT_MESSAGE, SERVER_MESSAGE, STREAM_DATA, AnswerAck, BehaviourMsg, ErrorCode, ErrorMsg,
-    LogMsg, PauseMsg, Pong, Pose, PromptClosedMsg, PromptMsg, PromptOpen, QuestionMsg, ResumeMsg,
-    Role, SessionEndedMsg, SessionState, StateMsg, StreamKind, TaskEndedMsg, TaskStartedMsg, Welcome,
-    WorldSnapshot, json_schema,
+    ALLOWED,
+    CLIENT_MESSAGE,
+    SERVER_MESSAGE,
+    STREAM_DATA,
+    AnswerAck,
+    BehaviourMsg,
+    ErrorCode,
+    ErrorMsg,
+    LogMsg,
+    PauseMsg,
+    Pong,
+    Pose,
+    PromptClosedMsg,
+    PromptMsg,
+    PromptOpen,
+    QuestionMsg,
+    ResumeMsg,
+    Role,
+    SessionEndedMsg,
+    SessionState,
+    StateMsg,
+    StreamKind,
+    TaskEndedMsg,
+    TaskStartedMsg,
+    Welcome,
+    WorldSnapshot,
+    json_schema,
 )
 from tests.conftest import timeout
 from tests.studies import default_study_data, study_toml
@@ -72,7 +95,8 @@ def build(tmp_path_factory) -> Path:
     _mcs(out / "SeanTogether.SRanipal.dll", _sources("Runtime/SRanipal"),
          refs=[core, unity, unity_standins, sranipal_standins], defines=["SEAN_TOGETHER_SRANIPAL"])
     # Without the define (a project without the SDK) the streamer compiles to nothing.
-    _mcs(out / "SeanTogether.SRanipal.NoSdk.dll", _sources("Runtime/SRanipal"), refs=[core, unity, unity_standins])
+    _mcs(out / "SeanTogether.SRanipal.NoSdk.dll", _sources("Runtime/SRanipal"),
+         refs=[core, unity, unity_standins])
     _mcs(out / "Samples.dll", sorted(str(p) for p in (BRIDGE / "Samples~").rglob("*.cs")),
          refs=[core, unity, unity_standins])
     _mcs(out / "SeanTogether.Tests.exe", _sources("Tests/Runner"), target="exe", refs=[core])
@@ -80,8 +104,8 @@ def build(tmp_path_factory) -> Path:
 
 
 def _run(build: Path, *args: str, seconds: float) -> subprocess.CompletedProcess:
-    return subprocess.run([MONO, "--debug", str(build / "SeanTogether.Tests.exe"), *args], cwd=build,
-                          capture_output=True, text=True, timeout=timeout(seconds))
+    return subprocess.run([MONO, "--debug", str(build / "SeanTogether.Tests.exe"), *args],
+                          cwd=build, capture_output=True, text=True, timeout=timeout(seconds))
 
 
 def _summary(output: str) -> tuple[int, int]:
@@ -108,13 +132,15 @@ def test_every_assembly_compiles_and_the_package_is_laid_out_for_unity(build):
     assert asmdefs["Tests"]["defineConstraints"] and not asmdefs["Tests"]["autoReferenced"]
     for source in (BRIDGE / "Runtime" / "Core").glob("*.cs"):
         assert "using UnityEngine" not in source.read_text(), source.name
-    assert (build / "SeanTogether.SRanipal.dll").stat().st_size > (build / "SeanTogether.SRanipal.NoSdk.dll").stat().st_size
+    with_sdk = (build / "SeanTogether.SRanipal.dll").stat().st_size
+    assert with_sdk > (build / "SeanTogether.SRanipal.NoSdk.dll").stat().st_size
 
 
 def test_the_csharp_unit_tests_pass_under_mono(build):
     result = _run(build, "--unit", seconds=120)
     passed, failed = _summary(result.stdout)
-    assert result.returncode == 0 and failed == 0 and passed >= 40, result.stdout[-4000:] + result.stderr
+    assert result.returncode == 0 and failed == 0 and passed >= 40, \
+        result.stdout[-4000:] + result.stderr
 
 
 # ------------------------------------------------------------------------------- the contract
@@ -125,7 +151,8 @@ def _server_samples() -> list[str]:
     optional fields both set and left out; the exact text the server would send."""
     anchors = ["Incompetent", "Somewhat incompetent", "Neither", "Somewhat competent", "Competent"]
     prompt = PromptMsg(id="p0001", task_index=0, phase="before", opened_at=T, questions=[
-        QuestionMsg(id="competence", text="How competent was the robot at navigating?", anchors=anchors),
+        QuestionMsg(id="competence", text="How competent was the robot at navigating?",
+                    anchors=anchors),
         QuestionMsg(id="surprise", text='Quotes " and \\ and ünïcødé', anchors=list("12345"))])
     state = SessionState(session_id="s-1", mode="vr", phase="prompting", task_index=0, task_count=4,
                          task_name="task-1", behaviour="nav_stack", active=3_500_000_000, at=T,
@@ -134,11 +161,11 @@ def _server_samples() -> list[str]:
                         active=0, at=T)
     messages = [
         Welcome(role=Role.WORLD, session_id="s-1", time_scale=1.0, server_time=T, state=state),
-        Welcome(role=Role.WORLD, session_id="s-1", participant_id="P01", time_scale=40.0, server_time=T,
-                state=idle),
+        Welcome(role=Role.WORLD, session_id="s-1", participant_id="P01", time_scale=40.0,
+                server_time=T, state=idle),
         StateMsg(state=state),
-        TaskStartedMsg(task_index=0, name="task-1", start=Pose(x=2, y=2), goal=Pose(x=26.5, y=-16.25, yaw=1.5),
-                       due=T),
+        TaskStartedMsg(task_index=0, name="task-1", start=Pose(x=2, y=2),
+                       goal=Pose(x=26.5, y=-16.25, yaw=1.5), due=T),
         TaskStartedMsg(task_index=1, name="task-2", start=Pose(x=26, y=16, yaw=3.14159),
                        goal=Pose(x=4, y=17), t=1_500_000_000),
         BehaviourMsg(task_index=0, behaviour="nav_stack", previous=None, t=0),
@@ -146,13 +173,15 @@ def _server_samples() -> list[str]:
         PauseMsg(reason="prompt", prompt=prompt, due=T),
         PauseMsg(reason="experimenter", due=T + 1),
         PromptOpen(prompt=prompt),
-        *(PromptClosedMsg(prompt_id="p0001", outcome=o) for o in ("answered", "skipped", "timed_out", "missed")),
+        *(PromptClosedMsg(prompt_id="p0001", outcome=o)
+          for o in ("answered", "skipped", "timed_out", "missed")),
         ResumeMsg(due=T), ResumeMsg(),
         TaskEndedMsg(task_index=3, reason="time_limit"),
         SessionEndedMsg(reason="completed"),
         AnswerAck(prompt_id="p0001", duplicate=False), AnswerAck(prompt_id="p0001", duplicate=True),
         Pong(id=7, t0=T - 5, t1=T, t2=T + 3),
-        *(ErrorMsg(code=code, message=f"{code.value} happened", ref="answer") for code in ErrorCode),
+        *(ErrorMsg(code=code, message=f"{code.value} happened", ref="answer")
+          for code in ErrorCode),
         ErrorMsg(code=ErrorCode.MALFORMED_JSON, message="not JSON"),
         LogMsg(at=T, kind="pause", data={"nested": {"list": [1, 2.5, None, "x"]}}),
         WorldSnapshot(at=T, streams={"robot_pose": {"x": 1.0, "y": 2.0, "yaw": 0.5}}),
@@ -177,8 +206,8 @@ def _invalid_server_samples() -> list[str]:
         {"type": "pause", "reason": "coffee", "due": 1},
         {"type": "pong", "id": 1, "t0": 1, "t1": 2},
         {"type": "behaviour", "task_index": 0, "behaviour": "x", "t": 0},
-        {"type": "state", "state": {"session_id": "s", "mode": "ar", "phase": "idle", "task_index": 0,
-                                    "task_count": 1, "active": 0, "at": 0}},
+        {"type": "state", "state": {"session_id": "s", "mode": "ar", "phase": "idle",
+                                    "task_index": 0, "task_count": 1, "active": 0, "at": 0}},
         {"type": "prompt", "prompt": {"id": "p", "task_index": 0, "phase": "before", "opened_at": 1,
                                       "questions": [{"id": "q", "text": "t"}]}},
         ["type", "resume"],
@@ -202,7 +231,8 @@ def _same(decoded, original, path: str) -> None:
             _same(d, o, f"{path}[{k}]")
     else:
         assert decoded == original and type(decoded) is type(original) or \
-            (isinstance(original, float) and decoded == original), f"{path}: {decoded!r} != {original!r}"
+            (isinstance(original, float) and decoded == original), \
+            f"{path}: {decoded!r} != {original!r}"
 
 
 def test_the_csharp_messages_match_the_servers_models(build, tmp_path):
@@ -213,7 +243,8 @@ def test_the_csharp_messages_match_the_servers_models(build, tmp_path):
     assert result.returncode == 0, result.stdout + result.stderr
 
     # Server to client: every field of every message, read by C# as the server meant it.
-    decoded = [json.loads(line) for line in (tmp_path / "decoded.jsonl").read_text(encoding="utf-8").splitlines()]
+    decoded = [json.loads(line) for line in
+               (tmp_path / "decoded.jsonl").read_text(encoding="utf-8").splitlines()]
     assert len(decoded) == len(valid)
     for text, got in zip(valid, decoded):
         original = json.loads(text)
@@ -225,10 +256,12 @@ def test_the_csharp_messages_match_the_servers_models(build, tmp_path):
             original["state"] = {k: v for k, v in original["state"].items()
                                  if k not in ("next", "controls")}
         _same(got, original, kind)
-    refused = [json.loads(line) for line in (tmp_path / "refused.jsonl").read_text(encoding="utf-8").splitlines()]
+    refused = [json.loads(line) for line in
+               (tmp_path / "refused.jsonl").read_text(encoding="utf-8").splitlines()]
     assert [r["refused"] for r in refused] == [True] * len(invalid), list(zip(invalid, refused))
 
-    # Client to server: what C# sends, validated by the server's own models (extra fields forbidden).
+    # Client to server: what C# sends, validated by the server's own models (extra fields
+    # forbidden).
     lines = (tmp_path / "client.jsonl").read_text(encoding="utf-8").splitlines()
     messages = [CLIENT_MESSAGE.validate_json(line) for line in lines]
     # Every message a world may send (robot_status is the robot role's: docs/robot.md).
@@ -312,17 +345,19 @@ def _read_csv(path: Path) -> list[dict]:
         return list(csv.DictReader(handle))
 
 
-def test_the_csharp_client_runs_a_live_session_through_two_server_restarts(build, server_factory, tmp_path):
+def test_the_csharp_client_runs_a_live_session_through_two_server_restarts(
+        build, server_factory, tmp_path):
     data, out = tmp_path / "data", tmp_path / "out"
     out.mkdir()
-    server = server_factory(time_scale=1.0, data_dir=data)  # real time: capture times are wall times
+    # Real time: capture times are wall times.
+    server = server_factory(time_scale=1.0, data_dir=data)
     study = server.api("POST", "/api/studies", text_body=_fast_two_task_study())["id"]
     sid = server.api("POST", "/api/sessions", {"mode": "vr", "study_id": study, "seed": 4,
                                                "participant_code": "UNITY"})["id"]
     creds = server.api("GET", f"/api/sessions/{sid}/credentials")
 
-    proc = subprocess.Popen([MONO, "--debug", str(build / "SeanTogether.Tests.exe"), "--live", server.ws_url,
-                             creds["world_token"], sid, str(out)],
+    proc = subprocess.Popen([MONO, "--debug", str(build / "SeanTogether.Tests.exe"), "--live",
+                             server.ws_url, creds["world_token"], sid, str(out)],
                             cwd=build, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     transcript = _Transcript(proc)
     try:
@@ -342,7 +377,8 @@ def test_the_csharp_client_runs_a_live_session_through_two_server_restarts(build
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    (out / "transcript.txt").write_text("\n".join(transcript.lines) + "\n")  # kept with the test's tmp dir
+    # Kept with the test's tmp dir.
+    (out / "transcript.txt").write_text("\n".join(transcript.lines) + "\n")
     passed, failed = _summary("\n".join(transcript.lines))
     assert rc == 0 and failed == 0, transcript.tail(120)
 
@@ -354,7 +390,8 @@ def test_the_csharp_client_runs_a_live_session_through_two_server_restarts(build
     answered = [p for p in prompts if p["outcome"] == "answered"]
     assert len(answered) >= 2 and len({p["prompt_id"] for p in answered}) == len(answered)
     for p in answered:
-        assert sorted(a["question_id"] for a in p["answers"]) == ["competence", "intention", "surprise"]
+        assert sorted(a["question_id"] for a in p["answers"]) == [
+            "competence", "intention", "surprise"]
         assert {a["role"] for a in p["answers"]} == {"world"}
 
     parts = sorted((data / "recordings").glob(f"{sid}*.mcap"))
@@ -377,7 +414,8 @@ def test_the_csharp_client_runs_a_live_session_through_two_server_restarts(build
                     clocks.append(json.loads(message.data))
         streams_per_part.append(seen)
     # Streaming went on after each restart.
-    assert all({"robot_pose", "gaze", "face"} <= seen for seen in streams_per_part), streams_per_part
+    assert all({"robot_pose", "gaze", "face"} <= seen for seen in streams_per_part), \
+        streams_per_part
 
     captured = {(r["stream"], int(r["seq"])): (int(r["t_client"]), int(r["t_true"]))
                 for r in _read_csv(out / "frames.csv")}
@@ -399,13 +437,16 @@ def test_the_csharp_client_runs_a_live_session_through_two_server_restarts(build
     errors = [abs(publish - captured[key][1]) / 1e6 for key, (publish, _) in frames.items()]
     errors.sort()
     assert statistics.median(errors) < 1.0 and errors[-1] < 5.0, \
-        f"mapping error ms: median {statistics.median(errors):.3f}, p99 {errors[int(0.99 * (len(errors) - 1))]:.3f}, max {errors[-1]:.3f}"
-    assert all(log >= publish - 5_000_000 for publish, log in frames.values()), "a frame arrived before its capture"
+        f"mapping error ms: median {statistics.median(errors):.3f}, " \
+        f"p99 {errors[int(0.99 * (len(errors) - 1))]:.3f}, max {errors[-1]:.3f}"
+    assert all(log >= publish - 5_000_000 for publish, log in frames.values()), \
+        "a frame arrived before its capture"
 
     # Taps, mapped the same way; and the duplicate answer recorded as such, not stored again.
     taps = {r["prompt_id"]: int(r["t_true"]) for r in _read_csv(out / "taps.csv")}
     first = [a for a in answers if not a["duplicate"]]
-    assert sorted(a["prompt_id"] for a in first) == sorted(p["prompt_id"] for p in answered) == sorted(taps)
+    assert sorted(a["prompt_id"] for a in first) == sorted(p["prompt_id"] for p in answered) \
+        == sorted(taps)
     for a in first:
         assert abs(a["tapped_at_server"] - taps[a["prompt_id"]]) < 5_000_000, a
     assert any(a["duplicate"] and a["prompt_id"] == "p0001" for a in answers)

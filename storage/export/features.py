@@ -14,8 +14,16 @@ from protocol.features import EYE_FEATURES, FACIAL_FEATURES
 from storage import occupancy as occ
 from storage.export.options import ExportOptions
 from storage.export.recording import WINDOW_KINDS
-from storage.export.resample import (Brackets, Frames, StateStream, Stream, finite, lerp,
-                                     lerp_angle, wrap)
+from storage.export.resample import (
+    Brackets,
+    Frames,
+    StateStream,
+    Stream,
+    finite,
+    lerp,
+    lerp_angle,
+    wrap,
+)
 from storage.export.timeline import Steps, Timeline
 
 N_EYE = len(EYE_FEATURES)

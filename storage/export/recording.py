@@ -56,12 +56,12 @@ class Messages:
         """Message i's JSON payload, decoded."""
         return decode_json(self.payload(i))
 
-    def take(self, keep: np.ndarray) -> "Messages":
+    def take(self, keep: np.ndarray) -> Messages:
         return Messages(self.pub[keep], self.seq[keep], self._src[keep], self._offset[keep],
                         self._length[keep], self._buffers)
 
     @classmethod
-    def collect(cls, parts: list[tuple]) -> "Messages":
+    def collect(cls, parts: list[tuple]) -> Messages:
         """From per-chunk pieces (sort key of the chunk, records, offsets, lengths, seq, pub)."""
         if not parts:
             z = np.zeros(0, np.int64)
