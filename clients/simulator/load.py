@@ -6,18 +6,20 @@ frame through the server, not the simulation.
 
 from __future__ import annotations
 
+from typing import Any
+
 # (stream name, stream kind) of a VR world: robot, participant, pedestrians, gaze, face.
 STREAMS = [("robot_pose", "robot_pose"), ("participant_pose", "participant_pose"),
            ("pedestrians", "pedestrians"), ("gaze", "gaze"), ("face", "face")]
 TICK_NS = 16_666_667  # one 60 Hz step of simulated time
 
 
-def tick_frames(seqs: dict[str, int], t: int) -> list[dict]:
+def tick_frames(seqs: dict[str, int], t: int) -> list[dict[str, Any]]:
     """One 60 Hz step of a VR session at time `t` (ns): 6 frames (gaze at 120 Hz); `seqs` holds
     each stream's next sequence number and is advanced."""
-    frames = []
+    frames: list[dict[str, Any]] = []
 
-    def add(stream: str, data: dict) -> None:
+    def add(stream: str, data: dict[str, Any]) -> None:
         frames.append({"stream": stream, "seq": seqs[stream], "t": t, "data": data})
         seqs[stream] += 1
 
