@@ -12,9 +12,10 @@ exactly at its scheduled point, and the engine resumes when the prompt is answer
 from __future__ import annotations
 
 import random
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from enum import StrEnum
-from typing import Annotated, Callable, Literal, Union
+from typing import Annotated, Any, Literal, NoReturn
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
 
@@ -106,10 +107,8 @@ class AbortSession(_Frozen):
 
 
 Event = Annotated[
-    Union[
-        StartSession, Tick, Answer, SkipPrompt, Presence, PauseSession, ResumeSession,
-        GoalReached, NextTask, EndSession, AbortSession,
-    ],
+    (StartSession | Tick | Answer | SkipPrompt | Presence | PauseSession | ResumeSession
+     | GoalReached | NextTask | EndSession | AbortSession),
     Field(discriminator="kind"),
 ]
 EVENT_ADAPTER: TypeAdapter[Event] = TypeAdapter(Event)
@@ -117,10 +116,13 @@ EVENT_ADAPTER: TypeAdapter[Event] = TypeAdapter(Event)
 # --------------------------------------------------------------------------------------- effects
 
 
+PromptPhase = Literal["before", "after"]
+
+
 class Prompt(_Frozen):
     id: str
     task_index: int
-    phase: Literal["before", "after"]
+    phase: PromptPhase
     from_behaviour: str
     to_behaviour: str
     switch_at: int = Field(description="Task active time of the switch this prompt brackets (ns).")
@@ -198,7 +200,7 @@ class SessionEnded(_Frozen):
 
 
 Effect = Annotated[
-    Union[TaskStarted, BehaviourSet, Paused, PromptClosed, Resumed, TaskEnded, SessionEnded],
+    TaskStarted | BehaviourSet | Paused | PromptClosed | Resumed | TaskEnded | SessionEnded,
     Field(discriminator="kind"),
 ]
 EFFECT_ADAPTER: TypeAdapter[Effect] = TypeAdapter(Effect)
@@ -259,6 +261,9 @@ def draw_next(study: Study, seed: int, task_index: int, segment: int, current: s
 
 # ------------------------------------------------------------------------------------ transitions
 
+# What can come next in a segment: the task's time limit, a pause around a switch, the switch.
+_PointKind = Literal["limit", "before", "after", "switch"]
+
 
 class _Step:
     """One event being applied: the evolving state and the effects produced so far."""
@@ -270,17 +275,25 @@ class _Step:
         self.kind = event_kind
         self.effects: list[Effect] = []
 
-    def fail(self, code: str, reason: str) -> None:
+    def fail(self, code: str, reason: str) -> NoReturn:
         raise IllegalEvent(code, self.s.phase.value, self.kind, reason)
+
+    def behaviour(self) -> str:
+        """The current segment's behaviour: asked only inside a task, where one is always set."""
+        behaviour = self.s.behaviour
+        assert behaviour is not None, "no behaviour outside a task"
+        return behaviour
 
     # -- schedule -------------------------------------------------------------------------
 
-    def _points(self) -> list[tuple[int, int, str]]:
+    def _points(self) -> list[tuple[int, int, _PointKind]]:
         """(task time, priority, kind) of what can happen next in the current segment."""
         s, study = self.s, self.study
         task = study.tasks[s.task_index]
-        points = [(seconds_to_ns(task.max_duration_s), 0, "limit")]
-        end = s.segment_start + seconds_to_ns(study.behaviours[s.behaviour].duration_s)
+        points: list[tuple[int, int, _PointKind]] = [
+            (seconds_to_ns(task.max_duration_s), 0, "limit")
+        ]
+        end = s.segment_start + seconds_to_ns(study.behaviours[self.behaviour()].duration_s)
         has_next = s.segment + 1 < len(s.sequence)
         if s.after_pending:
             points.append((s.segment_start + seconds_to_ns(study.pauses.after_s), 1, "after"))
@@ -290,7 +303,7 @@ class _Step:
             points.append((end, 2, "switch"))
         return points
 
-    def next_point(self) -> tuple[int, str]:
+    def next_point(self) -> tuple[int, _PointKind]:
         point, _, kind = min(self._points())
         return point, kind
 
@@ -347,7 +360,7 @@ class _Step:
             )
         )
 
-    def open_prompt(self, due: int, now: int, point: int, phase: str) -> None:
+    def open_prompt(self, due: int, now: int, point: int, phase: PromptPhase) -> None:
         s = self.s
         if phase == "after":
             frm, to = s.sequence[s.segment - 1], s.sequence[s.segment]
@@ -355,7 +368,7 @@ class _Step:
         else:
             frm, to = s.sequence[s.segment], s.sequence[s.segment + 1]
             switch_at = s.segment_start + seconds_to_ns(
-                self.study.behaviours[s.behaviour].duration_s
+                self.study.behaviours[self.behaviour()].duration_s
             )
         count = s.prompt_count + 1
         prompt = Prompt(
@@ -394,7 +407,7 @@ class _Step:
         s, study = self.s, self.study
         task = study.tasks[index]
         first = study.first_behaviour
-        sequence = (first,)
+        sequence: tuple[str, ...] = (first,)
         upcoming = draw_next(study, self.seed, index, 0, first)
         if upcoming is not None:
             sequence += (upcoming,)
@@ -528,7 +541,9 @@ def _on_abort(step: _Step, event: AbortSession) -> None:
 _LIVE = (Phase.IDLE, Phase.RUNNING, Phase.PROMPTING, Phase.PAUSED, Phase.BETWEEN_TASKS)
 _IN_TASK = (Phase.RUNNING, Phase.PROMPTING, Phase.PAUSED)
 
-TRANSITIONS: dict[tuple[Phase, str], Callable[[_Step, object], None]] = {
+# A handler takes the event class its key's kind names: the table holds that pairing, which a
+# Callable type cannot state, so the event parameter is typed Any here.
+TRANSITIONS: dict[tuple[Phase, str], Callable[[_Step, Any], None]] = {
     **{(phase, "tick"): _on_tick for phase in Phase},
     **{(phase, "presence"): _on_presence for phase in Phase},
     (Phase.IDLE, "start"): _on_start,
@@ -543,7 +558,9 @@ TRANSITIONS: dict[tuple[Phase, str], Callable[[_Step, object], None]] = {
 }
 
 
-def step(study: Study, seed: int, state: EngineState, event: Event) -> tuple[EngineState, list[Effect]]:
+def step(
+    study: Study, seed: int, state: EngineState, event: Event
+) -> tuple[EngineState, list[Effect]]:
     """Apply one event; return the new state and the effects, or raise IllegalEvent."""
     run = _Step(study, seed, state, event.kind)
     if state.last_at is not None and event.at < state.last_at:
@@ -585,11 +602,11 @@ class Engine:
     def next_deadline(self) -> int | None:
         return next_deadline(self.study, self.state)
 
-    def next_point(self) -> "SchedulePoint | None":
+    def next_point(self) -> SchedulePoint | None:
         return next_point(self.study, self.state)
 
     @classmethod
-    def replay(cls, study: Study, seed: int, events: list[Event]) -> "Engine":
+    def replay(cls, study: Study, seed: int, events: list[Event]) -> Engine:
         """Rebuild an engine from a session's event log (the events it accepted, in order)."""
         engine = cls(study, seed)
         for event in events:
@@ -600,7 +617,7 @@ class Engine:
 # ---------------------------------------------------------------------------- schedule queries
 
 SchedulePointKind = Literal["pause", "resume", "switch", "task_limit", "prompt_timeout"]
-_POINT_KINDS: dict[str, SchedulePointKind] = {
+_POINT_KINDS: dict[_PointKind, SchedulePointKind] = {
     "before": "pause", "after": "pause", "switch": "switch", "limit": "task_limit",
 }
 

@@ -8,15 +8,23 @@ import hashlib
 import math
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import pytest
 
-from protocol.engine import (BehaviourSet, Paused, Prompt, PromptClosed, Resumed, SessionEnded,
-                             TaskEnded, TaskStarted)
+from protocol.engine import (
+    BehaviourSet,
+    Paused,
+    Prompt,
+    PromptClosed,
+    Resumed,
+    SessionEnded,
+    TaskEnded,
+    TaskStarted,
+)
 from protocol.features import EYE_FEATURES, FACIAL_FEATURES
 from protocol.messages import StreamKind
 from protocol.study import Pose2D, default_study_text
@@ -25,6 +33,7 @@ from storage.db import AnswerRow, Database, ParticipantRow, PromptRow, SessionRo
 from storage.export import ExportOptions, export_dataset
 from storage.recorder import Recorder
 from tests.conftest import LiveServer, timeout
+from tests.studies import default_study_data, study_toml
 
 NS = 1_000_000_000
 W0 = 1_800_000_000 * NS  # wall time of the session start in the hand-built recordings
@@ -431,6 +440,7 @@ def test_the_export_command_writes_the_dataset_and_refuses_to_overwrite_it(tmp_p
 
 def test_the_occupancy_embedding_uses_a_local_resnet18_state_dict(tmp_path):
     import torch  # the resnet extra is in the test extra: a missing install fails here
+
     from storage.occupancy import ResNet18Encoder, build_resnet18, save_random_weights
 
     # torchvision's resnet18 layout: 122 entries, e.g. the projection shortcut of layer 2.
@@ -466,10 +476,8 @@ _SIMULATED: dict[str, Path] = {}  # one simulated study per test run, shared wit
 def short_study() -> str:
     """The paper's protocol with two tasks of at most 72 s: four prompts each, in half the time
     of the full four-task session."""
-    head, *tasks = default_study_text().split("[[tasks]]")
-    text = head + "[[tasks]]" + "[[tasks]]".join(tasks[:2])
-    return (text.replace("max_duration_s = 240.0", "max_duration_s = 72.0")
-            .replace('name = "sean-together-default"', 'name = "export-test-two-tasks"'))
+    return study_toml({"tasks": default_study_data()["tasks"][:2], "tasks.*.max_duration_s": 72.0},
+                      name="export-test-two-tasks")
 
 
 async def _run_sessions(server: LiveServer, study_id: str) -> list[str]:
