@@ -8,7 +8,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 NODE_DEPS := tests/node/node_modules/.package-lock.json
 
-.PHONY: test demo setup system-deps clean bench fuzz soak
+.PHONY: test lint demo setup system-deps clean bench fuzz soak
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -25,9 +25,18 @@ $(NODE_DEPS): tests/node/package.json tests/node/package-lock.json
 system-deps:
 	@bash scripts/ensure-system-deps.sh
 
-test: $(STAMP) system-deps
+# Lint, format and types first (seconds); then the tests on both cores: most of them wait on
+# real servers, browsers and ROS rather than compute. PYTEST_WORKERS=0 runs them in one process.
+PYTEST_WORKERS ?= 2
+
+lint: $(STAMP)
+	$(PY) -m ruff check .
+	$(PY) -m ruff format --check .
+	$(PY) -m mypy
+
+test: $(STAMP) system-deps lint
 	@$(MAKE) --no-print-directory $(NODE_DEPS)
-	$(PY) -m pytest
+	$(PY) -m pytest -n $(PYTEST_WORKERS) --dist loadscope
 
 demo: $(STAMP)
 	$(VENV)/bin/sean-together demo --data-dir data/demo

@@ -43,9 +43,16 @@ class SkewedClock:
         return true + self.offset + round((true - self._origin) * self.drift)
 
 
-async def run_skewed_client(ws_url: str, token: str, *, seconds: float,
-                            burst_every_s: float = 1.0, probes: int = 8, spike_rate: float = 0.1,
-                            seed: int = 0) -> dict[int, int]:
+async def run_skewed_client(
+    ws_url: str,
+    token: str,
+    *,
+    seconds: float,
+    burst_every_s: float = 1.0,
+    probes: int = 8,
+    spike_rate: float = 0.1,
+    seed: int = 0,
+) -> dict[int, int]:
     """Stream frames for `seconds`; return {seq: true capture time} of the frames sent after the
     first clock estimate."""
     rng = random.Random(seed)
@@ -58,11 +65,26 @@ async def run_skewed_client(ws_url: str, token: str, *, seconds: float,
         return rng.uniform(0.05, 0.3) if rng.random() < spike_rate else 0.0
 
     async with connect(ws_url) as ws:
-        await ws.send(json.dumps({"type": "hello", "version": 1, "role": "world", "token": token,
-                                  "client": "skewed-clock-bench"}))
+        await ws.send(
+            json.dumps(
+                {
+                    "type": "hello",
+                    "version": 1,
+                    "role": "world",
+                    "token": token,
+                    "client": "skewed-clock-bench",
+                }
+            )
+        )
         assert json.loads(await ws.recv())["type"] == "welcome"
-        await ws.send(json.dumps({"type": "announce", "streams": [
-            {"name": "robot_pose", "kind": "robot_pose", "rate_hz": 50}]}))
+        await ws.send(
+            json.dumps(
+                {
+                    "type": "announce",
+                    "streams": [{"name": "robot_pose", "kind": "robot_pose", "rate_hz": 50}],
+                }
+            )
+        )
         pongs: asyncio.Queue = asyncio.Queue()
 
         async def reader():
@@ -84,9 +106,17 @@ async def run_skewed_client(ws_url: str, token: str, *, seconds: float,
                     pong, t3 = await pongs.get()
                     burst.append(Probe(pong["t0"], pong["t1"], pong["t2"], t3))
                 estimate = estimator.add_burst(burst)
-                await ws.send(json.dumps({"type": "clock", "offset": estimate.offset,
-                                          "rtt": estimate.rtt, "drift_ppm": estimate.drift_ppm,
-                                          "at": estimate.at}))
+                await ws.send(
+                    json.dumps(
+                        {
+                            "type": "clock",
+                            "offset": estimate.offset,
+                            "rtt": estimate.rtt,
+                            "drift_ppm": estimate.drift_ppm,
+                            "at": estimate.at,
+                        }
+                    )
+                )
                 synced.set()
                 await asyncio.sleep(burst_every_s)
 
@@ -98,9 +128,21 @@ async def run_skewed_client(ws_url: str, token: str, *, seconds: float,
                 t = clock.now()
                 truth[seq] = time.time_ns()
                 await asyncio.sleep(spike())
-                await ws.send(json.dumps({"type": "frames", "frames": [{
-                    "stream": "robot_pose", "seq": seq, "t": t,
-                    "data": {"x": 0.0, "y": 0.0, "yaw": 0.0}}]}))
+                await ws.send(
+                    json.dumps(
+                        {
+                            "type": "frames",
+                            "frames": [
+                                {
+                                    "stream": "robot_pose",
+                                    "seq": seq,
+                                    "t": t,
+                                    "data": {"x": 0.0, "y": 0.0, "yaw": 0.0},
+                                }
+                            ],
+                        }
+                    )
+                )
                 seq += 1
                 await asyncio.sleep(0.02)
 
@@ -129,8 +171,9 @@ def measure(seconds: float, seed: int = 0) -> list[float]:
         try:
             session = server.api("POST", "/api/sessions", {"mode": "vr"})
             creds = server.api("GET", f"/api/sessions/{session['id']}/credentials")
-            truth = asyncio.run(run_skewed_client(server.ws_url, creds["world_token"],
-                                                  seconds=seconds, seed=seed))
+            truth = asyncio.run(
+                run_skewed_client(server.ws_url, creds["world_token"], seconds=seconds, seed=seed)
+            )
             final = server.api("POST", f"/api/sessions/{session['id']}/end")
             return mapping_errors(Path(final["recording"]), truth)
         finally:
@@ -147,11 +190,15 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=20.0)
     args = parser.parse_args()
     errors = measure(args.seconds)
-    print(f"client clock +{OFFSET_NS / 1e9:.3f} s, {DRIFT * 1e6:.0f} ppm drift, 10 % of messages "
-          f"delayed 50-300 ms; {len(errors)} frames over {args.seconds:.0f} s")
-    print(f"mapped timestamp error: median {statistics.median(errors):.3f} ms, "
-          f"p99 {p99(errors):.3f} ms, max {max(errors):.3f} ms "
-          f"(goal p99 < 1 ms: {'met' if p99(errors) < 1 else 'NOT met'})")
+    print(
+        f"client clock +{OFFSET_NS / 1e9:.3f} s, {DRIFT * 1e6:.0f} ppm drift, 10 % of messages "
+        f"delayed 50-300 ms; {len(errors)} frames over {args.seconds:.0f} s"
+    )
+    print(
+        f"mapped timestamp error: median {statistics.median(errors):.3f} ms, "
+        f"p99 {p99(errors):.3f} ms, max {max(errors):.3f} ms "
+        f"(goal p99 < 1 ms: {'met' if p99(errors) < 1 else 'NOT met'})"
+    )
     return 0
 
 

@@ -37,13 +37,15 @@ async def _one_session(server: ServerProcess, *, code: str, seed: int) -> str:
     return sid
 
 
-def simulate_study(data_dir: Path, *, sessions: int, concurrency: int, time_scale: float,
-                   first_seed: int = 1) -> list[str]:
+def simulate_study(
+    data_dir: Path, *, sessions: int, concurrency: int, time_scale: float, first_seed: int = 1
+) -> list[str]:
     """Run `sessions` simulated VR sessions (participant codes P01, P02, ...) into data_dir."""
     server = ServerProcess(data_dir, time_scale=time_scale, token=secrets.token_urlsafe(12))
     data_dir.mkdir(parents=True, exist_ok=True)
     server.start()
     try:
+
         async def run_all() -> list[str]:
             gate = asyncio.Semaphore(concurrency)
 
@@ -83,8 +85,9 @@ def windows_of(data_dir: Path) -> list[tuple[list[Path], float, list[tuple[int, 
             continue
         recording, _, timeline, _, _ = prepared
         recording.close()
-        spans = [(s.lo_wall, s.hi_wall) for s in
-                 (exporter.steps_of(p, timeline) for p in info.prompts)]
+        spans = [
+            (s.lo_wall, s.hi_wall) for s in (exporter.steps_of(p, timeline) for p in info.prompts)
+        ]
         out.append((exporter.recording_paths(info), info.time_scale, spans))
     return out
 
@@ -122,8 +125,11 @@ def read_windows_library(sessions, lags: dict[Path, int]) -> int:
             for lo, hi in spans:
                 for path, reader in zip(paths, readers):
                     for _, _, message in reader.iter_messages(
-                            topics=topics, starting_at=max(lo - 500_000_000, 0),
-                            ending_at=hi + lags[path], log_time_order=False):
+                        topics=topics,
+                        starting_at=max(lo - 500_000_000, 0),
+                        ending_at=hi + lags[path],
+                        log_time_order=False,
+                    ):
                         found += lo <= message.publish_time <= hi
         finally:
             for h in handles:
@@ -138,9 +144,14 @@ def delivery_lags(paths: list[Path]) -> dict[Path, int]:
     lags = {}
     for path in paths:
         with open(path, "rb") as handle:
-            lags[path] = max((m.log_time - m.publish_time for _, c, m in
-                              make_reader(handle).iter_messages()
-                              if c.topic.startswith("/world/")), default=0)
+            lags[path] = max(
+                (
+                    m.log_time - m.publish_time
+                    for _, c, m in make_reader(handle).iter_messages()
+                    if c.topic.startswith("/world/")
+                ),
+                default=0,
+            )
     return lags
 
 
@@ -150,8 +161,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--concurrency", type=int, default=2)
     parser.add_argument("--time-scale", type=float, default=20.0)
     parser.add_argument("--repeats", type=int, default=3, help="timed runs of each; medians shown")
-    parser.add_argument("--data-dir", type=Path, default=None,
-                        help="an existing data folder to export instead of simulating one")
+    parser.add_argument(
+        "--data-dir",
+        type=Path,
+        default=None,
+        help="an existing data folder to export instead of simulating one",
+    )
     parser.add_argument("--keep", action="store_true", help="keep the simulated data folder")
     args = parser.parse_args(argv)
 
@@ -162,10 +177,16 @@ def main(argv: list[str] | None = None) -> int:
         if args.data_dir is None:
             data_dir = tmp / "data"
             started = time.monotonic()
-            simulate_study(data_dir, sessions=args.sessions, concurrency=args.concurrency,
-                           time_scale=args.time_scale)
-            print(f"simulated {args.sessions} sessions in {time.monotonic() - started:.0f} s "
-                  f"(clock x{args.time_scale:g}, {args.concurrency} at a time): {data_dir}")
+            simulate_study(
+                data_dir,
+                sessions=args.sessions,
+                concurrency=args.concurrency,
+                time_scale=args.time_scale,
+            )
+            print(
+                f"simulated {args.sessions} sessions in {time.monotonic() - started:.0f} s "
+                f"(clock x{args.time_scale:g}, {args.concurrency} at a time): {data_dir}"
+            )
         else:
             data_dir = args.data_dir
         paths = sorted((data_dir / "recordings").glob("*.mcap"))
@@ -175,21 +196,26 @@ def main(argv: list[str] | None = None) -> int:
         messages = samples = 0
         for i in range(args.repeats):
             # Alternate the order so that neither always runs on a warmer cache.
-            for which in (("read", "export") if i % 2 == 0 else ("export", "read")):
+            for which in ("read", "export") if i % 2 == 0 else ("export", "read"):
                 started = time.perf_counter()
                 if which == "read":
                     messages = full_read(paths)
                     read_s.append(time.perf_counter() - started)
                 else:
-                    report = export_dataset(data_dir, tmp / f"export{i}", ExportOptions(),
-                                            progress=False, warn=lambda _msg: None)
+                    report = export_dataset(
+                        data_dir,
+                        tmp / f"export{i}",
+                        ExportOptions(),
+                        progress=False,
+                        warn=lambda _msg: None,
+                    )
                     export_s.append(time.perf_counter() - started)
                     samples = report.samples
         sessions = windows_of(data_dir)
         lags = delivery_lags(paths)
         ours_s, library_s = [], []
         for i in range(args.repeats):
-            for which in (("ours", "library") if i % 2 == 0 else ("library", "ours")):
+            for which in ("ours", "library") if i % 2 == 0 else ("library", "ours"):
                 started = time.perf_counter()
                 if which == "ours":
                     found_ours = read_windows_ours(sessions)
@@ -198,26 +224,38 @@ def main(argv: list[str] | None = None) -> int:
                     found_library = read_windows_library(sessions, lags)
                     library_s.append(time.perf_counter() - started)
         if found_ours != found_library:
-            print(f"the two readers disagree: {found_ours} window messages through the layer, "
-                  f"{found_library} through the library")
+            print(
+                f"the two readers disagree: {found_ours} window messages through the layer, "
+                f"{found_library} through the library"
+            )
             return 1
         read_med, export_med = statistics.median(read_s), statistics.median(export_s)
         ratio = export_med / read_med
         ours_med, library_med = statistics.median(ours_s), statistics.median(library_s)
         layer_ratio = ours_med / library_med
-        print(f"{len(paths)} recordings, {size / 2**20:.1f} MiB, {messages} messages; "
-              f"{samples} samples exported")
-        print(f"full read (mcap reader, every message): median {read_med:.3f} s "
-              f"(runs: {', '.join(f'{t:.3f}' for t in read_s)})")
-        print(f"export (windows via the MCAP index):    median {export_med:.3f} s "
-              f"(runs: {', '.join(f'{t:.3f}' for t in export_s)})")
+        print(
+            f"{len(paths)} recordings, {size / 2**20:.1f} MiB, {messages} messages; "
+            f"{samples} samples exported"
+        )
+        print(
+            f"full read (mcap reader, every message): median {read_med:.3f} s "
+            f"(runs: {', '.join(f'{t:.3f}' for t in read_s)})"
+        )
+        print(
+            f"export (windows via the MCAP index):    median {export_med:.3f} s "
+            f"(runs: {', '.join(f'{t:.3f}' for t in export_s)})"
+        )
         print(f"ratio export / full read: {ratio:.3f} (goal <= {GOAL})")
         n_windows = sum(len(s[2]) for s in sessions)
         print(f"{n_windows} windows, {found_ours} window messages, read by both:")
-        print(f"  mcap library, indexed reader:  median {library_med:.3f} s "
-              f"(runs: {', '.join(f'{t:.3f}' for t in library_s)})")
-        print(f"  storage.mcapfile (the export): median {ours_med:.3f} s "
-              f"(runs: {', '.join(f'{t:.3f}' for t in ours_s)})")
+        print(
+            f"  mcap library, indexed reader:  median {library_med:.3f} s "
+            f"(runs: {', '.join(f'{t:.3f}' for t in library_s)})"
+        )
+        print(
+            f"  storage.mcapfile (the export): median {ours_med:.3f} s "
+            f"(runs: {', '.join(f'{t:.3f}' for t in ours_s)})"
+        )
         print(f"ratio reading layer / library: {layer_ratio:.3f} (goal <= {LAYER_GOAL})")
         return 0 if ratio <= GOAL and layer_ratio <= LAYER_GOAL else 1
     finally:

@@ -41,11 +41,23 @@ async def one_client(ws_url: str, token: str | None, seconds: float, batch_ticks
     sent = 0
     async with connect(ws_url, max_size=None, ping_interval=None) as ws:
         if token:
-            await ws.send(json.dumps({"type": "hello", "version": 1, "role": "world",
-                                      "token": token, "client": "ingest-bench"}))
+            await ws.send(
+                json.dumps(
+                    {
+                        "type": "hello",
+                        "version": 1,
+                        "role": "world",
+                        "token": token,
+                        "client": "ingest-bench",
+                    }
+                )
+            )
             await ws.recv()
-            await ws.send(json.dumps({"type": "announce", "streams": [
-                {"name": n, "kind": k} for n, k in STREAMS]}))
+            await ws.send(
+                json.dumps(
+                    {"type": "announce", "streams": [{"name": n, "kind": k} for n, k in STREAMS]}
+                )
+            )
         seqs = {name: 0 for name, _ in STREAMS}
         t = time.time_ns()
         end = time.monotonic() + seconds
@@ -69,14 +81,18 @@ def client_process(args) -> int:
     ws_url, tokens, seconds, batch_ticks = args
 
     async def run():
-        return sum(await asyncio.gather(*(one_client(ws_url, token, seconds, batch_ticks)
-                                          for token in tokens)))
+        return sum(
+            await asyncio.gather(
+                *(one_client(ws_url, token, seconds, batch_ticks) for token in tokens)
+            )
+        )
 
     return asyncio.run(run())
 
 
-def drive(ws_url: str, tokens: list[str | None], seconds: float, processes: int = 2,
-          batch_ticks: int = 10) -> tuple[int, float]:
+def drive(
+    ws_url: str, tokens: list[str | None], seconds: float, processes: int = 2, batch_ticks: int = 10
+) -> tuple[int, float]:
     """All clients, split over `processes` client processes; (frames sent, seconds taken)."""
     groups = [tokens[i::processes] for i in range(processes)]
     started = time.monotonic()
@@ -87,7 +103,7 @@ def drive(ws_url: str, tokens: list[str | None], seconds: float, processes: int 
 
 # ---------------------------------------------------------------------------- the baseline
 
-BASELINE = r'''
+BASELINE = r"""
 import asyncio, json, signal, sys, time
 from mcap.writer import Writer
 from websockets.asyncio.server import serve
@@ -124,7 +140,7 @@ async def main():
     print(count, flush=True)
 
 asyncio.run(main())
-'''
+"""
 
 
 def cpu_seconds(pid: int) -> float:
@@ -136,8 +152,11 @@ def cpu_seconds(pid: int) -> float:
 
 def run_baseline(clients: int, seconds: float, tmp: Path) -> dict:
     port = free_port()
-    proc = subprocess.Popen([sys.executable, "-c", BASELINE, str(port), str(tmp / "base.mcap")],
-                            stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", BASELINE, str(port), str(tmp / "base.mcap")],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     assert proc.stdout.readline().strip() == "ready"
     cpu = cpu_seconds(proc.pid)
     sent, took = drive(f"ws://127.0.0.1:{port}", [None] * clients, seconds)
@@ -149,12 +168,16 @@ def run_baseline(clients: int, seconds: float, tmp: Path) -> dict:
     return {"sent": sent, "recorded": received, "took": took, "cpu": cpu}
 
 
-def run_real(clients: int, seconds: float, tmp: Path, consoles: int = 0,
-             checkout: Path | None = None) -> dict:
+def run_real(
+    clients: int, seconds: float, tmp: Path, consoles: int = 0, checkout: Path | None = None
+) -> dict:
     """`checkout`: the server of another source tree (to compare branches)."""
-    server = ServerProcess(tmp / f"real{consoles}-{checkout is not None}", time_scale=1.0,
-                           token=TOKEN, extra_env={"PYTHONPATH": str(checkout)} if checkout
-                           else None)
+    server = ServerProcess(
+        tmp / f"real{consoles}-{checkout is not None}",
+        time_scale=1.0,
+        token=TOKEN,
+        extra_env={"PYTHONPATH": str(checkout)} if checkout else None,
+    )
     server.data_dir.mkdir(parents=True)
     here = os.getcwd()
     if checkout is not None:
@@ -164,12 +187,26 @@ def run_real(clients: int, seconds: float, tmp: Path, consoles: int = 0,
     finally:
         os.chdir(here)
     try:
-        sessions = [server.api("POST", "/api/sessions", {"mode": "vr"})["id"]
-                    for _ in range(clients)]
-        tokens = [server.api("GET", f"/api/sessions/{sid}/credentials")["world_token"]
-                  for sid in sessions]
-        viewers = subprocess.Popen([sys.executable, __file__, "--viewers", server.ws_url,
-                                    ",".join(sessions), str(consoles)]) if consoles else None
+        sessions = [
+            server.api("POST", "/api/sessions", {"mode": "vr"})["id"] for _ in range(clients)
+        ]
+        tokens = [
+            server.api("GET", f"/api/sessions/{sid}/credentials")["world_token"] for sid in sessions
+        ]
+        viewers = (
+            subprocess.Popen(
+                [
+                    sys.executable,
+                    __file__,
+                    "--viewers",
+                    server.ws_url,
+                    ",".join(sessions),
+                    str(consoles),
+                ]
+            )
+            if consoles
+            else None
+        )
         cpu = cpu_seconds(server.proc.pid)
         sent, took = drive(server.ws_url, tokens, seconds)
         cpu = cpu_seconds(server.proc.pid) - cpu
@@ -181,23 +218,31 @@ def run_real(clients: int, seconds: float, tmp: Path, consoles: int = 0,
         if viewers:
             viewers.terminate()
             viewers.wait()
-        return {"sent": sent, "recorded": recorded, "took": took, "cpu": cpu,
-                "disk_wait_p99_ms": max(waits) if waits else None}
+        return {
+            "sent": sent,
+            "recorded": recorded,
+            "took": took,
+            "cpu": cpu,
+            "disk_wait_p99_ms": max(waits) if waits else None,
+        }
     finally:
         server.stop()
 
 
 async def _viewers(ws_url: str, sessions: list[str], count: int) -> None:
     """Console viewers that read every message, as many open consoles would."""
+
     async def viewer(session):
         async with connect(f"{ws_url}?session={session}") as ws:
-            await ws.send(json.dumps({"type": "hello", "version": 1, "role": "console",
-                                      "token": TOKEN}))
+            await ws.send(
+                json.dumps({"type": "hello", "version": 1, "role": "console", "token": TOKEN})
+            )
             async for _ in ws:
                 pass
 
-    await asyncio.gather(*(viewer(sessions[i % len(sessions)]) for i in range(count)),
-                         return_exceptions=True)
+    await asyncio.gather(
+        *(viewer(sessions[i % len(sessions)]) for i in range(count)), return_exceptions=True
+    )
 
 
 def main() -> int:
@@ -207,20 +252,33 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--clients", type=int, default=8)
     parser.add_argument("--seconds", type=float, default=10.0)
-    parser.add_argument("--rounds", type=int, default=1,
-                        help="measure everything this many times, in alternating order")
-    parser.add_argument("--also", type=Path, action="append", default=[], metavar="CHECKOUT",
-                        help="also measure the server of another source tree (before/after)")
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=1,
+        help="measure everything this many times, in alternating order",
+    )
+    parser.add_argument(
+        "--also",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="CHECKOUT",
+        help="also measure the server of another source tree (before/after)",
+    )
     parser.add_argument("--no-consoles", action="store_true", help="skip the run with consoles")
     args = parser.parse_args()
     n, secs = args.clients, args.seconds
-    runs = [("bare baseline", lambda tmp: run_baseline(n, secs, tmp)),
-            ("sean-together", lambda tmp: run_real(n, secs, tmp))]
+    runs = [
+        ("bare baseline", lambda tmp: run_baseline(n, secs, tmp)),
+        ("sean-together", lambda tmp: run_real(n, secs, tmp)),
+    ]
     if not args.no_consoles:
         runs.append(("  + 20 consoles", lambda tmp: run_real(n, secs, tmp, consoles=20)))
     for checkout in args.also:
-        runs.append((f"at {checkout}", functools.partial(run_real, n, secs,
-                                                           checkout=checkout.resolve())))
+        runs.append(
+            (f"at {checkout}", functools.partial(run_real, n, secs, checkout=checkout.resolve()))
+        )
     print(f"{n} clients, {secs:.0f} s each, VR-shaped frames (cores: {os.cpu_count()})")
     ratios: dict[str, list[float]] = {}
     lost = 0
@@ -235,18 +293,25 @@ def main() -> int:
         for name, m in results.items():
             fps, lost_here = m["recorded"] / m["took"], m["sent"] - m["recorded"]
             per_frame = m["cpu"] / max(m["recorded"], 1) * 1e6
-            wait = (f"; receive-to-disk p99 {m['disk_wait_p99_ms']} ms"
-                    if m.get("disk_wait_p99_ms") is not None else "")
-            print(f"{name:>15}: {fps:>7.0f} frames/s, ratio {fps / base_fps:.2f} (sent "
-                  f"{m['sent']}, recorded {m['recorded']}, lost {lost_here}); server CPU "
-                  f"{per_frame:.1f} us per frame{wait}")
+            wait = (
+                f"; receive-to-disk p99 {m['disk_wait_p99_ms']} ms"
+                if m.get("disk_wait_p99_ms") is not None
+                else ""
+            )
+            print(
+                f"{name:>15}: {fps:>7.0f} frames/s, ratio {fps / base_fps:.2f} (sent "
+                f"{m['sent']}, recorded {m['recorded']}, lost {lost_here}); server CPU "
+                f"{per_frame:.1f} us per frame{wait}"
+            )
             if name != "bare baseline":
                 ratios.setdefault(name, []).append(fps / base_fps)
                 lost += lost_here
     for name, values in ratios.items():
         ratio = statistics.median(values)
-        print(f"{name.strip()}: median ratio {ratio:.2f} over {args.rounds} round(s) "
-              f"(goal >= 0.8, nothing lost: {'met' if ratio >= 0.8 and not lost else 'NOT met'})")
+        print(
+            f"{name.strip()}: median ratio {ratio:.2f} over {args.rounds} round(s) "
+            f"(goal >= 0.8, nothing lost: {'met' if ratio >= 0.8 and not lost else 'NOT met'})"
+        )
     return 0
 
 

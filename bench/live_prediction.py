@@ -58,15 +58,18 @@ def latencies(recordings: Path) -> list[float]:
 
 def run(tmp: Path, name: str, clients: int, seconds: float, model: Path | None) -> dict:
     env = {"SEAN_TOGETHER_MODEL": str(model)} if model else {}
-    server = ServerProcess(tmp / name, time_scale=1.0, token=TOKEN, extra_env=env,
-                           timeout_scale=6.0)
+    server = ServerProcess(
+        tmp / name, time_scale=1.0, token=TOKEN, extra_env=env, timeout_scale=6.0
+    )
     server.data_dir.mkdir(parents=True)
     server.start()
     try:
-        sessions = [server.api("POST", "/api/sessions", {"mode": "vr"})["id"]
-                    for _ in range(clients)]
-        tokens = [server.api("GET", f"/api/sessions/{sid}/credentials")["world_token"]
-                  for sid in sessions]
+        sessions = [
+            server.api("POST", "/api/sessions", {"mode": "vr"})["id"] for _ in range(clients)
+        ]
+        tokens = [
+            server.api("GET", f"/api/sessions/{sid}/credentials")["world_token"] for sid in sessions
+        ]
         starter = threading.Thread(target=start_when_connected, args=(server, sessions, 30))
         starter.start()
         sent, took = drive(server.ws_url, tokens, seconds)
@@ -77,31 +80,53 @@ def run(tmp: Path, name: str, clients: int, seconds: float, model: Path | None) 
             server.api("POST", f"/api/sessions/{sid}/end")
     finally:
         server.stop()
-    return {"sent": sent, "recorded": recorded, "fps": recorded / took,
-            "latency_ms": latencies(server.data_dir / "recordings") if model else []}
+    return {
+        "sent": sent,
+        "recorded": recorded,
+        "fps": recorded / took,
+        "latency_ms": latencies(server.data_dir / "recordings") if model else [],
+    }
 
 
 async def paced_world(ws_url: str, token: str, seconds: float) -> None:
     """A world sending a VR session's frames in real time: a 60 Hz tick stamped with now."""
     async with connect(ws_url, max_size=None) as ws:
-        await ws.send(json.dumps({"type": "hello", "version": 1, "role": "world",
-                                  "token": token, "client": "paced-bench"}))
+        await ws.send(
+            json.dumps(
+                {
+                    "type": "hello",
+                    "version": 1,
+                    "role": "world",
+                    "token": token,
+                    "client": "paced-bench",
+                }
+            )
+        )
         await ws.recv()
-        await ws.send(json.dumps({"type": "announce", "streams": [
-            {"name": n, "kind": k} for n, k in STREAMS]}))
+        await ws.send(
+            json.dumps(
+                {"type": "announce", "streams": [{"name": n, "kind": k} for n, k in STREAMS]}
+            )
+        )
         seqs = {name: 0 for name, _ in STREAMS}
         started = time.monotonic()
         n = 0
         while time.monotonic() - started < seconds:
-            await ws.send(json.dumps({"type": "frames", "frames": tick_frames(seqs,
-                                                                               time.time_ns())}))
+            await ws.send(
+                json.dumps({"type": "frames", "frames": tick_frames(seqs, time.time_ns())})
+            )
             n += 1
             await asyncio.sleep(max(0.0, started + n * TICK_NS / 1e9 - time.monotonic()))
 
 
 def run_paced(tmp: Path, seconds: float, model: Path) -> list[float]:
-    server = ServerProcess(tmp / "paced", time_scale=1.0, token=TOKEN,
-                           extra_env={"SEAN_TOGETHER_MODEL": str(model)}, timeout_scale=6.0)
+    server = ServerProcess(
+        tmp / "paced",
+        time_scale=1.0,
+        token=TOKEN,
+        extra_env={"SEAN_TOGETHER_MODEL": str(model)},
+        timeout_scale=6.0,
+    )
     server.data_dir.mkdir(parents=True)
     server.start()
     try:
@@ -119,10 +144,13 @@ def run_paced(tmp: Path, seconds: float, model: Path) -> list[float]:
 
 def merged(results: list[dict]) -> dict:
     fps = sorted(r["fps"] for r in results)
-    return {"sent": sum(r["sent"] for r in results),
-            "recorded": sum(r["recorded"] for r in results),
-            "fps": sum(fps) / len(fps), "runs": [round(f) for f in fps],
-            "latency_ms": [x for r in results for x in r["latency_ms"]]}
+    return {
+        "sent": sum(r["sent"] for r in results),
+        "recorded": sum(r["recorded"] for r in results),
+        "fps": sum(fps) / len(fps),
+        "runs": [round(f) for f in fps],
+        "latency_ms": [x for r in results for x in r["latency_ms"]],
+    }
 
 
 def percentile(values: list[float], q: float) -> float:
@@ -142,8 +170,11 @@ def main() -> int:
         tmp = Path(tmp)
         started = time.monotonic()
         model = synthetic_live_model(tmp / "model", trees=100)
-        print(f"model: nav+facial, 100 trees x 3 questions ({model.stat().st_size / 1e6:.1f} MB, "
-              f"made in {time.monotonic() - started:.0f} s)", flush=True)
+        print(
+            f"model: nav+facial, 100 trees x 3 questions ({model.stat().st_size / 1e6:.1f} MB, "
+            f"made in {time.monotonic() - started:.0f} s)",
+            flush=True,
+        )
         # Off and on alternate, so that a neighbour's load on this machine falls on both.
         runs = {"off": [], "on": []}
         for i in range(args.rounds):
@@ -151,22 +182,27 @@ def main() -> int:
             runs["on"].append(run(tmp, f"on{i}", args.clients, args.seconds, model))
         off, on = (merged(runs[k]) for k in ("off", "on"))
         paced = run_paced(tmp, args.seconds, model)
-    print(f"{args.clients} sessions, {args.rounds} x {args.seconds:.0f} s each way, VR-shaped "
-          f"frames as fast as taken (cores: {os.cpu_count()})")
+    print(
+        f"{args.clients} sessions, {args.rounds} x {args.seconds:.0f} s each way, VR-shaped "
+        f"frames as fast as taken (cores: {os.cpu_count()})"
+    )
     for label, r in (("prediction off", off), ("prediction on ", on)):
-        print(f"{label}: {r['fps']:>8.0f} frames/s, mean of {r['runs']}  (sent {r['sent']}, "
-              f"recorded {r['recorded']}, lost {r['sent'] - r['recorded']})")
+        print(
+            f"{label}: {r['fps']:>8.0f} frames/s, mean of {r['runs']}  (sent {r['sent']}, "
+            f"recorded {r['recorded']}, lost {r['sent'] - r['recorded']})"
+        )
     ratio = on["fps"] / off["fps"]
     print(f"ratio on/off {ratio:.3f} (goal >= 0.90: {'met' if ratio >= 0.9 else 'NOT met'})")
-    for label, lat in (("under that load", on["latency_ms"]),
-                       ("one real-time session", paced)):
+    for label, lat in (("under that load", on["latency_ms"]), ("one real-time session", paced)):
         if not lat:
             print(f"latency {label}: no predictions recorded")
             continue
         p99 = percentile(lat, 0.99)
-        print(f"latency {label}: {len(lat)} predictions, window end to record p50 "
-              f"{percentile(lat, 0.5):.1f} ms, p99 {p99:.1f} ms, max {max(lat):.1f} ms "
-              f"(goal p99 < 100 ms: {'met' if p99 < 100 else 'NOT met'})")
+        print(
+            f"latency {label}: {len(lat)} predictions, window end to record p50 "
+            f"{percentile(lat, 0.5):.1f} ms, p99 {p99:.1f} ms, max {max(lat):.1f} ms "
+            f"(goal p99 < 100 ms: {'met' if p99 < 100 else 'NOT met'})"
+        )
     return 0
 
 

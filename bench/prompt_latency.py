@@ -52,11 +52,14 @@ BARE_GAPS_S = (0.7, 0.4)  # active time between a resume and the next pause, alt
 
 def fast_study() -> str:
     text = default_study_text()
-    for old, new in [("duration_s = 40.0", "duration_s = 1.2"),
-                     ("duration_s = 20.0", "duration_s = 1.0"),
-                     ("before_s = 4.0", "before_s = 0.3"), ("after_s = 8.0", "after_s = 0.4"),
-                     ("max_duration_s = 240.0", "max_duration_s = 100000.0"),
-                     ('name = "sean-together-default"', 'name = "bench-fast-switching"')]:
+    for old, new in [
+        ("duration_s = 40.0", "duration_s = 1.2"),
+        ("duration_s = 20.0", "duration_s = 1.0"),
+        ("before_s = 4.0", "before_s = 0.3"),
+        ("after_s = 8.0", "after_s = 0.4"),
+        ("max_duration_s = 240.0", "max_duration_s = 100000.0"),
+        ('name = "sean-together-default"', 'name = "bench-fast-switching"'),
+    ]:
         assert old in text, old
         text = text.replace(old, new)
     return text
@@ -136,9 +139,16 @@ class Session:
                 prompt = msg["prompt"]
                 self.opened.append((prompt["opened_at"], self.clock.to_server(now)))
                 sent_at = time.time_ns()
-                await self.phone.send(json.dumps({
-                    "type": "answer", "prompt_id": prompt["id"], "tapped_at": sent_at,
-                    "ratings": {q["id"]: 3 for q in prompt["questions"]}}))
+                await self.phone.send(
+                    json.dumps(
+                        {
+                            "type": "answer",
+                            "prompt_id": prompt["id"],
+                            "tapped_at": sent_at,
+                            "ratings": {q["id"]: 3 for q in prompt["questions"]},
+                        }
+                    )
+                )
             elif msg["type"] == "answer_ack" and sent_at is not None:
                 self.acks.append((now - sent_at) / 1e6)
                 sent_at = None
@@ -163,8 +173,9 @@ class Ours:
         if checkout is not None:
             self.name = f"sean-together at {checkout}"
         env = {"PYTHONPATH": str(checkout)} if checkout else None
-        self.server = ServerProcess(tmp / self.name.replace("/", "_"), time_scale=1.0,
-                                    token=TOKEN, extra_env=env)
+        self.server = ServerProcess(
+            tmp / self.name.replace("/", "_"), time_scale=1.0, token=TOKEN, extra_env=env
+        )
         self.server.data_dir.mkdir(parents=True)
 
     def __enter__(self) -> Ours:
@@ -190,8 +201,11 @@ class Ours:
         phone = await connect(self.server.ws_url)
         await hello(world, "world", creds["world_token"])
         await hello(phone, "phone", creds["phone_token"])
-        await world.send(json.dumps({"type": "announce", "streams": [
-            {"name": n, "kind": k} for n, k in STREAMS]}))
+        await world.send(
+            json.dumps(
+                {"type": "announce", "streams": [{"name": n, "kind": k} for n, k in STREAMS]}
+            )
+        )
         return sid, world, phone
 
     async def start(self, sid: str) -> None:
@@ -214,8 +228,11 @@ class Bare:
         self.port = free_port()
 
     def __enter__(self) -> Bare:
-        self.proc = subprocess.Popen([sys.executable, __file__, "--bare-server", str(self.port),
-                                      str(self.dir)], stdout=subprocess.PIPE, text=True)
+        self.proc = subprocess.Popen(
+            [sys.executable, __file__, "--bare-server", str(self.port), str(self.dir)],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
         assert self.proc.stdout.readline().strip() == "ready"
         self.pid = self.proc.pid
         self.count = 0
@@ -273,7 +290,9 @@ async def measure(target, sessions: int, prompts: int, load: float) -> dict:
         "late": [(rec - due) / 1e6 for r in runs for due, rec in r.pauses],
         "ack": [a for r in runs for a in r.acks],
         "latency": [(rec - o) / 1e6 for r, k in zip(runs, n) for o, rec in r.opened[:k]],
-        "sent": sum(r.sent for r in runs), "recorded": recorded, "cpu": cpu,
+        "sent": sum(r.sent for r in runs),
+        "recorded": recorded,
+        "cpu": cpu,
     }
 
 
@@ -288,8 +307,10 @@ async def bare_server(port: int, directory: Path) -> None:
     db = sqlite3.connect(directory / "bare.db", isolation_level=None)
     db.execute("PRAGMA journal_mode=WAL")
     db.execute("PRAGMA synchronous=NORMAL")
-    db.execute("CREATE TABLE answer (session TEXT, prompt TEXT, question TEXT, rating INTEGER,"
-               " tapped_at INTEGER, received_at INTEGER)")
+    db.execute(
+        "CREATE TABLE answer (session TEXT, prompt TEXT, question TEXT, rating INTEGER,"
+        " tapped_at INTEGER, received_at INTEGER)"
+    )
     sessions: dict[str, dict] = {}
 
     def session(sid: str) -> dict:
@@ -297,10 +318,17 @@ async def bare_server(port: int, directory: Path) -> None:
             out = open(directory / f"{sid}.mcap", "wb")
             writer = Writer(out)
             writer.start(profile="", library="baseline")
-            sessions[sid] = {"out": out, "writer": writer, "channels": {}, "frames": 0,
-                             "world": None, "phone": None, "answered": asyncio.Event(),
-                             "schema": writer.register_schema(name="frame", encoding="jsonschema",
-                                                              data=b"{}"), "timer": None}
+            sessions[sid] = {
+                "out": out,
+                "writer": writer,
+                "channels": {},
+                "frames": 0,
+                "world": None,
+                "phone": None,
+                "answered": asyncio.Event(),
+                "schema": writer.register_schema(name="frame", encoding="jsonschema", data=b"{}"),
+                "timer": None,
+            }
         return sessions[sid]
 
     async def timer(s: dict, sid: str) -> None:
@@ -311,9 +339,18 @@ async def bare_server(port: int, directory: Path) -> None:
             s["answered"].clear()
             prompt_id = f"{sid}-{n}"
             await s["world"].send(json.dumps({"type": "pause", "reason": "prompt", "due": due}))
-            await s["phone"].send(json.dumps({"type": "prompt", "prompt": {
-                "id": prompt_id, "opened_at": now,
-                "questions": [{"id": q} for q in ("q1", "q2", "q3")]}}))
+            await s["phone"].send(
+                json.dumps(
+                    {
+                        "type": "prompt",
+                        "prompt": {
+                            "id": prompt_id,
+                            "opened_at": now,
+                            "questions": [{"id": q} for q in ("q1", "q2", "q3")],
+                        },
+                    }
+                )
+            )
             await s["answered"].wait()
             await s["world"].send(json.dumps({"type": "resume", "due": time.time_ns()}))
             n += 1
@@ -346,20 +383,42 @@ async def bare_server(port: int, directory: Path) -> None:
                     cid = channels.get(frame["stream"])
                     if cid is None:
                         cid = channels[frame["stream"]] = writer.register_channel(
-                            topic=frame["stream"], message_encoding="json", schema_id=s["schema"])
-                    writer.add_message(cid, log_time=now, data=json.dumps(frame["data"]).encode(),
-                                       publish_time=frame["t"], sequence=frame["seq"])
+                            topic=frame["stream"], message_encoding="json", schema_id=s["schema"]
+                        )
+                    writer.add_message(
+                        cid,
+                        log_time=now,
+                        data=json.dumps(frame["data"]).encode(),
+                        publish_time=frame["t"],
+                        sequence=frame["seq"],
+                    )
                     s["frames"] += 1
             elif kind == "ping":
-                await ws.send(json.dumps({"type": "pong", "id": msg["id"], "t0": msg["t0"],
-                                          "t1": now, "t2": time.time_ns()}))
+                await ws.send(
+                    json.dumps(
+                        {
+                            "type": "pong",
+                            "id": msg["id"],
+                            "t0": msg["t0"],
+                            "t1": now,
+                            "t2": time.time_ns(),
+                        }
+                    )
+                )
             elif kind == "answer":
                 with db:
-                    db.executemany("INSERT INTO answer VALUES (?, ?, ?, ?, ?, ?)", [
-                        (sid, msg["prompt_id"], q, r, msg["tapped_at"], now)
-                        for q, r in msg["ratings"].items()])
-                await ws.send(json.dumps({"type": "answer_ack", "prompt_id": msg["prompt_id"],
-                                          "duplicate": False}))
+                    db.executemany(
+                        "INSERT INTO answer VALUES (?, ?, ?, ?, ?, ?)",
+                        [
+                            (sid, msg["prompt_id"], q, r, msg["tapped_at"], now)
+                            for q, r in msg["ratings"].items()
+                        ],
+                    )
+                await ws.send(
+                    json.dumps(
+                        {"type": "answer_ack", "prompt_id": msg["prompt_id"], "duplicate": False}
+                    )
+                )
                 s["answered"].set()
 
     stop = asyncio.Event()
@@ -390,15 +449,16 @@ def p99(values: list[float]) -> float:
 def row(name: str, values: list[float]) -> str:
     if not values:
         return f"{name:>15} {'-':>8} {'-':>8} {'-':>8}"
-    return (f"{name:>15} {statistics.median(values):>8.2f} {p99(values):>8.2f}"
-            f" {max(values):>8.2f}")
+    return f"{name:>15} {statistics.median(values):>8.2f} {p99(values):>8.2f} {max(values):>8.2f}"
 
 
 def report(m: dict) -> None:
     lost = m["sent"] - m["recorded"]
     per_frame = m["cpu"] / max(m["recorded"], 1) * 1e6
-    print(f"  {m['name']}: frames sent {m['sent']}, recorded {m['recorded']}, lost {lost}; "
-          f"server CPU {m['cpu']:.1f} s ({per_frame:.0f} us per frame)")
+    print(
+        f"  {m['name']}: frames sent {m['sent']}, recorded {m['recorded']}, lost {lost}; "
+        f"server CPU {m['cpu']:.1f} s ({per_frame:.0f} us per frame)"
+    )
     print(row("pause late", m["late"]))
     print(row("answer-to-ack", m["ack"]))
     if m["latency"]:
@@ -413,13 +473,22 @@ def main() -> int:
     parser.add_argument("--sessions", type=int, default=10)
     parser.add_argument("--prompts", type=int, default=30, help="prompts per session")
     parser.add_argument("--load", type=float, default=1.0, help="frame rate, x the VR rate")
-    parser.add_argument("--rounds", type=int, default=3,
-                        help="bare and ours this many times, in alternating order")
-    parser.add_argument("--also", type=Path, action="append", default=[], metavar="CHECKOUT",
-                        help="also measure the server of another source tree (before/after)")
+    parser.add_argument(
+        "--rounds", type=int, default=3, help="bare and ours this many times, in alternating order"
+    )
+    parser.add_argument(
+        "--also",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="CHECKOUT",
+        help="also measure the server of another source tree (before/after)",
+    )
     args = parser.parse_args()
-    print(f"{args.sessions} sessions, {args.prompts} prompts each, {360 * args.load:.0f} "
-          f"frames/s per session (cores: {os.cpu_count()})")
+    print(
+        f"{args.sessions} sessions, {args.prompts} prompts each, {360 * args.load:.0f} "
+        f"frames/s per session (cores: {os.cpu_count()})"
+    )
     print(f"{'ms':>15} {'median':>8} {'p99':>8} {'max':>8}")
     makers = [Bare, Ours] + [functools.partial(Ours, checkout=c.resolve()) for c in args.also]
     ratios: dict[str, list[tuple[float, ...]]] = {}
@@ -430,27 +499,36 @@ def main() -> int:
             for make in makers if n % 2 == 0 else makers[::-1]:
                 with make(Path(tmp)) as target:
                     results[target.name] = asyncio.run(
-                        measure(target, args.sessions, args.prompts, args.load))
+                        measure(target, args.sessions, args.prompts, args.load)
+                    )
                     results[target.name]["name"] = target.name
         bare = results.pop("bare")
         print(f"round {n + 1} (load average {os.getloadavg()[0]:.1f})")
         report(bare)
         for name, ours in results.items():
-            ratio = tuple(pick(ours[k]) / pick(bare[k]) for pick in (p99, statistics.median)
-                          for k in ("late", "ack"))
+            ratio = tuple(
+                pick(ours[k]) / pick(bare[k])
+                for pick in (p99, statistics.median)
+                for k in ("late", "ack")
+            )
             ratios.setdefault(name, []).append(ratio)
             lost[name] = lost.get(name, 0) + ours["sent"] - ours["recorded"]
             report(ours)
-            print(f"    ours / bare at p99: pause late {ratio[0]:.2f}, answer-to-ack "
-                  f"{ratio[1]:.2f} (at the median: {ratio[2]:.2f}, {ratio[3]:.2f})")
+            print(
+                f"    ours / bare at p99: pause late {ratio[0]:.2f}, answer-to-ack "
+                f"{ratio[1]:.2f} (at the median: {ratio[2]:.2f}, {ratio[3]:.2f})"
+            )
     for name, values in ratios.items():
-        late, ack, late_median, ack_median = (statistics.median(r[i] for r in values)
-                                              for i in range(4))
+        late, ack, late_median, ack_median = (
+            statistics.median(r[i] for r in values) for i in range(4)
+        )
         ok = late <= GOAL and ack <= GOAL and lost[name] == 0
-        print(f"{name}, median over {args.rounds} rounds, ours / bare at p99: pause late "
-              f"{late:.2f}, answer-to-ack {ack:.2f}; frames lost {lost[name]} (goal <= {GOAL}, "
-              f"nothing lost): {'met' if ok else 'NOT met'}; at the median: pause late "
-              f"{late_median:.2f}, answer-to-ack {ack_median:.2f}")
+        print(
+            f"{name}, median over {args.rounds} rounds, ours / bare at p99: pause late "
+            f"{late:.2f}, answer-to-ack {ack:.2f}; frames lost {lost[name]} (goal <= {GOAL}, "
+            f"nothing lost): {'met' if ok else 'NOT met'}; at the median: pause late "
+            f"{late_median:.2f}, answer-to-ack {ack_median:.2f}"
+        )
     return 0
 
 

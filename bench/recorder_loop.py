@@ -58,14 +58,18 @@ class WriterOnLoop(Recorder):
     def _channel(self, topic: str, schema_name: str, schema: dict) -> int:
         if schema_name not in self._schemas:
             self._schemas[schema_name] = self._mcap.register_schema(
-                name=schema_name, encoding="jsonschema", data=json.dumps(schema).encode())
-        return self._mcap.register_channel(topic=topic, message_encoding="json",
-                                           schema_id=self._schemas[schema_name])
+                name=schema_name, encoding="jsonschema", data=json.dumps(schema).encode()
+            )
+        return self._mcap.register_channel(
+            topic=topic, message_encoding="json", schema_id=self._schemas[schema_name]
+        )
 
-    def _add(self, channel_id: int, log_time: int, publish_time: int, sequence: int,
-             data: bytes) -> None:
-        self._mcap.add_message(channel_id, log_time=log_time, data=data,
-                               publish_time=publish_time, sequence=sequence)
+    def _add(
+        self, channel_id: int, log_time: int, publish_time: int, sequence: int, data: bytes
+    ) -> None:
+        self._mcap.add_message(
+            channel_id, log_time=log_time, data=data, publish_time=publish_time, sequence=sequence
+        )
         self._count += 1
 
     def maybe_flush(self) -> bool:
@@ -107,8 +111,13 @@ async def session(recorder, seconds: float, calls: dict[str, list[float]]) -> in
             t += TICK_NS
         c0 = clock()
         for frame in batch:
-            recorder.write_frame(frame["stream"], seq=frame["seq"], log_time=t,
-                                 publish_time=frame["t"], data=frame["data"])
+            recorder.write_frame(
+                frame["stream"],
+                seq=frame["seq"],
+                log_time=t,
+                publish_time=frame["t"],
+                data=frame["data"],
+            )
         recorder.maybe_flush()
         calls["batch"].append(clock() - c0)
         frames += len(batch)
@@ -132,14 +141,21 @@ async def measure(make, directory: Path, sessions: int, seconds: float) -> dict:
     recorded = 0
     for i in range(sessions):
         with open(directory / f"s{i}.mcap", "rb") as handle:
-            recorded += sum(1 for _, channel, _ in make_reader(handle).iter_messages()
-                            if channel.topic.startswith("/world/"))
+            recorded += sum(
+                1
+                for _, channel, _ in make_reader(handle).iter_messages()
+                if channel.topic.startswith("/world/")
+            )
     loop_cpu = sum(calls["batch"]) + sum(calls["event"])
-    return {"frames": frames, "recorded": recorded, "per_frame_us": loop_cpu / frames * 1e6,
-            "batch_p99_ms": _p99(calls["batch"]) * 1e3,
-            "batch_max_ms": max(calls["batch"]) * 1e3,
-            "event_median_ms": statistics.median(calls["event"]) * 1e3,
-            "event_max_ms": max(calls["event"]) * 1e3}
+    return {
+        "frames": frames,
+        "recorded": recorded,
+        "per_frame_us": loop_cpu / frames * 1e6,
+        "batch_p99_ms": _p99(calls["batch"]) * 1e3,
+        "batch_max_ms": max(calls["batch"]) * 1e3,
+        "event_median_ms": statistics.median(calls["event"]) * 1e3,
+        "event_max_ms": max(calls["event"]) * 1e3,
+    }
 
 
 def _p99(values: list[float]) -> float:
@@ -153,23 +169,28 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=10.0)
     args = parser.parse_args()
     print(f"{args.sessions} sessions, {args.seconds:.0f} s, {360} frames/s each; loop-thread CPU")
-    print(f"{'':>13} {'us/frame':>9} {'batch p99':>10} {'batch max':>10} {'event med':>10}"
-          f" {'event max':>10}   (ms)")
+    print(
+        f"{'':>13} {'us/frame':>9} {'batch p99':>10} {'batch max':>10} {'event med':>10}"
+        f" {'event max':>10}   (ms)"
+    )
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for name, make in (("on the loop", opener(WriterOnLoop)),
-                           ("Recorder", opener(Recorder))):
+        for name, make in (("on the loop", opener(WriterOnLoop)), ("Recorder", opener(Recorder))):
             directory = Path(tmp) / name.replace(" ", "_")
             directory.mkdir()
             m = results[name] = asyncio.run(measure(make, directory, args.sessions, args.seconds))
             assert m["recorded"] == m["frames"], f"{name}: {m['frames'] - m['recorded']} lost"
-            print(f"{name:>13} {m['per_frame_us']:>9.2f} {m['batch_p99_ms']:>10.3f} "
-                  f"{m['batch_max_ms']:>10.3f} {m['event_median_ms']:>10.3f} "
-                  f"{m['event_max_ms']:>10.3f}")
+            print(
+                f"{name:>13} {m['per_frame_us']:>9.2f} {m['batch_p99_ms']:>10.3f} "
+                f"{m['batch_max_ms']:>10.3f} {m['event_median_ms']:>10.3f} "
+                f"{m['event_max_ms']:>10.3f}"
+            )
     before, after = results["on the loop"], results["Recorder"]
-    print(f"Recorder / on the loop: loop CPU per frame "
-          f"{after['per_frame_us'] / before['per_frame_us']:.2f}, longest batch "
-          f"{after['batch_max_ms'] / before['batch_max_ms']:.2f}; no frame lost")
+    print(
+        f"Recorder / on the loop: loop CPU per frame "
+        f"{after['per_frame_us'] / before['per_frame_us']:.2f}, longest batch "
+        f"{after['batch_max_ms'] / before['batch_max_ms']:.2f}; no frame lost"
+    )
     return 0
 
 

@@ -42,8 +42,13 @@ from server.launcher import ServerProcess
 
 TOKEN = "soak-token"
 TICK_HZ = 60
-STREAMS = [("robot_pose", "robot_pose", 60), ("participant_pose", "participant_pose", 60),
-           ("pedestrians", "pedestrians", 60), ("gaze", "gaze", 120), ("face", "face", 60)]
+STREAMS = [
+    ("robot_pose", "robot_pose", 60),
+    ("participant_pose", "participant_pose", 60),
+    ("pedestrians", "pedestrians", 60),
+    ("gaze", "gaze", 120),
+    ("face", "face", 60),
+]
 
 
 class Figures:
@@ -72,8 +77,11 @@ async def server_clock(ws) -> Estimate:
 
 async def hello(url: str, role: str, token: str):
     ws = await connect(url, max_size=16 * 1024 * 1024)
-    await ws.send(json.dumps({"type": "hello", "version": 1, "role": role, "token": token,
-                              "client": "bench-soak"}))
+    await ws.send(
+        json.dumps(
+            {"type": "hello", "version": 1, "role": role, "token": token, "client": "bench-soak"}
+        )
+    )
     welcome = json.loads(await ws.recv())
     assert welcome["type"] == "welcome", welcome
     return ws
@@ -90,22 +98,41 @@ class Session:
 
     async def open(self) -> None:
         server = self.server
-        session = server.api("POST", "/api/sessions", {"mode": self.mode,
-                                                       "participant_code": f"S{id(self) % 997}"})
+        session = server.api(
+            "POST", "/api/sessions", {"mode": self.mode, "participant_code": f"S{id(self) % 997}"}
+        )
         self.id = session["id"]
         creds = server.api("GET", f"/api/sessions/{self.id}/credentials")
         self.world = await hello(server.ws_url, "world", creds["world_token"])
         self.clock = await server_clock(self.world)
-        await self.world.send(json.dumps({
-            "type": "clock", "offset": self.clock.offset, "rtt": max(0, self.clock.rtt),
-            "drift_ppm": 0.0, "at": self.clock.at}))
-        await self.world.send(json.dumps({"type": "announce", "streams": [
-            {"name": name, "kind": kind, "rate_hz": rate} for name, kind, rate in STREAMS]}))
+        await self.world.send(
+            json.dumps(
+                {
+                    "type": "clock",
+                    "offset": self.clock.offset,
+                    "rtt": max(0, self.clock.rtt),
+                    "drift_ppm": 0.0,
+                    "at": self.clock.at,
+                }
+            )
+        )
+        await self.world.send(
+            json.dumps(
+                {
+                    "type": "announce",
+                    "streams": [
+                        {"name": name, "kind": kind, "rate_hz": rate}
+                        for name, kind, rate in STREAMS
+                    ],
+                }
+            )
+        )
         self.phone = None
         if self.mode == "real":
             self.phone = await hello(server.ws_url, "phone", creds["phone_token"])
-        self.consoles = [await hello(f"{server.ws_url}?session={self.id}", "console", TOKEN)
-                         for _ in range(2)]
+        self.consoles = [
+            await hello(f"{server.ws_url}?session={self.id}", "console", TOKEN) for _ in range(2)
+        ]
 
     def tasks(self) -> list[asyncio.Task]:
         tasks = [asyncio.create_task(self._stream()), asyncio.create_task(self._world())]
@@ -131,10 +158,15 @@ class Session:
             frames = [
                 {"stream": "robot_pose", "data": pose},
                 {"stream": "participant_pose", "data": {**pose, "head_yaw": 0.1}},
-                {"stream": "pedestrians", "data": {"agents": [
-                    {"id": f"p{i}", "x": float(i), "y": 2.0, "yaw": 0.0} for i in range(4)]}},
-                {"stream": "face", "data": {"values": face, "eye_valid": True,
-                                            "lip_valid": True}},
+                {
+                    "stream": "pedestrians",
+                    "data": {
+                        "agents": [
+                            {"id": f"p{i}", "x": float(i), "y": 2.0, "yaw": 0.0} for i in range(4)
+                        ]
+                    },
+                },
+                {"stream": "face", "data": {"values": face, "eye_valid": True, "lip_valid": True}},
                 {"stream": "gaze", "data": {"yaw": 0.2, "pitch": 0.0, "valid": True}},
                 {"stream": "gaze", "data": {"yaw": 0.21, "pitch": 0.0, "valid": True}},
             ]
@@ -166,10 +198,16 @@ class Session:
     async def _answer_later(self, ws, prompt: dict) -> None:
         await asyncio.sleep(self.rng.uniform(0.5, 2.0))
         try:
-            await ws.send(json.dumps({"type": "answer", "prompt_id": prompt["id"],
-                                      "tapped_at": time.time_ns(),
-                                      "ratings": {q["id"]: self.rng.randint(1, 5)
-                                                  for q in prompt["questions"]}}))
+            await ws.send(
+                json.dumps(
+                    {
+                        "type": "answer",
+                        "prompt_id": prompt["id"],
+                        "tapped_at": time.time_ns(),
+                        "ratings": {q["id"]: self.rng.randint(1, 5) for q in prompt["questions"]},
+                    }
+                )
+            )
         except ConnectionClosed:
             pass
 
@@ -268,15 +306,22 @@ def recorded_counts(path: Path) -> Counter[str]:
     with open(path, "rb") as handle:
         summary = make_reader(handle).get_summary()
     topics = {cid: ch.topic for cid, ch in summary.channels.items()}
-    return Counter({topics[cid].removeprefix("/world/"): n
-                    for cid, n in summary.statistics.channel_message_counts.items()
-                    if topics[cid].startswith("/world/")})
+    return Counter(
+        {
+            topics[cid].removeprefix("/world/"): n
+            for cid, n in summary.statistics.channel_message_counts.items()
+            if topics[cid].startswith("/world/")
+        }
+    )
 
 
 def pct(values: list[float], q: float) -> float:
     ordered = sorted(values)
-    return ordered[min(len(ordered) - 1, int(round(q * (len(ordered) - 1))))] if ordered else \
-        float("nan")
+    return (
+        ordered[min(len(ordered) - 1, int(round(q * (len(ordered) - 1))))]
+        if ordered
+        else float("nan")
+    )
 
 
 async def soak(server: ServerProcess, sessions: int, minutes: float) -> int:
@@ -294,18 +339,27 @@ async def soak(server: ServerProcess, sessions: int, minutes: float) -> int:
     warm_after = min(60.0, duration / 5)
     await asyncio.sleep(warm_after)
     warm = proc_figures(pid)
-    print(f"server before load: RSS {base[0]:.1f} MiB, {base[1]} fds; "
-          f"warm ({warm_after:.0f} s): RSS {warm[0]:.1f} MiB, {warm[1]} fds", flush=True)
+    print(
+        f"server before load: RSS {base[0]:.1f} MiB, {base[1]} fds; "
+        f"warm ({warm_after:.0f} s): RSS {warm[0]:.1f} MiB, {warm[1]} fds",
+        flush=True,
+    )
     while time.monotonic() - started < duration:
         await asyncio.sleep(min(30.0, max(0.0, duration - (time.monotonic() - started))))
         rss, fds = proc_figures(pid)
         streams = await asyncio.to_thread(server.api, "GET", f"/api/sessions/{runs[0].id}/streams")
-        lag = max((s["latency_ms_p99"] or 0) for s in streams["streams"]) if streams["streams"] \
+        lag = (
+            max((s["latency_ms_p99"] or 0) for s in streams["streams"])
+            if streams["streams"]
             else float("nan")
-        print(f"  {time.monotonic() - started:6.0f} s: RSS {rss:.1f} MiB, {fds} fds, "
-              f"receive - capture p99 {lag:.0f} ms, "
-              f"{len(figures.latency)} prompts, {figures.answers} answers acked, "
-              f"errors {sum(figures.errors.values())}", flush=True)
+        )
+        print(
+            f"  {time.monotonic() - started:6.0f} s: RSS {rss:.1f} MiB, {fds} fds, "
+            f"receive - capture p99 {lag:.0f} ms, "
+            f"{len(figures.latency)} prompts, {figures.answers} answers acked, "
+            f"errors {sum(figures.errors.values())}",
+            flush=True,
+        )
     end = proc_figures(pid)
     elapsed = time.monotonic() - started
     for run in runs:
@@ -331,28 +385,44 @@ async def soak(server: ServerProcess, sessions: int, minutes: float) -> int:
             lost_sessions += 1
             print(f"  {run.id}: sent {dict(run.sent)} recorded {dict(counts)}")
     rate, target = sent / elapsed, sessions * sum(r for _, _, r in STREAMS)
-    print(f"\n{sessions} sessions ({sessions - sessions // 2} VR, {sessions // 2} real), "
-          f"{elapsed / 60:.1f} min, {rate:.0f} frames/s sent in all (target {target}: "
-          f"{rate / target:.0%})")
+    print(
+        f"\n{sessions} sessions ({sessions - sessions // 2} VR, {sessions // 2} real), "
+        f"{elapsed / 60:.1f} min, {rate:.0f} frames/s sent in all (target {target}: "
+        f"{rate / target:.0%})"
+    )
     if drains:
-        print(f"backlog at the end (last frame sent to the server having read it), "
-              f"{len(drains)} worlds: max {max(drains):.2f} s, median "
-              f"{statistics.median(drains):.2f} s")
+        print(
+            f"backlog at the end (last frame sent to the server having read it), "
+            f"{len(drains)} worlds: max {max(drains):.2f} s, median "
+            f"{statistics.median(drains):.2f} s"
+        )
     print(f"connections closed during the run: {dict(figures.closed) or 'none'}")
     if figures.closed_at:
-        print(f"  the first after {min(figures.closed_at) - started:.0f} s, the last after "
-              f"{max(figures.closed_at) - started:.0f} s")
-    print(f"frames sent {sent}, recorded {recorded}, lost {sent - recorded} "
-          f"({lost_sessions} sessions with a difference)")
-    print(f"prompts {len(figures.latency)}, answers acked {figures.answers}; "
-          f"prompt latency ms p50 {pct(figures.latency, 0.5):.2f} p99 "
-          f"{pct(figures.latency, 0.99):.2f}")
-    print(f"pause/resume timing error ms ({len(figures.pause_error)}): p50 "
-          f"{pct(figures.pause_error, 0.5):.2f} p99 {pct(figures.pause_error, 0.99):.2f}")
-    print(f"server RSS MiB: before load {base[0]:.1f}, warm {warm[0]:.1f}, end {end[0]:.1f} "
-          f"(growth once warm {end[0] - warm[0]:+.1f}); open fds warm {warm[1]}, end {end[1]}")
-    print(f"console messages received {figures.console_messages}; error replies "
-          f"{dict(figures.errors) or 0}")
+        print(
+            f"  the first after {min(figures.closed_at) - started:.0f} s, the last after "
+            f"{max(figures.closed_at) - started:.0f} s"
+        )
+    print(
+        f"frames sent {sent}, recorded {recorded}, lost {sent - recorded} "
+        f"({lost_sessions} sessions with a difference)"
+    )
+    print(
+        f"prompts {len(figures.latency)}, answers acked {figures.answers}; "
+        f"prompt latency ms p50 {pct(figures.latency, 0.5):.2f} p99 "
+        f"{pct(figures.latency, 0.99):.2f}"
+    )
+    print(
+        f"pause/resume timing error ms ({len(figures.pause_error)}): p50 "
+        f"{pct(figures.pause_error, 0.5):.2f} p99 {pct(figures.pause_error, 0.99):.2f}"
+    )
+    print(
+        f"server RSS MiB: before load {base[0]:.1f}, warm {warm[0]:.1f}, end {end[0]:.1f} "
+        f"(growth once warm {end[0] - warm[0]:+.1f}); open fds warm {warm[1]}, end {end[1]}"
+    )
+    print(
+        f"console messages received {figures.console_messages}; error replies "
+        f"{dict(figures.errors) or 0}"
+    )
     log = server.log_path.read_text(errors="replace")
     tracebacks = log.count("Traceback")
     print(f"server log: {tracebacks} tracebacks")

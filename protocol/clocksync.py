@@ -73,5 +73,6 @@ class ClockEstimator:
             offset = my + drift * (latest.midpoint - mx)  # the fitted line, at the latest burst
         else:
             offset = latest.offset
-        return Estimate(offset=round(offset), at=round(latest.midpoint), rtt=latest.rtt,
-                        drift_ppm=drift * 1e6)
+        return Estimate(
+            offset=round(offset), at=round(latest.midpoint), rtt=latest.rtt, drift_ppm=drift * 1e6
+        )

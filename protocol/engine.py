@@ -107,8 +107,19 @@ class AbortSession(_Frozen):
 
 
 Event = Annotated[
-    (StartSession | Tick | Answer | SkipPrompt | Presence | PauseSession | ResumeSession
-     | GoalReached | NextTask | EndSession | AbortSession),
+    (
+        StartSession
+        | Tick
+        | Answer
+        | SkipPrompt
+        | Presence
+        | PauseSession
+        | ResumeSession
+        | GoalReached
+        | NextTask
+        | EndSession
+        | AbortSession
+    ),
     Field(discriminator="kind"),
 ]
 EVENT_ADAPTER: TypeAdapter[Event] = TypeAdapter(Event)
@@ -350,13 +361,22 @@ class _Step:
         if upcoming is not None:
             sequence = sequence + (upcoming,)
         self.s = replace(
-            s, segment=segment, sequence=sequence, segment_start=point,
-            after_pending=True, before_pending=True,
+            s,
+            segment=segment,
+            sequence=sequence,
+            segment_start=point,
+            after_pending=True,
+            before_pending=True,
         )
         self.effects.append(
             BehaviourSet(
-                due=due, active=s.task_start + point, t=point, task_index=s.task_index,
-                segment=segment, behaviour=sequence[segment], previous=sequence[segment - 1],
+                due=due,
+                active=s.task_start + point,
+                t=point,
+                task_index=s.task_index,
+                segment=segment,
+                behaviour=sequence[segment],
+                previous=sequence[segment - 1],
             )
         )
 
@@ -372,13 +392,24 @@ class _Step:
             )
         count = s.prompt_count + 1
         prompt = Prompt(
-            id=f"p{count:04d}", task_index=s.task_index, phase=phase, from_behaviour=frm,
-            to_behaviour=to, switch_at=switch_at, t=point, active=s.task_start + point,
-            due=due, opened_at=now, questions=self.study.question_ids(),
+            id=f"p{count:04d}",
+            task_index=s.task_index,
+            phase=phase,
+            from_behaviour=frm,
+            to_behaviour=to,
+            switch_at=switch_at,
+            t=point,
+            active=s.task_start + point,
+            due=due,
+            opened_at=now,
+            questions=self.study.question_ids(),
         )
         self.freeze_at(point)
         self.s = replace(
-            self.s, phase=Phase.PROMPTING, prompt=prompt, prompt_count=count,
+            self.s,
+            phase=Phase.PROMPTING,
+            prompt=prompt,
+            prompt_count=count,
             after_pending=s.after_pending and phase != "after",
             before_pending=s.before_pending and phase != "before",
         )
@@ -388,8 +419,9 @@ class _Step:
         s = self.s
         assert s.prompt is not None
         self.effects.append(
-            PromptClosed(due=at, active=s.active, prompt_id=s.prompt.id, outcome=outcome,
-                         ratings=ratings)
+            PromptClosed(
+                due=at, active=s.active, prompt_id=s.prompt.id, outcome=outcome, ratings=ratings
+            )
         )
         self.s = replace(s, prompt=None)
         self.resume(at)
@@ -412,17 +444,39 @@ class _Step:
         if upcoming is not None:
             sequence += (upcoming,)
         self.s = replace(
-            s, phase=Phase.RUNNING, anchor=at, task_index=index, task_start=s.active,
-            sequence=sequence, segment=0, segment_start=0, after_pending=False,
-            before_pending=True, prompt=None, end_pending=None,
+            s,
+            phase=Phase.RUNNING,
+            anchor=at,
+            task_index=index,
+            task_start=s.active,
+            sequence=sequence,
+            segment=0,
+            segment_start=0,
+            after_pending=False,
+            before_pending=True,
+            prompt=None,
+            end_pending=None,
         )
         self.effects.append(
-            TaskStarted(due=at, active=s.active, task_index=index, name=task.name,
-                        start=task.start, goal=task.goal)
+            TaskStarted(
+                due=at,
+                active=s.active,
+                task_index=index,
+                name=task.name,
+                start=task.start,
+                goal=task.goal,
+            )
         )
         self.effects.append(
-            BehaviourSet(due=at, active=s.active, t=0, task_index=index, segment=0,
-                         behaviour=first, previous=None)
+            BehaviourSet(
+                due=at,
+                active=s.active,
+                t=0,
+                task_index=index,
+                segment=0,
+                behaviour=first,
+                previous=None,
+            )
         )
 
     def end_task(self, at: int, reason: TaskEndReason) -> None:
@@ -431,12 +485,18 @@ class _Step:
         assert s.anchor is None
         if s.prompt is not None:  # only when the experimenter moves on or the session ends
             self.effects.append(
-                PromptClosed(due=at, active=s.active, prompt_id=s.prompt.id, outcome="skipped",
-                             ratings=None)
+                PromptClosed(
+                    due=at, active=s.active, prompt_id=s.prompt.id, outcome="skipped", ratings=None
+                )
             )
         self.effects.append(
-            TaskEnded(due=at, active=s.active, task_index=s.task_index, reason=reason,
-                      t=s.active - s.task_start)
+            TaskEnded(
+                due=at,
+                active=s.active,
+                task_index=s.task_index,
+                reason=reason,
+                t=s.active - s.task_start,
+            )
         )
         if reason == "session_ended":
             self.s = replace(s, prompt=None, end_pending=None)
@@ -478,8 +538,11 @@ def _on_answer(step: _Step, event: Answer) -> None:
     expected = set(prompt.questions)
     if set(event.ratings) != expected:
         missing, extra = expected - set(event.ratings), set(event.ratings) - expected
-        step.fail("bad_ratings", f"ratings must cover exactly the questions; missing "
-                  f"{sorted(missing)}, unknown {sorted(extra)}")
+        step.fail(
+            "bad_ratings",
+            f"ratings must cover exactly the questions; missing "
+            f"{sorted(missing)}, unknown {sorted(extra)}",
+        )
     for qid, rating in event.ratings.items():
         if isinstance(rating, bool) or not RATING_MIN <= rating <= RATING_MAX:
             step.fail("rating_out_of_range", f"{qid}: rating {rating!r} is outside 1-5")
@@ -511,8 +574,9 @@ def _on_resume(step: _Step, event: ResumeSession) -> None:
 def _on_goal(step: _Step, event: GoalReached) -> None:
     s = step.s
     if event.task_index != s.task_index:
-        step.fail("stale_task", f"goal of task {event.task_index} reached, current task is "
-                  f"{s.task_index}")
+        step.fail(
+            "stale_task", f"goal of task {event.task_index} reached, current task is {s.task_index}"
+        )
     if s.end_pending is not None:
         step.fail("task_already_ending", f"task {s.task_index} already ends ({s.end_pending})")
     if s.phase is Phase.RUNNING:
@@ -564,8 +628,10 @@ def step(
     """Apply one event; return the new state and the effects, or raise IllegalEvent."""
     run = _Step(study, seed, state, event.kind)
     if state.last_at is not None and event.at < state.last_at:
-        run.fail("time_went_backwards", f"event at {event.at} ns is before the last one at "
-                 f"{state.last_at} ns")
+        run.fail(
+            "time_went_backwards",
+            f"event at {event.at} ns is before the last one at {state.last_at} ns",
+        )
     run.advance(event.at)
     handler = TRANSITIONS.get((run.s.phase, event.kind))
     if handler is None:
@@ -618,7 +684,10 @@ class Engine:
 
 SchedulePointKind = Literal["pause", "resume", "switch", "task_limit", "prompt_timeout"]
 _POINT_KINDS: dict[_PointKind, SchedulePointKind] = {
-    "before": "pause", "after": "pause", "switch": "switch", "limit": "task_limit",
+    "before": "pause",
+    "after": "pause",
+    "switch": "switch",
+    "limit": "task_limit",
 }
 
 
@@ -643,12 +712,19 @@ def next_point(study: Study, state: EngineState) -> SchedulePoint | None:
     if state.phase is Phase.RUNNING:
         run = _Step(study, 0, state, "tick")
         point, kind = run.next_point()
-        return SchedulePoint(kind=_POINT_KINDS[kind], at_active=state.task_start + point,
-                             due=run.wall_of(point), task_index=state.task_index)
+        return SchedulePoint(
+            kind=_POINT_KINDS[kind],
+            at_active=state.task_start + point,
+            due=run.wall_of(point),
+            task_index=state.task_index,
+        )
     if state.phase is Phase.PROMPTING and study.prompt.timeout_s > 0 and state.prompt:
-        return SchedulePoint(kind="prompt_timeout", at_active=state.active,
-                             due=state.prompt.opened_at + seconds_to_ns(study.prompt.timeout_s),
-                             task_index=state.task_index)
+        return SchedulePoint(
+            kind="prompt_timeout",
+            at_active=state.active,
+            due=state.prompt.opened_at + seconds_to_ns(study.prompt.timeout_s),
+            task_index=state.task_index,
+        )
     return None
 
 

@@ -19,7 +19,8 @@ class StudyIssue:
 
 
 class StudyError(ProtocolError):
-    """A study file that cannot be used; `issues` lists every problem found, each naming its field."""
+    """A study file that cannot be used; `issues` lists every problem found, each naming its
+    field."""
 
     def __init__(self, source: str, issues: list[StudyIssue]):
         self.source = source

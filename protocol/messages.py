@@ -32,8 +32,9 @@ MAX_TASK_INDEX = 65_535
 MAX_STREAMS = 64  # streams a session's clients may announce in all (each is an MCAP channel)
 
 Int64 = Annotated[int, Strict(), Field(ge=INT64_MIN, le=INT64_MAX)]
-ClientTime = Annotated[int, Strict(), Field(ge=0, le=INT64_MAX,
-                                            description="Client clock (ns), 0 to 2^63-1.")]
+ClientTime = Annotated[
+    int, Strict(), Field(ge=0, le=INT64_MAX, description="Client clock (ns), 0 to 2^63-1.")
+]
 Finite = Annotated[float, Strict(), Field(allow_inf_nan=False)]
 Flag = Annotated[bool, Strict()]
 Rating = Annotated[int, Strict(), Field(ge=1, le=5)]
@@ -149,8 +150,7 @@ class GazeData(_Msg):
 class FaceData(_Msg):
     """The 73 facial features in the order of protocol.features.FACIAL_FEATURES."""
 
-    values: list[Finite] = Field(min_length=len(FACIAL_FEATURES),
-                                 max_length=len(FACIAL_FEATURES))
+    values: list[Finite] = Field(min_length=len(FACIAL_FEATURES), max_length=len(FACIAL_FEATURES))
     eye_valid: Flag = True
     lip_valid: Flag = True
 
@@ -168,8 +168,9 @@ class OccupancyData(_Msg):
     @model_validator(mode="after")
     def _size(self) -> OccupancyData:
         if len(self.data) != self.width * self.height:
-            raise ValueError(f"data has {len(self.data)} cells; width * height is "
-                             f"{self.width * self.height}")
+            raise ValueError(
+                f"data has {len(self.data)} cells; width * height is {self.width * self.height}"
+            )
         return self
 
 
@@ -198,15 +199,17 @@ class Hello(_Msg):
     version: Int64 = Field(description="The protocol version the client speaks.")
     role: Role
     token: str = Field(max_length=4096)
-    client: str = Field(default="", max_length=200,
-                        description="Client name and version, for logs.")
+    client: str = Field(
+        default="", max_length=200, description="Client name and version, for logs."
+    )
 
 
 class StreamInfo(_Msg):
     name: StreamName
     kind: StreamKind
-    rate_hz: Finite | None = Field(default=None, gt=0, le=100_000,
-                                   description="Nominal rate, if any.")
+    rate_hz: Finite | None = Field(
+        default=None, gt=0, le=100_000, description="Nominal rate, if any."
+    )
 
 
 class Announce(_Msg):
@@ -218,8 +221,12 @@ class Announce(_Msg):
 
 class Frame(_Msg):
     stream: StreamName
-    seq: int = Field(strict=True, ge=0, le=UINT32_MAX,
-                     description="Per-stream sequence number, +1 per frame (MCAP's uint32).")
+    seq: int = Field(
+        strict=True,
+        ge=0,
+        le=UINT32_MAX,
+        description="Per-stream sequence number, +1 per frame (MCAP's uint32).",
+    )
     t: ClientTime = Field(description="Capture time on the client's clock (ns).")
     data: dict[str, Any] = Field(description="Checked against the stream kind's model.")
 
@@ -239,7 +246,8 @@ class AnswerMsg(_Msg):
     type: Literal["answer"] = "answer"
     prompt_id: Id
     ratings: dict[QuestionId, Rating] = Field(
-        max_length=64, description="A rating 1-5 for every question of the prompt.")
+        max_length=64, description="A rating 1-5 for every question of the prompt."
+    )
     tapped_at: ClientTime = Field(description="When the participant submitted, client clock (ns).")
 
 
@@ -258,15 +266,21 @@ class RobotStatusMsg(_Msg):
 
     type: Literal["robot_status"] = "robot_status"
     light: Literal["red", "green"] = Field(description="What the robot's light shows now.")
-    behaviour: str | None = Field(max_length=64, description="The behaviour it executes now "
-                                  "(the last `behaviour` message's), null before the first.")
+    behaviour: str | None = Field(
+        max_length=64,
+        description="The behaviour it executes now "
+        "(the last `behaviour` message's), null before the first.",
+    )
     paused: bool = Field(strict=True, description="True between a `pause` and its `resume`.")
-    task_index: int = Field(strict=True, ge=-1, le=MAX_TASK_INDEX, description="The task it "
-                            "has; -1 before the first.")
-    distance_to_start: Distance | None = Field(description="Metres from the task's start; null "
-                                               "when unknown (no pose yet, no task).")
-    distance_to_goal: Distance | None = Field(description="Metres from the task's goal; null "
-                                              "when unknown.")
+    task_index: int = Field(
+        strict=True, ge=-1, le=MAX_TASK_INDEX, description="The task it has; -1 before the first."
+    )
+    distance_to_start: Distance | None = Field(
+        description="Metres from the task's start; null when unknown (no pose yet, no task)."
+    )
+    distance_to_goal: Distance | None = Field(
+        description="Metres from the task's goal; null when unknown."
+    )
     t: ClientTime
 
 
@@ -278,8 +292,10 @@ class ClockReport(_Msg):
     offset: int = Field(strict=True, ge=-CLOCK_OFFSET_MAX, le=CLOCK_OFFSET_MAX)
     rtt: int = Field(strict=True, ge=0, le=CLOCK_RTT_MAX)
     drift_ppm: Finite = Field(default=0.0, ge=-1000, le=1000)
-    at: ClientTime | None = Field(default=None, description="Client time at which `offset` "
-                                  "holds (ns); without it drift is not applied.")
+    at: ClientTime | None = Field(
+        default=None,
+        description="Client time at which `offset` holds (ns); without it drift is not applied.",
+    )
 
 
 ClientMessage = Annotated[
@@ -291,8 +307,7 @@ CLIENT_MESSAGE: TypeAdapter[ClientMessage] = TypeAdapter(ClientMessage)
 # Which client messages each role may send (after hello).
 ALLOWED: dict[Role, frozenset[str]] = {
     Role.WORLD: frozenset({"announce", "frames", "goal_reached", "answer", "ping", "clock"}),
-    Role.ROBOT: frozenset({"announce", "frames", "goal_reached", "robot_status", "ping",
-                           "clock"}),
+    Role.ROBOT: frozenset({"announce", "frames", "goal_reached", "robot_status", "ping", "clock"}),
     Role.PHONE: frozenset({"answer", "ping", "clock"}),
     Role.CONSOLE: frozenset({"ping"}),
 }
@@ -322,11 +337,15 @@ class NextPoint(_Msg):
     kind: Literal["pause", "resume", "switch", "task_limit", "prompt_timeout"] = Field(
         description="pause: a prompt's pause begins; switch: the behaviour changes; task_limit: "
         "the task's time limit; prompt_timeout: the open prompt times out. (resume: reserved, "
-        "never scheduled today: a prompt closes by an answer, a skip or its timeout.)")
-    at_active: int = Field(description="Session active time (ns) of the point; for "
-                           "prompt_timeout the frozen active time (the timeout is wall time).")
-    due: int = Field(description="Server time (ns) at which it falls if nothing else happens "
-                     "first.")
+        "never scheduled today: a prompt closes by an answer, a skip or its timeout.)"
+    )
+    at_active: int = Field(
+        description="Session active time (ns) of the point; for "
+        "prompt_timeout the frozen active time (the timeout is wall time)."
+    )
+    due: int = Field(
+        description="Server time (ns) at which it falls if nothing else happens first."
+    )
     task_index: int
 
 
@@ -337,7 +356,8 @@ class SessionState(_Msg):
     session_id: str
     mode: Literal["vr", "real"]
     phase: Literal["idle", "running", "prompting", "paused", "between_tasks", "ended"] = Field(
-        description="The engine phase (docs/protocol.md).")
+        description="The engine phase (docs/protocol.md)."
+    )
     task_index: int
     task_count: int
     task_name: str | None = None
@@ -347,11 +367,16 @@ class SessionState(_Msg):
     prompt: PromptMsg | None = None
     prompts_answered: int = 0
     ended_reason: str | None = None
-    next: NextPoint | None = Field(default=None, description="Console only: the next scheduled "
-                                   "point, or null when nothing is scheduled.")
-    controls: list[str] = Field(default_factory=list, description="Console only: the "
-                                "experimenter controls (REST routes POST /api/sessions/{id}/<c>) "
-                                "the engine takes in this phase.")
+    next: NextPoint | None = Field(
+        default=None,
+        description="Console only: the next scheduled point, or null when nothing is scheduled.",
+    )
+    controls: list[str] = Field(
+        default_factory=list,
+        description="Console only: the "
+        "experimenter controls (REST routes POST /api/sessions/{id}/<c>) "
+        "the engine takes in this phase.",
+    )
 
 
 class Welcome(_Msg):
@@ -360,8 +385,11 @@ class Welcome(_Msg):
     role: Role
     session_id: str
     participant_id: str | None = None
-    participant_code: str | None = Field(default=None, description="The participant's code "
-                                         "(e.g. P07), for the phone to show; with participant_id.")
+    participant_code: str | None = Field(
+        default=None,
+        description="The participant's code "
+        "(e.g. P07), for the phone to show; with participant_id.",
+    )
     time_scale: float = Field(description="Server clock speed: 1 in a study, >1 in demos/tests.")
     server_time: int
     state: SessionState
@@ -378,10 +406,16 @@ class TaskStartedMsg(_Msg):
     name: str
     start: Pose
     goal: Pose
-    due: int | None = Field(default=None, description="Server time at which the task started "
-                            "(ns). Also sent to a world that connects mid-task, then with `t`.")
-    t: int | None = Field(default=None, description="Task active time now (ns), when sent to a "
-                          "world that connects mid-task; absent at the task's start.")
+    due: int | None = Field(
+        default=None,
+        description="Server time at which the task started "
+        "(ns). Also sent to a world that connects mid-task, then with `t`.",
+    )
+    t: int | None = Field(
+        default=None,
+        description="Task active time now (ns), when sent to a "
+        "world that connects mid-task; absent at the task's start.",
+    )
 
 
 class BehaviourMsg(_Msg):
@@ -414,8 +448,9 @@ class PromptClosedMsg(_Msg):
 
 class ResumeMsg(_Msg):
     type: Literal["resume"] = "resume"
-    due: int | None = Field(default=None, description="Server time at which active time "
-                            "started again (ns).")
+    due: int | None = Field(
+        default=None, description="Server time at which active time started again (ns)."
+    )
 
 
 class TaskEndedMsg(_Msg):
@@ -467,13 +502,16 @@ class StreamHealth(_Msg):
     client: Role = Field(description="The role that announced the stream (and owns it).")
     count: int
     rate_hz: float = Field(description="Frames per second over the last 2 s (session time).")
-    last_age_ms: float | None = Field(description="Since the last frame (session time), or "
-                                      "null before the first.")
+    last_age_ms: float | None = Field(
+        description="Since the last frame (session time), or null before the first."
+    )
     silent: bool = Field(description="No frame for more than 1 s (session time).")
     gaps: int = Field(description="Jumps in `seq`.")
     missing: int = Field(description="Frames the jumps skipped.")
-    latency_ms_median: float | None = Field(description="Receive time minus capture time "
-                                            "mapped to the server clock, median of the last 512.")
+    latency_ms_median: float | None = Field(
+        description="Receive time minus capture time "
+        "mapped to the server clock, median of the last 512."
+    )
     latency_ms_p99: float | None
 
 
@@ -486,9 +524,11 @@ class ClientInfo(_Msg):
     offset_ms: float
     rtt_ms: float | None
     drift_ppm: float
-    last_heard_ms: float = Field(description="Real ms since the server last received anything "
-                                 "from it (world, robot and phone are closed with 4410 past the "
-                                 "client timeout).")
+    last_heard_ms: float = Field(
+        description="Real ms since the server last received anything "
+        "from it (world, robot and phone are closed with 4410 past the "
+        "client timeout)."
+    )
 
 
 class LivePrediction(_Msg):
@@ -496,8 +536,7 @@ class LivePrediction(_Msg):
     (docs/prediction.md)."""
 
     rating: int = Field(ge=1, le=5)
-    p_low: float = Field(ge=0.0, le=1.0, description="Probability of a rating the study calls "
-                         "low.")
+    p_low: float = Field(ge=0.0, le=1.0, description="Probability of a rating the study calls low.")
     low: bool = Field(description="Whether the predicted rating is a low one.")
     probabilities: dict[str, float] = Field(description="Rating '1'..'5' -> probability.")
     window_end: int = Field(description="The window's end, server clock (ns).")
@@ -522,8 +561,9 @@ class Predictions(_Msg):
     questions: list[str]
     latest: dict[str, LivePrediction] = Field(default_factory=dict)
     prompts: list[PromptMark] = Field(default_factory=list)
-    pauses: list[int] = Field(default_factory=list, description="Session active time (ns) at "
-                              "each pause.")
+    pauses: list[int] = Field(
+        default_factory=list, description="Session active time (ns) at each pause."
+    )
 
 
 class WorldSnapshot(_Msg):
@@ -532,22 +572,43 @@ class WorldSnapshot(_Msg):
     type: Literal["world"] = "world"
     at: int
     streams: dict[str, dict[str, Any]]
-    health: list[StreamHealth] = Field(default_factory=list,
-                                       description="Per stream: rate, age, gaps, latency.")
-    clients: list[ClientInfo] = Field(default_factory=list,
-                                      description="Connected clients and their clocks.")
-    map_version: int = Field(default=0, description="Bumped when a new occupancy map arrives: "
-                             "fetch it from GET /api/sessions/{id}/map.")
-    robot: RobotStatusMsg | None = Field(default=None, description="The robot's latest "
-                                         "`robot_status`, while a robot is connected.")
-    predictions: Predictions | None = Field(default=None, description="Live prediction, in a "
-                                            "session created with a model.")
+    health: list[StreamHealth] = Field(
+        default_factory=list, description="Per stream: rate, age, gaps, latency."
+    )
+    clients: list[ClientInfo] = Field(
+        default_factory=list, description="Connected clients and their clocks."
+    )
+    map_version: int = Field(
+        default=0,
+        description="Bumped when a new occupancy map arrives: "
+        "fetch it from GET /api/sessions/{id}/map.",
+    )
+    robot: RobotStatusMsg | None = Field(
+        default=None, description="The robot's latest `robot_status`, while a robot is connected."
+    )
+    predictions: Predictions | None = Field(
+        default=None, description="Live prediction, in a session created with a model."
+    )
 
 
 ServerMessage = Annotated[
-    (Welcome | StateMsg | TaskStartedMsg | BehaviourMsg | PauseMsg | PromptOpen | PromptClosedMsg
-     | ResumeMsg | TaskEndedMsg | SessionEndedMsg | AnswerAck | Pong | ErrorMsg | LogMsg
-     | WorldSnapshot),
+    (
+        Welcome
+        | StateMsg
+        | TaskStartedMsg
+        | BehaviourMsg
+        | PauseMsg
+        | PromptOpen
+        | PromptClosedMsg
+        | ResumeMsg
+        | TaskEndedMsg
+        | SessionEndedMsg
+        | AnswerAck
+        | Pong
+        | ErrorMsg
+        | LogMsg
+        | WorldSnapshot
+    ),
     Field(discriminator="type"),
 ]
 SERVER_MESSAGE: TypeAdapter[ServerMessage] = TypeAdapter(ServerMessage)
@@ -561,8 +622,9 @@ def json_schema() -> dict[str, Any]:
         "version": PROTOCOL_VERSION,
         "client_to_server": _type_required(CLIENT_MESSAGE.json_schema()),
         "server_to_client": _type_required(SERVER_MESSAGE.json_schema()),
-        "stream_data": {kind.value: model.model_json_schema()
-                        for kind, model in STREAM_DATA.items()},
+        "stream_data": {
+            kind.value: model.model_json_schema() for kind, model in STREAM_DATA.items()
+        },
         "facial_features": list(FACIAL_FEATURES),
         "error_codes": [code.value for code in ErrorCode],
     }

@@ -69,21 +69,41 @@ def _rows(effects: list[Effect], engine: Engine) -> Iterator[PreviewRow]:
     for effect in effects:
         wall = round((effect.due - _T0) / NS_PER_S, 9)
         if isinstance(effect, BehaviourSet):
-            yield {"t": effect.t / NS_PER_S, "kind": "behaviour", "behaviour": effect.behaviour,
-                   "wall": wall}
+            yield {
+                "t": effect.t / NS_PER_S,
+                "kind": "behaviour",
+                "behaviour": effect.behaviour,
+                "wall": wall,
+            }
         elif isinstance(effect, Paused) and effect.prompt is not None:
             p = effect.prompt
-            yield {"t": p.t / NS_PER_S, "kind": "pause", "phase": p.phase,
-                   "switch_at": p.switch_at / NS_PER_S, "from": p.from_behaviour,
-                   "to": p.to_behaviour, "prompt": p.id, "wall": wall}
+            yield {
+                "t": p.t / NS_PER_S,
+                "kind": "pause",
+                "phase": p.phase,
+                "switch_at": p.switch_at / NS_PER_S,
+                "from": p.from_behaviour,
+                "to": p.to_behaviour,
+                "prompt": p.id,
+                "wall": wall,
+            }
         elif isinstance(effect, PromptClosed):
-            yield {"t": _task_t(effect.active, engine), "kind": "prompt_closed",
-                   "prompt": effect.prompt_id, "outcome": effect.outcome, "wall": wall}
+            yield {
+                "t": _task_t(effect.active, engine),
+                "kind": "prompt_closed",
+                "prompt": effect.prompt_id,
+                "outcome": effect.outcome,
+                "wall": wall,
+            }
         elif isinstance(effect, Resumed):
             yield {"t": _task_t(effect.active, engine), "kind": "resume", "wall": wall}
         elif isinstance(effect, TaskEnded):
-            yield {"t": effect.t / NS_PER_S, "kind": "task_end", "reason": effect.reason,
-                   "wall": wall}
+            yield {
+                "t": effect.t / NS_PER_S,
+                "kind": "task_end",
+                "reason": effect.reason,
+                "wall": wall,
+            }
 
 
 def _task_t(active: int, engine: Engine) -> float:
@@ -96,8 +116,10 @@ def format_row(row: PreviewRow) -> str:
     if kind == "behaviour":
         return f"{t}  behaviour  {row['behaviour']}"
     if kind == "pause":
-        return (f"{t}  pause      {row['phase']:<6} switch at {row['switch_at']:.3f} s "
-                f"({row['from']} -> {row['to']}), prompt {row['prompt']}")
+        return (
+            f"{t}  pause      {row['phase']:<6} switch at {row['switch_at']:.3f} s "
+            f"({row['from']} -> {row['to']}), prompt {row['prompt']}"
+        )
     if kind == "prompt_closed":
         return f"{t}  prompt     {row['prompt']} {row['outcome']} (wall +{row['wall']:.3f} s)"
     if kind == "resume":

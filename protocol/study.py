@@ -114,7 +114,9 @@ def _semantic_issues(study: Study) -> list[StudyIssue]:
     seen_ids: set[str] = set()
     for i, question in enumerate(study.questions):
         if question.id in seen_ids:
-            issues.append(StudyIssue(f"questions[{i}].id", f"duplicate question id {question.id!r}"))
+            issues.append(
+                StudyIssue(f"questions[{i}].id", f"duplicate question id {question.id!r}")
+            )
         seen_ids.add(question.id)
         for rating in question.low_ratings:
             if not RATING_MIN <= rating <= RATING_MAX:
@@ -123,7 +125,9 @@ def _semantic_issues(study: Study) -> list[StudyIssue]:
                 )
         if len(set(question.low_ratings)) == RATING_MAX:
             issues.append(
-                StudyIssue(f"questions[{i}].low_ratings", "every rating is low: the label says nothing")
+                StudyIssue(
+                    f"questions[{i}].low_ratings", "every rating is low: the label says nothing"
+                )
             )
     if issues:
         return issues  # the checks below assume a consistent table

@@ -26,7 +26,11 @@ from pydantic import ValidationError
 from pydantic_core import from_json
 
 from protocol.messages import (
-    CLIENT_MESSAGE, MAX_MESSAGE_BYTES, ClientMessage, ErrorCode, ErrorMsg,
+    CLIENT_MESSAGE,
+    MAX_MESSAGE_BYTES,
+    ClientMessage,
+    ErrorCode,
+    ErrorMsg,
 )
 
 MAX_JSON_DEPTH = 201  # pydantic-core's (jiter's) nesting limit, measured; a message needs 6
@@ -51,11 +55,14 @@ class WireError(Exception):
 def parse_client_message(raw: str | bytes) -> ClientMessage:
     """The message in one websocket text frame, or `WireError`. `bytes` is a binary frame."""
     if not isinstance(raw, str):
-        raise WireError(ErrorCode.MALFORMED_JSON, "binary frames are not accepted: send each "
-                        "message as JSON in a UTF-8 text frame")
+        raise WireError(
+            ErrorCode.MALFORMED_JSON,
+            "binary frames are not accepted: send each message as JSON in a UTF-8 text frame",
+        )
     if len(raw) > MAX_MESSAGE_BYTES:
-        raise WireError(ErrorCode.MESSAGE_TOO_LARGE,
-                        f"{len(raw)} characters; the limit is {MAX_MESSAGE_BYTES}")
+        raise WireError(
+            ErrorCode.MESSAGE_TOO_LARGE, f"{len(raw)} characters; the limit is {MAX_MESSAGE_BYTES}"
+        )
     try:
         return CLIENT_MESSAGE.validate_json(raw)
     except ValidationError as exc:
@@ -70,8 +77,10 @@ def mapped_time_problem(field: str, server_time: int, now: int) -> str | None:
     distance = server_time - now
     if abs(distance) <= MAX_CLOCK_DISTANCE_NS:
         return None
-    return (f"{field} maps to {distance / 1e9:+.0f} s from the server clock; the limit is "
-            f"{MAX_CLOCK_DISTANCE_NS // 10**9} s (is the clock report right?)")
+    return (
+        f"{field} maps to {distance / 1e9:+.0f} s from the server clock; the limit is "
+        f"{MAX_CLOCK_DISTANCE_NS // 10**9} s (is the clock report right?)"
+    )
 
 
 def _classify(exc: ValidationError, kind: object) -> tuple[ErrorCode, str]:
@@ -88,13 +97,16 @@ def _classify(exc: ValidationError, kind: object) -> tuple[ErrorCode, str]:
         return ErrorCode.INVALID_MESSAGE, "'type' must be a string naming a message type"
     if problem in ("union_tag_not_found", "model_attributes_type", "model_type"):
         return ErrorCode.INVALID_MESSAGE, "a message is a JSON object with a string 'type'"
-    if kind == "frames" and any(e["type"] == "too_long" and tuple(e["loc"][1:]) == ("frames",)
-                               for e in errors):
+    if kind == "frames" and any(
+        e["type"] == "too_long" and tuple(e["loc"][1:]) == ("frames",) for e in errors
+    ):
         return ErrorCode.MESSAGE_TOO_LARGE, err["msg"]
     loc = err["loc"][1:]  # without the union tag
     if kind == "answer" and loc[:1] == ("ratings",) and len(loc) == 2:
-        return ErrorCode.RATING_OUT_OF_RANGE, f"ratings.{_clip(str(loc[1]), 64)}: a rating is " \
-            "an integer 1-5"
+        return (
+            ErrorCode.RATING_OUT_OF_RANGE,
+            f"ratings.{_clip(str(loc[1]), 64)}: a rating is an integer 1-5",
+        )
     where = ".".join(_clip(str(p), 64) for p in loc)
     return ErrorCode.INVALID_MESSAGE, f"{where}: {err['msg']}" if where else err["msg"]
 
@@ -114,4 +126,4 @@ def _ref(kind: object) -> str | None:
 
 
 def _clip(text: str, limit: int) -> str:
-    return text if len(text) <= limit else text[:limit - 3] + "..."
+    return text if len(text) <= limit else text[: limit - 3] + "..."

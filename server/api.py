@@ -20,7 +20,13 @@ from fastapi.responses import FileResponse
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from protocol.engine import (
-    AbortSession, EndSession, NextTask, PauseSession, ResumeSession, SkipPrompt, StartSession,
+    AbortSession,
+    EndSession,
+    NextTask,
+    PauseSession,
+    ResumeSession,
+    SkipPrompt,
+    StartSession,
 )
 from protocol.errors import IllegalEvent, StudyError
 from protocol.messages import ClientInfo, Role, SessionState, StreamHealth
@@ -47,7 +53,7 @@ HubDep = Annotated[Hub, Depends(get_hub)]
 async def require_experimenter(hub: HubDep, authorization: Annotated[str | None, Header()] = None):
     token = None
     if authorization and authorization.startswith("Bearer "):
-        token = authorization[len("Bearer "):]
+        token = authorization[len("Bearer ") :]
     if not hub.auth.check(token):
         raise HTTPException(401, "invalid_token", headers={"WWW-Authenticate": "Bearer"})
 
@@ -78,15 +84,24 @@ class _Body(BaseModel):
 class SessionCreate(_Body):
     study_id: str = "default"
     mode: Literal["vr", "real"]
-    participant_code: str | None = Field(default=None, min_length=1, max_length=64,
-                                         pattern=r"^[A-Za-z0-9_.-]+$")
-    participant_id: str | None = Field(default=None, min_length=1, max_length=64,
-                                       description="An existing participant (a second session "
-                                       "of the same person); instead of participant_code.")
+    participant_code: str | None = Field(
+        default=None, min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$"
+    )
+    participant_id: str | None = Field(
+        default=None,
+        min_length=1,
+        max_length=64,
+        description="An existing participant (a second session "
+        "of the same person); instead of participant_code.",
+    )
     seed: int | None = Field(default=None, ge=0, le=2**63 - 1)
-    model: str | None = Field(default=None, min_length=1, max_length=4096,
-                              description="A model file on the server machine (sean-together "
-                              "train) to predict the answers live; default: serve --model.")
+    model: str | None = Field(
+        default=None,
+        min_length=1,
+        max_length=4096,
+        description="A model file on the server machine (sean-together "
+        "train) to predict the answers live; default: serve --model.",
+    )
 
     @model_validator(mode="after")
     def _one_participant(self) -> SessionCreate:
@@ -118,8 +133,9 @@ class SessionPublic(BaseModel):
     ended_at: datetime | None
     ended_reason: str | None
     recording: str | None
-    recording_bytes: int | None = Field(default=None, description="The size of the recording, "
-                                        "all its parts, on the server's disk.")
+    recording_bytes: int | None = Field(
+        default=None, description="The size of the recording, all its parts, on the server's disk."
+    )
     study_toml: str = Field(description="The study as this session runs it (a snapshot).")
     state: SessionState | None = Field(description="Live state, while the server runs it.")
 
@@ -154,8 +170,10 @@ class PromptPublic(BaseModel):
     phase: str
     from_behaviour: str
     to_behaviour: str
-    switch_at_ns: int = Field(description="Task active time (ns) of the switch this prompt "
-                              "brackets: t_ns minus switch_at_ns is the pause's distance to it.")
+    switch_at_ns: int = Field(
+        description="Task active time (ns) of the switch this prompt "
+        "brackets: t_ns minus switch_at_ns is the pause's distance to it."
+    )
     t_ns: int
     active_ns: int
     due_ns: int
@@ -164,8 +182,10 @@ class PromptPublic(BaseModel):
     outcome: str | None
     answers: list[AnswerPublic]
     prediction: dict[str, PredictionPublic] | None = Field(
-        default=None, description="The live model's prediction at the prompt's opening, per "
-        "question (sessions created with a model).")
+        default=None,
+        description="The live model's prediction at the prompt's opening, per "
+        "question (sessions created with a model).",
+    )
 
 
 class EventPublic(BaseModel):
@@ -191,8 +211,12 @@ router = APIRouter(prefix="/api")
 
 @router.get("/health")
 async def health(hub: HubDep) -> dict[str, Any]:
-    return {"status": "ok", "time_scale": hub.clock.time_scale, "server_time": hub.clock.now(),
-            "sessions_live": sum(not r.ended for r in hub.runners.values())}
+    return {
+        "status": "ok",
+        "time_scale": hub.clock.time_scale,
+        "server_time": hub.clock.now(),
+        "sessions_live": sum(not r.ended for r in hub.runners.values()),
+    }
 
 
 class StudyProblem(BaseModel):
@@ -223,15 +247,25 @@ class SessionRejected(BaseModel):
     detail: UnusableModel | list[dict[str, Any]]
 
 
-@router.post("/studies", status_code=201, response_model=StudyPublic,
-             responses={422: {"model": StudyRejected, "description": "Not a valid study"}})
-async def upload_study(hub: HubDep, _: ExperimenterDep,
-                 toml: Annotated[str, Body(media_type="text/plain")]) -> Any:
+@router.post(
+    "/studies",
+    status_code=201,
+    response_model=StudyPublic,
+    responses={422: {"model": StudyRejected, "description": "Not a valid study"}},
+)
+async def upload_study(
+    hub: HubDep, _: ExperimenterDep, toml: Annotated[str, Body(media_type="text/plain")]
+) -> Any:
     try:
         study_id, _study = hub.add_study(toml)
     except StudyError as exc:
-        raise HTTPException(422, {"error": "invalid_study", "issues": [
-            {"field": i.field, "message": i.message} for i in exc.issues]}) from None
+        raise HTTPException(
+            422,
+            {
+                "error": "invalid_study",
+                "issues": [{"field": i.field, "message": i.message} for i in exc.issues],
+            },
+        ) from None
     return hub.db.get_study(study_id=study_id)
 
 
@@ -255,15 +289,15 @@ def _public(hub: Hub, row: SessionRow) -> SessionPublic:
         **row.model_dump(exclude={"participant_id", "task_index"}),
         recording_bytes=_recording_bytes(hub, row),
         participant=ParticipantPublic(id=participant.id, code=participant.code),
-        state=runner.state_message(Role.CONSOLE) if runner else None)
+        state=runner.state_message(Role.CONSOLE) if runner else None,
+    )
 
 
 def _recording_bytes(hub: Hub, row: SessionRow) -> int | None:
     """`<id>.mcap` and its parts after restarts, `<id>.<n>.mcap`."""
     if row.recording is None:
         return None
-    return sum(p.stat().st_size for p in hub.settings.layout.recording_parts(row.id)
-               if p.is_file())
+    return sum(p.stat().st_size for p in hub.settings.layout.recording_parts(row.id) if p.is_file())
 
 
 def _row(hub: Hub, session_id: str) -> SessionRow:
@@ -281,18 +315,30 @@ def _runner(hub: Hub, session_id: str) -> SessionRunner:
     return runner
 
 
-@router.post("/sessions", status_code=201, response_model=SessionPublic,
-             responses={422: {"model": SessionRejected, "description": "Not a session to start: "
-                              "a body error, or a model that does not fit"}})
+@router.post(
+    "/sessions",
+    status_code=201,
+    response_model=SessionPublic,
+    responses={
+        422: {
+            "model": SessionRejected,
+            "description": "Not a session to start: a body error, or a model that does not fit",
+        }
+    },
+)
 async def create_session(body: SessionCreate, hub: HubDep, _: ExperimenterDep) -> Any:
     model_path = body.model or (str(hub.settings.model) if hub.settings.model else None)
     model = None
     if model_path is not None:
         model = await _session_model(hub, body, Path(model_path))
     try:
-        runner = hub.create_session(study_id=body.study_id, mode=body.mode,
-                                    participant_code=body.participant_code, seed=body.seed,
-                                    participant_id=body.participant_id)
+        runner = hub.create_session(
+            study_id=body.study_id,
+            mode=body.mode,
+            participant_code=body.participant_code,
+            seed=body.seed,
+            participant_id=body.participant_id,
+        )
     except StudyNotFound:
         raise HTTPException(404, "study_not_found") from None
     except ParticipantNotFound:
@@ -310,8 +356,9 @@ async def _session_model(hub: Hub, body: SessionCreate, path: Path) -> LiveModel
     study = parse_study(study_row.toml, source=body.study_id)
     questions = [{"id": q.id, "low_ratings": list(q.low_ratings)} for q in study.questions]
     try:  # off the loop: reading a forest takes a moment
-        return await asyncio.to_thread(load_for_session, path, study_questions=questions,
-                                       mode=body.mode)
+        return await asyncio.to_thread(
+            load_for_session, path, study_questions=questions, mode=body.mode
+        )
     except ModelError as exc:
         raise HTTPException(422, {"error": "model_unusable", "message": str(exc)}) from None
 
@@ -357,12 +404,12 @@ async def resume_session(session_id: str, hub: HubDep, _: ExperimenterDep) -> An
 
 
 @router.post("/sessions/{session_id}/skip", response_model=SessionPublic)
-async def skip_prompt(session_id: str, hub: HubDep, _: ExperimenterDep,
-                body: SkipRequest | None = None) -> Any:
+async def skip_prompt(
+    session_id: str, hub: HubDep, _: ExperimenterDep, body: SkipRequest | None = None
+) -> Any:
     def make(at, runner: SessionRunner):
         prompt = runner.state.prompt
-        prompt_id = (body.prompt_id if body and body.prompt_id else
-                     prompt.id if prompt else "")
+        prompt_id = body.prompt_id if body and body.prompt_id else prompt.id if prompt else ""
         return SkipPrompt(at=at, prompt_id=prompt_id)
 
     return _control(hub, session_id, make)
@@ -396,8 +443,10 @@ async def add_note(session_id: str, body: NoteCreate, hub: HubDep, _: Experiment
 class RecorderHealth(BaseModel):
     messages: int
     flushes: int
-    disk_wait_ms_p99: float | None = Field(description="Receive-to-disk wait of the oldest "
-                                           "message of each flush (real ms), p99 over flushes.")
+    disk_wait_ms_p99: float | None = Field(
+        description="Receive-to-disk wait of the oldest "
+        "message of each flush (real ms), p99 over flushes."
+    )
     disk_wait_ms_max: float | None
 
 
@@ -410,14 +459,17 @@ class StreamsPublic(BaseModel):
 @router.get("/sessions/{session_id}/streams", response_model=StreamsPublic)
 async def stream_health(session_id: str, hub: HubDep, _: ExperimenterDep) -> Any:
     runner = _runner(hub, session_id)
-    return StreamsPublic(streams=runner.stream_health(), clients=runner.clients(),
-                         recorder=runner.recorder_health())
+    return StreamsPublic(
+        streams=runner.stream_health(), clients=runner.clients(), recorder=runner.recorder_health()
+    )
 
 
 class MapPublic(BaseModel):
     version: int
-    occupancy: dict[str, Any] | None = Field(description="The latest occupancy frame's data "
-                                             "(OccupancyData), or null before the world sent one.")
+    occupancy: dict[str, Any] | None = Field(
+        description="The latest occupancy frame's data "
+        "(OccupancyData), or null before the world sent one."
+    )
 
 
 @router.get("/sessions/{session_id}/map", response_model=MapPublic)
@@ -435,32 +487,47 @@ async def list_prompts(session_id: str, hub: HubDep, _: ExperimenterDep) -> Any:
     predicted: dict[str, dict] = {}
     for r in hub.db.prompt_predictions(session_id=session_id):
         predicted.setdefault(r.prompt_id, {})[r.question_id] = PredictionPublic(
-            rating=r.rating, p_low=r.p_low, probabilities=json.loads(r.probabilities),
-            window_end_ns=r.window_end_ns, window_active_ns=r.window_active_ns)
-    return [PromptPublic(**p.model_dump(), answers=answers.get(p.prompt_id, []),
-                         prediction=predicted.get(p.prompt_id))
-            for p in hub.db.prompts(session_id=session_id)]
+            rating=r.rating,
+            p_low=r.p_low,
+            probabilities=json.loads(r.probabilities),
+            window_end_ns=r.window_end_ns,
+            window_active_ns=r.window_active_ns,
+        )
+    return [
+        PromptPublic(
+            **p.model_dump(),
+            answers=answers.get(p.prompt_id, []),
+            prediction=predicted.get(p.prompt_id),
+        )
+        for p in hub.db.prompts(session_id=session_id)
+    ]
 
 
 @router.get("/sessions/{session_id}/events", response_model=list[EventPublic])
 async def list_events(session_id: str, hub: HubDep, _: ExperimenterDep) -> Any:
     _row(hub, session_id)
-    return [EventPublic(seq=e.seq, kind=e.kind, at_ns=e.at_ns, engine=e.engine,
-                        payload=json.loads(e.payload))
-            for e in hub.db.events(session_id=session_id)]
+    return [
+        EventPublic(
+            seq=e.seq, kind=e.kind, at_ns=e.at_ns, engine=e.engine, payload=json.loads(e.payload)
+        )
+        for e in hub.db.events(session_id=session_id)
+    ]
 
 
 def _participant(hub: Hub, row) -> ParticipantDetail:
-    return ParticipantDetail(**row.model_dump(), sessions=[
-        s.id for s in hub.db.sessions_of(participant_id=row.id)])
+    return ParticipantDetail(
+        **row.model_dump(), sessions=[s.id for s in hub.db.sessions_of(participant_id=row.id)]
+    )
 
 
 @router.get("/participants", response_model=list[ParticipantDetail])
-async def list_participants(hub: HubDep, _: ExperimenterDep,
-                            code: Annotated[str | None, Query(max_length=64)] = None) -> Any:
+async def list_participants(
+    hub: HubDep, _: ExperimenterDep, code: Annotated[str | None, Query(max_length=64)] = None
+) -> Any:
     """All participants, or those with this code (a code is free text: two may share one)."""
-    return [_participant(hub, p) for p in hub.db.list_participants()
-            if code is None or p.code == code]
+    return [
+        _participant(hub, p) for p in hub.db.list_participants() if code is None or p.code == code
+    ]
 
 
 @router.get("/participants/{participant_id}", response_model=ParticipantDetail)
@@ -487,8 +554,9 @@ class ExportPublic(BaseModel):
 
 
 @router.post("/exports", status_code=202, response_model=ExportPublic)
-async def start_export(body: ExportCreate, request: Request, hub: HubDep,
-                       _: ExperimenterDep) -> Any:
+async def start_export(
+    body: ExportCreate, request: Request, hub: HubDep, _: ExperimenterDep
+) -> Any:
     for sid in body.sessions or []:
         _row(hub, sid)
     return request.app.state.exports.start(body.sessions).public()
@@ -506,14 +574,18 @@ async def show_export(export_id: str, request: Request, _: ExperimenterDep) -> A
     return _job(request, export_id).public()
 
 
-@router.get("/exports/{export_id}/download", response_class=FileResponse,
-            responses={200: {"content": {"application/zip": {}}}})
+@router.get(
+    "/exports/{export_id}/download",
+    response_class=FileResponse,
+    responses={200: {"content": {"application/zip": {}}}},
+)
 async def download_export(export_id: str, request: Request, _: ExperimenterDep) -> Any:
     job = _job(request, export_id)
     if job.status != "done" or job.archive is None:
         raise HTTPException(409, "export_not_ready")
-    return FileResponse(job.archive, media_type="application/zip",
-                        filename=f"sean-together-{job.id}.zip")
+    return FileResponse(
+        job.archive, media_type="application/zip", filename=f"sean-together-{job.id}.zip"
+    )
 
 
 def join_url(hub: Hub, request: Request, phone_token: str) -> str:
@@ -528,25 +600,36 @@ async def credentials(session_id: str, request: Request, hub: HubDep, _: Experim
     return Credentials(**creds, join_url=join_url(hub, request, creds["phone_token"]))
 
 
-@router.get("/sessions/{session_id}/join.png", response_class=Response,
-            responses={200: {"content": {"image/png": {}}}})
-async def join_png(session_id: str, request: Request, hub: HubDep, _: ExperimenterDep,
-             box: int = 10) -> Response:
+@router.get(
+    "/sessions/{session_id}/join.png",
+    response_class=Response,
+    responses={200: {"content": {"image/png": {}}}},
+)
+async def join_png(
+    session_id: str, request: Request, hub: HubDep, _: ExperimenterDep, box: int = 10
+) -> Response:
     url = join_url(hub, request, hub.credentials(_runner(hub, session_id))["phone_token"])
-    qr = qrcode.QRCode(error_correction=qrcode.constants.ERROR_CORRECT_M,
-                       box_size=max(2, min(box, 40)), border=4)
+    qr = qrcode.QRCode(
+        error_correction=qrcode.constants.ERROR_CORRECT_M, box_size=max(2, min(box, 40)), border=4
+    )
     qr.add_data(url)
     buffer = io.BytesIO()
     qr.make_image().save(buffer, format="PNG")
     return Response(buffer.getvalue(), media_type="image/png")
 
 
-@router.get("/sessions/{session_id}/join.svg", response_class=Response,
-            responses={200: {"content": {"image/svg+xml": {}}}})
+@router.get(
+    "/sessions/{session_id}/join.svg",
+    response_class=Response,
+    responses={200: {"content": {"image/svg+xml": {}}}},
+)
 async def join_svg(session_id: str, request: Request, hub: HubDep, _: ExperimenterDep) -> Response:
     url = join_url(hub, request, hub.credentials(_runner(hub, session_id))["phone_token"])
-    image = qrcode.make(url, image_factory=qrcode.image.svg.SvgPathImage,
-                        error_correction=qrcode.constants.ERROR_CORRECT_M)
+    image = qrcode.make(
+        url,
+        image_factory=qrcode.image.svg.SvgPathImage,
+        error_correction=qrcode.constants.ERROR_CORRECT_M,
+    )
     buffer = io.BytesIO()
     image.save(buffer)
     return Response(buffer.getvalue(), media_type="image/svg+xml")

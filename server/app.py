@@ -39,19 +39,33 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
         settings.data_dir.mkdir(parents=True, exist_ok=True)
         settings.recordings_dir.mkdir(parents=True, exist_ok=True)
         db = Database(settings.db_url)
-        configured = settings.experimenter_token.get_secret_value() if \
-            settings.experimenter_token else None
+        configured = (
+            settings.experimenter_token.get_secret_value() if settings.experimenter_token else None
+        )
         auth, tokens, generated = setup_auth(db, configured)
         if generated:
             # Printed once: only its hash is stored.
-            print(f"experimenter token (shown once, keep it): {generated}", file=sys.stderr,
-                  flush=True)
-        hub = Hub(settings=settings, db=db, auth=auth, tokens=tokens,
-                  clock=clock or ServerClock(settings.time_scale, not_before=db.last_event_at()))
+            print(
+                f"experimenter token (shown once, keep it): {generated}",
+                file=sys.stderr,
+                flush=True,
+            )
+        hub = Hub(
+            settings=settings,
+            db=db,
+            auth=auth,
+            tokens=tokens,
+            clock=clock or ServerClock(settings.time_scale, not_before=db.last_event_at()),
+        )
         hub.ensure_default_study()
         for done in recover_directory(settings.layout):
-            log.warning("recovered unfinished recording %s (%d messages; %s); the original is "
-                        "kept as %s", done.path, done.messages, done.damage, done.damaged)
+            log.warning(
+                "recovered unfinished recording %s (%d messages; %s); the original is kept as %s",
+                done.path,
+                done.messages,
+                done.damage,
+                done.damaged,
+            )
         hub.recover()
         app.state.hub = hub
         app.state.exports = Exports(settings)
@@ -61,13 +75,18 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
             await hub.shutdown()
             db.close()
 
-    app = FastAPI(title="sean-together", version="0.1.0", lifespan=lifespan,
-                  description="Run SEAN TOGETHER studies: sessions, prompts, answers, recordings.")
+    app = FastAPI(
+        title="sean-together",
+        version="0.1.0",
+        lifespan=lifespan,
+        description="Run SEAN TOGETHER studies: sessions, prompts, answers, recordings.",
+    )
     app.include_router(api.router)
     app.include_router(ws.router)
     app.mount("/m", StaticFiles(directory=PHONE_DIR, html=True, check_dir=False), name="phone")
-    app.mount("/console", StaticFiles(directory=CONSOLE_DIR, html=True, check_dir=False),
-              name="console")
+    app.mount(
+        "/console", StaticFiles(directory=CONSOLE_DIR, html=True, check_dir=False), name="console"
+    )
 
     @app.get("/", include_in_schema=False)
     def root() -> RedirectResponse:

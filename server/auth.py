@@ -41,8 +41,12 @@ class Tokens:
         self._key = key
 
     def issue(self, claims: Claims) -> str:
-        payload = _b64(json.dumps({"r": claims.role, "s": claims.session_id,
-                                   "p": claims.participant_id}, separators=(",", ":")).encode())
+        payload = _b64(
+            json.dumps(
+                {"r": claims.role, "s": claims.session_id, "p": claims.participant_id},
+                separators=(",", ":"),
+            ).encode()
+        )
         return f"st1.{payload}.{self._sign(payload)}"
 
     def verify(self, token: str) -> Claims | None:
@@ -67,7 +71,9 @@ class ExperimenterAuth:
         return token is not None and hmac.compare_digest(sha256_hex(token), self._hash)
 
 
-def setup_auth(db: Database, configured_token: str | None) -> tuple[ExperimenterAuth, Tokens, str | None]:
+def setup_auth(
+    db: Database, configured_token: str | None
+) -> tuple[ExperimenterAuth, Tokens, str | None]:
     """Return the experimenter check, the token signer, and a newly generated experimenter token
     (to print once) when none was configured or stored before."""
     key = db.set_secret_once(key=_SIGNING_KEY, value=secrets.token_hex(32))

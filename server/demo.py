@@ -18,25 +18,35 @@ from server.launcher import ServerProcess
 from storage.layout import DataLayout
 
 
-async def run_simulated_session(server: ServerProcess, *, mode: str, code: str, seed: int,
-                                on_created=None):
+async def run_simulated_session(
+    server: ServerProcess, *, mode: str, code: str, seed: int, on_created=None
+):
     """Create a session on `server`, run the simulator in it as SEAN and its participant, start
     it once the world is connected (as an experimenter would), and wait for the end.
     Returns (session id, SimulationResult); `on_created(session, credentials)` is called first."""
     from clients.simulator.client import run_simulation
 
-    session = await asyncio.to_thread(server.api, "POST", "/api/sessions",
-                                      {"mode": mode, "participant_code": code, "seed": seed})
+    session = await asyncio.to_thread(
+        server.api, "POST", "/api/sessions", {"mode": mode, "participant_code": code, "seed": seed}
+    )
     sid = session["id"]
     creds = await asyncio.to_thread(server.api, "GET", f"/api/sessions/{sid}/credentials")
     if on_created:
         on_created(session, creds)
-    simulation = asyncio.create_task(run_simulation(
-        server.ws_url, world_token=creds["world_token"], phone_token=creds["phone_token"],
-        mode=mode, seed=seed))
+    simulation = asyncio.create_task(
+        run_simulation(
+            server.ws_url,
+            world_token=creds["world_token"],
+            phone_token=creds["phone_token"],
+            mode=mode,
+            seed=seed,
+        )
+    )
     deadline = time.monotonic() + 30
-    while not any(e["kind"] == "client_connected" for e in await asyncio.to_thread(
-            server.api, "GET", f"/api/sessions/{sid}/events")):
+    while not any(
+        e["kind"] == "client_connected"
+        for e in await asyncio.to_thread(server.api, "GET", f"/api/sessions/{sid}/events")
+    ):
         if simulation.done() or time.monotonic() > deadline:
             break
         await asyncio.sleep(0.05)
@@ -61,14 +71,16 @@ def train_on_earlier_sessions(data_dir: Path, mode: str) -> Path | None:
         ended = [r.id for r in db.list_sessions() if r.status == "ended"]
         db.close()
     if len(ended) < 3:
-        print(f"error: demo --predict trains on the folder's earlier sessions and needs at least "
-              f"three; {data_dir} has {len(ended)}: run `sean-together demo --data-dir "
-              f"{data_dir}` {3 - len(ended)} more time(s) first", file=sys.stderr)
+        print(
+            f"error: demo --predict trains on the folder's earlier sessions and needs at least "
+            f"three; {data_dir} has {len(ended)}: run `sean-together demo --data-dir "
+            f"{data_dir}` {3 - len(ended)} more time(s) first",
+            file=sys.stderr,
+        )
         return None
     out = data_dir / "exports" / "demo-predict"
     print(f"training the live model on {len(ended)} earlier sessions ...", flush=True)
-    export_dataset(data_dir, out, sessions=ended, progress=False, force=True,
-                   warn=lambda _m: None)
+    export_dataset(data_dir, out, sessions=ended, progress=False, force=True, warn=lambda _m: None)
     model = train(load_dataset(out), feature_set="nav+facial" if mode == "vr" else "nav")
     path = model.save(data_dir / "models" / "demo.skops")
     print(f"model:    {path} ({model.feature_set}, {model.trained_on['samples']} samples)")
@@ -83,15 +95,29 @@ def report_predictions(prompts: list[dict]) -> None:
         return
     parts = []
     for question in answered[0]["prediction"]:
-        hits = sum(a["rating"] == p["prediction"][question]["rating"]
-                   for p in answered for a in p["answers"] if a["question_id"] == question)
+        hits = sum(
+            a["rating"] == p["prediction"][question]["rating"]
+            for p in answered
+            for a in p["answers"]
+            if a["question_id"] == question
+        )
         parts.append(f"{question} {hits}/{len(answered)}")
-    print(f"predicted at the prompts' openings, exactly right: {', '.join(parts)} (GET "
-          f"/api/sessions/<id>/prompts; /prediction/* in the recording)")
+    print(
+        f"predicted at the prompts' openings, exactly right: {', '.join(parts)} (GET "
+        f"/api/sessions/<id>/prompts; /prediction/* in the recording)"
+    )
 
 
-def run_demo(*, data_dir: Path, time_scale: float, mode: str, seed: int | None, keep_serving: bool,
-             port: int | None = None, predict: bool = False) -> int:
+def run_demo(
+    *,
+    data_dir: Path,
+    time_scale: float,
+    mode: str,
+    seed: int | None,
+    keep_serving: bool,
+    port: int | None = None,
+    predict: bool = False,
+) -> int:
     from clients.simulator.client import SimulatorError
 
     data_dir = data_dir.resolve()
@@ -103,24 +129,30 @@ def run_demo(*, data_dir: Path, time_scale: float, mode: str, seed: int | None, 
         if model is None:
             return 2
         env["SEAN_TOGETHER_MODEL"] = str(model)
-    server = ServerProcess(data_dir, time_scale=time_scale, token=token, port=port,
-                           extra_env=env)
+    server = ServerProcess(data_dir, time_scale=time_scale, token=token, port=port, extra_env=env)
     started = time.monotonic()
     server.start()
     try:
+
         def announce(session, _creds):
             print(f"console:  {server.base_url}/console/#session/{session['id']}")
             print(f"          (experimenter token: {token})")
-            print(f"session:  {session['id']} ({mode}, seed {seed}, clock x{time_scale:g}); "
-                  f"server log {server.log_path}", flush=True)
+            print(
+                f"session:  {session['id']} ({mode}, seed {seed}, clock x{time_scale:g}); "
+                f"server log {server.log_path}",
+                flush=True,
+            )
 
         # Each demo run into the same folder is a new simulated participant, so that a few runs
         # make a dataset that `sean-together baseline` can split by participant.
         number = len(server.api("GET", "/api/sessions")) + 1
         seed = number if seed is None else seed
         try:
-            sid, result = asyncio.run(run_simulated_session(
-                server, mode=mode, code=f"DEMO-{number:02d}", seed=seed, on_created=announce))
+            sid, result = asyncio.run(
+                run_simulated_session(
+                    server, mode=mode, code=f"DEMO-{number:02d}", seed=seed, on_created=announce
+                )
+            )
         except SimulatorError as exc:
             print(f"error: the simulator failed: {exc}", file=sys.stderr)
             return 1
@@ -128,10 +160,12 @@ def run_demo(*, data_dir: Path, time_scale: float, mode: str, seed: int | None, 
         prompts = server.api("GET", f"/api/sessions/{sid}/prompts")
         answered = sum(p["outcome"] == "answered" for p in prompts)
         frames = sum(result.frames_sent.values())
-        print(f"done in {time.monotonic() - started:.1f} s: session {final['status']} "
-              f"({final['ended_reason']}); {result.tasks_finished} tasks, goals reached "
-              f"{result.goals_reached}; {answered}/{len(prompts)} prompts answered; "
-              f"{frames} frames sent, {result.errors_received} errors")
+        print(
+            f"done in {time.monotonic() - started:.1f} s: session {final['status']} "
+            f"({final['ended_reason']}); {result.tasks_finished} tasks, goals reached "
+            f"{result.goals_reached}; {answered}/{len(prompts)} prompts answered; "
+            f"{frames} frames sent, {result.errors_received} errors"
+        )
         print(f"database: {DataLayout(data_dir).database_file}")
         print(f"recording: {final['recording']}")
         if predict:

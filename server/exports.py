@@ -29,9 +29,16 @@ class ExportJob:
     archive: Path | None = None
 
     def public(self) -> dict:
-        return {"id": self.id, "status": self.status, "done": self.done, "total": self.total,
-                "samples": self.samples, "warnings": self.warnings[-50:], "error": self.error,
-                "sessions": self.sessions}
+        return {
+            "id": self.id,
+            "status": self.status,
+            "done": self.done,
+            "total": self.total,
+            "samples": self.samples,
+            "warnings": self.warnings[-50:],
+            "error": self.error,
+            "sessions": self.sessions,
+        }
 
 
 class Exports:
@@ -41,8 +48,9 @@ class Exports:
         self.jobs: dict[str, ExportJob] = {}
 
     def start(self, sessions: list[str] | None) -> ExportJob:
-        job = ExportJob(id=f"ex_{secrets.token_hex(6)}", sessions=sessions,
-                        out=self.directory / "ex")
+        job = ExportJob(
+            id=f"ex_{secrets.token_hex(6)}", sessions=sessions, out=self.directory / "ex"
+        )
         job.out = self.directory / job.id
         self.jobs[job.id] = job
         asyncio.get_running_loop().create_task(self._run(job))
@@ -63,9 +71,14 @@ class Exports:
             job.done, job.total = done, total
 
         report = export_dataset(
-            self.settings.data_dir, job.out, sessions=job.sessions, progress=False,
-            warn=job.warnings.append, database_url=self.settings.database_url,
-            on_progress=progress)
+            self.settings.data_dir,
+            job.out,
+            sessions=job.sessions,
+            progress=False,
+            warn=job.warnings.append,
+            database_url=self.settings.database_url,
+            on_progress=progress,
+        )
         job.samples = report.samples
         job.done = job.total = report.samples if not job.total else job.total
         job.archive = Path(shutil.make_archive(str(job.out), "zip", root_dir=job.out))

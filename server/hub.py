@@ -40,8 +40,15 @@ def new_id(prefix: str) -> str:
 
 
 class Hub:
-    def __init__(self, *, settings: Settings, db: Database, clock: Clock,
-                 auth: ExperimenterAuth, tokens: Tokens):
+    def __init__(
+        self,
+        *,
+        settings: Settings,
+        db: Database,
+        clock: Clock,
+        auth: ExperimenterAuth,
+        tokens: Tokens,
+    ):
         self.settings = settings
         self.db = db
         self.clock = clock
@@ -55,8 +62,12 @@ class Hub:
     def ensure_default_study(self) -> None:
         text = default_study_text()
         study = parse_study(text, source="default")
-        self.db.add_study(study_id=DEFAULT_STUDY_ID, name=study.name, toml=text,
-                          sha256=hashlib.sha256(text.encode()).hexdigest())
+        self.db.add_study(
+            study_id=DEFAULT_STUDY_ID,
+            name=study.name,
+            toml=text,
+            sha256=hashlib.sha256(text.encode()).hexdigest(),
+        )
 
     def add_study(self, text: str) -> tuple[str, Study]:
         study = parse_study(text, source="upload")  # raises StudyError
@@ -67,8 +78,15 @@ class Hub:
 
     # -- sessions -----------------------------------------------------------------------------
 
-    def create_session(self, *, study_id: str, mode: str, participant_code: str | None,
-                       seed: int | None, participant_id: str | None = None) -> SessionRunner:
+    def create_session(
+        self,
+        *,
+        study_id: str,
+        mode: str,
+        participant_code: str | None,
+        seed: int | None,
+        participant_id: str | None = None,
+    ) -> SessionRunner:
         """A new session, for a new participant (`participant_code`) or for one that exists
         (`participant_id`: a second session of the same person)."""
         study_row = self.db.get_study(study_id=study_id)
@@ -80,20 +98,32 @@ class Hub:
             if existing is None:
                 raise ParticipantNotFound(participant_id)
         participant = existing or ParticipantRow(
-            id=new_id("pa"), code=participant_code or f"P-{secrets.token_hex(2).upper()}")
+            id=new_id("pa"), code=participant_code or f"P-{secrets.token_hex(2).upper()}"
+        )
         row = SessionRow(
-            id=new_id("se"), study_id=study_id, study_toml=study_row.toml,
-            seed=secrets.randbelow(2**31) if seed is None else seed, mode=mode,
-            time_scale=self.settings.time_scale, participant_id=participant.id)
+            id=new_id("se"),
+            study_id=study_id,
+            study_toml=study_row.toml,
+            seed=secrets.randbelow(2**31) if seed is None else seed,
+            mode=mode,
+            time_scale=self.settings.time_scale,
+            participant_id=participant.id,
+        )
         self.db.create_session(session=row, participant=participant)
         return self._runner_for(row, events=[])
 
     def _runner_for(self, row: SessionRow, *, events) -> SessionRunner:
         study = parse_study(row.study_toml, source=f"session {row.id}")
         state = Engine.replay(study, row.seed, events).state
-        runner = SessionRunner(row=row, study=study, state=state, db=self.db, clock=self.clock,
-                               layout=self.settings.layout,
-                               console_hz=self.settings.console_hz)
+        runner = SessionRunner(
+            row=row,
+            study=study,
+            state=state,
+            db=self.db,
+            clock=self.clock,
+            layout=self.settings.layout,
+            console_hz=self.settings.console_hz,
+        )
         self.runners[row.id] = runner
         runner.start_tasks()
         return runner
@@ -113,15 +143,21 @@ class Hub:
                 runner = self._runner_for(row, events=events)
             except Exception as exc:  # noqa: BLE001 - any reason; the data stays as it is
                 self.unrecoverable[row.id] = f"{type(exc).__name__}: {exc}"
-                log.error("session %s cannot be rebuilt and is left as stored: %s", row.id,
-                          self.unrecoverable[row.id])
+                log.error(
+                    "session %s cannot be rebuilt and is left as stored: %s",
+                    row.id,
+                    self.unrecoverable[row.id],
+                )
                 continue
             if events:
                 recovery_pause(runner)
                 recovered.append(row.id)
         if recovered:
-            log.warning("rebuilt %d unfinished session(s) from their event logs: %s",
-                        len(recovered), ", ".join(recovered))
+            log.warning(
+                "rebuilt %d unfinished session(s) from their event logs: %s",
+                len(recovered),
+                ", ".join(recovered),
+            )
         return recovered
 
     def runner(self, session_id: str) -> SessionRunner | None:
@@ -130,8 +166,9 @@ class Hub:
     def credentials(self, runner: SessionRunner) -> dict[str, str]:
         world = self.tokens.issue(Claims(role="world", session_id=runner.id))
         robot = self.tokens.issue(Claims(role="robot", session_id=runner.id))
-        phone = self.tokens.issue(Claims(role="phone", session_id=runner.id,
-                                         participant_id=runner.row.participant_id))
+        phone = self.tokens.issue(
+            Claims(role="phone", session_id=runner.id, participant_id=runner.row.participant_id)
+        )
         return {"world_token": world, "robot_token": robot, "phone_token": phone}
 
     async def shutdown(self) -> None:

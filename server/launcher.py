@@ -31,9 +31,17 @@ class HTTPError(Exception):
 class ServerProcess:
     """`sean-together serve` in a subprocess, on 127.0.0.1."""
 
-    def __init__(self, data_dir: Path, *, time_scale: float, token: str | None,
-                 extra_env: dict | None = None, timeout_scale: float = 1.0,
-                 log_level: str = "warning", port: int | None = None):
+    def __init__(
+        self,
+        data_dir: Path,
+        *,
+        time_scale: float,
+        token: str | None,
+        extra_env: dict | None = None,
+        timeout_scale: float = 1.0,
+        log_level: str = "warning",
+        port: int | None = None,
+    ):
         self.timeout_scale = timeout_scale
         self.log_level = log_level
         self.data_dir = data_dir
@@ -46,17 +54,31 @@ class ServerProcess:
         self.proc: subprocess.Popen | None = None
         self.log_path = data_dir / "server.log"
 
-    def start(self) -> "ServerProcess":
+    def start(self) -> ServerProcess:
         env = {k: v for k, v in os.environ.items() if not k.startswith("SEAN_TOGETHER_")}
         if self.token:
             env["SEAN_TOGETHER_EXPERIMENTER_TOKEN"] = self.token
         env.update(self.extra_env)
         self._log = open(self.log_path, "ab")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "server.cli", "serve", "--port", str(self.port),
-             "--data-dir", str(self.data_dir), "--time-scale", str(self.time_scale),
-             "--log-level", self.log_level],
-            env=env, stdout=self._log, stderr=subprocess.STDOUT)
+            [
+                sys.executable,
+                "-m",
+                "server.cli",
+                "serve",
+                "--port",
+                str(self.port),
+                "--data-dir",
+                str(self.data_dir),
+                "--time-scale",
+                str(self.time_scale),
+                "--log-level",
+                self.log_level,
+            ],
+            env=env,
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+        )
         deadline = time.monotonic() + 20 * self.timeout_scale
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
@@ -71,8 +93,16 @@ class ServerProcess:
     def log(self) -> str:
         return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
 
-    def api(self, method: str, path: str, json_body=None, *, auth: bool | str = True,
-            raw: bool = False, text_body: str | None = None):
+    def api(
+        self,
+        method: str,
+        path: str,
+        json_body=None,
+        *,
+        auth: bool | str = True,
+        raw: bool = False,
+        text_body: str | None = None,
+    ):
         headers = {}
         data = None
         if json_body is not None:
@@ -86,8 +116,9 @@ class ServerProcess:
         token = auth if isinstance(auth, str) else (self.token if auth else None)
         if token:
             headers["Authorization"] = f"Bearer {token}"
-        request = urllib.request.Request(self.base_url + path, data=data, method=method,
-                                         headers=headers)
+        request = urllib.request.Request(
+            self.base_url + path, data=data, method=method, headers=headers
+        )
         try:
             with urllib.request.urlopen(request, timeout=10 * self.timeout_scale) as response:
                 body = response.read()

@@ -61,10 +61,14 @@ PREDICTION_SCHEMA = {
         "rating": {"type": "integer", "minimum": 1, "maximum": 5},
         "p_low": {"type": "number", "minimum": 0, "maximum": 1},
         "low": {"type": "boolean"},
-        "probabilities": {"type": "object", "properties": {
-            str(r): {"type": "number"} for r in range(1, 6)}},
-        "prompt_id": {"type": ["string", "null"],
-                      "description": "set on the window that ends at a prompt's opening"},
+        "probabilities": {
+            "type": "object",
+            "properties": {str(r): {"type": "number"} for r in range(1, 6)},
+        },
+        "prompt_id": {
+            "type": ["string", "null"],
+            "description": "set on the window that ends at a prompt's opening",
+        },
         "latency_ms": {"type": "number", "description": "window end to this record"},
     },
     "required": ["question", "window_end", "rating", "p_low", "probabilities"],
@@ -79,23 +83,39 @@ INPUTS_SCHEMA = {
         "prompt_id": {"type": "string"},
         "window_end": {"type": "integer"},
         "window_active": {"type": "integer"},
-        "arrays": {"type": "object", "additionalProperties": {
-            "type": "object", "properties": {"dtype": {"type": "string"},
-                                             "shape": {"type": "array"},
-                                             "base64": {"type": "string"}}}},
+        "arrays": {
+            "type": "object",
+            "additionalProperties": {
+                "type": "object",
+                "properties": {
+                    "dtype": {"type": "string"},
+                    "shape": {"type": "array"},
+                    "base64": {"type": "string"},
+                },
+            },
+        },
     },
 }
 
 
 def encode_arrays(arrays: dict[str, np.ndarray]) -> dict[str, dict]:
-    return {name: {"dtype": a.dtype.str, "shape": list(a.shape),
-                   "base64": base64.b64encode(np.ascontiguousarray(a).tobytes()).decode()}
-            for name, a in arrays.items()}
+    return {
+        name: {
+            "dtype": a.dtype.str,
+            "shape": list(a.shape),
+            "base64": base64.b64encode(np.ascontiguousarray(a).tobytes()).decode(),
+        }
+        for name, a in arrays.items()
+    }
 
 
 def decode_arrays(encoded: dict[str, dict]) -> dict[str, np.ndarray]:
-    return {name: np.frombuffer(base64.b64decode(e["base64"]), dtype=np.dtype(e["dtype"]))
-            .reshape(e["shape"]) for name, e in encoded.items()}
+    return {
+        name: np.frombuffer(base64.b64decode(e["base64"]), dtype=np.dtype(e["dtype"])).reshape(
+            e["shape"]
+        )
+        for name, e in encoded.items()
+    }
 
 
 @dataclass(frozen=True)
@@ -112,8 +132,14 @@ class Outcome:
 class LivePredictor:
     """The worker: a session's live buffer and model on a thread of its own."""
 
-    def __init__(self, model: LiveModel, *, clock: Clock, deliver: Callable[[Outcome], None],
-                 period_ns: int = PERIOD_NS):
+    def __init__(
+        self,
+        model: LiveModel,
+        *,
+        clock: Clock,
+        deliver: Callable[[Outcome], None],
+        period_ns: int = PERIOD_NS,
+    ):
         self.model = model
         self.clock = clock
         self.buffer = LiveBuffer(model.options)
@@ -161,8 +187,9 @@ class LivePredictor:
                 if kind is _EFFECT:
                     self.buffer.add_effect(data)
                     if data.get("kind") == "pause" and data.get("prompt"):
-                        self._prompts.append((data["prompt"]["id"], int(data["active"]),
-                                              int(data["due"])))
+                        self._prompts.append(
+                            (data["prompt"]["id"], int(data["active"]), int(data["due"]))
+                        )
                 elif kind is _STOP:
                     stop = True
                 else:
@@ -211,8 +238,11 @@ class LivePredictor:
         predictions = self.model.predict(window)
         spent = time.perf_counter_ns() - started
         self.compute_ns.append(spent)
-        self._deliver(Outcome(end, end_wall, prompt_id, predictions,
-                              window if prompt_id is not None else None))
+        self._deliver(
+            Outcome(
+                end, end_wall, prompt_id, predictions, window if prompt_id is not None else None
+            )
+        )
         return spent
 
 
@@ -270,8 +300,9 @@ class SessionPrediction:
         self.recorded = 0
         rec = runner.recorder
         for question in model.question_ids:
-            rec.add_channel(f"/prediction/{question}", "sean_together.LivePrediction",
-                            PREDICTION_SCHEMA)
+            rec.add_channel(
+                f"/prediction/{question}", "sean_together.LivePrediction", PREDICTION_SCHEMA
+            )
         rec.add_channel(INPUTS_TOPIC, "sean_together.PredictionInputs", INPUTS_SCHEMA)
 
     def start(self) -> None:
@@ -298,9 +329,13 @@ class SessionPrediction:
             mark.answers.update(ratings)
 
     def snapshot(self) -> Predictions:
-        return Predictions(model=self.path.name, questions=self.model.question_ids,
-                           latest=dict(self.latest), prompts=list(self.marks.values()),
-                           pauses=list(self.pauses))
+        return Predictions(
+            model=self.path.name,
+            questions=self.model.question_ids,
+            latest=dict(self.latest),
+            prompts=list(self.marks.values()),
+            pauses=list(self.pauses),
+        )
 
     # -- outcomes -----------------------------------------------------------------------------
 
@@ -331,15 +366,27 @@ class SessionPrediction:
         self.latencies.append(latency)
         rows = []
         for question, p in outcome.predictions.items():
-            live = LivePrediction(rating=p.rating, p_low=p.p_low, low=p.low,
-                                  probabilities={str(k): v for k, v in p.probabilities.items()},
-                                  window_end=outcome.end_wall, window_active=outcome.end)
-            runner.recorder.write(f"/prediction/{question}", log_time=now,
-                                  publish_time=outcome.end_wall, message={
-                                      "question": question, "window_end": outcome.end_wall,
-                                      "window_active_s": outcome.end / 1e9,
-                                      "prompt_id": outcome.prompt_id,
-                                      "latency_ms": round(latency / 1e6, 3), **p.as_dict()})
+            live = LivePrediction(
+                rating=p.rating,
+                p_low=p.p_low,
+                low=p.low,
+                probabilities={str(k): v for k, v in p.probabilities.items()},
+                window_end=outcome.end_wall,
+                window_active=outcome.end,
+            )
+            runner.recorder.write(
+                f"/prediction/{question}",
+                log_time=now,
+                publish_time=outcome.end_wall,
+                message={
+                    "question": question,
+                    "window_end": outcome.end_wall,
+                    "window_active_s": outcome.end / 1e9,
+                    "prompt_id": outcome.prompt_id,
+                    "latency_ms": round(latency / 1e6, 3),
+                    **p.as_dict(),
+                },
+            )
             self.recorded += 1
             if outcome.prompt_id is None:
                 self.latest[question] = live
@@ -347,17 +394,32 @@ class SessionPrediction:
                 mark = self.marks.get(outcome.prompt_id)
                 if mark is not None:
                     mark.predicted[question] = live
-                rows.append(PredictionRow(
-                    session_id=runner.id, prompt_id=outcome.prompt_id, question_id=question,
-                    rating=p.rating, p_low=p.p_low,
-                    probabilities=json.dumps(live.probabilities), window_end_ns=outcome.end_wall,
-                    window_active_ns=outcome.end, predicted_at_ns=now, model_sha256=self.sha256))
+                rows.append(
+                    PredictionRow(
+                        session_id=runner.id,
+                        prompt_id=outcome.prompt_id,
+                        question_id=question,
+                        rating=p.rating,
+                        p_low=p.p_low,
+                        probabilities=json.dumps(live.probabilities),
+                        window_end_ns=outcome.end_wall,
+                        window_active_ns=outcome.end,
+                        predicted_at_ns=now,
+                        model_sha256=self.sha256,
+                    )
+                )
         if outcome.arrays is not None:
-            runner.recorder.write(INPUTS_TOPIC, log_time=now, publish_time=outcome.end_wall,
-                                  message={"prompt_id": outcome.prompt_id,
-                                           "window_end": outcome.end_wall,
-                                           "window_active": outcome.end,
-                                           "arrays": encode_arrays(outcome.arrays)})
+            runner.recorder.write(
+                INPUTS_TOPIC,
+                log_time=now,
+                publish_time=outcome.end_wall,
+                message={
+                    "prompt_id": outcome.prompt_id,
+                    "window_end": outcome.end_wall,
+                    "window_active": outcome.end,
+                    "arrays": encode_arrays(outcome.arrays),
+                },
+            )
         if rows:
             runner.db.add_prompt_predictions(rows=rows)
 

@@ -16,27 +16,53 @@ import json
 import logging
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from pydantic import BaseModel, ValidationError
 
 from protocol.engine import (
-    EVENT_ADAPTER, Effect, EngineState, Event, PauseSession, Phase, Presence, Tick,
+    EVENT_ADAPTER,
+    Effect,
+    EngineState,
+    Event,
+    PauseSession,
+    Phase,
+    Presence,
+    Tick,
 )
 from protocol.messages import (
-    CLOSE_REPLACED, CLOSE_TOO_SLOW, MAX_STREAMS, STREAM_DATA, AnswerAck, AnswerMsg, ClientInfo,
-    ClockReport, ErrorCode, Frames, RobotStatusMsg, Role, SessionState, StreamHealth, StreamInfo,
-    StreamKind, WorldSnapshot,
+    CLOSE_REPLACED,
+    CLOSE_TOO_SLOW,
+    MAX_STREAMS,
+    STREAM_DATA,
+    AnswerAck,
+    AnswerMsg,
+    ClientInfo,
+    ClockReport,
+    ErrorCode,
+    Frames,
+    RobotStatusMsg,
+    Role,
+    SessionState,
+    StreamHealth,
+    StreamInfo,
+    StreamKind,
+    WorldSnapshot,
 )
 from protocol.study import Study
 from protocol.wire import mapped_time_problem
 from server.clock import Clock
 from server.prediction import SessionPrediction
 from server.session_core import (
-    AnswerInput, ClientError, LogLine, SessionCore, Step,
+    AnswerInput,
+    ClientError,
+    LogLine,
+    SessionCore,
+    Step,
 )
 from storage.db import Database, SessionRow
 from storage.layout import DataLayout
@@ -98,8 +124,18 @@ class Connection:
 class StreamStats:
     """Live health of one stream: rate, last message age, sequence gaps, latency."""
 
-    __slots__ = ("name", "kind", "role", "count", "last_seq", "gaps", "missing", "last_at",
-                 "recent", "latencies")
+    __slots__ = (
+        "name",
+        "kind",
+        "role",
+        "count",
+        "last_seq",
+        "gaps",
+        "missing",
+        "last_at",
+        "recent",
+        "latencies",
+    )
 
     def __init__(self, name: str, kind: StreamKind, role: Role):
         self.name, self.kind, self.role = name, kind, role
@@ -124,19 +160,34 @@ class StreamStats:
         age = None if self.last_at is None else now - self.last_at
         ordered = sorted(self.latencies)
         return StreamHealth(
-            stream=self.name, kind=self.kind, client=self.role, count=self.count,
+            stream=self.name,
+            kind=self.kind,
+            client=self.role,
+            count=self.count,
             rate_hz=round(len(recent) / (window / 1e9), 2),
             last_age_ms=None if age is None else round(age / 1e6, 1),
-            silent=age is None or age > SILENT_AFTER_NS, gaps=self.gaps, missing=self.missing,
+            silent=age is None or age > SILENT_AFTER_NS,
+            gaps=self.gaps,
+            missing=self.missing,
             latency_ms_median=round(ordered[len(ordered) // 2] / 1e6, 3) if ordered else None,
             latency_ms_p99=round(ordered[int(0.99 * (len(ordered) - 1))] / 1e6, 3)
-            if ordered else None,
+            if ordered
+            else None,
         )
 
 
 class SessionRunner:
-    def __init__(self, *, row: SessionRow, study: Study, state: EngineState, db: Database,
-                 clock: Clock, layout: DataLayout, console_hz: float = 10.0):
+    def __init__(
+        self,
+        *,
+        row: SessionRow,
+        study: Study,
+        state: EngineState,
+        db: Database,
+        clock: Clock,
+        layout: DataLayout,
+        console_hz: float = 10.0,
+    ):
         self.id = row.id
         self.row = row
         self.mode = row.mode
@@ -145,10 +196,16 @@ class SessionRunner:
         self.clock = clock
         self.console_period = 1.0 / console_hz
         self.core = SessionCore(
-            session_id=row.id, study=study, seed=row.seed, mode=row.mode, state=state,
+            session_id=row.id,
+            study=study,
+            seed=row.seed,
+            mode=row.mode,
+            state=state,
             seq=db.next_seq(session_id=row.id),
-            answered={p.prompt_id for p in db.prompts(session_id=row.id)
-                      if p.outcome == "answered"})
+            answered={
+                p.prompt_id for p in db.prompts(session_id=row.id) if p.outcome == "answered"
+            },
+        )
         self.connections: dict[Role, Connection] = {}  # world, robot, phone
         self.consoles: set[Connection] = set()
         self.robot_status: RobotStatusMsg | None = None  # the robot's latest, while connected
@@ -159,11 +216,18 @@ class SessionRunner:
         self._wake = asyncio.Event()
         self._tasks: list[asyncio.Task] = []
         self.prediction: SessionPrediction | None = None  # live prediction (server/prediction.py)
-        self.recorder = Recorder(layout.next_recording_part(row.id), metadata={
-            "session_id": row.id, "study_id": row.study_id, "mode": row.mode,
-            "seed": row.seed, "time_scale": row.time_scale, "participant_id": row.participant_id,
-            "study_toml": row.study_toml,
-        })
+        self.recorder = Recorder(
+            layout.next_recording_part(row.id),
+            metadata={
+                "session_id": row.id,
+                "study_id": row.study_id,
+                "mode": row.mode,
+                "seed": row.seed,
+                "time_scale": row.time_scale,
+                "participant_id": row.participant_id,
+                "study_toml": row.study_toml,
+            },
+        )
         if row.recording is None:
             db.update_session(session_id=row.id, recording=str(self.recorder.path))
 
@@ -190,9 +254,11 @@ class SessionRunner:
     # -- lifecycle ------------------------------------------------------------------------
 
     def start_tasks(self) -> None:
-        self._tasks = [asyncio.create_task(self._timer(), name=f"timer-{self.id}"),
-                       asyncio.create_task(self._console_loop(), name=f"console-{self.id}"),
-                       asyncio.create_task(self._flusher(), name=f"flush-{self.id}")]
+        self._tasks = [
+            asyncio.create_task(self._timer(), name=f"timer-{self.id}"),
+            asyncio.create_task(self._console_loop(), name=f"console-{self.id}"),
+            asyncio.create_task(self._flusher(), name=f"flush-{self.id}"),
+        ]
 
     async def _flusher(self) -> None:
         """Bound what a crash can lose: frames reach the file within about half a second."""
@@ -260,13 +326,25 @@ class SessionRunner:
         if commit is not None:
             try:
                 self.db.commit_step(
-                    session_id=self.id, seq=commit.seq, kind=commit.kind, at_ns=commit.at_ns,
-                    payload=commit.payload, engine_event=commit.engine_event,
-                    opened=list(commit.opened), closed=list(commit.closed),
-                    answers=list(commit.answers), session_values=commit.session_values)
+                    session_id=self.id,
+                    seq=commit.seq,
+                    kind=commit.kind,
+                    at_ns=commit.at_ns,
+                    payload=commit.payload,
+                    engine_event=commit.engine_event,
+                    opened=list(commit.opened),
+                    closed=list(commit.closed),
+                    answers=list(commit.answers),
+                    session_values=commit.session_values,
+                )
             except Exception as exc:  # noqa: BLE001 - any storage fault; the session goes on
-                log.exception("session %s: the commit of %s (seq %d) failed; the session is as "
-                              "it was before it", self.id, commit.kind, commit.seq)
+                log.exception(
+                    "session %s: the commit of %s (seq %d) failed; the session is as "
+                    "it was before it",
+                    self.id,
+                    commit.kind,
+                    commit.seq,
+                )
                 raise StorageError(f"{commit.kind} not stored: {type(exc).__name__}") from exc
         self.core.accept(step)
         # Committed: queue the messages (the writers send them once this call returns), then
@@ -289,8 +367,12 @@ class SessionRunner:
             if isinstance(item, LogLine):
                 rec.write_log(item.text, log_time=item.log_time, stamp=item.stamp)
             else:
-                rec.write(item.topic, log_time=item.log_time, message=item.message,
-                          publish_time=item.publish_time)
+                rec.write(
+                    item.topic,
+                    log_time=item.log_time,
+                    message=item.message,
+                    publish_time=item.publish_time,
+                )
                 if self.prediction is not None and item.topic == "/protocol/effects":
                     self.prediction.effect(item.message)
         if self.prediction is not None and commit is not None:
@@ -304,7 +386,7 @@ class SessionRunner:
             self._stop_prediction()  # its last records go in before the file is completed
             self.recorder.close()  # complete the file now: it is ready for export at once
             try:
-                self.db.update_session(session_id=self.id, ended_at=datetime.now(timezone.utc))
+                self.db.update_session(session_id=self.id, ended_at=datetime.now(UTC))
             except Exception:  # noqa: BLE001 - the end itself is committed; this is a detail
                 log.exception("session %s: storing ended_at failed", self.id)
         if step.state is not None:
@@ -341,13 +423,17 @@ class SessionRunner:
         while not self.ended:
             await asyncio.sleep(self.console_period)
             if self.consoles:  # also when nothing arrives: that is what "silent" is about
-                self._to_consoles(WorldSnapshot(at=self.clock.now(), streams=dict(self.latest),
-                                                health=self.stream_health(),
-                                                clients=self.clients(),
-                                                map_version=self.map_version,
-                                                robot=self.robot_status,
-                                                predictions=self.prediction.snapshot()
-                                                if self.prediction else None))
+                self._to_consoles(
+                    WorldSnapshot(
+                        at=self.clock.now(),
+                        streams=dict(self.latest),
+                        health=self.stream_health(),
+                        clients=self.clients(),
+                        map_version=self.map_version,
+                        robot=self.robot_status,
+                        predictions=self.prediction.snapshot() if self.prediction else None,
+                    )
+                )
 
     # -- client input -------------------------------------------------------------------------
 
@@ -364,9 +450,12 @@ class SessionRunner:
             self.robot_status = None  # the new robot's own status replaces the old one's
         for message in self.core.catch_up(conn.role, self.clock.now()):
             conn.send(message)
-        self._presence(conn, connected=True,
-                       text=f"{conn.role.value} connected ({conn.name})",
-                       data={"role": conn.role.value, "client": conn.name})
+        self._presence(
+            conn,
+            connected=True,
+            text=f"{conn.role.value} connected ({conn.name})",
+            data={"role": conn.role.value, "client": conn.name},
+        )
 
     def detach(self, conn: Connection) -> None:
         if conn.role is Role.CONSOLE:
@@ -379,8 +468,12 @@ class SessionRunner:
         if conn.role is Role.ROBOT:
             self.robot_status = None
         if not self.ended:
-            self._presence(conn, connected=False, text=f"{conn.role.value} disconnected",
-                           data={"role": conn.role.value})
+            self._presence(
+                conn,
+                connected=False,
+                text=f"{conn.role.value} disconnected",
+                data={"role": conn.role.value},
+            )
 
     def _presence(self, conn: Connection, *, connected: bool, text: str, data: dict) -> None:
         """Log a client's coming or going, and tell the engine if it is the answering client.
@@ -402,8 +495,10 @@ class SessionRunner:
         (`stream_taken`), the others of the message are taken."""
         added = {info.name for info in streams} - self.stats.keys()
         if len(self.stats) + len(added) > MAX_STREAMS:  # each one is a channel of the recording
-            raise ClientError(ErrorCode.INVALID_MESSAGE, f"a session has at most {MAX_STREAMS} "
-                              f"streams; {len(self.stats)} are announced")
+            raise ClientError(
+                ErrorCode.INVALID_MESSAGE,
+                f"a session has at most {MAX_STREAMS} streams; {len(self.stats)} are announced",
+            )
         taken, errors = self.core.announce(conn.role, streams)
         for info in taken:
             conn.streams[info.name] = info.kind
@@ -424,23 +519,34 @@ class SessionRunner:
         for frame in msg.frames:
             kind = conn.streams.get(frame.stream)
             if kind is None:
-                errors.append(ClientError(ErrorCode.STREAM_NOT_ANNOUNCED,
-                                          f"stream {frame.stream!r} was not announced"))
+                errors.append(
+                    ClientError(
+                        ErrorCode.STREAM_NOT_ANNOUNCED, f"stream {frame.stream!r} was not announced"
+                    )
+                )
                 continue
             try:
                 STREAM_DATA[kind].model_validate(frame.data)
             except ValidationError as exc:
-                errors.append(ClientError(ErrorCode.INVALID_FRAME, f"{frame.stream} seq "
-                                          f"{frame.seq}: {_first_error(exc)}"))
+                errors.append(
+                    ClientError(
+                        ErrorCode.INVALID_FRAME,
+                        f"{frame.stream} seq {frame.seq}: {_first_error(exc)}",
+                    )
+                )
                 continue
             captured = to_server(frame.t)
             problem = mapped_time_problem("t", captured, now)
             if problem is not None:
-                errors.append(ClientError(ErrorCode.INVALID_FRAME,
-                                          f"{frame.stream} seq {frame.seq}: {problem}"))
+                errors.append(
+                    ClientError(
+                        ErrorCode.INVALID_FRAME, f"{frame.stream} seq {frame.seq}: {problem}"
+                    )
+                )
                 continue
-            rec.write_frame(frame.stream, seq=frame.seq, log_time=now, publish_time=captured,
-                            data=frame.data)
+            rec.write_frame(
+                frame.stream, seq=frame.seq, log_time=now, publish_time=captured, data=frame.data
+            )
             stats[frame.stream].add(frame.seq, now, captured)
             if predict is not None:
                 predict(kind.value, captured, frame.data)
@@ -454,10 +560,14 @@ class SessionRunner:
 
     def recorder_health(self) -> dict:
         waits = sorted(self.recorder.flush_latencies)
-        return {"messages": self.recorder.messages, "flushes": len(waits),
-                "disk_wait_ms_p99": round(waits[int(0.99 * (len(waits) - 1))] / 1e6, 1)
-                if waits else None,
-                "disk_wait_ms_max": round(waits[-1] / 1e6, 1) if waits else None}
+        return {
+            "messages": self.recorder.messages,
+            "flushes": len(waits),
+            "disk_wait_ms_p99": round(waits[int(0.99 * (len(waits) - 1))] / 1e6, 1)
+            if waits
+            else None,
+            "disk_wait_ms_max": round(waits[-1] / 1e6, 1) if waits else None,
+        }
 
     def stream_health(self) -> list[StreamHealth]:
         now = self.clock.now()
@@ -465,11 +575,19 @@ class SessionRunner:
 
     def clients(self) -> list[ClientInfo]:
         real_now = time.monotonic_ns()
-        return [ClientInfo(role=c.role, client=c.name, clock_synced=c.clock_synced,
-                           offset_ms=c.offset / 1e6, rtt_ms=None if c.rtt is None else c.rtt / 1e6,
-                           drift_ppm=c.drift * 1e6,
-                           last_heard_ms=round((real_now - c.last_heard) / 1e6, 1))
-                for c in (self.world, self.robot, self.phone, *self.consoles) if c is not None]
+        return [
+            ClientInfo(
+                role=c.role,
+                client=c.name,
+                clock_synced=c.clock_synced,
+                offset_ms=c.offset / 1e6,
+                rtt_ms=None if c.rtt is None else c.rtt / 1e6,
+                drift_ppm=c.drift * 1e6,
+                last_heard_ms=round((real_now - c.last_heard) / 1e6, 1),
+            )
+            for c in (self.world, self.robot, self.phone, *self.consoles)
+            if c is not None
+        ]
 
     def clock_report(self, conn: Connection, msg: ClockReport) -> None:
         """Adopt a client's clock estimate, and record it so the mapping can be redone offline."""
@@ -477,8 +595,9 @@ class SessionRunner:
         conn.drift = msg.drift_ppm * 1e-6 if msg.at is not None else 0.0
         conn.clock_at = msg.at or 0
         if not self.ended:
-            self.recorder.write_clock(conn.role.value, log_time=self.clock.now(),
-                                      message=msg.model_dump(mode="json"))
+            self.recorder.write_clock(
+                conn.role.value, log_time=self.clock.now(), message=msg.model_dump(mode="json")
+            )
 
     def answer(self, conn: Connection, msg: AnswerMsg) -> AnswerAck:
         """Commit an answer, then acknowledge it (ClientError for a refusal, StorageError when
@@ -487,8 +606,9 @@ class SessionRunner:
         problem = mapped_time_problem("tapped_at", tapped, now)
         if problem is not None:  # nothing outside what storage holds (protocol/wire.py)
             raise ClientError(ErrorCode.INVALID_MESSAGE, problem)
-        step = self.core.answer(AnswerInput(role=conn.role, msg=msg, tapped_at_server=tapped),
-                                at=now)
+        step = self.core.answer(
+            AnswerInput(role=conn.role, msg=msg, tapped_at_server=tapped), at=now
+        )
         self.perform(step)
         return step.reply
 
@@ -503,9 +623,12 @@ class SessionRunner:
             self.robot_status = msg
         now = self.clock.now()
         stamp = conn.to_server(msg.t)
-        self.recorder.write("/robot/status", log_time=now,
-                            publish_time=stamp if 0 <= stamp < 2**63 else now,
-                            message={**msg.model_dump(mode="json"), "received_at": now})
+        self.recorder.write(
+            "/robot/status",
+            log_time=now,
+            publish_time=stamp if 0 <= stamp < 2**63 else now,
+            message={**msg.model_dump(mode="json"), "received_at": now},
+        )
 
 
 def _first_error(exc: ValidationError) -> str:
@@ -522,10 +645,15 @@ def recovery_pause(runner: SessionRunner) -> None:
         runner.apply(PauseSession(at=state.last_at))
     if runner.state.answerer_connected:  # nobody is connected to a fresh server
         runner.apply(Presence(at=runner.clock.now(), connected=False))
-    runner.note(kind="recovered", text="server restarted; session rebuilt from its event log",
-                data={"phase": runner.state.phase.value})
+    runner.note(
+        kind="recovered",
+        text="server restarted; session rebuilt from its event log",
+        data={"phase": runner.state.phase.value},
+    )
 
 
 def events_from_log(db: Database, session_id: str) -> list[Event]:
-    return [EVENT_ADAPTER.validate_python(json.loads(row.payload))
-            for row in db.events(session_id=session_id, engine_only=True)]
+    return [
+        EVENT_ADAPTER.validate_python(json.loads(row.payload))
+        for row in db.events(session_id=session_id, engine_only=True)
+    ]

@@ -37,23 +37,67 @@ from typing import Any
 from pydantic import BaseModel
 
 from protocol.engine import (
-    EVENT_ADAPTER, Answer, BehaviourSet, Effect, EngineState, Event, GoalReached, Paused, Phase,
-    Presence, Prompt, PromptClosed, Resumed, SessionEnded, TaskEnded, TaskStarted, Tick,
-    allowed_events, next_deadline, next_point, step as engine_step,
+    EVENT_ADAPTER,
+    Answer,
+    BehaviourSet,
+    Effect,
+    EngineState,
+    Event,
+    GoalReached,
+    Paused,
+    Phase,
+    Presence,
+    Prompt,
+    PromptClosed,
+    Resumed,
+    SessionEnded,
+    TaskEnded,
+    TaskStarted,
+    Tick,
+    allowed_events,
+    next_deadline,
+    next_point,
 )
+from protocol.engine import step as engine_step
 from protocol.errors import IllegalEvent
 from protocol.messages import (
-    CLOSE_SESSION_ENDED, CONTROLS, AnswerAck, AnswerMsg, BehaviourMsg, ErrorCode, LogMsg,
-    NextPoint, PauseMsg, Pose, PromptClosedMsg, PromptMsg, PromptOpen, QuestionMsg, ResumeMsg,
-    Role, SessionEndedMsg, SessionState, StateMsg, StreamInfo, TaskEndedMsg, TaskStartedMsg,
+    CLOSE_SESSION_ENDED,
+    CONTROLS,
+    AnswerAck,
+    AnswerMsg,
+    BehaviourMsg,
+    ErrorCode,
+    LogMsg,
+    NextPoint,
+    PauseMsg,
+    Pose,
+    PromptClosedMsg,
+    PromptMsg,
+    PromptOpen,
+    QuestionMsg,
+    ResumeMsg,
+    Role,
+    SessionEndedMsg,
+    SessionState,
+    StateMsg,
+    StreamInfo,
+    TaskEndedMsg,
+    TaskStartedMsg,
 )
 from protocol.study import RATING_MAX, RATING_MIN, Study
 from storage.db import AnswerRow, PromptRow
 
 PARTICIPANT_ROLES = (Role.WORLD, Role.ROBOT, Role.PHONE)  # one connection each; consoles: many
 # The experimenter's controls: REST route name -> the engine event kind it sends.
-CONTROL_EVENTS = {"start": "start", "pause": "pause", "resume": "resume", "skip": "skip",
-                  "next-task": "next_task", "end": "end", "abort": "abort"}
+CONTROL_EVENTS = {
+    "start": "start",
+    "pause": "pause",
+    "resume": "resume",
+    "skip": "skip",
+    "next-task": "next_task",
+    "end": "end",
+    "abort": "abort",
+}
 assert tuple(CONTROL_EVENTS) == CONTROLS
 
 
@@ -67,8 +111,10 @@ def next_point_message(study: Study, state: EngineState) -> NextPoint | None:
     point = next_point(study, state)
     if point is None:
         return None
-    return NextPoint(kind=point.kind, at_active=point.at_active, due=point.due,
-                     task_index=point.task_index)
+    return NextPoint(
+        kind=point.kind, at_active=point.at_active, due=point.due, task_index=point.task_index
+    )
+
 
 # ----------------------------------------------------------------------------------- refusals
 
@@ -107,8 +153,11 @@ def refusal(exc: IllegalEvent) -> Refusal:
     known = REFUSALS.get(exc.code)
     if known is not None:
         return Refusal(known[0], known[1], exc.reason)
-    code = (ErrorCode.SESSION_NOT_RUNNING if exc.phase in (Phase.IDLE, Phase.ENDED)
-            else ErrorCode.NOT_ALLOWED_NOW)
+    code = (
+        ErrorCode.SESSION_NOT_RUNNING
+        if exc.phase in (Phase.IDLE, Phase.ENDED)
+        else ErrorCode.NOT_ALLOWED_NOW
+    )
     return Refusal(code, f"not_allowed_while_{exc.phase}", exc.reason)
 
 
@@ -204,10 +253,15 @@ class AnswerInput:
 def prompt_message(study: Study, prompt: Prompt) -> PromptMsg:
     """What a participant's client shows: the questions, never the behaviours."""
     return PromptMsg(
-        id=prompt.id, task_index=prompt.task_index, phase=prompt.phase,
+        id=prompt.id,
+        task_index=prompt.task_index,
+        phase=prompt.phase,
         opened_at=prompt.opened_at,
-        questions=[QuestionMsg(id=q.id, text=q.text, anchors=list(q.anchors))
-                   for q in study.questions if q.id in prompt.questions],
+        questions=[
+            QuestionMsg(id=q.id, text=q.text, anchors=list(q.anchors))
+            for q in study.questions
+            if q.id in prompt.questions
+        ],
     )
 
 
@@ -224,33 +278,51 @@ def fan_out(effect: Effect, *, study: Study, mode: str) -> list[Send]:
         sends.extend(Send(role, message) for role in roles)
 
     if isinstance(effect, TaskStarted):
-        to((Role.WORLD, Role.ROBOT), TaskStartedMsg(
-            task_index=effect.task_index, name=effect.name, start=Pose(**effect.start.model_dump()),
-            goal=Pose(**effect.goal.model_dump()), due=effect.due))
+        to(
+            (Role.WORLD, Role.ROBOT),
+            TaskStartedMsg(
+                task_index=effect.task_index,
+                name=effect.name,
+                start=Pose(**effect.start.model_dump()),
+                goal=Pose(**effect.goal.model_dump()),
+                due=effect.due,
+            ),
+        )
     elif isinstance(effect, BehaviourSet):
-        to((Role.WORLD, Role.ROBOT), BehaviourMsg(
-            task_index=effect.task_index, behaviour=effect.behaviour, previous=effect.previous,
-            t=effect.t))
+        to(
+            (Role.WORLD, Role.ROBOT),
+            BehaviourMsg(
+                task_index=effect.task_index,
+                behaviour=effect.behaviour,
+                previous=effect.previous,
+                t=effect.t,
+            ),
+        )
     elif isinstance(effect, Paused) and effect.prompt is None:
         to((Role.WORLD, Role.ROBOT), PauseMsg(reason="experimenter", due=effect.due))
     elif isinstance(effect, Paused):
         shown = prompt_message(study, effect.prompt)
-        to((Role.WORLD,), PauseMsg(reason="prompt", due=effect.due,
-                                   prompt=shown if mode == "vr" else None))
+        to(
+            (Role.WORLD,),
+            PauseMsg(reason="prompt", due=effect.due, prompt=shown if mode == "vr" else None),
+        )
         to((Role.ROBOT,), PauseMsg(reason="prompt", due=effect.due))
         if mode == "real":
             to((Role.PHONE,), PromptOpen(prompt=shown))
     elif isinstance(effect, PromptClosed):
-        to(PARTICIPANT_ROLES, PromptClosedMsg(prompt_id=effect.prompt_id,
-                                              outcome=effect.outcome))
+        to(PARTICIPANT_ROLES, PromptClosedMsg(prompt_id=effect.prompt_id, outcome=effect.outcome))
     elif isinstance(effect, Resumed):
         to((Role.WORLD, Role.ROBOT), ResumeMsg(due=effect.due))
     elif isinstance(effect, TaskEnded):
         to(PARTICIPANT_ROLES, TaskEndedMsg(task_index=effect.task_index, reason=effect.reason))
     elif isinstance(effect, SessionEnded):
         to((*PARTICIPANT_ROLES, Role.CONSOLE), SessionEndedMsg(reason=effect.reason))
-    sends.append(Send(Role.CONSOLE, LogMsg(at=effect.due, kind=effect.kind,
-                                           data=effect.model_dump(mode="json"))))
+    sends.append(
+        Send(
+            Role.CONSOLE,
+            LogMsg(at=effect.due, kind=effect.kind, data=effect.model_dump(mode="json")),
+        )
+    )
     return sends
 
 
@@ -323,11 +395,21 @@ class SessionCore:
         for effect in effects:
             if isinstance(effect, Paused) and effect.prompt is not None:
                 p = effect.prompt
-                opened.append(PromptRow(
-                    session_id=self.session_id, prompt_id=p.id, task_index=p.task_index,
-                    phase=p.phase, from_behaviour=p.from_behaviour, to_behaviour=p.to_behaviour,
-                    switch_at_ns=p.switch_at, t_ns=p.t, active_ns=p.active, due_ns=p.due,
-                    opened_at_ns=p.opened_at))
+                opened.append(
+                    PromptRow(
+                        session_id=self.session_id,
+                        prompt_id=p.id,
+                        task_index=p.task_index,
+                        phase=p.phase,
+                        from_behaviour=p.from_behaviour,
+                        to_behaviour=p.to_behaviour,
+                        switch_at_ns=p.switch_at,
+                        t_ns=p.t,
+                        active_ns=p.active,
+                        due_ns=p.due,
+                        opened_at_ns=p.opened_at,
+                    )
+                )
             elif isinstance(effect, PromptClosed):
                 closed.append((effect.prompt_id, effect.due, effect.outcome))
                 if effect.outcome == "answered":
@@ -335,73 +417,131 @@ class SessionCore:
         rows = []
         if answer is not None:
             for qid, rating in answer.msg.ratings.items():
-                rows.append(AnswerRow(
-                    session_id=self.session_id, prompt_id=answer.msg.prompt_id, question_id=qid,
-                    rating=rating, tapped_at_client_ns=answer.msg.tapped_at,
-                    tapped_at_ns=answer.tapped_at_server, received_at_ns=event.at,
-                    active_ns=state.active, role=answer.role))
+                rows.append(
+                    AnswerRow(
+                        session_id=self.session_id,
+                        prompt_id=answer.msg.prompt_id,
+                        question_id=qid,
+                        rating=rating,
+                        tapped_at_client_ns=answer.msg.tapped_at,
+                        tapped_at_ns=answer.tapped_at_server,
+                        received_at_ns=event.at,
+                        active_ns=state.active,
+                        role=answer.role,
+                    )
+                )
         values: dict[str, Any] = {"status": state.phase.value, "task_index": state.task_index}
         if any(isinstance(e, SessionEnded) for e in effects):
             values["ended_reason"] = state.ended_reason
         payload = EVENT_ADAPTER.dump_python(event, mode="json")
-        commit = Commit(seq=self.seq, kind=event.kind, at_ns=event.at, payload=payload,
-                        engine_event=True, opened=tuple(opened), closed=tuple(closed),
-                        answers=tuple(rows), session_values=values)
+        commit = Commit(
+            seq=self.seq,
+            kind=event.kind,
+            at_ns=event.at,
+            payload=payload,
+            engine_event=True,
+            opened=tuple(opened),
+            closed=tuple(closed),
+            answers=tuple(rows),
+            session_values=values,
+        )
         records = self._records(event.at, payload, effects, answer)
         after = self.answered | answered
         sends: list[Send] = []
         for effect in effects:
             sends.extend(fan_out(effect, study=self.study, mode=self.mode))
-        sends.append(Send(Role.PHONE, StateMsg(state=self._state(state, Role.PHONE, event.at,
-                                                                 len(after)))))
-        sends.append(Send(Role.CONSOLE, StateMsg(state=self._state(state, Role.CONSOLE, event.at,
-                                                                   len(after)))))
+        sends.append(
+            Send(Role.PHONE, StateMsg(state=self._state(state, Role.PHONE, event.at, len(after))))
+        )
+        sends.append(
+            Send(
+                Role.CONSOLE, StateMsg(state=self._state(state, Role.CONSOLE, event.at, len(after)))
+            )
+        )
         closes = ()
         if state.phase is Phase.ENDED:
-            closes = tuple(Close(role, CLOSE_SESSION_ENDED, "session ended")
-                           for role in (*PARTICIPANT_ROLES, Role.CONSOLE))
+            closes = tuple(
+                Close(role, CLOSE_SESSION_ENDED, "session ended")
+                for role in (*PARTICIPANT_ROLES, Role.CONSOLE)
+            )
         reply = None
         if answer is not None:
             reply = AnswerAck(prompt_id=answer.msg.prompt_id, duplicate=False)
-        return Step(commit=commit, records=records, sends=tuple(sends), closes=closes,
-                    reply=reply, state=state, effects=tuple(effects), answered=frozenset(answered))
+        return Step(
+            commit=commit,
+            records=records,
+            sends=tuple(sends),
+            closes=closes,
+            reply=reply,
+            state=state,
+            effects=tuple(effects),
+            answered=frozenset(answered),
+        )
 
-    def _records(self, at: int, payload: dict, effects: list[Effect],
-                 answer: AnswerInput | None) -> tuple[Record | LogLine, ...]:
+    def _records(
+        self, at: int, payload: dict, effects: list[Effect], answer: AnswerInput | None
+    ) -> tuple[Record | LogLine, ...]:
         records: list[Record | LogLine] = [Record("/protocol/events", at, payload)]
         for effect in effects:
-            records.append(Record("/protocol/effects", at, effect.model_dump(mode="json"),
-                                  publish_time=effect.due))
+            records.append(
+                Record(
+                    "/protocol/effects", at, effect.model_dump(mode="json"), publish_time=effect.due
+                )
+            )
             records.append(LogLine(describe(effect), at, stamp=effect.due))
             if isinstance(effect, Paused) and effect.prompt is not None:
-                records.append(Record("/protocol/prompts", at, prompt_message(
-                    self.study, effect.prompt).model_dump(mode="json"), publish_time=effect.due))
+                records.append(
+                    Record(
+                        "/protocol/prompts",
+                        at,
+                        prompt_message(self.study, effect.prompt).model_dump(mode="json"),
+                        publish_time=effect.due,
+                    )
+                )
         if answer is not None:
             records.append(self._answer_record(answer, at, duplicate=False))
-            records.append(LogLine(f"answer {answer.msg.prompt_id}: " + ", ".join(
-                f"{q} {r}" for q, r in answer.msg.ratings.items()), at))
+            records.append(
+                LogLine(
+                    f"answer {answer.msg.prompt_id}: "
+                    + ", ".join(f"{q} {r}" for q, r in answer.msg.ratings.items()),
+                    at,
+                )
+            )
         return tuple(records)
 
     @staticmethod
     def _answer_record(answer: AnswerInput, at: int, *, duplicate: bool) -> Record:
-        return Record("/protocol/answers", at, {
-            **answer.msg.model_dump(mode="json"), "tapped_at_server": answer.tapped_at_server,
-            "received_at": at, "role": answer.role.value, "duplicate": duplicate,
-        }, publish_time=answer.tapped_at_server)
+        return Record(
+            "/protocol/answers",
+            at,
+            {
+                **answer.msg.model_dump(mode="json"),
+                "tapped_at_server": answer.tapped_at_server,
+                "received_at": at,
+                "role": answer.role.value,
+                "duplicate": duplicate,
+            },
+            publish_time=answer.tapped_at_server,
+        )
 
     def answer(self, answer: AnswerInput, *, at: int) -> Step:
         """An answer from a client: refused for the wrong role, acknowledged again (and recorded
         as a duplicate, not stored) for a prompt already answered, else an engine event."""
         if answer.role is not self.answerer:
-            raise ClientError(ErrorCode.NOT_ALLOWED_FOR_ROLE,
-                              f"in {self.mode} mode the {self.answerer.value} client answers")
+            raise ClientError(
+                ErrorCode.NOT_ALLOWED_FOR_ROLE,
+                f"in {self.mode} mode the {self.answerer.value} client answers",
+            )
         for qid, rating in answer.msg.ratings.items():  # before the duplicate check
             if isinstance(rating, bool) or not RATING_MIN <= rating <= RATING_MAX:
-                raise ClientError(ErrorCode.RATING_OUT_OF_RANGE,
-                                  f"{qid}: rating {rating!r} is outside 1-5")
+                raise ClientError(
+                    ErrorCode.RATING_OUT_OF_RANGE, f"{qid}: rating {rating!r} is outside 1-5"
+                )
         if answer.msg.prompt_id in self.answered:
-            return Step(records=(self._answer_record(answer, at, duplicate=True),),
-                        reply=AnswerAck(prompt_id=answer.msg.prompt_id, duplicate=True))
+            return Step(
+                records=(self._answer_record(answer, at, duplicate=True),),
+                reply=AnswerAck(prompt_id=answer.msg.prompt_id, duplicate=True),
+            )
         event = Answer(at=at, prompt_id=answer.msg.prompt_id, ratings=answer.msg.ratings)
         try:
             step = self.event(event, answer=answer)
@@ -413,8 +553,10 @@ class SessionCore:
     def goal_reached(self, role: Role, task_index: int, *, at: int) -> Step:
         """The robot's pose decides: while a robot is connected, only the robot reports it."""
         if role is Role.WORLD and Role.ROBOT in self.connected:
-            raise ClientError(ErrorCode.NOT_ALLOWED_FOR_ROLE,
-                              "a robot client is connected: the robot reports goal_reached")
+            raise ClientError(
+                ErrorCode.NOT_ALLOWED_FOR_ROLE,
+                "a robot client is connected: the robot reports goal_reached",
+            )
         try:
             step = self.event(GoalReached(at=at, task_index=task_index))
         except IllegalEvent as exc:
@@ -427,10 +569,11 @@ class SessionCore:
     def note(self, *, kind: str, text: str, at: int, data: dict | None = None) -> Step:
         """A server note in the event log and the recording (not replayed by the engine)."""
         payload = {"text": text, "kind": kind, **(data or {})}
-        return Step(commit=Commit(seq=self.seq, kind=kind, at_ns=at, payload=payload,
-                                  engine_event=False),
-                    records=(Record("/session/notes", at, payload), LogLine(f"{kind}: {text}", at)),
-                    sends=(Send(Role.CONSOLE, LogMsg(at=at, kind=kind, data=payload)),))
+        return Step(
+            commit=Commit(seq=self.seq, kind=kind, at_ns=at, payload=payload, engine_event=False),
+            records=(Record("/session/notes", at, payload), LogLine(f"{kind}: {text}", at)),
+            sends=(Send(Role.CONSOLE, LogMsg(at=at, kind=kind, data=payload)),),
+        )
 
     def presence(self, role: Role, *, connected: bool, at: int) -> Step | None:
         """The answering client came or went: the engine's to know (a prompt that runs out while
@@ -439,8 +582,9 @@ class SessionCore:
             return None
         return self.event(Presence(at=at, connected=connected))
 
-    def announce(self, role: Role, streams: Iterable[StreamInfo]
-                 ) -> tuple[list[StreamInfo], list[ClientError]]:
+    def announce(
+        self, role: Role, streams: Iterable[StreamInfo]
+    ) -> tuple[list[StreamInfo], list[ClientError]]:
         """The streams this role may send from now on, and the refusals: a stream name belongs
         to the role that announced it first in the session."""
         if self.ended:
@@ -449,8 +593,12 @@ class SessionCore:
         for info in streams:
             owner = self.stream_owner.setdefault(info.name, role)
             if owner is not role:
-                errors.append(ClientError(ErrorCode.STREAM_TAKEN, f"stream {info.name!r} "
-                                          f"belongs to the {owner.value} client"))
+                errors.append(
+                    ClientError(
+                        ErrorCode.STREAM_TAKEN,
+                        f"stream {info.name!r} belongs to the {owner.value} client",
+                    )
+                )
             else:
                 taken.append(info)
         return taken, errors
@@ -465,13 +613,18 @@ class SessionCore:
         show_prompt = s.prompt is not None and role in (Role.CONSOLE, self.answerer)
         console = role is Role.CONSOLE  # the schedule is the experimenter's, never a client's
         return SessionState(
-            session_id=self.session_id, mode=self.mode, phase=s.phase.value,
-            task_index=s.task_index, task_count=len(self.study.tasks),
+            session_id=self.session_id,
+            mode=self.mode,
+            phase=s.phase.value,
+            task_index=s.task_index,
+            task_count=len(self.study.tasks),
             task_name=task.name if task else None,
             behaviour=s.behaviour if role is not Role.PHONE and s.task_index >= 0 else None,
-            active=s.active_at(now), at=now,
+            active=s.active_at(now),
+            at=now,
             prompt=prompt_message(self.study, s.prompt) if show_prompt else None,
-            prompts_answered=answered, ended_reason=s.ended_reason,
+            prompts_answered=answered,
+            ended_reason=s.ended_reason,
             next=next_point_message(self.study, s) if console else None,
             controls=controls(s.phase) if console else [],
         )
@@ -482,16 +635,26 @@ class SessionCore:
         client that answers)."""
         s = self.state
         if role not in (Role.WORLD, Role.ROBOT) or s.phase not in (
-                Phase.RUNNING, Phase.PROMPTING, Phase.PAUSED):
+            Phase.RUNNING,
+            Phase.PROMPTING,
+            Phase.PAUSED,
+        ):
             return []
         task = self.study.tasks[s.task_index]
         messages: list[BaseModel] = [
-            TaskStartedMsg(task_index=s.task_index, name=task.name,
-                           start=Pose(**task.start.model_dump()),
-                           goal=Pose(**task.goal.model_dump()), t=s.task_time_at(now)),
-            BehaviourMsg(task_index=s.task_index, behaviour=s.behaviour,
-                         previous=s.sequence[s.segment - 1] if s.segment else None,
-                         t=s.segment_start),
+            TaskStartedMsg(
+                task_index=s.task_index,
+                name=task.name,
+                start=Pose(**task.start.model_dump()),
+                goal=Pose(**task.goal.model_dump()),
+                t=s.task_time_at(now),
+            ),
+            BehaviourMsg(
+                task_index=s.task_index,
+                behaviour=s.behaviour,
+                previous=s.sequence[s.segment - 1] if s.segment else None,
+                t=s.segment_start,
+            ),
         ]
         if s.phase is Phase.PROMPTING:
             shown = prompt_message(self.study, s.prompt) if role is self.answerer else None
@@ -499,4 +662,3 @@ class SessionCore:
         elif s.phase is Phase.PAUSED:
             messages.append(PauseMsg(reason="experimenter", due=s.last_at or now))
         return messages
-

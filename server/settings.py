@@ -16,21 +16,37 @@ class Settings(BaseSettings):
 
     data_dir: Path = Path("data")
     database_url: str | None = Field(
-        default=None, description="SQLAlchemy URL; default SQLite at DATA_DIR/sean-together.db. "
-        "PostgreSQL: postgresql+psycopg://user:pass@host/db")
+        default=None,
+        description="SQLAlchemy URL; default SQLite at DATA_DIR/sean-together.db. "
+        "PostgreSQL: postgresql+psycopg://user:pass@host/db",
+    )
     experimenter_token: SecretStr | None = None
-    time_scale: float = Field(default=1.0, gt=0, description="Demos and tests only: >1 runs the "
-                              "server clock that many times faster; recorded in every session.")
-    public_url: str | None = Field(default=None, description="Base URL that phones can reach, "
-                                   "for join links; default: the URL of the request.")
+    time_scale: float = Field(
+        default=1.0,
+        gt=0,
+        description="Demos and tests only: >1 runs the "
+        "server clock that many times faster; recorded in every session.",
+    )
+    public_url: str | None = Field(
+        default=None,
+        description="Base URL that phones can reach, "
+        "for join links; default: the URL of the request.",
+    )
     hello_timeout_s: float = 10.0
-    client_timeout_s: float = Field(default=6.0, gt=0, description="A world, robot or phone "
-                                    "connection the server has heard nothing from for this long "
-                                    "(real seconds) is closed with 4410 and its client marked "
-                                    "away. Clients send something (a ping) at least every 2 s.")
+    client_timeout_s: float = Field(
+        default=6.0,
+        gt=0,
+        description="A world, robot or phone "
+        "connection the server has heard nothing from for this long "
+        "(real seconds) is closed with 4410 and its client marked "
+        "away. Clients send something (a ping) at least every 2 s.",
+    )
     console_hz: float = 10.0
-    model: Path | None = Field(default=None, description="A model file (sean-together train) "
-                               "that new sessions predict with unless they name another.")
+    model: Path | None = Field(
+        default=None,
+        description="A model file (sean-together train) "
+        "that new sessions predict with unless they name another.",
+    )
 
     @property
     def layout(self) -> DataLayout:

@@ -14,10 +14,29 @@ from fastapi import APIRouter, WebSocket
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
 from protocol.messages import (
-    ALLOWED, CLOSE_FORBIDDEN, CLOSE_HELLO_TIMEOUT, CLOSE_INTERNAL,
-    CLOSE_SESSION_ENDED, CLOSE_SILENT, CLOSE_UNAUTHENTICATED, CLOSE_UNSUPPORTED,
-    PROTOCOL_VERSION, Announce, AnswerMsg, ClockReport, ErrorCode, ErrorMsg,
-    Frames, GoalReachedMsg, Hello, Ping, Pong, RobotStatusMsg, Role, SessionEndedMsg, Welcome,
+    ALLOWED,
+    CLOSE_FORBIDDEN,
+    CLOSE_HELLO_TIMEOUT,
+    CLOSE_INTERNAL,
+    CLOSE_SESSION_ENDED,
+    CLOSE_SILENT,
+    CLOSE_UNAUTHENTICATED,
+    CLOSE_UNSUPPORTED,
+    PROTOCOL_VERSION,
+    Announce,
+    AnswerMsg,
+    ClockReport,
+    ErrorCode,
+    ErrorMsg,
+    Frames,
+    GoalReachedMsg,
+    Hello,
+    Ping,
+    Pong,
+    RobotStatusMsg,
+    Role,
+    SessionEndedMsg,
+    Welcome,
 )
 from protocol.wire import WireError, parse_client_message
 from server.hub import Hub
@@ -98,14 +117,22 @@ async def websocket_endpoint(ws: WebSocket) -> None:
     if runner is None:
         return
     sock = Socket(ws)
-    conn = Connection(role=hello.role, session_id=runner.id, name=hello.client,
-                      close=sock.request_close)
+    conn = Connection(
+        role=hello.role, session_id=runner.id, name=hello.client, close=sock.request_close
+    )
     sock.bind(conn)
     participant = hub.db.get_participant(participant_id=participant_id) if participant_id else None
-    conn.send(Welcome(role=hello.role, session_id=runner.id, participant_id=participant_id,
-                      participant_code=participant.code if participant else None,
-                      time_scale=hub.clock.time_scale, server_time=hub.clock.now(),
-                      state=runner.state_message(hello.role)))
+    conn.send(
+        Welcome(
+            role=hello.role,
+            session_id=runner.id,
+            participant_id=participant_id,
+            participant_code=participant.code if participant else None,
+            time_scale=hub.clock.time_scale,
+            server_time=hub.clock.now(),
+            state=runner.state_message(hello.role),
+        )
+    )
     if runner.ended:
         conn.send(SessionEndedMsg(reason=runner.state.ended_reason or "ended"))
         conn.close(CLOSE_SESSION_ENDED, "session ended")
@@ -139,8 +166,12 @@ async def _watch(runner: SessionRunner, conn: Connection, sock: Socket, timeout:
             await asyncio.sleep(left / 1e9)
             continue
         conn.expired = True
-        log.warning("session %s: nothing from the %s client for %.1f s; closing it",
-                    runner.id, conn.role.value, timeout)
+        log.warning(
+            "session %s: nothing from the %s client for %.1f s; closing it",
+            runner.id,
+            conn.role.value,
+            timeout,
+        )
         runner.detach(conn)
         sock.close_now(CLOSE_SILENT, f"nothing received for {timeout:g} s")
         return
@@ -164,13 +195,24 @@ async def _receive_hello(ws: WebSocket, timeout: float) -> Hello | None:
             await _send_now(ws, exc.reply())
             continue
         if not isinstance(parsed, Hello):
-            await _send_now(ws, ErrorMsg(code=ErrorCode.HELLO_REQUIRED,
-                                         message="the first message must be hello",
-                                         ref=parsed.type))
+            await _send_now(
+                ws,
+                ErrorMsg(
+                    code=ErrorCode.HELLO_REQUIRED,
+                    message="the first message must be hello",
+                    ref=parsed.type,
+                ),
+            )
             continue
         if parsed.version != PROTOCOL_VERSION:
-            await _send_now(ws, ErrorMsg(code=ErrorCode.UNSUPPORTED_VERSION, ref="hello",
-                                         message=f"this server speaks version {PROTOCOL_VERSION}"))
+            await _send_now(
+                ws,
+                ErrorMsg(
+                    code=ErrorCode.UNSUPPORTED_VERSION,
+                    ref="hello",
+                    message=f"this server speaks version {PROTOCOL_VERSION}",
+                ),
+            )
             await ws.close(CLOSE_UNSUPPORTED, "unsupported protocol version")
             return None
         return parsed
@@ -191,8 +233,9 @@ async def _authenticate(ws: WebSocket, hub: Hub, hello: Hello):
             await ws.close(CLOSE_UNAUTHENTICATED, "invalid token")
             return None, None
         if claims.role != hello.role.value:
-            await ws.close(CLOSE_FORBIDDEN,
-                           f"this token does not grant the {hello.role.value} role")
+            await ws.close(
+                CLOSE_FORBIDDEN, f"this token does not grant the {hello.role.value} role"
+            )
             return None, None
         session_id, participant_id = claims.session_id, claims.participant_id
     runner = hub.runner(session_id)
@@ -223,16 +266,26 @@ async def _serve(ws: WebSocket, runner: SessionRunner, conn: Connection) -> None
             conn.send(exc.reply())
             continue
         if msg.type not in allowed:
-            conn.send(ErrorMsg(code=ErrorCode.NOT_ALLOWED_FOR_ROLE, ref=msg.type,
-                               message=f"a {conn.role.value} client may not send {msg.type!r}"))
+            conn.send(
+                ErrorMsg(
+                    code=ErrorCode.NOT_ALLOWED_FOR_ROLE,
+                    ref=msg.type,
+                    message=f"a {conn.role.value} client may not send {msg.type!r}",
+                )
+            )
             continue
         try:
             _dispatch(runner, conn, msg, received)
         except ClientError as exc:
             conn.send(ErrorMsg(code=exc.code, message=str(exc), ref=msg.type))
         except StorageError as exc:  # logged by the runner; nothing of the message happened
-            conn.send(ErrorMsg(code=ErrorCode.INTERNAL, ref=msg.type,
-                               message=f"{exc}; nothing was stored, send it again"))
+            conn.send(
+                ErrorMsg(
+                    code=ErrorCode.INTERNAL,
+                    ref=msg.type,
+                    message=f"{exc}; nothing was stored, send it again",
+                )
+            )
         # receive() does not suspend while messages are queued: yield, so that one busy client
         # cannot starve the others, the timers and the flusher.
         await asyncio.sleep(0)
@@ -252,8 +305,9 @@ def _dispatch(runner: SessionRunner, conn: Connection, msg, received: int) -> No
     elif isinstance(msg, Ping):
         clock = runner.clock
         # t2 is read by the writer just before the pong goes out.
-        conn.send_text(lambda: Pong(id=msg.id, t0=msg.t0, t1=received,
-                                    t2=clock.now()).model_dump_json())
+        conn.send_text(
+            lambda: Pong(id=msg.id, t0=msg.t0, t1=received, t2=clock.now()).model_dump_json()
+        )
     elif isinstance(msg, ClockReport):
         runner.clock_report(conn, msg)
     elif isinstance(msg, AnswerMsg):

@@ -2,14 +2,14 @@
 three protocols and five methods). This module keeps the old import names working."""
 
 from storage.evaluation import (
-                                FEATURE_SETS,
-                                Config,
-                                EvaluationError,
-                                Results,
-                                as_json,
-                                build_inputs,
-                                format_results,
-                                run,
+    FEATURE_SETS,
+    Config,
+    EvaluationError,
+    Results,
+    as_json,
+    build_inputs,
+    format_results,
+    run,
 )
 from storage.evaluation.cli import run_command
 from storage.evaluation.features import TABLE_NAMES, pooled_occupancy
@@ -17,6 +17,17 @@ from storage.evaluation.splits import participant_groups
 
 BaselineError = EvaluationError
 
-__all__ = ["FEATURE_SETS", "TABLE_NAMES", "BaselineError", "Config", "Results", "as_json",
-           "build_inputs", "format_results", "participant_groups", "pooled_occupancy", "run",
-           "run_command"]
+__all__ = [
+    "FEATURE_SETS",
+    "TABLE_NAMES",
+    "BaselineError",
+    "Config",
+    "Results",
+    "as_json",
+    "build_inputs",
+    "format_results",
+    "participant_groups",
+    "pooled_occupancy",
+    "run",
+    "run_command",
+]

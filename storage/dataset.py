@@ -62,8 +62,10 @@ def load_dataset(path: str | Path, *, mmap: bool = False) -> Dataset:
     if manifest.get("format") != "sean-together-dataset":
         raise DatasetError(f"{manifest_path}: not a sean-together dataset manifest")
     if manifest.get("format_version") not in SUPPORTED_VERSIONS:
-        raise DatasetError(f"{manifest_path}: format version {manifest.get('format_version')!r} "
-                           f"is not one of {', '.join(SUPPORTED_VERSIONS)}")
+        raise DatasetError(
+            f"{manifest_path}: format version {manifest.get('format_version')!r} "
+            f"is not one of {', '.join(SUPPORTED_VERSIONS)}"
+        )
     n = int(manifest["samples"])
     mode: Literal["r"] | None = "r" if mmap else None
 
@@ -77,8 +79,9 @@ def load_dataset(path: str | Path, *, mmap: bool = False) -> Dataset:
         if shape is not None:
             expected = tuple(n if s == "N" else s for s in shape)
             if array.shape != expected:
-                raise DatasetError(f"{entry['file']}: shape {array.shape}, the manifest says "
-                                   f"{expected}")
+                raise DatasetError(
+                    f"{entry['file']}: shape {array.shape}, the manifest says {expected}"
+                )
         if array.shape[:1] != (n,):
             raise DatasetError(f"{entry['file']}: {array.shape[0]} rows, expected {n}")
         return array

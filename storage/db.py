@@ -248,8 +248,13 @@ class Database:
 
     def sessions_of(self, *, participant_id: str) -> list[SessionRow]:
         with self.session() as s:
-            return list(s.exec(select(SessionRow).where(SessionRow.participant_id == participant_id)
-                               .order_by(col(SessionRow.created_at))))
+            return list(
+                s.exec(
+                    select(SessionRow)
+                    .where(SessionRow.participant_id == participant_id)
+                    .order_by(col(SessionRow.created_at))
+                )
+            )
 
     def update_session(self, *, session_id: str, **values) -> None:
         with self.session() as s:
@@ -264,8 +269,10 @@ class Database:
     def next_seq(self, *, session_id: str) -> int:
         with self.session() as s:
             last = s.exec(
-                select(EventRow.seq).where(EventRow.session_id == session_id)
-                .order_by(col(EventRow.seq).desc()).limit(1)
+                select(EventRow.seq)
+                .where(EventRow.session_id == session_id)
+                .order_by(col(EventRow.seq).desc())
+                .limit(1)
             ).first()
             return 0 if last is None else last + 1
 
@@ -288,25 +295,40 @@ class Database:
 
         SQLAlchemy Core rather than the ORM: this runs on the prompt path, at every pause."""
         with self.engine.begin() as conn:
-            conn.execute(insert(_table(EventRow)), [{
-                "session_id": session_id, "seq": seq, "kind": kind, "at_ns": at_ns,
-                "payload": json.dumps(payload, separators=(",", ":")), "engine": engine_event}])
+            conn.execute(
+                insert(_table(EventRow)),
+                [
+                    {
+                        "session_id": session_id,
+                        "seq": seq,
+                        "kind": kind,
+                        "at_ns": at_ns,
+                        "payload": json.dumps(payload, separators=(",", ":")),
+                        "engine": engine_event,
+                    }
+                ],
+            )
             if opened:
-                conn.execute(insert(_table(PromptRow)),
-                             [row.model_dump(exclude={"id"}) for row in opened])
+                conn.execute(
+                    insert(_table(PromptRow)), [row.model_dump(exclude={"id"}) for row in opened]
+                )
             prompts = _table(PromptRow).c
             for prompt_id, closed_at, outcome in closed:
-                conn.execute(update(_table(PromptRow))
-                             .where(prompts.session_id == session_id,
-                                    prompts.prompt_id == prompt_id)
-                             .values(closed_at_ns=closed_at, outcome=outcome))
+                conn.execute(
+                    update(_table(PromptRow))
+                    .where(prompts.session_id == session_id, prompts.prompt_id == prompt_id)
+                    .values(closed_at_ns=closed_at, outcome=outcome)
+                )
             if answers:
-                conn.execute(insert(_table(AnswerRow)),
-                             [row.model_dump(exclude={"id"}) for row in answers])
+                conn.execute(
+                    insert(_table(AnswerRow)), [row.model_dump(exclude={"id"}) for row in answers]
+                )
             if session_values:
-                conn.execute(update(_table(SessionRow))
-                             .where(_table(SessionRow).c.id == session_id)
-                             .values(**session_values))
+                conn.execute(
+                    update(_table(SessionRow))
+                    .where(_table(SessionRow).c.id == session_id)
+                    .values(**session_values)
+                )
 
     def last_event_at(self) -> int:
         """The latest event time of any session (0 when there is none)."""
@@ -324,8 +346,13 @@ class Database:
 
     def prompts(self, *, session_id: str) -> list[PromptRow]:
         with self.session() as s:
-            return list(s.exec(select(PromptRow).where(PromptRow.session_id == session_id)
-                               .order_by(col(PromptRow.opened_at_ns))))
+            return list(
+                s.exec(
+                    select(PromptRow)
+                    .where(PromptRow.session_id == session_id)
+                    .order_by(col(PromptRow.opened_at_ns))
+                )
+            )
 
     def add_prompt_predictions(self, *, rows: list[PredictionRow]) -> None:
         """Store a prompt's predictions; one already stored for a question is kept (the first
@@ -340,8 +367,13 @@ class Database:
 
     def prompt_predictions(self, *, session_id: str) -> list[PredictionRow]:
         with self.session() as s:
-            return list(s.exec(select(PredictionRow).where(PredictionRow.session_id == session_id)
-                               .order_by(col(PredictionRow.id))))
+            return list(
+                s.exec(
+                    select(PredictionRow)
+                    .where(PredictionRow.session_id == session_id)
+                    .order_by(col(PredictionRow.id))
+                )
+            )
 
     def answers(self, *, session_id: str, prompt_id: str | None = None) -> list[AnswerRow]:
         with self.session() as s:

@@ -24,61 +24,126 @@ def cmd_export(args: argparse.Namespace) -> int:
 
     try:
         options = ExportOptions(
-            window_s=args.window_s, rate_hz=args.rate_hz, tolerance_s=args.tolerance_s,
-            radius_m=args.radius_m, max_people=args.max_people, fov_deg=args.fov_deg,
-            rear_fov_deg=args.rear_fov_deg, occupancy_px=args.occupancy_px,
-            all_prompts=args.all_prompts, resnet_weights=args.resnet_weights)
-        report = export_dataset(args.data_dir, args.out, options, sessions=args.session or None,
-                                progress=not args.quiet, force=args.force,
-                                database_url=database_url(args))
+            window_s=args.window_s,
+            rate_hz=args.rate_hz,
+            tolerance_s=args.tolerance_s,
+            radius_m=args.radius_m,
+            max_people=args.max_people,
+            fov_deg=args.fov_deg,
+            rear_fov_deg=args.rear_fov_deg,
+            occupancy_px=args.occupancy_px,
+            all_prompts=args.all_prompts,
+            resnet_weights=args.resnet_weights,
+        )
+        report = export_dataset(
+            args.data_dir,
+            args.out,
+            options,
+            sessions=args.session or None,
+            progress=not args.quiet,
+            force=args.force,
+            database_url=database_url(args),
+        )
     except (ExportError, ResNetUnavailable, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     skipped = report.skipped_sessions
-    print(f"exported {report.samples} sample{'s' if report.samples != 1 else ''} from "
-          f"{report.sessions} "
-          f"session{'s' if report.sessions != 1 else ''} to {report.out}"
-          + (f"; {len(skipped)} sessions skipped" if skipped else "")
-          + (f"; {len(report.warnings)} warnings (in the manifest)" if report.warnings else ""))
+    print(
+        f"exported {report.samples} sample{'s' if report.samples != 1 else ''} from "
+        f"{report.sessions} "
+        f"session{'s' if report.sessions != 1 else ''} to {report.out}"
+        + (f"; {len(skipped)} sessions skipped" if skipped else "")
+        + (f"; {len(report.warnings)} warnings (in the manifest)" if report.warnings else "")
+    )
     return 0
 
 
 def add_parsers(subparsers) -> None:
     export = subparsers.add_parser(
-        "export", help="turn sessions into the SEAN TOGETHER dataset (one sample per answered "
-        "prompt; docs/dataset.md)")
-    export.add_argument("--data-dir", type=Path, required=True,
-                        help="the server's data folder (sean-together.db and recordings/)")
-    export.add_argument("--database-url", default=None, metavar="URL",
-                        help="the database the server wrote, as `serve` takes it (default: "
-                        f"${DATABASE_URL_VARIABLE} if set, else DATA_DIR/sean-together.db); e.g. "
-                        "postgresql+psycopg://user@host/db")
+        "export",
+        help="turn sessions into the SEAN TOGETHER dataset (one sample per answered "
+        "prompt; docs/dataset.md)",
+    )
+    export.add_argument(
+        "--data-dir",
+        type=Path,
+        required=True,
+        help="the server's data folder (sean-together.db and recordings/)",
+    )
+    export.add_argument(
+        "--database-url",
+        default=None,
+        metavar="URL",
+        help="the database the server wrote, as `serve` takes it (default: "
+        f"${DATABASE_URL_VARIABLE} if set, else DATA_DIR/sean-together.db); e.g. "
+        "postgresql+psycopg://user@host/db",
+    )
     export.add_argument("--out", type=Path, required=True, help="the dataset folder to write")
-    export.add_argument("--session", action="append", metavar="ID",
-                        help="export only this session (repeat for several); default: all")
-    export.add_argument("--window-s", type=float, default=8.0,
-                        help="seconds of unpaused time before each prompt (default 8)")
+    export.add_argument(
+        "--session",
+        action="append",
+        metavar="ID",
+        help="export only this session (repeat for several); default: all",
+    )
+    export.add_argument(
+        "--window-s",
+        type=float,
+        default=8.0,
+        help="seconds of unpaused time before each prompt (default 8)",
+    )
     export.add_argument("--rate-hz", type=float, default=5.0, help="steps per second (default 5)")
-    export.add_argument("--tolerance-s", type=float, default=0.2,
-                        help="a step without a sample this close is masked (default 0.2)")
-    export.add_argument("--radius-m", type=float, default=7.2,
-                        help="other pedestrians within this distance of the robot (default 7.2)")
-    export.add_argument("--max-people", type=int, default=10,
-                        help="pedestrian slots per step, nearest first (default 10; the paper's "
-                        "real-world comparison: 5)")
-    export.add_argument("--fov-deg", type=float, default=None,
-                        help="keep only pedestrians within this field of view forward and the "
-                        "same backward (the paper's real-world comparison: 120); default: all "
-                        "around")
-    export.add_argument("--rear-fov-deg", type=float, default=None,
-                        help="backward field of view, if not the same as --fov-deg (0: none)")
-    export.add_argument("--occupancy-px", type=int, default=72,
-                        help="pixels per side of the 7.2 m occupancy crop (default 72: 0.1 m)")
-    export.add_argument("--resnet-weights", type=Path, default=None, metavar="FILE",
-                        help="a torchvision-layout ResNet-18 state_dict: adds the 512-d "
-                        "map_resnet18 embedding (needs the resnet extra)")
-    export.add_argument("--all-prompts", action="store_true",
-                        help="also prompts that were skipped, timed out or missed (no labels)")
+    export.add_argument(
+        "--tolerance-s",
+        type=float,
+        default=0.2,
+        help="a step without a sample this close is masked (default 0.2)",
+    )
+    export.add_argument(
+        "--radius-m",
+        type=float,
+        default=7.2,
+        help="other pedestrians within this distance of the robot (default 7.2)",
+    )
+    export.add_argument(
+        "--max-people",
+        type=int,
+        default=10,
+        help="pedestrian slots per step, nearest first (default 10; the paper's "
+        "real-world comparison: 5)",
+    )
+    export.add_argument(
+        "--fov-deg",
+        type=float,
+        default=None,
+        help="keep only pedestrians within this field of view forward and the "
+        "same backward (the paper's real-world comparison: 120); default: all "
+        "around",
+    )
+    export.add_argument(
+        "--rear-fov-deg",
+        type=float,
+        default=None,
+        help="backward field of view, if not the same as --fov-deg (0: none)",
+    )
+    export.add_argument(
+        "--occupancy-px",
+        type=int,
+        default=72,
+        help="pixels per side of the 7.2 m occupancy crop (default 72: 0.1 m)",
+    )
+    export.add_argument(
+        "--resnet-weights",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="a torchvision-layout ResNet-18 state_dict: adds the 512-d "
+        "map_resnet18 embedding (needs the resnet extra)",
+    )
+    export.add_argument(
+        "--all-prompts",
+        action="store_true",
+        help="also prompts that were skipped, timed out or missed (no labels)",
+    )
     export.add_argument("--force", action="store_true", help="replace an existing export in OUT")
     export.add_argument("--quiet", action="store_true", help="no progress bar")
     export.set_defaults(func=cmd_export)

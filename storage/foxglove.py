@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import base64
 import math
-
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -66,7 +65,8 @@ class PackedElementField(_M):
     name: str
     offset: int = Field(ge=0)
     type: Literal[0, 1, 2, 3, 4, 5, 6, 7, 8] = Field(
-        description="foxglove.NumericType: 1 UINT8, 2 INT8, ... 7 FLOAT32, 8 FLOAT64")
+        description="foxglove.NumericType: 1 UINT8, 2 INT8, ... 7 FLOAT32, 8 FLOAT64"
+    )
 
 
 class Grid(_M):
@@ -84,7 +84,8 @@ class Grid(_M):
 class Log(_M):
     timestamp: Time
     level: Literal[0, 1, 2, 3, 4, 5] = Field(
-        description="foxglove.LogLevel: 1 DEBUG, 2 INFO, 3 WARNING, 4 ERROR, 5 FATAL")
+        description="foxglove.LogLevel: 1 DEBUG, 2 INFO, 3 WARNING, 4 ERROR, 5 FATAL"
+    )
     message: str
     name: str
     file: str = Field(description="Source file; empty: the line is a session event, not code.")
@@ -111,15 +112,27 @@ def _yaw_quaternion(yaw: float) -> dict:
 
 def frame_transform(child: str, data: dict, at: int) -> dict:
     """A 2D pose in the map frame as a map -> child transform."""
-    return {"timestamp": time_of(at), "parent_frame_id": MAP_FRAME, "child_frame_id": child,
-            "translation": {"x": data["x"], "y": data["y"], "z": 0.0},
-            "rotation": _yaw_quaternion(data["yaw"])}
+    return {
+        "timestamp": time_of(at),
+        "parent_frame_id": MAP_FRAME,
+        "child_frame_id": child,
+        "translation": {"x": data["x"], "y": data["y"], "z": 0.0},
+        "rotation": _yaw_quaternion(data["yaw"]),
+    }
 
 
 def poses_in_frame(agents: list[dict], at: int) -> dict:
-    return {"timestamp": time_of(at), "frame_id": MAP_FRAME, "poses": [
-        {"position": {"x": a["x"], "y": a["y"], "z": 0.0}, "orientation": _yaw_quaternion(a["yaw"])}
-        for a in agents]}
+    return {
+        "timestamp": time_of(at),
+        "frame_id": MAP_FRAME,
+        "poses": [
+            {
+                "position": {"x": a["x"], "y": a["y"], "z": 0.0},
+                "orientation": _yaw_quaternion(a["yaw"]),
+            }
+            for a in agents
+        ],
+    }
 
 
 def grid(occupancy: dict, at: int) -> dict:
@@ -128,17 +141,27 @@ def grid(occupancy: dict, at: int) -> dict:
     cells = bytes(255 if v < 0 else min(v, 100) for v in occupancy["data"])
     origin = occupancy["origin"]
     return {
-        "timestamp": time_of(at), "frame_id": MAP_FRAME,
-        "pose": {"position": {"x": origin["x"], "y": origin["y"], "z": 0.0},
-                 "orientation": _yaw_quaternion(origin.get("yaw", 0.0))},
+        "timestamp": time_of(at),
+        "frame_id": MAP_FRAME,
+        "pose": {
+            "position": {"x": origin["x"], "y": origin["y"], "z": 0.0},
+            "orientation": _yaw_quaternion(origin.get("yaw", 0.0)),
+        },
         "column_count": occupancy["width"],
         "cell_size": {"x": occupancy["resolution"], "y": occupancy["resolution"]},
-        "row_stride": occupancy["width"], "cell_stride": 1,
+        "row_stride": occupancy["width"],
+        "cell_stride": 1,
         "fields": [{"name": "occupancy", "offset": 0, "type": 1}],
         "data": base64.b64encode(cells).decode(),
     }
 
 
 def log(message: str, at: int, *, name: str = "sean-together", level: int = INFO) -> dict:
-    return {"timestamp": time_of(at), "level": level, "message": message, "name": name,
-            "file": "", "line": 0}
+    return {
+        "timestamp": time_of(at),
+        "level": level,
+        "message": message,
+        "name": name,
+        "file": "",
+        "line": 0,
+    }

@@ -79,7 +79,7 @@ def _str(data, pos: int) -> tuple[str, int]:
     end = pos + 4 + n
     if end > len(data):
         raise McapReadError("a string runs past its record")
-    return bytes(data[pos + 4:end]).decode("utf-8"), end
+    return bytes(data[pos + 4 : end]).decode("utf-8"), end
 
 
 def _map(data, pos: int) -> tuple[dict[str, str], int]:
@@ -99,7 +99,7 @@ def _schema(body) -> Schema:
     name, p = _str(body, 2)
     encoding, p = _str(body, p)
     n = _U32.unpack_from(body, p)[0]
-    return Schema(sid, name, encoding, bytes(body[p + 4:p + 4 + n]))
+    return Schema(sid, name, encoding, bytes(body[p + 4 : p + 4 + n]))
 
 
 def _channel(body) -> Channel:
@@ -139,7 +139,7 @@ def parse_chunk(buf, pos: int = 0) -> tuple[bytes, int, int]:
     crc = _U32.unpack_from(buf, p + 24)[0]
     compression, p = _str(buf, p + 28)
     n = _U64.unpack_from(buf, p)[0]
-    data = buf[p + 8:p + 8 + n]
+    data = buf[p + 8 : p + 8 + n]
     if len(data) != n:
         raise McapReadError("chunk cut short")
     try:
@@ -170,8 +170,9 @@ def _records(data) -> Iterator[tuple[int, int, int, int]]:
         pos = end
 
 
-def chunk_contents(records: bytes) -> tuple[dict[int, Schema], dict[int, Channel],
-                                             dict[int, tuple[np.ndarray, np.ndarray]]]:
+def chunk_contents(
+    records: bytes,
+) -> tuple[dict[int, Schema], dict[int, Channel], dict[int, tuple[np.ndarray, np.ndarray]]]:
     """Schemas, channels and a per-channel (log times, record offsets) index of a chunk's
     uncompressed records."""
     schemas: dict[int, Schema] = {}
@@ -192,8 +193,10 @@ def chunk_contents(records: bytes) -> tuple[dict[int, Schema], dict[int, Channel
         elif op == OP_SCHEMA:
             schema = _schema(view[body:end])
             schemas[schema.id] = schema
-    index = {cid: (np.asarray(logs, dtype=np.uint64), np.asarray(offsets, dtype=np.int64))
-             for cid, (logs, offsets) in found.items()}
+    index = {
+        cid: (np.asarray(logs, dtype=np.uint64), np.asarray(offsets, dtype=np.int64))
+        for cid, (logs, offsets) in found.items()
+    }
     return schemas, channels, index
 
 
@@ -230,8 +233,9 @@ class ScannedChunk:
     records: bytes | None  # the uncompressed records, when the caller asked to keep them
 
 
-def _top_level(handle, scan: Scan, *, keep_records: bool
-               ) -> Iterator[tuple[int, int, bytes | ScannedChunk]]:
+def _top_level(
+    handle, scan: Scan, *, keep_records: bool
+) -> Iterator[tuple[int, int, bytes | ScannedChunk]]:
     """(opcode, file offset, body or chunk) of each top-level record, reading on past a damaged
     chunk and stopping at the footer, at a record cut short, or at the end of the file."""
     size = os.fstat(handle.fileno()).st_size
@@ -243,15 +247,19 @@ def _top_level(handle, scan: Scan, *, keep_records: bool
     while True:
         if pos + 9 > size:
             if pos < size:
-                scan.problem(f"ends in the middle of a record at byte {pos} (cut short); its "
-                             f"last {size - pos} bytes are ignored")
+                scan.problem(
+                    f"ends in the middle of a record at byte {pos} (cut short); its "
+                    f"last {size - pos} bytes are ignored"
+                )
             break
         handle.seek(pos)
         head = handle.read(9)
         op, length = head[0], _U64.unpack_from(head, 1)[0]
         if pos + 9 + length > size:
-            scan.problem(f"ends in the middle of a record at byte {pos} (cut short); its last "
-                         f"{size - pos} bytes are ignored")
+            scan.problem(
+                f"ends in the middle of a record at byte {pos} (cut short); its last "
+                f"{size - pos} bytes are ignored"
+            )
             break
         if op == OP_CHUNK:
             handle.seek(pos)
@@ -260,13 +268,17 @@ def _top_level(handle, scan: Scan, *, keep_records: bool
                 records, start, end = parse_chunk(buf)
                 schemas, channels, index = chunk_contents(records)
             except (McapReadError, struct.error, UnicodeDecodeError) as exc:
-                scan.problem(f"chunk at byte {pos} unreadable ({exc}); its messages are "
-                             f"missing")
+                scan.problem(f"chunk at byte {pos} unreadable ({exc}); its messages are missing")
             else:
                 scan.schemas.update(schemas)
                 scan.channels.update(channels)
-                yield op, pos, ScannedChunk(pos, 9 + length, start, end, index,
-                                            records if keep_records else None)
+                yield (
+                    op,
+                    pos,
+                    ScannedChunk(
+                        pos, 9 + length, start, end, index, records if keep_records else None
+                    ),
+                )
         elif op in (OP_HEADER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_METADATA, OP_FOOTER):
             body = handle.read(length)
             try:
@@ -312,15 +324,20 @@ def read_records(path: Path) -> tuple[Scan, Iterator[tuple[Channel, Message]]]:
                     found = [_message(item)]
                 elif isinstance(item, ScannedChunk) and item.records is not None:
                     view = memoryview(item.records)
-                    found = [_message(view[body:end]) for kind, _, body, end in
-                             _records(item.records) if kind == OP_MESSAGE]
+                    found = [
+                        _message(view[body:end])
+                        for kind, _, body, end in _records(item.records)
+                        if kind == OP_MESSAGE
+                    ]
                 else:
                     continue
                 for message in found:
                     channel = scan.channels.get(message.channel_id)
                     if channel is None:
-                        scan.problem(f"a message at byte {pos} names channel "
-                                     f"{message.channel_id}, which is not defined before it")
+                        scan.problem(
+                            f"a message at byte {pos} names channel "
+                            f"{message.channel_id}, which is not defined before it"
+                        )
                         continue
                     scan.messages += 1
                     yield channel, message
@@ -364,8 +381,9 @@ class LoadedChunk:
     def __post_init__(self):
         self.view = np.frombuffer(self.records, dtype=np.uint8)
 
-    def headers(self, channel_id: int, log_lo: int | None = None
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    def headers(
+        self, channel_id: int, log_lo: int | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
         """(record offsets, record lengths, sequences, publish times) of a channel's messages
         logged at or after `log_lo`, in one vectorised gather; None when there are none."""
         found = self.index.get(channel_id)
@@ -384,7 +402,7 @@ class LoadedChunk:
 
     def message(self, offset: int) -> Message:
         length = _U64.unpack_from(self.records, offset + 1)[0]
-        return _message(memoryview(self.records)[offset + 9:offset + 9 + length])
+        return _message(memoryview(self.records)[offset + 9 : offset + 9 + length])
 
 
 class McapFile:
@@ -437,23 +455,45 @@ class McapFile:
         summary = SeekingReader(self._handle, validate_crcs=False).get_summary()
         if summary is None or not summary.chunk_indexes:
             raise McapReadError("no summary section" if summary is None else "no chunk index")
-        self.schemas = {sid: Schema(sid, s.name, s.encoding, bytes(s.data))
-                        for sid, s in summary.schemas.items()}
-        self.channels = {cid: Channel(cid, c.schema_id, c.topic, c.message_encoding,
-                                      dict(c.metadata)) for cid, c in summary.channels.items()}
+        self.schemas = {
+            sid: Schema(sid, s.name, s.encoding, bytes(s.data))
+            for sid, s in summary.schemas.items()
+        }
+        self.channels = {
+            cid: Channel(cid, c.schema_id, c.topic, c.message_encoding, dict(c.metadata))
+            for cid, c in summary.channels.items()
+        }
         ordered = sorted(summary.chunk_indexes, key=lambda ci: ci.chunk_start_offset)
         self.chunks = [
-            Chunk(i, ci.chunk_start_offset, ci.chunk_length, ci.message_index_length,
-                  ci.message_start_time, ci.message_end_time, dict(ci.message_index_offsets))
-            for i, ci in enumerate(ordered)]
+            Chunk(
+                i,
+                ci.chunk_start_offset,
+                ci.chunk_length,
+                ci.message_index_length,
+                ci.message_start_time,
+                ci.message_end_time,
+                dict(ci.message_index_offsets),
+            )
+            for i, ci in enumerate(ordered)
+        ]
         self.indexed = True
 
     def _scan(self) -> None:
         scan = Scan()
         for _, _, item in _top_level(self._handle, scan, keep_records=False):
             if isinstance(item, ScannedChunk):
-                self.chunks.append(Chunk(len(self.chunks), item.offset, item.length, 0,
-                                         item.start, item.end, None, item.index))
+                self.chunks.append(
+                    Chunk(
+                        len(self.chunks),
+                        item.offset,
+                        item.length,
+                        0,
+                        item.start,
+                        item.end,
+                        None,
+                        item.index,
+                    )
+                )
         self.schemas, self.channels = scan.schemas, scan.channels
         self.problems = [p for p in scan.problems if p != "the file ends without a footer"]
         if not self.chunks:

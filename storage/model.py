@@ -26,8 +26,12 @@ from typing import Any
 import numpy as np
 
 from storage.dataset import Dataset
-from storage.evaluation.features import (FEATURE_SETS, EvaluationError, OccupancyEncoding,
-                                         build_inputs)
+from storage.evaluation.features import (
+    FEATURE_SETS,
+    EvaluationError,
+    OccupancyEncoding,
+    build_inputs,
+)
 from storage.export.features import FEATURE_GROUPS, group_layout
 from storage.export.options import ExportOptions
 
@@ -67,8 +71,12 @@ class Prediction:
     probabilities: dict[int, float]  # rating 1..5 -> probability
 
     def as_dict(self) -> dict:
-        return {"rating": self.rating, "p_low": self.p_low, "low": self.low,
-                "probabilities": {str(k): v for k, v in self.probabilities.items()}}
+        return {
+            "rating": self.rating,
+            "p_low": self.p_low,
+            "low": self.low,
+            "probabilities": {str(k): v for k, v in self.probabilities.items()},
+        }
 
 
 def _window_arrays(feature_set: str) -> list[str]:
@@ -94,9 +102,17 @@ def options_from_manifest(manifest: dict) -> ExportOptions:
 class LiveModel:
     """A trained model with everything needed to check it fits a session and to use it."""
 
-    def __init__(self, *, feature_set: str, options: ExportOptions, layout: dict[str, dict],
-                 columns: list[str], questions: list[dict], forests: dict[str, Any],
-                 trained_on: dict):
+    def __init__(
+        self,
+        *,
+        feature_set: str,
+        options: ExportOptions,
+        layout: dict[str, dict],
+        columns: list[str],
+        questions: list[dict],
+        forests: dict[str, Any],
+        trained_on: dict,
+    ):
         self.feature_set = feature_set
         self.options = options
         self.layout = layout  # window array -> {"shape": [...], "dtype": "..."}
@@ -116,9 +132,13 @@ class LiveModel:
         """The forest's input row of one live window: the evaluation's feature matrix of a
         one-sample dataset."""
         steps = self.options.steps
-        one = Dataset(path=Path("."), manifest={"samples": 1, "time": {"steps": steps}},
-                      features={name: np.asarray(window[name])[None] for name in self.layout},
-                      labels={}, meta={})
+        one = Dataset(
+            path=Path("."),
+            manifest={"samples": 1, "time": {"steps": steps}},
+            features={name: np.asarray(window[name])[None] for name in self.layout},
+            labels={},
+            meta={},
+        )
         inputs = build_inputs(one, self.feature_set, occupancy=OccupancyEncoding("pooled-9x9"))
         if inputs.columns != self.columns:
             raise ModelError("the live window's columns differ from the model's")
@@ -144,39 +164,57 @@ class LiveModel:
 
     # -- fitting a session --------------------------------------------------------------------
 
-    def check_fits(self, *, study_questions: list[dict], mode: str,
-                   live_layout: dict[str, dict] | None = None) -> None:
+    def check_fits(
+        self, *, study_questions: list[dict], mode: str, live_layout: dict[str, dict] | None = None
+    ) -> None:
         """Refuse (ModelError) a session this model was not made for: other questions or low
         ratings, facial features in the real world (no headset), other window arrays."""
         by_id = {q["id"]: q for q in study_questions}
         missing = [q for q in self.question_ids if q not in by_id]
         if missing:
-            raise ModelError(f"the model predicts {', '.join(missing)}, which the session's "
-                             f"study does not ask (it asks {', '.join(by_id) or 'nothing'})")
+            raise ModelError(
+                f"the model predicts {', '.join(missing)}, which the session's "
+                f"study does not ask (it asks {', '.join(by_id) or 'nothing'})"
+            )
         for q in self.questions:
             if sorted(by_id[q["id"]]["low_ratings"]) != sorted(q["low_ratings"]):
-                raise ModelError(f"question {q['id']}: the model was trained with low ratings "
-                                 f"{sorted(q['low_ratings'])}, the study has "
-                                 f"{sorted(by_id[q['id']]['low_ratings'])}")
+                raise ModelError(
+                    f"question {q['id']}: the model was trained with low ratings "
+                    f"{sorted(q['low_ratings'])}, the study has "
+                    f"{sorted(by_id[q['id']]['low_ratings'])}"
+                )
         if mode == "real" and "facial" in FEATURE_SETS[self.feature_set]:
-            raise ModelError(f"a {self.feature_set} model needs the headset's facial stream, "
-                             f"which a real-world session has not: train with --feature-set nav")
+            raise ModelError(
+                f"a {self.feature_set} model needs the headset's facial stream, "
+                f"which a real-world session has not: train with --feature-set nav"
+            )
         live = live_layout or group_layout(self.options, resnet=False)
         for name, spec in self.layout.items():
             have = live.get(name)
-            if have is None or list(have["shape"]) != list(spec["shape"]) \
-                    or have["dtype"] != spec["dtype"]:
+            if (
+                have is None
+                or list(have["shape"]) != list(spec["shape"])
+                or have["dtype"] != spec["dtype"]
+            ):
                 got = "none" if have is None else f"{have['dtype']} {have['shape']}"
-                raise ModelError(f"window array {name}: the model needs {spec['dtype']} "
-                                 f"{spec['shape']}, the live session gives {got}")
+                raise ModelError(
+                    f"window array {name}: the model needs {spec['dtype']} "
+                    f"{spec['shape']}, the live session gives {got}"
+                )
 
     # -- the file -----------------------------------------------------------------------------
 
     def to_state(self) -> dict:
-        return {"format": MODEL_FORMAT, "feature_set": self.feature_set,
-                "options": self.options.as_dict(), "layout": self.layout,
-                "columns": self.columns, "questions": self.questions,
-                "forests": self.forests, "trained_on": self.trained_on}
+        return {
+            "format": MODEL_FORMAT,
+            "feature_set": self.feature_set,
+            "options": self.options.as_dict(),
+            "layout": self.layout,
+            "columns": self.columns,
+            "questions": self.questions,
+            "forests": self.forests,
+            "trained_on": self.trained_on,
+        }
 
     def save(self, path: str | Path) -> Path:
         import skops.io as sio
@@ -187,8 +225,12 @@ class LiveModel:
         return path
 
     def describe(self) -> dict:
-        return {"feature_set": self.feature_set, "questions": self.question_ids,
-                "options": self.options.as_dict(), "trained_on": self.trained_on}
+        return {
+            "feature_set": self.feature_set,
+            "questions": self.question_ids,
+            "options": self.options.as_dict(),
+            "trained_on": self.trained_on,
+        }
 
 
 class PackedForest:
@@ -205,10 +247,18 @@ class PackedForest:
         sizes = [t.node_count for t in trees]
         offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
         self.roots = offsets
-        self.left = np.concatenate([np.where(t.children_left >= 0, t.children_left + o, -1)
-                                    for t, o in zip(trees, offsets)])
-        self.right = np.concatenate([np.where(t.children_right >= 0, t.children_right + o, -1)
-                                     for t, o in zip(trees, offsets)])
+        self.left = np.concatenate(
+            [
+                np.where(t.children_left >= 0, t.children_left + o, -1)
+                for t, o in zip(trees, offsets)
+            ]
+        )
+        self.right = np.concatenate(
+            [
+                np.where(t.children_right >= 0, t.children_right + o, -1)
+                for t, o in zip(trees, offsets)
+            ]
+        )
         self.feature = np.concatenate([np.maximum(t.feature, 0) for t in trees])
         self.threshold = np.concatenate([t.threshold for t in trees])
         n = forest.n_classes_
@@ -245,8 +295,9 @@ def load_model(path: str | Path) -> LiveModel:
     except Exception as exc:  # noqa: BLE001 - not a skops archive at all
         raise ModelError(f"{path}: not a model file ({type(exc).__name__}: {exc})") from None
     if untrusted:
-        raise ModelError(f"{path}: refused, it holds types a model file does not: "
-                         f"{', '.join(sorted(untrusted))}")
+        raise ModelError(
+            f"{path}: refused, it holds types a model file does not: {', '.join(sorted(untrusted))}"
+        )
     try:
         state = sio.load(path, trusted=TRUSTED_TYPES)
     except Exception as exc:  # noqa: BLE001 - a damaged archive
@@ -255,23 +306,35 @@ def load_model(path: str | Path) -> LiveModel:
         raise ModelError(f"{path}: not a {MODEL_FORMAT} file")
     try:
         options = options_from_manifest({"options": state["options"]})
-        return LiveModel(feature_set=state["feature_set"], options=options,
-                         layout=state["layout"], columns=list(state["columns"]),
-                         questions=list(state["questions"]), forests=dict(state["forests"]),
-                         trained_on=dict(state["trained_on"]))
+        return LiveModel(
+            feature_set=state["feature_set"],
+            options=options,
+            layout=state["layout"],
+            columns=list(state["columns"]),
+            questions=list(state["questions"]),
+            forests=dict(state["forests"]),
+            trained_on=dict(state["trained_on"]),
+        )
     except (KeyError, TypeError, ValueError) as exc:
         raise ModelError(f"{path}: incomplete model file ({exc})") from None
 
 
-def train(ds: Dataset, *, feature_set: str = "nav+facial", seed: int = 0,
-          threads: int | None = None, trees: int = FOREST_TREES) -> LiveModel:
+def train(
+    ds: Dataset,
+    *,
+    feature_set: str = "nav+facial",
+    seed: int = 0,
+    threads: int | None = None,
+    trees: int = FOREST_TREES,
+) -> LiveModel:
     """The paper's random forest per question on every labelled sample of the export (`trees`:
     the paper's 100; fewer only where a model's quality does not matter, in tests)."""
     from sklearn.ensemble import RandomForestClassifier
 
     if feature_set not in FEATURE_SETS:
-        raise ModelError(f"unknown feature set {feature_set!r}; choose from "
-                         f"{', '.join(FEATURE_SETS)}")
+        raise ModelError(
+            f"unknown feature set {feature_set!r}; choose from {', '.join(FEATURE_SETS)}"
+        )
     if len(ds) == 0:
         raise ModelError(f"{ds.path}: the export has no samples")
     options = options_from_manifest(ds.manifest)
@@ -287,20 +350,33 @@ def train(ds: Dataset, *, feature_set: str = "nav+facial", seed: int = 0,
         rows = y >= 1  # an unanswered question (-1) is no label
         if rows.sum() < 2:
             raise ModelError(f"question {question['id']}: fewer than two labelled samples")
-        forest = RandomForestClassifier(n_estimators=trees, min_samples_split=2,
-                                        random_state=seed, n_jobs=threads)
+        forest = RandomForestClassifier(
+            n_estimators=trees, min_samples_split=2, random_state=seed, n_jobs=threads
+        )
         forest.fit(x[rows], y[rows])
         forest.n_jobs = None  # one thread when predicting one row: no pool per call
         forests[question["id"]] = forest
-    layout = {name: {"shape": list(ds.features[name].shape[1:]),
-                     "dtype": str(ds.features[name].dtype)} for name in _window_arrays(feature_set)}
+    layout = {
+        name: {"shape": list(ds.features[name].shape[1:]), "dtype": str(ds.features[name].dtype)}
+        for name in _window_arrays(feature_set)
+    }
     digest = hashlib.sha256((Path(ds.path) / "manifest.json").read_bytes()).hexdigest()
-    return LiveModel(feature_set=feature_set, options=options, layout=layout,
-                     columns=inputs.columns, questions=questions, forests=forests,
-                     trained_on={"dataset": str(ds.path), "manifest_sha256": digest,
-                                 "samples": len(ds), "sessions": len(set(
-                                     np.asarray(ds.meta["session_id"]).tolist())),
-                                 "occupancy": "pooled-9x9", "seed": seed})
+    return LiveModel(
+        feature_set=feature_set,
+        options=options,
+        layout=layout,
+        columns=inputs.columns,
+        questions=questions,
+        forests=forests,
+        trained_on={
+            "dataset": str(ds.path),
+            "manifest_sha256": digest,
+            "samples": len(ds),
+            "sessions": len(set(np.asarray(ds.meta["session_id"]).tolist())),
+            "occupancy": "pooled-9x9",
+            "seed": seed,
+        },
+    )
 
 
 def _questions(ds: Dataset) -> list[dict]:
@@ -314,7 +390,9 @@ def _questions(ds: Dataset) -> list[dict]:
                     rules.add(tuple(sorted(q["low_ratings"])))
                     text = q.get("text", text)
         if len(rules) != 1:
-            raise ModelError(f"question {qid}: the export's studies disagree on its low ratings "
-                             f"({sorted(rules)}); export one study to train on")
+            raise ModelError(
+                f"question {qid}: the export's studies disagree on its low ratings "
+                f"({sorted(rules)}); export one study to train on"
+            )
         out.append({"id": qid, "text": text, "low_ratings": list(next(iter(rules)))})
     return out

@@ -36,12 +36,18 @@ class Grid:
         width, height = int(message["width"]), int(message["height"])
         cells = np.asarray(message["data"], dtype=np.int16)
         if cells.size != width * height:
-            raise ValueError(f"occupancy data has {cells.size} cells, width x height is "
-                             f"{width * height}")
+            raise ValueError(
+                f"occupancy data has {cells.size} cells, width x height is {width * height}"
+            )
         data = np.clip(cells, UNKNOWN, 100).astype(np.int8).reshape(height, width)
         origin = message.get("origin") or {}
-        return cls(data, float(message["resolution"]), float(origin.get("x", 0.0)),
-                   float(origin.get("y", 0.0)), float(origin.get("yaw", 0.0)))
+        return cls(
+            data,
+            float(message["resolution"]),
+            float(origin.get("x", 0.0)),
+            float(origin.get("y", 0.0)),
+            float(origin.get("yaw", 0.0)),
+        )
 
     def padded(self) -> np.ndarray:
         """The grid with a one-cell border of UNKNOWN (cached)."""
@@ -116,7 +122,8 @@ def _torch():
         import torch
     except ImportError as exc:  # pragma: no cover - depends on the environment
         raise ResNetUnavailable(
-            "occupancy embeddings need torch: pip install 'sean-together[resnet]'") from exc
+            "occupancy embeddings need torch: pip install 'sean-together[resnet]'"
+        ) from exc
     return torch
 
 
@@ -135,8 +142,9 @@ def build_resnet18():
             self.bn2 = nn.BatchNorm2d(planes)
             self.downsample = None
             if stride != 1 or inplanes != planes:
-                self.downsample = nn.Sequential(nn.Conv2d(inplanes, planes, 1, stride, bias=False),
-                                                nn.BatchNorm2d(planes))
+                self.downsample = nn.Sequential(
+                    nn.Conv2d(inplanes, planes, 1, stride, bias=False), nn.BatchNorm2d(planes)
+                )
 
         def forward(self, x):
             identity = x if self.downsample is None else self.downsample(x)
@@ -197,8 +205,10 @@ class ResNet18Encoder:
         missing = [k for k in expected if k not in state and not k.startswith("fc.")]
         unexpected = [k for k in state if k not in expected]
         if missing or unexpected:
-            raise ValueError(f"{self.weights}: not a torchvision-layout ResNet-18 state_dict "
-                             f"(missing {missing[:3]}, unexpected {unexpected[:3]})")
+            raise ValueError(
+                f"{self.weights}: not a torchvision-layout ResNet-18 state_dict "
+                f"(missing {missing[:3]}, unexpected {unexpected[:3]})"
+            )
         wrong = [k for k, v in state.items() if tuple(v.shape) != tuple(expected[k].shape)]
         if wrong:
             raise ValueError(f"{self.weights}: wrong shapes for {wrong[:3]}")
@@ -214,12 +224,12 @@ class ResNet18Encoder:
         out = np.empty((len(images), EMBEDDING_DIM), dtype=np.float32)
         with torch.inference_mode():
             for start in range(0, len(images), self.batch_size):
-                x = torch.from_numpy(images[start:start + self.batch_size]).unsqueeze(1)
+                x = torch.from_numpy(images[start : start + self.batch_size]).unsqueeze(1)
                 x = torch.nn.functional.interpolate(
-                    x, size=(RESNET_INPUT_PX, RESNET_INPUT_PX), mode="bilinear",
-                    align_corners=False)
+                    x, size=(RESNET_INPUT_PX, RESNET_INPUT_PX), mode="bilinear", align_corners=False
+                )
                 x = (x.expand(-1, 3, -1, -1) - self._mean) / self._std
-                out[start:start + len(x)] = self.model.embed(x).numpy()
+                out[start : start + len(x)] = self.model.embed(x).numpy()
         return out
 
 

@@ -7,9 +7,10 @@ Channel list, flushing and crash safety: docs/recording.md.
 
 The caller's thread (the server's event loop) only appends records to the open chunk, a few
 microseconds each. Chunks are compressed and written by a writer thread that serves every
-recorder: zstd and file writes release the GIL, so the loop runs while a chunk is compressed. The records are
-MCAP's (the `mcap` package's record types for everything but the per-message ones, which are
-packed here in bulk: its `Writer` spends about 4 us of Python per message on the loop).
+recorder: zstd and file writes release the GIL, so the loop runs while a chunk is compressed.
+The records are MCAP's (the `mcap` package's record types for everything but the per-message
+ones, which are packed here in bulk: its `Writer` spends about 4 us of Python per message on the
+loop).
 """
 
 from __future__ import annotations
@@ -45,7 +46,12 @@ from pydantic_core import to_json
 
 from protocol.engine import EFFECT_ADAPTER, EVENT_ADAPTER
 from protocol.messages import (
-    STREAM_DATA, AnswerMsg, ClockReport, PromptMsg, RobotStatusMsg, StreamKind,
+    STREAM_DATA,
+    AnswerMsg,
+    ClockReport,
+    PromptMsg,
+    RobotStatusMsg,
+    StreamKind,
 )
 from storage import foxglove
 
@@ -66,25 +72,37 @@ PROTOCOL_CHANNELS: dict[str, tuple[str, dict]] = {
     "/protocol/events": ("sean_together.EngineEvent", EVENT_ADAPTER.json_schema()),
     "/protocol/effects": ("sean_together.EngineEffect", EFFECT_ADAPTER.json_schema()),
     "/protocol/prompts": ("sean_together.Prompt", PromptMsg.model_json_schema()),
-    "/protocol/answers": ("sean_together.Answer", {
-        "type": "object",
-        "properties": {
-            **AnswerMsg.model_json_schema()["properties"],
-            "tapped_at_server": {"type": "integer"},
-            "received_at": {"type": "integer"},
-            "role": {"type": "string"},
-            "duplicate": {"type": "boolean"},
+    "/protocol/answers": (
+        "sean_together.Answer",
+        {
+            "type": "object",
+            "properties": {
+                **AnswerMsg.model_json_schema()["properties"],
+                "tapped_at_server": {"type": "integer"},
+                "received_at": {"type": "integer"},
+                "role": {"type": "string"},
+                "duplicate": {"type": "boolean"},
+            },
         },
-    }),
+    ),
     # Every robot_status of the robot client (docs/robot.md), with the server's receive time.
-    "/robot/status": ("sean_together.RobotStatus", {
-        "type": "object",
-        "properties": {**RobotStatusMsg.model_json_schema()["properties"],
-                       "received_at": {"type": "integer", "description": "server clock (ns)"}},
-    }),
-    "/session/notes": ("sean_together.Note", {
-        "type": "object", "properties": {"text": {"type": "string"}, "kind": {"type": "string"}},
-    }),
+    "/robot/status": (
+        "sean_together.RobotStatus",
+        {
+            "type": "object",
+            "properties": {
+                **RobotStatusMsg.model_json_schema()["properties"],
+                "received_at": {"type": "integer", "description": "server clock (ns)"},
+            },
+        },
+    ),
+    "/session/notes": (
+        "sean_together.Note",
+        {
+            "type": "object",
+            "properties": {"text": {"type": "string"}, "kind": {"type": "string"}},
+        },
+    ),
     # Foxglove's well-known schemas, derived from the channels above, for its 3D and Log panels.
     "/foxglove/tf": ("foxglove.FrameTransform", foxglove.FrameTransform.model_json_schema()),
     "/foxglove/pedestrians": ("foxglove.PosesInFrame", foxglove.PosesInFrame.model_json_schema()),
@@ -94,8 +112,10 @@ PROTOCOL_CHANNELS: dict[str, tuple[str, dict]] = {
 
 CLOCK_SCHEMA = {
     "type": "object",
-    "properties": {**ClockReport.model_json_schema()["properties"],
-                   "received_at": {"type": "integer", "description": "server clock (ns)"}},
+    "properties": {
+        **ClockReport.model_json_schema()["properties"],
+        "received_at": {"type": "integer", "description": "server clock (ns)"},
+    },
 }
 
 # Which of our streams also go to a Foxglove channel, and as what.
@@ -131,8 +151,14 @@ class Recorder:
     """Writes one session's MCAP file. Use as a context manager, or call `close()`; what is
     written after `close()` is not part of the recording and is dropped."""
 
-    def __init__(self, path: Path, *, metadata: dict[str, str], chunk_size: int = 256 * 1024,
-                 flush_interval_s: float = 0.25):
+    def __init__(
+        self,
+        path: Path,
+        *,
+        metadata: dict[str, str],
+        chunk_size: int = 256 * 1024,
+        flush_interval_s: float = 0.25,
+    ):
         """`flush_interval_s`: the longest a message waits in memory before `maybe_flush` hands
         it to the writer thread (real seconds); a crash (kill -9) loses at most about this much
         of what reached the server. `flush()` writes everything so far and waits for it."""
@@ -150,10 +176,13 @@ class Recorder:
         self._new_chunk()
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._writer = _Writer(open(self.path, "wb", buffering=0), self.flush_latencies)
-        self._writer.header(_record(Header(profile=PROFILE,
-                                           library=f"sean-together/{FORMAT_VERSION}")))
-        self._writer.metadata("session", _record(Metadata(
-            name="session", metadata={k: str(v) for k, v in metadata.items()})))
+        self._writer.header(
+            _record(Header(profile=PROFILE, library=f"sean-together/{FORMAT_VERSION}"))
+        )
+        self._writer.metadata(
+            "session",
+            _record(Metadata(name="session", metadata={k: str(v) for k, v in metadata.items()})),
+        )
         for topic, (schema_name, schema) in PROTOCOL_CHANNELS.items():
             self._channels[topic] = self._channel(topic, schema_name, schema)
 
@@ -167,14 +196,24 @@ class Recorder:
         self._count = 0
         self._oldest: int | None = None  # monotonic ns of its first message
 
-    def _add(self, channel_id: int, log_time: int, publish_time: int, sequence: int,
-             data: bytes) -> None:
+    def _add(
+        self, channel_id: int, log_time: int, publish_time: int, sequence: int, data: bytes
+    ) -> None:
         index = self._index.get(channel_id)
         if index is None:
             index = self._index[channel_id] = []
         index += (log_time, self._size)
-        self._parts += (_MESSAGE.pack(Opcode.MESSAGE, _MESSAGE_FIXED + len(data), channel_id,
-                                      sequence, log_time, publish_time), data)
+        self._parts += (
+            _MESSAGE.pack(
+                Opcode.MESSAGE,
+                _MESSAGE_FIXED + len(data),
+                channel_id,
+                sequence,
+                log_time,
+                publish_time,
+            ),
+            data,
+        )
         self._size += _MESSAGE.size + len(data)
         if self._count:
             if log_time < self._start:
@@ -192,8 +231,12 @@ class Recorder:
     def _hand_off(self, *, wake: bool = True) -> None:
         """The open chunk goes to the writer (and wakes its thread); a new one opens."""
         if self._count:
-            self._writer.chunk(_ChunkJob(self._parts, self._size, self._start, self._end,
-                                         self._index, self._oldest), wake=wake)
+            self._writer.chunk(
+                _ChunkJob(
+                    self._parts, self._size, self._start, self._end, self._index, self._oldest
+                ),
+                wake=wake,
+            )
             self._new_chunk()
         self._last_flush = time.monotonic()
 
@@ -201,12 +244,30 @@ class Recorder:
         schema_id = self._schemas.get(schema_name)
         if schema_id is None:
             schema_id = self._schemas[schema_name] = len(self._schemas) + 1
-            self._definition(_record(Schema(id=schema_id, name=schema_name,
-                                            encoding="jsonschema", data=_schema_bytes(schema))),
-                             schema=True)
+            self._definition(
+                _record(
+                    Schema(
+                        id=schema_id,
+                        name=schema_name,
+                        encoding="jsonschema",
+                        data=_schema_bytes(schema),
+                    )
+                ),
+                schema=True,
+            )
         channel_id = len(self._channels) + 1
-        self._definition(_record(Channel(id=channel_id, topic=topic, message_encoding="json",
-                                         schema_id=schema_id, metadata={})), schema=False)
+        self._definition(
+            _record(
+                Channel(
+                    id=channel_id,
+                    topic=topic,
+                    message_encoding="json",
+                    schema_id=schema_id,
+                    metadata={},
+                )
+            ),
+            schema=False,
+        )
         return channel_id
 
     def _definition(self, record: bytes, *, schema: bool) -> None:
@@ -232,11 +293,13 @@ class Recorder:
         self._kinds[name] = kind
         if topic not in self._channels:
             model = STREAM_DATA[kind]
-            self._channels[topic] = self._channel(topic, f"sean_together.{model.__name__}",
-                                                  model.model_json_schema())
+            self._channels[topic] = self._channel(
+                topic, f"sean_together.{model.__name__}", model.model_json_schema()
+            )
 
-    def write_frame(self, name: str, *, seq: int, log_time: int, publish_time: int,
-                    data: dict[str, Any]) -> None:
+    def write_frame(
+        self, name: str, *, seq: int, log_time: int, publish_time: int, data: dict[str, Any]
+    ) -> None:
         if self._closed:
             return
         channels = self._channels
@@ -254,23 +317,39 @@ class Recorder:
                     message = foxglove.frame_transform(_FOXGLOVE_CHILD[kind], data, publish_time)
                 self._add(channels[topic], log_time, publish_time, seq, _DUMPS(message))
         elif kind is StreamKind.OCCUPANCY:
-            self._add(channels["/foxglove/occupancy"], log_time, publish_time, seq,
-                      _DUMPS(foxglove.grid(data, publish_time)))
+            self._add(
+                channels["/foxglove/occupancy"],
+                log_time,
+                publish_time,
+                seq,
+                _DUMPS(foxglove.grid(data, publish_time)),
+            )
 
-    def write(self, topic: str, *, log_time: int, message: dict[str, Any],
-              publish_time: int | None = None) -> None:
+    def write(
+        self, topic: str, *, log_time: int, message: dict[str, Any], publish_time: int | None = None
+    ) -> None:
         if self._closed:
             return
-        self._add(self._channels[topic], log_time,
-                  log_time if publish_time is None else publish_time, 0, _DUMPS(message))
+        self._add(
+            self._channels[topic],
+            log_time,
+            log_time if publish_time is None else publish_time,
+            0,
+            _DUMPS(message),
+        )
 
-    def write_log(self, text: str, *, log_time: int, stamp: int | None = None,
-                  warning: bool = False) -> None:
+    def write_log(
+        self, text: str, *, log_time: int, stamp: int | None = None, warning: bool = False
+    ) -> None:
         """A line for Foxglove's Log panel (protocol events, prompts, answers, notes); `stamp`
         is when it happened if that differs from when it was logged (log_time)."""
         stamp = log_time if stamp is None else stamp
-        self.write("/foxglove/log", log_time=log_time, publish_time=stamp, message=foxglove.log(
-            text, stamp, level=foxglove.WARNING if warning else foxglove.INFO))
+        self.write(
+            "/foxglove/log",
+            log_time=log_time,
+            publish_time=stamp,
+            message=foxglove.log(text, stamp, level=foxglove.WARNING if warning else foxglove.INFO),
+        )
 
     def write_clock(self, client: str, *, log_time: int, message: dict[str, Any]) -> None:
         """Each clock estimate of a client, on /clock/<client>, so mapping can be redone offline."""
@@ -278,8 +357,9 @@ class Recorder:
         if self._closed:
             return
         if topic not in self._channels:
-            self._channels[topic] = self._channel(topic, "sean_together.ClockEstimate",
-                                                  CLOCK_SCHEMA)
+            self._channels[topic] = self._channel(
+                topic, "sean_together.ClockEstimate", CLOCK_SCHEMA
+            )
         self.write(topic, log_time=log_time, message={**message, "received_at": log_time})
 
     def maybe_flush(self) -> bool:
@@ -331,7 +411,7 @@ def _crc32(data: bytes, piece: int = 4096) -> int:
     20-odd microseconds for a 64 KB chunk, cheaper on a busy loop than getting the GIL back."""
     crc, view = 0, memoryview(data)
     for at in range(0, len(view), piece):
-        crc = zlib.crc32(view[at:at + piece], crc)
+        crc = zlib.crc32(view[at : at + piece], crc)
     return crc
 
 
@@ -344,8 +424,15 @@ def _record(record) -> bytes:
 class _ChunkJob:
     __slots__ = ("end", "index", "oldest", "parts", "size", "start")
 
-    def __init__(self, parts: list[bytes], size: int, start: int, end: int,
-                 index: dict[int, list[int]], oldest: int | None):
+    def __init__(
+        self,
+        parts: list[bytes],
+        size: int,
+        start: int,
+        end: int,
+        index: dict[int, list[int]],
+        oldest: int | None,
+    ):
         self.parts, self.size, self.start, self.end = parts, size, start, end
         self.index, self.oldest = index, oldest
 
@@ -411,9 +498,16 @@ class _Writer:
         self._chunk_indexes: list[bytes] = []
         self._metadata_indexes: list[bytes] = []
         self._stats = Statistics(
-            attachment_count=0, channel_count=0, channel_message_counts={}, chunk_count=0,
-            message_count=0, message_end_time=0, message_start_time=0, metadata_count=0,
-            schema_count=0)
+            attachment_count=0,
+            channel_count=0,
+            channel_message_counts={},
+            chunk_count=0,
+            message_count=0,
+            message_end_time=0,
+            message_start_time=0,
+            metadata_count=0,
+            schema_count=0,
+        )
         self._put(("raw", MCAP0_MAGIC))
 
     # -- the caller's side -----------------------------------------------------------------------
@@ -507,14 +601,15 @@ class _Writer:
         view = memoryview(b"".join(data) if len(data) > 1 else data[0])
         self._offset += len(view)
         while view:
-            view = view[self._file.write(view):]
+            view = view[self._file.write(view) :]
 
     def _do_raw(self, data: bytes) -> None:
         self._write(data)
 
     def _do_metadata(self, name: str, record: bytes) -> None:
-        self._metadata_indexes.append(_record(MetadataIndex(
-            offset=self._offset, length=len(record), name=name)))
+        self._metadata_indexes.append(
+            _record(MetadataIndex(offset=self._offset, length=len(record), name=name))
+        )
         self._stats.metadata_count += 1
         self._write(record)
 
@@ -524,8 +619,20 @@ class _Writer:
         compressed = self._compressor.compress(raw)  # without the GIL
         start = self._offset
         chunk_length = _CHUNK.size + len(compressed)
-        records = [_CHUNK.pack(Opcode.CHUNK, chunk_length - 9, job.start, job.end, len(raw), crc,
-                               4, b"zstd", len(compressed)), compressed]
+        records = [
+            _CHUNK.pack(
+                Opcode.CHUNK,
+                chunk_length - 9,
+                job.start,
+                job.end,
+                len(raw),
+                crc,
+                4,
+                b"zstd",
+                len(compressed),
+            ),
+            compressed,
+        ]
         index_offsets: dict[int, int] = {}
         offset = index_start = start + chunk_length
         counts = self._stats.channel_message_counts
@@ -534,20 +641,35 @@ class _Writer:
             if not _LITTLE:
                 packed.byteswap()
             index_offsets[channel_id] = offset
-            records += (_MESSAGE_INDEX.pack(Opcode.MESSAGE_INDEX, 6 + 8 * len(entries),
-                                            channel_id, 8 * len(entries)), packed.tobytes())
+            records += (
+                _MESSAGE_INDEX.pack(
+                    Opcode.MESSAGE_INDEX, 6 + 8 * len(entries), channel_id, 8 * len(entries)
+                ),
+                packed.tobytes(),
+            )
             offset += _MESSAGE_INDEX.size + 8 * len(entries)
             counts[channel_id] = counts.get(channel_id, 0) + len(entries) // 2
         self._write(*records)
-        self._chunk_indexes.append(_record(ChunkIndex(
-            message_start_time=job.start, message_end_time=job.end, chunk_start_offset=start,
-            chunk_length=chunk_length, message_index_offsets=index_offsets,
-            message_index_length=offset - index_start, compression="zstd",
-            compressed_size=len(compressed), uncompressed_size=len(raw))))
+        self._chunk_indexes.append(
+            _record(
+                ChunkIndex(
+                    message_start_time=job.start,
+                    message_end_time=job.end,
+                    chunk_start_offset=start,
+                    chunk_length=chunk_length,
+                    message_index_offsets=index_offsets,
+                    message_index_length=offset - index_start,
+                    compression="zstd",
+                    compressed_size=len(compressed),
+                    uncompressed_size=len(raw),
+                )
+            )
+        )
         stats = self._stats
         messages = sum(len(entries) for entries in job.index.values()) // 2
-        stats.message_start_time = (job.start if not stats.message_count
-                                    else min(stats.message_start_time, job.start))
+        stats.message_start_time = (
+            job.start if not stats.message_count else min(stats.message_start_time, job.start)
+        )
         stats.message_end_time = max(stats.message_end_time, job.end)
         stats.message_count += messages
         stats.chunk_count += 1
@@ -564,25 +686,40 @@ class _Writer:
         stats.schema_count, stats.channel_count = len(self._schemas), len(self._channels)
         # Every channel, those without messages too (0), in channel id order.
         counts = stats.channel_message_counts
-        stats.channel_message_counts = {i: counts.get(i, 0)
-                                        for i in range(1, len(self._channels) + 1)}
-        groups = [(Opcode.SCHEMA, self._schemas), (Opcode.CHANNEL, self._channels),
-                  (Opcode.STATISTICS, [_record(stats)]),
-                  (Opcode.CHUNK_INDEX, self._chunk_indexes),
-                  (Opcode.METADATA_INDEX, self._metadata_indexes)]
+        stats.channel_message_counts = {
+            i: counts.get(i, 0) for i in range(1, len(self._channels) + 1)
+        }
+        groups = [
+            (Opcode.SCHEMA, self._schemas),
+            (Opcode.CHANNEL, self._channels),
+            (Opcode.STATISTICS, [_record(stats)]),
+            (Opcode.CHUNK_INDEX, self._chunk_indexes),
+            (Opcode.METADATA_INDEX, self._metadata_indexes),
+        ]
         summary, offsets = bytearray(), bytearray()
         for opcode, records in groups:
             if records:
                 group = b"".join(records)
-                offsets += _record(SummaryOffset(group_opcode=opcode,
-                                                 group_start=summary_start + len(summary),
-                                                 group_length=len(group)))
+                offsets += _record(
+                    SummaryOffset(
+                        group_opcode=opcode,
+                        group_start=summary_start + len(summary),
+                        group_length=len(group),
+                    )
+                )
                 summary += group
         summary_offset_start = summary_start + len(summary)
         summary += offsets
-        footer_head = struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start,
-                                  summary_offset_start)
+        footer_head = struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, summary_offset_start)
         crc = zlib.crc32(footer_head, zlib.crc32(summary))
-        self._write(bytes(summary), _record(Footer(summary_start=summary_start,
-                                                   summary_offset_start=summary_offset_start,
-                                                   summary_crc=crc)), MCAP0_MAGIC)
+        self._write(
+            bytes(summary),
+            _record(
+                Footer(
+                    summary_start=summary_start,
+                    summary_offset_start=summary_offset_start,
+                    summary_crc=crc,
+                )
+            ),
+            MCAP0_MAGIC,
+        )

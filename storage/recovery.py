@@ -70,13 +70,21 @@ def recover(path: Path) -> Recovered:
                 if channel.schema_id and channel.schema_id not in schema_ids:
                     schema = info.schemas[channel.schema_id]
                     schema_ids[channel.schema_id] = writer.register_schema(
-                        name=schema.name, encoding=schema.encoding, data=schema.data)
+                        name=schema.name, encoding=schema.encoding, data=schema.data
+                    )
                 channel_ids[channel.id] = writer.register_channel(
-                    topic=channel.topic, message_encoding=channel.message_encoding,
-                    schema_id=schema_ids.get(channel.schema_id, 0), metadata=dict(channel.metadata))
-            writer.add_message(channel_ids[channel.id], log_time=message.log_time,
-                               data=message.data, publish_time=message.publish_time,
-                               sequence=message.sequence)
+                    topic=channel.topic,
+                    message_encoding=channel.message_encoding,
+                    schema_id=schema_ids.get(channel.schema_id, 0),
+                    metadata=dict(channel.metadata),
+                )
+            writer.add_message(
+                channel_ids[channel.id],
+                log_time=message.log_time,
+                data=message.data,
+                publish_time=message.publish_time,
+                sequence=message.sequence,
+            )
         if not started:
             writer.start(profile=info.profile, library=info.library or "sean-together")
         for meta in info.metadata[metadata_written:]:
@@ -87,13 +95,19 @@ def recover(path: Path) -> Recovered:
     damaged = path.with_name(path.name + ".damaged")
     os.replace(path, damaged)
     os.replace(tmp, path)
-    return Recovered(path=path, damaged=damaged, messages=info.messages,
-                     channels=len(channel_ids), damage=info.damage or "")
+    return Recovered(
+        path=path,
+        damaged=damaged,
+        messages=info.messages,
+        channels=len(channel_ids),
+        damage=info.damage or "",
+    )
 
 
 def recover_directory(where: DataLayout | Path) -> list[Recovered]:
     """Make every unfinished recording readable again: those of a data folder (its layout), or
     those in a directory of recordings."""
-    paths = (where.recordings() if isinstance(where, DataLayout)
-             else sorted(Path(where).glob("*.mcap")))
+    paths = (
+        where.recordings() if isinstance(where, DataLayout) else sorted(Path(where).glob("*.mcap"))
+    )
     return [recover(path) for path in paths if not is_complete(path)]

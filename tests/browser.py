@@ -7,15 +7,22 @@ from pathlib import Path
 
 CHROMIUM = "/usr/bin/chromium"
 # Headless as root on a closed network: no sandbox, no GPU, and none of Chromium's own traffic.
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
 
 
 def launch_chromium(playwright, args: tuple[str, ...] = ()):
     # A missing browser is a failed set-up, not a reason to skip: make test installs it.
     if not Path(CHROMIUM).exists():
-        raise RuntimeError(f"no Chromium at {CHROMIUM}: run `make test`, which installs Debian's "
-                           "chromium")
+        raise RuntimeError(
+            f"no Chromium at {CHROMIUM}: run `make test`, which installs Debian's chromium"
+        )
     return playwright.chromium.launch(executable_path=CHROMIUM, args=[*CHROMIUM_ARGS, *args])
 
 

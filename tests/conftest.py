@@ -19,10 +19,21 @@ def timeout(seconds: float) -> float:
 
 
 class LiveServer(ServerProcess):
-    def __init__(self, data_dir: Path, *, time_scale: float, token: str | None = EXPERIMENTER_TOKEN,
-                 extra_env: dict | None = None):
-        super().__init__(data_dir, time_scale=time_scale, token=token, extra_env=extra_env,
-                         timeout_scale=TIMEOUT_SCALE)
+    def __init__(
+        self,
+        data_dir: Path,
+        *,
+        time_scale: float,
+        token: str | None = EXPERIMENTER_TOKEN,
+        extra_env: dict | None = None,
+    ):
+        super().__init__(
+            data_dir,
+            time_scale=time_scale,
+            token=token,
+            extra_env=extra_env,
+            timeout_scale=TIMEOUT_SCALE,
+        )
 
 
 @pytest.fixture
@@ -30,8 +41,9 @@ def server_factory(tmp_path):
     servers: list[LiveServer] = []
 
     def make(*, time_scale: float = 40.0, data_dir: Path | None = None, **kwargs) -> LiveServer:
-        server = LiveServer(data_dir or tmp_path / f"data{len(servers)}", time_scale=time_scale,
-                            **kwargs)
+        server = LiveServer(
+            data_dir or tmp_path / f"data{len(servers)}", time_scale=time_scale, **kwargs
+        )
         server.data_dir.mkdir(parents=True, exist_ok=True)
         servers.append(server)
         return server.start()

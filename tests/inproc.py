@@ -68,8 +68,10 @@ class WS:
         while True:
             left = deadline - time.monotonic()
             if left <= 0:
-                raise AssertionError(f"{self.role}: no {type_} {fields} within {seconds} s; "
-                                     f"seen {[m['type'] for m in self.seen[-10:]]}")
+                raise AssertionError(
+                    f"{self.role}: no {type_} {fields} within {seconds} s; "
+                    f"seen {[m['type'] for m in self.seen[-10:]]}"
+                )
             message = self.recv(left)
             if message["type"] == type_ and all(message.get(k) == v for k, v in fields.items()):
                 return message
@@ -112,14 +114,24 @@ class App:
     def hub(self) -> Hub:
         return self.client.app.state.hub
 
-    def api(self, method: str, path: str, body: Any = None, *, status: int | None = None,
-            token: str | None = EXPERIMENTER_TOKEN, text: str | None = None, raw: bool = False):
+    def api(
+        self,
+        method: str,
+        path: str,
+        body: Any = None,
+        *,
+        status: int | None = None,
+        token: str | None = EXPERIMENTER_TOKEN,
+        text: str | None = None,
+        raw: bool = False,
+    ):
         """One request; asserts its status (any 2xx by default); the JSON body, or the response
         itself with `raw`."""
         headers = {"Authorization": f"Bearer {token}"} if token else {}
         if text is not None:
-            response = self.client.request(method, path, content=text, headers={
-                **headers, "Content-Type": "text/plain"})
+            response = self.client.request(
+                method, path, content=text, headers={**headers, "Content-Type": "text/plain"}
+            )
         else:
             response = self.client.request(method, path, json=body, headers=headers)
         if status is not None:
@@ -138,8 +150,7 @@ class App:
         session.__enter__()
         self._sessions.append(session)
         ws = WS(session, role=role)
-        ws.send({"type": "hello", "version": 1, "role": role, "token": token,
-                 "client": "inproc"})
+        ws.send({"type": "hello", "version": 1, "role": role, "token": token, "client": "inproc"})
         ws.welcome = ws.expect("welcome")
         return ws
 
@@ -164,12 +175,14 @@ class App:
         deadline = runner.core.next_deadline()
         assert deadline is not None, "nothing is scheduled"
         self.clock.advance(max(0, deadline - self.clock.now()))
-        self.wait_for(lambda: (runner.state.last_at or 0) >= deadline,
-                      what=f"the tick at {deadline}")
+        self.wait_for(
+            lambda: (runner.state.last_at or 0) >= deadline, what=f"the tick at {deadline}"
+        )
         return deadline
 
-    def wait_for(self, condition: Callable[[], Any], seconds: float = 5.0,
-                 what: str = "the condition"):
+    def wait_for(
+        self, condition: Callable[[], Any], seconds: float = 5.0, what: str = "the condition"
+    ):
         """Wait (real time) until `condition()` is truthy; return its value."""
         deadline = time.monotonic() + timeout(seconds)
         while True:
@@ -189,13 +202,15 @@ class App:
 
 
 @contextmanager
-def running_app(data_dir: Path, *, clock: ManualClock | None = None,
-                **settings: Any) -> Iterator[App]:
+def running_app(
+    data_dir: Path, *, clock: ManualClock | None = None, **settings: Any
+) -> Iterator[App]:
     """The app on `data_dir`, started (lifespan run) and stopped around the block."""
     data_dir.mkdir(parents=True, exist_ok=True)
     clock = clock or ManualClock()
-    app = create_app(Settings(data_dir=data_dir, experimenter_token=EXPERIMENTER_TOKEN,
-                              **settings), clock=clock)
+    app = create_app(
+        Settings(data_dir=data_dir, experimenter_token=EXPERIMENTER_TOKEN, **settings), clock=clock
+    )
     with TestClient(app) as client:
         harness = App(client, clock, data_dir)
         try:

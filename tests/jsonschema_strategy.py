@@ -14,10 +14,33 @@ from typing import Any
 from hypothesis import strategies as st
 
 KNOWN = {
-    "$defs", "$ref", "additionalProperties", "anyOf", "const", "default", "description",
-    "discriminator", "enum", "exclusiveMinimum", "exclusiveMaximum", "items", "maxItems",
-    "maxLength", "maxProperties", "maximum", "minItems", "minLength", "minimum", "oneOf",
-    "pattern", "patternProperties", "properties", "required", "title", "type", "$schema",
+    "$defs",
+    "$ref",
+    "additionalProperties",
+    "anyOf",
+    "const",
+    "default",
+    "description",
+    "discriminator",
+    "enum",
+    "exclusiveMinimum",
+    "exclusiveMaximum",
+    "items",
+    "maxItems",
+    "maxLength",
+    "maxProperties",
+    "maximum",
+    "minItems",
+    "minLength",
+    "minimum",
+    "oneOf",
+    "pattern",
+    "patternProperties",
+    "properties",
+    "required",
+    "title",
+    "type",
+    "$schema",
 }
 MAX_ITEMS = 6
 MAX_CHARS = 24
@@ -50,20 +73,26 @@ def from_schema(schema: dict, root: dict | None = None) -> st.SearchStrategy[Any
         if "pattern" in schema:
             return st.from_regex(schema["pattern"], fullmatch=True)
         low = schema.get("minLength", 0)
-        return st.text(min_size=low, max_size=min(schema.get("maxLength", MAX_CHARS),
-                                                  max(low, MAX_CHARS)))
+        return st.text(
+            min_size=low, max_size=min(schema.get("maxLength", MAX_CHARS), max(low, MAX_CHARS))
+        )
     if kind == "integer":
         low, high = _bounds(schema, integer=True)
         edges = [b for b in (low, high) if b is not None]
-        return st.one_of(st.sampled_from(edges), st.integers(low, high)) if edges else \
-            st.integers()
+        return st.one_of(st.sampled_from(edges), st.integers(low, high)) if edges else st.integers()
     if kind == "number":
         low, high = _bounds(schema, integer=False)
-        floats = st.floats(low, high, allow_nan=False, allow_infinity=False,
-                           exclude_min="exclusiveMinimum" in schema,
-                           exclude_max="exclusiveMaximum" in schema)
-        ints = st.integers(None if low is None else int(low) + 1,
-                           None if high is None else int(high) - 1)
+        floats = st.floats(
+            low,
+            high,
+            allow_nan=False,
+            allow_infinity=False,
+            exclude_min="exclusiveMinimum" in schema,
+            exclude_max="exclusiveMaximum" in schema,
+        )
+        ints = st.integers(
+            None if low is None else int(low) + 1, None if high is None else int(high) - 1
+        )
         return st.one_of(floats, ints)  # a JSON integer is a fine float
     if kind == "boolean":
         return st.booleans()
@@ -78,18 +107,20 @@ def _object(schema: dict, root: dict) -> st.SearchStrategy[dict]:
     properties = schema.get("properties", {})
     required = set(schema.get("required", ()))
     fixed = {name: from_schema(sub, root) for name, sub in properties.items() if name in required}
-    optional = {name: from_schema(sub, root) for name, sub in properties.items()
-                if name not in required}
+    optional = {
+        name: from_schema(sub, root) for name, sub in properties.items() if name not in required
+    }
     base = st.fixed_dictionaries(fixed, optional=optional)
     extra = schema.get("patternProperties") or {}
     if not extra and schema.get("additionalProperties") is True:
         extra = {"^[a-z]{1,8}$": {}}
     if not extra:
         return base
-    (pattern, sub), = extra.items()
+    ((pattern, sub),) = extra.items()
     limit = min(schema.get("maxProperties", MAX_ITEMS), MAX_ITEMS)
-    more = st.dictionaries(st.from_regex(pattern, fullmatch=True), from_schema(sub, root),
-                           max_size=limit)
+    more = st.dictionaries(
+        st.from_regex(pattern, fullmatch=True), from_schema(sub, root), max_size=limit
+    )
     return st.tuples(base, more).map(lambda pair: {**pair[1], **pair[0]})
 
 
@@ -105,11 +136,20 @@ def _bounds(schema: dict, *, integer: bool):
 
 
 def _any_json() -> st.SearchStrategy[Any]:
-    leaves = st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False,
-                                                                    allow_infinity=False) | \
-        st.text(max_size=MAX_CHARS)
-    return st.recursive(leaves, lambda inner: st.lists(inner, max_size=3) | st.dictionaries(
-        st.text(max_size=8), inner, max_size=3), max_leaves=8)
+    leaves = (
+        st.none()
+        | st.booleans()
+        | st.integers()
+        | st.floats(allow_nan=False, allow_infinity=False)
+        | st.text(max_size=MAX_CHARS)
+    )
+    return st.recursive(
+        leaves,
+        lambda inner: (
+            st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=8), inner, max_size=3)
+        ),
+        max_leaves=8,
+    )
 
 
 def _resolve(root: dict, ref: str) -> dict:

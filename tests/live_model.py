@@ -12,12 +12,16 @@ from storage.model import train
 from tests.synthetic_export import write_synthetic_export
 
 
-def synthetic_live_model(folder: Path, *, feature_set: str = "nav+facial",
-                         trees: int = 10) -> Path:
+def synthetic_live_model(folder: Path, *, feature_set: str = "nav+facial", trees: int = 10) -> Path:
     """Write the export and the model file under `folder`; the model file's path."""
     options = ExportOptions()
-    export = write_synthetic_export(folder / "export", participants=3, per_participant=6,
-                                    steps=options.steps, people=options.max_people,
-                                    px=options.occupancy_px)
+    export = write_synthetic_export(
+        folder / "export",
+        participants=3,
+        per_participant=6,
+        steps=options.steps,
+        people=options.max_people,
+        px=options.occupancy_px,
+    )
     model = train(load_dataset(export), feature_set=feature_set, trees=trees)
     return model.save(folder / "model.skops")

@@ -12,8 +12,9 @@ SCRIPT = Path(__file__).resolve().parent / "node" / "read_mcap.mjs"
 
 
 def read_with_node(path: Path) -> dict:
-    out = subprocess.run(["node", str(SCRIPT), str(path)], capture_output=True, text=True,
-                         timeout=timeout(120))
+    out = subprocess.run(
+        ["node", str(SCRIPT), str(path)], capture_output=True, text=True, timeout=timeout(120)
+    )
     assert out.returncode == 0, out.stderr
     return json.loads(out.stdout)
 

@@ -15,22 +15,35 @@ def one_task_study() -> str:
     return study_toml({"tasks": default_study_data()["tasks"][:1], "tasks.*.max_duration_s": 72.0})
 
 
-async def run_session(server, study_id: str, *, mode: str = "vr", seed: int = 5,
-                      code: str = "P01", **create) -> str:
+async def run_session(
+    server, study_id: str, *, mode: str = "vr", seed: int = 5, code: str = "P01", **create
+) -> str:
     """One session of `study_id` (more of POST /api/sessions' body in `create`), started once
     the world is connected; its id when it ended."""
     from clients.simulator.client import run_simulation
 
-    session = await asyncio.to_thread(server.api, "POST", "/api/sessions", {
-        "mode": mode, "study_id": study_id, "participant_code": code, "seed": seed, **create})
+    session = await asyncio.to_thread(
+        server.api,
+        "POST",
+        "/api/sessions",
+        {"mode": mode, "study_id": study_id, "participant_code": code, "seed": seed, **create},
+    )
     sid = session["id"]
     creds = await asyncio.to_thread(server.api, "GET", f"/api/sessions/{sid}/credentials")
-    simulation = asyncio.create_task(run_simulation(
-        server.ws_url, world_token=creds["world_token"], phone_token=creds["phone_token"],
-        mode=mode, seed=seed))
+    simulation = asyncio.create_task(
+        run_simulation(
+            server.ws_url,
+            world_token=creds["world_token"],
+            phone_token=creds["phone_token"],
+            mode=mode,
+            seed=seed,
+        )
+    )
     deadline = time.monotonic() + timeout(30)
-    while not any(e["kind"] == "client_connected" for e in await asyncio.to_thread(
-            server.api, "GET", f"/api/sessions/{sid}/events")):
+    while not any(
+        e["kind"] == "client_connected"
+        for e in await asyncio.to_thread(server.api, "GET", f"/api/sessions/{sid}/events")
+    ):
         assert not simulation.done() and time.monotonic() < deadline
         await asyncio.sleep(0.05)
     await asyncio.to_thread(server.api, "POST", f"/api/sessions/{sid}/start")

@@ -14,8 +14,12 @@ SCRIPT = Path(__file__).resolve().parent / "node" / "check_messages.mjs"
 
 def check_messages(*paths: Path) -> dict[str, dict[str, dict]]:
     """Per file, per topic: schemaName, count, badJson, foxglove (validated), invalid, errors."""
-    out = subprocess.run(["node", str(SCRIPT), *map(str, paths)], capture_output=True,
-                         text=True, timeout=timeout(120))
+    out = subprocess.run(
+        ["node", str(SCRIPT), *map(str, paths)],
+        capture_output=True,
+        text=True,
+        timeout=timeout(120),
+    )
     assert out.returncode == 0, out.stderr
     return json.loads(out.stdout)
 

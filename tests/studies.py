@@ -61,8 +61,9 @@ def study_data(overrides: Mapping[str, Any] | None = None, /, **nested: Any) -> 
     return data
 
 
-def study_toml(overrides: Mapping[str, Any] | None = None, /, *, check: bool = True,
-               **nested: Any) -> str:
+def study_toml(
+    overrides: Mapping[str, Any] | None = None, /, *, check: bool = True, **nested: Any
+) -> str:
     """The TOML text of a study variant; `check=False` for a study meant to be invalid."""
     text = dumps(study_data(overrides, **nested))
     if check:
@@ -140,9 +141,11 @@ def dumps(data: Mapping[str, Any]) -> str:
 
 def _table(lines: list[str], table: Mapping[str, Any], *, prefix: str) -> None:
     subtables = {k: v for k, v in table.items() if isinstance(v, Mapping)}
-    arrays = {k: v for k, v in table.items()
-              if isinstance(v, list) and v and all(isinstance(e, Mapping) for e in v)
-              and not prefix}
+    arrays = {
+        k: v
+        for k, v in table.items()
+        if isinstance(v, list) and v and all(isinstance(e, Mapping) for e in v) and not prefix
+    }
     for key, value in table.items():
         if key not in subtables and key not in arrays:
             lines.append(f"{_key(key)} = {_value(value)}")

@@ -13,10 +13,20 @@ QUESTIONS = ("competence", "surprise", "intention")
 LOW = {"competence": [1, 2], "surprise": [4, 5], "intention": [1, 2]}
 
 
-def write_synthetic_export(out: Path, *, participants: int = 8, per_participant: int = 24,
-                           real_participants: int = 0, steps: int = 40, people: int = 3,
-                           px: int = 9, signal: float = 1.0, shuffle_labels: bool = False,
-                           resnet: bool = False, seed: int = 0) -> Path:
+def write_synthetic_export(
+    out: Path,
+    *,
+    participants: int = 8,
+    per_participant: int = 24,
+    real_participants: int = 0,
+    steps: int = 40,
+    people: int = 3,
+    px: int = 9,
+    signal: float = 1.0,
+    shuffle_labels: bool = False,
+    resnet: bool = False,
+    seed: int = 0,
+) -> Path:
     """Every sample has a hidden rating r (1-5) for each question; the features carry it with
     strength `signal`: the participant's distance behind the robot, the goal, the gaze, a facial
     blend shape and the nearest pedestrian's position all move with r (0: no signal). With
@@ -59,14 +69,21 @@ def write_synthetic_export(out: Path, *, participants: int = 8, per_participant:
     gaze[..., 0], gaze[..., 1] = 1.0, (0.5 * s * z)[:, None] + 0.2 * noise(t)
     occupancy = rng.integers(0, 2, size=(n, t, px, px)).astype(np.int8) * 100
     arrays = {
-        "facial": facial, "facial_mask": facial_mask,
-        "participant_pose": participant, "participant_pose_mask": participant_mask,
-        "nearby_agents_pose": agents, "nearby_agents_mask": agents_mask,
+        "facial": facial,
+        "facial_mask": facial_mask,
+        "participant_pose": participant,
+        "participant_pose_mask": participant_mask,
+        "nearby_agents_pose": agents,
+        "nearby_agents_mask": agents_mask,
         "nearby_agents_count": agents_mask.sum(-1).astype(np.int16),
-        "goal": goal, "goal_mask": np.ones((n, t), bool),
-        "gaze_direction": gaze, "gaze_direction_mask": np.ones((n, t), bool),
-        "occupancy": occupancy, "occupancy_mask": np.ones((n, t), bool),
-        "robot_pose": np.zeros((n, t, 3), np.float32), "robot_pose_mask": np.ones((n, t), bool),
+        "goal": goal,
+        "goal_mask": np.ones((n, t), bool),
+        "gaze_direction": gaze,
+        "gaze_direction_mask": np.ones((n, t), bool),
+        "occupancy": occupancy,
+        "occupancy_mask": np.ones((n, t), bool),
+        "robot_pose": np.zeros((n, t, 3), np.float32),
+        "robot_pose_mask": np.ones((n, t), bool),
         "step_wall_ns": np.zeros((n, t), np.int64),
     }
     if resnet:
@@ -88,23 +105,38 @@ def write_synthetic_export(out: Path, *, participants: int = 8, per_participant:
     out = Path(out)
     for folder in ("features", "labels", "meta"):
         (out / folder).mkdir(parents=True, exist_ok=True)
-    manifest = {"format": "sean-together-dataset", "format_version": "1", "samples": n,
-                "time": {"steps": t},
-                "options": {"max_people": k, "fov_deg": None,
-                            "resnet_weights": "synthetic.pth" if resnet else None},
-                "features": {}, "meta": {},
-                "labels": {"question_ids": list(QUESTIONS),
-                           "ratings": {"file": "labels/ratings.npy"},
-                           "low": {"file": "labels/low.npy"}},
-                "studies": [{"id": "st_1", "questions": [{"id": q, "low_ratings": LOW[q]}
-                                                         for q in QUESTIONS],
-                             "sessions": sorted(set(sessions.tolist()))}],
-                "synthetic": {"signal": signal, "shuffle_labels": shuffle_labels,
-                              "seed": seed}}
+    manifest = {
+        "format": "sean-together-dataset",
+        "format_version": "1",
+        "samples": n,
+        "time": {"steps": t},
+        "options": {
+            "max_people": k,
+            "fov_deg": None,
+            "resnet_weights": "synthetic.pth" if resnet else None,
+        },
+        "features": {},
+        "meta": {},
+        "labels": {
+            "question_ids": list(QUESTIONS),
+            "ratings": {"file": "labels/ratings.npy"},
+            "low": {"file": "labels/low.npy"},
+        },
+        "studies": [
+            {
+                "id": "st_1",
+                "questions": [{"id": q, "low_ratings": LOW[q]} for q in QUESTIONS],
+                "sessions": sorted(set(sessions.tolist())),
+            }
+        ],
+        "synthetic": {"signal": signal, "shuffle_labels": shuffle_labels, "seed": seed},
+    }
     for name, array in arrays.items():
         np.save(out / "features" / f"{name}.npy", array)
-        manifest["features"][name] = {"file": f"features/{name}.npy",
-                                      "shape": ["N", *array.shape[1:]]}
+        manifest["features"][name] = {
+            "file": f"features/{name}.npy",
+            "shape": ["N", *array.shape[1:]],
+        }
     np.save(out / "labels" / "ratings.npy", ratings)
     np.save(out / "labels" / "low.npy", low.astype(np.int8))
     for name, array in meta.items():

@@ -25,9 +25,15 @@ def app(tmp_path):
 def test_health_and_openapi_are_public(app):
     assert app.api("GET", "/api/health", token=None)["status"] == "ok"
     schema = app.api("GET", "/openapi.json", token=None)
-    for path in ["/api/studies", "/api/sessions", "/api/sessions/{session_id}/start",
-                 "/api/sessions/{session_id}/skip", "/api/sessions/{session_id}/join.png",
-                 "/api/sessions/{session_id}/join.svg", "/api/sessions/{session_id}/credentials"]:
+    for path in [
+        "/api/studies",
+        "/api/sessions",
+        "/api/sessions/{session_id}/start",
+        "/api/sessions/{session_id}/skip",
+        "/api/sessions/{session_id}/join.png",
+        "/api/sessions/{session_id}/join.svg",
+        "/api/sessions/{session_id}/credentials",
+    ]:
         assert path in schema["paths"], path
     assert "robot_token" in schema["components"]["schemas"]["Credentials"]["required"]
 
@@ -46,29 +52,40 @@ def test_an_invalid_study_upload_names_each_field(app):
     text = study_toml({"behaviours.nav_stack.duration_s": -4}, check=False)
     detail = app.api("POST", "/api/studies", text=text, status=422)["detail"]
     assert detail["error"] == "invalid_study"
-    assert {"field": "behaviours.nav_stack.duration_s",
-            "message": "Input should be greater than 0"} in detail["issues"]
+    assert {
+        "field": "behaviours.nav_stack.duration_s",
+        "message": "Input should be greater than 0",
+    } in detail["issues"]
 
 
 def test_a_session_is_created_started_skipped_paused_resumed_and_ended(app):
-    session = app.api("POST", "/api/sessions", {"mode": "real", "participant_code": "P07",
-                                                "seed": 42}, status=201)
+    session = app.api(
+        "POST", "/api/sessions", {"mode": "real", "participant_code": "P07", "seed": 42}, status=201
+    )
     sid = session["id"]
     assert session["status"] == "created" and session["seed"] == 42
     assert session["participant"]["code"] == "P07" and session["time_scale"] == 1.0
     assert session["recording"].endswith(f"recordings/{sid}.mcap")
     started = app.api("POST", f"/api/sessions/{sid}/start")
     assert started["state"]["phase"] == "running" and started["started_at"]
-    assert app.api("POST", f"/api/sessions/{sid}/start", status=409)["detail"] == \
-        "not_allowed_while_running"
-    assert app.api("POST", f"/api/sessions/{sid}/resume", status=409)["detail"] == \
-        "not_allowed_while_running"
+    assert (
+        app.api("POST", f"/api/sessions/{sid}/start", status=409)["detail"]
+        == "not_allowed_while_running"
+    )
+    assert (
+        app.api("POST", f"/api/sessions/{sid}/resume", status=409)["detail"]
+        == "not_allowed_while_running"
+    )
     app.tick(sid)  # the first prompt, 36 active seconds in
     assert app.state(sid)["phase"] == "prompting"
-    assert app.api("POST", f"/api/sessions/{sid}/skip", {"prompt_id": "p0009"},
-                   status=409)["detail"] == "prompt_not_open"
-    assert app.api("POST", f"/api/sessions/{sid}/pause", status=409)["detail"] == \
-        "not_allowed_while_prompting"
+    assert (
+        app.api("POST", f"/api/sessions/{sid}/skip", {"prompt_id": "p0009"}, status=409)["detail"]
+        == "prompt_not_open"
+    )
+    assert (
+        app.api("POST", f"/api/sessions/{sid}/pause", status=409)["detail"]
+        == "not_allowed_while_prompting"
+    )
     skipped = app.api("POST", f"/api/sessions/{sid}/skip")
     assert skipped["state"]["phase"] == "running"
     assert app.api("POST", f"/api/sessions/{sid}/pause")["state"]["phase"] == "paused"
@@ -77,20 +94,34 @@ def test_a_session_is_created_started_skipped_paused_resumed_and_ended(app):
     assert app.api("POST", f"/api/sessions/{sid}/resume")["state"]["phase"] == "running"
     next_task = app.api("POST", f"/api/sessions/{sid}/next-task")["state"]
     assert next_task["task_index"] == 1  # advance = "auto": the next task starts at once
-    note = app.api("POST", f"/api/sessions/{sid}/notes", {"text": "participant sneezed"},
-                   status=201)
+    note = app.api(
+        "POST", f"/api/sessions/{sid}/notes", {"text": "participant sneezed"}, status=201
+    )
     ended = app.api("POST", f"/api/sessions/{sid}/end")
     assert ended["status"] == "ended" and ended["ended_reason"] == "experimenter"
-    assert app.api("POST", f"/api/sessions/{sid}/pause", status=409)["detail"] == \
-        "not_allowed_while_ended"
+    assert (
+        app.api("POST", f"/api/sessions/{sid}/pause", status=409)["detail"]
+        == "not_allowed_while_ended"
+    )
     prompts = app.api("GET", f"/api/sessions/{sid}/prompts")
     assert prompts[0]["outcome"] == "skipped" and prompts[0]["answers"] == []
     events = app.api("GET", f"/api/sessions/{sid}/events")
     assert [e["seq"] for e in events] == list(range(len(events)))
     assert [e["kind"] for e in events if e["engine"]] == [
-        "start", "tick", "skip", "pause", "resume", "next_task", "end"]
-    assert any(e["kind"] == "note" and e["payload"]["text"] == "participant sneezed"
-               and e["at_ns"] == note["at_ns"] for e in events)
+        "start",
+        "tick",
+        "skip",
+        "pause",
+        "resume",
+        "next_task",
+        "end",
+    ]
+    assert any(
+        e["kind"] == "note"
+        and e["payload"]["text"] == "participant sneezed"
+        and e["at_ns"] == note["at_ns"]
+        for e in events
+    )
     app.api("POST", "/api/sessions", {"mode": "vr"}, status=201)
     statuses = [s["status"] for s in app.api("GET", "/api/sessions")]
     assert statuses == ["created", "ended"]  # running sessions first
@@ -109,8 +140,7 @@ def test_join_link_and_qr_codes(app):
 
 def test_device_tokens_open_nothing_on_the_experimenter_api(app):
     sid, creds = app.session("real")
-    for token in (creds["world_token"], creds["robot_token"], creds["phone_token"], "nope",
-                  None):
+    for token in (creds["world_token"], creds["robot_token"], creds["phone_token"], "nope", None):
         detail = app.api("GET", f"/api/sessions/{sid}", token=token, status=401)["detail"]
         assert detail == "invalid_token"
 
@@ -128,8 +158,9 @@ def test_unknown_things_get_stable_errors(app):
 
 
 def test_participants_are_listed_with_their_sessions_and_nothing_personal(app):
-    session = app.api("POST", "/api/sessions", {"mode": "vr", "participant_code": "P09"},
-                      status=201)
+    session = app.api(
+        "POST", "/api/sessions", {"mode": "vr", "participant_code": "P09"}, status=201
+    )
     participants = app.api("GET", "/api/participants")
     assert len(participants) == 1
     p = participants[0]
@@ -139,7 +170,8 @@ def test_participants_are_listed_with_their_sessions_and_nothing_personal(app):
 
 
 def test_without_a_configured_token_one_is_generated_printed_once_and_stored_hashed(
-        server_factory, tmp_path):
+    server_factory, tmp_path
+):
     server = server_factory(token=None, data_dir=tmp_path / "gen")
     printed = re.search(r"experimenter token \(shown once, keep it\): (\S+)", server.log())
     assert printed, server.log()
@@ -153,16 +185,19 @@ def test_without_a_configured_token_one_is_generated_printed_once_and_stored_has
     assert again.api("GET", "/api/sessions", auth=token) == []
 
 
-@pytest.mark.parametrize("body, field", [
-    ({"mode": "vr", "seed": "5"}, "seed"),  # a string is not a number
-    ({"mode": "vr", "seed": True}, "seed"),  # nor is a boolean
-    ({"mode": "vr", "seed": 5.0}, "seed"),  # an integer is written as one
-    ({"mode": "vr", "seed": -1}, "seed"),
-    ({"mode": "vr", "seed": 2**63}, "seed"),
-    ({"mode": "VR"}, "mode"),
-    ({"mode": "vr", "participant_code": 7}, "participant_code"),
-    ({"mode": "vr", "participant": "P07"}, "participant"),  # a typo is not silently dropped
-])
+@pytest.mark.parametrize(
+    "body, field",
+    [
+        ({"mode": "vr", "seed": "5"}, "seed"),  # a string is not a number
+        ({"mode": "vr", "seed": True}, "seed"),  # nor is a boolean
+        ({"mode": "vr", "seed": 5.0}, "seed"),  # an integer is written as one
+        ({"mode": "vr", "seed": -1}, "seed"),
+        ({"mode": "vr", "seed": 2**63}, "seed"),
+        ({"mode": "VR"}, "mode"),
+        ({"mode": "vr", "participant_code": 7}, "participant_code"),
+        ({"mode": "vr", "participant": "P07"}, "participant"),  # a typo is not silently dropped
+    ],
+)
 def test_a_session_body_is_checked_strictly_and_nothing_is_created(app, body, field):
     before = app.api("GET", "/api/sessions")
     detail = app.api("POST", "/api/sessions", body, status=422)["detail"]

@@ -24,8 +24,7 @@ def app(tmp_path):
 
 def recorded(path: str, topic: str) -> list[dict]:
     with open(path, "rb") as handle:
-        return [json.loads(m.data) for _, _, m in make_reader(handle).iter_messages(
-            topics=[topic])]
+        return [json.loads(m.data) for _, _, m in make_reader(handle).iter_messages(topics=[topic])]
 
 
 def test_an_answer_whose_commit_fails_is_not_taken_and_a_resend_is(app, caplog):
@@ -36,8 +35,12 @@ def test_an_answer_whose_commit_fails_is_not_taken_and_a_resend_is(app, caplog):
     prompt = world.expect("pause")["prompt"]
     faults = CommitFaults(app.hub.db)
     faults.fail = 1
-    answer = {"type": "answer", "prompt_id": prompt["id"], "ratings": RATINGS,
-              "tapped_at": app.clock.now()}
+    answer = {
+        "type": "answer",
+        "prompt_id": prompt["id"],
+        "ratings": RATINGS,
+        "tapped_at": app.clock.now(),
+    }
     runner = app.hub.runner(sid)
     before = runner.state
     with caplog.at_level(logging.ERROR, logger="sean_together.runner"):
@@ -103,8 +106,10 @@ def test_a_control_whose_commit_fails_gets_503_and_changes_nothing(app):
     assert "pause" not in events
     # A note fails the same way, then everything works again.
     faults.fail = 1
-    assert app.api("POST", f"/api/sessions/{sid}/notes", {"text": "x"},
-                   status=503)["detail"] == "storage_unavailable"
+    assert (
+        app.api("POST", f"/api/sessions/{sid}/notes", {"text": "x"}, status=503)["detail"]
+        == "storage_unavailable"
+    )
     assert app.api("POST", f"/api/sessions/{sid}/pause")["state"]["phase"] == "paused"
     assert robot.expect("pause")["reason"] == "experimenter"
     events = app.api("GET", f"/api/sessions/{sid}/events")
@@ -132,12 +137,19 @@ def test_a_value_the_database_cannot_hold_fails_the_commit_not_the_session(app):
     app.api("POST", f"/api/sessions/{sid}/start")
     app.tick(sid)
     prompt = world.expect("pause")["prompt"]
-    world.send({"type": "answer", "prompt_id": prompt["id"], "ratings": RATINGS,
-                "tapped_at": 2**70})
+    world.send(
+        {"type": "answer", "prompt_id": prompt["id"], "ratings": RATINGS, "tapped_at": 2**70}
+    )
     assert world.expect("error")["code"] in ("internal", "invalid_message")
     assert app.hub.runner(sid).state.prompt.id == prompt["id"]
-    world.send({"type": "answer", "prompt_id": prompt["id"], "ratings": RATINGS,
-                "tapped_at": app.clock.now()})
+    world.send(
+        {
+            "type": "answer",
+            "prompt_id": prompt["id"],
+            "ratings": RATINGS,
+            "tapped_at": app.clock.now(),
+        }
+    )
     assert world.expect("answer_ack", prompt_id=prompt["id"])["duplicate"] is False
     (stored,) = app.api("GET", f"/api/sessions/{sid}/prompts")
     assert stored["outcome"] == "answered" and len(stored["answers"]) == 3

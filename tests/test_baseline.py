@@ -50,23 +50,39 @@ def test_the_nav_features_are_what_the_navigation_rendering_showed(exported):
     assert len(gaze) == 3
     valid = np.asarray(ds.features["gaze_direction_mask"])
     assert valid.any()  # the simulator sends gaze, so the column holds data
-    assert np.allclose(nav.steps[..., gaze][valid],
-                       np.asarray(ds.features["gaze_direction"])[valid])
+    assert np.allclose(
+        nav.steps[..., gaze][valid], np.asarray(ds.features["gaze_direction"])[valid]
+    )
     assert facial.steps.shape == (len(ds), 40, 73 + 2)  # values, then eye and lip validity
     assert np.isfinite(nav.flat()).all()  # masked NaNs become 0 for the forest
 
 
 def test_the_command_prints_table1_from_a_real_export(exported, capsys, tmp_path):
     out = tmp_path / "scores.json"
-    assert main(["baseline", str(exported.path), "--models", "random,rf", "--seeds", "1",
-                 "--feature-sets", "facial,nav", "--quiet", "--json", str(out)]) == 0
+    assert (
+        main(
+            [
+                "baseline",
+                str(exported.path),
+                "--models",
+                "random,rf",
+                "--seeds",
+                "1",
+                "--feature-sets",
+                "facial,nav",
+                "--quiet",
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
     printed = capsys.readouterr().out
     assert "Table 1 protocol" in printed and "one before and one after" in printed
     assert "F1-Score" in printed and "Accuracy" in printed and "Mean Absolute Error" in printed
     for question in ("Competence", "Surprise", "Intention"):
         assert question in printed
-    rows = [line for line in printed.splitlines()
-            if re.match(r"^\w*\s+(R|RF)\s+\d\.\d\d ", line)]
+    rows = [line for line in printed.splitlines() if re.match(r"^\w*\s+(R|RF)\s+\d\.\d\d ", line)]
     assert len(rows) == 12  # R and RF per question, 5-class and binary
     assert not any("±" in row for row in rows)  # one seed: no spread to show
     report = json.loads(out.read_text())

@@ -29,15 +29,18 @@ from tests.test_phone_browser import Relay  # noqa: E402
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts" / "console"
 DESKTOP = {"viewport": {"width": 1280, "height": 800}}
 WIDE = {"viewport": {"width": 1440, "height": 900}}
-PHONE = {"viewport": {"width": 390, "height": 844}, "device_scale_factor": 2, "is_mobile": True,
-         "has_touch": True}
+PHONE = {
+    "viewport": {"width": 390, "height": 844},
+    "device_scale_factor": 2,
+    "is_mobile": True,
+    "has_touch": True,
+}
 TABLET = {"viewport": {"width": 820, "height": 1180}, "device_scale_factor": 2, "has_touch": True}
 
 # Every wait is a multiple of one unit; slow machines scale it with the environment.
 SCALE = float(os.environ.get("SEAN_TOGETHER_TEST_TIMEOUT_SCALE", "1"))
 WAIT = 15_000 * SCALE  # ms
 LONG_WAIT = 40_000 * SCALE
-
 
 
 # ------------------------------------------------------------------------------- fixtures
@@ -65,10 +68,18 @@ def open_page(browser: Browser):
         # rejected study) are checked by the tests themselves, server faults are failures. So
         # are reconnects to a server a test has stopped (ERR_CONNECTION_REFUSED).
         expected = ("Failed to load resource", "ERR_CONNECTION_REFUSED")
-        page.on("console", lambda msg: errors.append(f"console: {msg.text}")
-                if msg.type == "error" and not any(e in msg.text for e in expected) else None)
-        page.on("response", lambda r: errors.append(f"HTTP {r.status} {r.url}")
-                if r.status >= 500 else None)
+        page.on(
+            "console",
+            lambda msg: (
+                errors.append(f"console: {msg.text}")
+                if msg.type == "error" and not any(e in msg.text for e in expected)
+                else None
+            ),
+        )
+        page.on(
+            "response",
+            lambda r: errors.append(f"HTTP {r.status} {r.url}") if r.status >= 500 else None,
+        )
         return page
 
     yield make
@@ -84,14 +95,21 @@ class Simulator:
         creds = server.api("GET", f"/api/sessions/{session_id}/credentials")
         self.result = None
         self.error: BaseException | None = None
-        self.thread = threading.Thread(target=self._run, daemon=True, args=(
-            server.ws_url, creds, mode, seed))
+        self.thread = threading.Thread(
+            target=self._run, daemon=True, args=(server.ws_url, creds, mode, seed)
+        )
 
     def _run(self, url, creds, mode, seed) -> None:
         try:
-            self.result = asyncio.run(run_simulation(
-                url, world_token=creds["world_token"], phone_token=creds["phone_token"],
-                mode=mode, seed=seed))
+            self.result = asyncio.run(
+                run_simulation(
+                    url,
+                    world_token=creds["world_token"],
+                    phone_token=creds["phone_token"],
+                    mode=mode,
+                    seed=seed,
+                )
+            )
         except BaseException as exc:  # noqa: BLE001 - reported by join()
             self.error = exc
 
@@ -154,15 +172,18 @@ def canvas_colours(page: Page) -> dict:
 
 def mcap_notes(path: Path) -> list[dict]:
     with open(path, "rb") as handle:
-        return [json.loads(message.data) for _, _, message in
-                make_reader(handle).iter_messages(topics=["/session/notes"])]
+        return [
+            json.loads(message.data)
+            for _, _, message in make_reader(handle).iter_messages(topics=["/session/notes"])
+        ]
 
 
 # ------------------------------------------------------------------------------- tests
 
 
-def test_a_simulated_vr_session_runs_from_the_console_and_its_note_is_recorded(server_factory,
-                                                                               open_page):
+def test_a_simulated_vr_session_runs_from_the_console_and_its_note_is_recorded(
+    server_factory, open_page
+):
     server = server_factory(time_scale=30.0)
     page = open_page()
     page.goto(f"{server.base_url}/console/")
@@ -197,24 +218,35 @@ def test_a_simulated_vr_session_runs_from_the_console_and_its_note_is_recorded(s
     expect(first).to_contain_text("competence")
     expect(page.locator("#timeline li[data-kind=behaviour]").first).to_contain_text("→")
     expect(page.locator("#timeline li[data-kind=closed-answered]").first).to_contain_text(
-        "answered:")
+        "answered:"
+    )
     expect(page.locator("#timeline-strip .seg").nth(1)).to_be_attached()
     expect(page.locator("#s-answered")).to_contain_text("answered")
     expect(page.locator("#s-health")).to_contain_text(re.compile(r"world connected.*7 streams"))
 
     # Every stream is listed with its rate; the world's clock offset and round trip are shown.
-    for stream in ("robot_pose", "participant_pose", "pedestrians", "gaze", "face", "goal",
-                   "occupancy"):
+    for stream in (
+        "robot_pose",
+        "participant_pose",
+        "pedestrians",
+        "gaze",
+        "face",
+        "goal",
+        "occupancy",
+    ):
         expect(page.locator(f"#stream-list tr[data-stream={stream}]")).to_be_attached()
     expect(world.locator("td.num").nth(2)).to_have_text(re.compile(r"\d+\.\d+ ms"))
 
     # The top-down view has drawn the map (black and white), the robot, the participant, the goal.
     page.wait_for_function(
-        "() => document.querySelector('#view-status').textContent.includes('Map')")
+        "() => document.querySelector('#view-status').textContent.includes('Map')"
+    )
     page.wait_for_timeout(300)
     colours = canvas_colours(page)
-    expect(page.locator("#topdown")).to_have_attribute("aria-label", re.compile(
-        r"Robot at x [-\d.]+, y [-\d.]+ m, heading \d+°\. Participant [\d.]+ m away"))
+    expect(page.locator("#topdown")).to_have_attribute(
+        "aria-label",
+        re.compile(r"Robot at x [-\d.]+, y [-\d.]+ m, heading \d+°\. Participant [\d.]+ m away"),
+    )
     for key in ("robot", "participant", "black", "white"):
         assert colours[key] > 20, colours
     assert colours["goal"] + colours["gaze"] > 0, colours
@@ -225,7 +257,8 @@ def test_a_simulated_vr_session_runs_from_the_console_and_its_note_is_recorded(s
     page.keyboard.type("participant stopped to look at a poster")
     page.keyboard.press("Enter")
     expect(page.locator("#timeline li.note")).to_have_text(
-        re.compile(r"\+\d+:\d\d participant stopped to look at a poster"))
+        re.compile(r"\+\d+:\d\d participant stopped to look at a poster")
+    )
     expect(note).to_have_value("")
     expect(page.locator("#timeline-strip .note-mark")).to_have_count(1)
     page.evaluate("window.scrollTo(0, 0)")
@@ -286,12 +319,12 @@ def test_a_simulated_vr_session_runs_from_the_console_and_its_note_is_recorded(s
     assert [e["payload"]["text"] for e in events if e["kind"] == "note"] == [notes[0]["text"]]
 
 
-def test_a_real_world_prompt_is_skipped_and_the_list_shows_every_session(server_factory,
-                                                                          open_page):
+def test_a_real_world_prompt_is_skipped_and_the_list_shows_every_session(server_factory, open_page):
     # Real mode with no phone connected: a prompt stays open until the experimenter skips it.
     # The join links name an address phones could reach (TEST-NET: nothing goes there).
-    server = server_factory(time_scale=10.0,
-                            extra_env={"SEAN_TOGETHER_PUBLIC_URL": "http://192.0.2.10:8000"})
+    server = server_factory(
+        time_scale=10.0, extra_env={"SEAN_TOGETHER_PUBLIC_URL": "http://192.0.2.10:8000"}
+    )
     page = open_page()
     log_in(page, server)
     idle_sid = create_session(page, mode="vr", code="P02")
@@ -350,7 +383,8 @@ def test_a_real_world_prompt_is_skipped_and_the_list_shows_every_session(server_
     # Next comes the switch at 40 s (its after-pause 8 s later), as the engine schedules it.
     expect(page.locator("#s-next")).to_have_attribute("data-kind", "switch", timeout=WAIT)
     expect(page.locator("#s-next-detail")).to_contain_text(
-        "The behaviour switches (out of nav_stack)")
+        "The behaviour switches (out of nav_stack)"
+    )
 
     # The printable join sheet: only the sheet, with the QR code, is printed.
     page.emulate_media(media="print")
@@ -390,8 +424,15 @@ def test_a_study_with_mistakes_shows_each_issue_at_its_line(server_factory, open
     log_in(page, server, "#studies")
     editor = page.get_by_label("Study TOML")
     expect(editor).to_have_value(re.compile(r"name = \"sean-together-default\""))
-    broken = study_toml({"pauses.before_s": -1, "transitions.nav_stack.0.weight": 0,
-                         "tasks.0.max_duration_s": DELETE}, name="corridor-pilot", check=False)
+    broken = study_toml(
+        {
+            "pauses.before_s": -1,
+            "transitions.nav_stack.0.weight": 0,
+            "tasks.0.max_duration_s": DELETE,
+        },
+        name="corridor-pilot",
+        check=False,
+    )
     editor.fill(broken)
     page.get_by_role("button", name="Upload study").click()
     issues = page.locator("#study-issues li")
@@ -402,7 +443,8 @@ def test_a_study_with_mistakes_shows_each_issue_at_its_line(server_factory, open
         return next(i for i, line in enumerate(lines, 1) if fragment in line)
 
     expect(issues.filter(has_text="pauses.before_s")).to_contain_text(
-        f"Line {line_of('before_s = -1')}")
+        f"Line {line_of('before_s = -1')}"
+    )
     weight = issues.filter(has_text="transitions.nav_stack[0].weight")
     expect(weight).to_contain_text(f"Line {line_of('weight = 0 }')}")
     expect(weight).to_contain_text("greater than 0")
@@ -428,13 +470,15 @@ def test_a_study_with_mistakes_shows_each_issue_at_its_line(server_factory, open
     editor.fill(study_toml(name="corridor-pilot"))
     page.get_by_role("button", name="Upload study").click()
     expect(page.get_by_role("status").filter(has_text="Uploaded as")).to_contain_text(
-        "corridor-pilot")
+        "corridor-pilot"
+    )
     expect(page.locator("#study-issues-box")).to_be_hidden()
     expect(page.locator("#study-list li")).to_have_count(2)
     # The new study can run a session.
     page.get_by_role("link", name="Sessions", exact=True).click()
-    study_id = next(s["id"] for s in server.api("GET", "/api/studies")
-                    if s["name"] == "corridor-pilot")
+    study_id = next(
+        s["id"] for s in server.api("GET", "/api/studies") if s["name"] == "corridor-pilot"
+    )
     page.get_by_label("Study", exact=True).select_option(study_id)
     page.get_by_label("Participant code").fill("P10")
     page.get_by_role("button", name="Create session").click()
@@ -479,7 +523,8 @@ def test_the_console_modules_find_study_lines_and_running_time(server_factory, o
 
 
 def test_after_a_server_restart_the_console_resumes_the_session_and_shows_its_record(
-        server_factory, open_page, tmp_path):
+    server_factory, open_page, tmp_path
+):
     data = tmp_path / "lab"
     server = server_factory(time_scale=10.0, data_dir=data)
     session = server.api("POST", "/api/sessions", {"mode": "real", "participant_code": "P20"})
@@ -515,7 +560,8 @@ def test_after_a_server_restart_the_console_resumes_the_session_and_shows_its_re
     expect(page.locator("#s-link")).to_have_text("session ended")
     expect(page.locator("#join-status")).to_contain_text("has ended")
     expect(page.locator("#prompt-list tr[data-prompt=p0001]")).to_have_attribute(
-        "data-outcome", "skipped")
+        "data-outcome", "skipped"
+    )
     expect(page.locator("#timeline li.note")).to_contain_text("before the crash")
     expect(page.locator("#timeline-strip .seg")).not_to_have_count(0)
     for button in ("Start", "Resume", "End", "Abort"):
@@ -531,14 +577,43 @@ def test_a_stream_with_gaps_that_falls_silent_is_flagged(server_factory, open_pa
     expect(page.locator("#s-link")).to_have_text("live")
     server.api("POST", f"/api/sessions/{sid}/start")
     with connect(server.ws_url, proxy=None) as world:
-        world.send(json.dumps({"type": "hello", "version": 1, "role": "world",
-                               "token": creds["world_token"], "client": "gappy-robot/0"}))
-        world.send(json.dumps({"type": "announce", "streams": [
-            {"name": "base", "kind": "robot_pose", "rate_hz": 50}]}))
+        world.send(
+            json.dumps(
+                {
+                    "type": "hello",
+                    "version": 1,
+                    "role": "world",
+                    "token": creds["world_token"],
+                    "client": "gappy-robot/0",
+                }
+            )
+        )
+        world.send(
+            json.dumps(
+                {
+                    "type": "announce",
+                    "streams": [{"name": "base", "kind": "robot_pose", "rate_hz": 50}],
+                }
+            )
+        )
+
         def frames(*seqs):
-            world.send(json.dumps({"type": "frames", "frames": [
-                {"stream": "base", "seq": seq, "t": time.time_ns(),
-                 "data": {"x": 1.0, "y": 2.0, "yaw": 0.0}} for seq in seqs]}))
+            world.send(
+                json.dumps(
+                    {
+                        "type": "frames",
+                        "frames": [
+                            {
+                                "stream": "base",
+                                "seq": seq,
+                                "t": time.time_ns(),
+                                "data": {"x": 1.0, "y": 2.0, "yaw": 0.0},
+                            }
+                            for seq in seqs
+                        ],
+                    }
+                )
+            )
 
         frames(0, 1, 2)
         row = page.locator("#stream-list tr[data-stream=base]")
@@ -552,8 +627,9 @@ def test_a_stream_with_gaps_that_falls_silent_is_flagged(server_factory, open_pa
         expect(world_row).to_contain_text("gappy-robot/0")
         expect(world_row).to_contain_text("clock not synced yet")
         # The view is centred on the robot's last pose, with no map yet.
-        expect(page.locator("#topdown")).to_have_attribute("aria-label", re.compile(
-            r"Robot at x 1\.0, y 2\.0 m.*No occupancy map yet"))
+        expect(page.locator("#topdown")).to_have_attribute(
+            "aria-label", re.compile(r"Robot at x 1\.0, y 2\.0 m.*No occupancy map yet")
+        )
         expect(page.locator("#client-list tr[data-role=phone]")).to_contain_text("not connected")
         # The summary at the top of the page says the same at a glance.
         summary = page.locator("#s-health")
@@ -573,8 +649,9 @@ def test_the_export_button_shows_progress_and_downloads_the_dataset(server_facto
 
     server = server_factory(time_scale=60.0)
     with ThreadPoolExecutor(1) as pool:  # Playwright's sync API holds this thread's loop
-        sid, result = pool.submit(asyncio.run, run_simulated_session(
-            server, mode="vr", code="P03", seed=5)).result(timeout=240)
+        sid, result = pool.submit(
+            asyncio.run, run_simulated_session(server, mode="vr", code="P03", seed=5)
+        ).result(timeout=240)
     assert result.session_ended == "completed"
     page = open_page()
     log_in(page, server)
@@ -589,8 +666,9 @@ def test_the_export_button_shows_progress_and_downloads_the_dataset(server_facto
         link.click()
     archive = zipfile.ZipFile(io.BytesIO(Path(download_info.value.path()).read_bytes()))
     manifest = json.loads(archive.read("manifest.json"))
-    answered = [p for p in server.api("GET", f"/api/sessions/{sid}/prompts")
-                if p["outcome"] == "answered"]
+    answered = [
+        p for p in server.api("GET", f"/api/sessions/{sid}/prompts") if p["outcome"] == "answered"
+    ]
     assert manifest["counts"]["samples"] == len(answered) > 0
     assert page.locator("#export-progress").evaluate("p => p.value === p.max")
 
@@ -635,7 +713,8 @@ def test_a_real_world_session_from_join_to_summary(server_factory, open_page, br
     expect(why).to_contain_text("Pause: the session has not started.")
     expect(why).to_contain_text("Skip prompt: no prompt is open.")
     expect(page.get_by_role("button", name="Skip prompt")).to_have_attribute(
-        "title", "Skip prompt: no prompt is open")
+        "title", "Skip prompt: no prompt is open"
+    )
     shot(page, "10-join-loopback-wide", full_page=False)
 
     # Start asks first while the world and the phone are missing; cancelling starts nothing.
@@ -683,8 +762,9 @@ def test_a_real_world_session_from_join_to_summary(server_factory, open_page, br
     expect(page.locator("#s-health")).to_contain_text("phone quiet for")
     shot(page, "12a-prompt-phone-quiet-wide", full_page=False)
     assert in_viewport(page, ".controls")  # the flag does not push them out of view
-    expect(flag).to_have_text("The phone is not connected: this prompt waits for it.",
-                              timeout=LONG_WAIT)
+    expect(flag).to_have_text(
+        "The phone is not connected: this prompt waits for it.", timeout=LONG_WAIT
+    )
     expect(page.locator("#join-body")).to_be_visible()  # it may need to scan again
     shot(page, "12-prompt-phone-gone-wide", full_page=False)
     phone_context.close()
@@ -709,14 +789,16 @@ def test_a_real_world_session_from_join_to_summary(server_factory, open_page, br
         expect(p.locator("#sum-prompts [data-outcome=skipped]")).to_have_text("1 skipped")
         expect(p.locator("#sum-prompts [data-outcome=answered]")).to_have_text("0 answered")
         expect(p.locator("#sum-duration")).to_have_text(re.compile(r"^\d+:\d\d \("))
-        expect(p.locator("#sum-recording")).to_have_text(re.compile(
-            rf"^{sid}\.mcap · \d+(\.\d)? (B|kB|MB)$"))
+        expect(p.locator("#sum-recording")).to_have_text(
+            re.compile(rf"^{sid}\.mcap · \d+(\.\d)? (B|kB|MB)$")
+        )
         expect(p.locator("#s-health")).to_have_text("Session ended: no live clients or streams.")
         expect(p.locator("#join-status")).to_contain_text("Expired")
         expect(p.locator("#qr")).to_be_hidden()
         expect(p.get_by_role("button", name="Export this session").first).to_be_enabled()
         expect(p.locator("#controls-why")).to_have_text(
-            "The session has ended: no control applies.")
+            "The session has ended: no control applies."
+        )
 
     check_summary(page)
     page.evaluate("window.scrollTo(0, 0)")
@@ -755,7 +837,8 @@ def test_a_console_that_loses_the_server_shows_stale_state(server_factory, open_
     for button in ("Pause", "End", "Abort"):
         expect(page.get_by_role("button", name=button, exact=True)).to_be_disabled()
     expect(page.locator("#controls-why")).to_have_text(
-        "Controls are off until the connection to the server is back.")
+        "Controls are off until the connection to the server is back."
+    )
     expect(page.locator("#s-health")).to_contain_text("stale since")
     shot(page, "14-stale-wide", full_page=False)
 

@@ -33,14 +33,28 @@ class Robot:
 
     def __init__(self, ws_url: str, session_id: str, token: str):
         self._stack = ExitStack()
-        self.ws = self._stack.enter_context(connect(f"{ws_url}?session={session_id}",
-                                                    proxy=None))
-        self.ws.send(json.dumps({"type": "hello", "version": 1, "role": "robot", "token": token,
-                                 "client": "test-robot/1"}))
+        self.ws = self._stack.enter_context(connect(f"{ws_url}?session={session_id}", proxy=None))
+        self.ws.send(
+            json.dumps(
+                {
+                    "type": "hello",
+                    "version": 1,
+                    "role": "robot",
+                    "token": token,
+                    "client": "test-robot/1",
+                }
+            )
+        )
         welcome = json.loads(self.ws.recv(timeout=10))
         assert welcome["type"] == "welcome" and welcome["role"] == "robot", welcome
-        self.ws.send(json.dumps({"type": "announce", "streams": [
-            {"name": "robot_pose", "kind": "robot_pose", "rate_hz": 10.0}]}))
+        self.ws.send(
+            json.dumps(
+                {
+                    "type": "announce",
+                    "streams": [{"name": "robot_pose", "kind": "robot_pose", "rate_hz": 10.0}],
+                }
+            )
+        )
         self.ws.send(json.dumps({"type": "clock", "offset": 0, "rtt": 1_000_000}))
         self.task_index, self.behaviour, self.paused = -1, None, False
         self.reporting = True
@@ -55,11 +69,16 @@ class Robot:
 
     def status(self) -> dict:
         in_task = self.task_index >= 0
-        return {"type": "robot_status",
-                "light": "green" if in_task and self.behaviour and not self.paused else "red",
-                "behaviour": self.behaviour, "paused": self.paused, "task_index": self.task_index,
-                "distance_to_start": TO_START if in_task else None,
-                "distance_to_goal": TO_GOAL if in_task else None, "t": time.time_ns()}
+        return {
+            "type": "robot_status",
+            "light": "green" if in_task and self.behaviour and not self.paused else "red",
+            "behaviour": self.behaviour,
+            "paused": self.paused,
+            "task_index": self.task_index,
+            "distance_to_start": TO_START if in_task else None,
+            "distance_to_goal": TO_GOAL if in_task else None,
+            "t": time.time_ns(),
+        }
 
     def _follow(self, message: dict) -> None:
         kind = message["type"]
@@ -83,8 +102,21 @@ class Robot:
                 except TimeoutError:
                     pass
                 now = time.monotonic()
-                self.ws.send(json.dumps({"type": "frames", "frames": [
-                    {"stream": "robot_pose", "seq": seq, "t": time.time_ns(), "data": POSE}]}))
+                self.ws.send(
+                    json.dumps(
+                        {
+                            "type": "frames",
+                            "frames": [
+                                {
+                                    "stream": "robot_pose",
+                                    "seq": seq,
+                                    "t": time.time_ns(),
+                                    "data": POSE,
+                                }
+                            ],
+                        }
+                    )
+                )
                 seq += 1
                 if self.reporting and (self.changed.is_set() or now - last_status >= 1.0):
                     self.changed.clear()
@@ -125,8 +157,7 @@ def lamp_colour(page: Page) -> tuple[int, int, int]:
     return stops[1]  # the lamp's main colour (the first stop is its highlight)
 
 
-def test_the_robot_card_shows_the_light_the_behaviour_and_the_distances(server_factory,
-                                                                       open_page):
+def test_the_robot_card_shows_the_light_the_behaviour_and_the_distances(server_factory, open_page):
     server = server_factory(time_scale=1.0)  # the first prompt is 36 s away: pauses are ours
     console = open_page(WIDE)
     console.context.grant_permissions(["clipboard-read", "clipboard-write"])
@@ -137,7 +168,8 @@ def test_the_robot_card_shows_the_light_the_behaviour_and_the_distances(server_f
     expect(card).to_have_attribute("data-state", "none")
     expect(console.locator("#robot-none")).to_have_text("No robot connected.")
     expect(console.locator("#client-list tr[data-role=robot]")).to_contain_text(
-        "not connected (optional)")
+        "not connected (optional)"
+    )
 
     # The robot token is next to the world token, and it is what opens a robot connection.
     creds = server.api("GET", f"/api/sessions/{sid}/credentials")
@@ -153,7 +185,8 @@ def test_the_robot_card_shows_the_light_the_behaviour_and_the_distances(server_f
         expect(row.locator(".badge")).to_have_text("connected")
         expect(row).to_contain_text("test-robot/1")
         expect(console.locator("#stream-list tr[data-stream=robot_pose]")).to_contain_text(
-            "(robot)")
+            "(robot)"
+        )
         expect(console.locator("#s-health")).to_contain_text("robot connected")
         # In real mode the robot is the world side: the world is not asked for.
         expect(console.locator("#client-list tr[data-role=world]")).to_have_count(0)
@@ -172,7 +205,8 @@ def test_the_robot_card_shows_the_light_the_behaviour_and_the_distances(server_f
         expect(console.locator("#robot-behaviour")).to_have_text("nav_stack")
         expect(console.locator("#robot-task")).to_have_text("1")
         expect(console.locator("#robot-distance")).to_have_text(
-            "Robot 0.4 m from the start, 23.6 m from the goal")
+            "Robot 0.4 m from the start, 23.6 m from the goal"
+        )
         expect(console.locator("#robot-goal")).to_have_text("23.6 m")
         green = lamp_colour(console)
         assert green[1] > 120 and green[0] < 60, green
@@ -210,7 +244,8 @@ def test_the_robot_card_shows_the_light_the_behaviour_and_the_distances(server_f
         console.get_by_role("button", name="Pause").click()
         robot.expect("pause")
         expect(console.locator("#robot-flag")).to_have_text(
-            "The session is paused but the robot's light is green.")
+            "The session is paused but the robot's light is green."
+        )
         console.get_by_role("button", name="Resume").click()
         expect(console.locator("#robot-flag")).to_be_hidden()
     finally:

@@ -29,24 +29,34 @@ def test_the_state_says_what_comes_next_and_which_controls_the_engine_takes(app)
     started_at = app.clock.now()
     app.api("POST", f"/api/sessions/{sid}/start")
     state = console_state(app, sid)
-    assert state["next"] == {"kind": "pause", "at_active": 36 * SECOND,
-                             "due": started_at + 36 * SECOND, "task_index": 0}
+    assert state["next"] == {
+        "kind": "pause",
+        "at_active": 36 * SECOND,
+        "due": started_at + 36 * SECOND,
+        "task_index": 0,
+    }
     assert state["controls"] == ["pause", "next-task", "end", "abort"]
     app.tick(sid)
     opened = app.clock.now()
     state = console_state(app, sid)
-    assert state["next"] == {"kind": "prompt_timeout", "at_active": 36 * SECOND,
-                             "due": opened + 30 * SECOND, "task_index": 0}
+    assert state["next"] == {
+        "kind": "prompt_timeout",
+        "at_active": 36 * SECOND,
+        "due": opened + 30 * SECOND,
+        "task_index": 0,
+    }
     assert state["controls"] == ["skip", "next-task", "end", "abort"]
     app.api("POST", f"/api/sessions/{sid}/skip")
     assert console_state(app, sid)["next"]["kind"] == "switch"
     assert console_state(app, sid)["next"]["at_active"] == 40 * SECOND
     paused = app.api("POST", f"/api/sessions/{sid}/pause")["state"]
-    assert paused["next"] is None and paused["controls"] == ["resume", "next-task", "end",
-                                                             "abort"]
+    assert paused["next"] is None and paused["controls"] == ["resume", "next-task", "end", "abort"]
     # Never a participant's: the phone's state and the world's carry no schedule.
-    assert all(m["state"]["next"] is None and m["state"]["controls"] == []
-               for m in phone.seen if m["type"] in ("state", "welcome"))
+    assert all(
+        m["state"]["next"] is None and m["state"]["controls"] == []
+        for m in phone.seen
+        if m["type"] in ("state", "welcome")
+    )
     world = app.connect("world", creds["world_token"])
     assert world.welcome["state"]["next"] is None and world.welcome["state"]["controls"] == []
     # The console's live `state` messages carry them too.
@@ -76,7 +86,8 @@ def test_a_silent_client_is_closed_with_4410_and_marked_away(tmp_path):
         assert runner.robot is not None  # still here: it kept talking
         events = app.api("GET", f"/api/sessions/{sid}/events")
         assert [e["payload"]["role"] for e in events if e["kind"] == "client_disconnected"] == [
-            "phone"]
+            "phone"
+        ]
         console.ping()  # consoles are never closed for silence
         talker.ping()
         clients = {c["role"]: c for c in app.api("GET", f"/api/sessions/{sid}/streams")["clients"]}

@@ -15,29 +15,45 @@ from tests.studies import study_toml
 
 # Real time (clock x1), so "at most 1 s lost" means one real second; behaviours are short so that
 # prompts come within seconds.
-FAST = study_toml(behaviours={"nav_stack": {"duration_s": 3.0}, "spinning": {"duration_s": 2.0},
-                              "wrong_way": {"duration_s": 2.0}},
-                  pauses={"before_s": 0.5, "after_s": 1.0})
+FAST = study_toml(
+    behaviours={
+        "nav_stack": {"duration_s": 3.0},
+        "spinning": {"duration_s": 2.0},
+        "wrong_way": {"duration_s": 2.0},
+    },
+    pauses={"before_s": 0.5, "after_s": 1.0},
+)
 
 
 async def test_kill_9_loses_at_most_a_second_of_frames_and_no_acknowledged_answer(
-        server_factory, tmp_path):
+    server_factory, tmp_path
+):
     data = tmp_path / "data"
     server = server_factory(time_scale=1.0, data_dir=data)
     study = server.api("POST", "/api/studies", text_body=FAST)["id"]
     sid = server.api("POST", "/api/sessions", {"mode": "vr", "study_id": study, "seed": 5})["id"]
     creds = server.api("GET", f"/api/sessions/{sid}/credentials")
-    simulation = asyncio.create_task(run_simulation(
-        server.ws_url, world_token=creds["world_token"], mode="vr", seed=2))
+    simulation = asyncio.create_task(
+        run_simulation(server.ws_url, world_token=creds["world_token"], mode="vr", seed=2)
+    )
     deadline = time.monotonic() + 20  # until the world has connected (no fixed sleep)
-    while not any(c["role"] == "world" for c in server.api(
-            "GET", f"/api/sessions/{sid}/streams")["clients"]):
+    while not any(
+        c["role"] == "world" for c in server.api("GET", f"/api/sessions/{sid}/streams")["clients"]
+    ):
         assert not simulation.done() and time.monotonic() < deadline, "the world did not connect"
         await asyncio.sleep(0.01)
     server.api("POST", f"/api/sessions/{sid}/start")
     deadline = time.monotonic() + 60
-    while len(answered_before := [p["prompt_id"] for p in server.api(
-            "GET", f"/api/sessions/{sid}/prompts") if p["outcome"] == "answered"]) < 2:
+    while (
+        len(
+            answered_before := [
+                p["prompt_id"]
+                for p in server.api("GET", f"/api/sessions/{sid}/prompts")
+                if p["outcome"] == "answered"
+            ]
+        )
+        < 2
+    ):
         assert time.monotonic() < deadline, "no answers"
         await asyncio.sleep(0.1)
     await asyncio.sleep(1.3)  # frames keep flowing; stop between flushes at a random-ish point

@@ -12,9 +12,25 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from protocol.engine import (
-    AbortSession, Answer, BehaviourSet, Engine, GoalReached, IllegalEvent, NextTask,
-    Paused, PauseSession, Phase, Presence, Resumed, ResumeSession, SessionEnded, SkipPrompt,
-    StartSession, TaskEnded, TaskStarted, Tick,
+    AbortSession,
+    Answer,
+    BehaviourSet,
+    Engine,
+    GoalReached,
+    IllegalEvent,
+    NextTask,
+    Paused,
+    PauseSession,
+    Phase,
+    Presence,
+    Resumed,
+    ResumeSession,
+    SessionEnded,
+    SkipPrompt,
+    StartSession,
+    TaskEnded,
+    TaskStarted,
+    Tick,
 )
 from protocol.study import Study, default_study, seconds_to_ns
 from tests.strategies import S, studies
@@ -52,10 +68,13 @@ def drive(study: Study, seed: int, data, *, chaos: bool = True, max_steps: int =
         state = run.engine.state
         if state.phase is Phase.ENDED:
             break
-        action = data.draw(st.sampled_from(
-            ["wait"] * 6 + (["goal", "pause", "skip", "next", "junk", "early", "presence"]
-                            if chaos else [])
-        ), label="action")
+        action = data.draw(
+            st.sampled_from(
+                ["wait"] * 6
+                + (["goal", "pause", "skip", "next", "junk", "early", "presence"] if chaos else [])
+            ),
+            label="action",
+        )
         if state.phase is Phase.PROMPTING and action in ("wait", "early"):
             now += data.draw(st.integers(0, 30 * S), label="answer delay")
             prompt = state.prompt
@@ -91,14 +110,18 @@ def drive(study: Study, seed: int, data, *, chaos: bool = True, max_steps: int =
             if data.draw(st.integers(0, 9)) == 0:
                 run.send(NextTask(at=now))
         elif action == "junk":
-            junk = data.draw(st.sampled_from([
-                Answer(at=now, prompt_id="p9999", ratings={}),
-                ResumeSession(at=now),
-                StartSession(at=now),
-                Tick(at=now - 1),
-                GoalReached(at=now, task_index=state.task_index + 1),
-                SkipPrompt(at=now, prompt_id="nope"),
-            ]))
+            junk = data.draw(
+                st.sampled_from(
+                    [
+                        Answer(at=now, prompt_id="p9999", ratings={}),
+                        ResumeSession(at=now),
+                        StartSession(at=now),
+                        Tick(at=now - 1),
+                        GoalReached(at=now, task_index=state.task_index + 1),
+                        SkipPrompt(at=now, prompt_id="nope"),
+                    ]
+                )
+            )
             run.send(junk)
     else:
         run.send(AbortSession(at=now))
@@ -125,7 +148,7 @@ def tasks_of(effects):
 def test_every_pause_is_exactly_its_offset_from_a_switch(study, seed, data):
     run = drive(study, seed, data)
     before, after = seconds_to_ns(study.pauses.before_s), seconds_to_ns(study.pauses.after_s)
-    for task, effects in tasks_of(run.effects).items():
+    for effects in tasks_of(run.effects).values():
         switches = {e.t for e in effects if isinstance(e, BehaviourSet) and e.segment > 0}
         for e in effects:
             if isinstance(e, Paused) and e.prompt is not None:
@@ -189,16 +212,22 @@ def test_illegal_events_leave_the_state_unchanged(study, seed, data):
     # `Run.send` asserts identity of the state on every rejection; make sure rejections happen.
     run = drive(study, seed, data)
     state = run.engine.state
-    for bad in (StartSession(at=state.last_at), Tick(at=state.last_at - 1),
-                Answer(at=state.last_at, prompt_id="p9999", ratings={"q1": 1, "q2": 1})):
+    for bad in (
+        StartSession(at=state.last_at),
+        Tick(at=state.last_at - 1),
+        Answer(at=state.last_at, prompt_id="p9999", ratings={"q1": 1, "q2": 1}),
+    ):
         with pytest.raises(IllegalEvent):
             run.engine.handle(bad)
         assert run.engine.state is state
 
 
 def schedule(run: Run):
-    return [(e.task_index, e.t, e.behaviour) for e in run.effects if isinstance(e, BehaviourSet)] + [
-        (e.prompt.task_index, e.prompt.t, e.prompt.phase) for e in run.effects
+    return [
+        (e.task_index, e.t, e.behaviour) for e in run.effects if isinstance(e, BehaviourSet)
+    ] + [
+        (e.prompt.task_index, e.prompt.t, e.prompt.phase)
+        for e in run.effects
         if isinstance(e, Paused) and e.prompt is not None
     ]
 
@@ -225,8 +254,9 @@ def test_identical_inputs_give_identical_effects():
             if engine.state.prompt:
                 now += 3 * S
                 p = engine.state.prompt
-                out += engine.handle(Answer(at=now, prompt_id=p.id,
-                                            ratings={q: 2 for q in p.questions}))
+                out += engine.handle(
+                    Answer(at=now, prompt_id=p.id, ratings={q: 2 for q in p.questions})
+                )
             else:
                 now = engine.next_deadline()
                 out += engine.handle(Tick(at=now))

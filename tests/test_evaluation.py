@@ -34,28 +34,40 @@ from storage.evaluation.splits import (
 from tests.synthetic_export import write_synthetic_export
 
 STEPS = 4  # the models take any number of steps; 4 instead of 40 keeps training to seconds
-QUICK = {m: Hyper(h.learning_rate, 64, h.dropout, max_epochs=25, patience=4)
-         for m, h in PAPER_HYPERPARAMETERS["annotation-split"].items()}
+QUICK = {
+    m: Hyper(h.learning_rate, 64, h.dropout, max_epochs=25, patience=4)
+    for m, h in PAPER_HYPERPARAMETERS["annotation-split"].items()
+}
 
 
 @pytest.fixture(scope="module")
 def signal(tmp_path_factory):
-    return load_dataset(write_synthetic_export(tmp_path_factory.mktemp("signal"), steps=STEPS,
-                                               participants=8, per_participant=30))
+    return load_dataset(
+        write_synthetic_export(
+            tmp_path_factory.mktemp("signal"), steps=STEPS, participants=8, per_participant=30
+        )
+    )
 
 
 @pytest.fixture(scope="module")
 def shuffled(tmp_path_factory):
-    return load_dataset(write_synthetic_export(tmp_path_factory.mktemp("shuffled"), steps=STEPS,
-                                               participants=8, per_participant=30,
-                                               shuffle_labels=True))
+    return load_dataset(
+        write_synthetic_export(
+            tmp_path_factory.mktemp("shuffled"),
+            steps=STEPS,
+            participants=8,
+            per_participant=30,
+            shuffle_labels=True,
+        )
+    )
 
 
 def _by_participant(ds) -> Split:
     """Participants 0-4 train, 5 validates, 6-7 test: unseen people, as the paper's Fig. 6."""
     person = np.array([int(c[1:]) for c in ds.meta["participant_code"]])
-    return Split("t", np.flatnonzero(person < 5), np.flatnonzero(person == 5),
-                 np.flatnonzero(person >= 6))
+    return Split(
+        "t", np.flatnonzero(person < 5), np.flatnonzero(person == 5), np.flatnonzero(person >= 6)
+    )
 
 
 def _accuracy(ds, model: str, seed: int = 0) -> float:
@@ -81,8 +93,10 @@ def test_a_seed_gives_the_same_model(signal, model):
     inputs = build_inputs(signal, "nav")
     split = _by_participant(signal)
     y = np.asarray(signal.ratings("competence")).astype(np.int64)
-    few = {m: Hyper(h.learning_rate, h.batch_size, h.dropout, max_epochs=3, patience=3)
-           for m, h in QUICK.items()}
+    few = {
+        m: Hyper(h.learning_rate, h.batch_size, h.dropout, max_epochs=3, patience=3)
+        for m, h in QUICK.items()
+    }
     config = Config(protocol="lopo", hyperparameters=few).resolved()
     first, info = fit_predict(model, inputs, split, y, 7, config)
     again, _ = fit_predict(model, inputs, split, y, 7, config)
@@ -103,8 +117,9 @@ def test_the_gnn_message_passing_is_the_graph_network_block():
     receive, send = torch.nonzero(adjacency, as_tuple=True)
     for block in gnn.blocks:
         weight = torch.cat([block.edge_in.weight, block.sender.weight, block.receiver.weight], 1)
-        pairs = torch.cat([e_dense, h[None, :, :].expand(5, 5, 64),
-                           h[:, None, :].expand(5, 5, 64)], -1)  # [i, j]: from j to i
+        pairs = torch.cat(
+            [e_dense, h[None, :, :].expand(5, 5, 64), h[:, None, :].expand(5, 5, 64)], -1
+        )  # [i, j]: from j to i
         edges = block.edge_out(torch.relu(pairs @ weight.T + block.edge_in.bias))
         edges = edges * adjacency[..., None]
         nodes = block.node(torch.cat([h, edges.sum(1)], -1))
@@ -121,8 +136,9 @@ def test_the_gnn_message_passing_is_the_graph_network_block():
 
 
 def test_the_annotation_split_is_one_before_and_one_after_sample_per_participant(tmp_path):
-    ds = load_dataset(write_synthetic_export(tmp_path / "ds", steps=2, participants=6,
-                                             per_participant=10))
+    ds = load_dataset(
+        write_synthetic_export(tmp_path / "ds", steps=2, participants=6, per_participant=10)
+    )
     groups, _ = participant_groups(ds)
     phase = np.asarray(ds.meta["phase"])
     split = annotation_split(ds, groups, split_seed=3)
@@ -153,8 +169,9 @@ def test_a_participant_without_an_after_sample_has_no_test_sample(tmp_path):
 
 
 def test_leave_one_participant_out_never_trains_on_the_held_out_participant(tmp_path):
-    ds = load_dataset(write_synthetic_export(tmp_path / "ds", steps=2, participants=5,
-                                             per_participant=10))
+    ds = load_dataset(
+        write_synthetic_export(tmp_path / "ds", steps=2, participants=5, per_participant=10)
+    )
     groups, _ = participant_groups(ds)
     folds = lopo_splits(ds, groups)
     assert [f.name for f in folds] == [f"pa_000{i}" for i in range(5)]  # participant ids
@@ -169,8 +186,11 @@ def test_leave_one_participant_out_never_trains_on_the_held_out_participant(tmp_
 
 
 def test_the_transfer_protocol_splits_by_mode(tmp_path):
-    ds = load_dataset(write_synthetic_export(tmp_path / "ds", steps=2, participants=4,
-                                             real_participants=3, per_participant=8))
+    ds = load_dataset(
+        write_synthetic_export(
+            tmp_path / "ds", steps=2, participants=4, real_participants=3, per_participant=8
+        )
+    )
     groups, _ = participant_groups(ds)
     mode = np.asarray(ds.meta["mode"])
     plan = transfer_splits(ds, groups)
@@ -182,11 +202,14 @@ def test_the_transfer_protocol_splits_by_mode(tmp_path):
     assert len(plan["VR→Real"]) == 3
     for fold, real in zip(plan["VR→Real"], plan["Real→Real"]):
         # trained on all the VR data, tested on the Real->Real fold's participant
-        assert sorted(np.concatenate([fold.train, fold.validation]).tolist()) == \
-            np.flatnonzero(mode == "vr").tolist()
+        assert (
+            sorted(np.concatenate([fold.train, fold.validation]).tolist())
+            == np.flatnonzero(mode == "vr").tolist()
+        )
         assert np.array_equal(fold.test, real.test) and set(mode[fold.test]) == {"real"}
-    vr_only = load_dataset(write_synthetic_export(tmp_path / "vr", steps=2, participants=3,
-                                                  per_participant=4))
+    vr_only = load_dataset(
+        write_synthetic_export(tmp_path / "vr", steps=2, participants=3, per_participant=4)
+    )
     with pytest.raises(EvaluationError, match="none with mode real"):
         transfer_splits(vr_only, participant_groups(vr_only)[0])
 
@@ -212,8 +235,11 @@ def test_the_field_of_view_keeps_the_five_nearest_within_120_degrees_front_and_b
 
 
 def test_the_nav_features_include_gaze_and_the_transfer_inputs_five_people(tmp_path):
-    ds = load_dataset(write_synthetic_export(tmp_path / "ds", steps=2, participants=2,
-                                             per_participant=4, people=8))
+    ds = load_dataset(
+        write_synthetic_export(
+            tmp_path / "ds", steps=2, participants=2, per_participant=4, people=8
+        )
+    )
     nav = build_inputs(ds, "nav")
     assert "gaze_direction[1]" in nav.columns and "gaze_direction_mask" in nav.columns
     assert not any(c.startswith("facial") for c in nav.columns)
@@ -232,11 +258,15 @@ def test_occupancy_is_resnet18_whenever_weights_are_there(tmp_path, monkeypatch)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch"))
     monkeypatch.delenv(RESNET_ENV, raising=False)
-    plain = load_dataset(write_synthetic_export(tmp_path / "plain", steps=2, participants=2,
-                                                per_participant=2))
+    plain = load_dataset(
+        write_synthetic_export(tmp_path / "plain", steps=2, participants=2, per_participant=2)
+    )
     assert choose_occupancy(plain)[0].kind == "pooled-9x9"
-    embedded = load_dataset(write_synthetic_export(tmp_path / "emb", steps=2, participants=2,
-                                                   per_participant=2, resnet=True))
+    embedded = load_dataset(
+        write_synthetic_export(
+            tmp_path / "emb", steps=2, participants=2, per_participant=2, resnet=True
+        )
+    )
     encoding, _ = choose_occupancy(embedded)
     assert (encoding.kind, encoding.weights) == ("resnet18-export", "synthetic.pth")
     weights = save_random_weights(tmp_path / "w.pth")
@@ -254,28 +284,50 @@ def test_occupancy_is_resnet18_whenever_weights_are_there(tmp_path, monkeypatch)
 
 
 def test_the_command_writes_every_number_as_json_and_draws_fig6(tmp_path, capsys):
-    path = write_synthetic_export(tmp_path / "ds", steps=STEPS, participants=4,
-                                  per_participant=10)
+    path = write_synthetic_export(tmp_path / "ds", steps=STEPS, participants=4, per_participant=10)
     out, png = tmp_path / "scores.json", tmp_path / "fig6.png"
-    code = main(["baseline", str(path), "--protocol", "lopo", "--models", "random,rf,mlp",
-                 "--seeds", "2", "--questions", "competence", "--max-epochs", "20", "--quiet",
-                 "--json", str(out), "--plot", str(png)])
+    code = main(
+        [
+            "baseline",
+            str(path),
+            "--protocol",
+            "lopo",
+            "--models",
+            "random,rf,mlp",
+            "--seeds",
+            "2",
+            "--questions",
+            "competence",
+            "--max-epochs",
+            "20",
+            "--quiet",
+            "--json",
+            str(out),
+            "--plot",
+            str(png),
+        ]
+    )
     printed = capsys.readouterr()
     assert code == 0, printed.err
     assert "Fig. 6 protocol" in printed.out and "Nav.+Facial" in printed.out
     assert "standard error" in printed.out and "Occupancy" in printed.out
     report = json.loads(out.read_text())
     assert report["protocol"] == "lopo" and report["seeds"] == [0, 1]
-    assert report["dataset"]["manifest_sha256"] == \
-        hashlib.sha256((path / "manifest.json").read_bytes()).hexdigest()
+    assert (
+        report["dataset"]["manifest_sha256"]
+        == hashlib.sha256((path / "manifest.json").read_bytes()).hexdigest()
+    )
     assert report["feature_sets"]["nav+facial"]["occupancy"]["kind"] == "pooled-9x9"
     assert report["hyperparameters"]["mlp"]["learning_rate"] == 0.001  # Table A2, leave-one-out
     assert report["hyperparameters"]["mlp"]["batch_size"] == 512
     assert report["hyperparameters"]["mlp"]["max_epochs"] == 20  # --max-epochs
     assert len(report["runs"]) == 4 * 1 * 3 * 2  # folds x questions x models x seeds
     assert {s["name"] for s in report["splits"][""]} == {f"pa_000{i}" for i in range(4)}
-    cell = next(c for c in report["cells"] if (c["question"], c["model"], c["metric"]) ==
-                ("competence", "rf", "binary_f1"))
+    cell = next(
+        c
+        for c in report["cells"]
+        if (c["question"], c["model"], c["metric"]) == ("competence", "rf", "binary_f1")
+    )
     assert cell["error_kind"] == "se" and cell["n"] == 4
     assert cell["mean"] == pytest.approx(np.mean(cell["values"]))
     assert cell["error"] == pytest.approx(np.std(cell["values"], ddof=1) / 2)
@@ -283,33 +335,58 @@ def test_the_command_writes_every_number_as_json_and_draws_fig6(tmp_path, capsys
 
 
 def test_table1_and_table3_layouts(tmp_path, capsys):
-    path = write_synthetic_export(tmp_path / "ds", steps=2, participants=3, real_participants=2,
-                                  per_participant=8)
-    assert main(["baseline", str(path), "--models", "random,rf", "--seeds", "2",
-                 "--quiet"]) == 0
+    path = write_synthetic_export(
+        tmp_path / "ds", steps=2, participants=3, real_participants=2, per_participant=8
+    )
+    assert main(["baseline", str(path), "--models", "random,rf", "--seeds", "2", "--quiet"]) == 0
     out = capsys.readouterr().out
     assert "Table 1 protocol" in out and "mean ± std over 2 seeds" in out
     assert re.search(r"RF\s+\d\.\d\d ± \d\.\d\d", out)
     # VR samples only, as the paper's Table 1: 3 VR participants, 2 test samples each
     assert "a test set of 6 samples" in out and "VR samples only" in out
-    for name in ("Facial", "Nav.", "Nav.+Facial", "Competence", "Surprise", "Intention",
-                 "Mean Absolute Error", "Binary"):
+    for name in (
+        "Facial",
+        "Nav.",
+        "Nav.+Facial",
+        "Competence",
+        "Surprise",
+        "Intention",
+        "Mean Absolute Error",
+        "Binary",
+    ):
         assert name in out
-    assert main(["baseline", str(path), "--protocol", "transfer", "--models", "rf",
-                 "--questions", "intention", "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "baseline",
+                str(path),
+                "--protocol",
+                "transfer",
+                "--models",
+                "rf",
+                "--questions",
+                "intention",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     assert "VR→VR" in out and "VR→Real" in out and "Real→Real" in out and "120°" in out
     assert "Intention" in out and "Competence" not in out
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["--models", "rf,svm"], "unknown model"),
-    (["--questions", "comfort"], "unknown question"),
-    (["--seeds", "0"], "from 1 to 1000"),
-    (["--seeds", "true"], "not an integer"),
-    (["--protocol", "transfer", "--plot", "x.png"], "transfer protocol is a table"),
-    (["--protocol", "transfer", "--feature-sets", "facial"], "Nav. features only"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--models", "rf,svm"], "unknown model"),
+        (["--questions", "comfort"], "unknown question"),
+        (["--seeds", "0"], "from 1 to 1000"),
+        (["--seeds", "true"], "not an integer"),
+        (["--protocol", "transfer", "--plot", "x.png"], "transfer protocol is a table"),
+        (["--protocol", "transfer", "--feature-sets", "facial"], "Nav. features only"),
+    ],
+)
 def test_bad_options_are_refused_with_a_clear_error(tmp_path, capsys, argv, message):
     path = write_synthetic_export(tmp_path / "ds", steps=2, participants=2, per_participant=4)
     try:

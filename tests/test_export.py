@@ -50,23 +50,33 @@ class Pause:
     active_s: float
     wall_s: float  # how long the pause lasted
     phase: str = "before"
-    ratings: dict = field(default_factory=lambda: {"competence": 1, "surprise": 5,
-                                                   "intention": 3})
+    ratings: dict = field(default_factory=lambda: {"competence": 1, "surprise": 5, "intention": 3})
     outcome: str = "answered"
 
 
 def _wall(active_s: float, pauses: list[Pause]) -> int:
     """Wall ns of an active time: an active time at a pause is the moment it began."""
-    return W0 + round(active_s * NS) + sum(round(p.wall_s * NS) for p in pauses
-                                           if p.active_s < active_s)
+    return (
+        W0
+        + round(active_s * NS)
+        + sum(round(p.wall_s * NS) for p in pauses if p.active_s < active_s)
+    )
 
 
-def build_session(data_dir: Path, *, pauses: list[Pause], end_s: float,
-                  streams: dict[str, Frame], sid: str = "se_hand", code: str = "P1",
-                  participant_id: str | None = None,
-                  in_pause: dict[str, Frame] | None = None, state: dict[str, dict] | None = None,
-                  raw: list[tuple[str, float, dict]] = (), split_at_s: float | None = None
-                  ) -> list[Path]:
+def build_session(
+    data_dir: Path,
+    *,
+    pauses: list[Pause],
+    end_s: float,
+    streams: dict[str, Frame],
+    sid: str = "se_hand",
+    code: str = "P1",
+    participant_id: str | None = None,
+    in_pause: dict[str, Frame] | None = None,
+    state: dict[str, dict] | None = None,
+    raw: list[tuple[str, float, dict]] = (),
+    split_at_s: float | None = None,
+) -> list[Path]:
     """One session: a database row per prompt and answer, and a recording in the server's
     channel layout (storage.recorder) with the engine's effects and the given frames.
 
@@ -78,13 +88,27 @@ def build_session(data_dir: Path, *, pauses: list[Pause], end_s: float,
     (data_dir / "recordings").mkdir(parents=True, exist_ok=True)
     study_text = default_study_text()
     db = Database(f"sqlite:///{data_dir / 'sean-together.db'}")
-    db.add_study(study_id="default", name="default", toml=study_text,
-                 sha256=hashlib.sha256(study_text.encode()).hexdigest())
+    db.add_study(
+        study_id="default",
+        name="default",
+        toml=study_text,
+        sha256=hashlib.sha256(study_text.encode()).hexdigest(),
+    )
     pid = participant_id or f"pa_{code}"
     participant = db.get_participant(participant_id=pid) or ParticipantRow(id=pid, code=code)
-    db.create_session(session=SessionRow(
-        id=sid, study_id="default", study_toml=study_text, seed=0, mode="vr", time_scale=1.0,
-        participant_id=participant.id, status="ended"), participant=participant)
+    db.create_session(
+        session=SessionRow(
+            id=sid,
+            study_id="default",
+            study_toml=study_text,
+            seed=0,
+            mode="vr",
+            time_scale=1.0,
+            participant_id=participant.id,
+            status="ended",
+        ),
+        participant=participant,
+    )
 
     messages: list[tuple[int, int, str, dict]] = []  # (log, pub, topic or stream, data)
     for kind, fn in streams.items():
@@ -100,41 +124,91 @@ def build_session(data_dir: Path, *, pauses: list[Pause], end_s: float,
         pub = _wall(t, pauses)
         messages.append((pub + 20_000_000, pub, "!" + kind, data))
 
-    effects = [TaskStarted(due=W0, active=0, task_index=0, name="task-1",
-                           start=Pose2D(x=0, y=0), goal=Pose2D(x=50, y=5)),
-               BehaviourSet(due=W0, active=0, t=0, task_index=0, segment=0, behaviour="nav_stack",
-                            previous=None)]
+    effects = [
+        TaskStarted(
+            due=W0,
+            active=0,
+            task_index=0,
+            name="task-1",
+            start=Pose2D(x=0, y=0),
+            goal=Pose2D(x=50, y=5),
+        ),
+        BehaviourSet(
+            due=W0, active=0, t=0, task_index=0, segment=0, behaviour="nav_stack", previous=None
+        ),
+    ]
     rows, answers = [], []
     for i, p in enumerate(pauses):
         start = _wall(p.active_s, pauses)
         end = start + round(p.wall_s * NS)
         a = round(p.active_s * NS)
-        prompt = Prompt(id=f"p{i + 1:04d}", task_index=0, phase=p.phase,
-                        from_behaviour="nav_stack", to_behaviour="spinning",
-                        switch_at=a + 4 * NS, t=a, active=a, due=start, opened_at=start,
-                        questions=("competence", "surprise", "intention"))
+        prompt = Prompt(
+            id=f"p{i + 1:04d}",
+            task_index=0,
+            phase=p.phase,
+            from_behaviour="nav_stack",
+            to_behaviour="spinning",
+            switch_at=a + 4 * NS,
+            t=a,
+            active=a,
+            due=start,
+            opened_at=start,
+            questions=("competence", "surprise", "intention"),
+        )
         answered = p.outcome == "answered"
-        effects += [Paused(due=start, active=a, prompt=prompt),
-                    PromptClosed(due=end, active=a, prompt_id=prompt.id, outcome=p.outcome,
-                                 ratings=p.ratings if answered else None),
-                    Resumed(due=end, active=a)]
+        effects += [
+            Paused(due=start, active=a, prompt=prompt),
+            PromptClosed(
+                due=end,
+                active=a,
+                prompt_id=prompt.id,
+                outcome=p.outcome,
+                ratings=p.ratings if answered else None,
+            ),
+            Resumed(due=end, active=a),
+        ]
         if in_pause:
             for k in range(1, int(p.wall_s * RATE)):
                 for kind, fn in in_pause.items():
                     pub = start + round(k / RATE * NS)
                     messages.append((pub + 20_000_000, pub, kind, fn(p.active_s)))
-        rows.append(PromptRow(session_id=sid, prompt_id=prompt.id, task_index=0, phase=p.phase,
-                              from_behaviour="nav_stack", to_behaviour="spinning",
-                              switch_at_ns=a + 4 * NS, t_ns=a, active_ns=a, due_ns=start,
-                              opened_at_ns=start, closed_at_ns=end, outcome=p.outcome))
-        answers += [AnswerRow(session_id=sid, prompt_id=prompt.id, question_id=q, rating=r,
-                              tapped_at_client_ns=end, tapped_at_ns=end, received_at_ns=end,
-                              active_ns=a, role="world")
-                    for q, r in p.ratings.items() if answered]
+        rows.append(
+            PromptRow(
+                session_id=sid,
+                prompt_id=prompt.id,
+                task_index=0,
+                phase=p.phase,
+                from_behaviour="nav_stack",
+                to_behaviour="spinning",
+                switch_at_ns=a + 4 * NS,
+                t_ns=a,
+                active_ns=a,
+                due_ns=start,
+                opened_at_ns=start,
+                closed_at_ns=end,
+                outcome=p.outcome,
+            )
+        )
+        answers += [
+            AnswerRow(
+                session_id=sid,
+                prompt_id=prompt.id,
+                question_id=q,
+                rating=r,
+                tapped_at_client_ns=end,
+                tapped_at_ns=end,
+                received_at_ns=end,
+                active_ns=a,
+                role="world",
+            )
+            for q, r in p.ratings.items()
+            if answered
+        ]
     end_wall, end_a = _wall(end_s, pauses), round(end_s * NS)
-    effects += [TaskEnded(due=end_wall, active=end_a, task_index=0, reason="goal_reached",
-                          t=end_a),
-                SessionEnded(due=end_wall, active=end_a, reason="completed")]
+    effects += [
+        TaskEnded(due=end_wall, active=end_a, task_index=0, reason="goal_reached", t=end_a),
+        SessionEnded(due=end_wall, active=end_a, reason="completed"),
+    ]
     for e in effects:
         messages.append((e.due, e.due, "/protocol/effects", e.model_dump(mode="json")))
     with db.session() as s:
@@ -144,8 +218,11 @@ def build_session(data_dir: Path, *, pauses: list[Pause], end_s: float,
 
     messages.sort(key=lambda m: (m[0], m[1], m[2]))
     split = _wall(split_at_s, pauses) if split_at_s is not None else None
-    batches = [messages] if split is None else [[m for m in messages if m[0] < split],
-                                                [m for m in messages if m[0] >= split]]
+    batches = (
+        [messages]
+        if split is None
+        else [[m for m in messages if m[0] < split], [m for m in messages if m[0] >= split]]
+    )
     paths = []
     kinds = {k.value: k for k in StreamKind}
     names = sorted({m[2].lstrip("!") for m in messages if not m[2].startswith("/")})
@@ -162,8 +239,9 @@ def build_session(data_dir: Path, *, pauses: list[Pause], end_s: float,
                 elif name.startswith("!"):  # as it is: no derived Foxglove message
                     rec.write(f"/world/{name[1:]}", log_time=log, publish_time=pub, message=data)
                 else:
-                    rec.write_frame(name, seq=seq.setdefault(name, 0), log_time=log,
-                                    publish_time=pub, data=data)
+                    rec.write_frame(
+                        name, seq=seq.setdefault(name, 0), log_time=log, publish_time=pub, data=data
+                    )
                     seq[name] += 1
         paths.append(path)
     return paths
@@ -171,8 +249,9 @@ def build_session(data_dir: Path, *, pauses: list[Pause], end_s: float,
 
 def export(data_dir: Path, out: Path, **options):
     warnings: list[str] = []
-    report = export_dataset(data_dir, out, ExportOptions(**options), progress=False,
-                            warn=warnings.append)
+    report = export_dataset(
+        data_dir, out, ExportOptions(**options), progress=False, warn=warnings.append
+    )
     return load_dataset(out), report, warnings
 
 
@@ -191,20 +270,30 @@ def empty_map(width: int = 300, height: int = 200, cells: tuple = ()) -> dict:
     data = np.zeros((height, width), int)
     for row, col in cells:
         data[row, col] = 100
-    return {"resolution": 0.1, "width": width, "height": height,
-            "origin": {"x": 0.0, "y": 0.0, "yaw": 0.0}, "data": data.ravel().tolist()}
+    return {
+        "resolution": 0.1,
+        "width": width,
+        "height": height,
+        "origin": {"x": 0.0, "y": 0.0, "yaw": 0.0},
+        "data": data.ravel().tolist(),
+    }
 
 
 def moving_world(speed: float = 0.5) -> dict[str, Frame]:
     """The robot drives along +x; the participant follows 1.5 m behind and 0.3 m to the left."""
+
     def x(t):
         return 1.0 + speed * t
+
     return {
         "robot_pose": lambda t: {"x": x(t), "y": 2.0, "yaw": 0.0},
         "participant_pose": lambda t: {"x": x(t) - 1.5, "y": 2.3, "yaw": 0.0, "head_yaw": 0.0},
-        "pedestrians": lambda t: {"agents": [
-            {"id": "near", "x": x(t) + 3.0, "y": 1.0, "yaw": math.pi},
-            {"id": "far", "x": x(t) + 10.0, "y": 2.0, "yaw": 0.0}]},
+        "pedestrians": lambda t: {
+            "agents": [
+                {"id": "near", "x": x(t) + 3.0, "y": 1.0, "yaw": math.pi},
+                {"id": "far", "x": x(t) + 10.0, "y": 2.0, "yaw": 0.0},
+            ]
+        },
         "gaze": lambda t: {"yaw": 0.3, "pitch": -0.1, "valid": True},
         "face": face,
     }
@@ -216,24 +305,38 @@ STATE = {"occupancy": empty_map(), "goal": {"x": 50.0, "y": 5.0}}
 
 
 def test_a_participant_at_a_fixed_offset_gives_constant_features(tmp_path):
-    build_session(tmp_path / "data", pauses=[Pause(20.0, 3.0, phase="after")], end_s=22.0,
-                  streams=moving_world(), state=STATE)
+    build_session(
+        tmp_path / "data",
+        pauses=[Pause(20.0, 3.0, phase="after")],
+        end_s=22.0,
+        streams=moving_world(),
+        state=STATE,
+    )
     ds, report, warnings = export(tmp_path / "data", tmp_path / "out")
     assert warnings == [] and report.samples == len(ds) == 1
     f = ds.features
-    for mask in ("robot_pose_mask", "participant_pose_mask", "goal_mask", "gaze_direction_mask",
-                 "occupancy_mask", "facial_mask"):
+    for mask in (
+        "robot_pose_mask",
+        "participant_pose_mask",
+        "goal_mask",
+        "gaze_direction_mask",
+        "occupancy_mask",
+        "facial_mask",
+    ):
         assert f[mask].all(), mask
-    np.testing.assert_allclose(f["participant_pose"][0], np.tile([-1.5, 0.3, 1.0, 0.0], (40, 1)),
-                               atol=1e-5)
+    np.testing.assert_allclose(
+        f["participant_pose"][0], np.tile([-1.5, 0.3, 1.0, 0.0], (40, 1)), atol=1e-5
+    )
     t = steps_before(20.0)
     np.testing.assert_allclose(f["robot_pose"][0, :, 0], 1.0 + 0.5 * t, atol=1e-5)
     # The goal is fixed in the map, so in the robot frame it comes nearer as the robot drives.
-    np.testing.assert_allclose(f["goal"][0], np.stack([49.0 - 0.5 * t, np.full(40, 3.0)], 1),
-                               atol=1e-4)
+    np.testing.assert_allclose(
+        f["goal"][0], np.stack([49.0 - 0.5 * t, np.full(40, 3.0)], 1), atol=1e-4
+    )
     assert (f["nearby_agents_count"][0] == 1).all()  # "far" is beyond 7.2 m
-    np.testing.assert_allclose(f["nearby_agents_pose"][0, :, 0], np.tile([3.0, -1.0, -1.0, 0.0],
-                                                                         (40, 1)), atol=1e-5)
+    np.testing.assert_allclose(
+        f["nearby_agents_pose"][0, :, 0], np.tile([3.0, -1.0, -1.0, 0.0], (40, 1)), atol=1e-5
+    )
     assert f["nearby_agents_mask"][0, :, 0].all() and not f["nearby_agents_mask"][0, :, 1:].any()
     assert np.isnan(f["nearby_agents_pose"][0, :, 1:]).all()  # padding is masked, not zero
     gaze = [math.cos(-0.1) * math.cos(0.3), math.cos(-0.1) * math.sin(0.3), math.sin(-0.1)]
@@ -246,18 +349,26 @@ def test_a_participant_at_a_fixed_offset_gives_constant_features(tmp_path):
     assert ds.labels["low"][0].tolist() == [1, 1, 0]
     m = {k: v[0].item() for k, v in ds.meta.items()}
     assert m["sample_id"] == "se_hand/p0001" and m["participant_code"] == "P1"
-    assert (m["phase"], m["behaviour_before"], m["behaviour_after"]) == ("after", "nav_stack",
-                                                                          "spinning")
+    assert (m["phase"], m["behaviour_before"], m["behaviour_after"]) == (
+        "after",
+        "nav_stack",
+        "spinning",
+    )
     assert (m["mode"], m["task_index"], m["outcome"]) == ("vr", 0, "answered")
     assert m["session_time_s"] == pytest.approx(20.0) and m["active_time_s"] == pytest.approx(20)
     manifest = ds.manifest
     assert manifest["features"]["facial"]["names"] == list(FACIAL_FEATURES)
     assert manifest["features"]["participant_pose"]["names"] == [
-        "participant_pose_x", "participant_pose_y", "participant_pose_cos_theta",
-        "participant_pose_sin_theta"]
+        "participant_pose_x",
+        "participant_pose_y",
+        "participant_pose_cos_theta",
+        "participant_pose_sin_theta",
+    ]
     assert manifest["sources"][0]["path"] == "recordings/se_hand.mcap"
-    assert manifest["sources"][0]["sha256"] == hashlib.sha256(
-        (tmp_path / "data/recordings/se_hand.mcap").read_bytes()).hexdigest()
+    assert (
+        manifest["sources"][0]["sha256"]
+        == hashlib.sha256((tmp_path / "data/recordings/se_hand.mcap").read_bytes()).hexdigest()
+    )
 
 
 def rotated_world() -> tuple[dict[str, Frame], dict]:
@@ -265,9 +376,12 @@ def rotated_world() -> tuple[dict[str, Frame], dict]:
     streams = {
         "robot_pose": lambda t: {"x": 2.0, "y": 3.0, "yaw": math.pi / 2},
         "participant_pose": lambda t: {"x": 2.0, "y": 5.0, "yaw": math.pi},
-        "pedestrians": lambda t: {"agents": [
-            {"id": "left", "x": 1.0, "y": 3.0, "yaw": 0.0},
-            {"id": "behind", "x": 2.0, "y": 1.0, "yaw": math.pi / 2}]},
+        "pedestrians": lambda t: {
+            "agents": [
+                {"id": "left", "x": 1.0, "y": 3.0, "yaw": 0.0},
+                {"id": "behind", "x": 2.0, "y": 1.0, "yaw": math.pi / 2},
+            ]
+        },
         "gaze": lambda t: {"yaw": math.pi, "pitch": 0.0, "valid": True},
         "face": face,
     }
@@ -278,21 +392,24 @@ def rotated_world() -> tuple[dict[str, Frame], dict]:
 
 def test_a_rotated_robot_gives_the_right_frame_transform(tmp_path):
     streams, state = rotated_world()
-    build_session(tmp_path / "data", pauses=[Pause(10.0, 2.0)], end_s=11.0, streams=streams,
-                  state=state)
+    build_session(
+        tmp_path / "data", pauses=[Pause(10.0, 2.0)], end_s=11.0, streams=streams, state=state
+    )
     ds, _, warnings = export(tmp_path / "data", tmp_path / "out")
     assert warnings == []
     f = ds.features
     # Robot frame: x forward (map +y), y left (map -x).
-    np.testing.assert_allclose(f["participant_pose"][0], np.tile([2.0, 0.0, 0.0, 1.0], (40, 1)),
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        f["participant_pose"][0], np.tile([2.0, 0.0, 0.0, 1.0], (40, 1)), atol=1e-6
+    )
     np.testing.assert_allclose(f["goal"][0], np.tile([7.0, 0.0], (40, 1)), atol=1e-6)
-    np.testing.assert_allclose(f["nearby_agents_pose"][0, :, 0], np.tile([0.0, 1.0, 0.0, -1.0],
-                                                                         (40, 1)), atol=1e-6)
-    np.testing.assert_allclose(f["nearby_agents_pose"][0, :, 1], np.tile([-2.0, 0.0, 1.0, 0.0],
-                                                                         (40, 1)), atol=1e-6)
-    np.testing.assert_allclose(f["gaze_direction"][0], np.tile([0.0, 1.0, 0.0], (40, 1)),
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        f["nearby_agents_pose"][0, :, 0], np.tile([0.0, 1.0, 0.0, -1.0], (40, 1)), atol=1e-6
+    )
+    np.testing.assert_allclose(
+        f["nearby_agents_pose"][0, :, 1], np.tile([-2.0, 0.0, 1.0, 0.0], (40, 1)), atol=1e-6
+    )
+    np.testing.assert_allclose(f["gaze_direction"][0], np.tile([0.0, 1.0, 0.0], (40, 1)), atol=1e-6)
     # The occupied cell lands on one pixel: row 35 (0.05 m ahead), column 26 (0.95 m left).
     occupancy = f["occupancy"][0]
     assert occupancy.shape == (40, 72, 72)
@@ -304,13 +421,15 @@ def test_a_rotated_robot_gives_the_right_frame_transform(tmp_path):
     # The paper's real-world comparison: 120 degrees forward and backward, at most 5 people.
     ds, _, _ = export(tmp_path / "data", tmp_path / "fov", fov_deg=120, max_people=5)
     assert (ds.features["nearby_agents_count"][0] == 1).all()  # "left" is outside the view
-    np.testing.assert_allclose(ds.features["nearby_agents_pose"][0, :, 0, :2],
-                               np.tile([-2.0, 0.0], (40, 1)), atol=1e-6)
+    np.testing.assert_allclose(
+        ds.features["nearby_agents_pose"][0, :, 0, :2], np.tile([-2.0, 0.0], (40, 1)), atol=1e-6
+    )
     assert ds.features["nearby_agents_pose"].shape == (1, 40, 5, 4)
     ds, _, _ = export(tmp_path / "data", tmp_path / "one", max_people=1)
     assert (ds.features["nearby_agents_count"][0] == 2).all()  # counted before the cut
-    np.testing.assert_allclose(ds.features["nearby_agents_pose"][0, :, 0, :2],
-                               np.tile([0.0, 1.0], (40, 1)), atol=1e-6)  # the nearest
+    np.testing.assert_allclose(
+        ds.features["nearby_agents_pose"][0, :, 0, :2], np.tile([0.0, 1.0], (40, 1)), atol=1e-6
+    )  # the nearest
 
 
 def test_a_pause_inside_the_window_is_excluded(tmp_path):
@@ -323,10 +442,16 @@ def test_a_pause_inside_the_window_is_excluded(tmp_path):
         return {"x": t - 1.5, "y": 2.0, "yaw": 0.0}
 
     pauses = [Pause(5.0, 1.0), Pause(15.0, 5.0), Pause(20.0, 3.0)]
-    build_session(tmp_path / "data", pauses=pauses, end_s=21.0,
-                  streams={"robot_pose": robot, "participant_pose": participant},
-                  in_pause={"robot_pose": robot,
-                            "participant_pose": lambda t: {"x": t + 5.0, "y": 2.0, "yaw": 0.0}})
+    build_session(
+        tmp_path / "data",
+        pauses=pauses,
+        end_s=21.0,
+        streams={"robot_pose": robot, "participant_pose": participant},
+        in_pause={
+            "robot_pose": robot,
+            "participant_pose": lambda t: {"x": t + 5.0, "y": 2.0, "yaw": 0.0},
+        },
+    )
     ds, _, warnings = export(tmp_path / "data", tmp_path / "out")
     assert len(ds) == 3
     f = ds.features
@@ -352,8 +477,14 @@ def test_a_gap_gives_a_masked_step_and_invalid_eyes_mask_the_eye_features(tmp_pa
     world["participant_pose"] = lambda t: None if 16.3 < t < 16.9 else follow(t)
     world["face"] = lambda t: face(t, eye=not 17.5 <= t <= 18.5)
     raw = [("robot_pose", 14.01, {"x": 1.0})]  # damaged: no y, no yaw
-    build_session(tmp_path / "data", pauses=[Pause(20.0, 2.0)], end_s=21.0, streams=world,
-                  state=STATE, raw=raw)
+    build_session(
+        tmp_path / "data",
+        pauses=[Pause(20.0, 2.0)],
+        end_s=21.0,
+        streams=world,
+        state=STATE,
+        raw=raw,
+    )
     ds, _, warnings = export(tmp_path / "data", tmp_path / "out")
     f = ds.features
     t = steps_before(20.0)
@@ -372,8 +503,13 @@ def test_a_gap_gives_a_masked_step_and_invalid_eyes_mask_the_eye_features(tmp_pa
 def test_a_missing_stream_is_a_warning_and_a_masked_feature(tmp_path):
     world = moving_world()
     del world["face"]
-    build_session(tmp_path / "data", pauses=[Pause(12.0, 2.0)], end_s=13.0, streams=world,
-                  state={"goal": STATE["goal"]})
+    build_session(
+        tmp_path / "data",
+        pauses=[Pause(12.0, 2.0)],
+        end_s=13.0,
+        streams=world,
+        state={"goal": STATE["goal"]},
+    )
     ds, report, warnings = export(tmp_path / "data", tmp_path / "out")
     assert report.samples == 1
     assert any("se_hand" in w and "stream face" in w and "masked" in w for w in warnings)
@@ -388,14 +524,22 @@ def test_a_session_recorded_in_two_parts_exports_as_one(tmp_path):
     # A server restart starts <id>.1.mcap; a window may reach back into the first part.
     pauses = [Pause(10.0, 2.0), Pause(20.0, 2.0)]
     for name, split in (("whole", None), ("parts", 16.0)):
-        paths = build_session(tmp_path / name, pauses=pauses, end_s=21.0,
-                              streams=moving_world(), state=STATE, split_at_s=split)
+        paths = build_session(
+            tmp_path / name,
+            pauses=pauses,
+            end_s=21.0,
+            streams=moving_world(),
+            state=STATE,
+            split_at_s=split,
+        )
         assert len(paths) == (1 if split is None else 2)
     whole, _, _ = export(tmp_path / "whole", tmp_path / "whole-out")
     parts, _, warnings = export(tmp_path / "parts", tmp_path / "parts-out")
     assert warnings == [] and len(parts) == 2
     assert [s["path"] for s in parts.manifest["sources"]] == [
-        "recordings/se_hand.mcap", "recordings/se_hand.1.mcap"]
+        "recordings/se_hand.mcap",
+        "recordings/se_hand.1.mcap",
+    ]
     for name, array in whole.features.items():
         np.testing.assert_array_equal(parts.features[name], array, err_msg=name)
     assert parts.features["robot_pose_mask"].all()
@@ -403,14 +547,16 @@ def test_a_session_recorded_in_two_parts_exports_as_one(tmp_path):
 
 def test_only_answered_prompts_are_samples_unless_all_prompts_are_asked_for(tmp_path):
     pauses = [Pause(10.0, 2.0), Pause(20.0, 2.0, outcome="skipped")]
-    build_session(tmp_path / "data", pauses=pauses, end_s=21.0, streams=moving_world(),
-                  state=STATE)
+    build_session(tmp_path / "data", pauses=pauses, end_s=21.0, streams=moving_world(), state=STATE)
     ds, _, _ = export(tmp_path / "data", tmp_path / "answered")
     assert ds.meta["prompt_id"].tolist() == ["p0001"]
     ds, _, _ = export(tmp_path / "data", tmp_path / "all", all_prompts=True)
     assert ds.meta["outcome"].tolist() == ["answered", "skipped"]
     assert ds.labels["ratings"][1].tolist() == [0, 0, 0] and ds.labels["low"][1].tolist() == [
-        -1, -1, -1]
+        -1,
+        -1,
+        -1,
+    ]
     assert ds.features["robot_pose_mask"][1].all()  # its window is there all the same
 
 
@@ -419,12 +565,29 @@ def test_the_export_command_writes_the_dataset_and_refuses_to_overwrite_it(tmp_p
 
     from storage.export_cli import add_parsers
 
-    build_session(tmp_path / "data", pauses=[Pause(10.0, 2.0)], end_s=11.0,
-                  streams=moving_world(), state=STATE)
+    build_session(
+        tmp_path / "data",
+        pauses=[Pause(10.0, 2.0)],
+        end_s=11.0,
+        streams=moving_world(),
+        state=STATE,
+    )
     parser = argparse.ArgumentParser()
     add_parsers(parser.add_subparsers(dest="command"))
-    argv = ["export", "--data-dir", str(tmp_path / "data"), "--out", str(tmp_path / "out"),
-            "--session", "se_hand", "--max-people", "3", "--fov-deg", "120", "--quiet"]
+    argv = [
+        "export",
+        "--data-dir",
+        str(tmp_path / "data"),
+        "--out",
+        str(tmp_path / "out"),
+        "--session",
+        "se_hand",
+        "--max-people",
+        "3",
+        "--fov-deg",
+        "120",
+        "--quiet",
+    ]
     args = parser.parse_args(argv)
     assert args.func(args) == 0
     assert "exported 1 sample from 1 session to" in capsys.readouterr().out
@@ -448,13 +611,17 @@ def test_the_occupancy_embedding_uses_a_local_resnet18_state_dict(tmp_path):
     assert len(keys) == 122 and "layer2.0.downsample.0.weight" in keys and keys[-1] == "fc.bias"
     weights = save_random_weights(tmp_path / "resnet18.pt", seed=3)
     streams, state = rotated_world()
-    build_session(tmp_path / "data", pauses=[Pause(4.0, 1.0)], end_s=5.0, streams=streams,
-                  state=state)
+    build_session(
+        tmp_path / "data", pauses=[Pause(4.0, 1.0)], end_s=5.0, streams=streams, state=state
+    )
     ds, _, _ = export(tmp_path / "data", tmp_path / "out", window_s=1.0, resnet_weights=weights)
     emb = ds.features["map_resnet18"]
     assert emb.shape == (1, 5, 512) and emb.dtype == np.float32 and np.isfinite(emb).all()
-    assert ds.manifest["feature_groups"]["occupancy"] == ["occupancy", "occupancy_mask",
-                                                           "map_resnet18"]
+    assert ds.manifest["feature_groups"]["occupancy"] == [
+        "occupancy",
+        "occupancy_mask",
+        "map_resnet18",
+    ]
     direct = ResNet18Encoder(weights).embed(ds.features["occupancy"][0])
     np.testing.assert_allclose(emb[0], direct, rtol=1e-5, atol=1e-6)
     assert torch.is_tensor(torch.load(weights, weights_only=True)["conv1.weight"])
@@ -476,8 +643,10 @@ _SIMULATED: dict[str, Path] = {}  # one simulated study per test run, shared wit
 def short_study() -> str:
     """The paper's protocol with two tasks of at most 72 s: four prompts each, in half the time
     of the full four-task session."""
-    return study_toml({"tasks": default_study_data()["tasks"][:2], "tasks.*.max_duration_s": 72.0},
-                      name="export-test-two-tasks")
+    return study_toml(
+        {"tasks": default_study_data()["tasks"][:2], "tasks.*.max_duration_s": 72.0},
+        name="export-test-two-tasks",
+    )
 
 
 async def _run_sessions(server: LiveServer, study_id: str) -> list[str]:
@@ -487,15 +656,24 @@ async def _run_sessions(server: LiveServer, study_id: str) -> list[str]:
 
     async def one(i: int, code: str) -> str:
         async with gate:
-            session = await asyncio.to_thread(server.api, "POST", "/api/sessions", {
-                "mode": "vr", "study_id": study_id, "participant_code": code, "seed": 100 + i})
+            session = await asyncio.to_thread(
+                server.api,
+                "POST",
+                "/api/sessions",
+                {"mode": "vr", "study_id": study_id, "participant_code": code, "seed": 100 + i},
+            )
             sid = session["id"]
             creds = await asyncio.to_thread(server.api, "GET", f"/api/sessions/{sid}/credentials")
-            simulation = asyncio.create_task(run_simulation(
-                server.ws_url, world_token=creds["world_token"], mode="vr", seed=i + 1))
+            simulation = asyncio.create_task(
+                run_simulation(
+                    server.ws_url, world_token=creds["world_token"], mode="vr", seed=i + 1
+                )
+            )
             deadline = time.monotonic() + timeout(30)
-            while not any(e["kind"] == "client_connected" for e in await asyncio.to_thread(
-                    server.api, "GET", f"/api/sessions/{sid}/events")):
+            while not any(
+                e["kind"] == "client_connected"
+                for e in await asyncio.to_thread(server.api, "GET", f"/api/sessions/{sid}/events")
+            ):
                 assert not simulation.done() and time.monotonic() < deadline
                 await asyncio.sleep(0.05)
             await asyncio.to_thread(server.api, "POST", f"/api/sessions/{sid}/start")
@@ -528,26 +706,39 @@ def sim_data(tmp_path_factory) -> Path:
 
 
 def _tree(root: Path) -> dict[str, bytes]:
-    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*"))
-            if p.is_file()}
+    return {
+        p.relative_to(root).as_posix(): p.read_bytes()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
-def test_simulated_sessions_export_to_the_documented_shapes_and_twice_identically(sim_data,
-                                                                                 tmp_path):
+def test_simulated_sessions_export_to_the_documented_shapes_and_twice_identically(
+    sim_data, tmp_path
+):
     db = Database(f"sqlite:///{sim_data / 'sean-together.db'}")
     sessions = db.list_sessions()
-    answered = {s.id: [p for p in db.prompts(session_id=s.id) if p.outcome == "answered"]
-                for s in sessions}
+    answered = {
+        s.id: [p for p in db.prompts(session_id=s.id) if p.outcome == "answered"] for s in sessions
+    }
     db.close()
     ds, report, warnings = export(sim_data, tmp_path / "a")
     n = sum(len(v) for v in answered.values())
     assert len(ds) == report.samples == n > 0 and report.sessions == len(sessions) == 6
     assert warnings == []
     T = 40
-    shapes = {"facial": (n, T, 73), "facial_mask": (n, T, 73), "participant_pose": (n, T, 4),
-              "nearby_agents_pose": (n, T, 10, 4), "nearby_agents_mask": (n, T, 10),
-              "goal": (n, T, 2), "gaze_direction": (n, T, 3), "occupancy": (n, T, 72, 72),
-              "robot_pose": (n, T, 3), "step_wall_ns": (n, T)}
+    shapes = {
+        "facial": (n, T, 73),
+        "facial_mask": (n, T, 73),
+        "participant_pose": (n, T, 4),
+        "nearby_agents_pose": (n, T, 10, 4),
+        "nearby_agents_mask": (n, T, 10),
+        "goal": (n, T, 2),
+        "gaze_direction": (n, T, 3),
+        "occupancy": (n, T, 72, 72),
+        "robot_pose": (n, T, 3),
+        "step_wall_ns": (n, T),
+    }
     for name, shape in shapes.items():
         assert ds.features[name].shape == shape, name
         assert list(ds.manifest["features"][name]["shape"]) == ["N", *shape[1:]]
@@ -558,8 +749,11 @@ def test_simulated_sessions_export_to_the_documented_shapes_and_twice_identicall
     np.testing.assert_array_equal(ds.labels["low"][:, 1], ds.labels["ratings"][:, 1] >= 4)
     assert set(ds.meta["phase"].tolist()) == {"before", "after"}
     assert set(ds.meta["participant_code"].tolist()) == set(SIM_PARTICIPANTS)
-    assert set(ds.meta["behaviour_before"].tolist()) | set(ds.meta["behaviour_after"].tolist()) \
-        <= {"nav_stack", "spinning", "wrong_way"}
+    assert set(ds.meta["behaviour_before"].tolist()) | set(ds.meta["behaviour_after"].tolist()) <= {
+        "nav_stack",
+        "spinning",
+        "wrong_way",
+    }
     assert (ds.meta["session_time_s"] >= ds.meta["active_time_s"] - 1e-6).all()
     # The features are there for most steps: the simulator sends every stream (on a busy
     # machine its world may fall behind the clock and skip some time, which is then masked).
@@ -583,7 +777,8 @@ def test_simulated_sessions_export_to_the_documented_shapes_and_twice_identicall
 
 
 def test_a_truncated_recording_is_read_as_far_as_it_goes_and_a_garbage_one_is_skipped(
-        sim_data, tmp_path):
+    sim_data, tmp_path
+):
     data = tmp_path / "data"
     shutil.copytree(sim_data, data)
     db = Database(f"sqlite:///{data / 'sean-together.db'}")
@@ -592,7 +787,7 @@ def test_a_truncated_recording_is_read_as_far_as_it_goes_and_a_garbage_one_is_sk
     db.close()
     cut = data / "recordings" / f"{first.id}.mcap"
     content = cut.read_bytes()
-    cut.write_bytes(content[:int(len(content) * 0.6)])  # as if the server died there
+    cut.write_bytes(content[: int(len(content) * 0.6)])  # as if the server died there
     (data / "recordings" / f"{second.id}.mcap").write_bytes(b"this is not an MCAP file" * 100)
 
     ds, report, warnings = export(data, tmp_path / "out")
@@ -612,8 +807,9 @@ def test_a_truncated_recording_is_read_as_far_as_it_goes_and_a_garbage_one_is_sk
     first_whole = np.flatnonzero(whole.meta["session_id"] == first.id)[0]
     first_cut = np.flatnonzero(mine)[0]
     for name, array in whole.features.items():
-        np.testing.assert_array_equal(ds.features[name][first_cut], array[first_whole],
-                                      err_msg=name)
+        np.testing.assert_array_equal(
+            ds.features[name][first_cut], array[first_whole], err_msg=name
+        )
     assert ds.features["robot_pose_mask"][first_cut].any()
     assert not ds.features["robot_pose_mask"][np.flatnonzero(mine)[-1]].any()
     statuses = {s["session_id"]: s["status"] for s in ds.manifest["sources"]}
@@ -636,8 +832,12 @@ def test_a_step_at_a_pause_boundary_holds_the_values_of_its_own_wall_time(tmp_pa
     def participant(t):
         return {"x": (_wall(t, pauses) - W0) / NS - 1.5, "y": 0.0, "yaw": 0.0}
 
-    build_session(tmp_path / "data", pauses=pauses, end_s=31.0,
-                  streams={"robot_pose": robot, "participant_pose": participant})
+    build_session(
+        tmp_path / "data",
+        pauses=pauses,
+        end_s=31.0,
+        streams={"robot_pose": robot, "participant_pose": participant},
+    )
     ds, _, _ = export(tmp_path / "data", tmp_path / "out")
     f = ds.features
     ok = f["robot_pose_mask"]

@@ -25,11 +25,13 @@ async def test_an_export_runs_in_the_background_and_downloads_as_a_zip(server_fa
         assert time.monotonic() < deadline
         await asyncio.sleep(0.2)
     assert job["status"] == "done", job
-    answered = [p for p in server.api("GET", f"/api/sessions/{sid}/prompts")
-                if p["outcome"] == "answered"]
+    answered = [
+        p for p in server.api("GET", f"/api/sessions/{sid}/prompts") if p["outcome"] == "answered"
+    ]
     assert job["samples"] == job["done"] == job["total"] == len(answered) > 0
-    archive = zipfile.ZipFile(io.BytesIO(server.api(
-        "GET", f"/api/exports/{job['id']}/download", raw=True)))
+    archive = zipfile.ZipFile(
+        io.BytesIO(server.api("GET", f"/api/exports/{job['id']}/download", raw=True))
+    )
     manifest = json.loads(archive.read("manifest.json"))
     assert manifest["counts"]["samples"] == len(answered)
     assert "features/facial.npy" in archive.namelist()

@@ -43,45 +43,58 @@ def drop_channel(path, topic: str) -> int:
                 schema = scan.schemas[channel.schema_id]
                 if schema.id not in schemas:
                     schemas[schema.id] = writer.register_schema(
-                        name=schema.name, encoding=schema.encoding, data=schema.data)
+                        name=schema.name, encoding=schema.encoding, data=schema.data
+                    )
                 channels[channel.id] = writer.register_channel(
-                    topic=channel.topic, message_encoding=channel.message_encoding,
-                    schema_id=schemas[schema.id])
-            writer.add_message(channels[channel.id], log_time=message.log_time,
-                               publish_time=message.publish_time, sequence=message.sequence,
-                               data=message.data)
+                    topic=channel.topic,
+                    message_encoding=channel.message_encoding,
+                    schema_id=schemas[schema.id],
+                )
+            writer.add_message(
+                channels[channel.id],
+                log_time=message.log_time,
+                publish_time=message.publish_time,
+                sequence=message.sequence,
+                data=message.data,
+            )
         writer.finish()
     tmp.replace(path)
     return dropped
 
 
 async def test_a_postgresql_session_without_recorded_effects_exports_from_its_event_log(
-        server_factory, postgres, tmp_path, monkeypatch, capsys):
+    server_factory, postgres, tmp_path, monkeypatch, capsys
+):
     url = fresh_database(postgres, "export_test")
     server = server_factory(time_scale=60.0, extra_env={"SEAN_TOGETHER_DATABASE_URL": url})
     study = server.api("POST", "/api/studies", text_body=one_task_study())
     sid = await run_session(server, study["id"])
-    answered = [p for p in server.api("GET", f"/api/sessions/{sid}/prompts")
-                if p["outcome"] == "answered"]
+    answered = [
+        p for p in server.api("GET", f"/api/sessions/{sid}/prompts") if p["outcome"] == "answered"
+    ]
     server.stop()
     data = server.data_dir
     db_file = data / "sean-together.db"
     assert not db_file.exists() and len(answered) >= 3
 
     warnings: list[str] = []
-    report = export_dataset(data, tmp_path / "whole", database_url=url, progress=False,
-                            warn=warnings.append)
+    report = export_dataset(
+        data, tmp_path / "whole", database_url=url, progress=False, warn=warnings.append
+    )
     assert report.samples == len(answered) and warnings == []
     whole = load_dataset(tmp_path / "whole")
 
     recording = data / "recordings" / f"{sid}.mcap"
     assert drop_channel(recording, "/protocol/effects") > 10
     warnings.clear()
-    report = export_dataset(data, tmp_path / "rebuilt", database_url=url, progress=False,
-                            warn=warnings.append)
+    report = export_dataset(
+        data, tmp_path / "rebuilt", database_url=url, progress=False, warn=warnings.append
+    )
     assert report.samples == len(answered)
-    assert warnings == [f"session {sid}: /protocol/effects not in the recording; pauses taken "
-                        f"from the database's event log instead"]
+    assert warnings == [
+        f"session {sid}: /protocol/effects not in the recording; pauses taken "
+        f"from the database's event log instead"
+    ]
     rebuilt = load_dataset(tmp_path / "rebuilt")
     assert rebuilt.features["robot_pose_mask"].any()
     for name, array in whole.features.items():  # the log replays to the same windows
@@ -92,18 +105,30 @@ async def test_a_postgresql_session_without_recorded_effects_exports_from_its_ev
     parser = argparse.ArgumentParser()
     add_parsers(parser.add_subparsers(dest="command"))
     monkeypatch.setenv("SEAN_TOGETHER_DATABASE_URL", url)
-    args = parser.parse_args(["export", "--data-dir", str(data), "--out",
-                              str(tmp_path / "cli"), "--quiet"])
+    args = parser.parse_args(
+        ["export", "--data-dir", str(data), "--out", str(tmp_path / "cli"), "--quiet"]
+    )
     assert args.func(args) == 0
     assert f"exported {len(answered)} samples from 1 session" in capsys.readouterr().out
     monkeypatch.delenv("SEAN_TOGETHER_DATABASE_URL")
-    args = parser.parse_args(["export", "--data-dir", str(data), "--out",
-                              str(tmp_path / "sqlite"), "--quiet"])
+    args = parser.parse_args(
+        ["export", "--data-dir", str(data), "--out", str(tmp_path / "sqlite"), "--quiet"]
+    )
     assert args.func(args) == 2
     assert f"no database at {db_file}" in capsys.readouterr().err
     empty = fresh_database(postgres, "export_test_empty")
-    args = parser.parse_args(["export", "--data-dir", str(data), "--database-url", empty,
-                              "--out", str(tmp_path / "empty"), "--quiet"])
+    args = parser.parse_args(
+        [
+            "export",
+            "--data-dir",
+            str(data),
+            "--database-url",
+            empty,
+            "--out",
+            str(tmp_path / "empty"),
+            "--quiet",
+        ]
+    )
     assert args.func(args) == 2
     assert "holds no sean-together tables" in capsys.readouterr().err
     assert not db_file.exists()  # nothing was created where the server did not write

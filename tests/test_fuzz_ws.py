@@ -52,16 +52,19 @@ class Peer:
         self.sessions.append(session["id"])
         creds = server.api("GET", f"/api/sessions/{session['id']}/credentials")
         if self.role == "console":
-            self.client = await Client.open(f"{server.ws_url}?session={session['id']}",
-                                            role="console", token=server.token)
+            self.client = await Client.open(
+                f"{server.ws_url}?session={session['id']}", role="console", token=server.token
+            )
         else:
-            self.client = await Client.open(server.ws_url, role=self.role,
-                                            token=creds[f"{self.role}_token"])
+            self.client = await Client.open(
+                server.ws_url, role=self.role, token=creds[f"{self.role}_token"]
+            )
         server.api("POST", f"/api/sessions/{session['id']}/start")
         if self.role in ("world", "robot"):
             await self.client.send({"type": "clock", "offset": 0, "rtt": 1000, "at": now_ns()})
-            await self.client.send({"type": "announce", "streams": [
-                {"name": name, "kind": name} for name in STREAMS]})
+            await self.client.send(
+                {"type": "announce", "streams": [{"name": name, "kind": name} for name in STREAMS]}
+            )
 
     async def check(self, sending: Sending) -> None:
         ws = self.client.ws
@@ -102,8 +105,13 @@ class Peer:
 
 
 def fuzz(peer: Peer, loop: asyncio.AbstractEventLoop) -> None:
-    @settings(max_examples=EXAMPLES, deadline=None, derandomize=False, database=None,
-              suppress_health_check=list(HealthCheck))
+    @settings(
+        max_examples=EXAMPLES,
+        deadline=None,
+        derandomize=False,
+        database=None,
+        suppress_health_check=list(HealthCheck),
+    )
     @given(sendings(STREAMS if peer.role in ("world", "robot") else None))
     def one(sending: Sending) -> None:
         loop.run_until_complete(peer.check(sending))
@@ -130,16 +138,20 @@ def test_fuzzed_messages_on_every_role_get_an_error_or_a_documented_close(server
     recordings = sorted((server.data_dir / "recordings").glob("*.mcap"))
     assert len(recordings) >= len(ROLES)
     files = assert_strict_and_foxglove_valid(*recordings)  # one Node process for them all
-    frames = sum(entry["count"] for channels in files.values()
-                 for topic, entry in channels.items() if topic.startswith("/world/"))
+    frames = sum(
+        entry["count"]
+        for channels in files.values()
+        for topic, entry in channels.items()
+        if topic.startswith("/world/")
+    )
     assert frames > 0, "no fuzzed frame reached a recording: the fuzz is too weak"
     assert_node_reads_it_all(recordings[0])  # and complete, with consistent counts
 
 
 # In-process, many more examples for the same price: the parse function's own contract.
 
-@settings(max_examples=EXAMPLES * 2, deadline=None,
-          suppress_health_check=list(HealthCheck))
+
+@settings(max_examples=EXAMPLES * 2, deadline=None, suppress_health_check=list(HealthCheck))
 @given(sendings(STREAMS))
 def test_the_parse_function_only_ever_raises_wire_errors(sending):
     # Drawing a sending runs the parse function on it (the oracle): anything but a WireError
@@ -147,17 +159,18 @@ def test_the_parse_function_only_ever_raises_wire_errors(sending):
     assert sending.expect is None or sending.expect in CODES
 
 
-@settings(max_examples=EXAMPLES * 3, deadline=None,
-          suppress_health_check=list(HealthCheck))
+@settings(max_examples=EXAMPLES * 3, deadline=None, suppress_health_check=list(HealthCheck))
 @given(from_schema(SCHEMA["client_to_server"]))
 def test_every_message_the_published_schema_allows_is_parsed(message):
     assert oracle(json.dumps(message)) is None, message
 
 
-@settings(max_examples=EXAMPLES * 3, deadline=None,
-          suppress_health_check=list(HealthCheck))
-@given(st.sampled_from([k for k in StreamKind if k is not StreamKind.OCCUPANCY]).flatmap(
-    lambda kind: st.tuples(st.just(kind), STREAMS[kind.value])))
+@settings(max_examples=EXAMPLES * 3, deadline=None, suppress_health_check=list(HealthCheck))
+@given(
+    st.sampled_from([k for k in StreamKind if k is not StreamKind.OCCUPANCY]).flatmap(
+        lambda kind: st.tuples(st.just(kind), STREAMS[kind.value])
+    )
+)
 def test_all_stream_data_the_published_schema_allows_is_valid(kind_and_data):
     from protocol.messages import STREAM_DATA
 

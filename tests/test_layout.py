@@ -13,11 +13,23 @@ def test_recording_parts_are_found_in_order_and_the_next_part_follows_them(tmp_p
     assert layout.recording_parts("se_a") == [] and layout.recordings() == []
     assert layout.next_recording_part("se_a") == tmp_path / "recordings" / "se_a.mcap"
     layout.recordings_dir.mkdir()
-    for name in ("se_a.mcap", "se_a.10.mcap", "se_a.2.mcap", "se_a.1.mcap", "se_ab.mcap",
-                 "se_a.mcap.damaged", "se_a.x.mcap", "se_a.01.mcap"):
+    for name in (
+        "se_a.mcap",
+        "se_a.10.mcap",
+        "se_a.2.mcap",
+        "se_a.1.mcap",
+        "se_ab.mcap",
+        "se_a.mcap.damaged",
+        "se_a.x.mcap",
+        "se_a.01.mcap",
+    ):
         (layout.recordings_dir / name).write_bytes(b"")
     assert [p.name for p in layout.recording_parts("se_a")] == [
-        "se_a.mcap", "se_a.1.mcap", "se_a.2.mcap", "se_a.10.mcap"]
+        "se_a.mcap",
+        "se_a.1.mcap",
+        "se_a.2.mcap",
+        "se_a.10.mcap",
+    ]
     assert layout.next_recording_part("se_a").name == "se_a.3.mcap"
     assert layout.next_recording_part("se_b").name == "se_b.mcap"
     assert "se_a.mcap.damaged" not in [p.name for p in layout.recordings()]

@@ -29,8 +29,11 @@ def live_windows(recording) -> tuple[dict[str, dict[str, np.ndarray]], LiveBuffe
             if effect["kind"] == "pause":
                 pending.append((effect["prompt"]["id"], effect["active"], effect["due"]))
         elif channel.topic.startswith("/world/"):
-            buffer.add_frame(channel.topic.removeprefix("/world/"), message.publish_time,
-                             json.loads(message.data))
+            buffer.add_frame(
+                channel.topic.removeprefix("/world/"),
+                message.publish_time,
+                json.loads(message.data),
+            )
             fed += 1
         for prompt in [p for p in pending if buffer.ready(p[2])]:
             windows[prompt[0]] = buffer.window(prompt[1], prompt[2])
@@ -41,14 +44,14 @@ def live_windows(recording) -> tuple[dict[str, dict[str, np.ndarray]], LiveBuffe
 
 
 @pytest.mark.parametrize("mode", ["vr", "real"])
-async def test_the_live_buffer_gives_every_prompt_the_exported_features(server_factory, tmp_path,
-                                                                       mode):
+async def test_the_live_buffer_gives_every_prompt_the_exported_features(
+    server_factory, tmp_path, mode
+):
     server = server_factory(time_scale=40.0)
     study = server.api("POST", "/api/studies", text_body=one_task_study())
     sid = await run_session(server, study["id"], mode=mode, seed=11)
     server.stop()
-    report = export_dataset(server.data_dir, tmp_path / "out", progress=False,
-                            warn=lambda _m: None)
+    report = export_dataset(server.data_dir, tmp_path / "out", progress=False, warn=lambda _m: None)
     ds = load_dataset(tmp_path / "out")
     assert report.samples == len(ds) >= 3
 

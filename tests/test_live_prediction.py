@@ -18,9 +18,9 @@ from storage.export import export_dataset
 from storage.mcapfile import read_records
 from storage.model import TRUSTED_TYPES, ModelError, load_model, train
 from tests.conftest import timeout
-from tests.sessions import one_task_study, run_session
 from tests.live_model import synthetic_live_model
 from tests.mcap_node import read_with_node
+from tests.sessions import one_task_study, run_session
 from tests.synthetic_export import write_synthetic_export
 
 TREES = 10  # the paper's 100 where the model's quality matters; here its plumbing does
@@ -29,10 +29,12 @@ TREES = 10  # the paper's 100 where the model's quality matters; here its plumbi
 def post(server, path: str, body: dict) -> tuple[int, dict]:
     """POST with time for the server's first model file: reading it imports skops and the
     types it trusts, seconds on a busy machine."""
-    request = urllib.request.Request(server.base_url + path, data=json.dumps(body).encode(),
-                                     method="POST", headers={
-                                         "Content-Type": "application/json",
-                                         "Authorization": f"Bearer {server.token}"})
+    request = urllib.request.Request(
+        server.base_url + path,
+        data=json.dumps(body).encode(),
+        method="POST",
+        headers={"Content-Type": "application/json", "Authorization": f"Bearer {server.token}"},
+    )
     try:
         with urllib.request.urlopen(request, timeout=timeout(60)) as response:
             return response.status, json.loads(response.read())
@@ -67,8 +69,9 @@ def test_a_model_file_round_trips_and_predicts_what_it_learned(synthetic, model,
     assert p.p_low == pytest.approx(p.probabilities[1] + p.probabilities[2], abs=1e-5)
     forest = loaded.forests["surprise"]  # the one-row fast path is the forest's own answer
     proba = forest.predict_proba(loaded.inputs(window))[0]
-    assert [got["surprise"].probabilities[int(c)] for c in forest.classes_] == \
-        pytest.approx(proba.tolist(), abs=1e-6)
+    assert [got["surprise"].probabilities[int(c)] for c in forest.classes_] == pytest.approx(
+        proba.tolist(), abs=1e-6
+    )
 
 
 def test_a_model_file_with_code_in_it_is_refused(tmp_path):
@@ -76,8 +79,9 @@ def test_a_model_file_with_code_in_it_is_refused(tmp_path):
 
     path = tmp_path / "evil.skops"
     sio.dump({"format": "sean-together-model/1", "x": print}, path)  # a function to call
-    with pytest.raises(ModelError, match="refused, it holds types a model file does not: "
-                                         "builtins.print"):
+    with pytest.raises(
+        ModelError, match="refused, it holds types a model file does not: builtins.print"
+    ):
         load_model(path)
     (tmp_path / "junk.skops").write_bytes(b"not a zip")
     with pytest.raises(ModelError, match="not a model file"):
@@ -105,13 +109,16 @@ async def test_the_server_predicts_live_with_the_exports_own_features(server_fac
     server = server_factory(time_scale=40.0)
     study = server.api("POST", "/api/studies", text_body=one_task_study())
     first = await run_session(server, study["id"], seed=11, code="P01")
-    export_dataset(server.data_dir, tmp_path / "train", sessions=[first], progress=False,
-                   warn=lambda _m: None)
+    export_dataset(
+        server.data_dir, tmp_path / "train", sessions=[first], progress=False, warn=lambda _m: None
+    )
     model_path = train(load_dataset(tmp_path / "train"), trees=TREES).save(tmp_path / "m.skops")
 
     # Refused at creation, with a clear message: a missing file, a nav+facial model outside VR.
-    for body, needle in (({"model": str(tmp_path / "nope.skops"), "mode": "vr"}, "no such"),
-                         ({"model": str(model_path), "mode": "real"}, "facial stream")):
+    for body, needle in (
+        ({"model": str(tmp_path / "nope.skops"), "mode": "vr"}, "no such"),
+        ({"model": str(model_path), "mode": "real"}, "facial stream"),
+    ):
         status, reply = post(server, "/api/sessions", {"study_id": study["id"], **body})
         assert status == 422 and reply["detail"]["error"] == "model_unusable", reply
         assert needle in reply["detail"]["message"]
@@ -126,8 +133,9 @@ async def test_the_server_predicts_live_with_the_exports_own_features(server_fac
         assert p["prediction"]["competence"]["window_active_ns"] == p["active_ns"]
         assert 1 <= p["prediction"]["surprise"]["rating"] <= 5
 
-    export_dataset(server.data_dir, tmp_path / "out", sessions=[sid], progress=False,
-                   warn=lambda _m: None)
+    export_dataset(
+        server.data_dir, tmp_path / "out", sessions=[sid], progress=False, warn=lambda _m: None
+    )
     ds = load_dataset(tmp_path / "out")
     inputs, series = {}, {}
     recording = server.data_dir / "recordings" / f"{sid}.mcap"
@@ -176,8 +184,15 @@ def test_prompt_predictions_are_a_table_an_existing_database_gains(backend, tmp_
     db = Database(url)
     db.add_study(study_id=f"st_{backend}", name="s", toml="", sha256="0")
     participant = ParticipantRow(id=f"pa_{backend}", code="P01")
-    session = SessionRow(id=f"se_{backend}", study_id=f"st_{backend}", study_toml="", seed=1,
-                         mode="vr", time_scale=1.0, participant_id=participant.id)
+    session = SessionRow(
+        id=f"se_{backend}",
+        study_id=f"st_{backend}",
+        study_toml="",
+        seed=1,
+        mode="vr",
+        time_scale=1.0,
+        participant_id=participant.id,
+    )
     db.create_session(session=session, participant=participant)
     with db.engine.begin() as connection:  # a database from before the table
         PredictionRow.__table__.drop(connection)
@@ -185,10 +200,18 @@ def test_prompt_predictions_are_a_table_an_existing_database_gains(backend, tmp_
     db.close()
     db = Database(url)
     assert "prompt_prediction" in inspect(make_engine(url, create=False)).get_table_names()
-    row = {"session_id": f"se_{backend}", "prompt_id": "p0001", "question_id": "competence",
-           "rating": 4, "p_low": 0.25, "probabilities": '{"1": 0.05}', "window_end_ns": 2**62,
-           "window_active_ns": 8_000_000_000, "predicted_at_ns": 2**62 + 5,
-           "model_sha256": "ab"}
+    row = {
+        "session_id": f"se_{backend}",
+        "prompt_id": "p0001",
+        "question_id": "competence",
+        "rating": 4,
+        "p_low": 0.25,
+        "probabilities": '{"1": 0.05}',
+        "window_end_ns": 2**62,
+        "window_active_ns": 8_000_000_000,
+        "predicted_at_ns": 2**62 + 5,
+        "model_sha256": "ab",
+    }
     db.add_prompt_predictions(rows=[PredictionRow(**row)])
     db.add_prompt_predictions(rows=[PredictionRow(**{**row, "rating": 1})])  # kept: the first
     stored = db.prompt_predictions(session_id=f"se_{backend}")
@@ -210,11 +233,17 @@ def test_session_creation_checks_the_model_strictly(tmp_path):
         other = default_study_text().replace("low_ratings = [4, 5]", "low_ratings = [5]")
         study = app.api("POST", "/api/studies", text=other, status=201)
         before = len(app.api("GET", "/api/sessions"))
-        reply = app.api("POST", "/api/sessions", {"mode": "vr", "study_id": study["id"],
-                                                  "model": str(path)}, status=422)
+        reply = app.api(
+            "POST",
+            "/api/sessions",
+            {"mode": "vr", "study_id": study["id"], "model": str(path)},
+            status=422,
+        )
         assert reply["detail"]["error"] == "model_unusable"
-        assert "question surprise: the model was trained with low ratings [4, 5]" in \
-            reply["detail"]["message"]
+        assert (
+            "question surprise: the model was trained with low ratings [4, 5]"
+            in reply["detail"]["message"]
+        )
         assert len(app.api("GET", "/api/sessions")) == before  # nothing was created
         sid, _ = app.session("vr", model=str(path))
         prediction = app.hub.runner(sid).prediction

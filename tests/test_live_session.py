@@ -32,13 +32,20 @@ async def wait_until_streaming(server, sid: str, seconds: float = 10.0) -> None:
 async def test_a_simulated_session_answers_every_prompt_once_and_its_log_replays(server_factory):
     mode = "vr"
     server = server_factory(time_scale=60.0)
-    session = server.api("POST", "/api/sessions", {"mode": mode, "participant_code": "SIM",
-                                                   "seed": 11})
+    session = server.api(
+        "POST", "/api/sessions", {"mode": mode, "participant_code": "SIM", "seed": 11}
+    )
     sid = session["id"]
     creds = server.api("GET", f"/api/sessions/{sid}/credentials")
-    simulation = asyncio.create_task(run_simulation(
-        server.ws_url, world_token=creds["world_token"], phone_token=creds["phone_token"],
-        mode=mode, seed=3))
+    simulation = asyncio.create_task(
+        run_simulation(
+            server.ws_url,
+            world_token=creds["world_token"],
+            phone_token=creds["phone_token"],
+            mode=mode,
+            seed=3,
+        )
+    )
     await wait_until_streaming(server, sid)
     server.api("POST", f"/api/sessions/{sid}/start")
     result = await asyncio.wait_for(simulation, 240)
@@ -51,8 +58,11 @@ async def test_a_simulated_session_answers_every_prompt_once_and_its_log_replays
     prompts = server.api("GET", f"/api/sessions/{sid}/prompts")
     assert prompts and all(p["outcome"] == "answered" for p in prompts)
     for p in prompts:
-        assert sorted(a["question_id"] for a in p["answers"]) == ["competence", "intention",
-                                                                   "surprise"]
+        assert sorted(a["question_id"] for a in p["answers"]) == [
+            "competence",
+            "intention",
+            "surprise",
+        ]
         assert all(1 <= a["rating"] <= 5 for a in p["answers"])
         assert {a["role"] for a in p["answers"]} == {"world" if mode == "vr" else "phone"}
     assert len({p["prompt_id"] for p in prompts}) == len(prompts) == result.prompts_answered
@@ -60,8 +70,11 @@ async def test_a_simulated_session_answers_every_prompt_once_and_its_log_replays
     # The event log alone rebuilds the final state.
     events = server.api("GET", f"/api/sessions/{sid}/events")
     study = parse_study(server.api("GET", "/api/studies/default")["toml"])
-    replayed = Engine.replay(study, final["seed"], [
-        EVENT_ADAPTER.validate_python(e["payload"]) for e in events if e["engine"]])
+    replayed = Engine.replay(
+        study,
+        final["seed"],
+        [EVENT_ADAPTER.validate_python(e["payload"]) for e in events if e["engine"]],
+    )
     state = replayed.state
     assert state.phase is Phase.ENDED and state.ended_reason == final["ended_reason"]
     assert state.prompt_count == len(prompts)
@@ -72,17 +85,22 @@ async def test_a_simulated_session_answers_every_prompt_once_and_its_log_replays
     with open(final["recording"], "rb") as handle:
         reader = make_reader(handle)
         summary = reader.get_summary()
-        counts = {summary.channels[cid].topic: n
-                  for cid, n in summary.statistics.channel_message_counts.items()}
+        counts = {
+            summary.channels[cid].topic: n
+            for cid, n in summary.statistics.channel_message_counts.items()
+        }
         assert counts["/protocol/prompts"] == len(prompts)
-        answers = [json.loads(m.data) for _, _, m in reader.iter_messages(
-            topics=["/protocol/answers"])]
+        answers = [
+            json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/protocol/answers"])
+        ]
         # A resent answer (say, the ack was slow) is recorded as a duplicate, never stored twice.
-        assert sorted(a["prompt_id"] for a in answers if not a["duplicate"]) == \
-            sorted(p["prompt_id"] for p in prompts)
+        assert sorted(a["prompt_id"] for a in answers if not a["duplicate"]) == sorted(
+            p["prompt_id"] for p in prompts
+        )
         seqs: dict[str, list[int]] = {}
         for _, channel, message in reader.iter_messages(
-                topics=[f"/world/{name}" for name in result.frames_sent]):
+            topics=[f"/world/{name}" for name in result.frames_sent]
+        ):
             seqs.setdefault(channel.topic, []).append(message.sequence)
         for stream, sent in result.frames_sent.items():
             recorded = sorted(seqs.get(f"/world/{stream}", []))
@@ -90,6 +108,8 @@ async def test_a_simulated_session_answers_every_prompt_once_and_its_log_replays
             assert recorded == list(range(len(recorded))), stream
             # ...only those still in flight when the session ended (the server then closes).
             assert 0 <= sent - len(recorded) <= max(2, 0.02 * sent), (stream, sent, len(recorded))
-        kinds = Counter(json.loads(m.data)["kind"] for _, _, m in
-                        reader.iter_messages(topics=["/protocol/effects"]))
+        kinds = Counter(
+            json.loads(m.data)["kind"]
+            for _, _, m in reader.iter_messages(topics=["/protocol/effects"])
+        )
         assert kinds["task_started"] == kinds["task_ended"] == 4

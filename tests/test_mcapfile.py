@@ -27,24 +27,41 @@ def write_recording(path: Path, *, frames: int = 600) -> Path:
     """A session-shaped recording: three streams, protocol effects and notes, small chunks (as
     the live recorder's frequent flushes make them), so that a cut lands in every kind of
     record."""
-    with Recorder(path, metadata={"session_id": "se_read", "mode": "vr"},
-                  chunk_size=4 * 1024) as rec:
+    with Recorder(
+        path, metadata={"session_id": "se_read", "mode": "vr"}, chunk_size=4 * 1024
+    ) as rec:
         rec.add_stream("robot_pose", StreamKind.ROBOT_POSE)
         rec.add_stream("gaze", StreamKind.GAZE)
         rec.add_stream("goal", StreamKind.GOAL)
-        rec.write("/protocol/effects", log_time=T0, message={"kind": "task_started", "due": T0,
-                                                            "active": 0})
+        rec.write(
+            "/protocol/effects",
+            log_time=T0,
+            message={"kind": "task_started", "due": T0, "active": 0},
+        )
         rec.write_frame("goal", seq=0, log_time=T0, publish_time=T0, data={"x": 5.0, "y": 1.0})
         for k in range(frames):
             t = T0 + k * NS // 60
-            rec.write_frame("robot_pose", seq=k, log_time=t + 15_000_000, publish_time=t,
-                            data={"x": k / 60, "y": math.sin(k / 30), "yaw": 0.1 * k})
+            rec.write_frame(
+                "robot_pose",
+                seq=k,
+                log_time=t + 15_000_000,
+                publish_time=t,
+                data={"x": k / 60, "y": math.sin(k / 30), "yaw": 0.1 * k},
+            )
             if k % 2 == 0:
-                rec.write_frame("gaze", seq=k // 2, log_time=t + 9_000_000, publish_time=t,
-                                data={"yaw": 0.01 * k, "pitch": 0.0, "valid": k % 7 != 0})
+                rec.write_frame(
+                    "gaze",
+                    seq=k // 2,
+                    log_time=t + 9_000_000,
+                    publish_time=t,
+                    data={"yaw": 0.01 * k, "pitch": 0.0, "valid": k % 7 != 0},
+                )
             if k % 150 == 149:
-                rec.write("/session/notes", log_time=t, message={"text": f"note {k}",
-                                                                "kind": "experimenter"})
+                rec.write(
+                    "/session/notes",
+                    log_time=t,
+                    message={"text": f"note {k}", "kind": "experimenter"},
+                )
                 rec.flush()
     return path
 
@@ -91,8 +108,10 @@ def test_a_whole_file_reads_the_same_as_with_the_mcap_library(recording):
     with open(recording, "rb") as handle:
         reader = make_reader(handle)
         summary = reader.get_summary()
-        library = [key(channel.topic, message)
-                   for _, channel, message in reader.iter_messages(log_time_order=False)]
+        library = [
+            key(channel.topic, message)
+            for _, channel, message in reader.iter_messages(log_time_order=False)
+        ]
         metadata = [(m.name, dict(m.metadata)) for m in reader.iter_metadata()]
     assert len(library) > 900 and len(summary.chunk_indexes) > 10
 
@@ -106,9 +125,11 @@ def test_a_whole_file_reads_the_same_as_with_the_mcap_library(recording):
     assert f.indexed and len(f.chunks) == len(summary.chunk_indexes)
     assert Counter(random) == Counter(library)
     assert {c.id: (c.topic, c.schema_id, c.message_encoding) for c in f.channels.values()} == {
-        c.id: (c.topic, c.schema_id, c.message_encoding) for c in summary.channels.values()}
+        c.id: (c.topic, c.schema_id, c.message_encoding) for c in summary.channels.values()
+    }
     assert {s.id: (s.name, s.encoding, s.data) for s in f.schemas.values()} == {
-        s.id: (s.name, s.encoding, bytes(s.data)) for s in summary.schemas.values()}
+        s.id: (s.name, s.encoding, bytes(s.data)) for s in summary.schemas.values()
+    }
 
 
 def _cuts(recording: Path) -> list[int]:
@@ -146,7 +167,7 @@ def test_a_file_cut_short_anywhere_reads_the_same_as_with_the_mcap_library(recor
         if f is not None:
             assert not f.indexed and f.summary_error, at
         # A cut-short file holds a prefix of the whole file's messages.
-        assert library == everything[:len(library)], at
+        assert library == everything[: len(library)], at
 
 
 def test_a_damaged_chunk_costs_its_own_messages_and_the_read_goes_on(recording, tmp_path):
@@ -162,27 +183,32 @@ def test_a_damaged_chunk_costs_its_own_messages_and_the_read_goes_on(recording, 
     library, whole = library_stream(bytes(data))
     assert not whole  # the library's stream reader stops at the bad chunk
     linear, scan = ours_linear(damaged)
-    assert linear[:len(library)] == library and len(linear) > len(library)
+    assert linear[: len(library)] == library and len(linear) > len(library)
     assert scan.complete and f"chunk at byte {victim.chunk_start_offset} unreadable" in scan.damage
     everything = library_stream(recording.read_bytes())[0]
     lost = Counter(everything) - Counter(linear)
     assert not Counter(linear) - Counter(everything)  # nothing invented
     # What is lost is exactly the victim's messages: all within its log-time range.
-    assert lost and all(victim.message_start_time <= k[2] <= victim.message_end_time
-                        for k in lost.elements())
+    assert lost and all(
+        victim.message_start_time <= k[2] <= victim.message_end_time for k in lost.elements()
+    )
 
 
 def test_recovery_rewrites_what_a_cut_short_file_holds_as_a_complete_file(recording, tmp_path):
     data = recording.read_bytes()
     path = tmp_path / "se_cut.mcap"
-    path.write_bytes(data[:int(len(data) * 0.7)])
+    path.write_bytes(data[: int(len(data) * 0.7)])
     library, _ = library_stream(path.read_bytes())
     done = recover(path)
-    assert done.messages == len(library) and done.damaged.read_bytes() == data[:int(len(data) * .7)]
+    assert (
+        done.messages == len(library) and done.damaged.read_bytes() == data[: int(len(data) * 0.7)]
+    )
     assert "cut short" in done.damage
     with open(path, "rb") as handle:
         reader = make_reader(handle)
-        again = [key(channel.topic, message)
-                 for _, channel, message in reader.iter_messages(log_time_order=False)]
+        again = [
+            key(channel.topic, message)
+            for _, channel, message in reader.iter_messages(log_time_order=False)
+        ]
         assert [m.name for m in reader.iter_metadata()] == ["session"]
     assert again == library

@@ -28,16 +28,18 @@ from pathlib import Path
 from urllib.parse import urlsplit, urlunsplit
 
 import pytest
-
-from protocol.study import default_study
-
 from playwright.sync_api import Browser, Page, expect  # noqa: E402
 
+from protocol.study import default_study
 from tests.browser import chromium  # noqa: E402
 
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts" / "phone"
-PHONE = {"viewport": {"width": 390, "height": 844}, "device_scale_factor": 2,
-         "is_mobile": True, "has_touch": True}
+PHONE = {
+    "viewport": {"width": 390, "height": 844},
+    "device_scale_factor": 2,
+    "is_mobile": True,
+    "has_touch": True,
+}
 SMALL_PHONE = {**PHONE, "viewport": {"width": 320, "height": 568}}
 MIN_TARGET_PX = 44
 
@@ -48,8 +50,6 @@ WAIT = 10 * UNIT_MS
 
 BEHAVIOUR_NAMES = tuple(default_study().behaviours)
 QUESTIONS = default_study().questions
-
-
 
 
 # ------------------------------------------------------------------------------- fixtures
@@ -172,8 +172,9 @@ def shot(page: Page, name: str, *, full_page: bool = False) -> None:
 
 
 def new_session(live_server, code: str, *, start: bool = True) -> dict:
-    session = live_server.api("POST", "/api/sessions",
-                              {"study_id": "default", "mode": "real", "participant_code": code})
+    session = live_server.api(
+        "POST", "/api/sessions", {"study_id": "default", "mode": "real", "participant_code": code}
+    )
     if start:
         live_server.api("POST", f"/api/sessions/{session['id']}/start")
     creds = live_server.api("GET", f"/api/sessions/{session['id']}/credentials")
@@ -215,7 +216,8 @@ def choose(page: Page, question_id: str, rating: int) -> None:
 
 
 def kept_notice(page: Page):
-    """The screen of an answer kept on the phone: "Saved on this phone, will send when back online"."""
+    """The screen of an answer kept on the phone: "Saved on this phone, will send when back
+    online"."""
     kept = page.locator("#screen-kept")
     expect(kept.locator("h1")).to_have_text("Saved on this phone")
     expect(kept.locator("p")).to_contain_text("Will send when back online")
@@ -296,10 +298,12 @@ class Relay:
             pair = (client, upstream)
             with self._lock:
                 self._pairs.add(pair)
-            threading.Thread(target=self._pump, args=(client, upstream, pair, "requests"),
-                             daemon=True).start()
-            threading.Thread(target=self._pump, args=(upstream, client, pair, "replies"),
-                             daemon=True).start()
+            threading.Thread(
+                target=self._pump, args=(client, upstream, pair, "requests"), daemon=True
+            ).start()
+            threading.Thread(
+                target=self._pump, args=(upstream, client, pair, "replies"), daemon=True
+            ).start()
 
     def _pump(self, src, dst, pair, direction: str) -> None:
         try:
@@ -344,8 +348,13 @@ def relay(live_server):
 def in_view(page: Page, locator) -> bool:
     box = locator.bounding_box()
     size = page.viewport_size
-    return box is not None and box["y"] >= 0 and box["y"] + box["height"] <= size["height"] \
-        and box["x"] >= 0 and box["x"] + box["width"] <= size["width"]
+    return (
+        box is not None
+        and box["y"] >= 0
+        and box["y"] + box["height"] <= size["height"]
+        and box["x"] >= 0
+        and box["x"] + box["width"] <= size["width"]
+    )
 
 
 def assert_touch_targets(page: Page) -> None:
@@ -385,8 +394,9 @@ def test_answer_is_confirmed_after_the_server_acknowledges_it(server_factory, ph
     ready.tap()
     expect(ready).to_be_hidden()
     expect(page.locator("#ready-done")).to_contain_text("Ready. This phone will buzz")
-    page.wait_for_function("window.__wakeLocks.length > 0 && "
-                           "window.__wakeLocks[0].outcome !== 'pending'")
+    page.wait_for_function(
+        "window.__wakeLocks.length > 0 && window.__wakeLocks[0].outcome !== 'pending'"
+    )
     assert page.evaluate("window.__wakeLocks[0].type") == "screen"
     assert page.evaluate("window.__vibrations") == [40]
     shot(page, "00b-ready")
@@ -403,7 +413,7 @@ def test_answer_is_confirmed_after_the_server_acknowledges_it(server_factory, ph
     # one 390x844 screen, every target at least 44 px.
     fieldsets = page.locator("#questions fieldset")
     expect(fieldsets).to_have_count(len(QUESTIONS))
-    for i, q in enumerate(QUESTIONS):
+    for q in QUESTIONS:
         box = question(page, q.id)
         expect(box.locator("legend")).to_contain_text(q.text)
         expect(box.locator(".end-low")).to_have_text(q.anchors[0])
@@ -472,7 +482,10 @@ def test_answer_is_confirmed_after_the_server_acknowledges_it(server_factory, ph
     row = prompts(live_server, session["id"])[prompt_id]
     assert row["outcome"] == "answered"
     assert stored_ratings(live_server, session["id"], prompt_id) == [
-        ("competence", 4), ("intention", 5), ("surprise", 1)]
+        ("competence", 4),
+        ("intention", 5),
+        ("surprise", 1),
+    ]
     assert stored_answers_in_browser(page) == {}  # acknowledged: nothing left to deliver
 
     # The robot goes on; the next pause brings fresh, unanswered questions.
@@ -552,10 +565,14 @@ def test_answer_given_offline_is_kept_and_delivered_once_back_online(live_server
     expect(page.locator("#conn")).to_have_attribute("data-conn", "ok")
     assert stored_answers_in_browser(page) == {}
     assert stored_ratings(live_server, session["id"], prompt_id) == [
-        ("competence", 2), ("intention", 3), ("surprise", 5)]
+        ("competence", 2),
+        ("intention", 3),
+        ("surprise", 5),
+    ]
     assert prompts(live_server, session["id"])[prompt_id]["outcome"] == "answered"
-    assert [m["duplicate"] for m in wire.of_type("answer_ack") if m["prompt_id"] == prompt_id] \
-        == [False]
+    assert [m["duplicate"] for m in wire.of_type("answer_ack") if m["prompt_id"] == prompt_id] == [
+        False
+    ]
     assert "kept" in screens(page)
     assert_no_behaviour_names(page, wire)
 
@@ -589,10 +606,14 @@ def test_answer_whose_ack_was_lost_is_sent_again_and_stored_once(live_server, ph
     expect(page.get_by_text("Thank you — saved")).to_be_visible()
     sent = [m for m in wire.of_type("answer", "sent") if m["prompt_id"] == prompt_id]
     assert len(sent) == 2 and sent[0] == sent[1]
-    assert [m["duplicate"] for m in wire.of_type("answer_ack") if m["prompt_id"] == prompt_id] \
-        == [True]
+    assert [m["duplicate"] for m in wire.of_type("answer_ack") if m["prompt_id"] == prompt_id] == [
+        True
+    ]
     assert stored_ratings(live_server, session["id"], prompt_id) == [
-        ("competence", 5), ("intention", 1), ("surprise", 3)]
+        ("competence", 5),
+        ("intention", 1),
+        ("surprise", 3),
+    ]
     assert stored_answers_in_browser(page) == {}
     assert wire.sockets >= 2
 
@@ -634,8 +655,9 @@ def test_offline_answer_to_a_prompt_skipped_meanwhile_is_dropped(live_server, ph
     # Delivered, refused (another prompt is open, or none is yet), dropped: the page moves on to
     # the current prompt.
     expect(page.locator("#conn")).to_have_attribute("data-conn", "ok")
-    page.wait_for_function("() => !Object.keys(localStorage).some("
-                           "k => k.startsWith('sean-together/answer/'))")
+    page.wait_for_function(
+        "() => !Object.keys(localStorage).some(k => k.startsWith('sean-together/answer/'))"
+    )
     [refused] = [m["code"] for m in wire.of_type("error")]
     assert refused in ("prompt_not_open", "not_allowed_now")
     expect(page.locator("#screen-prompt")).to_be_visible(timeout=PROMPT_WAIT)
@@ -680,7 +702,10 @@ def test_reopening_the_link_returns_the_same_participant_and_prompt(live_server,
     other.locator("#submit").tap()
     expect(other.get_by_text("Thank you — saved")).to_be_visible()
     assert stored_ratings(live_server, session["id"], prompt_id) == [
-        ("competence", 1), ("intention", 1), ("surprise", 1)]
+        ("competence", 1),
+        ("intention", 1),
+        ("surprise", 1),
+    ]
 
     # The participant goes back to the first page and takes the connection back.
     page.locator("#use-here").tap()

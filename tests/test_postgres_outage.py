@@ -20,9 +20,17 @@ class StoppableCluster(PostgresCluster):
         self._run(_bin("pg_ctl"), "-D", str(self.dir / "data"), "-m", "immediate", "-w", "stop")
 
     def resume(self) -> None:
-        self._run(_bin("pg_ctl"), "-D", str(self.dir / "data"), "-l", str(self.dir / "log"),
-                  "-w", "-o", f"-p {self.port} -k {self.dir} -c listen_addresses=127.0.0.1 "
-                  "-c fsync=off", "start")
+        self._run(
+            _bin("pg_ctl"),
+            "-D",
+            str(self.dir / "data"),
+            "-l",
+            str(self.dir / "log"),
+            "-w",
+            "-o",
+            f"-p {self.port} -k {self.dir} -c listen_addresses=127.0.0.1 -c fsync=off",
+            "start",
+        )
 
 
 @pytest.fixture
@@ -33,15 +41,20 @@ def cluster():
 
 
 async def test_an_answer_during_a_postgresql_outage_is_refused_and_taken_once_it_is_back(
-        server_factory, cluster):
+    server_factory, cluster
+):
     server = server_factory(extra_env={"SEAN_TOGETHER_DATABASE_URL": cluster.url})
     sid = server.api("POST", "/api/sessions", {"mode": "vr", "seed": 3})["id"]
     creds = server.api("GET", f"/api/sessions/{sid}/credentials")
     world = await Client.open(server.ws_url, role="world", token=creds["world_token"])
     server.api("POST", f"/api/sessions/{sid}/start")
     prompt = (await world.expect("pause", 20))["prompt"]
-    answer = {"type": "answer", "prompt_id": prompt["id"], "ratings": RATINGS,
-              "tapped_at": now_ns()}
+    answer = {
+        "type": "answer",
+        "prompt_id": prompt["id"],
+        "ratings": RATINGS,
+        "tapped_at": now_ns(),
+    }
 
     cluster.halt()
     await world.send(answer)
@@ -58,7 +71,11 @@ async def test_an_answer_during_a_postgresql_outage_is_refused_and_taken_once_it
     prompts = server.api("GET", f"/api/sessions/{sid}/prompts")
     assert prompts[0]["outcome"] == "answered" and len(prompts[0]["answers"]) == 3
     with psycopg.connect(cluster.url.replace("postgresql+psycopg", "postgresql")) as conn:
-        kinds = [r[0] for r in conn.execute(
-            "SELECT kind FROM event WHERE session_id = %s ORDER BY seq", (sid,))]
+        kinds = [
+            r[0]
+            for r in conn.execute(
+                "SELECT kind FROM event WHERE session_id = %s ORDER BY seq", (sid,)
+            )
+        ]
     assert kinds.count("answer") == 1
     assert f"session {sid}: the commit of answer" in server.log()  # the failure is logged

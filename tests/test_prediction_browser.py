@@ -21,21 +21,30 @@ ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts" / "console
 WAIT = 40_000 * float(os.environ.get("SEAN_TOGETHER_TEST_TIMEOUT_SCALE", "1"))  # ms
 
 
-def test_the_console_draws_each_questions_predictions_pauses_and_answers(server_factory,
-                                                                         tmp_path):
+def test_the_console_draws_each_questions_predictions_pauses_and_answers(server_factory, tmp_path):
     model = synthetic_live_model(tmp_path / "model")
     server = server_factory(time_scale=10.0, extra_env={"SEAN_TOGETHER_MODEL": str(model)})
     study = server.api("POST", "/api/studies", text_body=one_task_study())
-    session = server.api("POST", "/api/sessions", {"mode": "vr", "study_id": study["id"],
-                                                   "participant_code": "P01", "seed": 4})
+    session = server.api(
+        "POST",
+        "/api/sessions",
+        {"mode": "vr", "study_id": study["id"], "participant_code": "P01", "seed": 4},
+    )
     sid = session["id"]
     creds = server.api("GET", f"/api/sessions/{sid}/credentials")
     errors: list[BaseException] = []
 
     def simulate() -> None:
         try:
-            asyncio.run(run_simulation(server.ws_url, world_token=creds["world_token"],
-                                       phone_token=creds["phone_token"], mode="vr", seed=4))
+            asyncio.run(
+                run_simulation(
+                    server.ws_url,
+                    world_token=creds["world_token"],
+                    phone_token=creds["phone_token"],
+                    mode="vr",
+                    seed=4,
+                )
+            )
         except BaseException as exc:  # noqa: BLE001 - reported below
             errors.append(exc)
 
@@ -67,8 +76,7 @@ def test_the_console_draws_each_questions_predictions_pauses_and_answers(server_
             expect(strip.locator("polyline.rating")).to_be_attached()
             expect(strip.locator("polyline.p-low")).to_be_attached()
             assert int(strip.get_attribute("data-points")) >= 3
-        expect(card.locator(".prediction-head").first).to_contain_text(
-            "competence: predicted")
+        expect(card.locator(".prediction-head").first).to_contain_text("competence: predicted")
         card.scroll_into_view_if_needed()
         page.screenshot(path=str(ARTIFACTS / "prediction.png"), full_page=True)
         card.screenshot(path=str(ARTIFACTS / "prediction-card.png"))

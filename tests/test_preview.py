@@ -10,8 +10,13 @@ import pytest
 
 
 def preview(*args: str) -> list[dict]:
-    out = subprocess.run([sys.executable, "-m", "server.cli", "protocol", "preview", "--json",
-                          *args], capture_output=True, text=True, timeout=60, check=True)
+    out = subprocess.run(
+        [sys.executable, "-m", "server.cli", "protocol", "preview", "--json", *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    )
     return [json.loads(line) for line in out.stdout.splitlines()]
 
 

@@ -61,13 +61,19 @@ def test_a_recording_reads_back_whole_in_python_and_in_mcap_core(tmp_path):
     written: dict[str, list[tuple[int, int, dict]]] = {}  # topic -> (seq, publish_time, data)
     # Small chunks and flushes of every kind in between, as a live session makes them.
     with Recorder(path, metadata={"session_id": "se_x", "seed": 7}, chunk_size=4096) as rec:
-        for name, kind in (("robot_pose", StreamKind.ROBOT_POSE), ("face", StreamKind.FACE),
-                           ("pedestrians", StreamKind.PEDESTRIANS)):
+        for name, kind in (
+            ("robot_pose", StreamKind.ROBOT_POSE),
+            ("face", StreamKind.FACE),
+            ("pedestrians", StreamKind.PEDESTRIANS),
+        ):
             rec.add_stream(name, kind)
         for i in range(600):
             t = T0 + i * 17 * MS
-            frames = {"robot_pose": pose(i), "face": FACE,
-                      "pedestrians": {"agents": [{"id": "p1", **pose(i)}]}}
+            frames = {
+                "robot_pose": pose(i),
+                "face": FACE,
+                "pedestrians": {"agents": [{"id": "p1", **pose(i)}]},
+            }
             for name, data in frames.items():
                 rec.write_frame(name, seq=i, log_time=t + 3 * MS, publish_time=t, data=data)
                 written.setdefault(f"/world/{name}", []).append((i, t, data))
@@ -78,9 +84,19 @@ def test_a_recording_reads_back_whole_in_python_and_in_mcap_core(tmp_path):
             elif i % 31 == 0:
                 rec.maybe_flush()
         rec.add_stream("occupancy", StreamKind.OCCUPANCY)
-        rec.write_frame("occupancy", seq=0, log_time=T0, publish_time=T0, data={
-            "resolution": 0.5, "width": 2, "height": 1, "origin": {"x": 0, "y": 0},
-            "data": [0, -1]})
+        rec.write_frame(
+            "occupancy",
+            seq=0,
+            log_time=T0,
+            publish_time=T0,
+            data={
+                "resolution": 0.5,
+                "width": 2,
+                "height": 1,
+                "origin": {"x": 0, "y": 0},
+                "data": [0, -1],
+            },
+        )
         rec.write_clock("world", log_time=T0, message={"offset": 5, "rtt": 10})
 
     with open(path, "rb") as handle:
@@ -90,7 +106,8 @@ def test_a_recording_reads_back_whole_in_python_and_in_mcap_core(tmp_path):
         by_topic: dict[str, list[tuple[int, int, dict]]] = {}
         for _, channel, message in reader.iter_messages(log_time_order=False):
             by_topic.setdefault(channel.topic, []).append(
-                (message.sequence, message.publish_time, json.loads(message.data)))
+                (message.sequence, message.publish_time, json.loads(message.data))
+            )
     for topic, expected in written.items():
         assert by_topic[topic] == expected, topic
     assert len(summary.chunk_indexes) > 10
@@ -108,13 +125,17 @@ def test_flush_puts_everything_so_far_in_the_file_before_it_returns(tmp_path):
         for round_ in range(5):
             for i in range(50):
                 t = T0 + (round_ * 50 + i) * MS
-                rec.write_frame("robot_pose", seq=round_ * 50 + i, log_time=t, publish_time=t,
-                                data=pose(i))
+                rec.write_frame(
+                    "robot_pose", seq=round_ * 50 + i, log_time=t, publish_time=t, data=pose(i)
+                )
             rec.write("/protocol/answers", log_time=t, message={"prompt_id": f"p{round_}"})
             rec.flush()
             on_disk = messages_in_copy(path, tmp_path)
-            answers = [json.loads(m.data)["prompt_id"] for topic, m in on_disk
-                       if topic == "/protocol/answers"]
+            answers = [
+                json.loads(m.data)["prompt_id"]
+                for topic, m in on_disk
+                if topic == "/protocol/answers"
+            ]
             assert answers == [f"p{r}" for r in range(round_ + 1)]
             assert sum(topic == "/world/robot_pose" for topic, _ in on_disk) == 50 * (round_ + 1)
 
@@ -125,7 +146,8 @@ async def test_flush_nowait_is_awaitable_and_done_once_in_the_file(tmp_path):
         rec.write("/protocol/events", log_time=T0, message={"kind": "start"})
         await asyncio.wait_for(asyncio.wrap_future(rec.flush_nowait()), timeout(5))
         assert [(topic, json.loads(m.data)) for topic, m in messages_in_copy(path, tmp_path)] == [
-            ("/protocol/events", {"kind": "start"})]
+            ("/protocol/events", {"kind": "start"})
+        ]
 
 
 def test_maybe_flush_hands_the_chunk_over_and_the_thread_writes_it(tmp_path):
@@ -176,8 +198,7 @@ def test_recorders_sharing_the_writer_thread_each_get_their_own_messages_in_orde
         rec.add_stream("robot_pose", StreamKind.ROBOT_POSE)
     for i in range(300):
         for n, rec in enumerate(recorders):
-            rec.write_frame("robot_pose", seq=i, log_time=T0 + i, publish_time=T0 + i,
-                            data=pose(n))
+            rec.write_frame("robot_pose", seq=i, log_time=T0 + i, publish_time=T0 + i, data=pose(n))
             if i % 7 == n:
                 rec.maybe_flush()  # handed over, written by the thread while others write
         if i % 50 == 0:
@@ -186,14 +207,17 @@ def test_recorders_sharing_the_writer_thread_each_get_their_own_messages_in_orde
         rec.close()
     for n, path in enumerate(paths):
         with open(path, "rb") as handle:
-            found = [(m.sequence, json.loads(m.data)["x"]) for _, channel, m in
-                     make_reader(handle).iter_messages(log_time_order=False)
-                     if channel.topic == "/world/robot_pose"]
+            found = [
+                (m.sequence, json.loads(m.data)["x"])
+                for _, channel, m in make_reader(handle).iter_messages(log_time_order=False)
+                if channel.topic == "/world/robot_pose"
+            ]
         assert found == [(i, pose(n)["x"]) for i in range(300)]
 
 
 def test_a_disk_that_cannot_keep_up_makes_the_writer_wait_instead_of_filling_memory(
-        tmp_path, monkeypatch):
+    tmp_path, monkeypatch
+):
     limit, chunk = 64 * 1024, 16 * 1024
     monkeypatch.setattr(storage.recorder, "MAX_PENDING_BYTES", limit)
     pipe = tmp_path / "slow.mcap"

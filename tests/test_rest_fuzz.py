@@ -23,13 +23,26 @@ def test_no_5xx_and_schema_conformant_responses_on_every_operation(server_factor
     server = server_factory(time_scale=40.0)
     assert SCHEMATHESIS.exists(), "schemathesis is missing: make test installs the test extra"
     out = subprocess.run(
-        [str(SCHEMATHESIS), "run", f"{server.base_url}/openapi.json",
-         "--header", f"Authorization: Bearer {server.token}",
-         "--max-examples", str(EXAMPLES), "--checks",
-         "not_a_server_error,response_schema_conformance", "--no-color",
-         "--request-timeout", str(timeout(30))],
-        cwd=tmp_path, capture_output=True, text=True, timeout=timeout(600),
-        env={**os.environ, "NO_COLOR": "1"})
+        [
+            str(SCHEMATHESIS),
+            "run",
+            f"{server.base_url}/openapi.json",
+            "--header",
+            f"Authorization: Bearer {server.token}",
+            "--max-examples",
+            str(EXAMPLES),
+            "--checks",
+            "not_a_server_error,response_schema_conformance",
+            "--no-color",
+            "--request-timeout",
+            str(timeout(30)),
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=timeout(600),
+        env={**os.environ, "NO_COLOR": "1"},
+    )
     report = out.stdout + out.stderr
     assert out.returncode == 0, report[-6000:]
     assert "Tested: " in report and " passed" in report, report[-3000:]

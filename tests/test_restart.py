@@ -37,8 +37,9 @@ async def test_a_killed_server_rebuilds_the_session_and_it_can_be_resumed(server
         later = await answer_prompts(world, 1)
     else:  # the open prompt comes back with the welcome, to be answered
         open_prompt = world.welcome["state"]["prompt"]["id"]
-        await world.send({"type": "answer", "prompt_id": open_prompt, "ratings": RATINGS,
-                          "tapped_at": now_ns()})
+        await world.send(
+            {"type": "answer", "prompt_id": open_prompt, "ratings": RATINGS, "tapped_at": now_ns()}
+        )
         assert (await world.expect("answer_ack", prompt_id=open_prompt))["duplicate"] is False
         later = [open_prompt]
     assert int(later[0][1:]) > int(first[-1][1:])

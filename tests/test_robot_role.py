@@ -38,11 +38,15 @@ def new_session(server, mode: str, *, slow: bool = False) -> tuple[str, dict]:
     if slow:
         study_id = study(server, {"behaviours.nav_stack.duration_s": 400.0})
     else:
-        study_id = study(server, {"behaviours.spinning.duration_s": 60.0,
-                                  "behaviours.wrong_way.duration_s": 60.0,
-                                  "pauses.after_s": 30.0})
-    sid = server.api("POST", "/api/sessions", {"mode": mode, "seed": 5,
-                                               "study_id": study_id})["id"]
+        study_id = study(
+            server,
+            {
+                "behaviours.spinning.duration_s": 60.0,
+                "behaviours.wrong_way.duration_s": 60.0,
+                "pauses.after_s": 30.0,
+            },
+        )
+    sid = server.api("POST", "/api/sessions", {"mode": mode, "seed": 5, "study_id": study_id})["id"]
     return sid, server.api("GET", f"/api/sessions/{sid}/credentials")
 
 
@@ -65,9 +69,17 @@ async def open_console(server, sid: str) -> Client:
 
 
 def status(**fields) -> dict:
-    return {"type": "robot_status", "light": "green", "behaviour": "nav_stack", "paused": False,
-            "task_index": 0, "distance_to_start": 0.25, "distance_to_goal": 28.8, "t": now_ns(),
-            **fields}
+    return {
+        "type": "robot_status",
+        "light": "green",
+        "behaviour": "nav_stack",
+        "paused": False,
+        "task_index": 0,
+        "distance_to_start": 0.25,
+        "distance_to_goal": 28.8,
+        "t": now_ns(),
+        **fields,
+    }
 
 
 async def closed_code(client: Client) -> int:
@@ -84,14 +96,18 @@ async def test_the_robot_has_its_own_token_and_the_roles_do_not_mix(server):
     assert len({creds["world_token"], creds["robot_token"], creds["phone_token"]}) == 3
     robot = await Client.open(server.ws_url, role="robot", token=creds["robot_token"])
     assert robot.welcome["role"] == "robot" and robot.welcome["session_id"] == sid
-    for role, token in [("robot", creds["world_token"]), ("world", creds["robot_token"]),
-                        ("robot", creds["phone_token"])]:
+    for role, token in [
+        ("robot", creds["world_token"]),
+        ("world", creds["robot_token"]),
+        ("robot", creds["phone_token"]),
+    ]:
         client = await Client.open(server.ws_url, role=role, token=token, hello=False)
         await client.send({"type": "hello", "version": 1, "role": role, "token": token})
         assert await closed_code(client) == 4403, (role, token)
     # A robot may not answer; a second robot replaces the first.
-    await robot.send({"type": "answer", "prompt_id": "p0001", "ratings": RATINGS,
-                      "tapped_at": now_ns()})
+    await robot.send(
+        {"type": "answer", "prompt_id": "p0001", "ratings": RATINGS, "tapped_at": now_ns()}
+    )
     error = await robot.expect("error")
     assert (error["code"], error["ref"]) == ("not_allowed_for_role", "answer")
     again = await Client.open(server.ws_url, role="robot", token=creds["robot_token"])
@@ -113,8 +129,9 @@ async def test_in_vr_the_robot_hears_the_schedule_and_never_a_question(server):
     world_pause = await world.expect("pause")
     assert world_pause["prompt"]["id"]  # the world shows the questions, the robot stops
     prompt_id = world_pause["prompt"]["id"]
-    await world.send({"type": "answer", "prompt_id": prompt_id, "ratings": RATINGS,
-                      "tapped_at": now_ns()})
+    await world.send(
+        {"type": "answer", "prompt_id": prompt_id, "ratings": RATINGS, "tapped_at": now_ns()}
+    )
     await world.expect("answer_ack", prompt_id=prompt_id)
     closed = await robot.expect("prompt_closed")
     assert (closed["prompt_id"], closed["outcome"]) == (prompt_id, "answered")
@@ -140,8 +157,9 @@ async def test_in_real_mode_the_phone_asks_and_the_robot_stops(server):
     pause = await robot.expect("pause")
     assert pause["reason"] == "prompt" and pause["prompt"] is None
     prompt = (await phone.expect("prompt"))["prompt"]
-    await phone.send({"type": "answer", "prompt_id": prompt["id"], "ratings": RATINGS,
-                      "tapped_at": now_ns()})
+    await phone.send(
+        {"type": "answer", "prompt_id": prompt["id"], "ratings": RATINGS, "tapped_at": now_ns()}
+    )
     await phone.expect("answer_ack", prompt_id=prompt["id"])
     assert (await robot.expect("prompt_closed"))["prompt_id"] == prompt["id"]
     await robot.expect("resume")
@@ -157,8 +175,7 @@ async def test_a_robot_that_connects_mid_prompt_catches_up_without_the_prompt(se
     await world.expect("pause")
     robot = await Recorded.open(server.ws_url, role="robot", token=creds["robot_token"])
     state = robot.welcome["state"]
-    assert (state["phase"], state["behaviour"], state["prompt"]) == ("prompting", "nav_stack",
-                                                                     None)
+    assert (state["phase"], state["behaviour"], state["prompt"]) == ("prompting", "nav_stack", None)
     started = await robot.expect("task_started")
     assert started["task_index"] == 0 and started["t"] > 0
     assert (await robot.expect("behaviour"))["behaviour"] == "nav_stack"
@@ -200,20 +217,38 @@ async def test_a_stream_belongs_to_the_role_that_announced_it_first(server):
     sid, creds = new_session(server, "vr")
     world = await Client.open(server.ws_url, role="world", token=creds["world_token"])
     robot = await Client.open(server.ws_url, role="robot", token=creds["robot_token"])
-    await world.send({"type": "announce", "streams": [{"name": "robot_pose",
-                                                       "kind": "robot_pose"}]})
+    await world.send(
+        {"type": "announce", "streams": [{"name": "robot_pose", "kind": "robot_pose"}]}
+    )
     await world.send({"type": "ping", "id": 1, "t0": 0})
     await world.expect("pong")
-    await robot.send({"type": "announce", "streams": [
-        {"name": "robot_pose", "kind": "robot_pose"}, {"name": "pedestrians",
-                                                       "kind": "pedestrians"}]})
+    await robot.send(
+        {
+            "type": "announce",
+            "streams": [
+                {"name": "robot_pose", "kind": "robot_pose"},
+                {"name": "pedestrians", "kind": "pedestrians"},
+            ],
+        }
+    )
     error = await robot.expect("error")
     assert (error["code"], error["ref"]) == ("stream_taken", "announce")
     assert "robot_pose" in error["message"] and "world" in error["message"]
     t = now_ns()
-    await robot.send({"type": "frames", "frames": [
-        {"stream": "robot_pose", "seq": 0, "t": t, "data": {"x": 1.0, "y": 2.0, "yaw": 0.0}},
-        {"stream": "pedestrians", "seq": 0, "t": t, "data": {"agents": []}}]})
+    await robot.send(
+        {
+            "type": "frames",
+            "frames": [
+                {
+                    "stream": "robot_pose",
+                    "seq": 0,
+                    "t": t,
+                    "data": {"x": 1.0, "y": 2.0, "yaw": 0.0},
+                },
+                {"stream": "pedestrians", "seq": 0, "t": t, "data": {"agents": []}},
+            ],
+        }
+    )
     assert (await robot.expect("error"))["code"] == "stream_not_announced"
     await robot.send({"type": "ping", "id": 2, "t0": 0})
     await robot.expect("pong")
@@ -243,17 +278,17 @@ async def test_robot_status_is_strict_kept_for_the_console_and_recorded(server):
         await robot.send(text)
         error = await robot.expect("error")
         assert (error["code"], error["ref"]) == ("invalid_message", "robot_status"), name
-    for bad in [{"light": "blue"}, {"paused": 1}, {"task_index": True}, {"t": 1.5},
-                {"extra": 1}]:
+    for bad in [{"light": "blue"}, {"paused": 1}, {"task_index": True}, {"t": 1.5}, {"extra": 1}]:
         await robot.send(status(**bad))
         assert (await robot.expect("error"))["code"] == "invalid_message", bad
     missing = status()
     del missing["distance_to_start"]
     await robot.send(missing)
     assert (await robot.expect("error"))["code"] == "invalid_message"
-    sent = [status(distance_to_start=None, distance_to_goal=None, behaviour=None,
-                   task_index=-1),
-            status(light="red", paused=True, distance_to_start=0.0, distance_to_goal=3)]
+    sent = [
+        status(distance_to_start=None, distance_to_goal=None, behaviour=None, task_index=-1),
+        status(light="red", paused=True, distance_to_start=0.0, distance_to_goal=3),
+    ]
     for message in sent:
         await robot.send(message)
     await robot.send({"type": "ping", "id": 1, "t0": 0})
@@ -271,10 +306,14 @@ async def test_robot_status_is_strict_kept_for_the_console_and_recorded(server):
     server.api("POST", f"/api/sessions/{sid}/end")
     recording = server.api("GET", f"/api/sessions/{sid}")["recording"]
     with open(recording, "rb") as handle:
-        recorded = [json.loads(m.data) for _, _, m in
-                    make_reader(handle).iter_messages(topics=["/robot/status"])]
-    assert [(r["light"], r["distance_to_goal"]) for r in recorded] == [("green", None),
-                                                                       ("red", 3.0)]
+        recorded = [
+            json.loads(m.data)
+            for _, _, m in make_reader(handle).iter_messages(topics=["/robot/status"])
+        ]
+    assert [(r["light"], r["distance_to_goal"]) for r in recorded] == [
+        ("green", None),
+        ("red", 3.0),
+    ]
     assert all(r["received_at"] > 0 and not math.isnan(r["t"]) for r in recorded)
 
 

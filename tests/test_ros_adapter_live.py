@@ -40,24 +40,41 @@ def short_study() -> str:
     """The default study's questions with short behaviours, a fixed cycle and two short tasks."""
     default = tomllib.loads(default_study_text())
     lines = [
-        'name = "ros-adapter-short"', 'first_behaviour = "nav_stack"', 'advance = "auto"',
-        "[behaviours.nav_stack]", "duration_s = 4.0",
-        "[behaviours.spinning]", "duration_s = 2.4",
-        "[behaviours.wrong_way]", "duration_s = 2.2",
+        'name = "ros-adapter-short"',
+        'first_behaviour = "nav_stack"',
+        'advance = "auto"',
+        "[behaviours.nav_stack]",
+        "duration_s = 4.0",
+        "[behaviours.spinning]",
+        "duration_s = 2.4",
+        "[behaviours.wrong_way]",
+        "duration_s = 2.2",
         "[transitions]",
         'nav_stack = [{ to = "spinning", weight = 1.0 }]',
         'spinning = [{ to = "wrong_way", weight = 1.0 }]',
         'wrong_way = [{ to = "nav_stack", weight = 1.0 }]',
-        "[pauses]", "before_s = 0.5", "after_s = 0.5",
-        "[prompt]", "timeout_s = 0.0",
+        "[pauses]",
+        "before_s = 0.5",
+        "after_s = 0.5",
+        "[prompt]",
+        "timeout_s = 0.0",
     ]
     for q in default["questions"]:
-        lines += ["[[questions]]", f"id = {json.dumps(q['id'])}", f"text = {json.dumps(q['text'])}",
-                  f"anchors = {json.dumps(q['anchors'])}", f"low_ratings = {q['low_ratings']}"]
+        lines += [
+            "[[questions]]",
+            f"id = {json.dumps(q['id'])}",
+            f"text = {json.dumps(q['text'])}",
+            f"anchors = {json.dumps(q['anchors'])}",
+            f"low_ratings = {q['low_ratings']}",
+        ]
     for i, ((sx, sy, syaw), (gx, gy)) in enumerate(TASKS):
-        lines += ["[[tasks]]", f'name = "ros-{i + 1}"',
-                  f"start = {{ x = {sx}, y = {sy}, yaw = {syaw} }}",
-                  f"goal = {{ x = {gx}, y = {gy} }}", "max_duration_s = 40.0"]
+        lines += [
+            "[[tasks]]",
+            f'name = "ros-{i + 1}"',
+            f"start = {{ x = {sx}, y = {sy}, yaw = {syaw} }}",
+            f"goal = {{ x = {gx}, y = {gy} }}",
+            "max_duration_s = 40.0",
+        ]
     return "\n".join(lines) + "\n"
 
 
@@ -78,9 +95,13 @@ robot_pose_hz = 25.0
 
 def ros_env(tmp_path: Path, domain: int) -> dict:
     env = dict(os.environ)
-    env.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=str(domain),
-               ROS_LOG_DIR=str(tmp_path / "roslog"), PYTHONPATH=str(ROOT),
-               RCUTILS_LOGGING_BUFFERED_STREAM="0")
+    env.update(
+        ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+        ROS_DOMAIN_ID=str(domain),
+        ROS_LOG_DIR=str(tmp_path / "roslog"),
+        PYTHONPATH=str(ROOT),
+        RCUTILS_LOGGING_BUFFERED_STREAM="0",
+    )
     env.pop("ROS_LOCALHOST_ONLY", None)
     return env
 
@@ -106,8 +127,14 @@ async def answer_until_the_end(client: Client) -> int:
         if message["type"] == "prompt":
             await asyncio.sleep(ANSWER_DELAY_S)
             prompt = message["prompt"]
-            await client.send({"type": "answer", "prompt_id": prompt["id"], "tapped_at": now_ns(),
-                               "ratings": {q["id"]: 3 for q in prompt["questions"]}})
+            await client.send(
+                {
+                    "type": "answer",
+                    "prompt_id": prompt["id"],
+                    "tapped_at": now_ns(),
+                    "ratings": {q["id"]: 3 for q in prompt["questions"]},
+                }
+            )
             answered += 1
         elif message["type"] == "session_ended":
             return answered
@@ -160,33 +187,75 @@ async def test_a_short_study_runs_on_a_ros_base_through_the_adapter(server_facto
     (tmp_path / "study.toml").write_text(study_text)
     (tmp_path / "params.toml").write_text(PARAMS)
     study = server.api("POST", "/api/studies", text_body=study_text)
-    session = server.api("POST", "/api/sessions", {"study_id": study["id"], "mode": "real",
-                                                   "participant_code": "ROS", "seed": 5})
+    session = server.api(
+        "POST",
+        "/api/sessions",
+        {"study_id": study["id"], "mode": "real", "participant_code": "ROS", "seed": 5},
+    )
     sid = session["id"]
     creds = server.api("GET", f"/api/sessions/{sid}/credentials")
     env = ros_env(tmp_path, ros_domain(0))
     logs = {name: tmp_path / f"{name}.jsonl" for name in ("base", "stack", "adapter")}
     procs = []
     try:
-        procs.append(subprocess.Popen(
-            [sys.executable, "-m", "tests.ros_nodes", "base", "--log", str(logs["base"])],
-            env=env, cwd=ROOT))
-        procs.append(subprocess.Popen(
-            [sys.executable, "-m", "tests.ros_nodes", "planner", "scene", "--log",
-             str(logs["stack"])], env=env, cwd=ROOT))
+        procs.append(
+            subprocess.Popen(
+                [sys.executable, "-m", "tests.ros_nodes", "base", "--log", str(logs["base"])],
+                env=env,
+                cwd=ROOT,
+            )
+        )
+        procs.append(
+            subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "tests.ros_nodes",
+                    "planner",
+                    "scene",
+                    "--log",
+                    str(logs["stack"]),
+                ],
+                env=env,
+                cwd=ROOT,
+            )
+        )
         adapter = subprocess.Popen(
-            [sys.executable, "-m", "server.cli", "ros-adapter", "--server", server.base_url,
-             "--token", creds["robot_token"], "--params", str(tmp_path / "params.toml"),
-             "--study", str(tmp_path / "study.toml"), "--event-log", str(logs["adapter"]),
-             "--json"], env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=open(
-                 tmp_path / "adapter.err", "wb"))
+            [
+                sys.executable,
+                "-m",
+                "server.cli",
+                "ros-adapter",
+                "--server",
+                server.base_url,
+                "--token",
+                creds["robot_token"],
+                "--params",
+                str(tmp_path / "params.toml"),
+                "--study",
+                str(tmp_path / "study.toml"),
+                "--event-log",
+                str(logs["adapter"]),
+                "--json",
+            ],
+            env=env,
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=open(tmp_path / "adapter.err", "wb"),
+        )
         procs.append(adapter)
+
         # Ready: the adapter synchronised its clock and DDS matched the base and the planner.
         def ready() -> bool:
             events = read_log(logs["adapter"])
             matched = [e for e in events if e["event"] == "subscribers"]
-            return (any(e["event"] == "clock" for e in events) and bool(matched)
-                    and matched[-1]["base"] >= 1 and matched[-1]["goal"] >= 1)
+            return (
+                any(e["event"] == "clock" for e in events)
+                and bool(matched)
+                and matched[-1]["base"] >= 1
+                and matched[-1]["goal"] >= 1
+            )
+
         wait_for(ready, 30, "clock sync and the ROS nodes matched")
         phone = await Client.open(server.ws_url, role="phone", token=creds["phone_token"])
         server.api("POST", f"/api/sessions/{sid}/start")
@@ -222,35 +291,59 @@ async def test_a_short_study_runs_on_a_ros_base_through_the_adapter(server_facto
     # command that reached the base was forwarded during the pause (the adapter's log below:
     # only zeros went out). Then the light: red after the pause, green after the resume. (How
     # fast the zero comes is bench/robot_pause.py's business, not a test's.)
-    forwarded = {(e["linear"], e["angular"]): e["wall_ns"] for e in adapter_log
-                 if e["event"] == "cmd_vel" and e["linear"] != 0.0}
-    planner_sent = {(e["linear"], e["angular"]): e["wall_ns"] for e in stack_log
-                    if e["event"] == "out"}
+    forwarded = {
+        (e["linear"], e["angular"]): e["wall_ns"]
+        for e in adapter_log
+        if e["event"] == "cmd_vel" and e["linear"] != 0.0
+    }
+    planner_sent = {
+        (e["linear"], e["angular"]): e["wall_ns"] for e in stack_log if e["event"] == "out"
+    }
     assert len(planner_sent) == sum(1 for e in stack_log if e["event"] == "out")  # unique
     passed = [(c, planner_sent.get((c["linear"], c["angular"]))) for c in cmds]
     adapters_own = {(0.0, 0.0), (0.0, 0.9)}  # the hold and the spin (spin_angular)
-    assert all(sent is not None for c, sent in passed
-               if (c["linear"], c["angular"]) not in adapters_own), "a command from nowhere"
+    assert all(
+        sent is not None for c, sent in passed if (c["linear"], c["angular"]) not in adapters_own
+    ), "a command from nowhere"
     light_at = 0
     for p, r in pauses:
         # The pause's zero reached the base before the first planner command after the resume.
-        zero_at = next(c["wall_ns"] for c in cmds if c["wall_ns"] >= p
-                       and c["linear"] == c["angular"] == 0)
-        driving_at = next((c["wall_ns"] for c, sent in passed if sent is not None
-                           and forwarded[(c["linear"], c["angular"])] >= r), math.inf)
+        zero_at = next(
+            c["wall_ns"] for c in cmds if c["wall_ns"] >= p and c["linear"] == c["angular"] == 0
+        )
+        driving_at = next(
+            (
+                c["wall_ns"]
+                for c, sent in passed
+                if sent is not None and forwarded[(c["linear"], c["angular"])] >= r
+            ),
+            math.inf,
+        )
         assert zero_at < driving_at
-        assert not [c for c, sent in passed if sent is not None
-                    and p <= forwarded[(c["linear"], c["angular"])] < r], (p, r)
-        red = next(i for i in range(light_at, len(lights))
-                   if lights[i]["wall_ns"] >= p and lights[i]["r"] == 1.0)
-        light_at = next(i for i in range(red, len(lights))
-                        if lights[i]["wall_ns"] >= r and lights[i]["g"] == 1.0)
+        assert not [
+            c
+            for c, sent in passed
+            if sent is not None and p <= forwarded[(c["linear"], c["angular"])] < r
+        ], (p, r)
+        red = next(
+            i
+            for i in range(light_at, len(lights))
+            if lights[i]["wall_ns"] >= p and lights[i]["r"] == 1.0
+        )
+        light_at = next(
+            i
+            for i in range(red, len(lights))
+            if lights[i]["wall_ns"] >= r and lights[i]["g"] == 1.0
+        )
 
     # The adapter's own log: from each pause's arrival to its resume, only zeros went out.
     for i, e in enumerate(adapter_log):
         if e["event"] == "pause":
-            end = next(j for j in range(i, len(adapter_log)) if adapter_log[j]["event"] in
-                       ("resume", "session_ended"))
+            end = next(
+                j
+                for j in range(i, len(adapter_log))
+                if adapter_log[j]["event"] in ("resume", "session_ended")
+            )
             sent = [c for c in adapter_log[i:end] if c["event"] == "cmd_vel"]
             assert sent and all(c["linear"] == c["angular"] == 0 for c in sent)
 
@@ -272,10 +365,15 @@ async def test_a_short_study_runs_on_a_ros_base_through_the_adapter(server_facto
             d0 = math.hypot(gx - first["x"], gy - first["y"])
             d1 = math.hypot(gx - last["x"], gy - last["y"])
             if name == "spinning":
-                turned = sum(abs(math.remainder(o2["yaw"] - o1["yaw"], math.tau)) for o1, o2 in
-                             zip(odom[bisect_left(odom_times, a + NS // 10):],
-                                 odom[bisect_left(odom_times, a + NS // 10) + 1:
-                                      bisect_left(odom_times, b)]))
+                turned = sum(
+                    abs(math.remainder(o2["yaw"] - o1["yaw"], math.tau))
+                    for o1, o2 in zip(
+                        odom[bisect_left(odom_times, a + NS // 10) :],
+                        odom[
+                            bisect_left(odom_times, a + NS // 10) + 1 : bisect_left(odom_times, b)
+                        ],
+                    )
+                )
                 assert moved < 0.02 and turned > 0.3, (name, moved, turned)
             elif name == "nav_stack" and d0 > GOAL_TOLERANCE_M + 0.3 and b - a > NS:
                 assert d1 < d0 - 0.2, (name, d0, d1)
@@ -293,12 +391,21 @@ async def test_a_short_study_runs_on_a_ros_base_through_the_adapter(server_facto
         reader = make_reader(handle)
         by_topic: dict[str, list] = {}
         for _, channel, message in reader.iter_messages(
-                topics=["/world/robot_pose", "/world/pedestrians", "/world/map", "/world/goal",
-                        "/robot/status", "/protocol/effects"]):
+            topics=[
+                "/world/robot_pose",
+                "/world/pedestrians",
+                "/world/map",
+                "/world/goal",
+                "/robot/status",
+                "/protocol/effects",
+            ]
+        ):
             by_topic.setdefault(channel.topic, []).append(
-                (message.publish_time, json.loads(message.data)))
+                (message.publish_time, json.loads(message.data))
+            )
     ended = [d for _, d in by_topic["/protocol/effects"] if d["kind"] == "task_ended"]
     assert [d["reason"] for d in ended] == ["goal_reached", "goal_reached"], ended
+
     def key(pose: dict) -> tuple:  # the yaw went through a quaternion: not bit for bit
         return pose["x"], pose["y"], round(pose["yaw"], 6)
 
@@ -318,17 +425,35 @@ async def test_a_short_study_runs_on_a_ros_base_through_the_adapter(server_facto
     maps = by_topic["/world/map"]
     assert maps and maps[0][1]["width"] == 100 and maps[0][1]["height"] == 80
     assert maps[0][1]["data"].count(100) == sum(1 for v in maps[0][1]["data"] if v == 100) > 0
-    assert [d for _, d in by_topic["/world/goal"]][:2] == [{"x": 3.5, "y": 0.0},
-                                                           {"x": 3.5, "y": 1.5}]
+    assert [d for _, d in by_topic["/world/goal"]][:2] == [
+        {"x": 3.5, "y": 0.0},
+        {"x": 3.5, "y": 1.5},
+    ]
     statuses = [d for _, d in by_topic["/robot/status"]]
     assert {s["light"] for s in statuses} == {"red", "green"}
     assert {s["behaviour"] for s in statuses} >= {"nav_stack", "spinning", "wrong_way"}
 
     # The export: people and map become features.
     dataset = tmp_path / "dataset"
-    subprocess.run([sys.executable, "-m", "server.cli", "export", "--data-dir",
-                    str(server.data_dir), "--out", str(dataset), "--window-s", "2"],
-                   check=True, cwd=ROOT, env=env, capture_output=True, timeout=timeout(60))
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "server.cli",
+            "export",
+            "--data-dir",
+            str(server.data_dir),
+            "--out",
+            str(dataset),
+            "--window-s",
+            "2",
+        ],
+        check=True,
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        timeout=timeout(60),
+    )
     features = dataset / "features"
     assert np.load(features / "nearby_agents_mask.npy").any()
     assert np.load(features / "occupancy_mask.npy").any()

@@ -39,50 +39,102 @@ def test_the_robot_holds_through_a_server_crash_and_goes_on_after_the_resume(tmp
     data.mkdir()
 
     def server() -> ServerProcess:
-        return ServerProcess(data, time_scale=1.0, token=EXPERIMENTER_TOKEN, port=port,
-                             timeout_scale=TIMEOUT_SCALE).start()
+        return ServerProcess(
+            data, time_scale=1.0, token=EXPERIMENTER_TOKEN, port=port, timeout_scale=TIMEOUT_SCALE
+        ).start()
 
     first = server()
     # The default study: its first pause comes after 36 s, so the test sees only the crash.
     sid = first.api("POST", "/api/sessions", {"mode": "real", "seed": 2})["id"]
     token = first.api("GET", f"/api/sessions/{sid}/credentials")["robot_token"]
     (tmp_path / "params.toml").write_text(PARAMS)
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               ROS_DOMAIN_ID=str(ros_domain(1)),
-               ROS_LOG_DIR=str(tmp_path / "roslog"), PYTHONPATH=str(ROOT))
+    env = dict(
+        os.environ,
+        ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+        ROS_DOMAIN_ID=str(ros_domain(1)),
+        ROS_LOG_DIR=str(tmp_path / "roslog"),
+        PYTHONPATH=str(ROOT),
+    )
     base_log, adapter_log = tmp_path / "base.jsonl", tmp_path / "adapter.jsonl"
-    nodes = subprocess.Popen([sys.executable, "-m", "tests.ros_nodes", "base", "planner",
-                              "--log", str(base_log), "--start", "2.0", "2.0", "0.0"],
-                             env=env, cwd=ROOT)
+    nodes = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "tests.ros_nodes",
+            "base",
+            "planner",
+            "--log",
+            str(base_log),
+            "--start",
+            "2.0",
+            "2.0",
+            "0.0",
+        ],
+        env=env,
+        cwd=ROOT,
+    )
     adapter = subprocess.Popen(
-        [sys.executable, "-m", "server.cli", "ros-adapter", "--server", first.base_url,
-         "--token", token, "--params", str(tmp_path / "params.toml"), "--event-log",
-         str(adapter_log), "--json"], env=env, cwd=ROOT, stdout=subprocess.PIPE,
-        stderr=open(tmp_path / "adapter.err", "wb"))
+        [
+            sys.executable,
+            "-m",
+            "server.cli",
+            "ros-adapter",
+            "--server",
+            first.base_url,
+            "--token",
+            token,
+            "--params",
+            str(tmp_path / "params.toml"),
+            "--event-log",
+            str(adapter_log),
+            "--json",
+        ],
+        env=env,
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=open(tmp_path / "adapter.err", "wb"),
+    )
     second = None
     try:
+
         def ready() -> bool:
             matched = [e for e in events(adapter_log) if e["event"] == "subscribers"]
-            return (any(e["event"] == "clock" for e in events(adapter_log)) and bool(matched)
-                    and matched[-1]["base"] >= 1 and matched[-1]["goal"] >= 1)
+            return (
+                any(e["event"] == "clock" for e in events(adapter_log))
+                and bool(matched)
+                and matched[-1]["base"] >= 1
+                and matched[-1]["goal"] >= 1
+            )
+
         wait_for(ready, 30, "clock sync and the ROS nodes matched")
         first.api("POST", f"/api/sessions/{sid}/start")
-        wait_for(lambda: any(e["event"] == "cmd" and e["linear"] > 0.1
-                             for e in events(base_log)), 10, "the robot driving")
+        wait_for(
+            lambda: any(e["event"] == "cmd" and e["linear"] > 0.1 for e in events(base_log)),
+            10,
+            "the robot driving",
+        )
         time.sleep(1.0)
         killed = time.time_ns()
         first.kill()
         time.sleep(1.5)
         second = server()
-        wait_for(lambda: sum(e["event"] == "welcome" for e in events(adapter_log)) >= 2, 20,
-                 "the adapter back in the session")
+        wait_for(
+            lambda: sum(e["event"] == "welcome" for e in events(adapter_log)) >= 2,
+            20,
+            "the adapter back in the session",
+        )
         rejoined = [e for e in events(adapter_log) if e["event"] == "welcome"][1]
         assert rejoined["phase"] in ("paused", "prompting")  # rebuilt, for the experimenter
         time.sleep(0.5)
         second.api("POST", f"/api/sessions/{sid}/resume")
-        wait_for(lambda: any(e["event"] == "cmd" and e["linear"] > 0.1
-                             and e["wall_ns"] > rejoined["wall_ns"]
-                             for e in events(base_log)), 15, "the robot driving again")
+        wait_for(
+            lambda: any(
+                e["event"] == "cmd" and e["linear"] > 0.1 and e["wall_ns"] > rejoined["wall_ns"]
+                for e in events(base_log)
+            ),
+            15,
+            "the robot driving again",
+        )
         time.sleep(0.3)
         stopped = time.time_ns()
         adapter.send_signal(signal.SIGTERM)  # as a launch file or systemd stops it
@@ -102,8 +154,11 @@ def test_the_robot_holds_through_a_server_crash_and_goes_on_after_the_resume(tmp
     assert result["reconnects"] >= 1 and result["faults"] == []
     assert result["stop_reason"] == "interrupted"
     log = events(adapter_log)
-    resumed = next(e["arrived_ns"] for e in log if e["event"] == "resume"
-                   and e["wall_ns"] > rejoined["wall_ns"])
+    resumed = next(
+        e["arrived_ns"]
+        for e in log
+        if e["event"] == "resume" and e["wall_ns"] > rejoined["wall_ns"]
+    )
     base = events(base_log)
     outage = [e for e in base if e["event"] == "cmd" and killed + 10**8 <= e["wall_ns"] < resumed]
     # Nothing but zeros from the crash to the resume, repeated at the hold rate (10 Hz).

@@ -13,7 +13,10 @@ from pathlib import Path
 import pytest
 
 from clients.ros_adapter.convert import (
-    client_time, occupancy, quaternion_from_yaw, yaw_from_quaternion,
+    client_time,
+    occupancy,
+    quaternion_from_yaw,
+    yaw_from_quaternion,
 )
 from tests.conftest import ros_domain
 
@@ -27,8 +30,13 @@ def test_yaw_survives_a_quaternion(yaw):
 
 def test_a_small_map_goes_as_it_is():
     data = occupancy(0.05, 3, 2, (1.0, -2.0, 0.5), [0, 100, -1, 0, 0, 50], max_cells=6)
-    assert data == {"resolution": 0.05, "width": 3, "height": 2,
-                    "origin": {"x": 1.0, "y": -2.0, "yaw": 0.5}, "data": [0, 100, -1, 0, 0, 50]}
+    assert data == {
+        "resolution": 0.05,
+        "width": 3,
+        "height": 2,
+        "origin": {"x": 1.0, "y": -2.0, "yaw": 0.5},
+        "data": [0, 100, -1, 0, 0, 50],
+    }
 
 
 def test_a_large_map_is_coarser_and_keeps_every_obstacle():
@@ -52,11 +60,15 @@ def test_a_map_with_the_wrong_cell_count_is_refused():
 def test_a_stamp_maps_through_its_age_on_the_ros_clock():
     second = 1_000_000_000
     # ROS time (here /clock, far from the client's epoch) says the stamp is 40 ms old.
-    assert client_time(50 * second, 1000 * second, 1000 * second - 40_000_000, 1.0,
-                       5 * second) == 50 * second - 40_000_000
+    assert (
+        client_time(50 * second, 1000 * second, 1000 * second - 40_000_000, 1.0, 5 * second)
+        == 50 * second - 40_000_000
+    )
     # A server at time scale 10: 40 ms of robot time are 400 ms of session time.
-    assert client_time(50 * second, 1000 * second, 1000 * second - 40_000_000, 10.0,
-                       5 * second) == 50 * second - 400_000_000
+    assert (
+        client_time(50 * second, 1000 * second, 1000 * second - 40_000_000, 10.0, 5 * second)
+        == 50 * second - 400_000_000
+    )
     assert client_time(50 * second, 1000 * second, 0, 1.0, 5 * second) is None  # unset
     assert client_time(50 * second, 1000 * second, 10 * second, 1.0, 5 * second) is None
     assert client_time(50 * second, 1000 * second, 1006 * second, 1.0, 5 * second) is None
@@ -85,16 +97,22 @@ def test_with_use_sim_time_the_adapters_ros_clock_follows_clock(tmp_path, monkey
     from clients.ros_adapter.params import parse_params
 
     domain = str(ros_domain(2))
-    for name, value in (("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST"),
-                        ("ROS_DOMAIN_ID", domain), ("ROS_LOG_DIR", str(tmp_path / "roslog"))):
+    for name, value in (
+        ("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST"),
+        ("ROS_DOMAIN_ID", domain),
+        ("ROS_LOG_DIR", str(tmp_path / "roslog")),
+    ):
         monkeypatch.setenv(name, value)
     clock = subprocess.Popen([sys.executable, "-c", SIM_CLOCK], cwd=ROOT, env=dict(os.environ))
     ros = None
     try:
+
         def ignore(*_):
             return None
-        ros = RosSide(parse_params("use_sim_time = true\n"),
-                      Callbacks(ignore, ignore, ignore, ignore, ignore))
+
+        ros = RosSide(
+            parse_params("use_sim_time = true\n"), Callbacks(ignore, ignore, ignore, ignore, ignore)
+        )
         deadline = time.monotonic() + 20
         while ros.now_ns() == 0 and time.monotonic() < deadline:
             time.sleep(0.05)

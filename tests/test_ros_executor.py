@@ -7,8 +7,18 @@ import math
 import pytest
 
 from clients.ros_adapter.executor import (
-    ZERO, Executor, Fault, Pose2D, ReportGoalReached, SendGoal, SetLight, StatusChanged,
-    UnknownBehaviours, Velocity, check_behaviours, wrong_way_goal,
+    ZERO,
+    Executor,
+    Fault,
+    Pose2D,
+    ReportGoalReached,
+    SendGoal,
+    SetLight,
+    StatusChanged,
+    UnknownBehaviours,
+    Velocity,
+    check_behaviours,
+    wrong_way_goal,
 )
 from clients.ros_adapter.params import Execution, ParamsError, parse_params
 
@@ -78,8 +88,9 @@ def test_wrong_way_mirrors_the_goal_through_the_robot():
 
 
 def test_wrong_way_per_task_goals_and_a_fixed_distance():
-    params = parse_params('[wrong_way]\nrule = "per_task"\ngoals = [{x = 1.0, y = 2.0}, '
-                          '{x = 3.0, y = 4.0}]\n')
+    params = parse_params(
+        '[wrong_way]\nrule = "per_task"\ngoals = [{x = 1.0, y = 2.0}, {x = 3.0, y = 4.0}]\n'
+    )
     assert wrong_way_goal(params, 1, START, GOAL) == Pose2D(3.0, 4.0)
     assert wrong_way_goal(params, 2, START, GOAL) == Pose2D(1.0, 2.0)
     fixed = parse_params("[wrong_way]\ndistance_m = 2.0\n")
@@ -196,18 +207,21 @@ def test_the_status_changes_only_with_light_behaviour_pause_or_task():
     assert of(ex.behaviour_changed(0, "spinning", now=1.0), StatusChanged)
 
 
-@pytest.mark.parametrize("text, key", [
-    ("[motion]\nspin_angular = \"fast\"\n", "motion.spin_angular"),
-    ("[motion]\nspin_angular = true\n", "motion.spin_angular"),
-    ("[goal]\ntolerance_m = -1.0\n", "goal.tolerance_m"),
-    ("[goal]\ntolerance_m = nan\n", "goal.tolerance_m"),
-    ("[topics]\nbase = \"/cmd_vel\"\n", "topics.base"),
-    ("[wrong_way]\nrule = \"per_task\"\n", "wrong_way"),
-    ("[behaviours]\nnav_stack = \"fly\"\n", "behaviours.nav_stack"),
-    ("use_sim_time = 1\n", "use_sim_time"),
-    ("[topics]\npose = \"not a topic\"\n", "topics.pose"),
-    ("[streams]\nmap_max_cells = 0\n", "streams.map_max_cells"),
-])
+@pytest.mark.parametrize(
+    "text, key",
+    [
+        ('[motion]\nspin_angular = "fast"\n', "motion.spin_angular"),
+        ("[motion]\nspin_angular = true\n", "motion.spin_angular"),
+        ("[goal]\ntolerance_m = -1.0\n", "goal.tolerance_m"),
+        ("[goal]\ntolerance_m = nan\n", "goal.tolerance_m"),
+        ('[topics]\nbase = "/cmd_vel"\n', "topics.base"),
+        ('[wrong_way]\nrule = "per_task"\n', "wrong_way"),
+        ('[behaviours]\nnav_stack = "fly"\n', "behaviours.nav_stack"),
+        ("use_sim_time = 1\n", "use_sim_time"),
+        ('[topics]\npose = "not a topic"\n', "topics.pose"),
+        ("[streams]\nmap_max_cells = 0\n", "streams.map_max_cells"),
+    ],
+)
 def test_bad_parameters_are_refused_with_the_key(text, key):
     with pytest.raises(ParamsError, match=key.replace(".", r"\.")):
         parse_params(text, source="lab.toml")
@@ -217,8 +231,11 @@ def test_the_default_parameters_fit_nav2():
     params = parse_params("")
     assert params.topics.goal == "/goal_pose" and params.topics.base_cmd_vel == "/cmd_vel"
     assert params.goal.tolerance_m == 1.2
-    assert params.behaviours == {"nav_stack": Execution.NAVIGATE, "spinning": Execution.SPIN,
-                                 "wrong_way": Execution.WRONG_WAY}
+    assert params.behaviours == {
+        "nav_stack": Execution.NAVIGATE,
+        "spinning": Execution.SPIN,
+        "wrong_way": Execution.WRONG_WAY,
+    }
 
 
 def test_after_a_dropped_connection_the_catch_up_sends_the_goal_again():

@@ -9,16 +9,33 @@ import threading
 import pytest
 
 from protocol.engine import (
-    BehaviourSet, EngineState, Paused, Phase, Prompt, PromptClosed, Resumed,
-    SessionEnded, StartSession, TaskEnded, TaskStarted, Tick,
+    BehaviourSet,
+    EngineState,
+    Paused,
+    Phase,
+    Prompt,
+    PromptClosed,
+    Resumed,
+    SessionEnded,
+    StartSession,
+    TaskEnded,
+    TaskStarted,
+    Tick,
+    next_point,
 )
 from protocol.errors import IllegalEvent
 from protocol.messages import AnswerMsg, ErrorCode, Role, StreamInfo
 from protocol.study import Pose2D, default_study_text, parse_study
 from server.clock import ManualClock
-from protocol.engine import next_point
 from server.session_core import (
-    REFUSALS, AnswerInput, ClientError, SessionCore, Step, controls, fan_out, refusal,
+    REFUSALS,
+    AnswerInput,
+    ClientError,
+    SessionCore,
+    Step,
+    controls,
+    fan_out,
+    refusal,
 )
 
 STUDY = parse_study(default_study_text())
@@ -26,18 +43,36 @@ BEHAVIOURS = tuple(STUDY.behaviours)
 RATINGS = {"competence": 4, "surprise": 2, "intention": 5}
 T0 = 1_800_000_000_000_000_000
 
-PROMPT = Prompt(id="p0001", task_index=0, phase="before", from_behaviour="nav_stack",
-                to_behaviour="spinning", switch_at=40, t=36, active=36, due=5, opened_at=6,
-                questions=("competence", "surprise", "intention"))
+PROMPT = Prompt(
+    id="p0001",
+    task_index=0,
+    phase="before",
+    from_behaviour="nav_stack",
+    to_behaviour="spinning",
+    switch_at=40,
+    t=36,
+    active=36,
+    due=5,
+    opened_at=6,
+    questions=("competence", "surprise", "intention"),
+)
 EFFECTS = {
-    "task_started": TaskStarted(due=1, active=0, task_index=0, name="task-1",
-                                start=Pose2D(x=0, y=0, yaw=0), goal=Pose2D(x=1, y=1, yaw=0)),
-    "behaviour": BehaviourSet(due=1, active=0, t=0, task_index=0, segment=0,
-                              behaviour="nav_stack", previous=None),
+    "task_started": TaskStarted(
+        due=1,
+        active=0,
+        task_index=0,
+        name="task-1",
+        start=Pose2D(x=0, y=0, yaw=0),
+        goal=Pose2D(x=1, y=1, yaw=0),
+    ),
+    "behaviour": BehaviourSet(
+        due=1, active=0, t=0, task_index=0, segment=0, behaviour="nav_stack", previous=None
+    ),
     "pause_prompt": Paused(due=5, active=36, prompt=PROMPT),
     "pause_experimenter": Paused(due=5, active=36, prompt=None),
-    "prompt_closed": PromptClosed(due=7, active=36, prompt_id="p0001", outcome="answered",
-                                  ratings=RATINGS),
+    "prompt_closed": PromptClosed(
+        due=7, active=36, prompt_id="p0001", outcome="answered", ratings=RATINGS
+    ),
     "resume": Resumed(due=7, active=36),
     "task_ended": TaskEnded(due=9, active=50, task_index=0, reason="goal_reached", t=50),
     "session_ended": SessionEnded(due=9, active=50, reason="completed"),
@@ -53,8 +88,12 @@ FAN_OUT = {
     ("prompt_closed", "real"): {(W, "prompt_closed"), (R, "prompt_closed"), (P, "prompt_closed")},
     ("resume", "real"): {(W, "resume"), (R, "resume")},
     ("task_ended", "vr"): {(W, "task_ended"), (R, "task_ended"), (P, "task_ended")},
-    ("session_ended", "real"): {(W, "session_ended"), (R, "session_ended"),
-                                (P, "session_ended"), (C, "session_ended")},
+    ("session_ended", "real"): {
+        (W, "session_ended"),
+        (R, "session_ended"),
+        (P, "session_ended"),
+        (C, "session_ended"),
+    },
 }
 
 
@@ -71,14 +110,16 @@ def test_a_pause_for_a_prompt_shows_the_questions_only_to_the_client_that_answer
     pause = {s.to: s.message for s in sends if s.message.type == "pause"}
     assert (pause[W].prompt is not None) == (mode == "vr")
     assert pause[R].prompt is None and pause[R].reason == "prompt"
-    shown = [s.message.prompt for s in sends if s.message.type == "prompt"] + \
-        [pause[W].prompt] * (mode == "vr")
+    shown = [s.message.prompt for s in sends if s.message.type == "prompt"] + [pause[W].prompt] * (
+        mode == "vr"
+    )
     assert len(shown) == 1 and [q.id for q in shown[0].questions] == list(PROMPT.questions)
 
 
 def new_core(mode: str, **kwargs) -> SessionCore:
-    return SessionCore(session_id="se_test", study=STUDY, seed=3, mode=mode,
-                       state=EngineState(), **kwargs)
+    return SessionCore(
+        session_id="se_test", study=STUDY, seed=3, mode=mode, state=EngineState(), **kwargs
+    )
 
 
 def run_session(mode: str) -> tuple[SessionCore, list[Step]]:
@@ -124,8 +165,7 @@ def test_a_whole_session_never_tells_a_participant_a_behaviour_nor_the_robot_a_q
     assert all(m.state.behaviour is None for m in to[P] if m.type == "state")
     # The answers are committed with their prompts, one row per question.
     answers = [row for step in steps if step.commit for row in step.commit.answers]
-    assert len(answers) == 3 * len(core.answered) and {a.role for a in answers} == {
-        core.answerer}
+    assert len(answers) == 3 * len(core.answered) and {a.role for a in answers} == {core.answerer}
     # And every connection is closed at the end.
     assert {c.to for c in steps[-1].closes} == {W, R, P, C}
 
@@ -162,8 +202,10 @@ def test_engine_refusals_map_to_wire_codes_and_http_details_from_one_table():
     for code, (wire, detail) in REFUSALS.items():
         r = refusal(IllegalEvent(code, "running", "answer", "why"))
         assert (r.code, r.detail, r.message) == (wire, detail, "why")
-    assert refusal(IllegalEvent("not_allowed", "idle", "pause", "x")).code is \
-        ErrorCode.SESSION_NOT_RUNNING
+    assert (
+        refusal(IllegalEvent("not_allowed", "idle", "pause", "x")).code
+        is ErrorCode.SESSION_NOT_RUNNING
+    )
     r = refusal(IllegalEvent("not_allowed", "paused", "pause", "x"))
     assert (r.code, r.detail) == (ErrorCode.NOT_ALLOWED_NOW, "not_allowed_while_paused")
 
@@ -203,8 +245,9 @@ def test_catch_up_gives_the_robot_the_pause_without_its_prompt():
     now = core.state.last_at + 10
     robot = core.catch_up(R, now)
     world = core.catch_up(W, now)
-    assert [m.type for m in robot] == [m.type for m in world] == ["task_started", "behaviour",
-                                                                  "pause"]
+    assert (
+        [m.type for m in robot] == [m.type for m in world] == ["task_started", "behaviour", "pause"]
+    )
     assert robot[-1].prompt is None and world[-1].prompt.id == core.state.prompt.id
     assert core.catch_up(P, now) == []
     assert core.state_for(R, now).prompt is None and core.state_for(W, now).prompt is not None

@@ -30,8 +30,14 @@ def answer_open_prompt(app, sid, answerer, kind: str) -> str:
     message = answerer.expect(kind)
     shown = message["prompt"]
     assert shown["id"] == prompt_id
-    answerer.send({"type": "answer", "prompt_id": prompt_id, "ratings": RATINGS,
-                   "tapped_at": app.clock.now() - 5_000_000})
+    answerer.send(
+        {
+            "type": "answer",
+            "prompt_id": prompt_id,
+            "ratings": RATINGS,
+            "tapped_at": app.clock.now() - 5_000_000,
+        }
+    )
     assert answerer.expect("answer_ack", prompt_id=prompt_id)["duplicate"] is False
     return prompt_id
 
@@ -52,9 +58,20 @@ def run_session(app, mode: str) -> tuple[str, dict]:
     answerer = world if mode == "vr" else phone
     kind = "pause" if mode == "vr" else "prompt"
     robot.send({"type": "announce", "streams": [{"name": "robot_pose", "kind": "robot_pose"}]})
-    robot.send({"type": "frames", "frames": [
-        {"stream": "robot_pose", "seq": n, "t": app.clock.now(),
-         "data": {"x": float(n), "y": 0.0, "yaw": 0.0}} for n in range(5)]})
+    robot.send(
+        {
+            "type": "frames",
+            "frames": [
+                {
+                    "stream": "robot_pose",
+                    "seq": n,
+                    "t": app.clock.now(),
+                    "data": {"x": float(n), "y": 0.0, "yaw": 0.0},
+                }
+                for n in range(5)
+            ],
+        }
+    )
     robot.ping()
     app.api("POST", f"/api/sessions/{sid}/start")
     answered = []
@@ -67,15 +84,19 @@ def run_session(app, mode: str) -> tuple[str, dict]:
             if state.phase is Phase.PROMPTING:
                 answered.append(answer_open_prompt(app, sid, answerer, kind))
                 if task < 3 and len(answered) % 2 == 0:
-                    robot.send({"type": "goal_reached", "task_index": task,
-                                "t": app.clock.now()})
+                    robot.send({"type": "goal_reached", "task_index": task, "t": app.clock.now()})
                     robot.expect("task_ended", task_index=task)
             else:
                 app.tick(sid)
     for client in (world, robot, phone):
         client.expect("session_ended")
-    return sid, {"answered": answered, "world": world, "robot": robot, "phone": phone,
-                 "answerer": answerer_role}
+    return sid, {
+        "answered": answered,
+        "world": world,
+        "robot": robot,
+        "phone": phone,
+        "answerer": answerer_role,
+    }
 
 
 @pytest.mark.parametrize("mode", ["vr", "real"])
@@ -88,8 +109,11 @@ def test_a_whole_session_answers_every_prompt_once_and_its_log_replays(app, mode
     assert [p["prompt_id"] for p in prompts] == run["answered"]
     assert all(p["outcome"] == "answered" for p in prompts)
     for p in prompts:
-        assert sorted(a["question_id"] for a in p["answers"]) == ["competence", "intention",
-                                                                   "surprise"]
+        assert sorted(a["question_id"] for a in p["answers"]) == [
+            "competence",
+            "intention",
+            "surprise",
+        ]
         assert {a["role"] for a in p["answers"]} == {run["answerer"]}
         assert all(a["tapped_at_ns"] == a["received_at_ns"] - 5_000_000 for a in p["answers"])
     assert len(prompts) > 10  # the last task ran its 240 s to the limit
@@ -98,8 +122,11 @@ def test_a_whole_session_answers_every_prompt_once_and_its_log_replays(app, mode
     events = app.api("GET", f"/api/sessions/{sid}/events")
     assert [e["seq"] for e in events] == list(range(len(events)))
     study = parse_study(default_study_text())
-    state = Engine.replay(study, final["seed"], [
-        EVENT_ADAPTER.validate_python(e["payload"]) for e in events if e["engine"]]).state
+    state = Engine.replay(
+        study,
+        final["seed"],
+        [EVENT_ADAPTER.validate_python(e["payload"]) for e in events if e["engine"]],
+    ).state
     assert state.phase is Phase.ENDED and state.prompt_count == len(prompts)
     assert state.active == final["state"]["active"] and state.task_index == 3
     ends = [e["payload"]["kind"] for e in events if e["kind"] == "goal_reached"]
@@ -118,10 +145,14 @@ def test_a_whole_session_answers_every_prompt_once_and_its_log_replays(app, mode
     # The recording has every protocol message and every frame.
     with open(final["recording"], "rb") as handle:
         reader = make_reader(handle)
-        counts = {reader.get_summary().channels[cid].topic: n for cid, n in
-                  reader.get_summary().statistics.channel_message_counts.items()}
-        kinds = Counter(json.loads(m.data)["kind"] for _, _, m in
-                        reader.iter_messages(topics=["/protocol/effects"]))
+        counts = {
+            reader.get_summary().channels[cid].topic: n
+            for cid, n in reader.get_summary().statistics.channel_message_counts.items()
+        }
+        kinds = Counter(
+            json.loads(m.data)["kind"]
+            for _, _, m in reader.iter_messages(topics=["/protocol/effects"])
+        )
     assert counts["/protocol/prompts"] == counts["/protocol/answers"] == len(prompts)
     assert counts["/world/robot_pose"] == 5
     assert kinds["task_started"] == kinds["task_ended"] == 4 and kinds["session_ended"] == 1
@@ -143,8 +174,7 @@ def test_a_stopped_server_rebuilds_the_session_from_its_log_and_it_goes_on(tmp_p
         stopped_at = first.clock.now()
     with running_app(data, clock=ManualClock(start=stopped_at + 3600 * SECOND)) as again:
         state = again.state(sid)
-        assert (state["phase"], state["task_index"], state["prompts_answered"]) == (
-            "paused", 0, 2)
+        assert (state["phase"], state["task_index"], state["prompts_answered"]) == ("paused", 0, 2)
         # Paused at its last logged event (the world's leaving, as the server stopped): the
         # hour the server was down is not active time.
         assert state["active"] == before["active"] == 49 * SECOND
@@ -165,8 +195,7 @@ def test_a_stopped_server_rebuilds_the_session_from_its_log_and_it_goes_on(tmp_p
     assert parts == [f"{sid}.1.mcap", f"{sid}.mcap"]
 
 
-def test_a_session_that_cannot_be_rebuilt_keeps_its_data_and_the_others_come_back(tmp_path,
-                                                                                   caplog):
+def test_a_session_that_cannot_be_rebuilt_keeps_its_data_and_the_others_come_back(tmp_path, caplog):
     """One damaged row (here: its study text no longer parses) must not stop the server."""
     from sqlalchemy import update
 
@@ -179,15 +208,17 @@ def test_a_session_that_cannot_be_rebuilt_keeps_its_data_and_the_others_come_bac
         first.api("POST", f"/api/sessions/{good}/start")
     db = Database(f"sqlite:///{data / 'sean-together.db'}")
     with db.engine.begin() as connection:
-        connection.execute(update(SessionRow).where(SessionRow.id == bad)
-                           .values(study_toml="not = [a study"))
+        connection.execute(
+            update(SessionRow).where(SessionRow.id == bad).values(study_toml="not = [a study")
+        )
     db.close()
     with caplog.at_level("ERROR", logger="sean_together.hub"), running_app(data) as again:
         assert again.state(good)["phase"] == "paused"  # rebuilt and paused for the experimenter
         assert again.api("GET", f"/api/sessions/{bad}")["id"] == bad  # its record is there
         again.api("POST", f"/api/sessions/{bad}/start", status=409)  # but it does not run
-    assert any(bad in r.getMessage() and "cannot be rebuilt" in r.getMessage()
-               for r in caplog.records)
+    assert any(
+        bad in r.getMessage() and "cannot be rebuilt" in r.getMessage() for r in caplog.records
+    )
     db = Database(f"sqlite:///{data / 'sean-together.db'}")
     assert db.get_session(session_id=bad).study_toml == "not = [a study"  # left as stored
     db.close()

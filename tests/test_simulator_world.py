@@ -1,4 +1,5 @@
-"""The simulator's world and answer model, without a network: geometry, behaviours, payloads, ratings."""
+"""The simulator's world and answer model, without a network: geometry, behaviours, payloads,
+ratings."""
 
 from __future__ import annotations
 
@@ -11,7 +12,13 @@ from clients.simulator.rater import Rater
 from clients.simulator.world import MAP_HEIGHT, MAP_WIDTH, World, static_map
 from protocol.features import FACIAL_FEATURES
 from protocol.messages import (
-    FaceData, GazeData, GoalData, OccupancyData, ParticipantPoseData, PedestriansData, RobotPoseData,
+    FaceData,
+    GazeData,
+    GoalData,
+    OccupancyData,
+    ParticipantPoseData,
+    PedestriansData,
+    RobotPoseData,
 )
 from protocol.study import default_study
 
@@ -21,7 +28,9 @@ TASKS = default_study().tasks
 
 def _start(world: World, index: int) -> None:
     task = TASKS[index]
-    world.start_task(index, (task.start.x, task.start.y, task.start.yaw), (task.goal.x, task.goal.y))
+    world.start_task(
+        index, (task.start.x, task.start.y, task.start.yaw), (task.goal.x, task.goal.y)
+    )
 
 
 def _run(world: World, seconds: float, *, until_goal: bool = False) -> None:
@@ -140,14 +149,19 @@ def test_face_values_stay_in_their_plausible_ranges_and_blinks_close_the_eyes():
     for side in ("left", "right", "combined"):
         direction = np.stack([col[f"gaze_direction_normalized_{side}_{a}"] for a in "xyz"], axis=1)
         assert np.allclose(np.linalg.norm(direction, axis=1), 1.0, atol=1e-3)
-        assert np.all((col[f"pupil_diameter_mm_{side}"] >= 2) & (col[f"pupil_diameter_mm_{side}"] <= 5))
+        assert np.all(
+            (col[f"pupil_diameter_mm_{side}"] >= 2) & (col[f"pupil_diameter_mm_{side}"] <= 5)
+        )
         assert col[f"eye_openness_{side}"].min() < 0.2  # at least one blink in 30 s
         assert np.median(col[f"eye_openness_{side}"]) > 0.7
-    unit = [i for i, name in enumerate(FACIAL_FEATURES)
-            if not name.startswith(("gaze_origin_mm", "gaze_direction", "pupil_diameter"))]
+    unit = [
+        i
+        for i, name in enumerate(FACIAL_FEATURES)
+        if not name.startswith(("gaze_origin_mm", "gaze_direction", "pupil_diameter"))
+    ]
     assert len(unit) == 73 - 9 - 9 - 3
     assert values[:, unit].min() >= 0.0 and values[:, unit].max() <= 1.0
-    lips = values[:, FACIAL_FEATURES.index("jaw_right"):]
+    lips = values[:, FACIAL_FEATURES.index("jaw_right") :]
     assert np.median(lips) < 0.1
 
 
@@ -167,7 +181,12 @@ def test_the_face_reacts_to_a_misbehaving_robot():
         return np.mean(rows, axis=0)
 
     calm, spinning = mean_features("nav_stack"), mean_features("spinning")
-    for name in ("eye_wide_left", "eye_frown_left", "mouth_ape_shape", "pupil_diameter_mm_combined"):
+    for name in (
+        "eye_wide_left",
+        "eye_frown_left",
+        "mouth_ape_shape",
+        "pupil_diameter_mm_combined",
+    ):
         i = FACIAL_FEATURES.index(name)
         assert spinning[i] > calm[i], name
 
@@ -177,8 +196,13 @@ def test_the_participant_follows_within_three_metres_through_every_behaviour():
     worst = 0.0
     for index in range(len(TASKS)):
         _start(world, index)
-        for behaviour, seconds in (("nav_stack", 15), ("wrong_way", 20), ("nav_stack", 15),
-                                   ("spinning", 20), ("nav_stack", 15)):
+        for behaviour, seconds in (
+            ("nav_stack", 15),
+            ("wrong_way", 20),
+            ("nav_stack", 15),
+            ("spinning", 20),
+            ("nav_stack", 15),
+        ):
             world.set_behaviour(behaviour)
             for _ in range(int(seconds / DT)):
                 world.step(DT)
@@ -199,8 +223,15 @@ def _trajectory(seed: int) -> list[tuple]:
             for i in range(int(4 / DT)):
                 world.step(DT)
                 if i % 30 == 0:
-                    out.append((world.robot_pose(), world.participant_pose(), world.pedestrians(),
-                                world.gaze(), world.face()))
+                    out.append(
+                        (
+                            world.robot_pose(),
+                            world.participant_pose(),
+                            world.pedestrians(),
+                            world.gaze(),
+                            world.face(),
+                        )
+                    )
     return out
 
 
@@ -236,8 +267,9 @@ QUESTIONS = ("competence", "surprise", "intention")
 def test_rater_rates_competence_after_nav_stack_clearly_above_after_spinning():
     rater = Rater(11)
     after_nav = [rater.rate(QUESTIONS, [("nav_stack", 8.0)], "before") for _ in range(400)]
-    after_spin = [rater.rate(QUESTIONS, [("nav_stack", 2.0), ("spinning", 8.0)], "after")
-                  for _ in range(400)]
+    after_spin = [
+        rater.rate(QUESTIONS, [("nav_stack", 2.0), ("spinning", 8.0)], "after") for _ in range(400)
+    ]
     after_wrong = [rater.rate(QUESTIONS, [("wrong_way", 8.0)], "before") for _ in range(400)]
 
     def mean(rows, q):
@@ -252,9 +284,16 @@ def test_rater_rates_competence_after_nav_stack_clearly_above_after_spinning():
 def test_ratings_are_always_integers_from_1_to_5_for_every_question_asked():
     for seed in range(20):
         rater = Rater(seed)
-        for recent in ([("nav_stack", 8.0)], [("spinning", 8.0)], [("wrong_way", 4.0), ("nav_stack", 4.0)],
-                       [], [("some_custom_behaviour", 8.0)]):
-            ratings = rater.rate(("competence", "surprise", "intention", "comfort"), recent, "after")
+        for recent in (
+            [("nav_stack", 8.0)],
+            [("spinning", 8.0)],
+            [("wrong_way", 4.0), ("nav_stack", 4.0)],
+            [],
+            [("some_custom_behaviour", 8.0)],
+        ):
+            ratings = rater.rate(
+                ("competence", "surprise", "intention", "comfort"), recent, "after"
+            )
             assert set(ratings) == {"competence", "surprise", "intention", "comfort"}
             assert all(type(v) is int and 1 <= v <= 5 for v in ratings.values())
 

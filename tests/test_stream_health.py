@@ -17,14 +17,31 @@ def app(tmp_path):
 def test_stream_health_shows_rates_gaps_and_silence(app):
     sid, creds = app.session("vr")
     world = app.connect("world", creds["world_token"])
-    world.send({"type": "announce", "streams": [
-        {"name": "robot_pose", "kind": "robot_pose", "rate_hz": 60},
-        {"name": "gaze", "kind": "gaze", "rate_hz": 120}]})
+    world.send(
+        {
+            "type": "announce",
+            "streams": [
+                {"name": "robot_pose", "kind": "robot_pose", "rate_hz": 60},
+                {"name": "gaze", "kind": "gaze", "rate_hz": 120},
+            ],
+        }
+    )
     world.send({"type": "clock", "offset": 1_500_000, "rtt": 200_000, "drift_ppm": 0.0})
     t = app.clock.now() - 1_500_000  # on the world's clock: captured exactly now
-    world.send({"type": "frames", "frames": [
-        {"stream": "robot_pose", "seq": seq, "t": t, "data": {"x": 0.0, "y": 0.0, "yaw": 0.0}}
-        for seq in [0, 1, 2, 5, 6, 10]]})
+    world.send(
+        {
+            "type": "frames",
+            "frames": [
+                {
+                    "stream": "robot_pose",
+                    "seq": seq,
+                    "t": t,
+                    "data": {"x": 0.0, "y": 0.0, "yaw": 0.0},
+                }
+                for seq in [0, 1, 2, 5, 6, 10]
+            ],
+        }
+    )
     world.ping()  # the frames before it have been handled
     health = app.api("GET", f"/api/sessions/{sid}/streams")
     pose = next(s for s in health["streams"] if s["stream"] == "robot_pose")
@@ -55,8 +72,14 @@ def test_a_console_connects_and_gets_state_and_live_snapshots(app):
     assert snapshot["map_version"] == 0 and snapshot["robot"] is None
     (console_info,) = snapshot["clients"]
     heard = console_info.pop("last_heard_ms")
-    assert console_info == {"role": "console", "client": "inproc", "clock_synced": False,
-                            "offset_ms": 0.0, "rtt_ms": None, "drift_ppm": 0.0}
+    assert console_info == {
+        "role": "console",
+        "client": "inproc",
+        "clock_synced": False,
+        "offset_ms": 0.0,
+        "rtt_ms": None,
+        "drift_ppm": 0.0,
+    }
     assert 0 <= heard < 5000  # real ms since its hello
     app.api("POST", f"/api/sessions/{sid}/start")
     assert console.expect("log", kind="task_started")["data"]["task_index"] == 0
@@ -67,10 +90,19 @@ def test_a_new_occupancy_map_bumps_the_version_and_is_served_by_rest(app):
     sid, creds = app.session("real")
     robot = app.connect("robot", creds["robot_token"])
     robot.send({"type": "announce", "streams": [{"name": "map", "kind": "occupancy"}]})
-    grid = {"resolution": 0.5, "width": 2, "height": 1, "origin": {"x": 0, "y": 0, "yaw": 0},
-            "data": [0, 100]}
-    robot.send({"type": "frames", "frames": [{"stream": "map", "seq": 0, "t": app.clock.now(),
-                                              "data": grid}]})
+    grid = {
+        "resolution": 0.5,
+        "width": 2,
+        "height": 1,
+        "origin": {"x": 0, "y": 0, "yaw": 0},
+        "data": [0, 100],
+    }
+    robot.send(
+        {
+            "type": "frames",
+            "frames": [{"stream": "map", "seq": 0, "t": app.clock.now(), "data": grid}],
+        }
+    )
     robot.ping()
     served = app.api("GET", f"/api/sessions/{sid}/map")
     assert served == {"version": 1, "occupancy": grid}

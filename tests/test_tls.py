@@ -35,31 +35,83 @@ LAB_HOST = "lab.test"
 
 
 def openssl(*args: str, cwd: Path) -> bytes:
-    return subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True,
-                          timeout=30 * SCALE).stdout
+    return subprocess.run(
+        ["openssl", *args], cwd=cwd, check=True, capture_output=True, timeout=30 * SCALE
+    ).stdout
 
 
 def make_lab_certificates(where: Path) -> tuple[Path, Path, Path]:
     """A lab CA and a server certificate signed by it (docs/console.md, the same commands)."""
-    openssl("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes",
-            "-keyout", "lab-ca.key", "-out", "lab-ca.crt", "-days", "825",
-            "-subj", "/CN=Robot lab CA", "-addext", "basicConstraints=critical,CA:TRUE",
-            "-addext", "keyUsage=critical,keyCertSign,cRLSign", cwd=where)
-    openssl("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes",
-            "-keyout", "server.key", "-out", "server.csr", "-subj", f"/CN={LAB_HOST}", cwd=where)
+    openssl(
+        "req",
+        "-x509",
+        "-newkey",
+        "ec",
+        "-pkeyopt",
+        "ec_paramgen_curve:P-256",
+        "-nodes",
+        "-keyout",
+        "lab-ca.key",
+        "-out",
+        "lab-ca.crt",
+        "-days",
+        "825",
+        "-subj",
+        "/CN=Robot lab CA",
+        "-addext",
+        "basicConstraints=critical,CA:TRUE",
+        "-addext",
+        "keyUsage=critical,keyCertSign,cRLSign",
+        cwd=where,
+    )
+    openssl(
+        "req",
+        "-newkey",
+        "ec",
+        "-pkeyopt",
+        "ec_paramgen_curve:P-256",
+        "-nodes",
+        "-keyout",
+        "server.key",
+        "-out",
+        "server.csr",
+        "-subj",
+        f"/CN={LAB_HOST}",
+        cwd=where,
+    )
     (where / "server.ext").write_text(
         f"subjectAltName=DNS:{LAB_HOST},IP:127.0.0.1\nextendedKeyUsage=serverAuth\n"
-        "basicConstraints=CA:FALSE\n")
-    openssl("x509", "-req", "-in", "server.csr", "-CA", "lab-ca.crt", "-CAkey", "lab-ca.key",
-            "-CAcreateserial", "-out", "server.crt", "-days", "825", "-extfile", "server.ext",
-            cwd=where)
+        "basicConstraints=CA:FALSE\n"
+    )
+    openssl(
+        "x509",
+        "-req",
+        "-in",
+        "server.csr",
+        "-CA",
+        "lab-ca.crt",
+        "-CAkey",
+        "lab-ca.key",
+        "-CAcreateserial",
+        "-out",
+        "server.crt",
+        "-days",
+        "825",
+        "-extfile",
+        "server.ext",
+        cwd=where,
+    )
     return where / "lab-ca.crt", where / "server.crt", where / "server.key"
 
 
 def spki_hash(cert: Path) -> str:
     public = openssl("x509", "-in", str(cert), "-noout", "-pubkey", cwd=cert.parent)
-    der = subprocess.run(["openssl", "pkey", "-pubin", "-outform", "der"], input=public,
-                         check=True, capture_output=True).stdout
+    der = subprocess.run(
+        ["openssl", "pkey", "-pubin", "-outform", "der"],
+        input=public,
+        check=True,
+        capture_output=True,
+    ).stdout
     return base64.b64encode(hashlib.sha256(der).digest()).decode()
 
 
@@ -72,10 +124,28 @@ class TlsServer:
         env["SEAN_TOGETHER_PUBLIC_URL"] = f"https://{LAB_HOST}:{self.port}"
         with open(tmp_path / "tls-server.log", "wb") as log:  # the child keeps its own copy
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "server.cli", "serve", "--port", str(self.port),
-                 "--data-dir", str(tmp_path / "data"), "--time-scale", "40", "--log-level",
-                 "warning", "--tls-cert", str(cert), "--tls-key", str(key)],
-                env=env, stdout=log, stderr=subprocess.STDOUT)
+                [
+                    sys.executable,
+                    "-m",
+                    "server.cli",
+                    "serve",
+                    "--port",
+                    str(self.port),
+                    "--data-dir",
+                    str(tmp_path / "data"),
+                    "--time-scale",
+                    "40",
+                    "--log-level",
+                    "warning",
+                    "--tls-cert",
+                    str(cert),
+                    "--tls-key",
+                    str(key),
+                ],
+                env=env,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+            )
         deadline = time.monotonic() + 20 * SCALE
         while True:
             try:
@@ -89,9 +159,11 @@ class TlsServer:
     def api(self, method: str, path: str, body: dict | None = None):
         # 127.0.0.1 is in the certificate too: the name is checked, the traffic stays local.
         request = urllib.request.Request(
-            f"https://127.0.0.1:{self.port}{path}", method=method,
+            f"https://127.0.0.1:{self.port}{path}",
+            method=method,
             data=None if body is None else json.dumps(body).encode(),
-            headers={"Authorization": f"Bearer {TOKEN}", "Content-Type": "application/json"})
+            headers={"Authorization": f"Bearer {TOKEN}", "Content-Type": "application/json"},
+        )
         with urllib.request.urlopen(request, context=self.context, timeout=10 * SCALE) as reply:
             return json.loads(reply.read())
 
@@ -109,15 +181,17 @@ def test_serve_refuses_half_a_tls_configuration(tmp_path, certificates, capsys):
     from server.cli import main
 
     _ca, cert, _key = certificates
-    for args, message in ((["--tls-cert", str(cert)], "go together"),
-                          (["--tls-cert", str(cert), "--tls-key", str(tmp_path / "nope.key")],
-                           "no such file")):
+    for args, message in (
+        (["--tls-cert", str(cert)], "go together"),
+        (["--tls-cert", str(cert), "--tls-key", str(tmp_path / "nope.key")], "no such file"),
+    ):
         assert main(["serve", "--data-dir", str(tmp_path / "data"), *args]) == 2
         assert message in capsys.readouterr().err
 
 
 def test_the_phone_page_over_https_is_a_secure_context_and_holds_the_wake_lock(
-        tmp_path, certificates, live_server):
+    tmp_path, certificates, live_server
+):
     ca, cert, key = certificates
     server = TlsServer(tmp_path, cert, key, ca)
     try:
@@ -125,8 +199,10 @@ def test_the_phone_page_over_https_is_a_secure_context_and_holds_the_wake_lock(
         creds = server.api("GET", f"/api/sessions/{session['id']}/credentials")
         assert creds["join_url"].startswith(f"https://{LAB_HOST}:{server.port}/m/#t=")
 
-        trust = (f"--ignore-certificate-errors-spki-list={spki_hash(cert)}",
-                 f"--host-resolver-rules=MAP {LAB_HOST} 127.0.0.1")
+        trust = (
+            f"--ignore-certificate-errors-spki-list={spki_hash(cert)}",
+            f"--host-resolver-rules=MAP {LAB_HOST} 127.0.0.1",
+        )
         with chromium(10_000 * SCALE, trust) as browser:
             context = browser.new_context(**PHONE)
             page = context.new_page()
@@ -142,16 +218,19 @@ def test_the_phone_page_over_https_is_a_secure_context_and_holds_the_wake_lock(
             # The wake lock is asked for after the first tap, and granted.
             assert page.evaluate("window.__wakeLocks") == []
             page.get_by_role("button", name="Tap when you are ready").tap()
-            page.wait_for_function("window.__wakeLocks.length === 1 && "
-                                   "window.__wakeLocks[0].outcome === 'granted'")
+            page.wait_for_function(
+                "window.__wakeLocks.length === 1 && window.__wakeLocks[0].outcome === 'granted'"
+            )
             expect(page.locator("#ready-done")).to_contain_text("its screen stays on")
 
             # The same page over plain HTTP on a lab address: no secure context, no wake lock;
             # the page says to keep the screen on by other means (docs/console.md).
-            plain = live_server.api("POST", "/api/sessions",
-                                    {"mode": "real", "participant_code": "P22"})
+            plain = live_server.api(
+                "POST", "/api/sessions", {"mode": "real", "participant_code": "P22"}
+            )
             token = live_server.api("GET", f"/api/sessions/{plain['id']}/credentials")[
-                "phone_token"]
+                "phone_token"
+            ]
             port = live_server.base_url.rsplit(":", 1)[1]
             page = context.new_page()
             page.goto(f"http://{LAB_HOST}:{port}/m/#t={token}")

@@ -59,8 +59,9 @@ from tests.studies import default_study_data, study_toml
 
 BRIDGE = Path(__file__).resolve().parent.parent / "clients" / "unity_bridge"
 MCS, MONO = shutil.which("mcs"), shutil.which("mono")
-pytestmark = pytest.mark.skipif(not (MCS and MONO),
-                                reason="needs Mono (mcs, mono): `make system-deps` installs them")
+pytestmark = pytest.mark.skipif(
+    not (MCS and MONO), reason="needs Mono (mcs, mono): `make system-deps` installs them"
+)
 
 # The newest C# Debian's mcs takes; Unity's compiler takes more, so what builds here builds there.
 LANGVERSION = "-langversion:7.2"
@@ -75,8 +76,16 @@ def _sources(folder: str) -> list[str]:
 
 
 def _mcs(out: Path, sources: list[str], *, target: str = "library", refs=(), defines=()) -> None:
-    cmd = [MCS, LANGVERSION, f"-target:{target}", f"-out:{out}", "-warnaserror+",
-           *(f"-r:{r}" for r in refs), *(f"-define:{d}" for d in defines), *sources]
+    cmd = [
+        MCS,
+        LANGVERSION,
+        f"-target:{target}",
+        f"-out:{out}",
+        "-warnaserror+",
+        *(f"-r:{r}" for r in refs),
+        *(f"-define:{d}" for d in defines),
+        *sources,
+    ]
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout(180))
     assert result.returncode == 0, f"mcs failed for {out.name}:\n{result.stdout}{result.stderr}"
 
@@ -92,20 +101,35 @@ def build(tmp_path_factory) -> Path:
     _mcs(unity_standins, _sources("Tests/UnityStandIns"))
     _mcs(unity, _sources("Runtime/Unity"), refs=[core, unity_standins])
     _mcs(sranipal_standins, _sources("Tests/SRanipalStandIns"), refs=[unity_standins])
-    _mcs(out / "SeanTogether.SRanipal.dll", _sources("Runtime/SRanipal"),
-         refs=[core, unity, unity_standins, sranipal_standins], defines=["SEAN_TOGETHER_SRANIPAL"])
+    _mcs(
+        out / "SeanTogether.SRanipal.dll",
+        _sources("Runtime/SRanipal"),
+        refs=[core, unity, unity_standins, sranipal_standins],
+        defines=["SEAN_TOGETHER_SRANIPAL"],
+    )
     # Without the define (a project without the SDK) the streamer compiles to nothing.
-    _mcs(out / "SeanTogether.SRanipal.NoSdk.dll", _sources("Runtime/SRanipal"),
-         refs=[core, unity, unity_standins])
-    _mcs(out / "Samples.dll", sorted(str(p) for p in (BRIDGE / "Samples~").rglob("*.cs")),
-         refs=[core, unity, unity_standins])
+    _mcs(
+        out / "SeanTogether.SRanipal.NoSdk.dll",
+        _sources("Runtime/SRanipal"),
+        refs=[core, unity, unity_standins],
+    )
+    _mcs(
+        out / "Samples.dll",
+        sorted(str(p) for p in (BRIDGE / "Samples~").rglob("*.cs")),
+        refs=[core, unity, unity_standins],
+    )
     _mcs(out / "SeanTogether.Tests.exe", _sources("Tests/Runner"), target="exe", refs=[core])
     return out
 
 
 def _run(build: Path, *args: str, seconds: float) -> subprocess.CompletedProcess:
-    return subprocess.run([MONO, "--debug", str(build / "SeanTogether.Tests.exe"), *args],
-                          cwd=build, capture_output=True, text=True, timeout=timeout(seconds))
+    return subprocess.run(
+        [MONO, "--debug", str(build / "SeanTogether.Tests.exe"), *args],
+        cwd=build,
+        capture_output=True,
+        text=True,
+        timeout=timeout(seconds),
+    )
 
 
 def _summary(output: str) -> tuple[int, int]:
@@ -120,8 +144,10 @@ def test_every_assembly_compiles_and_the_package_is_laid_out_for_unity(build):
     assert re.fullmatch(r"[a-z0-9.\-_]+", package["name"]) and package["unity"] >= "2020.3"
     for sample in package["samples"]:
         assert (BRIDGE / sample["path"]).is_dir(), sample["path"]
-    asmdefs = {p.parent.relative_to(BRIDGE).as_posix(): json.loads(p.read_text())
-               for p in BRIDGE.rglob("*.asmdef")}
+    asmdefs = {
+        p.parent.relative_to(BRIDGE).as_posix(): json.loads(p.read_text())
+        for p in BRIDGE.rglob("*.asmdef")
+    }
     assert asmdefs["Runtime/Core"]["noEngineReferences"] is True  # Unity enforces the pure core
     assert asmdefs["Runtime/SRanipal"]["defineConstraints"] == ["SEAN_TOGETHER_SRANIPAL"]
     names = {a["name"] for a in asmdefs.values()}
@@ -139,8 +165,9 @@ def test_every_assembly_compiles_and_the_package_is_laid_out_for_unity(build):
 def test_the_csharp_unit_tests_pass_under_mono(build):
     result = _run(build, "--unit", seconds=120)
     passed, failed = _summary(result.stdout)
-    assert result.returncode == 0 and failed == 0 and passed >= 40, \
+    assert result.returncode == 0 and failed == 0 and passed >= 40, (
         result.stdout[-4000:] + result.stderr
+    )
 
 
 # ------------------------------------------------------------------------------- the contract
@@ -150,52 +177,99 @@ def _server_samples() -> list[str]:
     """One of every server message the world can receive, from the server's own models, with
     optional fields both set and left out; the exact text the server would send."""
     anchors = ["Incompetent", "Somewhat incompetent", "Neither", "Somewhat competent", "Competent"]
-    prompt = PromptMsg(id="p0001", task_index=0, phase="before", opened_at=T, questions=[
-        QuestionMsg(id="competence", text="How competent was the robot at navigating?",
-                    anchors=anchors),
-        QuestionMsg(id="surprise", text='Quotes " and \\ and ünïcødé', anchors=list("12345"))])
-    state = SessionState(session_id="s-1", mode="vr", phase="prompting", task_index=0, task_count=4,
-                         task_name="task-1", behaviour="nav_stack", active=3_500_000_000, at=T,
-                         prompt=prompt, prompts_answered=2)
-    idle = SessionState(session_id="s-1", mode="real", phase="idle", task_index=-1, task_count=4,
-                        active=0, at=T)
+    prompt = PromptMsg(
+        id="p0001",
+        task_index=0,
+        phase="before",
+        opened_at=T,
+        questions=[
+            QuestionMsg(
+                id="competence", text="How competent was the robot at navigating?", anchors=anchors
+            ),
+            QuestionMsg(id="surprise", text='Quotes " and \\ and ünïcødé', anchors=list("12345")),
+        ],
+    )
+    state = SessionState(
+        session_id="s-1",
+        mode="vr",
+        phase="prompting",
+        task_index=0,
+        task_count=4,
+        task_name="task-1",
+        behaviour="nav_stack",
+        active=3_500_000_000,
+        at=T,
+        prompt=prompt,
+        prompts_answered=2,
+    )
+    idle = SessionState(
+        session_id="s-1", mode="real", phase="idle", task_index=-1, task_count=4, active=0, at=T
+    )
     messages = [
         Welcome(role=Role.WORLD, session_id="s-1", time_scale=1.0, server_time=T, state=state),
-        Welcome(role=Role.WORLD, session_id="s-1", participant_id="P01", time_scale=40.0,
-                server_time=T, state=idle),
+        Welcome(
+            role=Role.WORLD,
+            session_id="s-1",
+            participant_id="P01",
+            time_scale=40.0,
+            server_time=T,
+            state=idle,
+        ),
         StateMsg(state=state),
-        TaskStartedMsg(task_index=0, name="task-1", start=Pose(x=2, y=2),
-                       goal=Pose(x=26.5, y=-16.25, yaw=1.5), due=T),
-        TaskStartedMsg(task_index=1, name="task-2", start=Pose(x=26, y=16, yaw=3.14159),
-                       goal=Pose(x=4, y=17), t=1_500_000_000),
+        TaskStartedMsg(
+            task_index=0,
+            name="task-1",
+            start=Pose(x=2, y=2),
+            goal=Pose(x=26.5, y=-16.25, yaw=1.5),
+            due=T,
+        ),
+        TaskStartedMsg(
+            task_index=1,
+            name="task-2",
+            start=Pose(x=26, y=16, yaw=3.14159),
+            goal=Pose(x=4, y=17),
+            t=1_500_000_000,
+        ),
         BehaviourMsg(task_index=0, behaviour="nav_stack", previous=None, t=0),
         BehaviourMsg(task_index=0, behaviour="spinning", previous="nav_stack", t=40_000_000_000),
         PauseMsg(reason="prompt", prompt=prompt, due=T),
         PauseMsg(reason="experimenter", due=T + 1),
         PromptOpen(prompt=prompt),
-        *(PromptClosedMsg(prompt_id="p0001", outcome=o)
-          for o in ("answered", "skipped", "timed_out", "missed")),
-        ResumeMsg(due=T), ResumeMsg(),
+        *(
+            PromptClosedMsg(prompt_id="p0001", outcome=o)
+            for o in ("answered", "skipped", "timed_out", "missed")
+        ),
+        ResumeMsg(due=T),
+        ResumeMsg(),
         TaskEndedMsg(task_index=3, reason="time_limit"),
         SessionEndedMsg(reason="completed"),
-        AnswerAck(prompt_id="p0001", duplicate=False), AnswerAck(prompt_id="p0001", duplicate=True),
+        AnswerAck(prompt_id="p0001", duplicate=False),
+        AnswerAck(prompt_id="p0001", duplicate=True),
         Pong(id=7, t0=T - 5, t1=T, t2=T + 3),
-        *(ErrorMsg(code=code, message=f"{code.value} happened", ref="answer")
-          for code in ErrorCode),
+        *(
+            ErrorMsg(code=code, message=f"{code.value} happened", ref="answer")
+            for code in ErrorCode
+        ),
         ErrorMsg(code=ErrorCode.MALFORMED_JSON, message="not JSON"),
         LogMsg(at=T, kind="pause", data={"nested": {"list": [1, 2.5, None, "x"]}}),
         WorldSnapshot(at=T, streams={"robot_pose": {"x": 1.0, "y": 2.0, "yaw": 0.5}}),
     ]
     covered = {m.type for m in messages}
-    assert covered == set(json_schema()["server_to_client"]["discriminator"]["mapping"]), \
+    assert covered == set(json_schema()["server_to_client"]["discriminator"]["mapping"]), (
         "a server message type has no sample here (nor, perhaps, a C# class)"
+    )
     return [m.model_dump_json() for m in messages]
 
 
 def _invalid_server_samples() -> list[str]:
     """Messages the server's own models refuse; the C# client must refuse them too."""
-    good = {"type": "task_started", "task_index": 0, "name": "t", "start": {"x": 0, "y": 0},
-            "goal": {"x": 1, "y": 1}}
+    good = {
+        "type": "task_started",
+        "task_index": 0,
+        "name": "t",
+        "start": {"x": 0, "y": 0},
+        "goal": {"x": 1, "y": 1},
+    }
     cases = [
         {k: v for k, v in good.items() if k != "goal"},
         {**good, "task_index": 1.5},
@@ -206,10 +280,28 @@ def _invalid_server_samples() -> list[str]:
         {"type": "pause", "reason": "coffee", "due": 1},
         {"type": "pong", "id": 1, "t0": 1, "t1": 2},
         {"type": "behaviour", "task_index": 0, "behaviour": "x", "t": 0},
-        {"type": "state", "state": {"session_id": "s", "mode": "ar", "phase": "idle",
-                                    "task_index": 0, "task_count": 1, "active": 0, "at": 0}},
-        {"type": "prompt", "prompt": {"id": "p", "task_index": 0, "phase": "before", "opened_at": 1,
-                                      "questions": [{"id": "q", "text": "t"}]}},
+        {
+            "type": "state",
+            "state": {
+                "session_id": "s",
+                "mode": "ar",
+                "phase": "idle",
+                "task_index": 0,
+                "task_count": 1,
+                "active": 0,
+                "at": 0,
+            },
+        },
+        {
+            "type": "prompt",
+            "prompt": {
+                "id": "p",
+                "task_index": 0,
+                "phase": "before",
+                "opened_at": 1,
+                "questions": [{"id": "q", "text": "t"}],
+            },
+        },
         ["type", "resume"],
     ]
     texts = [json.dumps(c) for c in cases] + ['{"type": "resume"', "resume"]
@@ -230,9 +322,11 @@ def _same(decoded, original, path: str) -> None:
         for k, (d, o) in enumerate(zip(decoded, original)):
             _same(d, o, f"{path}[{k}]")
     else:
-        assert decoded == original and type(decoded) is type(original) or \
-            (isinstance(original, float) and decoded == original), \
-            f"{path}: {decoded!r} != {original!r}"
+        assert (
+            decoded == original
+            and type(decoded) is type(original)
+            or (isinstance(original, float) and decoded == original)
+        ), f"{path}: {decoded!r} != {original!r}"
 
 
 def test_the_csharp_messages_match_the_servers_models(build, tmp_path):
@@ -243,8 +337,10 @@ def test_the_csharp_messages_match_the_servers_models(build, tmp_path):
     assert result.returncode == 0, result.stdout + result.stderr
 
     # Server to client: every field of every message, read by C# as the server meant it.
-    decoded = [json.loads(line) for line in
-               (tmp_path / "decoded.jsonl").read_text(encoding="utf-8").splitlines()]
+    decoded = [
+        json.loads(line)
+        for line in (tmp_path / "decoded.jsonl").read_text(encoding="utf-8").splitlines()
+    ]
     assert len(decoded) == len(valid)
     for text, got in zip(valid, decoded):
         original = json.loads(text)
@@ -253,11 +349,14 @@ def test_the_csharp_messages_match_the_servers_models(build, tmp_path):
         if kind == "world":  # console-only; the world client keeps the raw snapshot
             original = {k: original[k] for k in ("at", "streams")}
         if kind in ("welcome", "state"):  # the schedule is the console's (null/[] for a world)
-            original["state"] = {k: v for k, v in original["state"].items()
-                                 if k not in ("next", "controls")}
+            original["state"] = {
+                k: v for k, v in original["state"].items() if k not in ("next", "controls")
+            }
         _same(got, original, kind)
-    refused = [json.loads(line) for line in
-               (tmp_path / "refused.jsonl").read_text(encoding="utf-8").splitlines()]
+    refused = [
+        json.loads(line)
+        for line in (tmp_path / "refused.jsonl").read_text(encoding="utf-8").splitlines()
+    ]
     assert [r["refused"] for r in refused] == [True] * len(invalid), list(zip(invalid, refused))
 
     # Client to server: what C# sends, validated by the server's own models (extra fields
@@ -266,7 +365,8 @@ def test_the_csharp_messages_match_the_servers_models(build, tmp_path):
     messages = [CLIENT_MESSAGE.validate_json(line) for line in lines]
     # Every message a world may send (robot_status is the robot role's: docs/robot.md).
     world_types = set(json_schema()["client_to_server"]["discriminator"]["mapping"]) & (
-        ALLOWED[Role.WORLD] | {"hello"})
+        ALLOWED[Role.WORLD] | {"hello"}
+    )
     assert {m.type for m in messages} == world_types
     by_type = {m.type: m for m in messages}
     assert by_type["hello"].version == 1 and by_type["hello"].role is Role.WORLD
@@ -291,10 +391,15 @@ def test_the_csharp_messages_match_the_servers_models(build, tmp_path):
 def _fast_two_task_study() -> str:
     """The default protocol, quicker (first prompt 3.5 s into a task) and with two tasks."""
     return study_toml(
-        {"tasks": default_study_data()["tasks"][:2]}, name="unity-bridge-test",
-        behaviours={"nav_stack": {"duration_s": 4.0}, "spinning": {"duration_s": 3.0},
-                    "wrong_way": {"duration_s": 3.0}},
-        pauses={"before_s": 0.5, "after_s": 1.5})
+        {"tasks": default_study_data()["tasks"][:2]},
+        name="unity-bridge-test",
+        behaviours={
+            "nav_stack": {"duration_s": 4.0},
+            "spinning": {"duration_s": 3.0},
+            "wrong_way": {"duration_s": 3.0},
+        },
+        pauses={"before_s": 0.5, "after_s": 1.5},
+    )
 
 
 class _Transcript:
@@ -346,19 +451,36 @@ def _read_csv(path: Path) -> list[dict]:
 
 
 def test_the_csharp_client_runs_a_live_session_through_two_server_restarts(
-        build, server_factory, tmp_path):
+    build, server_factory, tmp_path
+):
     data, out = tmp_path / "data", tmp_path / "out"
     out.mkdir()
     # Real time: capture times are wall times.
     server = server_factory(time_scale=1.0, data_dir=data)
     study = server.api("POST", "/api/studies", text_body=_fast_two_task_study())["id"]
-    sid = server.api("POST", "/api/sessions", {"mode": "vr", "study_id": study, "seed": 4,
-                                               "participant_code": "UNITY"})["id"]
+    sid = server.api(
+        "POST",
+        "/api/sessions",
+        {"mode": "vr", "study_id": study, "seed": 4, "participant_code": "UNITY"},
+    )["id"]
     creds = server.api("GET", f"/api/sessions/{sid}/credentials")
 
-    proc = subprocess.Popen([MONO, "--debug", str(build / "SeanTogether.Tests.exe"), "--live",
-                             server.ws_url, creds["world_token"], sid, str(out)],
-                            cwd=build, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [
+            MONO,
+            "--debug",
+            str(build / "SeanTogether.Tests.exe"),
+            "--live",
+            server.ws_url,
+            creds["world_token"],
+            sid,
+            str(out),
+        ],
+        cwd=build,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     transcript = _Transcript(proc)
     try:
         transcript.wait_for("@ready", 30)
@@ -391,7 +513,10 @@ def test_the_csharp_client_runs_a_live_session_through_two_server_restarts(
     assert len(answered) >= 2 and len({p["prompt_id"] for p in answered}) == len(answered)
     for p in answered:
         assert sorted(a["question_id"] for a in p["answers"]) == [
-            "competence", "intention", "surprise"]
+            "competence",
+            "intention",
+            "surprise",
+        ]
         assert {a["role"] for a in p["answers"]} == {"world"}
 
     parts = sorted((data / "recordings").glob(f"{sid}*.mcap"))
@@ -414,11 +539,14 @@ def test_the_csharp_client_runs_a_live_session_through_two_server_restarts(
                     clocks.append(json.loads(message.data))
         streams_per_part.append(seen)
     # Streaming went on after each restart.
-    assert all({"robot_pose", "gaze", "face"} <= seen for seen in streams_per_part), \
+    assert all({"robot_pose", "gaze", "face"} <= seen for seen in streams_per_part), (
         streams_per_part
+    )
 
-    captured = {(r["stream"], int(r["seq"])): (int(r["t_client"]), int(r["t_true"]))
-                for r in _read_csv(out / "frames.csv")}
+    captured = {
+        (r["stream"], int(r["seq"])): (int(r["t_client"]), int(r["t_true"]))
+        for r in _read_csv(out / "frames.csv")
+    }
     assert set(frames) <= set(captured), "the recording has frames the client never captured"
     per_stream = Counter(stream for stream, _ in captured)
     recorded = Counter(stream for stream, _ in frames)
@@ -436,17 +564,22 @@ def test_the_csharp_client_runs_a_live_session_through_two_server_restarts(
     assert all(abs(r - CLOCK_OFFSET_NS) < 20_000_000 for r in raw)  # the skew really was there
     errors = [abs(publish - captured[key][1]) / 1e6 for key, (publish, _) in frames.items()]
     errors.sort()
-    assert statistics.median(errors) < 1.0 and errors[-1] < 5.0, \
-        f"mapping error ms: median {statistics.median(errors):.3f}, " \
+    assert statistics.median(errors) < 1.0 and errors[-1] < 5.0, (
+        f"mapping error ms: median {statistics.median(errors):.3f}, "
         f"p99 {errors[int(0.99 * (len(errors) - 1))]:.3f}, max {errors[-1]:.3f}"
-    assert all(log >= publish - 5_000_000 for publish, log in frames.values()), \
+    )
+    assert all(log >= publish - 5_000_000 for publish, log in frames.values()), (
         "a frame arrived before its capture"
+    )
 
     # Taps, mapped the same way; and the duplicate answer recorded as such, not stored again.
     taps = {r["prompt_id"]: int(r["t_true"]) for r in _read_csv(out / "taps.csv")}
     first = [a for a in answers if not a["duplicate"]]
-    assert sorted(a["prompt_id"] for a in first) == sorted(p["prompt_id"] for p in answered) \
+    assert (
+        sorted(a["prompt_id"] for a in first)
+        == sorted(p["prompt_id"] for p in answered)
         == sorted(taps)
+    )
     for a in first:
         assert abs(a["tapped_at_server"] - taps[a["prompt_id"]]) < 5_000_000, a
     assert any(a["duplicate"] and a["prompt_id"] == "p0001" for a in answers)

@@ -32,13 +32,18 @@ TOKEN = "wheel-test-token"
 
 
 def _run(*args, cwd: Path, env: dict | None = None) -> None:
-    subprocess.run(args, cwd=cwd, env=env, check=True, capture_output=True, text=True,
-                   timeout=120 * SCALE)
+    subprocess.run(
+        args, cwd=cwd, env=env, check=True, capture_output=True, text=True, timeout=120 * SCALE
+    )
 
 
 def _copy_sources(dest: Path) -> None:
-    listed = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"],
-                            cwd=ROOT, check=True, capture_output=True).stdout
+    listed = subprocess.run(
+        ["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"],
+        cwd=ROOT,
+        check=True,
+        capture_output=True,
+    ).stdout
     for name in filter(None, listed.decode().split("\0")):
         source = ROOT / name
         if source.is_file() and not source.is_symlink():
@@ -67,36 +72,85 @@ def _get(url: str) -> tuple[int, str]:
 def test_the_installed_wheel_serves_the_console_the_phone_page_and_the_openapi_page(tmp_path):
     source, dist = tmp_path / "source", tmp_path / "dist"
     _copy_sources(source)
-    _run(sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "--no-build-isolation",
-         "--no-index", "--wheel-dir", str(dist), str(source), cwd=tmp_path)
+    _run(
+        sys.executable,
+        "-m",
+        "pip",
+        "wheel",
+        "--quiet",
+        "--no-deps",
+        "--no-build-isolation",
+        "--no-index",
+        "--wheel-dir",
+        str(dist),
+        str(source),
+        cwd=tmp_path,
+    )
     wheel = next(dist.glob("sean_together-*.whl"))
 
     venv = tmp_path / "venv"
     _dependency_view(tmp_path / "deps")
     _run(sys._base_executable, "-m", "venv", "--without-pip", str(venv), cwd=tmp_path)
-    purelib = subprocess.run([venv / "bin" / "python", "-c",
-                              "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
-                             check=True, capture_output=True, text=True).stdout.strip()
+    purelib = subprocess.run(
+        [
+            venv / "bin" / "python",
+            "-c",
+            "import sysconfig; print(sysconfig.get_paths()['purelib'])",
+        ],
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout.strip()
     Path(purelib, "_dependencies.pth").write_text(f"{tmp_path / 'deps'}\n")
-    _run(sys.executable, "-m", "pip", "--python", str(venv / "bin" / "python"), "install",
-         "--quiet", "--no-index", str(wheel), cwd=tmp_path)
+    _run(
+        sys.executable,
+        "-m",
+        "pip",
+        "--python",
+        str(venv / "bin" / "python"),
+        "install",
+        "--quiet",
+        "--no-index",
+        str(wheel),
+        cwd=tmp_path,
+    )
 
     elsewhere = tmp_path / "lab"
     elsewhere.mkdir()
-    env = {k: v for k, v in os.environ.items()
-           if not k.startswith("SEAN_TOGETHER_") and k not in ("PYTHONPATH", "VIRTUAL_ENV")}
-    where = subprocess.run([venv / "bin" / "python", "-c", "import server; print(server.__file__)"],
-                           cwd=elsewhere, env=env, check=True, capture_output=True,
-                           text=True).stdout.strip()
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if not k.startswith("SEAN_TOGETHER_") and k not in ("PYTHONPATH", "VIRTUAL_ENV")
+    }
+    where = subprocess.run(
+        [venv / "bin" / "python", "-c", "import server; print(server.__file__)"],
+        cwd=elsewhere,
+        env=env,
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout.strip()
     assert Path(where).is_relative_to(purelib), where  # the project comes from the wheel alone
 
     port = free_port()
     env["SEAN_TOGETHER_EXPERIMENTER_TOKEN"] = TOKEN
     with open(tmp_path / "server.log", "wb") as log:  # the child keeps its own descriptor
-        server = subprocess.Popen([venv / "bin" / "sean-together", "serve", "--port", str(port),
-                                   "--data-dir", str(elsewhere / "data"), "--log-level",
-                                   "warning"],
-                                  cwd=elsewhere, env=env, stdout=log, stderr=subprocess.STDOUT)
+        server = subprocess.Popen(
+            [
+                venv / "bin" / "sean-together",
+                "serve",
+                "--port",
+                str(port),
+                "--data-dir",
+                str(elsewhere / "data"),
+                "--log-level",
+                "warning",
+            ],
+            cwd=elsewhere,
+            env=env,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+        )
     base = f"http://127.0.0.1:{port}"
     try:
         deadline = time.monotonic() + 20 * SCALE

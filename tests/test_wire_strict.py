@@ -14,11 +14,25 @@ from pydantic_core import from_json
 
 from protocol.features import FACIAL_FEATURES
 from protocol.messages import (
-    CLOCK_OFFSET_MAX, CLOCK_RTT_MAX, INT64_MAX, MAX_TASK_INDEX, STREAM_DATA, UINT32_MAX,
-    AnswerMsg, ClockReport, ErrorCode, Frames, Ping, StreamKind,
+    CLOCK_OFFSET_MAX,
+    CLOCK_RTT_MAX,
+    INT64_MAX,
+    MAX_TASK_INDEX,
+    STREAM_DATA,
+    UINT32_MAX,
+    AnswerMsg,
+    ClockReport,
+    ErrorCode,
+    Frames,
+    Ping,
+    StreamKind,
 )
 from protocol.wire import (
-    MAX_CLOCK_DISTANCE_NS, MAX_JSON_DEPTH, WireError, mapped_time_problem, parse_client_message,
+    MAX_CLOCK_DISTANCE_NS,
+    MAX_JSON_DEPTH,
+    WireError,
+    mapped_time_problem,
+    parse_client_message,
 )
 
 T = 1_765_600_000_000_000_000
@@ -28,27 +42,52 @@ VALID_DATA = {
     StreamKind.PARTICIPANT_POSE: {"x": 1.0, "y": 2.0, "yaw": 0.5, "head_yaw": 0.25},
     StreamKind.PEDESTRIANS: {"agents": [{"id": "ped-1", "x": 1.0, "y": 2.0, "yaw": 0.5}]},
     StreamKind.GAZE: {"yaw": 0.5, "pitch": -0.1, "valid": True},
-    StreamKind.FACE: {"values": [0.5] * len(FACIAL_FEATURES), "eye_valid": True,
-                      "lip_valid": False},
-    StreamKind.OCCUPANCY: {"resolution": 0.5, "width": 2, "height": 2,
-                           "origin": {"x": -1.0, "y": -1.0, "yaw": 0.0}, "data": [0, 100, -1, 0]},
+    StreamKind.FACE: {
+        "values": [0.5] * len(FACIAL_FEATURES),
+        "eye_valid": True,
+        "lip_valid": False,
+    },
+    StreamKind.OCCUPANCY: {
+        "resolution": 0.5,
+        "width": 2,
+        "height": 2,
+        "origin": {"x": -1.0, "y": -1.0, "yaw": 0.0},
+        "data": [0, 100, -1, 0],
+    },
     StreamKind.GOAL: {"x": 3.0, "y": 4.0},
 }
 
 VALID_MESSAGES = {
     "hello": {"type": "hello", "version": 1, "role": "world", "token": "t", "client": "x/1"},
-    "announce": {"type": "announce", "streams": [
-        {"name": "robot_pose", "kind": "robot_pose", "rate_hz": 60.0}]},
-    "frames": {"type": "frames", "frames": [
-        {"stream": "robot_pose", "seq": 3, "t": T, "data": VALID_DATA[StreamKind.ROBOT_POSE]}]},
+    "announce": {
+        "type": "announce",
+        "streams": [{"name": "robot_pose", "kind": "robot_pose", "rate_hz": 60.0}],
+    },
+    "frames": {
+        "type": "frames",
+        "frames": [
+            {"stream": "robot_pose", "seq": 3, "t": T, "data": VALID_DATA[StreamKind.ROBOT_POSE]}
+        ],
+    },
     "goal_reached": {"type": "goal_reached", "task_index": 0, "t": T},
-    "answer": {"type": "answer", "prompt_id": "p0001",
-               "ratings": {"competence": 4, "surprise": 2, "intention": 5}, "tapped_at": T},
+    "answer": {
+        "type": "answer",
+        "prompt_id": "p0001",
+        "ratings": {"competence": 4, "surprise": 2, "intention": 5},
+        "tapped_at": T,
+    },
     "ping": {"type": "ping", "id": 7, "t0": T},
     "clock": {"type": "clock", "offset": -12_345, "rtt": 900_000, "drift_ppm": 1.5, "at": T},
-    "robot_status": {"type": "robot_status", "light": "green", "behaviour": "nav_stack",
-                     "paused": False, "task_index": 0, "distance_to_start": 0.5,
-                     "distance_to_goal": 12.25, "t": T},
+    "robot_status": {
+        "type": "robot_status",
+        "light": "green",
+        "behaviour": "nav_stack",
+        "paused": False,
+        "task_index": 0,
+        "distance_to_start": 0.5,
+        "distance_to_goal": 12.25,
+        "t": T,
+    },
 }
 
 
@@ -99,6 +138,7 @@ def test_the_valid_stream_data_examples_validate(kind):
 
 # --------------------------------------------------------------------- the issue's classes
 
+
 @pytest.mark.parametrize("value", [5, 1.5, None, True, ["frames"], {"frames": 1}])
 def test_a_type_that_is_not_a_string_is_invalid_and_the_reply_builds(value):
     error = refused(json.dumps({"type": value, "id": 1, "t0": 1}))
@@ -120,34 +160,49 @@ def test_the_nesting_limit_is_the_parsers_and_is_exactly_the_documented_one():
         from_json("[" * (MAX_JSON_DEPTH + 1) + "]" * (MAX_JSON_DEPTH + 1))
 
 
-@pytest.mark.parametrize("raw", [
-    "[" * 300_000 + "]" * 300_000,
-    "{\"a\":" * 300_000 + "1" + "}" * 300_000,
-    "[" * 300_000,  # never closed
-    '{"type":"ping","id":' + "[" * 300_000 + "]" * 300_000 + ',"t0":1}',
-    '{"type":"frames","frames":[{"stream":"gaze","seq":0,"t":1,"data":{"yaw":'
-    + "[" * (MAX_JSON_DEPTH) + "]" * (MAX_JSON_DEPTH) + "}}]}",
-])
+@pytest.mark.parametrize(
+    "raw",
+    [
+        "[" * 300_000 + "]" * 300_000,
+        '{"a":' * 300_000 + "1" + "}" * 300_000,
+        "[" * 300_000,  # never closed
+        '{"type":"ping","id":' + "[" * 300_000 + "]" * 300_000 + ',"t0":1}',
+        '{"type":"frames","frames":[{"stream":"gaze","seq":0,"t":1,"data":{"yaw":'
+        + "[" * (MAX_JSON_DEPTH)
+        + "]" * (MAX_JSON_DEPTH)
+        + "}}]}",
+    ],
+)
 def test_deep_nesting_is_malformed_json_never_a_recursion_error(raw):
     error = refused(raw)
     assert error.code is ErrorCode.MALFORMED_JSON
     assert f"deeper than {MAX_JSON_DEPTH}" in error.message
 
 
-@pytest.mark.parametrize("raw", [
-    b'{"type":"ping","id":1,"t0":1}',  # even valid JSON: the protocol is text frames
-    b"\xff\xfe\xfd", b"\xc3\x28", b"",
-])
+@pytest.mark.parametrize(
+    "raw",
+    [
+        b'{"type":"ping","id":1,"t0":1}',  # even valid JSON: the protocol is text frames
+        b"\xff\xfe\xfd",
+        b"\xc3\x28",
+        b"",
+    ],
+)
 def test_binary_frames_are_refused(raw):
     error = refused(raw)
     assert error.code is ErrorCode.MALFORMED_JSON and "binary" in error.message
 
 
-@pytest.mark.parametrize("raw", [
-    '{"type":"hello","version":1,"role":"world","token":"\\ud800"}',  # a lone surrogate
-    '{"type":"ping","id":1,"t0":1',
-    "", " ", "nul\x00l",
-])
+@pytest.mark.parametrize(
+    "raw",
+    [
+        '{"type":"hello","version":1,"role":"world","token":"\\ud800"}',  # a lone surrogate
+        '{"type":"ping","id":1,"t0":1',
+        "",
+        " ",
+        "nul\x00l",
+    ],
+)
 def test_text_that_is_not_json_is_malformed(raw):
     assert refused(raw).code is ErrorCode.MALFORMED_JSON
 
@@ -194,8 +249,11 @@ def int_and_float_leaves():
 OPTIONAL = {"rate_hz", "head_yaw", "at", "distance_to_start", "distance_to_goal"}  # nullable
 
 
-@pytest.mark.parametrize("name, path, leaf", list(int_and_float_leaves()),
-                         ids=lambda v: ".".join(map(str, v)) if isinstance(v, tuple) else str(v))
+@pytest.mark.parametrize(
+    "name, path, leaf",
+    list(int_and_float_leaves()),
+    ids=lambda v: ".".join(map(str, v)) if isinstance(v, tuple) else str(v),
+)
 def test_numbers_are_strict_no_bools_or_strings_and_no_floats_for_integers(name, path, leaf):
     if name in VALID_MESSAGES:
         parse = parse_client_message
@@ -205,6 +263,7 @@ def test_numbers_are_strict_no_bools_or_strings_and_no_floats_for_integers(name,
 
         def parse(raw):
             return STREAM_DATA[kind].model_validate_json(raw)
+
         message = {"frames": [{"data": VALID_DATA[kind]}]}
     bad = [True, False, str(leaf), [leaf], {"v": leaf}]
     if path[-1] not in OPTIONAL:
@@ -236,8 +295,11 @@ def test_a_rating_is_an_integer_1_to_5_and_nothing_else(value):
 
 @pytest.mark.parametrize("flag", [1, 0, "true", None])
 def test_flags_are_json_booleans(flag):
-    for kind, key in [(StreamKind.GAZE, "valid"), (StreamKind.FACE, "eye_valid"),
-                      (StreamKind.FACE, "lip_valid")]:
+    for kind, key in [
+        (StreamKind.GAZE, "valid"),
+        (StreamKind.FACE, "eye_valid"),
+        (StreamKind.FACE, "lip_valid"),
+    ]:
         with pytest.raises(ValidationError):
             STREAM_DATA[kind].model_validate_json(json.dumps({**VALID_DATA[kind], key: flag}))
 
@@ -261,8 +323,9 @@ RANGES = [  # message, path, lowest allowed, highest allowed (None: unbounded on
 ]
 
 
-@pytest.mark.parametrize("name, path, low, high", RANGES, ids=[".".join(map(str, r[1]))
-                                                                for r in RANGES])
+@pytest.mark.parametrize(
+    "name, path, low, high", RANGES, ids=[".".join(map(str, r[1])) for r in RANGES]
+)
 def test_integers_are_within_their_documented_range_at_both_ends(name, path, low, high):
     message = VALID_MESSAGES[name]
     for ok in (low, high):
@@ -279,29 +342,38 @@ def test_the_issues_overflow_values_are_refused_at_parse_time():
         message = {"type": "frames", "frames": [{**frame, "t": t}]}
         assert refused(json.dumps(message)).message.startswith("frames.0.t:")
     assert refused(json.dumps({**VALID_MESSAGES["clock"], "offset": 2**80})).message.startswith(
-        "offset:")
+        "offset:"
+    )
 
 
 def test_drift_is_within_1000_ppm():
     for drift in (-1000, 1000, 0, 999.5):
-        assert isinstance(parse_client_message(json.dumps(
-            {**VALID_MESSAGES["clock"], "drift_ppm": drift})), ClockReport)
+        assert isinstance(
+            parse_client_message(json.dumps({**VALID_MESSAGES["clock"], "drift_ppm": drift})),
+            ClockReport,
+        )
     for drift in (-1000.01, 1e6, True):
         refused(json.dumps({**VALID_MESSAGES["clock"], "drift_ppm": drift}))
 
 
-@pytest.mark.parametrize("message", [
-    {**VALID_MESSAGES["answer"], "prompt_id": ""},
-    {**VALID_MESSAGES["answer"], "prompt_id": "p" * 65},
-    {**VALID_MESSAGES["answer"], "prompt_id": "p 1"},
-    {**VALID_MESSAGES["answer"], "ratings": {"Competence": 3}},
-    {**VALID_MESSAGES["answer"], "ratings": {f"q{i}": 3 for i in range(65)}},
-    {**VALID_MESSAGES["hello"], "token": "t" * 4097},
-    {**VALID_MESSAGES["hello"], "client": "c" * 201},
-    {"type": "frames", "frames": [{**VALID_MESSAGES["frames"]["frames"][0], "stream": "Lidar"}]},
-    {"type": "announce", "streams": [{"name": f"s{i}", "kind": "gaze"} for i in range(65)]},
-    {"type": "announce", "streams": [{"name": "g", "kind": "gaze", "rate_hz": 0}]},
-])
+@pytest.mark.parametrize(
+    "message",
+    [
+        {**VALID_MESSAGES["answer"], "prompt_id": ""},
+        {**VALID_MESSAGES["answer"], "prompt_id": "p" * 65},
+        {**VALID_MESSAGES["answer"], "prompt_id": "p 1"},
+        {**VALID_MESSAGES["answer"], "ratings": {"Competence": 3}},
+        {**VALID_MESSAGES["answer"], "ratings": {f"q{i}": 3 for i in range(65)}},
+        {**VALID_MESSAGES["hello"], "token": "t" * 4097},
+        {**VALID_MESSAGES["hello"], "client": "c" * 201},
+        {
+            "type": "frames",
+            "frames": [{**VALID_MESSAGES["frames"]["frames"][0], "stream": "Lidar"}],
+        },
+        {"type": "announce", "streams": [{"name": f"s{i}", "kind": "gaze"} for i in range(65)]},
+        {"type": "announce", "streams": [{"name": "g", "kind": "gaze", "rate_hz": 0}]},
+    ],
+)
 def test_ids_names_and_lists_have_documented_limits(message):
     assert refused(json.dumps(message)).code is ErrorCode.INVALID_MESSAGE
 
@@ -309,9 +381,14 @@ def test_ids_names_and_lists_have_documented_limits(message):
 def test_an_occupancy_grid_has_width_times_height_cells_each_minus_1_to_100():
     model = STREAM_DATA[StreamKind.OCCUPANCY]
     good = VALID_DATA[StreamKind.OCCUPANCY]
-    for bad in ({**good, "data": [0, 0, 0]}, {**good, "data": [0, 0, 0, 101]},
-                {**good, "data": [0, 0, 0, -2]}, {**good, "width": 0},
-                {**good, "resolution": 0.0}, {**good, "resolution": -1.0}):
+    for bad in (
+        {**good, "data": [0, 0, 0]},
+        {**good, "data": [0, 0, 0, 101]},
+        {**good, "data": [0, 0, 0, -2]},
+        {**good, "width": 0},
+        {**good, "resolution": 0.0},
+        {**good, "resolution": -1.0},
+    ):
         with pytest.raises(ValidationError):
             model.model_validate_json(json.dumps(bad))
 
@@ -327,8 +404,7 @@ def test_a_mapped_client_time_must_be_within_a_day_of_the_server_clock():
     now = T
     assert mapped_time_problem("t", now + MAX_CLOCK_DISTANCE_NS, now) is None
     assert mapped_time_problem("t", now - MAX_CLOCK_DISTANCE_NS, now) is None
-    assert "maps to +86401 s" in mapped_time_problem("t", now + MAX_CLOCK_DISTANCE_NS + 10**9,
-                                                     now)
+    assert "maps to +86401 s" in mapped_time_problem("t", now + MAX_CLOCK_DISTANCE_NS + 10**9, now)
     assert mapped_time_problem("tapped_at", 0, now).startswith("tapped_at maps to -")
 
 
@@ -336,8 +412,9 @@ def test_frames_too_many_is_message_too_large_and_each_message_parses_fast_enoug
     frame = VALID_MESSAGES["frames"]["frames"][0]
     error = refused(json.dumps({"type": "frames", "frames": [frame] * 2001}))
     assert error.code is ErrorCode.MESSAGE_TOO_LARGE
-    assert isinstance(parse_client_message(json.dumps(
-        {"type": "frames", "frames": [frame] * 2000})), Frames)
+    assert isinstance(
+        parse_client_message(json.dumps({"type": "frames", "frames": [frame] * 2000})), Frames
+    )
 
 
 def test_the_published_schema_states_the_ranges():

@@ -28,9 +28,36 @@ SCHEMA = json_schema()
 EXAMPLES = int(os.environ.get("SEAN_TOGETHER_FUZZ_EXAMPLES", "30"))
 MARK = 0.123456789  # a float no generator draws, replaced in the text by a non-finite literal
 
-BOUNDARIES = [0, -1, 1, 5, 6, 2**31, 2**32 - 1, 2**32, 2**53 + 1, 2**62, 2**62 + 1, 2**63 - 1,
-              2**63, -(2**63), -(2**63) - 1, 2**64, 2**80, 1e308, -1e308, 5e-324, -0.0, 3.0,
-              0.5, True, False, "3", None, 86_400 * 10**9 + 1]
+BOUNDARIES = [
+    0,
+    -1,
+    1,
+    5,
+    6,
+    2**31,
+    2**32 - 1,
+    2**32,
+    2**53 + 1,
+    2**62,
+    2**62 + 1,
+    2**63 - 1,
+    2**63,
+    -(2**63),
+    -(2**63) - 1,
+    2**64,
+    2**80,
+    1e308,
+    -1e308,
+    5e-324,
+    -0.0,
+    3.0,
+    0.5,
+    True,
+    False,
+    "3",
+    None,
+    86_400 * 10**9 + 1,
+]
 NON_FINITE = ["NaN", "Infinity", "-Infinity", "1e400", "-1e400"]
 
 
@@ -91,8 +118,22 @@ def _realistic(message: dict, streams: dict[str, st.SearchStrategy], draw) -> di
     return message
 
 
-MUTATIONS = ["none", "none", "wrong_type", "drop", "extra", "boundary", "non_finite",
-             "huge_string", "deep", "binary", "bad_utf8", "bad_utf8_text", "garbage", "type"]
+MUTATIONS = [
+    "none",
+    "none",
+    "wrong_type",
+    "drop",
+    "extra",
+    "boundary",
+    "non_finite",
+    "huge_string",
+    "deep",
+    "binary",
+    "bad_utf8",
+    "bad_utf8_text",
+    "garbage",
+    "type",
+]
 
 
 @st.composite
@@ -100,9 +141,13 @@ def sendings(draw, streams: dict[str, st.SearchStrategy] | None = None) -> Sendi
     """One hostile (or valid) thing to send. `streams`: announced stream name -> data strategy."""
     message: Any = draw(from_schema(SCHEMA["client_to_server"]))
     if streams and draw(st.integers(0, 2)) == 0:  # a third: frames the server should record
-        message = {"type": "frames", "frames": [
-            {"stream": "", "seq": draw(st.integers(0, 2**32 - 1)), "t": 0, "data": {}}
-            for _ in range(draw(st.integers(1, 4)))]}
+        message = {
+            "type": "frames",
+            "frames": [
+                {"stream": "", "seq": draw(st.integers(0, 2**32 - 1)), "t": 0, "data": {}}
+                for _ in range(draw(st.integers(1, 4)))
+            ],
+        }
         for frame in message["frames"]:
             name = draw(st.sampled_from(sorted(streams)))
             frame.update(stream=name, t=time.time_ns(), data=draw(streams[name]))
@@ -113,10 +158,21 @@ def sendings(draw, streams: dict[str, st.SearchStrategy] | None = None) -> Sendi
     text: str | None = None
     if mutation == "wrong_type":
         path, _ = draw(st.sampled_from(paths))
-        message = _set(message, path, draw(st.one_of(
-            st.text(max_size=8), st.integers(), st.floats(allow_nan=False), st.booleans(),
-            st.none(), st.lists(st.integers(), max_size=2), st.dictionaries(
-                st.text(max_size=4), st.integers(), max_size=2))))
+        message = _set(
+            message,
+            path,
+            draw(
+                st.one_of(
+                    st.text(max_size=8),
+                    st.integers(),
+                    st.floats(allow_nan=False),
+                    st.booleans(),
+                    st.none(),
+                    st.lists(st.integers(), max_size=2),
+                    st.dictionaries(st.text(max_size=4), st.integers(), max_size=2),
+                )
+            ),
+        )
     elif mutation == "drop":
         objects = [(p, v) for p, v in paths if isinstance(v, dict) and v]
         path, obj = draw(st.sampled_from(objects))
@@ -128,36 +184,50 @@ def sendings(draw, streams: dict[str, st.SearchStrategy] | None = None) -> Sendi
     elif mutation == "boundary":
         numbers = [p for p, v in paths if isinstance(v, (int, float)) and not isinstance(v, bool)]
         if numbers:
-            message = _set(message, draw(st.sampled_from(numbers)),
-                           draw(st.sampled_from(BOUNDARIES)))
+            message = _set(
+                message, draw(st.sampled_from(numbers)), draw(st.sampled_from(BOUNDARIES))
+            )
     elif mutation == "non_finite":
         numbers = [p for p, v in paths if isinstance(v, (int, float)) and not isinstance(v, bool)]
         path = draw(st.sampled_from(numbers)) if numbers else ("type",)
         text = json.dumps(_set(message, path, MARK)).replace(
-            repr(MARK), draw(st.sampled_from(NON_FINITE)))
+            repr(MARK), draw(st.sampled_from(NON_FINITE))
+        )
     elif mutation == "huge_string":
         strings = [p for p, v in paths if isinstance(v, str)]
-        size = draw(st.sampled_from([5_000, 100_000, MAX_MESSAGE_BYTES - 200,
-                                     MAX_MESSAGE_BYTES + 1, 3 * 1024 * 1024]))
+        size = draw(
+            st.sampled_from(
+                [5_000, 100_000, MAX_MESSAGE_BYTES - 200, MAX_MESSAGE_BYTES + 1, 3 * 1024 * 1024]
+            )
+        )
         message = _set(message, draw(st.sampled_from(strings)), "x" * size)
     elif mutation == "deep":
         path, _ = draw(st.sampled_from(paths))
-        depth = draw(st.sampled_from([MAX_JSON_DEPTH - 6, MAX_JSON_DEPTH, MAX_JSON_DEPTH + 1,
-                                      5_000, 300_000]))
-        text = json.dumps(_set(message, path, MARK)).replace(
-            repr(MARK), "[" * depth + "]" * depth)
+        depth = draw(
+            st.sampled_from(
+                [MAX_JSON_DEPTH - 6, MAX_JSON_DEPTH, MAX_JSON_DEPTH + 1, 5_000, 300_000]
+            )
+        )
+        text = json.dumps(_set(message, path, MARK)).replace(repr(MARK), "[" * depth + "]" * depth)
     elif mutation == "type":
-        message["type"] = draw(st.one_of(st.integers(), st.none(), st.lists(st.text(max_size=3)),
-                                         st.text(max_size=10), st.sampled_from(["HELLO", "",
-                                                                                "frame"])))
+        message["type"] = draw(
+            st.one_of(
+                st.integers(),
+                st.none(),
+                st.lists(st.text(max_size=3)),
+                st.text(max_size=10),
+                st.sampled_from(["HELLO", "", "frame"]),
+            )
+        )
     elif mutation == "garbage":
         text = draw(st.text(max_size=64))
     if mutation == "binary":
         data = json.dumps(message).encode()
         return Sending(data, False, mutation, oracle(data))
     if mutation == "bad_utf8":
-        data = json.dumps(message).encode()[:40] + draw(st.sampled_from(
-            [b"\xff", b"\xc3\x28", b"\xed\xa0\x80", b"\xf8\x88\x80\x80\x80"]))
+        data = json.dumps(message).encode()[:40] + draw(
+            st.sampled_from([b"\xff", b"\xc3\x28", b"\xed\xa0\x80", b"\xf8\x88\x80\x80\x80"])
+        )
         return Sending(data, False, mutation, oracle(data))
     if mutation == "bad_utf8_text":  # refused by the websocket layer itself
         return Sending(json.dumps(message).encode() + b"\xff", True, mutation, None, close=1007)

@@ -16,12 +16,13 @@ class Client:
         self.ws = ws
 
     @classmethod
-    async def open(cls, url: str, *, role: str, token: str, hello: bool = True) -> "Client":
+    async def open(cls, url: str, *, role: str, token: str, hello: bool = True) -> Client:
         ws = await connect(url, max_size=16 * 1024 * 1024)
         client = cls(ws)
         if hello:
-            await client.send({"type": "hello", "version": 1, "role": role, "token": token,
-                               "client": "pytest"})
+            await client.send(
+                {"type": "hello", "version": 1, "role": role, "token": token, "client": "pytest"}
+            )
             welcome = await client.recv()
             assert welcome["type"] == "welcome", welcome
             client.welcome = welcome
@@ -62,8 +63,14 @@ async def answer_prompts(client: Client, count: int, ratings: dict | None = None
         message = await client.expect("pause", 30)
         if message.get("prompt"):
             prompt_id = message["prompt"]["id"]
-            await client.send({"type": "answer", "prompt_id": prompt_id,
-                               "ratings": ratings or RATINGS, "tapped_at": now_ns()})
+            await client.send(
+                {
+                    "type": "answer",
+                    "prompt_id": prompt_id,
+                    "ratings": ratings or RATINGS,
+                    "tapped_at": now_ns(),
+                }
+            )
             ack = await client.expect("answer_ack", 10, prompt_id=prompt_id)
             assert ack["duplicate"] is False
             answered.append(prompt_id)

@@ -34,16 +34,43 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
 
 from clients.ros_adapter import convert
 from clients.ros_adapter.executor import (
-    Effect, Executor, Fault, Pose2D, ReportGoalReached, SendGoal, SetLight, StatusChanged,
+    Effect,
+    Executor,
+    Fault,
+    Pose2D,
+    ReportGoalReached,
+    SendGoal,
+    SetLight,
+    StatusChanged,
     Velocity,
 )
 from clients.ros_adapter.params import Params
 from protocol.clocksync import ClockEstimator, Probe
 from protocol.messages import (
-    MAX_FRAMES_PER_MESSAGE, PROTOCOL_VERSION, SERVER_MESSAGE, Announce, BehaviourMsg,
-    ClockReport, ErrorMsg, Frames, GoalReachedMsg, Hello, PauseMsg, Ping, Pong, ResumeMsg, Role,
-    RobotStatusMsg, SessionEndedMsg, SessionState, StateMsg, StreamInfo, StreamKind,
-    TaskEndedMsg, TaskStartedMsg, Welcome,
+    MAX_FRAMES_PER_MESSAGE,
+    PROTOCOL_VERSION,
+    SERVER_MESSAGE,
+    Announce,
+    BehaviourMsg,
+    ClockReport,
+    ErrorMsg,
+    Frames,
+    GoalReachedMsg,
+    Hello,
+    PauseMsg,
+    Ping,
+    Pong,
+    ResumeMsg,
+    RobotStatusMsg,
+    Role,
+    SessionEndedMsg,
+    SessionState,
+    StateMsg,
+    StreamInfo,
+    StreamKind,
+    TaskEndedMsg,
+    TaskStartedMsg,
+    Welcome,
 )
 
 log = logging.getLogger("sean_together.ros_adapter")
@@ -155,9 +182,17 @@ class EventLog:
 
 
 class Adapter:
-    def __init__(self, server_url: str, token: str, params: Params, *,
-                 event_log: Path | None = None, give_up_after_s: float = 120.0,
-                 stop_after_session: bool = True, seed: int | None = None):
+    def __init__(
+        self,
+        server_url: str,
+        token: str,
+        params: Params,
+        *,
+        event_log: Path | None = None,
+        give_up_after_s: float = 120.0,
+        stop_after_session: bool = True,
+        seed: int | None = None,
+    ):
         self.url = websocket_url(server_url)
         self.token = token
         self.params = params
@@ -201,15 +236,24 @@ class Adapter:
             with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
                 self._loop.add_signal_handler(sig, self._finish, "interrupted")
                 signals.append(sig)
-        self._ros = RosSide(self.params, Callbacks(
-            stack_velocity=self._on_stack_velocity, pose=self._on_pose, people=self._on_people,
-            map=self._on_map, frame_warning=self._on_frame_warning))
+        self._ros = RosSide(
+            self.params,
+            Callbacks(
+                stack_velocity=self._on_stack_velocity,
+                pose=self._on_pose,
+                people=self._on_people,
+                map=self._on_map,
+                frame_warning=self._on_frame_warning,
+            ),
+        )
         try:
             with self._lock:
                 self._apply(self.executor.stop(time.monotonic()))  # hold until told to move
-            tasks = [asyncio.create_task(self._connection_loop(), name="ros-adapter-link"),
-                     asyncio.create_task(self._control_loop(), name="ros-adapter-control"),
-                     asyncio.create_task(self._send_loop(), name="ros-adapter-send")]
+            tasks = [
+                asyncio.create_task(self._connection_loop(), name="ros-adapter-link"),
+                asyncio.create_task(self._control_loop(), name="ros-adapter-control"),
+                asyncio.create_task(self._send_loop(), name="ros-adapter-send"),
+            ]
             done_wait = asyncio.create_task(self._done.wait())
             try:
                 await asyncio.wait([done_wait, *tasks], return_when=asyncio.FIRST_COMPLETED)
@@ -243,8 +287,7 @@ class Adapter:
             closed_code: int | None = None
             welcomed = False
             try:
-                async with connect(self.url, open_timeout=10, max_size=8 * 2**20,
-                                   proxy=None) as ws:
+                async with connect(self.url, open_timeout=10, max_size=8 * 2**20, proxy=None) as ws:
                     welcomed = await self._serve(ws)
                     closed_code = ws.close_code
             except ConnectionClosed as exc:
@@ -265,8 +308,7 @@ class Adapter:
             if self._done.is_set():
                 return
             if closed_code in FATAL_CLOSE:
-                self._fatal = AdapterError(f"{FATAL_CLOSE[closed_code]} (close code "
-                                           f"{closed_code})")
+                self._fatal = AdapterError(f"{FATAL_CLOSE[closed_code]} (close code {closed_code})")
                 self._finish("error")
                 return
             if closed_code == CLOSE_REPLACED:
@@ -284,8 +326,9 @@ class Adapter:
             now = time.monotonic()
             failing_since = failing_since or now
             if now - failing_since > self.give_up_after_s:
-                self._fatal = AdapterError(f"no connection to {self.url} for "
-                                           f"{self.give_up_after_s:.0f} s")
+                self._fatal = AdapterError(
+                    f"no connection to {self.url} for {self.give_up_after_s:.0f} s"
+                )
                 self._finish("error")
                 return
             delay = min(BACKOFF_MAX_S, BACKOFF_MIN_S * 2**attempt) * (0.5 + self._rng.random())
@@ -294,8 +337,11 @@ class Adapter:
             await asyncio.sleep(delay)
 
     async def _serve(self, ws: ClientConnection) -> bool:
-        await ws.send(Hello(version=PROTOCOL_VERSION, role=Role.ROBOT, token=self.token,
-                            client=CLIENT_NAME).model_dump_json())
+        await ws.send(
+            Hello(
+                version=PROTOCOL_VERSION, role=Role.ROBOT, token=self.token, client=CLIENT_NAME
+            ).model_dump_json()
+        )
         sync: asyncio.Task | None = None
         welcomed = False
         try:
@@ -304,8 +350,9 @@ class Adapter:
                 try:
                     message = SERVER_MESSAGE.validate_json(raw)
                 except ValidationError as exc:
-                    log.warning("unreadable server message (%s): %.200s",
-                                exc.errors()[0]["msg"], raw)
+                    log.warning(
+                        "unreadable server message (%s): %.200s", exc.errors()[0]["msg"], raw
+                    )
                     continue
                 if isinstance(message, Welcome):
                     self._ws = ws
@@ -344,11 +391,18 @@ class Adapter:
         self._estimator = ClockEstimator()  # a restarted server has another clock
         self._welcomed = True
         state = welcome.state
-        log.info("joined session %s as the robot (phase %s, task %s, time scale %g)",
-                 welcome.session_id, state.phase, state.task_index, welcome.time_scale)
+        log.info(
+            "joined session %s as the robot (phase %s, task %s, time scale %g)",
+            welcome.session_id,
+            state.phase,
+            state.task_index,
+            welcome.time_scale,
+        )
         self.events.write("welcome", phase=state.phase, task_index=state.task_index)
-        infos = [StreamInfo(name=name, kind=kind,
-                            rate_hz=self._rate(name)) for name, kind in STREAMS.items()]
+        infos = [
+            StreamInfo(name=name, kind=kind, rate_hz=self._rate(name))
+            for name, kind in STREAMS.items()
+        ]
         await self._send(Announce(streams=infos))
         self._on_state(state)
         with self._lock:
@@ -358,8 +412,10 @@ class Adapter:
         self._wake.set()
 
     def _rate(self, name: str) -> float | None:
-        return {"robot_pose": self.params.streams.robot_pose_hz,
-                "pedestrians": self.params.streams.people_hz}.get(name)
+        return {
+            "robot_pose": self.params.streams.robot_pose_hz,
+            "pedestrians": self.params.streams.people_hz,
+        }.get(name)
 
     def _on_state(self, state: SessionState) -> None:
         now = time.monotonic()
@@ -371,9 +427,13 @@ class Adapter:
                 self._finish("session_ended")
             return
         with self._lock:
-            self._apply(self.executor.catch_up(
-                in_task=state.phase in ("running", "prompting", "paused"),
-                paused=state.phase in ("prompting", "paused"), now=now))
+            self._apply(
+                self.executor.catch_up(
+                    in_task=state.phase in ("running", "prompting", "paused"),
+                    paused=state.phase in ("prompting", "paused"),
+                    now=now,
+                )
+            )
 
     def _dispatch(self, message, arrived_ns: int) -> None:
         now = time.monotonic()
@@ -394,10 +454,12 @@ class Adapter:
         elif isinstance(message, BehaviourMsg):
             log.info("task %d: behaviour %s", message.task_index, message.behaviour)
             with self._lock:
-                self.events.write("behaviour", task_index=message.task_index,
-                                  behaviour=message.behaviour)
-                self._apply(self.executor.behaviour_changed(message.task_index,
-                                                            message.behaviour, now))
+                self.events.write(
+                    "behaviour", task_index=message.task_index, behaviour=message.behaviour
+                )
+                self._apply(
+                    self.executor.behaviour_changed(message.task_index, message.behaviour, now)
+                )
         elif isinstance(message, TaskStartedMsg):
             self._on_task_started(message, now)
         elif isinstance(message, TaskEndedMsg):
@@ -435,9 +497,16 @@ class Adapter:
                 self._queue("map", at, self._map)
         self.result.tasks_started += 1
         distance = status.distance_to_start
-        log.info("task %d (%s): start (%.2f, %.2f), goal (%.2f, %.2f); the robot is %s from "
-                 "the start", message.task_index, message.name, start.x, start.y, goal.x,
-                 goal.y, "?" if distance is None else f"{distance:.2f} m")
+        log.info(
+            "task %d (%s): start (%.2f, %.2f), goal (%.2f, %.2f); the robot is %s from the start",
+            message.task_index,
+            message.name,
+            start.x,
+            start.y,
+            goal.x,
+            goal.y,
+            "?" if distance is None else f"{distance:.2f} m",
+        )
 
     def _on_error(self, error: ErrorMsg) -> None:
         code = error.code.value
@@ -489,13 +558,17 @@ class Adapter:
     def _client_time(self, stamp: int, received: int) -> int:
         """The client time of a ROS stamp (see the module's docstring)."""
         now = self.clock.now()
-        t = convert.client_time(now, received, stamp, self.clock.scale,
-                                round(MAX_STAMP_AGE_S * NS_PER_S))
+        t = convert.client_time(
+            now, received, stamp, self.clock.scale, round(MAX_STAMP_AGE_S * NS_PER_S)
+        )
         if t is None:
             if stamp > 0:
-                self._warn_once("stamp", "header stamps are %.1f s off ROS's clock: using "
-                                "arrival times (use_sim_time must match the publisher's)",
-                                (received - stamp) / NS_PER_S)
+                self._warn_once(
+                    "stamp",
+                    "header stamps are %.1f s off ROS's clock: using "
+                    "arrival times (use_sim_time must match the publisher's)",
+                    (received - stamp) / NS_PER_S,
+                )
             return now
         return t
 
@@ -518,39 +591,62 @@ class Adapter:
         with self._lock:
             self._apply(self.executor.pose_update(pose))
             if self.clock.anchored and self._due("robot_pose", self.params.streams.robot_pose_hz):
-                self._queue("robot_pose", self._client_time(stamped.stamp, stamped.received),
-                            {"x": pose.x, "y": pose.y, "yaw": pose.yaw})
+                self._queue(
+                    "robot_pose",
+                    self._client_time(stamped.stamp, stamped.received),
+                    {"x": pose.x, "y": pose.y, "yaw": pose.yaw},
+                )
 
     def _on_people(self, people: list[Pose2D], stamped) -> None:
         if not self.clock.anchored or not self._due("pedestrians", self.params.streams.people_hz):
             return
-        agents = [{"id": str(i), "x": p.x, "y": p.y, "yaw": p.yaw} for i, p in enumerate(people)
-                  if all(math.isfinite(v) for v in (p.x, p.y, p.yaw))]
+        agents = [
+            {"id": str(i), "x": p.x, "y": p.y, "yaw": p.yaw}
+            for i, p in enumerate(people)
+            if all(math.isfinite(v) for v in (p.x, p.y, p.yaw))
+        ]
         with self._lock:
-            self._queue("pedestrians", self._client_time(stamped.stamp, stamped.received),
-                        {"agents": agents})
+            self._queue(
+                "pedestrians",
+                self._client_time(stamped.stamp, stamped.received),
+                {"agents": agents},
+            )
 
     def _on_map(self, grid: dict, stamped) -> None:
         try:
-            data = convert.occupancy(grid["resolution"], grid["width"], grid["height"],
-                                     grid["origin"], grid["cells"],
-                                     self.params.streams.map_max_cells)
+            data = convert.occupancy(
+                grid["resolution"],
+                grid["width"],
+                grid["height"],
+                grid["origin"],
+                grid["cells"],
+                self.params.streams.map_max_cells,
+            )
         except ValueError as exc:
             log.error("map on %s dropped: %s", self.params.topics.map, exc)
             return
         if data["width"] != grid["width"]:
-            log.info("the map (%d x %d) goes to the server at %.3f m per cell (%d x %d)",
-                     grid["width"], grid["height"], data["resolution"], data["width"],
-                     data["height"])
+            log.info(
+                "the map (%d x %d) goes to the server at %.3f m per cell (%d x %d)",
+                grid["width"],
+                grid["height"],
+                data["resolution"],
+                data["width"],
+                data["height"],
+            )
         with self._lock:
             self._map = data
             if self.clock.anchored:
                 self._queue("map", self.clock.now(), data)
 
     def _on_frame_warning(self, topic: str, frame_id: str) -> None:
-        self._warn_once(f"frame:{topic}", "%s is in frame %r, not the map frame %r: positions "
-                        "are taken as map coordinates", topic, frame_id,
-                        self.params.frames.map)
+        self._warn_once(
+            f"frame:{topic}",
+            "%s is in frame %r, not the map frame %r: positions are taken as map coordinates",
+            topic,
+            frame_id,
+            self.params.frames.map,
+        )
 
     def _warn_once(self, key: str, message: str, *args) -> None:
         if key not in self._warned:
@@ -618,7 +714,7 @@ class Adapter:
             frames = list(self._outbox)
             self._outbox.clear()
         for start in range(0, len(frames), MAX_FRAMES_PER_MESSAGE // 2):
-            chunk = frames[start:start + MAX_FRAMES_PER_MESSAGE // 2]
+            chunk = frames[start : start + MAX_FRAMES_PER_MESSAGE // 2]
             text = Frames.model_validate({"frames": chunk}).model_dump_json()
             if await self._send(text):
                 for frame in chunk:
@@ -646,8 +742,14 @@ class Adapter:
             estimate = self._estimator.add_burst(probes) if probes else None
             if estimate is not None:
                 drift = min(MAX_DRIFT_PPM, max(-MAX_DRIFT_PPM, estimate.drift_ppm))
-                await self._send(ClockReport(offset=estimate.offset, rtt=max(0, estimate.rtt),
-                                             at=estimate.at, drift_ppm=drift))
+                await self._send(
+                    ClockReport(
+                        offset=estimate.offset,
+                        rtt=max(0, estimate.rtt),
+                        at=estimate.at,
+                        drift_ppm=drift,
+                    )
+                )
                 self.events.write("clock", offset=estimate.offset, rtt=estimate.rtt)
                 self._wake.set()
             await asyncio.sleep(CLOCK_RESYNC_S)

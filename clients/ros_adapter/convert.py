@@ -22,8 +22,9 @@ def stamp_to_ns(sec: int, nanosec: int) -> int:
     return sec * 1_000_000_000 + nanosec
 
 
-def client_time(client_now: int, ros_now: int, stamp: int, scale: float,
-                max_age_ns: int) -> int | None:
+def client_time(
+    client_now: int, ros_now: int, stamp: int, scale: float, max_age_ns: int
+) -> int | None:
     """The client time of a header `stamp`: its age on ROS's clock (`ros_now`, the system clock
     or /clock) taken off the client clock's `client_now`, at the client clock's rate `scale`.
     None when the stamp is unset or further than `max_age_ns` from ROS's clock either way (it
@@ -34,8 +35,14 @@ def client_time(client_now: int, ros_now: int, stamp: int, scale: float,
     return client_now - round(age * scale)
 
 
-def occupancy(resolution: float, width: int, height: int, origin: tuple[float, float, float],
-              cells: Sequence[int], max_cells: int) -> dict:
+def occupancy(
+    resolution: float,
+    width: int,
+    height: int,
+    origin: tuple[float, float, float],
+    cells: Sequence[int],
+    max_cells: int,
+) -> dict:
     """`occupancy` stream data from a nav_msgs/OccupancyGrid, coarser if it has more than
     `max_cells` cells: each block of f x f cells becomes one, its most occupied (an unknown cell,
     -1, counts only when the whole block is unknown), so no obstacle disappears."""
@@ -52,5 +59,10 @@ def occupancy(resolution: float, width: int, height: int, origin: tuple[float, f
         grid = padded.reshape(h, factor, w, factor).max(axis=(1, 3))
         width, height, resolution = w, h, resolution * factor
     x, y, yaw = origin
-    return {"resolution": resolution, "width": width, "height": height,
-            "origin": {"x": x, "y": y, "yaw": yaw}, "data": grid.ravel().tolist()}
+    return {
+        "resolution": resolution,
+        "width": width,
+        "height": height,
+        "origin": {"x": x, "y": y, "yaw": yaw},
+        "data": grid.ravel().tolist(),
+    }

@@ -25,7 +25,7 @@ class Pose2D:
     y: float
     yaw: float = 0.0
 
-    def distance_to(self, other: "Pose2D") -> float:
+    def distance_to(self, other: Pose2D) -> float:
         return math.hypot(other.x - self.x, other.y - self.y)
 
 
@@ -89,9 +89,11 @@ Effect = Velocity | SendGoal | SetLight | ReportGoalReached | StatusChanged | Fa
 class UnknownBehaviours(Exception):
     def __init__(self, names: list[str], known: list[str]):
         self.names, self.known = names, known
-        super().__init__(f"the study's behaviour(s) {', '.join(map(repr, names))} have no "
-                         f"execution in the adapter's [behaviours] (it knows "
-                         f"{', '.join(known)}); add them to the parameters file")
+        super().__init__(
+            f"the study's behaviour(s) {', '.join(map(repr, names))} have no "
+            f"execution in the adapter's [behaviours] (it knows "
+            f"{', '.join(known)}); add them to the parameters file"
+        )
 
 
 def check_behaviours(params: Params, names: list[str]) -> None:
@@ -147,8 +149,11 @@ class Executor:
 
     def stack_goal(self) -> list[Effect]:
         """The stack's current goal again (for a stack that subscribed late), if it has one."""
-        if self.in_task and self._stack_goal is not None and self.execution in (
-                Execution.NAVIGATE, Execution.WRONG_WAY):
+        if (
+            self.in_task
+            and self._stack_goal is not None
+            and self.execution in (Execution.NAVIGATE, Execution.WRONG_WAY)
+        ):
             return [SendGoal(self._stack_goal)]
         return []
 
@@ -165,8 +170,9 @@ class Executor:
 
     # ------------------------------------------------------------------------ server messages
 
-    def task_started(self, task_index: int, start: Pose2D, goal: Pose2D,
-                     now: float) -> list[Effect]:
+    def task_started(
+        self, task_index: int, start: Pose2D, goal: Pose2D, now: float
+    ) -> list[Effect]:
         """A task begins (or is repeated to a robot that reconnected mid-task)."""
         same = task_index == self.task_index and self.in_task
         self.task_index, self.start, self.goal, self.in_task = task_index, start, goal, True
@@ -176,13 +182,21 @@ class Executor:
 
     def behaviour_changed(self, task_index: int, name: str, now: float) -> list[Effect]:
         if task_index != self.task_index or not self.in_task:
-            return [Fault(f"behaviour {name!r} for task {task_index}, but the robot has task "
-                          f"{self.task_index}: ignored")]
+            return [
+                Fault(
+                    f"behaviour {name!r} for task {task_index}, but the robot has task "
+                    f"{self.task_index}: ignored"
+                )
+            ]
         effects: list[Effect] = []
         execution = self.params.behaviours.get(name)
         if execution is None:
-            effects.append(Fault(f"unknown behaviour {name!r}: the robot stops (the parameters' "
-                                 f"[behaviours] has {', '.join(sorted(self.params.behaviours))})"))
+            effects.append(
+                Fault(
+                    f"unknown behaviour {name!r}: the robot stops (the parameters' "
+                    f"[behaviours] has {', '.join(sorted(self.params.behaviours))})"
+                )
+            )
         repeated = name == self.behaviour and execution == self.execution
         self.behaviour, self.execution = name, execution
         if not repeated:
@@ -238,8 +252,10 @@ class Executor:
                 return [self._command(Velocity(0.0, self.params.motion.spin_angular), now)]
             return []
         if self.passes_stack:
-            stale = (self._last_stack_at is None
-                     or now - self._last_stack_at >= self.params.motion.stack_timeout_s)
+            stale = (
+                self._last_stack_at is None
+                or now - self._last_stack_at >= self.params.motion.stack_timeout_s
+            )
             if stale and self._stack_live:
                 self._stack_live = False
                 return [self._command(ZERO, now)]
@@ -281,18 +297,29 @@ class Executor:
             self._light_red = red
             effects.append(SetLight(red))
         status = self.status()
-        if self._status is None or (status.light, status.behaviour, status.paused,
-                                    status.task_index) != (self._status.light,
-                                                           self._status.behaviour,
-                                                           self._status.paused,
-                                                           self._status.task_index):
+        if self._status is None or (
+            status.light,
+            status.behaviour,
+            status.paused,
+            status.task_index,
+        ) != (
+            self._status.light,
+            self._status.behaviour,
+            self._status.paused,
+            self._status.task_index,
+        ):
             effects.append(StatusChanged(status))
         self._status = status
         return effects
 
     def _check_goal(self) -> list[Effect]:
-        if (not self.in_task or self.paused or self.goal is None or self.pose is None
-                or self.task_index in self._goal_reported):
+        if (
+            not self.in_task
+            or self.paused
+            or self.goal is None
+            or self.pose is None
+            or self.task_index in self._goal_reported
+        ):
             return []
         if self.pose.distance_to(self.goal) <= self.params.goal.tolerance_m:
             self._goal_reported.add(self.task_index)

@@ -17,10 +17,14 @@ from nav_msgs.msg import OccupancyGrid, Odometry
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.signals import SignalHandlerOptions
 from rclpy.qos import (
-    DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data,
+    DurabilityPolicy,
+    HistoryPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+    qos_profile_sensor_data,
 )
+from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import ColorRGBA
 
 from clients.ros_adapter.convert import quaternion_from_yaw, stamp_to_ns, yaw_from_quaternion
@@ -30,11 +34,15 @@ from clients.ros_adapter.params import Params
 NODE_NAME = "sean_together_adapter"
 
 # Latched, as Nav2's map_server publishes the map: a late subscriber still gets the last one.
-LATCHED = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
-                     durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                     reliability=ReliabilityPolicy.RELIABLE)
-COMMANDS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST,
-                      reliability=ReliabilityPolicy.RELIABLE)
+LATCHED = QoSProfile(
+    depth=1,
+    history=HistoryPolicy.KEEP_LAST,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+    reliability=ReliabilityPolicy.RELIABLE,
+)
+COMMANDS = QoSProfile(
+    depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE
+)
 RED, GREEN = (1.0, 0.0, 0.0, 1.0), (0.0, 1.0, 0.0, 1.0)
 
 
@@ -64,8 +72,13 @@ class RosSide:
         # which rclpy's handler would prevent by shutting the context down first.
         rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
         try:
-            self.node = Node(NODE_NAME, context=self.context, parameter_overrides=[
-                Parameter("use_sim_time", Parameter.Type.BOOL, params.use_sim_time)])
+            self.node = Node(
+                NODE_NAME,
+                context=self.context,
+                parameter_overrides=[
+                    Parameter("use_sim_time", Parameter.Type.BOOL, params.use_sim_time)
+                ],
+            )
         except Exception:
             rclpy.shutdown(context=self.context)
             raise
@@ -76,8 +89,7 @@ class RosSide:
         node.create_subscription(Twist, topics.stack_cmd_vel, self._on_stack, COMMANDS)
         pose_type = Odometry if topics.pose_type == "odometry" else PoseWithCovarianceStamped
         node.create_subscription(pose_type, topics.pose, self._on_pose, qos_profile_sensor_data)
-        node.create_subscription(PoseArray, topics.people, self._on_people,
-                                 qos_profile_sensor_data)
+        node.create_subscription(PoseArray, topics.people, self._on_people, qos_profile_sensor_data)
         node.create_subscription(OccupancyGrid, topics.map, self._on_map, LATCHED)
         self._executor = SingleThreadedExecutor(context=self.context)
         self._executor.add_node(node)
@@ -105,9 +117,11 @@ class RosSide:
 
     def subscribers(self) -> dict[str, int]:
         """How many subscriptions each output has matched (DDS discovery can take seconds)."""
-        return {"base": self._base.get_subscription_count(),
-                "goal": self._goal.get_subscription_count(),
-                "light": self._light.get_subscription_count()}
+        return {
+            "base": self._base.get_subscription_count(),
+            "goal": self._goal.get_subscription_count(),
+            "light": self._light.get_subscription_count(),
+        }
 
     # -------------------------------------------------------------------------------- out
 
@@ -122,8 +136,12 @@ class RosSide:
         msg.header.stamp = self.node.get_clock().now().to_msg()
         msg.pose.position.x, msg.pose.position.y = float(pose.x), float(pose.y)
         q = quaternion_from_yaw(pose.yaw)
-        (msg.pose.orientation.x, msg.pose.orientation.y, msg.pose.orientation.z,
-         msg.pose.orientation.w) = q
+        (
+            msg.pose.orientation.x,
+            msg.pose.orientation.y,
+            msg.pose.orientation.z,
+            msg.pose.orientation.w,
+        ) = q
         self._goal.publish(msg)
 
     def publish_light(self, red: bool) -> None:
@@ -147,23 +165,40 @@ class RosSide:
         self._check_frame(self.params.topics.pose, msg.header.frame_id)
         pose = msg.pose.pose
         q = pose.orientation
-        self._cb.pose(Pose2D(pose.position.x, pose.position.y,
-                             yaw_from_quaternion(q.x, q.y, q.z, q.w)), self._stamped(msg.header))
+        self._cb.pose(
+            Pose2D(pose.position.x, pose.position.y, yaw_from_quaternion(q.x, q.y, q.z, q.w)),
+            self._stamped(msg.header),
+        )
 
     def _on_people(self, msg: PoseArray) -> None:
         self._check_frame(self.params.topics.people, msg.header.frame_id)
-        people = [Pose2D(p.position.x, p.position.y,
-                         yaw_from_quaternion(p.orientation.x, p.orientation.y, p.orientation.z,
-                                             p.orientation.w)) for p in msg.poses]
+        people = [
+            Pose2D(
+                p.position.x,
+                p.position.y,
+                yaw_from_quaternion(
+                    p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w
+                ),
+            )
+            for p in msg.poses
+        ]
         self._cb.people(people, self._stamped(msg.header))
 
     def _on_map(self, msg: OccupancyGrid) -> None:
         self._check_frame(self.params.topics.map, msg.header.frame_id)
         info, origin = msg.info, msg.info.origin
         q = origin.orientation
-        self._cb.map({
-            "resolution": info.resolution, "width": info.width, "height": info.height,
-            "origin": (origin.position.x, origin.position.y,
-                       yaw_from_quaternion(q.x, q.y, q.z, q.w)),
-            "cells": msg.data,
-        }, self._stamped(msg.header))
+        self._cb.map(
+            {
+                "resolution": info.resolution,
+                "width": info.width,
+                "height": info.height,
+                "origin": (
+                    origin.position.x,
+                    origin.position.y,
+                    yaw_from_quaternion(q.x, q.y, q.z, q.w),
+                ),
+                "cells": msg.data,
+            },
+            self._stamped(msg.header),
+        )

@@ -14,7 +14,13 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 from pydantic import (
-    BaseModel, ConfigDict, Field, StrictBool, StrictStr, ValidationError, model_validator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    StrictBool,
+    StrictStr,
+    ValidationError,
+    model_validator,
 )
 
 Topic = Annotated[str, Field(pattern=r"^~?/?[A-Za-z_][A-Za-z0-9_/]*$", max_length=200)]
@@ -62,7 +68,7 @@ class Motion(_Strict):
     stack_timeout_s: Positive = 0.5
 
     @model_validator(mode="after")
-    def _spin_moves(self) -> "Motion":
+    def _spin_moves(self) -> Motion:
         if self.spin_angular == 0:
             raise ValueError("spin_angular must not be 0 (the robot would not spin)")
         return self
@@ -85,7 +91,7 @@ class WrongWay(_Strict):
     goals: tuple[XY, ...] = ()
 
     @model_validator(mode="after")
-    def _goals_for_per_task(self) -> "WrongWay":
+    def _goals_for_per_task(self) -> WrongWay:
         if self.rule == "per_task" and not self.goals:
             raise ValueError("rule 'per_task' needs `goals`, one {x, y} per task")
         return self
@@ -106,9 +112,13 @@ class Params(_Strict):
     goal: Goal = Goal()
     wrong_way: WrongWay = WrongWay()
     streams: Streams = Streams()
-    behaviours: dict[str, Execution] = Field(default_factory=lambda: {
-        "nav_stack": Execution.NAVIGATE, "spinning": Execution.SPIN,
-        "wrong_way": Execution.WRONG_WAY})
+    behaviours: dict[str, Execution] = Field(
+        default_factory=lambda: {
+            "nav_stack": Execution.NAVIGATE,
+            "spinning": Execution.SPIN,
+            "wrong_way": Execution.WRONG_WAY,
+        }
+    )
 
     @property
     def hold_period_s(self) -> float:
@@ -138,8 +148,9 @@ def parse_params(text: str, *, source: str = "<params>") -> Params:
     try:
         return Params.model_validate(data)
     except ValidationError as exc:
-        problems = "; ".join(f"{'.'.join(str(p) for p in e['loc']) or '(top)'}: {e['msg']}"
-                             for e in exc.errors())
+        problems = "; ".join(
+            f"{'.'.join(str(p) for p in e['loc']) or '(top)'}: {e['msg']}" for e in exc.errors()
+        )
         raise ParamsError(f"{source}: {problems}") from None
 
 

@@ -26,11 +26,41 @@ from clients.simulator.rater import Rater
 from clients.simulator.world import World
 from protocol.clocksync import ClockEstimator, Probe
 from protocol.messages import (
-    CLOSE_FORBIDDEN, CLOSE_REPLACED, CLOSE_UNAUTHENTICATED, CLOSE_UNSUPPORTED, MAX_MESSAGE_BYTES,
-    MAX_FRAMES_PER_MESSAGE, PROTOCOL_VERSION, SERVER_MESSAGE, Announce, AnswerAck, AnswerMsg,
-    BehaviourMsg, ClockReport, ErrorMsg, Frames, GoalReachedMsg, Hello, LogMsg, PauseMsg, Ping,
-    Pong, PromptClosedMsg, PromptMsg, PromptOpen, ResumeMsg, Role, SessionEndedMsg, SessionState,
-    StateMsg, StreamInfo, StreamKind, TaskEndedMsg, TaskStartedMsg, Welcome, WorldSnapshot,
+    CLOSE_FORBIDDEN,
+    CLOSE_REPLACED,
+    CLOSE_UNAUTHENTICATED,
+    CLOSE_UNSUPPORTED,
+    MAX_FRAMES_PER_MESSAGE,
+    MAX_MESSAGE_BYTES,
+    PROTOCOL_VERSION,
+    SERVER_MESSAGE,
+    Announce,
+    AnswerAck,
+    AnswerMsg,
+    BehaviourMsg,
+    ClockReport,
+    ErrorMsg,
+    Frames,
+    GoalReachedMsg,
+    Hello,
+    LogMsg,
+    PauseMsg,
+    Ping,
+    Pong,
+    PromptClosedMsg,
+    PromptMsg,
+    PromptOpen,
+    ResumeMsg,
+    Role,
+    SessionEndedMsg,
+    SessionState,
+    StateMsg,
+    StreamInfo,
+    StreamKind,
+    TaskEndedMsg,
+    TaskStartedMsg,
+    Welcome,
+    WorldSnapshot,
 )
 
 log = logging.getLogger("sean_together.simulator")
@@ -70,8 +100,10 @@ STREAMS: tuple[StreamInfo, ...] = (
 )
 _EVERY_STEP = (("gaze", World.gaze),)
 _EVERY_OTHER_STEP = (
-    ("robot_pose", World.robot_pose), ("participant_pose", World.participant_pose),
-    ("pedestrians", World.pedestrians), ("face", World.face),
+    ("robot_pose", World.robot_pose),
+    ("participant_pose", World.participant_pose),
+    ("pedestrians", World.pedestrians),
+    ("face", World.face),
 )
 
 # Close codes after which reconnecting cannot help.
@@ -195,8 +227,15 @@ class Simulation:
     """The simulator's state across connections; run() drives it until the session ends."""
 
     def __init__(
-        self, server_url: str, *, world_token: str, phone_token: str | None, mode: str, seed: int,
-        stop_after_session: bool, give_up_after_s: float = 60.0,
+        self,
+        server_url: str,
+        *,
+        world_token: str,
+        phone_token: str | None,
+        mode: str,
+        seed: int,
+        stop_after_session: bool,
+        give_up_after_s: float = 60.0,
         time_scale: float | None = None,
     ):
         if mode not in ("vr", "real"):
@@ -247,7 +286,9 @@ class Simulation:
 
     async def run(self) -> SimulationResult:
         links = [self.world_link] + ([self.phone_link] if self.phone_link else [])
-        tasks = [asyncio.create_task(self._link_loop(link), name=f"sim-{link.role}") for link in links]
+        tasks = [
+            asyncio.create_task(self._link_loop(link), name=f"sim-{link.role}") for link in links
+        ]
         tasks.append(asyncio.create_task(self._stepper(), name="sim-stepper"))
         done_wait = asyncio.create_task(self._done.wait())
         try:
@@ -258,7 +299,9 @@ class Simulation:
         finally:
             for task in [*tasks, done_wait, *self._answer_tasks.values()]:
                 task.cancel()
-            await asyncio.gather(*tasks, done_wait, *self._answer_tasks.values(), return_exceptions=True)
+            await asyncio.gather(
+                *tasks, done_wait, *self._answer_tasks.values(), return_exceptions=True
+            )
         if self._fatal is not None:
             raise self._fatal
         self.result.simulated_s = round(self.world.total_time, 3)
@@ -295,7 +338,9 @@ class Simulation:
                 link.pongs.clear()
 
             if closed_code in FATAL_CLOSE:
-                self._fatal = SimulatorError(f"{link.role}: {FATAL_CLOSE[closed_code]} (close code {closed_code})")
+                self._fatal = SimulatorError(
+                    f"{link.role}: {FATAL_CLOSE[closed_code]} (close code {closed_code})"
+                )
                 self._finish("error")
                 return
             if closed_code == CLOSE_REPLACED:
@@ -316,17 +361,23 @@ class Simulation:
             failing_since = failing_since or now
             if now - failing_since > self.give_up_after_s:
                 self._fatal = SimulatorError(
-                    f"{link.role}: no connection to {self.url} for {self.give_up_after_s:.0f} s")
+                    f"{link.role}: no connection to {self.url} for {self.give_up_after_s:.0f} s"
+                )
                 self._finish("error")
                 return
-            delay = min(BACKOFF_MAX_S, BACKOFF_MIN_S * 2**attempt) * (0.5 + self._backoff_rng.random())
+            delay = min(BACKOFF_MAX_S, BACKOFF_MIN_S * 2**attempt) * (
+                0.5 + self._backoff_rng.random()
+            )
             attempt += 1
             self.result.reconnects += 1
             await asyncio.sleep(delay)
 
     async def _serve(self, link: _Link, ws: ClientConnection) -> None:
-        await ws.send(Hello(version=PROTOCOL_VERSION, role=link.role, token=link.token, client=CLIENT_NAME)
-                      .model_dump_json())
+        await ws.send(
+            Hello(
+                version=PROTOCOL_VERSION, role=link.role, token=link.token, client=CLIENT_NAME
+            ).model_dump_json()
+        )
         sync_task: asyncio.Task | None = None
         keepalive = asyncio.create_task(self._keepalive(link))
         try:
@@ -334,7 +385,12 @@ class Simulation:
                 try:
                     message = SERVER_MESSAGE.validate_json(raw)
                 except ValidationError as exc:
-                    log.warning("%s: unreadable server message (%s): %.200s", link.role, exc.errors()[0]["msg"], raw)
+                    log.warning(
+                        "%s: unreadable server message (%s): %.200s",
+                        link.role,
+                        exc.errors()[0]["msg"],
+                        raw,
+                    )
                     continue
                 if isinstance(message, Welcome):
                     link.ws = ws
@@ -370,7 +426,8 @@ class Simulation:
         if self.expected_time_scale is not None and welcome.time_scale != self.expected_time_scale:
             self._fatal = SimulatorError(
                 f"the server runs at time scale {welcome.time_scale:g}, not "
-                f"{self.expected_time_scale:g} (start it with serve --time-scale)")
+                f"{self.expected_time_scale:g} (start it with serve --time-scale)"
+            )
             self._finish("error")
             return
         self.clock.anchor(welcome.server_time, welcome.time_scale)
@@ -381,12 +438,22 @@ class Simulation:
         if link is self.world_link:
             self._offset = welcome.server_time - self._server_moment()
         state = welcome.state
-        log.info("%s: joined session %s (phase %s, task %s, time scale %g)", link.role,
-                 welcome.session_id, state.phase, state.task_index, welcome.time_scale)
+        log.info(
+            "%s: joined session %s (phase %s, task %s, time scale %g)",
+            link.role,
+            welcome.session_id,
+            state.phase,
+            state.task_index,
+            welcome.time_scale,
+        )
         if state.mode != self.mode and not self._mode_warned:
             self._mode_warned = True
-            log.warning("the session runs in %r mode but the simulator in %r mode", state.mode, self.mode)
-        if self._tracking_active is None:  # the first welcome: did we see the session from its start?
+            log.warning(
+                "the session runs in %r mode but the simulator in %r mode", state.mode, self.mode
+            )
+        if (
+            self._tracking_active is None
+        ):  # the first welcome: did we see the session from its start?
             self._tracking_active = state.phase == "idle"
         if link is self.world_link:
             if await link.send(Announce(streams=list(STREAMS))):
@@ -402,8 +469,10 @@ class Simulation:
             return
         if self.world.task_index != state.task_index or state.task_index in self._ended_tasks:
             # The welcome does not carry the task's start and goal; wait for the next task_started.
-            log.warning("joined during task %s without its task_started: waiting for the next task",
-                        state.task_index)
+            log.warning(
+                "joined during task %s without its task_started: waiting for the next task",
+                state.task_index,
+            )
             self._task_active = False
             return
         self._task_active = True
@@ -493,8 +562,11 @@ class Simulation:
             log.info("task %d (%s) started", message.task_index, message.name)
             if world.task_index is not None:
                 self._active_before_task += round(world.time * NS_PER_S)
-            world.start_task(message.task_index, (message.start.x, message.start.y, message.start.yaw),
-                             (message.goal.x, message.goal.y))
+            world.start_task(
+                message.task_index,
+                (message.start.x, message.start.y, message.start.yaw),
+                (message.goal.x, message.goal.y),
+            )
             self._task_active = True
             self._goal_pending = None
             self._frozen = False
@@ -505,17 +577,28 @@ class Simulation:
             self._queue_task_frames(started)
         elif isinstance(message, BehaviourMsg):
             if self._task_active and message.task_index == world.task_index:
-                log.debug("behaviour %s at task time %.2f s (world %.2f s)", message.behaviour,
-                          message.t / NS_PER_S, world.time)
+                log.debug(
+                    "behaviour %s at task time %.2f s (world %.2f s)",
+                    message.behaviour,
+                    message.t / NS_PER_S,
+                    world.time,
+                )
                 # The world runs a little behind: switch when it reaches the switch's task time.
                 self._pending_behaviours.append((message.t / NS_PER_S, message.behaviour))
                 self._apply_due_behaviours()
             else:
-                log.debug("behaviour for task %d ignored (current %s)", message.task_index, world.task_index)
+                log.debug(
+                    "behaviour for task %d ignored (current %s)",
+                    message.task_index,
+                    world.task_index,
+                )
         elif isinstance(message, PauseMsg):
             self._pause_at(message.due - self._offset)
-            log.debug("paused (%s) at world task time %.3f s", message.prompt.id if message.prompt else
-                      message.reason, self.world.time)
+            log.debug(
+                "paused (%s) at world task time %.3f s",
+                message.prompt.id if message.prompt else message.reason,
+                self.world.time,
+            )
             await self._flush()  # what was captured before the pause goes out now
             if message.prompt is not None and self.answer_link is self.world_link:
                 self._on_prompt(message.prompt)
@@ -568,7 +651,10 @@ class Simulation:
 
     def _apply_due_behaviours(self) -> None:
         half_step = 0.5 / STEP_HZ
-        while self._pending_behaviours and self.world.time + half_step >= self._pending_behaviours[0][0]:
+        while (
+            self._pending_behaviours
+            and self.world.time + half_step >= self._pending_behaviours[0][0]
+        ):
             self.world.set_behaviour(self._pending_behaviours.pop(0)[1])
 
     def _apply_unhold(self, t: int) -> None:
@@ -648,10 +734,21 @@ class Simulation:
             if estimate is not None:
                 if link is self.world_link:
                     self._offset, self._one_way = estimate.offset, max(0, estimate.rtt) // 2
-                log.debug("%s: clock offset %d ns, rtt %d ns, drift %.3f ppm", link.role,
-                          estimate.offset, estimate.rtt, estimate.drift_ppm)
-                await link.send(ClockReport(offset=estimate.offset, rtt=max(0, estimate.rtt), at=estimate.at,
-                                            drift_ppm=min(MAX_DRIFT_PPM, max(-MAX_DRIFT_PPM, estimate.drift_ppm))))
+                log.debug(
+                    "%s: clock offset %d ns, rtt %d ns, drift %.3f ppm",
+                    link.role,
+                    estimate.offset,
+                    estimate.rtt,
+                    estimate.drift_ppm,
+                )
+                await link.send(
+                    ClockReport(
+                        offset=estimate.offset,
+                        rtt=max(0, estimate.rtt),
+                        at=estimate.at,
+                        drift_ppm=min(MAX_DRIFT_PPM, max(-MAX_DRIFT_PPM, estimate.drift_ppm)),
+                    )
+                )
             await asyncio.sleep(CLOCK_RESYNC_S)
 
     # ------------------------------------------------------------------------ stepping, frames
@@ -704,8 +801,11 @@ class Simulation:
             self._lag_since = loop_time
         elif loop_time - self._lag_since > LAG_WARN_S and not self._lag_warned:
             self._lag_warned = True
-            log.warning("the world cannot keep up with time scale %g: %.1f s behind",
-                        self.clock.scale, behind / NS_PER_S)
+            log.warning(
+                "the world cannot keep up with time scale %g: %.1f s behind",
+                self.clock.scale,
+                behind / NS_PER_S,
+            )
 
     def _queue(self, stream: str, t: int, data: dict) -> None:
         self._outbox.append({"stream": stream, "seq": self._seq[stream], "t": t, "data": data})
@@ -741,7 +841,7 @@ class Simulation:
             log.debug("dropped %d frames: not connected", len(frames))
             return
         for start in range(0, len(frames), FRAMES_PER_BATCH):
-            for text, chunk in _frames_messages(frames[start:start + FRAMES_PER_BATCH]):
+            for text, chunk in _frames_messages(frames[start : start + FRAMES_PER_BATCH]):
                 if await link.send(text):
                     for frame in chunk:
                         self.result.frames_sent[frame["stream"]] += 1
@@ -753,7 +853,9 @@ class Simulation:
 def _frames_messages(frames: list[dict]) -> list[tuple[str, list[dict]]]:
     """`frames` messages (JSON) of at most MAX_FRAMES_PER_MESSAGE frames, well under 2 MiB each."""
     if len(frames) > MAX_FRAMES_PER_MESSAGE:
-        return _frames_messages(frames[:MAX_FRAMES_PER_MESSAGE]) + _frames_messages(frames[MAX_FRAMES_PER_MESSAGE:])
+        return _frames_messages(frames[:MAX_FRAMES_PER_MESSAGE]) + _frames_messages(
+            frames[MAX_FRAMES_PER_MESSAGE:]
+        )
     text = Frames.model_validate({"frames": frames}).model_dump_json()
     if len(frames) > 1 and len(text) > MAX_MESSAGE_BYTES * 3 // 4:
         half = len(frames) // 2
@@ -778,47 +880,79 @@ async def run_simulation(
     `stop_after_session=False` it does not return when the session ends but idles until cancelled.
     Raises SimulatorError when the server refuses a token or stays unreachable for give_up_after_s.
     """
-    simulation = Simulation(server_url, world_token=world_token, phone_token=phone_token, mode=mode,
-                            seed=seed, stop_after_session=stop_after_session, give_up_after_s=give_up_after_s,
-                            time_scale=time_scale)
+    simulation = Simulation(
+        server_url,
+        world_token=world_token,
+        phone_token=phone_token,
+        mode=mode,
+        seed=seed,
+        stop_after_session=stop_after_session,
+        give_up_after_s=give_up_after_s,
+        time_scale=time_scale,
+    )
     return await simulation.run()
 
 
 # ------------------------------------------------------------------------------------------ CLI
 
 
-def fetch_credentials(server: str, session_id: str, experimenter_token: str, timeout: float = 10.0) -> dict:
+def fetch_credentials(
+    server: str, session_id: str, experimenter_token: str, timeout: float = 10.0
+) -> dict:
     """GET /api/sessions/{id}/credentials: {"world_token", "phone_token", "join_url"}."""
     url = f"{http_base(server)}/api/sessions/{urllib.parse.quote(session_id, safe='')}/credentials"
-    request = urllib.request.Request(url, headers={"Authorization": f"Bearer {experimenter_token}",
-                                                   "Accept": "application/json"})
+    request = urllib.request.Request(
+        url, headers={"Authorization": f"Bearer {experimenter_token}", "Accept": "application/json"}
+    )
     opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))  # the server is local
     try:
         with opener.open(request, timeout=timeout) as response:
             return json.loads(response.read())
     except urllib.error.HTTPError as exc:
         detail = exc.read().decode("utf-8", "replace")[:200]
-        raise SimulatorError(f"credentials for session {session_id}: HTTP {exc.code} {detail}") from None
+        raise SimulatorError(
+            f"credentials for session {session_id}: HTTP {exc.code} {detail}"
+        ) from None
     except (urllib.error.URLError, OSError) as exc:
         raise SimulatorError(f"cannot reach {url}: {exc}") from None
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--server", default="http://127.0.0.1:8000",
-                        help="the server's URL (http://HOST:PORT or ws://HOST:PORT/ws)")
-    parser.add_argument("--session", help="the session id; needed to fetch credentials without --token")
-    parser.add_argument("--token", help="the session's world (device) token; without it the credentials "
-                        "are fetched with SEAN_TOGETHER_EXPERIMENTER_TOKEN")
+    parser.add_argument(
+        "--server",
+        default="http://127.0.0.1:8000",
+        help="the server's URL (http://HOST:PORT or ws://HOST:PORT/ws)",
+    )
+    parser.add_argument(
+        "--session", help="the session id; needed to fetch credentials without --token"
+    )
+    parser.add_argument(
+        "--token",
+        help="the session's world (device) token; without it the credentials "
+        "are fetched with SEAN_TOGETHER_EXPERIMENTER_TOKEN",
+    )
     parser.add_argument("--phone-token", help="real mode: the participant's join token")
-    parser.add_argument("--mode", choices=("vr", "real"), default="vr",
-                        help="vr: the world answers the prompts; real: a second connection as the phone")
+    parser.add_argument(
+        "--mode",
+        choices=("vr", "real"),
+        default="vr",
+        help="vr: the world answers the prompts; real: a second connection as the phone",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seeds the world and the participant")
-    parser.add_argument("--keep-running", action="store_true",
-                        help="do not exit when the session ends (until interrupted)")
-    parser.add_argument("--time-scale", type=float, default=None, metavar="K",
-                        help="demos and tests: the speed the server was started with (serve "
-                        "--time-scale K); the simulator follows the server's clock and stops if "
-                        "it differs")
+    parser.add_argument(
+        "--keep-running",
+        action="store_true",
+        help="do not exit when the session ends (until interrupted)",
+    )
+    parser.add_argument(
+        "--time-scale",
+        type=float,
+        default=None,
+        metavar="K",
+        help="demos and tests: the speed the server was started with (serve "
+        "--time-scale K); the simulator follows the server's clock and stops if "
+        "it differs",
+    )
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
 
 
@@ -828,16 +962,26 @@ async def cli(args: argparse.Namespace) -> int:
         if world_token is None or (args.mode == "real" and phone_token is None):
             experimenter = os.environ.get("SEAN_TOGETHER_EXPERIMENTER_TOKEN")
             if not args.session or not experimenter:
-                print("error: without --token, pass --session and set SEAN_TOGETHER_EXPERIMENTER_TOKEN",
-                      file=sys.stderr)
+                print(
+                    "error: without --token, pass --session and set "
+                    "SEAN_TOGETHER_EXPERIMENTER_TOKEN",
+                    file=sys.stderr,
+                )
                 return 2
-            credentials = await asyncio.to_thread(fetch_credentials, args.server, args.session, experimenter)
+            credentials = await asyncio.to_thread(
+                fetch_credentials, args.server, args.session, experimenter
+            )
             world_token = world_token or credentials["world_token"]
             phone_token = phone_token or credentials.get("phone_token")
-        result = await run_simulation(args.server, world_token=world_token, phone_token=phone_token,
-                                      mode=args.mode, seed=args.seed,
-                                      stop_after_session=not args.keep_running,
-                                      time_scale=args.time_scale)
+        result = await run_simulation(
+            args.server,
+            world_token=world_token,
+            phone_token=phone_token,
+            mode=args.mode,
+            seed=args.seed,
+            stop_after_session=not args.keep_running,
+            time_scale=args.time_scale,
+        )
     except SimulatorError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
@@ -845,10 +989,16 @@ async def cli(args: argparse.Namespace) -> int:
         print(json.dumps(result.as_dict()))
     else:
         sent = ", ".join(f"{name} {count}" for name, count in result.frames_sent.items())
-        print(f"session ended: {result.session_ended or '-'}; tasks finished {result.tasks_finished}, "
-              f"goals reached {result.goals_reached}; prompts answered {result.prompts_answered}, "
-              f"acks {result.acks_received}; errors {result.errors_received}; reconnects {result.reconnects}")
-        print(f"frames sent: {sent}; dropped {result.frames_dropped}; simulated {result.simulated_s:.1f} s")
+        print(
+            f"session ended: {result.session_ended or '-'}; "
+            f"tasks finished {result.tasks_finished}, goals reached {result.goals_reached}; "
+            f"prompts answered {result.prompts_answered}, acks {result.acks_received}; "
+            f"errors {result.errors_received}; reconnects {result.reconnects}"
+        )
+        print(
+            f"frames sent: {sent}; dropped {result.frames_dropped}; "
+            f"simulated {result.simulated_s:.1f} s"
+        )
     return 0
 
 

@@ -9,8 +9,13 @@ from __future__ import annotations
 from typing import Any
 
 # (stream name, stream kind) of a VR world: robot, participant, pedestrians, gaze, face.
-STREAMS = [("robot_pose", "robot_pose"), ("participant_pose", "participant_pose"),
-           ("pedestrians", "pedestrians"), ("gaze", "gaze"), ("face", "face")]
+STREAMS = [
+    ("robot_pose", "robot_pose"),
+    ("participant_pose", "participant_pose"),
+    ("pedestrians", "pedestrians"),
+    ("gaze", "gaze"),
+    ("face", "face"),
+]
 TICK_NS = 16_666_667  # one 60 Hz step of simulated time
 
 
@@ -25,8 +30,10 @@ def tick_frames(seqs: dict[str, int], t: int) -> list[dict[str, Any]]:
 
     add("robot_pose", {"x": 1.25, "y": 3.5, "yaw": 0.3})
     add("participant_pose", {"x": 0.5, "y": 3.0, "yaw": 0.2, "head_yaw": 0.4})
-    add("pedestrians", {"agents": [{"id": f"p{i}", "x": i * 1.5, "y": 2.0, "yaw": 0.1}
-                                   for i in range(5)]})
+    add(
+        "pedestrians",
+        {"agents": [{"id": f"p{i}", "x": i * 1.5, "y": 2.0, "yaw": 0.1} for i in range(5)]},
+    )
     add("gaze", {"yaw": 0.31, "pitch": -0.05, "valid": True})
     add("gaze", {"yaw": 0.32, "pitch": -0.04, "valid": True})
     add("face", {"values": [round(0.01 * i, 3) for i in range(73)]})

@@ -33,7 +33,9 @@ class Rater:
         self.noise_sd = float(rng.uniform(0.45, 0.65))
         self.think_median_s = float(rng.uniform(2.5, 4.5))
 
-    def expected(self, question_id: str, recent: Iterable[tuple[str, float]], phase: str | None = None) -> float:
+    def expected(
+        self, question_id: str, recent: Iterable[tuple[str, float]], phase: str | None = None
+    ) -> float:
         """The mean rating (before noise and rounding) for what the person saw.
 
         `recent` lists (behaviour, active seconds) oldest first, e.g. World.recent_behaviours(12).
@@ -55,7 +57,10 @@ class Rater:
         return mean
 
     def rate(
-        self, question_ids: Sequence[str], recent: Iterable[tuple[str, float]], phase: str | None = None
+        self,
+        question_ids: Sequence[str],
+        recent: Iterable[tuple[str, float]],
+        phase: str | None = None,
     ) -> dict[str, int]:
         """An integer rating 1-5 for every question id."""
         segments = list(recent)

@@ -63,13 +63,24 @@ def _clamp(v: float, lo: float, hi: float) -> float:
 # Boxes (x0, y0, x1, y1) in metres: three rooms in a row, joined by one door 2.5 m wide in each
 # wall, at opposite ends, so that every default task's route zig-zags through the lab (27-45 m).
 WALLS: tuple[tuple[float, float, float, float], ...] = (
-    (0.0, 0.0, 30.0, 0.2), (0.0, 19.8, 30.0, 20.0), (0.0, 0.0, 0.2, 20.0), (29.8, 0.0, 30.0, 20.0),
-    (9.9, 0.0, 10.1, 14.5), (9.9, 17.0, 10.1, 20.0),  # door at y 14.5-17
-    (19.9, 0.0, 20.1, 2.5), (19.9, 5.0, 20.1, 20.0),  # door at y 2.5-5
-    (5.0, 5.0, 7.0, 6.2), (6.2, 14.2, 6.8, 14.8),  # room 1: table, pillar
-    (12.7, 3.7, 13.3, 4.3), (16.7, 3.7, 17.3, 4.3), (12.7, 9.7, 13.3, 10.3), (16.7, 9.7, 17.3, 10.3),
+    (0.0, 0.0, 30.0, 0.2),
+    (0.0, 19.8, 30.0, 20.0),
+    (0.0, 0.0, 0.2, 20.0),
+    (29.8, 0.0, 30.0, 20.0),
+    (9.9, 0.0, 10.1, 14.5),
+    (9.9, 17.0, 10.1, 20.0),  # door at y 14.5-17
+    (19.9, 0.0, 20.1, 2.5),
+    (19.9, 5.0, 20.1, 20.0),  # door at y 2.5-5
+    (5.0, 5.0, 7.0, 6.2),
+    (6.2, 14.2, 6.8, 14.8),  # room 1: table, pillar
+    (12.7, 3.7, 13.3, 4.3),
+    (16.7, 3.7, 17.3, 4.3),
+    (12.7, 9.7, 13.3, 10.3),
+    (16.7, 9.7, 17.3, 10.3),
     (12.5, 12.8, 17.5, 13.4),  # room 2: four pillars and a shelf
-    (23.0, 9.0, 25.5, 10.2), (27.5, 6.0, 28.1, 6.6), (22.5, 14.0, 23.1, 14.6),  # room 3
+    (23.0, 9.0, 25.5, 10.2),
+    (27.5, 6.0, 28.1, 6.6),
+    (22.5, 14.0, 23.1, 14.6),  # room 3
 )
 
 
@@ -102,7 +113,10 @@ class PlanGrid:
         return cy * self.width + cx
 
     def centre(self, index: int) -> tuple[float, float]:
-        return ((index % self.width + 0.5) * self.resolution, (index // self.width + 0.5) * self.resolution)
+        return (
+            (index % self.width + 0.5) * self.resolution,
+            (index // self.width + 0.5) * self.resolution,
+        )
 
     def is_passable(self, x: float, y: float) -> bool:
         return self.passable[self.cell(x, y)]
@@ -135,7 +149,11 @@ class PlanGrid:
             for dy in range(-r, r + 1):
                 for dx in (-r, r) if abs(dy) != r else range(-r, r + 1):
                     x, y = cx + dx, cy + dy
-                    if 0 <= x < self.width and 0 <= y < self.height and self.passable[y * self.width + x]:
+                    if (
+                        0 <= x < self.width
+                        and 0 <= y < self.height
+                        and self.passable[y * self.width + x]
+                    ):
                         d = dx * dx + dy * dy
                         if d < best_d:
                             best, best_d = y * self.width + x, d
@@ -143,8 +161,11 @@ class PlanGrid:
                 return best
         return None
 
-    def plan(self, start: tuple[float, float], goal: tuple[float, float]) -> list[tuple[float, float]] | None:
-        """The cheapest 8-connected path from start to goal (cell centres), or None if unreachable."""
+    def plan(
+        self, start: tuple[float, float], goal: tuple[float, float]
+    ) -> list[tuple[float, float]] | None:
+        """The cheapest 8-connected path from start to goal (cell centres), or None if
+        unreachable."""
         s = self.nearest_passable(self.cell(*start))
         g = self.nearest_passable(self.cell(*goal))
         if s is None or g is None or self.component[s] != self.component[g]:
@@ -217,7 +238,9 @@ def _clearance(occupied: np.ndarray, max_cells: int) -> np.ndarray:
             d = math.hypot(dx, dy)
             if d > max_cells:
                 continue
-            window = padded[max_cells + dy:max_cells + dy + h, max_cells + dx:max_cells + dx + w]
+            window = padded[
+                max_cells + dy : max_cells + dy + h, max_cells + dx : max_cells + dx + w
+            ]
             np.minimum(dist, np.where(window, d, np.inf), out=dist)
     return dist * RESOLUTION
 
@@ -227,7 +250,10 @@ def static_map() -> StaticMap:
     """The lab map (built once per process: it is the same for every world)."""
     occupancy = np.zeros((MAP_HEIGHT, MAP_WIDTH), dtype=np.int8)
     for x0, y0, x1, y1 in WALLS:
-        occupancy[round(y0 / RESOLUTION):round(y1 / RESOLUTION), round(x0 / RESOLUTION):round(x1 / RESOLUTION)] = 100
+        occupancy[
+            round(y0 / RESOLUTION) : round(y1 / RESOLUTION),
+            round(x0 / RESOLUTION) : round(x1 / RESOLUTION),
+        ] = 100
     occupied = occupancy > 0
     clearance = _clearance(occupied, int(round(SOCIAL_BAND / RESOLUTION)) + 1)
 
@@ -236,11 +262,17 @@ def static_map() -> StaticMap:
     robot_grid = PlanGrid(passable, 1.0 + SOCIAL_COST * band, RESOLUTION)
 
     k = PEDESTRIAN_CELL
-    ok = (clearance >= PEDESTRIAN_MARGIN).reshape(MAP_HEIGHT // k, k, MAP_WIDTH // k, k).all(axis=(1, 3))
+    ok = (
+        (clearance >= PEDESTRIAN_MARGIN)
+        .reshape(MAP_HEIGHT // k, k, MAP_WIDTH // k, k)
+        .all(axis=(1, 3))
+    )
     pedestrian_grid = PlanGrid(ok, np.ones(ok.shape), RESOLUTION * k)
 
     idx = np.flatnonzero(robot_grid.passable_array.ravel())
-    points = np.stack([(idx % MAP_WIDTH + 0.5) * RESOLUTION, (idx // MAP_WIDTH + 0.5) * RESOLUTION], axis=1)
+    points = np.stack(
+        [(idx % MAP_WIDTH + 0.5) * RESOLUTION, (idx // MAP_WIDTH + 0.5) * RESOLUTION], axis=1
+    )
     component = np.asarray(robot_grid.component)[idx]
     return StaticMap(
         occupancy=occupancy,
@@ -413,7 +445,9 @@ class World:
         base[_idx("eye_squeeze_left", "eye_squeeze_right")] = float(rng.uniform(0.0, 0.05))
         lips = rng.uniform(0.0, 0.05, len(FACIAL_FEATURES) - _LIP_START)
         base[_LIP_START:] = lips
-        base[[_F[n] for n in FACIAL_FEATURES if n.startswith("tongue")]] *= 0.15  # tongue rarely moves
+        base[[_F[n] for n in FACIAL_FEATURES if n.startswith("tongue")]] *= (
+            0.15  # tongue rarely moves
+        )
         base[_idx("mouth_smile_right", "mouth_smile_left")] = float(rng.uniform(0.02, 0.15))
         base[_F["jaw_open"]] = float(rng.uniform(0.01, 0.08))
         self._face_base = base
@@ -429,11 +463,17 @@ class World:
 
     # ---------------------------------------------------------------------------- task control
 
-    def start_task(self, task_index: int, start_pose: tuple[float, float, float], goal: tuple[float, float]) -> None:
+    def start_task(
+        self, task_index: int, start_pose: tuple[float, float, float], goal: tuple[float, float]
+    ) -> None:
         """Place robot and follower at the task's start; the robot waits for its first behaviour."""
         self.task_index = task_index
         self.goal_xy = (float(goal[0]), float(goal[1]))
-        self.rx, self.ry, self.ryaw = float(start_pose[0]), float(start_pose[1]), float(start_pose[2])
+        self.rx, self.ry, self.ryaw = (
+            float(start_pose[0]),
+            float(start_pose[1]),
+            float(start_pose[2]),
+        )
         self.rv = self.rw = 0.0
         self.behaviour = None
         self._path = None
@@ -460,7 +500,10 @@ class World:
         self._perceived, self._notice = None, None
 
         for i, ped in enumerate(self._pedestrians):
-            if min(math.hypot(ped.x - self.rx, ped.y - self.ry), math.hypot(ped.x - x, ped.y - y)) < 2.5:
+            if (
+                min(math.hypot(ped.x - self.rx, ped.y - self.ry), math.hypot(ped.x - x, ped.y - y))
+                < 2.5
+            ):
                 self._pedestrians[i] = self._spawn_pedestrian(ped.id)
 
     def end_task(self) -> None:
@@ -516,7 +559,9 @@ class World:
 
     # -------------------------------------------------------------------------------- planning
 
-    def plan(self, start: tuple[float, float], goal: tuple[float, float]) -> list[tuple[float, float]] | None:
+    def plan(
+        self, start: tuple[float, float], goal: tuple[float, float]
+    ) -> list[tuple[float, float]] | None:
         return self.map.robot_grid.plan(start, goal)
 
     def _plan_to(self, target: tuple[float, float] | None) -> bool:
@@ -536,7 +581,9 @@ class World:
             self.plan_failed = True
             return
         same = self.map.free_component == self.map.robot_grid.component[here]
-        pick = points[rng.choice(np.flatnonzero(same), size=min(300, int(same.sum())), replace=False)]
+        pick = points[
+            rng.choice(np.flatnonzero(same), size=min(300, int(same.sum())), replace=False)
+        ]
         gx, gy = self.goal_xy
         d_goal_now = math.hypot(self.rx - gx, self.ry - gy)
         d_goal = np.hypot(pick[:, 0] - gx, pick[:, 1] - gy)
@@ -597,7 +644,9 @@ class World:
         err = wrap_angle(math.atan2(ty - y, tx - x) - self.ryaw)
         w = _clamp(2.2 * err, -ROBOT_MAX_TURN, ROBOT_MAX_TURN)
         c = math.cos(err)
-        v = CRUISE_SPEED[self.behaviour] * c * c if c > 0 else 0.0  # turn on the spot when facing away
+        v = (
+            CRUISE_SPEED[self.behaviour] * c * c if c > 0 else 0.0
+        )  # turn on the spot when facing away
         return min(v, 0.8 * d_final), w
 
     def _step_robot(self, dt: float) -> None:
@@ -662,7 +711,10 @@ class World:
                 vy_des += push * (ay / rd + 0.7 * side * hx)
             s = math.hypot(vx_des, vy_des)
             if s > PARTICIPANT_MAX_SPEED:
-                vx_des, vy_des = vx_des / s * PARTICIPANT_MAX_SPEED, vy_des / s * PARTICIPANT_MAX_SPEED
+                vx_des, vy_des = (
+                    vx_des / s * PARTICIPANT_MAX_SPEED,
+                    vy_des / s * PARTICIPANT_MAX_SPEED,
+                )
         dvx, dvy = vx_des - self.pvx, vy_des - self.pvy
         dv = math.hypot(dvx, dvy)
         if dv > PARTICIPANT_ACCEL * dt:
@@ -693,8 +745,14 @@ class World:
         while True:
             x, y = float(rng.uniform(0.5, 29.5)), float(rng.uniform(0.5, 19.5))
             if grid.is_passable(x, y) and math.hypot(x - self.rx, y - self.ry) > 3.0:
-                return _Pedestrian(pid, x, y, float(rng.uniform(-math.pi, math.pi)),
-                                   float(rng.uniform(0.9, 1.4)), wait=float(rng.uniform(0.0, 2.0)))
+                return _Pedestrian(
+                    pid,
+                    x,
+                    y,
+                    float(rng.uniform(-math.pi, math.pi)),
+                    float(rng.uniform(0.9, 1.4)),
+                    wait=float(rng.uniform(0.0, 2.0)),
+                )
 
     def _new_pedestrian_route(self, ped: _Pedestrian) -> None:
         grid = self.map.pedestrian_grid
@@ -780,7 +838,9 @@ class World:
         rel = _clamp(wrap_angle(target_yaw - self.pyaw), -1.3, 1.3)  # the neck has limits
         head_target = self.pyaw + rel
         self.head_yaw = wrap_angle(
-            self.head_yaw + wrap_angle(head_target - self.head_yaw) * min(1.0, dt / 0.2) + 0.002 * noise.normal()
+            self.head_yaw
+            + wrap_angle(head_target - self.head_yaw) * min(1.0, dt / 0.2)
+            + 0.002 * noise.normal()
         )
         if noise.uniform() < 2.5 * dt:  # a saccade: a new fixation near the target
             self._sacc_yaw, self._sacc_pitch = 0.035 * noise.normal(), 0.03 * noise.normal()
@@ -794,14 +854,20 @@ class World:
             self._perceived = self._notice[1]
             self._notice = None
             self.startle += AFFECT.get(self._perceived, NEUTRAL_AFFECT)[2]
-        target_a, target_c, _ = AFFECT.get(self._perceived, NEUTRAL_AFFECT) if self._perceived else NEUTRAL_AFFECT
+        target_a, target_c, _ = (
+            AFFECT.get(self._perceived, NEUTRAL_AFFECT) if self._perceived else NEUTRAL_AFFECT
+        )
         self.arousal += (target_a - self.arousal) * min(1.0, dt / 2.5)
         self.confusion += (target_c - self.confusion) * min(1.0, dt / 3.0)
         self.startle -= self.startle * min(1.0, dt / 1.2)
-        self._pupil_drift += -self._pupil_drift * dt / 5.0 + 0.05 * math.sqrt(dt) * self._noise.normal()
+        self._pupil_drift += (
+            -self._pupil_drift * dt / 5.0 + 0.05 * math.sqrt(dt) * self._noise.normal()
+        )
         if self.total_time >= self._next_blink:
             self._blink_start = self.total_time
-            self._next_blink = self.total_time + 0.15 + 0.5 + 3.0 * -math.log(1.0 - self._noise.uniform() * 0.999)
+            self._next_blink = (
+                self.total_time + 0.15 + 0.5 + 3.0 * -math.log(1.0 - self._noise.uniform() * 0.999)
+            )
 
     def _eye_closure(self) -> float:
         phase = (self.total_time - self._blink_start) / 0.15
@@ -814,12 +880,20 @@ class World:
 
     def participant_pose(self) -> dict:
         """Body and head yaw, both in the map frame."""
-        return {"x": round(self.px, 4), "y": round(self.py, 4), "yaw": round(self.pyaw, 4),
-                "head_yaw": round(self.head_yaw, 4)}
+        return {
+            "x": round(self.px, 4),
+            "y": round(self.py, 4),
+            "yaw": round(self.pyaw, 4),
+            "head_yaw": round(self.head_yaw, 4),
+        }
 
     def pedestrians(self) -> dict:
-        return {"agents": [{"id": p.id, "x": round(p.x, 4), "y": round(p.y, 4), "yaw": round(p.yaw, 4)}
-                           for p in self._pedestrians]}
+        return {
+            "agents": [
+                {"id": p.id, "x": round(p.x, 4), "y": round(p.y, 4), "yaw": round(p.yaw, 4)}
+                for p in self._pedestrians
+            ]
+        }
 
     def gaze(self) -> dict:
         valid = self._eye_closure() < 0.7 and not self._gaze_dropout
@@ -828,8 +902,11 @@ class World:
     def face(self) -> dict:
         """The 73 features in protocol.features order; eyes follow the gaze, the rest the affect."""
         e = self._expressive
-        v = self._face_base + e * (_LOAD_AROUSAL * self.arousal + _LOAD_CONFUSION * self.confusion
-                                   + _LOAD_STARTLE * self.startle)
+        v = self._face_base + e * (
+            _LOAD_AROUSAL * self.arousal
+            + _LOAD_CONFUSION * self.confusion
+            + _LOAD_STARTLE * self.startle
+        )
         v += self._rng.standard_normal(_N_FACE) * self._face_sd
         v[_PUPIL_D] += self._pupil_drift
         closure = self._eye_closure()
@@ -839,23 +916,38 @@ class World:
         pitch_eye = 0.5 * self.gaze_pitch
         for side, verge in (("left", -0.02), ("right", 0.02), ("combined", 0.0)):
             a = yaw_eye + verge
-            dx, dy, dz = math.sin(a) * math.cos(pitch_eye), math.sin(pitch_eye), math.cos(a) * math.cos(pitch_eye)
+            dx, dy, dz = (
+                math.sin(a) * math.cos(pitch_eye),
+                math.sin(pitch_eye),
+                math.cos(a) * math.cos(pitch_eye),
+            )
             v[_F[f"gaze_direction_normalized_{side}_x"]] = dx
             v[_F[f"gaze_direction_normalized_{side}_y"]] = dy
             v[_F[f"gaze_direction_normalized_{side}_z"]] = dz
-            v[_F[f"pupil_position_in_sensor_area_{side}_x"]] = 0.5 + 0.3 * dx + 0.01 * self._noise.normal()
-            v[_F[f"pupil_position_in_sensor_area_{side}_y"]] = 0.5 - 0.3 * dy + 0.01 * self._noise.normal()
+            v[_F[f"pupil_position_in_sensor_area_{side}_x"]] = (
+                0.5 + 0.3 * dx + 0.01 * self._noise.normal()
+            )
+            v[_F[f"pupil_position_in_sensor_area_{side}_y"]] = (
+                0.5 - 0.3 * dy + 0.01 * self._noise.normal()
+            )
         opening = self._open_base + 0.04 * e * self.arousal + 0.08 * e * self.startle
         for side, skew in (("left", 0.01), ("right", -0.01), ("combined", 0.0)):
-            v[_F[f"eye_openness_{side}"]] = (opening + skew) * (1.0 - closure) + 0.02 * self._noise.normal()
+            v[_F[f"eye_openness_{side}"]] = (opening + skew) * (
+                1.0 - closure
+            ) + 0.02 * self._noise.normal()
         if closure > 0.3:
             v[_idx("eye_squeeze_left", "eye_squeeze_right")] += 0.2 * closure
         np.clip(v, _FACE_LO, _FACE_HI, out=v)
         return {"values": np.round(v, 5).tolist(), "eye_valid": closure < 0.7, "lip_valid": True}
 
     def occupancy(self) -> dict:
-        return {"resolution": RESOLUTION, "width": MAP_WIDTH, "height": MAP_HEIGHT,
-                "origin": {"x": 0.0, "y": 0.0, "yaw": 0.0}, "data": self.map.occupancy_list}
+        return {
+            "resolution": RESOLUTION,
+            "width": MAP_WIDTH,
+            "height": MAP_HEIGHT,
+            "origin": {"x": 0.0, "y": 0.0, "yaw": 0.0},
+            "data": self.map.occupancy_list,
+        }
 
     def goal(self) -> dict:
         if self.goal_xy is None:

@@ -11,18 +11,32 @@ Only numpy is needed to import this package; scikit-learn, torch and matplotlib 
 used (the `baseline` extra)."""
 
 from storage.evaluation.features import (
-                                         FEATURE_SETS,
-                                         EvaluationError,
-                                         Inputs,
-                                         OccupancyEncoding,
-                                         build_inputs,
-                                         restrict_field_of_view,
+    FEATURE_SETS,
+    EvaluationError,
+    Inputs,
+    OccupancyEncoding,
+    build_inputs,
+    restrict_field_of_view,
 )
 from storage.evaluation.neural import PAPER_HYPERPARAMETERS, Hyper, NeuralClassifier
 from storage.evaluation.protocols import MODELS, PROTOCOLS, Config, Results, run
 from storage.evaluation.report import as_json, format_results
 
-__all__ = ["FEATURE_SETS", "MODELS", "PAPER_HYPERPARAMETERS", "PROTOCOLS", "Config",
-           "EvaluationError", "Hyper", "Inputs", "NeuralClassifier", "OccupancyEncoding",
-           "Results", "as_json", "build_inputs", "format_results", "restrict_field_of_view",
-           "run"]
+__all__ = [
+    "FEATURE_SETS",
+    "MODELS",
+    "PAPER_HYPERPARAMETERS",
+    "PROTOCOLS",
+    "Config",
+    "EvaluationError",
+    "Hyper",
+    "Inputs",
+    "NeuralClassifier",
+    "OccupancyEncoding",
+    "Results",
+    "as_json",
+    "build_inputs",
+    "format_results",
+    "restrict_field_of_view",
+    "run",
+]

@@ -68,21 +68,32 @@ class OccupancyEncoding:
     @property
     def description(self) -> str:
         if self.kind == "resnet18-export":
-            return (f"ResNet-18 512-d, the export's map_resnet18 (weights "
-                    f"{self.weights or 'not named in the manifest'})")
+            return (
+                f"ResNet-18 512-d, the export's map_resnet18 (weights "
+                f"{self.weights or 'not named in the manifest'})"
+            )
         if self.kind == "resnet18":
-            return (f"ResNet-18 512-d computed from the crops with {self.weights} "
-                    f"(sha256 {self.weights_sha256[:12]})")
-        return (f"fallback: the crop mean-pooled to {POOLED_CELLS} x {POOLED_CELLS} cells (no "
-                f"ResNet-18 weights found; docs/dataset.md says where to put them)")
+            return (
+                f"ResNet-18 512-d computed from the crops with {self.weights} "
+                f"(sha256 {self.weights_sha256[:12]})"
+            )
+        return (
+            f"fallback: the crop mean-pooled to {POOLED_CELLS} x {POOLED_CELLS} cells (no "
+            f"ResNet-18 weights found; docs/dataset.md says where to put them)"
+        )
 
     def as_dict(self) -> dict:
-        return {"kind": self.kind, "weights": self.weights, "weights_sha256": self.weights_sha256,
-                "description": self.description}
+        return {
+            "kind": self.kind,
+            "weights": self.weights,
+            "weights_sha256": self.weights_sha256,
+            "description": self.description,
+        }
 
 
-def choose_occupancy(ds: Dataset, weights: Path | None = None, *,
-                     pooled: bool = False) -> tuple[OccupancyEncoding, Path | None]:
+def choose_occupancy(
+    ds: Dataset, weights: Path | None = None, *, pooled: bool = False
+) -> tuple[OccupancyEncoding, Path | None]:
     """The paper's ResNet-18 encoding whenever it is available: the export's embedding, else
     embeddings computed from the crops with a weights file (given, or at a documented path);
     the pooled crop only when there are no weights or `pooled` asks for it."""
@@ -139,8 +150,13 @@ def resnet_occupancy(ds: Dataset, weights: Path) -> np.ndarray:
 # ---------------------------------------------------------------------------- field of view
 
 
-def restrict_field_of_view(pose: np.ndarray, mask: np.ndarray, *, fov_deg: float = FOV_DEG,
-                           max_people: int = FOV_MAX_PEOPLE) -> tuple[np.ndarray, np.ndarray]:
+def restrict_field_of_view(
+    pose: np.ndarray,
+    mask: np.ndarray,
+    *,
+    fov_deg: float = FOV_DEG,
+    max_people: int = FOV_MAX_PEOPLE,
+) -> tuple[np.ndarray, np.ndarray]:
     """The real-world robot's view of the pedestrians (paper, Sec. 6): keep those within
     `fov_deg` forward or `fov_deg` backward, then the `max_people` nearest of them.
 
@@ -156,8 +172,9 @@ def restrict_field_of_view(pose: np.ndarray, mask: np.ndarray, *, fov_deg: float
     out_mask = np.take_along_axis(keep, slots, axis=-1)
     if out_mask.shape[-1] < max_people:  # fewer slots in the export than asked for
         pad = max_people - out_mask.shape[-1]
-        out_pose = np.concatenate([out_pose, np.full(out_pose.shape[:-2] + (pad, 4), np.nan,
-                                                     np.float32)], axis=-2)
+        out_pose = np.concatenate(
+            [out_pose, np.full(out_pose.shape[:-2] + (pad, 4), np.nan, np.float32)], axis=-2
+        )
         out_mask = np.concatenate([out_mask, np.zeros(out_mask.shape[:-1] + (pad,), bool)], -1)
     out_pose[~out_mask] = np.nan
     return out_pose, out_mask
@@ -209,15 +226,21 @@ class Inputs:
         return out
 
 
-def build_inputs(ds: Dataset, feature_set: str, *, occupancy: OccupancyEncoding | None = None,
-                 occupancy_values: np.ndarray | None = None,
-                 field_of_view: bool = False) -> Inputs:
+def build_inputs(
+    ds: Dataset,
+    feature_set: str,
+    *,
+    occupancy: OccupancyEncoding | None = None,
+    occupancy_values: np.ndarray | None = None,
+    field_of_view: bool = False,
+) -> Inputs:
     """The inputs of one feature set. `occupancy_values` (N, T, E) is the chosen occupancy
     encoding (computed once by the caller); `field_of_view` applies the real-world restriction
     to the pedestrians."""
     if feature_set not in FEATURE_SETS:
-        raise EvaluationError(f"unknown feature set {feature_set!r}; choose from "
-                              f"{', '.join(FEATURE_SETS)}")
+        raise EvaluationError(
+            f"unknown feature set {feature_set!r}; choose from {', '.join(FEATURE_SETS)}"
+        )
     f = ds.features
     groups = FEATURE_SETS[feature_set]
     parts: list[tuple[str, np.ndarray, bool, bool]] = []  # name, (N, T, d), is mask, is node
@@ -271,8 +294,17 @@ def build_inputs(ds: Dataset, feature_set: str, *, occupancy: OccupancyEncoding 
     # GNN nodes: the participant, then as many pedestrian slots as the data ever fills (the
     # export pads to --max-people; slots nobody is ever in would only cost time).
     used = max(1, int(agents_ok.sum(-1).max(initial=0)))
-    nodes = np.concatenate([np.nan_to_num(participant[:, :, None, :]),
-                            np.nan_to_num(agents[:, :, :used])], axis=2)
+    nodes = np.concatenate(
+        [np.nan_to_num(participant[:, :, None, :]), np.nan_to_num(agents[:, :, :used])], axis=2
+    )
     node_mask = np.concatenate([participant_ok[:, :, None], agents_ok[:, :, :used]], axis=2)
-    return Inputs(feature_set, steps, columns, np.array(is_mask), nodes, node_mask,
-                  ~np.array(is_node), occupancy if "occupancy" in groups else None)
+    return Inputs(
+        feature_set,
+        steps,
+        columns,
+        np.array(is_mask),
+        nodes,
+        node_mask,
+        ~np.array(is_node),
+        occupancy if "occupancy" in groups else None,
+    )

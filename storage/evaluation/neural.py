@@ -47,10 +47,16 @@ class Hyper:
 # "annotation-split" is its Table 1 ("Annotation Samples"), "lopo" its Fig. 6 ("Leave-One-Out").
 # The paper gives none for its Table 3 (a random forest only): the transfer protocol uses lopo's.
 PAPER_HYPERPARAMETERS: dict[str, dict[str, Hyper]] = {
-    "annotation-split": {"mlp": Hyper(0.003, 256, 0.1), "gnn": Hyper(0.003, 512, 0.0),
-                         "transformer": Hyper(0.003, 512, 0.0)},
-    "lopo": {"mlp": Hyper(0.001, 512, 0.1), "gnn": Hyper(0.001, 512, 0.5),
-             "transformer": Hyper(0.0003, 512, 0.0)},
+    "annotation-split": {
+        "mlp": Hyper(0.003, 256, 0.1),
+        "gnn": Hyper(0.003, 512, 0.0),
+        "transformer": Hyper(0.003, 512, 0.0),
+    },
+    "lopo": {
+        "mlp": Hyper(0.001, 512, 0.1),
+        "gnn": Hyper(0.001, 512, 0.5),
+        "transformer": Hyper(0.0003, 512, 0.0),
+    },
 }
 PAPER_HYPERPARAMETERS["transfer"] = PAPER_HYPERPARAMETERS["lopo"]
 
@@ -61,13 +67,21 @@ def _torch():
     except ImportError as exc:  # pragma: no cover - depends on the environment
         from storage.evaluation.features import EvaluationError
 
-        raise EvaluationError("the neural models need torch: pip install "
-                              "'sean-together[baseline]'") from exc
+        raise EvaluationError(
+            "the neural models need torch: pip install 'sean-together[baseline]'"
+        ) from exc
     return torch
 
 
-def build_model(name: str, *, steps: int, step_dim: int, global_dim: int = 0, nodes: int = 0,
-                dropout: float = 0.0):
+def build_model(
+    name: str,
+    *,
+    steps: int,
+    step_dim: int,
+    global_dim: int = 0,
+    nodes: int = 0,
+    dropout: float = 0.0,
+):
     torch = _torch()
     nn = torch.nn
 
@@ -94,14 +108,16 @@ def build_model(name: str, *, steps: int, step_dim: int, global_dim: int = 0, no
             self.norm = nn.BatchNorm1d(step_dim)
             self.encode = nn.Linear(step_dim, d_model)
             position = torch.arange(steps, dtype=torch.float32)[:, None]
-            rate = torch.exp(torch.arange(0, d_model, 2, dtype=torch.float32)
-                             * (-math.log(10000.0) / d_model))
+            rate = torch.exp(
+                torch.arange(0, d_model, 2, dtype=torch.float32) * (-math.log(10000.0) / d_model)
+            )
             pe = torch.zeros(steps, d_model)
             pe[:, 0::2] = torch.sin(position * rate)
             pe[:, 1::2] = torch.cos(position * rate)
             self.register_buffer("positions", pe[None])
-            layer = nn.TransformerEncoderLayer(d_model, 4, 512, dropout, activation="relu",
-                                               batch_first=True)
+            layer = nn.TransformerEncoderLayer(
+                d_model, 4, 512, dropout, activation="relu", batch_first=True
+            )
             self.encoder = nn.TransformerEncoder(layer, 2, enable_nested_tensor=False)
             self.head = head(steps * d_model)
 
@@ -131,8 +147,7 @@ def build_model(name: str, *, steps: int, step_dim: int, global_dim: int = 0, no
 
         def forward(self, h, e, send, receive):
             """h (nodes, 64); e (edges, 64); send, receive (edges,) node indices."""
-            hidden = torch.relu(self.edge_in(e) + self.sender(h)[send]
-                                + self.receiver(h)[receive])
+            hidden = torch.relu(self.edge_in(e) + self.sender(h)[send] + self.receiver(h)[receive])
             e = self.edge_out(hidden)
             incoming = torch.zeros_like(h).index_add_(0, receive, e)
             return self.node(torch.cat([h, incoming], -1)), e
@@ -155,8 +170,9 @@ def build_model(name: str, *, steps: int, step_dim: int, global_dim: int = 0, no
             present = node_mask.reshape(-1)
             flat = nodes_in.reshape(-1, nodes_in.shape[-1])
             ids = torch.nonzero(present).squeeze(1)
-            pairs = node_mask[..., :, None] & node_mask[..., None, :] & ~torch.eye(
-                m, dtype=torch.bool)
+            pairs = (
+                node_mask[..., :, None] & node_mask[..., None, :] & ~torch.eye(m, dtype=torch.bool)
+            )
             bi, ti, i, j = torch.nonzero(pairs, as_tuple=True)  # the edge from j to i
             base = (bi * t + ti) * m
             receive, send = base + i, base + j
@@ -252,18 +268,26 @@ class NeuralClassifier:
         if self.name == "gnn":
             node_scale = Standardiser.fit(train["nodes"], train["node_mask"][..., None])
         t, d = x.shape[1], x.shape[2]
-        model = build_model(self.name, steps=t, step_dim=d, global_dim=d,
-                            nodes=train["nodes"].shape[2] if self.name == "gnn" else 0,
-                            dropout=hyper.dropout)
+        model = build_model(
+            self.name,
+            steps=t,
+            step_dim=d,
+            global_dim=d,
+            nodes=train["nodes"].shape[2] if self.name == "gnn" else 0,
+            dropout=hyper.dropout,
+        )
         parameters = sum(p.numel() for p in model.parameters())
         self.trained = TrainedNet(model, scale, node_scale, 0, 0, parameters)
         tx, tn, tm = self._tensors(x, valid, train.get("nodes"), train.get("node_mask"))
         ty = torch.from_numpy(np.asarray(train["y"], np.int64) - 1)
-        vx, vn, vm = self._tensors(validation["x"], validation["valid"],
-                                   validation.get("nodes"), validation.get("node_mask"))
+        vx, vn, vm = self._tensors(
+            validation["x"],
+            validation["valid"],
+            validation.get("nodes"),
+            validation.get("node_mask"),
+        )
         vy = torch.from_numpy(np.asarray(validation["y"], np.int64) - 1)
-        optimiser = torch.optim.AdamW(model.parameters(), lr=hyper.learning_rate,
-                                      weight_decay=0.01)
+        optimiser = torch.optim.AdamW(model.parameters(), lr=hyper.learning_rate, weight_decay=0.01)
         loss_fn = torch.nn.CrossEntropyLoss()
         generator = torch.Generator().manual_seed(self.seed)
         best, best_state, best_epoch, epoch = math.inf, None, 0, 0
@@ -272,12 +296,13 @@ class NeuralClassifier:
             model.train()
             order = torch.randperm(n, generator=generator)
             for start in range(0, n, hyper.batch_size):
-                rows = order[start:start + hyper.batch_size]
+                rows = order[start : start + hyper.batch_size]
                 if len(rows) < 2 and self.name == "transformer":
                     continue  # BatchNorm needs more than one value per feature
                 optimiser.zero_grad()
-                logits = model(tx[rows], None if tn is None else tn[rows],
-                               None if tm is None else tm[rows])
+                logits = model(
+                    tx[rows], None if tn is None else tn[rows], None if tm is None else tm[rows]
+                )
                 loss_fn(logits, ty[rows]).backward()
                 optimiser.step()
             loss = self._loss(model, loss_fn, vx, vn, vm, vy) if len(vy) else -epoch
@@ -301,8 +326,7 @@ class NeuralClassifier:
         torch = _torch()
         if self.trained is None:
             raise RuntimeError("predict before fit")
-        x, n, m = self._tensors(test["x"], test["valid"], test.get("nodes"),
-                                test.get("node_mask"))
+        x, n, m = self._tensors(test["x"], test["valid"], test.get("nodes"), test.get("node_mask"))
         model = self.trained.model.eval()
         with torch.inference_mode():
             logits = model(x, n, m)

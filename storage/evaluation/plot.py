@@ -9,8 +9,13 @@ import numpy as np
 from storage.evaluation.features import TABLE_NAMES, EvaluationError
 from storage.evaluation.protocols import MODEL_NAMES, Results
 
-COLOURS = {"random": "#999999", "rf": "#0072B2", "mlp": "#E69F00", "gnn": "#009E73",  # Okabe-Ito
-           "transformer": "#D55E00"}
+COLOURS = {
+    "random": "#999999",
+    "rf": "#0072B2",
+    "mlp": "#E69F00",
+    "gnn": "#009E73",  # Okabe-Ito
+    "transformer": "#D55E00",
+}
 
 
 def plot_fig6(results: Results, path: Path, *, feature_set: str | None = None) -> Path:
@@ -22,12 +27,15 @@ def plot_fig6(results: Results, path: Path, *, feature_set: str | None = None) -
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError as exc:  # pragma: no cover - depends on the environment
-        raise EvaluationError("--plot needs matplotlib: pip install "
-                              "'sean-together[baseline]'") from exc
+        raise EvaluationError(
+            "--plot needs matplotlib: pip install 'sean-together[baseline]'"
+        ) from exc
     c = results.config
     if c.protocol == "transfer":
-        raise EvaluationError("--plot draws Fig. 6 (--protocol lopo) or the annotation split's "
-                              "scores; the transfer protocol is a table")
+        raise EvaluationError(
+            "--plot draws Fig. 6 (--protocol lopo) or the annotation split's "
+            "scores; the transfer protocol is a table"
+        )
     feature_set = feature_set or c.feature_sets[-1]
     models = [m for m in c.models if results.has(m, feature_set)]
     questions = list(dict.fromkeys(r.question for r in results.runs))
@@ -40,9 +48,16 @@ def plot_fig6(results: Results, path: Path, *, feature_set: str | None = None) -
             cells = [results.cell(q, model, feature_set, metric) for q in questions]
             means = [cell.mean for cell in cells]
             errors = [0 if np.isnan(cell.error) else cell.error for cell in cells]
-            ax.bar(x + (i - (len(models) - 1) / 2) * width, means, width * 0.92,
-                   yerr=errors, capsize=2, color=COLOURS[model], label=MODEL_NAMES[model],
-                   error_kw={"elinewidth": 0.8, "capthick": 0.8})
+            ax.bar(
+                x + (i - (len(models) - 1) / 2) * width,
+                means,
+                width * 0.92,
+                yerr=errors,
+                capsize=2,
+                color=COLOURS[model],
+                label=MODEL_NAMES[model],
+                error_kw={"elinewidth": 0.8, "capthick": 0.8},
+            )
         ax.set_title(title, fontsize=10)
         ax.set_xticks(x, [q.capitalize() for q in questions], fontsize=9)
         ax.set_ylim(0, 1)
@@ -55,9 +70,12 @@ def plot_fig6(results: Results, path: Path, *, feature_set: str | None = None) -
     axes[1].legend(fontsize=8, frameon=False, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     n = len(results.splits[""]) if c.protocol == "lopo" else c.seeds
     what = "folds" if c.protocol == "lopo" else "seeds"
-    fig.suptitle(f"{TABLE_NAMES[feature_set]} features, "
-                 f"{'leave one participant out' if c.protocol == 'lopo' else 'annotation split'}"
-                 f" ({n} {what}); error bars: {spread}", fontsize=9)
+    fig.suptitle(
+        f"{TABLE_NAMES[feature_set]} features, "
+        f"{'leave one participant out' if c.protocol == 'lopo' else 'annotation split'}"
+        f" ({n} {what}); error bars: {spread}",
+        fontsize=9,
+    )
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, format="png", bbox_inches="tight")

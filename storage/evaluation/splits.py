@@ -14,8 +14,7 @@ import numpy as np
 from storage.dataset import Dataset
 from storage.evaluation.features import EvaluationError
 
-GROUPINGS = {"code": "participant_code", "participant": "participant_id",
-             "session": "session_id"}
+GROUPINGS = {"code": "participant_code", "participant": "participant_id", "session": "session_id"}
 VALIDATION_FRACTION = 0.2  # the paper's 80/20 train/validation split
 
 
@@ -32,8 +31,13 @@ class Split:
 
     def as_dict(self, ds: Dataset) -> dict:
         ids = ds.meta["sample_id"]
-        return {"name": self.name, "train": len(self.train), "validation": len(self.validation),
-                "test_samples": [str(ids[i]) for i in self.test], **self.info}
+        return {
+            "name": self.name,
+            "train": len(self.train),
+            "validation": len(self.validation),
+            "test_samples": [str(ids[i]) for i in self.test],
+            **self.info,
+        }
 
 
 def participant_groups(ds: Dataset, group_by: str = "participant") -> tuple[np.ndarray, str]:
@@ -49,8 +53,10 @@ def participant_groups(ds: Dataset, group_by: str = "participant") -> tuple[np.n
         ids = np.asarray(ds.meta["participant_id"]).astype(str)
         groups = np.where(groups != "", groups, ids)
         if len(set(groups.tolist())) < 2 <= len(set(ids.tolist())):
-            return ids, (f"every sample has participant code {groups[0]!r}: participants are "
-                         f"told apart by participant id instead (one per session)")
+            return ids, (
+                f"every sample has participant code {groups[0]!r}: participants are "
+                f"told apart by participant id instead (one per session)"
+            )
     return groups, ""
 
 
@@ -62,16 +68,18 @@ def labelled(ds: Dataset, mode: str = "all") -> np.ndarray:
     return np.flatnonzero(ok)
 
 
-def train_validation(rows: np.ndarray, rng: np.random.Generator,
-                     fraction: float = VALIDATION_FRACTION) -> tuple[np.ndarray, np.ndarray]:
+def train_validation(
+    rows: np.ndarray, rng: np.random.Generator, fraction: float = VALIDATION_FRACTION
+) -> tuple[np.ndarray, np.ndarray]:
     """A random 80/20 split of `rows` (by sample, as the paper did)."""
     rows = rng.permutation(np.asarray(rows))
     n_val = round(len(rows) * fraction) if len(rows) > 1 else 0
     return np.sort(rows[n_val:]), np.sort(rows[:n_val])
 
 
-def annotation_split(ds: Dataset, groups: np.ndarray, *, rows: np.ndarray | None = None,
-                     split_seed: int = 0) -> Split:
+def annotation_split(
+    ds: Dataset, groups: np.ndarray, *, rows: np.ndarray | None = None, split_seed: int = 0
+) -> Split:
     """The paper's Table 1: the test set is two random samples per participant, one taken before
     and one after a behaviour change (the 120 samples its human annotators saw); the rest is
     split 80/20 into training and validation. A participant without both a before and an after
@@ -88,24 +96,30 @@ def annotation_split(ds: Dataset, groups: np.ndarray, *, rows: np.ndarray | None
         else:
             without.append(person)
     if not test:
-        raise EvaluationError("no participant has both a before and an after sample: the "
-                              "annotation split has no test set")
+        raise EvaluationError(
+            "no participant has both a before and an after sample: the "
+            "annotation split has no test set"
+        )
     test = np.array(sorted(test))
     train, validation = train_validation(np.setdiff1d(rows, test), rng)
-    return Split("annotation", train, validation, test,
-                 {"participants_without_test_samples": without})
+    return Split(
+        "annotation", train, validation, test, {"participants_without_test_samples": without}
+    )
 
 
-def lopo_splits(ds: Dataset, groups: np.ndarray, *, rows: np.ndarray | None = None,
-                split_seed: int = 0) -> list[Split]:
+def lopo_splits(
+    ds: Dataset, groups: np.ndarray, *, rows: np.ndarray | None = None, split_seed: int = 0
+) -> list[Split]:
     """The paper's Fig. 6: one fold per participant, whose samples are the test set; the other
     participants' samples split 80/20 into training and validation."""
     rows = labelled(ds) if rows is None else rows
     people = sorted(set(groups[rows].tolist()))
     if len(people) < 2:
-        raise EvaluationError(f"leave-one-participant-out needs at least 2 participants, this "
-                              f"data has {len(people)} (each `sean-together demo` run adds a "
-                              f"simulated participant)")
+        raise EvaluationError(
+            f"leave-one-participant-out needs at least 2 participants, this "
+            f"data has {len(people)} (each `sean-together demo` run adds a "
+            f"simulated participant)"
+        )
     folds = []
     for k, person in enumerate(people):
         rng = np.random.default_rng([split_seed, 2, k])
@@ -115,8 +129,9 @@ def lopo_splits(ds: Dataset, groups: np.ndarray, *, rows: np.ndarray | None = No
     return folds
 
 
-def transfer_splits(ds: Dataset, groups: np.ndarray, *,
-                    split_seed: int = 0) -> dict[str, list[Split]]:
+def transfer_splits(
+    ds: Dataset, groups: np.ndarray, *, split_seed: int = 0
+) -> dict[str, list[Split]]:
     """The paper's Table 3, by `meta/mode`: VR->VR and Real->Real leave one participant out
     within one mode; VR->Real trains on all the VR data (80/20 train/validation) and tests on
     each real-world participant's samples, the test sets of the Real->Real folds."""
@@ -125,12 +140,15 @@ def transfer_splits(ds: Dataset, groups: np.ndarray, *,
     vr, real = rows[mode[rows] == "vr"], rows[mode[rows] == "real"]
     missing = [name for name, r in (("vr", vr), ("real", real)) if not len(r)]
     if missing:
-        raise EvaluationError(f"the transfer protocol needs VR and real-world samples; this "
-                              f"data has none with mode {' or '.join(missing)} (`sean-together "
-                              f"demo --mode real` simulates a real-world session)")
-    out = {"VR→VR": lopo_splits(ds, groups, rows=vr, split_seed=split_seed),
-           "Real→Real": lopo_splits(ds, groups, rows=real, split_seed=split_seed)}
+        raise EvaluationError(
+            f"the transfer protocol needs VR and real-world samples; this "
+            f"data has none with mode {' or '.join(missing)} (`sean-together "
+            f"demo --mode real` simulates a real-world session)"
+        )
+    out = {
+        "VR→VR": lopo_splits(ds, groups, rows=vr, split_seed=split_seed),
+        "Real→Real": lopo_splits(ds, groups, rows=real, split_seed=split_seed),
+    }
     train, validation = train_validation(vr, np.random.default_rng([split_seed, 3]))
-    out["VR→Real"] = [Split(fold.name, train, validation, fold.test)
-                      for fold in out["Real→Real"]]
+    out["VR→Real"] = [Split(fold.name, train, validation, fold.test) for fold in out["Real→Real"]]
     return {k: out[k] for k in ("VR→VR", "VR→Real", "Real→Real")}

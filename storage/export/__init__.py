@@ -10,8 +10,14 @@ read through storage.mcapfile), `timeline` (active time, a window's steps), `res
 `progress`; and `live`, the same pipeline driven by a running session's frames.
 """
 
-from storage.export.exporter import (ExportReport, Exporter, Sample, SessionInfo, Source,
-                                     export_dataset)
+from storage.export.exporter import (
+    Exporter,
+    ExportReport,
+    Sample,
+    SessionInfo,
+    Source,
+    export_dataset,
+)
 from storage.export.features import FEATURE_GROUPS, group_layout
 from storage.export.manifest import build_manifest
 from storage.export.options import FORMAT_VERSION, NS, ExportError, ExportOptions
@@ -20,7 +26,24 @@ from storage.export.recording import RecordingError
 from storage.export.timeline import Segment, Timeline
 from storage.export.writer import META_FIELDS, DatasetWriter
 
-__all__ = ["FEATURE_GROUPS", "FORMAT_VERSION", "META_FIELDS", "NS", "DatasetWriter",
-           "ExportError", "ExportOptions", "ExportReport", "Exporter", "Progress",
-           "RecordingError", "Sample", "Segment", "SessionInfo", "Source", "Timeline",
-           "build_manifest", "export_dataset", "group_layout"]
+__all__ = [
+    "FEATURE_GROUPS",
+    "FORMAT_VERSION",
+    "META_FIELDS",
+    "NS",
+    "DatasetWriter",
+    "ExportError",
+    "ExportOptions",
+    "ExportReport",
+    "Exporter",
+    "Progress",
+    "RecordingError",
+    "Sample",
+    "Segment",
+    "SessionInfo",
+    "Source",
+    "Timeline",
+    "build_manifest",
+    "export_dataset",
+    "group_layout",
+]

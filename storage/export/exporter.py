@@ -65,9 +65,15 @@ class Source:
 class Exporter:
     """Reads a data folder and yields samples; collects warnings and the source recordings."""
 
-    def __init__(self, data_dir: Path, options: ExportOptions = ExportOptions(), *,
-                 sessions: list[str] | None = None, warn: Warn | None = None,
-                 database_url: str | None = None):
+    def __init__(
+        self,
+        data_dir: Path,
+        options: ExportOptions = ExportOptions(),
+        *,
+        sessions: list[str] | None = None,
+        warn: Warn | None = None,
+        database_url: str | None = None,
+    ):
         """`database_url`: the database the server wrote (its SEAN_TOGETHER_DATABASE_URL, e.g.
         PostgreSQL); None for the data folder's SQLite file. The export only reads it: a
         database that is not there is an ExportError, never created."""
@@ -75,8 +81,9 @@ class Exporter:
         self.data_dir = self.layout.data_dir
         self.options = options
         self.warnings: list[str] = []
-        self._warn_out = warn if warn is not None else (lambda m: print(f"warning: {m}",
-                                                                          file=sys.stderr))
+        self._warn_out = (
+            warn if warn is not None else (lambda m: print(f"warning: {m}", file=sys.stderr))
+        )
         self.sources: list[Source] = []
         self.skipped_sessions: list[dict] = []
         self.skipped_samples: list[str] = []
@@ -99,8 +106,10 @@ class Exporter:
         except DatabaseNotFound as exc:
             raise ExportError(str(exc)) from None
         except SQLAlchemyError as exc:  # a server that is down, a wrong password, ...
-            raise ExportError(f"cannot read the database {self.layout.describe_database()}: "
-                              f"{type(exc).__name__}: {str(exc).splitlines()[0]}") from None
+            raise ExportError(
+                f"cannot read the database {self.layout.describe_database()}: "
+                f"{type(exc).__name__}: {str(exc).splitlines()[0]}"
+            ) from None
 
     def _load_sessions(self, wanted: list[str] | None) -> list[SessionInfo]:
         db = self._database()
@@ -116,17 +125,30 @@ class Exporter:
             infos = []
             for row in rows:
                 participant = db.get_participant(participant_id=row.participant_id)
-                prompts = sorted(db.prompts(session_id=row.id),
-                                 key=lambda p: (p.opened_at_ns, p.prompt_id))
+                prompts = sorted(
+                    db.prompts(session_id=row.id), key=lambda p: (p.opened_at_ns, p.prompt_id)
+                )
                 if not self.options.all_prompts:
                     prompts = [p for p in prompts if p.outcome == "answered"]
                 ratings: dict[str, dict[str, int]] = {}
                 for answer in db.answers(session_id=row.id):
                     ratings.setdefault(answer.prompt_id, {})[answer.question_id] = answer.rating
-                infos.append(SessionInfo(
-                    row.id, row.study_id, row.study_toml, row.mode, row.seed, row.time_scale,
-                    row.participant_id, participant.code if participant else "", row.status,
-                    row.recording, prompts, ratings))
+                infos.append(
+                    SessionInfo(
+                        row.id,
+                        row.study_id,
+                        row.study_toml,
+                        row.mode,
+                        row.seed,
+                        row.time_scale,
+                        row.participant_id,
+                        participant.code if participant else "",
+                        row.status,
+                        row.recording,
+                        prompts,
+                        ratings,
+                    )
+                )
             return infos
         finally:
             db.close()
@@ -166,8 +188,9 @@ class Exporter:
 
     def _skip(self, info: SessionInfo, reason: str) -> None:
         self.warn(f"session {info.id}: {reason}; its {len(info.prompts)} samples are skipped")
-        self.skipped_sessions.append({"session_id": info.id, "reason": reason,
-                                      "prompts": len(info.prompts)})
+        self.skipped_sessions.append(
+            {"session_id": info.id, "reason": reason, "prompts": len(info.prompts)}
+        )
 
     def _session_samples(self, info: SessionInfo) -> Iterator[Sample]:
         if not info.prompts:
@@ -186,23 +209,29 @@ class Exporter:
         try:
             for prompt in info.prompts:
                 try:
-                    sample = self._sample(info, prompt, study, recording, timeline, state,
-                                          started, damaged, with_data)
+                    sample = self._sample(
+                        info, prompt, study, recording, timeline, state, started, damaged, with_data
+                    )
                 except Exception as exc:
-                    self.warn(f"{label}: prompt {prompt.prompt_id} cannot be exported "
-                              f"({type(exc).__name__}: {exc}); skipped")
+                    self.warn(
+                        f"{label}: prompt {prompt.prompt_id} cannot be exported "
+                        f"({type(exc).__name__}: {exc}); skipped"
+                    )
                     self.skipped_samples.append(f"{info.id}/{prompt.prompt_id}")
                     continue
                 yield sample
             for kind in KINDS:
                 extra = state[kind].damaged if kind in state and state[kind] else 0
                 if damaged[kind] + extra:
-                    self.warn(f"{label}: stream {kind}: {damaged[kind] + extra} damaged messages "
-                              f"skipped; the steps that needed them are masked if no other "
-                              f"sample was close enough")
+                    self.warn(
+                        f"{label}: stream {kind}: {damaged[kind] + extra} damaged messages "
+                        f"skipped; the steps that needed them are masked if no other "
+                        f"sample was close enough"
+                    )
                 if recording.streams.get(kind) and not with_data[kind]:
-                    self.warn(f"{label}: stream {kind}: no data in any window; "
-                              f"{AFFECTED[kind]} masked")
+                    self.warn(
+                        f"{label}: stream {kind}: no data in any window; {AFFECTED[kind]} masked"
+                    )
         finally:
             recording.close()
 
@@ -220,8 +249,9 @@ class Exporter:
             self._skip(info, "no recording found")
             return None
         if info.status not in ("ended", "interrupted", "created"):
-            self.warn(f"{label}: has not ended (status {info.status}); its recording may be "
-                      f"incomplete")
+            self.warn(
+                f"{label}: has not ended (status {info.status}); its recording may be incomplete"
+            )
         recording = Recording(paths, self.warn, label)
         try:
             for source in sources:
@@ -236,23 +266,33 @@ class Exporter:
                 self._skip(info, "no running time in its effects")
                 recording.close()
                 return None
-            started = next((int(e["due"]) for e in effects if e.get("kind") == "task_started"),
-                           timeline.segments[0].wall0)
+            started = next(
+                (int(e["due"]) for e in effects if e.get("kind") == "task_started"),
+                timeline.segments[0].wall0,
+            )
             for kind in KINDS:
                 if not recording.streams.get(kind):
-                    self.warn(f"{label}: stream {kind}: not in the recording; "
-                              f"{AFFECTED[kind]} masked")
+                    self.warn(
+                        f"{label}: stream {kind}: not in the recording; {AFFECTED[kind]} masked"
+                    )
             study = self._study(info)
             # The database and the effects must agree on when each prompt opened.
             walls, _ = timeline.to_wall(np.array([int(p.active_ns) for p in info.prompts]))
-            off = [p.prompt_id for p, w in zip(info.prompts, walls.tolist())
-                   if abs(w - int(p.due_ns)) > 1_000_000]
+            off = [
+                p.prompt_id
+                for p, w in zip(info.prompts, walls.tolist())
+                if abs(w - int(p.due_ns)) > 1_000_000
+            ]
             if off:
-                self.warn(f"{label}: {len(off)} prompts ({', '.join(off[:3])}) are due at "
-                          f"other times in the database than their active time in the recorded "
-                          f"effects; their windows follow the effects")
-            state = {k: StateStream(recording.all_messages(k), k) if recording.streams.get(k)
-                     else None for k in STATE_KINDS}
+                self.warn(
+                    f"{label}: {len(off)} prompts ({', '.join(off[:3])}) are due at "
+                    f"other times in the database than their active time in the recorded "
+                    f"effects; their windows follow the effects"
+                )
+            state = {
+                k: StateStream(recording.all_messages(k), k) if recording.streams.get(k) else None
+                for k in STATE_KINDS
+            }
         except BaseException:
             recording.close()
             raise
@@ -275,9 +315,14 @@ class Exporter:
         paused = {(e.get("prompt") or {}).get("id") for e in effects if e["kind"] == "pause"}
         missing = [p.prompt_id for p in info.prompts if p.prompt_id not in paused]
         if not effects or damaged or missing:
-            problem = ("not in the recording" if not effects else
-                       f"without the pauses of {', '.join(missing[:3])}"
-                       f"{' ...' if len(missing) > 3 else ''}" if missing else "damaged")
+            problem = (
+                "not in the recording"
+                if not effects
+                else f"without the pauses of {', '.join(missing[:3])}"
+                f"{' ...' if len(missing) > 3 else ''}"
+                if missing
+                else "damaged"
+            )
             # The engine is deterministic: its effects follow from the logged events.
             try:
                 replayed = self._effects_from_log(info)
@@ -285,12 +330,16 @@ class Exporter:
                 replayed = []
                 problem += f" (and the event log cannot be replayed: {exc})"
             if replayed:
-                self.warn(f"{label}: {EFFECTS_TOPIC} {problem}; pauses taken from the database's "
-                          f"event log instead")
+                self.warn(
+                    f"{label}: {EFFECTS_TOPIC} {problem}; pauses taken from the database's "
+                    f"event log instead"
+                )
                 effects = replayed
             else:
-                self.warn(f"{label}: {EFFECTS_TOPIC} {problem}, and the database has no event "
-                          f"log to rebuild them; windows use the effects that were recorded")
+                self.warn(
+                    f"{label}: {EFFECTS_TOPIC} {problem}, and the database has no event "
+                    f"log to rebuild them; windows use the effects that were recorded"
+                )
         # Stable: effects of one step share their due and keep the engine's order.
         return sorted(effects, key=lambda e: int(e["due"]))
 
@@ -311,12 +360,27 @@ class Exporter:
     def steps_of(self, prompt, timeline: Timeline) -> Steps:
         """The steps of a prompt's window."""
         opt = self.options
-        return window_steps(timeline, int(prompt.active_ns), int(prompt.due_ns),
-                            count=opt.steps, step_ns=opt.step_ns, tolerance_ns=opt.tolerance_ns)
+        return window_steps(
+            timeline,
+            int(prompt.active_ns),
+            int(prompt.due_ns),
+            count=opt.steps,
+            step_ns=opt.step_ns,
+            tolerance_ns=opt.tolerance_ns,
+        )
 
-    def _sample(self, info: SessionInfo, prompt, study, recording: Recording,
-                timeline: Timeline, state: dict, started: int, damaged: dict,
-                with_data: dict) -> Sample:
+    def _sample(
+        self,
+        info: SessionInfo,
+        prompt,
+        study,
+        recording: Recording,
+        timeline: Timeline,
+        state: dict,
+        started: int,
+        damaged: dict,
+        with_data: dict,
+    ) -> Sample:
         opt = self.options
         steps = self.steps_of(prompt, timeline)
         messages = recording.window(WINDOW_KINDS, steps.lo_wall, steps.hi_wall)
@@ -374,15 +438,21 @@ class ExportReport:
     manifest: dict = field(repr=False)
 
 
-def export_dataset(data_dir: Path, out: Path, options: ExportOptions = ExportOptions(), *,
-                   sessions: list[str] | None = None, progress: bool = True,
-                   warn: Warn | None = None, force: bool = False,
-                   database_url: str | None = None,
-                   on_progress: Callable[[int, int], None] | None = None) -> ExportReport:
+def export_dataset(
+    data_dir: Path,
+    out: Path,
+    options: ExportOptions = ExportOptions(),
+    *,
+    sessions: list[str] | None = None,
+    progress: bool = True,
+    warn: Warn | None = None,
+    force: bool = False,
+    database_url: str | None = None,
+    on_progress: Callable[[int, int], None] | None = None,
+) -> ExportReport:
     """Export a data folder (database + recordings) to OUT; see docs/dataset.md.
     `on_progress(done, total)` is called after every sample (the console's progress bar)."""
-    exporter = Exporter(data_dir, options, sessions=sessions, warn=warn,
-                        database_url=database_url)
+    exporter = Exporter(data_dir, options, sessions=sessions, warn=warn, database_url=database_url)
     layout = group_layout(options, resnet=exporter.encoder is not None)
     writer = DatasetWriter(out, layout, exporter.question_ids, force=force)
     bar = Progress(exporter.expected_samples(), enabled=progress)
@@ -401,5 +471,11 @@ def export_dataset(data_dir: Path, out: Path, options: ExportOptions = ExportOpt
         bar.close()
         writer.abort()
         raise
-    return ExportReport(Path(out), writer.count, len(stats.sessions),
-                        exporter.skipped_sessions, exporter.warnings, manifest)
+    return ExportReport(
+        Path(out),
+        writer.count,
+        len(stats.sessions),
+        exporter.skipped_sessions,
+        exporter.warnings,
+        manifest,
+    )

@@ -35,62 +35,111 @@ def group_layout(options: ExportOptions, *, resnet: bool) -> dict[str, dict[str,
     t, k, px = options.steps, options.max_people, options.occupancy_px
     pose = ["x", "y", "cos_theta", "sin_theta"]
     layout: dict[str, dict[str, Any]] = {
-        "step_wall_ns": {"shape": [t], "dtype": "int64", "units": "ns, server clock",
-                         "frame": None, "names": None,
-                         "description": "wall time of each step; -1 where the step has no "
-                                        "running time (before the session started)"},
-        "facial": {"shape": [t, 73], "dtype": "float32", "names": list(FACIAL_FEATURES),
-                   "units": "as the SRanipal SDK gives them (mm for gaze origin and pupil "
-                            "diameter, unit vectors, 0..1 for openness, pupil position and "
-                            "blend shapes)", "frame": "headset (SDK)",
-                   "mask": "facial_mask"},
-        "facial_mask": {"shape": [t, 73], "dtype": "bool", "names": None, "units": None,
-                        "frame": None, "description": "True where the value is data: eye "
-                        "features need eye_valid, lip features lip_valid"},
-        "participant_pose": {"shape": [t, 4], "dtype": "float32",
-                             "names": [f"participant_pose_{n}" for n in pose],
-                             "units": "m, m, 1, 1", "frame": "robot (x forward, y left)",
-                             "mask": "participant_pose_mask"},
+        "step_wall_ns": {
+            "shape": [t],
+            "dtype": "int64",
+            "units": "ns, server clock",
+            "frame": None,
+            "names": None,
+            "description": "wall time of each step; -1 where the step has no "
+            "running time (before the session started)",
+        },
+        "facial": {
+            "shape": [t, 73],
+            "dtype": "float32",
+            "names": list(FACIAL_FEATURES),
+            "units": "as the SRanipal SDK gives them (mm for gaze origin and pupil "
+            "diameter, unit vectors, 0..1 for openness, pupil position and "
+            "blend shapes)",
+            "frame": "headset (SDK)",
+            "mask": "facial_mask",
+        },
+        "facial_mask": {
+            "shape": [t, 73],
+            "dtype": "bool",
+            "names": None,
+            "units": None,
+            "frame": None,
+            "description": "True where the value is data: eye "
+            "features need eye_valid, lip features lip_valid",
+        },
+        "participant_pose": {
+            "shape": [t, 4],
+            "dtype": "float32",
+            "names": [f"participant_pose_{n}" for n in pose],
+            "units": "m, m, 1, 1",
+            "frame": "robot (x forward, y left)",
+            "mask": "participant_pose_mask",
+        },
         "participant_pose_mask": {"shape": [t], "dtype": "bool"},
-        "nearby_agents_pose": {"shape": [t, k, 4], "dtype": "float32",
-                               "names": [f"nearby_agents_pose_{n}" for n in pose],
-                               "units": "m, m, 1, 1", "frame": "robot (x forward, y left)",
-                               "mask": "nearby_agents_mask",
-                               "description": f"other pedestrians within {options.radius_m} m "
-                                              f"of the robot (and the field of view, if set), "
-                                              f"nearest first, padded to {k}"},
+        "nearby_agents_pose": {
+            "shape": [t, k, 4],
+            "dtype": "float32",
+            "names": [f"nearby_agents_pose_{n}" for n in pose],
+            "units": "m, m, 1, 1",
+            "frame": "robot (x forward, y left)",
+            "mask": "nearby_agents_mask",
+            "description": f"other pedestrians within {options.radius_m} m "
+            f"of the robot (and the field of view, if set), "
+            f"nearest first, padded to {k}",
+        },
         "nearby_agents_mask": {"shape": [t, k], "dtype": "bool"},
-        "nearby_agents_count": {"shape": [t], "dtype": "int16", "units": "people",
-                                "description": "how many qualified before the padding or cut "
-                                               f"to {k}; -1 where unknown"},
-        "goal": {"shape": [t, 2], "dtype": "float32", "names": ["goal_x", "goal_y"],
-                 "units": "m", "frame": "robot (x forward, y left)", "mask": "goal_mask"},
+        "nearby_agents_count": {
+            "shape": [t],
+            "dtype": "int16",
+            "units": "people",
+            "description": f"how many qualified before the padding or cut to {k}; -1 where unknown",
+        },
+        "goal": {
+            "shape": [t, 2],
+            "dtype": "float32",
+            "names": ["goal_x", "goal_y"],
+            "units": "m",
+            "frame": "robot (x forward, y left)",
+            "mask": "goal_mask",
+        },
         "goal_mask": {"shape": [t], "dtype": "bool"},
-        "gaze_direction": {"shape": [t, 3], "dtype": "float32",
-                           "names": ["gaze_direction_x", "gaze_direction_y", "gaze_direction_z"],
-                           "units": "unit vector", "frame": "robot (x forward, y left, z up)",
-                           "mask": "gaze_direction_mask"},
+        "gaze_direction": {
+            "shape": [t, 3],
+            "dtype": "float32",
+            "names": ["gaze_direction_x", "gaze_direction_y", "gaze_direction_z"],
+            "units": "unit vector",
+            "frame": "robot (x forward, y left, z up)",
+            "mask": "gaze_direction_mask",
+        },
         "gaze_direction_mask": {"shape": [t], "dtype": "bool"},
-        "occupancy": {"shape": [t, px, px], "dtype": "int8",
-                      "units": "occupancy 0 (free) .. 100 (occupied), -1 unknown or off the map",
-                      "frame": f"robot: {options.occupancy_size_m} m square centred on it, "
-                               f"row 0 the far front, column 0 the far left",
-                      "mask": "occupancy_mask"},
+        "occupancy": {
+            "shape": [t, px, px],
+            "dtype": "int8",
+            "units": "occupancy 0 (free) .. 100 (occupied), -1 unknown or off the map",
+            "frame": f"robot: {options.occupancy_size_m} m square centred on it, "
+            f"row 0 the far front, column 0 the far left",
+            "mask": "occupancy_mask",
+        },
         "occupancy_mask": {"shape": [t], "dtype": "bool"},
-        "robot_pose": {"shape": [t, 3], "dtype": "float32",
-                       "names": ["robot_x", "robot_y", "robot_yaw"], "units": "m, m, rad",
-                       "frame": "map", "mask": "robot_pose_mask",
-                       "description": "not a model feature: for renderings and checks"},
+        "robot_pose": {
+            "shape": [t, 3],
+            "dtype": "float32",
+            "names": ["robot_x", "robot_y", "robot_yaw"],
+            "units": "m, m, rad",
+            "frame": "map",
+            "mask": "robot_pose_mask",
+            "description": "not a model feature: for renderings and checks",
+        },
         "robot_pose_mask": {"shape": [t], "dtype": "bool"},
     }
     if resnet:
         layout["map_resnet18"] = {
-            "shape": [t, occ.EMBEDDING_DIM], "dtype": "float32",
+            "shape": [t, occ.EMBEDDING_DIM],
+            "dtype": "float32",
             "names": [f"map_resnet18_{i:03d}" for i in range(occ.EMBEDDING_DIM)],
-            "units": None, "frame": None, "mask": "occupancy_mask",
+            "units": None,
+            "frame": None,
+            "mask": "occupancy_mask",
             "description": "ResNet-18 global-average-pool output of the occupancy crop (grey "
-                           "image: free white, occupied black, unknown 0.5; 224 x 224 bilinear; "
-                           "ImageNet normalisation)"}
+            "image: free white, occupied black, unknown 0.5; 224 x 224 bilinear; "
+            "ImageNet normalisation)",
+        }
     for spec in layout.values():
         spec.setdefault("names", None)
         spec.setdefault("units", None)
@@ -100,8 +149,13 @@ def group_layout(options: ExportOptions, *, resnet: bool) -> dict[str, dict[str,
 
 FEATURE_GROUPS = {
     "facial": ["facial", "facial_mask"],
-    "spatial": ["participant_pose", "participant_pose_mask", "nearby_agents_pose",
-                "nearby_agents_mask", "nearby_agents_count"],
+    "spatial": [
+        "participant_pose",
+        "participant_pose_mask",
+        "nearby_agents_pose",
+        "nearby_agents_mask",
+        "nearby_agents_count",
+    ],
     "goal": ["goal", "goal_mask"],
     "occupancy": ["occupancy", "occupancy_mask", "map_resnet18"],
     "gaze": ["gaze_direction", "gaze_direction_mask"],
@@ -114,23 +168,30 @@ def parse_pose(d) -> tuple:
 
 
 def parse_gaze(d) -> tuple:
-    return finite((float(d["yaw"]), float(d.get("pitch", 0.0)),
-                   1.0 if d.get("valid", True) else 0.0))
+    return finite(
+        (float(d["yaw"]), float(d.get("pitch", 0.0)), 1.0 if d.get("valid", True) else 0.0)
+    )
 
 
 def parse_face(d) -> tuple:
     values = d["values"]
     if len(values) != N_FACE:
         raise ValueError(f"{len(values)} facial values, not {N_FACE}")
-    return finite((*map(float, values), 1.0 if d.get("eye_valid", True) else 0.0,
-                   1.0 if d.get("lip_valid", True) else 0.0))
+    return finite(
+        (
+            *map(float, values),
+            1.0 if d.get("eye_valid", True) else 0.0,
+            1.0 if d.get("lip_valid", True) else 0.0,
+        )
+    )
 
 
 def parse_agents(d):
     agents = d["agents"]
     ids = [str(a["id"]) for a in agents]
-    poses = np.array([(float(a["x"]), float(a["y"]), float(a["yaw"])) for a in agents],
-                     dtype=np.float64).reshape(-1, 3)
+    poses = np.array(
+        [(float(a["x"]), float(a["y"]), float(a["yaw"])) for a in agents], dtype=np.float64
+    ).reshape(-1, 3)
     if not np.isfinite(poses).all():
         raise ValueError("a pedestrian pose is not finite")
     return ids, poses
@@ -141,8 +202,13 @@ def parse_goal(d) -> tuple:
 
 
 # The continuous streams of a window, each with its message parser.
-PARSERS = {"robot_pose": parse_pose, "participant_pose": parse_pose, "pedestrians": parse_agents,
-           "gaze": parse_gaze, "face": parse_face}
+PARSERS = {
+    "robot_pose": parse_pose,
+    "participant_pose": parse_pose,
+    "pedestrians": parse_agents,
+    "gaze": parse_gaze,
+    "face": parse_face,
+}
 
 
 AFFECTED = {
@@ -201,8 +267,11 @@ def reference(window: Window) -> tuple[dict[str, np.ndarray], RobotFrame]:
         robot[:, :2] = lerp(v[:, :2], br)
         robot[:, 2] = lerp_angle(v[:, 2], br)
     robot[~br.ok] = np.nan
-    arrays: dict[str, np.ndarray] = {"step_wall_ns": window.wall.astype(np.int64),
-              "robot_pose": robot.astype(np.float32), "robot_pose_mask": br.ok.copy()}
+    arrays: dict[str, np.ndarray] = {
+        "step_wall_ns": window.wall.astype(np.int64),
+        "robot_pose": robot.astype(np.float32),
+        "robot_pose_mask": br.ok.copy(),
+    }
     return arrays, RobotFrame(robot, br.ok.copy())
 
 
@@ -219,13 +288,16 @@ def spatial(window: Window, robot: RobotFrame, options: ExportOptions) -> dict[s
         rel = yaw - robot.pose[:, 2]
         part = np.stack([rx, ry, np.cos(rel), np.sin(rel)], axis=1)
         part[~ok] = np.nan
-    return {"participant_pose": part.astype(np.float32), "participant_pose_mask": ok,
-            **_agents(window.streams["pedestrians"], window.brackets["pedestrians"], robot,
-                      options)}
+    return {
+        "participant_pose": part.astype(np.float32),
+        "participant_pose_mask": ok,
+        **_agents(window.streams["pedestrians"], window.brackets["pedestrians"], robot, options),
+    }
 
 
-def _agents(stream: Stream, br: Brackets, robot: RobotFrame,
-            options: ExportOptions) -> dict[str, np.ndarray]:
+def _agents(
+    stream: Stream, br: Brackets, robot: RobotFrame, options: ExportOptions
+) -> dict[str, np.ndarray]:
     """Other pedestrians at each step in the robot frame: within the radius (and field of view),
     nearest first (ties by id), padded or cut to max_people."""
     T, K = len(br.ok), options.max_people
@@ -252,8 +324,11 @@ def _agents(stream: Stream, br: Brackets, robot: RobotFrame,
             rows.append(np.column_stack([np.full(len(ids_a), k), pos]))
             names.extend(ids_a)
     if not rows:
-        return {"nearby_agents_pose": poses.astype(np.float32), "nearby_agents_mask": mask,
-                "nearby_agents_count": count}
+        return {
+            "nearby_agents_pose": poses.astype(np.float32),
+            "nearby_agents_mask": mask,
+            "nearby_agents_count": count,
+        }
     table = np.concatenate(rows)
     step = table[:, 0].astype(np.int64)
     rx, ry, ryaw = robot.pose[step, 0], robot.pose[step, 1], robot.pose[step, 2]
@@ -265,8 +340,9 @@ def _agents(stream: Stream, br: Brackets, robot: RobotFrame,
     if options.fov_deg is not None:
         rear_deg = options.rear_fov_deg if options.rear_fov_deg is not None else options.fov_deg
         bearing = np.abs(np.arctan2(y, x))
-        keep &= ((bearing <= math.radians(options.fov_deg) / 2)
-                 | (bearing >= math.pi - math.radians(rear_deg) / 2))
+        keep &= (bearing <= math.radians(options.fov_deg) / 2) | (
+            bearing >= math.pi - math.radians(rear_deg) / 2
+        )
     idx = np.flatnonzero(keep)
     id_rank = np.unique(np.array(names, dtype=object)[idx].astype(str), return_inverse=True)[1]
     order = idx[np.lexsort((id_rank, dist[idx], step[idx]))]
@@ -280,8 +356,11 @@ def _agents(stream: Stream, br: Brackets, robot: RobotFrame,
     rel = table[o, 3] - ryaw[o]
     poses[st, sl] = np.column_stack([x[o], y[o], np.cos(rel), np.sin(rel)])
     mask[st, sl] = True
-    return {"nearby_agents_pose": poses.astype(np.float32), "nearby_agents_mask": mask,
-            "nearby_agents_count": count}
+    return {
+        "nearby_agents_pose": poses.astype(np.float32),
+        "nearby_agents_mask": mask,
+        "nearby_agents_count": count,
+    }
 
 
 def gaze(window: Window, robot: RobotFrame) -> dict[str, np.ndarray]:
@@ -296,8 +375,9 @@ def gaze(window: Window, robot: RobotFrame) -> dict[str, np.ndarray]:
         pitch = lerp(v[:, 1], br)
         valid_src = np.where(br.prev >= 0, br.prev, br.a)
         ok &= v[valid_src, 2] > 0.5
-        direction = np.stack([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw),
-                              np.sin(pitch)], axis=1)
+        direction = np.stack(
+            [np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)], axis=1
+        )
         direction[~ok] = np.nan
     return {"gaze_direction": direction.astype(np.float32), "gaze_direction_mask": ok}
 
@@ -331,8 +411,12 @@ def goal(window: Window, robot: RobotFrame) -> dict[str, np.ndarray]:
     return {"goal": xy.astype(np.float32), "goal_mask": ok}
 
 
-def occupancy(window: Window, robot: RobotFrame, options: ExportOptions,
-              encoder: occ.ResNet18Encoder | None = None) -> dict[str, np.ndarray]:
+def occupancy(
+    window: Window,
+    robot: RobotFrame,
+    options: ExportOptions,
+    encoder: occ.ResNet18Encoder | None = None,
+) -> dict[str, np.ndarray]:
     """The crop of the latest map around the robot, heading up; with an encoder, its ResNet-18
     embedding too."""
     px = options.occupancy_px
@@ -343,8 +427,9 @@ def occupancy(window: Window, robot: RobotFrame, options: ExportOptions,
         grids, ok = stream.grids_at(window.wall, window.step_ok & robot.ok)
         for g in sorted(set(i for i in grids.tolist() if i >= 0)):
             rows = np.flatnonzero(grids == g)
-            crops[rows] = occ.crop(stream.grid(g), robot.pose[rows],
-                                   size_m=options.occupancy_size_m, px=px)
+            crops[rows] = occ.crop(
+                stream.grid(g), robot.pose[rows], size_m=options.occupancy_size_m, px=px
+            )
     arrays = {"occupancy": crops, "occupancy_mask": ok}
     if encoder is not None:
         emb = np.full((window.steps, occ.EMBEDDING_DIM), np.nan, np.float32)
@@ -354,20 +439,26 @@ def occupancy(window: Window, robot: RobotFrame, options: ExportOptions,
     return arrays
 
 
-def resampled_window(steps: Steps, frames: Mapping[str, Frames],
-                     state: dict[str, StateStream | None], timeline: Timeline,
-                     options: ExportOptions) -> Window:
+def resampled_window(
+    steps: Steps,
+    frames: Mapping[str, Frames],
+    state: dict[str, StateStream | None],
+    timeline: Timeline,
+    options: ExportOptions,
+) -> Window:
     """The window of `steps` from each continuous stream's frames around it (publish times
     within [steps.lo_wall, steps.hi_wall]), whoever read them: the one resampling of both
     drivers, the recording's (storage.export.exporter) and the live buffer's (.live)."""
-    streams = {k: Stream(k, frames[k], timeline, steps.first, steps.end, PARSERS[k])
-               for k in WINDOW_KINDS}
+    streams = {
+        k: Stream(k, frames[k], timeline, steps.first, steps.end, PARSERS[k]) for k in WINDOW_KINDS
+    }
     br = {k: s.resolve(steps.active, steps.seg, options.tolerance_ns) for k, s in streams.items()}
     return Window(options.steps, steps.wall, steps.ok, streams, br, state)
 
 
-def window_features(window: Window, options: ExportOptions,
-                    encoder: occ.ResNet18Encoder | None = None) -> dict[str, np.ndarray]:
+def window_features(
+    window: Window, options: ExportOptions, encoder: occ.ResNet18Encoder | None = None
+) -> dict[str, np.ndarray]:
     """Every feature array of one window (the layout of `group_layout`)."""
     arrays, robot = reference(window)
     arrays.update(spatial(window, robot, options))

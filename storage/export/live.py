@@ -73,8 +73,9 @@ class LiveBuffer:
     arrays of the window ending at active time `end` (wall time `end_wall`, e.g. a prompt's
     active and due), as the export of the finished recording gives them."""
 
-    def __init__(self, options: ExportOptions = ExportOptions(),
-                 encoder: occ.ResNet18Encoder | None = None):
+    def __init__(
+        self, options: ExportOptions = ExportOptions(), encoder: occ.ResNet18Encoder | None = None
+    ):
         self.options = options
         self.encoder = encoder
         self._columns = {kind: _Column() for kind in WINDOW_KINDS + STATE_KINDS}
@@ -135,13 +136,22 @@ class LiveBuffer:
         if not timeline.segments:
             raise ValueError("no running time yet: no task has started")
         opt = self.options
-        steps = window_steps(timeline, end, end_wall, count=opt.steps, step_ns=opt.step_ns,
-                             tolerance_ns=opt.tolerance_ns)
+        steps = window_steps(
+            timeline,
+            end,
+            end_wall,
+            count=opt.steps,
+            step_ns=opt.step_ns,
+            tolerance_ns=opt.tolerance_ns,
+        )
         frames = {k: self._columns[k].frames(steps.lo_wall, steps.hi_wall) for k in WINDOW_KINDS}
-        state = {k: StateStream(self._columns[k].frames(), k) if self._columns[k].pub else None
-                 for k in STATE_KINDS}
-        return window_features(resampled_window(steps, frames, state, timeline, opt), opt,
-                               self.encoder)
+        state = {
+            k: StateStream(self._columns[k].frames(), k) if self._columns[k].pub else None
+            for k in STATE_KINDS
+        }
+        return window_features(
+            resampled_window(steps, frames, state, timeline, opt), opt, self.encoder
+        )
 
     def __len__(self) -> int:
         """Frames held."""

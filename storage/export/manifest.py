@@ -35,9 +35,14 @@ class Stats:
             self.masks[name][0] += int(m.sum())
             self.masks[name][1] += int(m.size)
         # One person is one participant id (a second session shares it); the code is a label.
-        who = self.participants.setdefault(sample.meta["participant_id"], {
-            "participant_id": sample.meta["participant_id"],
-            "participant_code": sample.meta["participant_code"], "sessions": []})
+        who = self.participants.setdefault(
+            sample.meta["participant_id"],
+            {
+                "participant_id": sample.meta["participant_id"],
+                "participant_code": sample.meta["participant_code"],
+                "sessions": [],
+            },
+        )
         if sample.meta["session_id"] not in who["sessions"]:
             who["sessions"].append(sample.meta["session_id"])
         self.sessions.add(sample.meta["session_id"])
@@ -51,15 +56,31 @@ def build_manifest(exporter: Exporter, layout: dict, stats: Stats, count: int) -
     for info in exporter.session_infos:
         study = exporter._study(info)
         key = hashlib.sha256(info.study_toml.encode()).hexdigest()
-        studies.setdefault(key, {
-            "study_id": info.study_id, "name": study.name, "toml_sha256": key,
-            "questions": [{"id": q.id, "text": q.text, "anchors": list(q.anchors),
-                           "low_ratings": list(q.low_ratings)} for q in study.questions],
-            "sessions": []})["sessions"].append(info.id)
+        studies.setdefault(
+            key,
+            {
+                "study_id": info.study_id,
+                "name": study.name,
+                "toml_sha256": key,
+                "questions": [
+                    {
+                        "id": q.id,
+                        "text": q.text,
+                        "anchors": list(q.anchors),
+                        "low_ratings": list(q.low_ratings),
+                    }
+                    for q in study.questions
+                ],
+                "sessions": [],
+            },
+        )["sessions"].append(info.id)
     features = {}
     for name, spec in layout.items():
-        entry = {"file": f"features/{name}.npy", "shape": ["N", *spec["shape"]],
-                 "dtype": spec["dtype"]}
+        entry = {
+            "file": f"features/{name}.npy",
+            "shape": ["N", *spec["shape"]],
+            "dtype": spec["dtype"],
+        }
         for key in ("names", "units", "frame", "mask", "description"):
             if spec.get(key) is not None:
                 entry[key] = spec[key]
@@ -73,20 +94,21 @@ def build_manifest(exporter: Exporter, layout: dict, stats: Stats, count: int) -
         "time": {
             "steps": options.steps,
             "step_s": 1 / options.rate_hz,
-            "step_offsets_s": [round(-(options.steps - 1 - k) / options.rate_hz, 9)
-                               for k in range(options.steps)],
+            "step_offsets_s": [
+                round(-(options.steps - 1 - k) / options.rate_hz, 9) for k in range(options.steps)
+            ],
             "rule": "step k is at active time (prompt active) - (steps-1-k)/rate: the last step is "
-                    "the moment the prompt opened; active time stands still while paused, so a "
-                    "window is 8 s of unpaused time and may reach back across an earlier pause",
+            "the moment the prompt opened; active time stands still while paused, so a "
+            "window is 8 s of unpaused time and may reach back across an earlier pause",
         },
         "resampling": {
             "continuous": "linear between the samples around the step, both within tolerance; "
-                          "else the nearer sample within tolerance; else masked; only samples "
-                          "of the step's own running stretch (never across a pause or a task "
-                          "change), so step_wall_ns is the time of the values",
+            "else the nearer sample within tolerance; else masked; only samples "
+            "of the step's own running stretch (never across a pause or a task "
+            "change), so step_wall_ns is the time of the values",
             "angles": "yaw interpolated along the shorter arc",
             "discrete": "the latest sample at or before the step, within tolerance (eye_valid, "
-                        "lip_valid, gaze valid)",
+            "lip_valid, gaze valid)",
             "state": "goal and occupancy: the latest message at or before the step, of any age",
             "tolerance_s": options.tolerance_s,
             "sample_time": "publish_time: the capture time mapped to the server clock",
@@ -97,18 +119,25 @@ def build_manifest(exporter: Exporter, layout: dict, stats: Stats, count: int) -
         "features": features,
         "labels": {
             "question_ids": exporter.question_ids,
-            "ratings": {"file": "labels/ratings.npy", "shape": ["N", len(exporter.question_ids)],
-                        "dtype": "int8", "values": "1-5; 0 where the question was not asked "
-                        "(or the prompt not answered)"},
-            "low": {"file": "labels/low.npy", "shape": ["N", len(exporter.question_ids)],
-                    "dtype": "int8", "values": "1 low (poor performance), 0 medium-to-high, -1 "
-                    "no rating"},
+            "ratings": {
+                "file": "labels/ratings.npy",
+                "shape": ["N", len(exporter.question_ids)],
+                "dtype": "int8",
+                "values": "1-5; 0 where the question was not asked (or the prompt not answered)",
+            },
+            "low": {
+                "file": "labels/low.npy",
+                "shape": ["N", len(exporter.question_ids)],
+                "dtype": "int8",
+                "values": "1 low (poor performance), 0 medium-to-high, -1 no rating",
+            },
             "binary_rule": "low = the rating is in the question's low_ratings, from the study "
-                           "each session ran (see studies)",
+            "each session ran (see studies)",
         },
-        "meta": {name: {"file": f"meta/{name}.npy",
-                        "dtype": "text" if kind == "U" else kind} for name, kind in
-                 META_FIELDS.items()},
+        "meta": {
+            name: {"file": f"meta/{name}.npy", "dtype": "text" if kind == "U" else kind}
+            for name, kind in META_FIELDS.items()
+        },
         "studies": list(studies.values()),
         "participants": [stats.participants[p] for p in sorted(stats.participants)],
         "counts": {
@@ -118,12 +147,20 @@ def build_manifest(exporter: Exporter, layout: dict, stats: Stats, count: int) -
             "phases": dict(sorted(stats.phases.items())),
             "ratings": {q: {str(r + 1): n for r, n in enumerate(h)} for q, h in stats.hist.items()},
             "low": stats.low,
-            "mask_fraction_valid": {name: (round(v / t, 6) if t else None)
-                                    for name, (v, t) in stats.masks.items()},
+            "mask_fraction_valid": {
+                name: (round(v / t, 6) if t else None) for name, (v, t) in stats.masks.items()
+            },
         },
-        "sources": [{"session_id": s.session_id, "path": _rel(s.path, exporter.data_dir),
-                     "bytes": s.size, "sha256": s.sha256, "status": s.status}
-                    for s in exporter.sources],
+        "sources": [
+            {
+                "session_id": s.session_id,
+                "path": _rel(s.path, exporter.data_dir),
+                "bytes": s.size,
+                "sha256": s.sha256,
+                "status": s.status,
+            }
+            for s in exporter.sources
+        ],
         "skipped_sessions": exporter.skipped_sessions,
         "skipped_samples": exporter.skipped_samples,
         "warnings": exporter.warnings,

@@ -33,8 +33,10 @@ class ExportOptions:
         if self.window_s <= 0 or self.rate_hz <= 0:
             raise ExportError("window and rate must be positive")
         if abs(self.window_s * self.rate_hz - round(self.window_s * self.rate_hz)) > 1e-9:
-            raise ExportError(f"window_s x rate_hz must be a whole number of steps, got "
-                              f"{self.window_s * self.rate_hz:g}")
+            raise ExportError(
+                f"window_s x rate_hz must be a whole number of steps, got "
+                f"{self.window_s * self.rate_hz:g}"
+            )
         if self.tolerance_s < 0 or self.radius_m <= 0 or self.max_people < 0:
             raise ExportError("tolerance, radius and max people must not be negative")
         for name in ("fov_deg", "rear_fov_deg"):
@@ -59,8 +61,17 @@ class ExportOptions:
     def as_dict(self) -> dict:
         rear = self.rear_fov_deg if self.rear_fov_deg is not None else self.fov_deg
         weights = None if self.resnet_weights is None else Path(self.resnet_weights).name
-        return {"window_s": self.window_s, "rate_hz": self.rate_hz, "steps": self.steps,
-                "tolerance_s": self.tolerance_s, "radius_m": self.radius_m,
-                "max_people": self.max_people, "fov_deg": self.fov_deg, "rear_fov_deg": rear,
-                "occupancy_size_m": self.occupancy_size_m, "occupancy_px": self.occupancy_px,
-                "all_prompts": self.all_prompts, "resnet_weights": weights}
+        return {
+            "window_s": self.window_s,
+            "rate_hz": self.rate_hz,
+            "steps": self.steps,
+            "tolerance_s": self.tolerance_s,
+            "radius_m": self.radius_m,
+            "max_people": self.max_people,
+            "fov_deg": self.fov_deg,
+            "rear_fov_deg": rear,
+            "occupancy_size_m": self.occupancy_size_m,
+            "occupancy_px": self.occupancy_px,
+            "all_prompts": self.all_prompts,
+            "resnet_weights": weights,
+        }

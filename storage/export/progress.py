@@ -26,8 +26,10 @@ class Progress:
         if self._tty:
             width = 30
             bar = "#" * int(frac * width) + "-" * (width - int(frac * width))
-            self.stream.write(f"\r{self.label} [{bar}] {done}/{self.total} samples "
-                              f"{elapsed:5.1f} s {note[:40]:<40}")
+            self.stream.write(
+                f"\r{self.label} [{bar}] {done}/{self.total} samples "
+                f"{elapsed:5.1f} s {note[:40]:<40}"
+            )
             self.stream.flush()
         elif int(frac * 10) > self._last_tenth:
             self._last_tenth = int(frac * 10)

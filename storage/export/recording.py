@@ -49,16 +49,23 @@ class Messages:
 
     def payload(self, i: int) -> str:
         o = int(self._offset[i])
-        return self._buffers[int(self._src[i])][o + MESSAGE_HEADER_BYTES:
-                                                o + 9 + int(self._length[i])].decode()
+        return self._buffers[int(self._src[i])][
+            o + MESSAGE_HEADER_BYTES : o + 9 + int(self._length[i])
+        ].decode()
 
     def load(self, i: int):
         """Message i's JSON payload, decoded."""
         return decode_json(self.payload(i))
 
     def take(self, keep: np.ndarray) -> Messages:
-        return Messages(self.pub[keep], self.seq[keep], self._src[keep], self._offset[keep],
-                        self._length[keep], self._buffers)
+        return Messages(
+            self.pub[keep],
+            self.seq[keep],
+            self._src[keep],
+            self._offset[keep],
+            self._length[keep],
+            self._buffers,
+        )
 
     @classmethod
     def collect(cls, parts: list[tuple]) -> Messages:
@@ -94,15 +101,19 @@ class Recording:
                 self.part_status[path] = f"unreadable: {exc}"
                 continue
             if not part.indexed:
-                warn(f"{label}: {path.name} has no readable summary ({part.summary_error}); "
-                     f"reading what is there without the index")
+                warn(
+                    f"{label}: {path.name} has no readable summary ({part.summary_error}); "
+                    f"reading what is there without the index"
+                )
                 for problem in part.problems:
                     warn(f"{label}: {path.name} {problem}")
             self.parts.append(part)
             self.part_status[path] = "read" if part.indexed else "read without index (no summary)"
         # (part number, chunk) of every part, by start time.
-        self.chunks = sorted(((n, c) for n, p in enumerate(self.parts) for c in p.chunks),
-                             key=lambda nc: (nc[1].start, nc[0], nc[1].order))
+        self.chunks = sorted(
+            ((n, c) for n, p in enumerate(self.parts) for c in p.chunks),
+            key=lambda nc: (nc[1].start, nc[0], nc[1].order),
+        )
         # Chunks sorted by start; their ends are only nearly sorted (the recovery pause is logged
         # back in time), so search the running maximum of the ends.
         ends = np.array([c.end for _, c in self.chunks], dtype=np.uint64)
@@ -129,7 +140,8 @@ class Recording:
         self._bad_chunks: set[tuple[int, int]] = set()
         self._ranks_of: dict[str, np.ndarray] = {}
         self._wanted = set(self.effects_channel.values()) | {
-            cid for streams in self.streams.values() for cid in streams.values()}
+            cid for streams in self.streams.values() for cid in streams.values()
+        }
 
     def close(self) -> None:
         for part in self.parts:
@@ -146,8 +158,10 @@ class Recording:
         except Exception as exc:  # a damaged chunk costs its messages, not the export
             if key not in self._bad_chunks:
                 self._bad_chunks.add(key)
-                self.warn(f"{self.label}: {part.path.name}: chunk at byte {chunk.offset} "
-                          f"unreadable ({exc}); its messages are missing")
+                self.warn(
+                    f"{self.label}: {part.path.name}: chunk at byte {chunk.offset} "
+                    f"unreadable ({exc}); its messages are missing"
+                )
             loaded = None
         self._cache[key] = loaded
         self._cached_bytes += len(loaded.records) if loaded else 0
@@ -178,8 +192,9 @@ class Recording:
                 offsets, length, seq, pub = got
                 # Copy out just these records: a whole chunk per message would add up over a
                 # session (bounded memory).
-                parts = [loaded.records[o:o + 9 + n] for o, n in zip(offsets.tolist(),
-                                                                      length.tolist())]
+                parts = [
+                    loaded.records[o : o + 9 + n] for o, n in zip(offsets.tolist(), length.tolist())
+                ]
                 compact = np.cumsum([0] + [len(b) for b in parts[:-1]]).astype(np.int64)
                 pieces.append((rank, b"".join(parts), compact, length, seq, pub))
         return Messages.collect(pieces)
@@ -190,8 +205,13 @@ class Recording:
         if ranks is None:
             channels = self._channel_of(kind)
             ranks = self._ranks_of[kind] = np.array(
-                [rank for rank, (number, chunk) in enumerate(self.chunks)
-                 if number in channels and chunk.has(channels[number])], dtype=np.int64)
+                [
+                    rank
+                    for rank, (number, chunk) in enumerate(self.chunks)
+                    if number in channels and chunk.has(channels[number])
+                ],
+                dtype=np.int64,
+            )
         return ranks
 
     def window(self, kinds: tuple[str, ...], wall_lo: int, wall_hi: int) -> dict[str, Messages]:
@@ -204,11 +224,12 @@ class Recording:
         pending = {k for k in kinds if self._channel_of(k)}
         found: dict[str, list] = {k: [] for k in kinds}
         # Every chunk before `first` ends before the window.
-        first = int(np.searchsorted(self._ends_max, np.uint64(max(wall_lo - early, 0)),
-                                    side="left"))
+        first = int(
+            np.searchsorted(self._ends_max, np.uint64(max(wall_lo - early, 0)), side="left")
+        )
         ranks = [self._ranks(k) for k in pending]
         candidates = np.unique(np.concatenate(ranks)) if ranks else np.zeros(0, np.int64)
-        for rank in candidates[np.searchsorted(candidates, first):].tolist():
+        for rank in candidates[np.searchsorted(candidates, first) :].tolist():
             if not pending:
                 break
             number, chunk = self.chunks[rank]
@@ -230,6 +251,7 @@ class Recording:
                     pending.discard(kind)
                 keep = (pub >= wall_lo) & (pub <= wall_hi)
                 if keep.any():
-                    found[kind].append((rank, loaded.records, offsets[keep], length[keep],
-                                        seq[keep], pub[keep]))
+                    found[kind].append(
+                        (rank, loaded.records, offsets[keep], length[keep], seq[keep], pub[keep])
+                    )
         return {k: Messages.collect(found[k]) for k in kinds}

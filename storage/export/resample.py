@@ -33,8 +33,9 @@ class Brackets:
         return sorted(set(used.tolist()))
 
 
-def brackets(t: np.ndarray, seg: np.ndarray, steps: np.ndarray, step_seg: np.ndarray,
-             tol: int) -> Brackets:
+def brackets(
+    t: np.ndarray, seg: np.ndarray, steps: np.ndarray, step_seg: np.ndarray, tol: int
+) -> Brackets:
     """Linear interpolation between the samples around each step when both are within `tol`;
     otherwise the nearer one within `tol`; otherwise the step has no data.
 
@@ -101,8 +102,15 @@ class Frames(Protocol):
 class Stream:
     """One stream's frames in a window, decoded lazily (only the samples a step needs)."""
 
-    def __init__(self, kind: str, messages: Frames, timeline: Timeline, lo: int, hi: int,
-                 parse: Callable[[Any], Any]):
+    def __init__(
+        self,
+        kind: str,
+        messages: Frames,
+        timeline: Timeline,
+        lo: int,
+        hi: int,
+        parse: Callable[[Any], Any],
+    ):
         self.kind = kind
         active, seg = timeline.to_active(messages.pub)
         # Paused time is not in a window; nor is anything after the prompt opened.

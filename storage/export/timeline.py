@@ -27,7 +27,7 @@ class Timeline:
         self._dur = np.array([s.duration for s in segments], dtype=np.int64)
 
     @classmethod
-    def from_effects(cls, effects: list[dict]) -> "Timeline":
+    def from_effects(cls, effects: list[dict]) -> Timeline:
         """Running from task_started or resume until pause, task_ended or session_ended. The
         duration is the engine's active time between the two, so a stretch the engine did not
         count (the time between a crash and the last logged event) is left out."""
@@ -100,8 +100,9 @@ class Steps:
         return self.seg >= 0
 
 
-def window_steps(timeline: Timeline, end: int, end_wall: int, *, count: int, step_ns: int,
-                 tolerance_ns: int) -> Steps:
+def window_steps(
+    timeline: Timeline, end: int, end_wall: int, *, count: int, step_ns: int, tolerance_ns: int
+) -> Steps:
     """The `count` steps `step_ns` apart that end at active time `end` (wall `end_wall`). A step
     at a pause boundary is in the segment that ends there, at the moment the pause began."""
     active = end - step_ns * np.arange(count - 1, -1, -1, dtype=np.int64)

@@ -18,10 +18,22 @@ if TYPE_CHECKING:
 
 
 META_FIELDS = {  # name -> numpy dtype kind ("U": fixed-width text sized to the longest value)
-    "sample_id": "U", "session_id": "U", "prompt_id": "U", "participant_id": "U",
-    "participant_code": "U", "study_id": "U", "mode": "U", "task_index": "int16", "phase": "U",
-    "behaviour_before": "U", "behaviour_after": "U", "outcome": "U", "session_time_s": "float64",
-    "active_time_s": "float64", "task_time_s": "float64", "prompt_due_ns": "int64",
+    "sample_id": "U",
+    "session_id": "U",
+    "prompt_id": "U",
+    "participant_id": "U",
+    "participant_code": "U",
+    "study_id": "U",
+    "mode": "U",
+    "task_index": "int16",
+    "phase": "U",
+    "behaviour_before": "U",
+    "behaviour_after": "U",
+    "outcome": "U",
+    "session_time_s": "float64",
+    "active_time_s": "float64",
+    "task_time_s": "float64",
+    "prompt_due_ns": "int64",
 }
 
 
@@ -32,12 +44,16 @@ class DatasetWriter:
     columns are kept until the end. Everything is written under OUT/.partial and moved into place
     at the end, so an interrupted export leaves no half-written dataset behind."""
 
-    def __init__(self, out: Path, layout: dict[str, dict], question_ids: list[str], *,
-                 force: bool = False):
+    def __init__(
+        self, out: Path, layout: dict[str, dict], question_ids: list[str], *, force: bool = False
+    ):
         self.out = Path(out)
         if self.out.exists() and any(self.out.iterdir()) and not force:
-            what = "already holds an export" if (self.out / "manifest.json").exists() else \
-                "is not empty"
+            what = (
+                "already holds an export"
+                if (self.out / "manifest.json").exists()
+                else "is not empty"
+            )
             raise ExportError(f"{self.out} {what}; pass --force to replace it")
         self.layout = layout
         self.question_ids = question_ids
@@ -56,14 +72,16 @@ class DatasetWriter:
             array = sample.arrays[name]
             expected = tuple(spec["shape"])
             if array.shape != expected or array.dtype != np.dtype(spec["dtype"]):
-                raise AssertionError(f"{name}: {array.shape} {array.dtype}, expected {expected} "
-                                     f"{spec['dtype']}")
+                raise AssertionError(
+                    f"{name}: {array.shape} {array.dtype}, expected {expected} {spec['dtype']}"
+                )
             self._raw[name].write(np.ascontiguousarray(array).tobytes())
         for name in META_FIELDS:
             self.meta[name].append(sample.meta[name])
         self.ratings.append([sample.ratings.get(q, 0) for q in self.question_ids])
-        self.low.append([(1 if sample.low[q] else 0) if q in sample.low else -1
-                         for q in self.question_ids])
+        self.low.append(
+            [(1 if sample.low[q] else 0) if q in sample.low else -1 for q in self.question_ids]
+        )
         self.count += 1
 
     def finish(self, manifest: dict) -> None:
@@ -71,12 +89,17 @@ class DatasetWriter:
         for name, spec in self.layout.items():
             self._raw[name].close()
             raw = self.tmp / "features" / f"{name}.raw"
-            _raw_to_npy(raw, self.tmp / "features" / f"{name}.npy", (n, *spec["shape"]),
-                        np.dtype(spec["dtype"]))
+            _raw_to_npy(
+                raw,
+                self.tmp / "features" / f"{name}.npy",
+                (n, *spec["shape"]),
+                np.dtype(spec["dtype"]),
+            )
         (self.tmp / "labels").mkdir()
         q = len(self.question_ids)
-        np.save(self.tmp / "labels" / "ratings.npy",
-                np.array(self.ratings, dtype=np.int8).reshape(n, q))
+        np.save(
+            self.tmp / "labels" / "ratings.npy", np.array(self.ratings, dtype=np.int8).reshape(n, q)
+        )
         np.save(self.tmp / "labels" / "low.npy", np.array(self.low, dtype=np.int8).reshape(n, q))
         (self.tmp / "meta").mkdir()
         for name, kind in META_FIELDS.items():
@@ -109,8 +132,10 @@ def _raw_to_npy(raw: Path, target: Path, shape: tuple, dtype: np.dtype) -> None:
     if raw.stat().st_size != expected:
         raise AssertionError(f"{raw.name}: {raw.stat().st_size} bytes, expected {expected}")
     with open(target, "wb") as out:
-        np.lib.format.write_array_header_1_0(out, {"descr": np.lib.format.dtype_to_descr(dtype),
-                                                   "fortran_order": False, "shape": shape})
+        np.lib.format.write_array_header_1_0(
+            out,
+            {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False, "shape": shape},
+        )
         with open(raw, "rb") as src:
             shutil.copyfileobj(src, out, 1 << 20)
     raw.unlink()

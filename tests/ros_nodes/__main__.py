@@ -34,8 +34,9 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import ColorRGBA
 
-LATCHED = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                     reliability=ReliabilityPolicy.RELIABLE)
+LATCHED = QoSProfile(
+    depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE
+)
 RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 
 
@@ -46,8 +47,9 @@ class Log:
 
     def write(self, event: str, **fields) -> None:
         with self._lock:
-            self._file.write(json.dumps({"wall_ns": time.time_ns(), "event": event, **fields})
-                             + "\n")
+            self._file.write(
+                json.dumps({"wall_ns": time.time_ns(), "event": event, **fields}) + "\n"
+            )
 
 
 def yaw_of(q) -> float:
@@ -199,8 +201,12 @@ def main() -> None:
     args = parser.parse_args()
     log = Log(args.log)
     rclpy.init()
-    makers = {"base": lambda: Base(log, tuple(args.start)), "planner": lambda: Planner(log),
-              "scene": lambda: Scene(log), "listener": lambda: Listener(log)}
+    makers = {
+        "base": lambda: Base(log, tuple(args.start)),
+        "planner": lambda: Planner(log),
+        "scene": lambda: Scene(log),
+        "listener": lambda: Listener(log),
+    }
     nodes = [makers[name]() for name in args.nodes]
     executor = SingleThreadedExecutor()
     for node in nodes:
