@@ -12,23 +12,20 @@ from __future__ import annotations
 import asyncio
 import json
 import math
-import os
 import subprocess
 import sys
-import time
 import tomllib
 from bisect import bisect_left
-from pathlib import Path
 from statistics import median
 
 import numpy as np
 from mcap.reader import make_reader
 
 from protocol.study import default_study_text
-from tests.conftest import ros_domain, timeout
+from tests.conftest import timeout
+from tests.ros_helpers import ROOT, read_jsonl, ros_env, wait_for
 from tests.wsclient import Client, now_ns
 
-ROOT = Path(__file__).resolve().parent.parent
 NS = 1_000_000_000
 ANSWER_DELAY_S = 0.4  # the participant's think time: each pause lasts about this long
 GOAL_TOLERANCE_M = 0.4
@@ -91,33 +88,6 @@ spin_angular = 0.9
 [streams]
 robot_pose_hz = 25.0
 """
-
-
-def ros_env(tmp_path: Path, domain: int) -> dict:
-    env = dict(os.environ)
-    env.update(
-        ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-        ROS_DOMAIN_ID=str(domain),
-        ROS_LOG_DIR=str(tmp_path / "roslog"),
-        PYTHONPATH=str(ROOT),
-        RCUTILS_LOGGING_BUFFERED_STREAM="0",
-    )
-    env.pop("ROS_LOCALHOST_ONLY", None)
-    return env
-
-
-def read_log(path: Path) -> list[dict]:
-    if not path.exists():
-        return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-
-
-def wait_for(predicate, seconds: float, what: str) -> None:
-    deadline = time.monotonic() + timeout(seconds)
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"no {what} within {seconds} s")
-        time.sleep(0.05)
 
 
 async def answer_until_the_end(client: Client) -> int:
@@ -194,7 +164,7 @@ async def test_a_short_study_runs_on_a_ros_base_through_the_adapter(server_facto
     )
     sid = session["id"]
     creds = server.api("GET", f"/api/sessions/{sid}/credentials")
-    env = ros_env(tmp_path, ros_domain(0))
+    env = ros_env(tmp_path, 0)
     logs = {name: tmp_path / f"{name}.jsonl" for name in ("base", "stack", "adapter")}
     procs = []
     try:
@@ -247,7 +217,7 @@ async def test_a_short_study_runs_on_a_ros_base_through_the_adapter(server_facto
 
         # Ready: the adapter synchronised its clock and DDS matched the base and the planner.
         def ready() -> bool:
-            events = read_log(logs["adapter"])
+            events = read_jsonl(logs["adapter"])
             matched = [e for e in events if e["event"] == "subscribers"]
             return (
                 any(e["event"] == "clock" for e in events)
@@ -279,7 +249,7 @@ async def test_a_short_study_runs_on_a_ros_base_through_the_adapter(server_facto
     assert result["session_ended"] == "completed" and result["faults"] == []
     assert result["errors_received"] == {}
 
-    adapter_log, base_log, stack_log = (read_log(logs[n]) for n in ("adapter", "base", "stack"))
+    adapter_log, base_log, stack_log = (read_jsonl(logs[n]) for n in ("adapter", "base", "stack"))
     odom = [e for e in base_log if e["event"] == "odom"]
     odom_times = [e["wall_ns"] for e in odom]
     cmds = [e for e in base_log if e["event"] == "cmd"]

@@ -6,32 +6,16 @@ leaves the robot standing."""
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 from server.launcher import ServerProcess, free_port
-from tests.conftest import EXPERIMENTER_TOKEN, TIMEOUT_SCALE, ros_domain, timeout
+from tests.conftest import EXPERIMENTER_TOKEN, TIMEOUT_SCALE, timeout
+from tests.ros_helpers import ROOT, read_jsonl, ros_env, wait_for
 
-ROOT = Path(__file__).resolve().parent.parent
 PARAMS = '[topics]\npose = "/odom"\npose_type = "odometry"\n'
-
-
-def events(path: Path) -> list[dict]:
-    if not path.exists():
-        return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-
-
-def wait_for(predicate, seconds: float, what: str) -> None:
-    deadline = time.monotonic() + timeout(seconds)
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"no {what} within {seconds} s")
-        time.sleep(0.05)
 
 
 def test_the_robot_holds_through_a_server_crash_and_goes_on_after_the_resume(tmp_path):
@@ -48,13 +32,7 @@ def test_the_robot_holds_through_a_server_crash_and_goes_on_after_the_resume(tmp
     sid = first.api("POST", "/api/sessions", {"mode": "real", "seed": 2})["id"]
     token = first.api("GET", f"/api/sessions/{sid}/credentials")["robot_token"]
     (tmp_path / "params.toml").write_text(PARAMS)
-    env = dict(
-        os.environ,
-        ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-        ROS_DOMAIN_ID=str(ros_domain(1)),
-        ROS_LOG_DIR=str(tmp_path / "roslog"),
-        PYTHONPATH=str(ROOT),
-    )
+    env = ros_env(tmp_path, 1)
     base_log, adapter_log = tmp_path / "base.jsonl", tmp_path / "adapter.jsonl"
     nodes = subprocess.Popen(
         [
@@ -98,9 +76,9 @@ def test_the_robot_holds_through_a_server_crash_and_goes_on_after_the_resume(tmp
     try:
 
         def ready() -> bool:
-            matched = [e for e in events(adapter_log) if e["event"] == "subscribers"]
+            matched = [e for e in read_jsonl(adapter_log) if e["event"] == "subscribers"]
             return (
-                any(e["event"] == "clock" for e in events(adapter_log))
+                any(e["event"] == "clock" for e in read_jsonl(adapter_log))
                 and bool(matched)
                 and matched[-1]["base"] >= 1
                 and matched[-1]["goal"] >= 1
@@ -109,7 +87,7 @@ def test_the_robot_holds_through_a_server_crash_and_goes_on_after_the_resume(tmp
         wait_for(ready, 30, "clock sync and the ROS nodes matched")
         first.api("POST", f"/api/sessions/{sid}/start")
         wait_for(
-            lambda: any(e["event"] == "cmd" and e["linear"] > 0.1 for e in events(base_log)),
+            lambda: any(e["event"] == "cmd" and e["linear"] > 0.1 for e in read_jsonl(base_log)),
             10,
             "the robot driving",
         )
@@ -119,18 +97,18 @@ def test_the_robot_holds_through_a_server_crash_and_goes_on_after_the_resume(tmp
         time.sleep(1.5)
         second = server()
         wait_for(
-            lambda: sum(e["event"] == "welcome" for e in events(adapter_log)) >= 2,
+            lambda: sum(e["event"] == "welcome" for e in read_jsonl(adapter_log)) >= 2,
             20,
             "the adapter back in the session",
         )
-        rejoined = [e for e in events(adapter_log) if e["event"] == "welcome"][1]
+        rejoined = [e for e in read_jsonl(adapter_log) if e["event"] == "welcome"][1]
         assert rejoined["phase"] in ("paused", "prompting")  # rebuilt, for the experimenter
         time.sleep(0.5)
         second.api("POST", f"/api/sessions/{sid}/resume")
         wait_for(
             lambda: any(
                 e["event"] == "cmd" and e["linear"] > 0.1 and e["wall_ns"] > rejoined["wall_ns"]
-                for e in events(base_log)
+                for e in read_jsonl(base_log)
             ),
             15,
             "the robot driving again",
@@ -153,13 +131,13 @@ def test_the_robot_holds_through_a_server_crash_and_goes_on_after_the_resume(tmp
     result = json.loads(out.decode().strip().splitlines()[-1])
     assert result["reconnects"] >= 1 and result["faults"] == []
     assert result["stop_reason"] == "interrupted"
-    log = events(adapter_log)
+    log = read_jsonl(adapter_log)
     resumed = next(
         e["arrived_ns"]
         for e in log
         if e["event"] == "resume" and e["wall_ns"] > rejoined["wall_ns"]
     )
-    base = events(base_log)
+    base = read_jsonl(base_log)
     outage = [e for e in base if e["event"] == "cmd" and killed + 10**8 <= e["wall_ns"] < resumed]
     # Nothing but zeros from the crash to the resume, repeated at the hold rate (10 Hz).
     assert all(c["linear"] == 0 and c["angular"] == 0 for c in outage)
