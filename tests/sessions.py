@@ -16,10 +16,19 @@ def one_task_study() -> str:
 
 
 async def run_session(
-    server, study_id: str, *, mode: str = "vr", seed: int = 5, code: str = "P01", **create
+    server,
+    study_id: str,
+    *,
+    mode: str = "vr",
+    seed: int = 5,
+    code: str = "P01",
+    sim_seed: int | None = None,
+    seconds: float = 120,
+    **create,
 ) -> str:
     """One session of `study_id` (more of POST /api/sessions' body in `create`), started once
-    the world is connected; its id when it ended."""
+    the world is connected; its id when it ended. The simulator runs with `sim_seed` (default:
+    the session's seed) and must finish within `seconds` (times the test timeout scale)."""
     from clients.simulator.client import run_simulation
 
     session = await asyncio.to_thread(
@@ -36,7 +45,7 @@ async def run_session(
             world_token=creds["world_token"],
             phone_token=creds["phone_token"],
             mode=mode,
-            seed=seed,
+            seed=seed if sim_seed is None else sim_seed,
         )
     )
     deadline = time.monotonic() + timeout(30)
@@ -47,6 +56,6 @@ async def run_session(
         assert not simulation.done() and time.monotonic() < deadline
         await asyncio.sleep(0.05)
     await asyncio.to_thread(server.api, "POST", f"/api/sessions/{sid}/start")
-    result = await asyncio.wait_for(simulation, timeout(120))
+    result = await asyncio.wait_for(simulation, timeout(seconds))
     assert result.session_ended == "completed", result
     return sid

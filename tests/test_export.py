@@ -7,7 +7,6 @@ import asyncio
 import hashlib
 import math
 import shutil
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,7 +31,8 @@ from storage.dataset import load_dataset
 from storage.db import AnswerRow, Database, ParticipantRow, PromptRow, SessionRow
 from storage.export import ExportOptions, export_dataset
 from storage.recorder import Recorder
-from tests.conftest import LiveServer, timeout
+from tests.conftest import LiveServer
+from tests.sessions import run_session
 from tests.studies import default_study_data, study_toml
 
 NS = 1_000_000_000
@@ -650,36 +650,13 @@ def short_study() -> str:
 
 
 async def _run_sessions(server: LiveServer, study_id: str) -> list[str]:
-    from clients.simulator.client import run_simulation
-
     gate = asyncio.Semaphore(2)
 
     async def one(i: int, code: str) -> str:
         async with gate:
-            session = await asyncio.to_thread(
-                server.api,
-                "POST",
-                "/api/sessions",
-                {"mode": "vr", "study_id": study_id, "participant_code": code, "seed": 100 + i},
+            return await run_session(
+                server, study_id, code=code, seed=100 + i, sim_seed=i + 1, seconds=240
             )
-            sid = session["id"]
-            creds = await asyncio.to_thread(server.api, "GET", f"/api/sessions/{sid}/credentials")
-            simulation = asyncio.create_task(
-                run_simulation(
-                    server.ws_url, world_token=creds["world_token"], mode="vr", seed=i + 1
-                )
-            )
-            deadline = time.monotonic() + timeout(30)
-            while not any(
-                e["kind"] == "client_connected"
-                for e in await asyncio.to_thread(server.api, "GET", f"/api/sessions/{sid}/events")
-            ):
-                assert not simulation.done() and time.monotonic() < deadline
-                await asyncio.sleep(0.05)
-            await asyncio.to_thread(server.api, "POST", f"/api/sessions/{sid}/start")
-            result = await asyncio.wait_for(simulation, timeout(240))
-            assert result.session_ended == "completed", result
-            return sid
 
     return await asyncio.gather(*(one(i, c) for i, c in enumerate(SIM_PARTICIPANTS)))
 
