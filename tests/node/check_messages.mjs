@@ -5,12 +5,10 @@
 // Takes one or more files; prints {file: {topic: {schemaName, count, badJson, foxglove, invalid,
 // errors}}}.
 import { open } from "node:fs/promises";
-import { McapIndexedReader } from "@mcap/core";
-import { decompress } from "fzstd";
 import * as foxgloveSchemas from "@foxglove/schemas/jsonschema.js";
 import Ajv from "ajv";
+import { indexedReader } from "./mcap_file.mjs";
 
-const decompressHandlers = { zstd: (data, size) => decompress(data, new Uint8Array(Number(size))) };
 // Foxglove's schemas use `contentEncoding` (base64), which Ajv's strict mode does not know.
 const ajv = new Ajv({ allErrors: true, strict: false });
 const validators = new Map();
@@ -27,15 +25,7 @@ function validatorFor(schemaName) {
 async function check(path) {
   const handle = await open(path, "r");
   try {
-    const readable = {
-      size: async () => BigInt((await handle.stat()).size),
-      read: async (offset, length) => {
-        const buffer = new Uint8Array(Number(length));
-        await handle.read(buffer, 0, Number(length), Number(offset));
-        return buffer;
-      },
-    };
-    const reader = await McapIndexedReader.Initialize({ readable, decompressHandlers });
+    const reader = await indexedReader(handle);
     const channels = {};
     for (const [id, channel] of reader.channelsById) {
       const schema = reader.schemasById.get(channel.schemaId);

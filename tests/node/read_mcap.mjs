@@ -3,23 +3,13 @@
 // Two passes: the indexed reader (summary, chunk and message indexes) and the stream reader
 // (every record in file order, which is what a damaged-file tool would see).
 import { open, readFile } from "node:fs/promises";
-import { McapIndexedReader, McapStreamReader } from "@mcap/core";
-import { decompress } from "fzstd";
-
-const decompressHandlers = { zstd: (data, size) => decompress(data, new Uint8Array(Number(size))) };
+import { McapStreamReader } from "@mcap/core";
+import { decompressHandlers, indexedReader } from "./mcap_file.mjs";
 
 async function indexed(path) {
   const handle = await open(path, "r");
   try {
-    const readable = {
-      size: async () => BigInt((await handle.stat()).size),
-      read: async (offset, length) => {
-        const buffer = new Uint8Array(Number(length));
-        await handle.read(buffer, 0, Number(length), Number(offset));
-        return buffer;
-      },
-    };
-    const reader = await McapIndexedReader.Initialize({ readable, decompressHandlers });
+    const reader = await indexedReader(handle);
     const channels = {};
     for (const [id, channel] of reader.channelsById) {
       const schema = reader.schemasById.get(channel.schemaId);
