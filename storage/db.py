@@ -7,14 +7,21 @@ arguments and commit before they return: a caller may acknowledge what they stor
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator, Sequence
+import logging
+import threading
+from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from datetime import UTC, datetime
 
-from sqlalchemy import BigInteger, Table, UniqueConstraint, event, insert, update
-from sqlalchemy.engine import Engine
+from sqlalchemy import BigInteger, Table, UniqueConstraint, bindparam, event, insert, update
+from sqlalchemy.engine import Dialect, Engine
 from sqlalchemy.exc import IntegrityError
+from sqlalchemy.sql.expression import Executable
 from sqlmodel import Field, Session, SQLModel, col, create_engine, select
+
+log = logging.getLogger("sean_together.db")
+
+CHECKPOINT_EVERY_S = 1.0  # SQLite WAL checkpoints by a thread of the writing Database
 
 # ------------------------------------------------------------------------------------- tables
 
@@ -137,6 +144,69 @@ class PredictionRow(SQLModel, table=True):
 # ---------------------------------------------------------------------------------- the database
 
 
+class _Compiled:
+    """A statement compiled once for a dialect: its SQL text, and how its parameters are bound
+    (in order for positional paramstyles such as SQLite's, by name for PostgreSQL's)."""
+
+    def __init__(self, statement: Executable, dialect: Dialect):
+        compiled = statement.compile(dialect=dialect)
+        self.sql = compiled.string
+        self.order = tuple(compiled.positiontup or ()) if compiled.positional else None
+
+    def bind(self, **values: object) -> tuple | dict:
+        if self.order is None:
+            return values
+        return tuple(values[name] for name in self.order)
+
+
+class _StepStatements:
+    """What `Database.commit_step` executes, compiled for one dialect."""
+
+    prompt_columns = frozenset(_table(PromptRow).c.keys()) - {"id"}
+    answer_columns = frozenset(_table(AnswerRow).c.keys()) - {"id"}
+    session_columns = frozenset({"status", "task_index", "ended_reason"})
+
+    def __init__(self, dialect: Dialect):
+        self.dialect = dialect
+        self.event = self._insert(
+            EventRow, ("session_id", "seq", "kind", "at_ns", "payload", "engine")
+        )
+        self.prompt = self._insert(PromptRow, sorted(self.prompt_columns))
+        self.answer = self._insert(AnswerRow, sorted(self.answer_columns))
+        prompts = _table(PromptRow)
+        self.close_prompt = _Compiled(
+            update(prompts)
+            .where(
+                prompts.c.session_id == bindparam("w_session"),
+                prompts.c.prompt_id == bindparam("w_prompt"),
+            )
+            .values(closed_at_ns=bindparam("closed"), outcome=bindparam("outcome")),
+            dialect,
+        )
+        self._session_updates: dict[frozenset[str], _Compiled] = {}
+
+    def _insert(self, model: type[SQLModel], columns: Iterable[str]) -> _Compiled:
+        table = _table(model)
+        return _Compiled(insert(table).values({c: bindparam(c) for c in columns}), self.dialect)
+
+    def session_update(self, columns: frozenset[str]) -> _Compiled:
+        """UPDATE session SET <columns> for one set of columns (a step sets a few, always the
+        same few: status and task index, and the reason at the end)."""
+        statement = self._session_updates.get(columns)
+        if statement is None:
+            unknown = columns - self.session_columns
+            if unknown:  # a programming error, not input: these come from the session core
+                raise ValueError(f"commit_step cannot set session column(s) {sorted(unknown)}")
+            sessions = _table(SessionRow)
+            statement = self._session_updates[columns] = _Compiled(
+                update(sessions)
+                .where(sessions.c.id == bindparam("w_id"))
+                .values({c: bindparam(c) for c in sorted(columns)}),
+                self.dialect,
+            )
+        return statement
+
+
 def make_engine(url: str, *, create: bool = True) -> Engine:
     """An engine for `url`; `create` makes the tables that are missing (readers pass False)."""
     if url.startswith("sqlite"):
@@ -150,6 +220,10 @@ def make_engine(url: str, *, create: bool = True) -> Engine:
             cursor.execute("PRAGMA journal_mode=WAL")
             cursor.execute("PRAGMA synchronous=NORMAL")
             cursor.execute("PRAGMA foreign_keys=ON")
+            # No checkpoint inside a commit: with NORMAL sync a checkpoint is the one fsync, 4-6
+            # ms that a commit on the event loop would wait for every ~1000 pages. A writer
+            # checkpoints from a thread instead (`Database._checkpoints`).
+            cursor.execute("PRAGMA wal_autocheckpoint=0")
             cursor.close()
     else:
         engine = create_engine(url, pool_pre_ping=True)
@@ -162,9 +236,33 @@ class Database:
     def __init__(self, url: str, *, create: bool = True):
         self.url = url
         self.engine = make_engine(url, create=create)
+        self._steps: _StepStatements | None = None  # compiled on the first commit_step
+        self._checkpointer: threading.Thread | None = None
+        self._closing = threading.Event()
 
     def close(self) -> None:
+        self._closing.set()
+        if self._checkpointer is not None:
+            self._checkpointer.join()
+            self._checkpoint()  # the last steps reach the database file
         self.engine.dispose()
+
+    def _checkpoint(self) -> None:
+        with self.engine.connect() as conn:
+            conn.exec_driver_sql("PRAGMA wal_checkpoint(PASSIVE)")
+
+    def _checkpoints(self) -> None:
+        """SQLite's WAL checkpoints, off the event loop (sqlite3 releases the GIL while it
+        works). PASSIVE never waits for readers or writers: what it cannot copy now, it copies
+        next time. Any connection's write would otherwise checkpoint on its own every ~1000
+        pages; the server's writes come through commit_step, which starts this."""
+        while not self._closing.wait(CHECKPOINT_EVERY_S):
+            try:
+                self._checkpoint()
+            except Exception:  # noqa: BLE001 - a busy or failing disk: try again next time
+                log.warning(
+                    "WAL checkpoint failed; retrying in %.0f s", CHECKPOINT_EVERY_S, exc_info=True
+                )
 
     def has_tables(self) -> bool:
         """Whether the database holds our tables (a reader that did not create them asks)."""
@@ -293,42 +391,72 @@ class Database:
         """One transaction: the event, the prompts it opened or closed, the answers it carried,
         and the session's new status. Nothing is acknowledged before this returns.
 
-        SQLAlchemy Core rather than the ORM: this runs on the prompt path, at every pause."""
-        with self.engine.begin() as conn:
-            conn.execute(
-                insert(_table(EventRow)),
-                [
-                    {
-                        "session_id": session_id,
-                        "seq": seq,
-                        "kind": kind,
-                        "at_ns": at_ns,
-                        "payload": json.dumps(payload, separators=(",", ":")),
-                        "engine": engine_event,
-                    }
-                ],
+        This runs on the event loop at every pause, answer and resume, so it goes straight to
+        the driver: statements compiled once for the dialect (`_StepStatements`), the driver's
+        cursor, one commit (about 0.1 ms on SQLite where SQLAlchemy's execution took 0.6-0.7 ms;
+        `bench/commit_step.py`). The values are plain ints, strings and bools, which every
+        driver binds as SQLAlchemy would. Any fault rolls back and discards the connection."""
+        sql = self._steps
+        if sql is None:
+            sql = self._steps = _StepStatements(self.engine.dialect)
+            if self.engine.dialect.name == "sqlite" and not self._closing.is_set():
+                self._checkpointer = threading.Thread(
+                    target=self._checkpoints, name="sqlite-checkpoint", daemon=True
+                )
+                self._checkpointer.start()
+        raw = self.engine.raw_connection()
+        try:
+            cursor = raw.cursor()
+            cursor.execute(
+                sql.event.sql,
+                sql.event.bind(
+                    session_id=session_id,
+                    seq=seq,
+                    kind=kind,
+                    at_ns=at_ns,
+                    payload=json.dumps(payload, separators=(",", ":")),
+                    engine=engine_event,
+                ),
             )
             if opened:
-                conn.execute(
-                    insert(_table(PromptRow)), [row.model_dump(exclude={"id"}) for row in opened]
+                cursor.executemany(
+                    sql.prompt.sql,
+                    [
+                        sql.prompt.bind(**row.model_dump(include=sql.prompt_columns))
+                        for row in opened
+                    ],
                 )
-            prompts = _table(PromptRow).c
             for prompt_id, closed_at, outcome in closed:
-                conn.execute(
-                    update(_table(PromptRow))
-                    .where(prompts.session_id == session_id, prompts.prompt_id == prompt_id)
-                    .values(closed_at_ns=closed_at, outcome=outcome)
+                cursor.execute(
+                    sql.close_prompt.sql,
+                    sql.close_prompt.bind(
+                        w_session=session_id, w_prompt=prompt_id, closed=closed_at, outcome=outcome
+                    ),
                 )
             if answers:
-                conn.execute(
-                    insert(_table(AnswerRow)), [row.model_dump(exclude={"id"}) for row in answers]
+                cursor.executemany(
+                    sql.answer.sql,
+                    [
+                        sql.answer.bind(**row.model_dump(include=sql.answer_columns))
+                        for row in answers
+                    ],
                 )
             if session_values:
-                conn.execute(
-                    update(_table(SessionRow))
-                    .where(_table(SessionRow).c.id == session_id)
-                    .values(**session_values)
+                update_session = sql.session_update(frozenset(session_values))
+                cursor.execute(
+                    update_session.sql, update_session.bind(w_id=session_id, **session_values)
                 )
+            cursor.close()
+            raw.commit()
+        except BaseException:
+            try:
+                raw.rollback()
+            except Exception:  # noqa: BLE001 - the connection is discarded below either way
+                pass
+            raw.invalidate()  # a connection that failed once is not given to the next step
+            raise
+        finally:
+            raw.close()  # back to the pool (a no-op after invalidate)
 
     def last_event_at(self) -> int:
         """The latest event time of any session (0 when there is none)."""
