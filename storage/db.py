@@ -12,11 +12,13 @@ import threading
 from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from datetime import UTC, datetime
+from typing import Any
 
 from sqlalchemy import BigInteger, Table, UniqueConstraint, bindparam, event, insert, update
 from sqlalchemy.engine import Dialect, Engine
 from sqlalchemy.exc import IntegrityError
-from sqlalchemy.sql.expression import Executable
+from sqlalchemy.sql.compiler import SQLCompiler
+from sqlalchemy.sql.expression import ClauseElement
 from sqlmodel import Field, Session, SQLModel, col, create_engine, select
 
 log = logging.getLogger("sean_together.db")
@@ -148,12 +150,13 @@ class _Compiled:
     """A statement compiled once for a dialect: its SQL text, and how its parameters are bound
     (in order for positional paramstyles such as SQLite's, by name for PostgreSQL's)."""
 
-    def __init__(self, statement: Executable, dialect: Dialect):
+    def __init__(self, statement: ClauseElement, dialect: Dialect):
         compiled = statement.compile(dialect=dialect)
+        assert isinstance(compiled, SQLCompiler), "DML compiles with the dialect's SQL compiler"
         self.sql = compiled.string
         self.order = tuple(compiled.positiontup or ()) if compiled.positional else None
 
-    def bind(self, **values: object) -> tuple | dict:
+    def bind(self, **values: object) -> Any:  # a tuple or a dict: the driver's paramstyle
         if self.order is None:
             return values
         return tuple(values[name] for name in self.order)
@@ -162,8 +165,8 @@ class _Compiled:
 class _StepStatements:
     """What `Database.commit_step` executes, compiled for one dialect."""
 
-    prompt_columns = frozenset(_table(PromptRow).c.keys()) - {"id"}
-    answer_columns = frozenset(_table(AnswerRow).c.keys()) - {"id"}
+    prompt_columns = set(_table(PromptRow).c.keys()) - {"id"}
+    answer_columns = set(_table(AnswerRow).c.keys()) - {"id"}
     session_columns = frozenset({"status", "task_index", "ended_reason"})
 
     def __init__(self, dialect: Dialect):
