@@ -5,6 +5,7 @@ The database and the hub are created in the lifespan, never at import time.
 
 from __future__ import annotations
 
+import gc
 import logging
 import sys
 from contextlib import asynccontextmanager
@@ -69,6 +70,10 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
         hub.recover()
         app.state.hub = hub
         app.state.exports = Exports(settings)
+        # What exists now (the imported modules, about 100,000 objects) lives as long as the
+        # server: out of the collector's sight, a full collection takes microseconds instead of
+        # the 70-80 ms that it would stall the event loop (and every due pause) for.
+        gc.freeze()
         try:
             yield
         finally:

@@ -379,9 +379,11 @@ class SessionRunner:
             for row in commit.answers:
                 self.prediction.answered(row.prompt_id, {row.question_id: row.rating})
         if commit is not None and step.records:
-            # Protocol events are rare and precious: on disk at once, but after the writers
-            # that this step woke have sent its messages (their callbacks are queued first).
-            asyncio.get_running_loop().call_soon(rec.flush)
+            # Protocol events are rare and precious: to the writer thread at once (it writes
+            # them within milliseconds, off the loop), after the writers that this step woke
+            # have sent its messages (their callbacks are queued first). The database already
+            # holds the event itself.
+            asyncio.get_running_loop().call_soon(rec.flush_nowait)
         if step.ended:
             self._stop_prediction()  # its last records go in before the file is completed
             self.recorder.close()  # complete the file now: it is ready for export at once
