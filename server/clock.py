@@ -13,6 +13,7 @@ import heapq
 import itertools
 import threading
 import time
+from collections.abc import Callable
 from typing import Protocol
 
 
@@ -28,6 +29,49 @@ class Clock(Protocol):
     async def sleep_until(self, deadline: int) -> None:
         """Return once `now() >= deadline` (at once if it is already)."""
         ...
+
+    def call_at(self, deadline: int, callback: Callable[[], object]) -> Timer:
+        """Call `callback` on the running event loop once `now() >= deadline` (at the loop's
+        next turn if it is already). No task, no future: a due deadline runs in the loop turn
+        where the timer fires, which is what keeps a due pause from waiting behind other work."""
+        ...
+
+
+class Timer(Protocol):
+    def cancel(self) -> None:
+        """The callback will not be called (a no-op once it has been)."""
+        ...
+
+
+class _LoopTimer:
+    """ServerClock.call_at: the loop's timer, set again when it fires early (its resolution)."""
+
+    __slots__ = ("_clock", "_deadline", "_callback", "_loop", "_handle")
+
+    def __init__(self, clock: ServerClock, deadline: int, callback: Callable[[], object]):
+        self._clock, self._deadline, self._callback = clock, deadline, callback
+        self._loop = asyncio.get_running_loop()
+        self._handle: asyncio.Handle | None = None
+        self._set()
+
+    def _set(self) -> None:
+        left = self._deadline - self._clock.now()
+        if left <= 0:
+            self._handle = self._loop.call_soon(self._callback)
+        else:
+            self._handle = self._loop.call_later(self._clock.real_seconds(left), self._fire)
+
+    def _fire(self) -> None:
+        if self._deadline - self._clock.now() > 0:
+            self._set()
+        else:
+            self._handle = None
+            self._callback()
+
+    def cancel(self) -> None:
+        if self._handle is not None:
+            self._handle.cancel()
+            self._handle = None
 
 
 class ServerClock:
@@ -53,6 +97,9 @@ class ServerClock:
         while (left := deadline - self.now()) > 0:
             await asyncio.sleep(self.real_seconds(left))
 
+    def call_at(self, deadline: int, callback: Callable[[], object]) -> Timer:
+        return _LoopTimer(self, deadline, callback)
+
 
 class ManualClock:
     """Time moves only when a test says so: `advance(ns)` or `jump_to(t)`.
@@ -66,7 +113,10 @@ class ManualClock:
     def __init__(self, start: int = 1_800_000_000_000_000_000):
         self._now = start
         self._lock = threading.Lock()
-        self._sleepers: list[tuple[int, int, asyncio.AbstractEventLoop, asyncio.Future]] = []
+        # (deadline, order, loop, what to wake: a sleeper's future or a call_at's timer)
+        self._sleepers: list[
+            tuple[int, int, asyncio.AbstractEventLoop, asyncio.Future | _ManualTimer]
+        ] = []
         self._order = itertools.count()
 
     def now(self) -> int:
@@ -85,8 +135,8 @@ class ManualClock:
             due = []
             while self._sleepers and self._sleepers[0][0] <= t:
                 due.append(heapq.heappop(self._sleepers))
-        for _, _, loop, future in due:
-            loop.call_soon_threadsafe(_wake, future)
+        for _, _, loop, waiter in due:
+            loop.call_soon_threadsafe(_wake, waiter)
         return t
 
     async def sleep_until(self, deadline: int) -> None:
@@ -99,10 +149,23 @@ class ManualClock:
         try:
             await future
         except asyncio.CancelledError:  # leave the heap (rare; the heap stays small)
-            with self._lock:
-                self._sleepers = [s for s in self._sleepers if s[3] is not future]
-                heapq.heapify(self._sleepers)
+            self._forget(future)
             raise
+
+    def call_at(self, deadline: int, callback: Callable[[], object]) -> Timer:
+        loop = asyncio.get_running_loop()
+        timer = _ManualTimer(self, callback)
+        with self._lock:
+            if deadline > self._now:
+                heapq.heappush(self._sleepers, (deadline, next(self._order), loop, timer))
+                return timer
+        loop.call_soon(_wake, timer)
+        return timer
+
+    def _forget(self, waiter: object) -> None:
+        with self._lock:
+            self._sleepers = [s for s in self._sleepers if s[3] is not waiter]
+            heapq.heapify(self._sleepers)
 
     @property
     def next_wakeup(self) -> int | None:
@@ -111,6 +174,26 @@ class ManualClock:
             return self._sleepers[0][0] if self._sleepers else None
 
 
-def _wake(future: asyncio.Future) -> None:
-    if not future.done():
-        future.set_result(None)
+class _ManualTimer:
+    __slots__ = ("_clock", "_callback", "cancelled", "fired")
+
+    def __init__(self, clock: ManualClock, callback: Callable[[], object]):
+        self._clock, self._callback = clock, callback
+        self.cancelled = self.fired = False
+
+    def fire(self) -> None:
+        if not (self.cancelled or self.fired):
+            self.fired = True
+            self._callback()
+
+    def cancel(self) -> None:
+        if not (self.cancelled or self.fired):
+            self.cancelled = True
+            self._clock._forget(self)  # noqa: SLF001 - its own clock
+
+
+def _wake(waiter: asyncio.Future | _ManualTimer) -> None:
+    if isinstance(waiter, _ManualTimer):
+        waiter.fire()
+    elif not waiter.done():
+        waiter.set_result(None)

@@ -55,7 +55,7 @@ from protocol.messages import (
 )
 from protocol.study import Study
 from protocol.wire import mapped_time_problem
-from server.clock import Clock
+from server.clock import Clock, Timer
 from server.prediction import SessionPrediction
 from server.session_core import (
     AnswerInput,
@@ -84,13 +84,15 @@ class StorageError(Exception):
 
 @dataclass(eq=False)  # compared and hashed by identity: consoles live in a set
 class Connection:
-    """One websocket client. `send` never waits: a client that falls too far behind is dropped."""
+    """One websocket client. `send` never waits: messages go to the outbox, which the socket
+    writes out (server/ws.py `Socket`); a client that falls too far behind is dropped."""
 
     role: Role
     session_id: str
     name: str
     close: Callable[[int, str], Any]  # schedules closing the socket
-    queue: asyncio.Queue = field(default_factory=lambda: asyncio.Queue(SEND_QUEUE))
+    wake: Callable[[], Any] = lambda: None  # tells the socket's writer that the outbox has more
+    outbox: deque = field(default_factory=deque)  # text, or a function that makes it at send time
     streams: dict[str, StreamKind] = field(default_factory=dict)
     offset: int = 0  # server clock = client clock + offset (+ drift since `clock_at`)
     clock_at: int = 0
@@ -113,12 +115,13 @@ class Connection:
         """Queue text, or a function the writer calls just before sending (for timestamps)."""
         if self.dropped:
             return
-        try:
-            self.queue.put_nowait(text)
-        except asyncio.QueueFull:
+        if len(self.outbox) >= SEND_QUEUE:
             self.dropped = True
             log.warning("dropping slow %s client of session %s", self.role, self.session_id)
             self.close(CLOSE_TOO_SLOW, "client too slow")
+            return
+        self.outbox.append(text)
+        self.wake()
 
 
 class StreamStats:
@@ -213,7 +216,9 @@ class SessionRunner:
         self.stats: dict[str, StreamStats] = {}
         self.occupancy: dict | None = None  # the latest occupancy map, and how often it changed
         self.map_version = 0
-        self._wake = asyncio.Event()
+        self._timer: Timer | None = None  # the engine's next deadline (`_arm`)
+        self._retry: asyncio.TimerHandle | None = None
+        self._started = self._stopped = False
         self._tasks: list[asyncio.Task] = []
         self.prediction: SessionPrediction | None = None  # live prediction (server/prediction.py)
         self.recorder = Recorder(
@@ -254,8 +259,9 @@ class SessionRunner:
     # -- lifecycle ------------------------------------------------------------------------
 
     def start_tasks(self) -> None:
+        self._started = True
+        self._arm()
         self._tasks = [
-            asyncio.create_task(self._timer(), name=f"timer-{self.id}"),
             asyncio.create_task(self._console_loop(), name=f"console-{self.id}"),
             asyncio.create_task(self._flusher(), name=f"flush-{self.id}"),
         ]
@@ -280,6 +286,10 @@ class SessionRunner:
         if self.prediction is not None:  # the worker's last windows, then record them here
             await asyncio.to_thread(self.prediction.predictor.stop)
             self.prediction.stop()
+        self._stopped = True
+        for timer in (self._timer, self._retry):
+            if timer is not None:
+                timer.cancel()
         for task in self._tasks:
             task.cancel()
         for task in self._tasks:
@@ -289,33 +299,32 @@ class SessionRunner:
                 pass
         self.recorder.close()
 
-    async def _timer(self) -> None:
-        while not self.ended:
-            self._wake.clear()
-            deadline = self.core.next_deadline()
-            if deadline is None:
-                await self._wake.wait()
-                continue
-            if not await self._sleep_until(deadline):
-                continue  # something changed the schedule: look again
-            try:
-                self.apply(Tick(at=self.clock.now()))
-            except StorageError:  # logged; the tick is retried with the engine as it was
-                await asyncio.sleep(RETRY_AFTER_FAILURE_S)
-            except Exception:  # noqa: BLE001 - a fault here must not kill the session silently
-                log.exception("session %s: timer step failed", self.id)
-                await asyncio.sleep(RETRY_AFTER_FAILURE_S)
+    def _arm(self) -> None:
+        """Set the one timer for the engine's next deadline (replacing any): it runs the tick
+        in the loop turn in which it fires (no task to wake: every hop through the loop is a
+        wait behind whatever else is ready, ~0.2 ms per busy session)."""
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+        if self.ended or self._stopped or not self._started:
+            return
+        deadline = self.core.next_deadline()
+        if deadline is not None:
+            self._timer = self.clock.call_at(deadline, self._deadline_reached)
 
-    async def _sleep_until(self, deadline: int) -> bool:
-        """True when the deadline is reached, False when woken first."""
-        sleeper = asyncio.ensure_future(self.clock.sleep_until(deadline))
-        waker = asyncio.ensure_future(self._wake.wait())
+    def _deadline_reached(self) -> None:
+        self._timer = None
+        if self.ended or self._stopped:
+            return
         try:
-            done, _ = await asyncio.wait({sleeper, waker}, return_when=asyncio.FIRST_COMPLETED)
-        finally:
-            sleeper.cancel()
-            waker.cancel()
-        return sleeper in done and waker not in done
+            self.apply(Tick(at=self.clock.now()))
+        except Exception as exc:  # noqa: BLE001 - a fault here must not stop the schedule
+            if not isinstance(exc, StorageError):  # a storage fault is logged by perform
+                log.exception("session %s: timer step failed", self.id)
+            # Retried with the engine as it was, after a moment (real time).
+            self._retry = asyncio.get_running_loop().call_later(RETRY_AFTER_FAILURE_S, self._arm)
+            return
+        self._arm()
 
     # -- performing steps -------------------------------------------------------------------
 
@@ -392,7 +401,7 @@ class SessionRunner:
             except Exception:  # noqa: BLE001 - the end itself is committed; this is a detail
                 log.exception("session %s: storing ended_at failed", self.id)
         if step.state is not None:
-            self._wake.set()
+            self._arm()  # the schedule may have changed
 
     def apply(self, event: Event) -> list[Effect]:
         """Step the engine with an event and perform it. Raises IllegalEvent (nothing changes)

@@ -40,7 +40,7 @@ from protocol.messages import (
 )
 from protocol.wire import WireError, parse_client_message
 from server.hub import Hub
-from server.runner import ClientError, Connection, SessionRunner, StorageError
+from server.runner import SEND_QUEUE, ClientError, Connection, SessionRunner, StorageError
 
 log = logging.getLogger("sean_together.ws")
 router = APIRouter()
@@ -49,42 +49,68 @@ _CLOSE = object()
 
 
 class Socket:
-    """A websocket with a writer task that drains the connection's queue in order."""
+    """A websocket and the one way out of its connection's outbox, in order: `flush` sends what
+    the outbox holds, and only one flush runs at a time. A writer task flushes when woken (for
+    messages that other clients' events and the timers queue); the task that handled a message
+    flushes its own replies at once, without a hop through the loop (uvicorn's send does not
+    suspend, so an acknowledgement leaves in the same turn as the answer it acknowledges)."""
 
     def __init__(self, ws: WebSocket):
         self.ws = ws
         self.conn: Connection | None = None
         self._writer: asyncio.Task | None = None
+        self._ready = asyncio.Event()
+        self._flushing = False
+        self._done = False  # closed, or the peer is gone: nothing more is sent
 
     def bind(self, conn: Connection) -> None:
         self.conn = conn
-        self._writer = asyncio.create_task(self._write(conn))
+        conn.wake = self._ready.set
+        self._writer = asyncio.create_task(self._write())
 
     def close_now(self, code: int, reason: str) -> None:
-        """Close without draining the queue (the peer may be gone: nothing would drain it)."""
+        """Close without draining the outbox (the peer may be gone: nothing would drain it)."""
+        self._done = True
         if self._writer:
             self._writer.cancel()
         asyncio.create_task(self._close(code, reason))
 
     def request_close(self, code: int, reason: str) -> None:
+        """Close once what is queued before has been sent; a slow client is closed now."""
         conn = self.conn
-        try:
-            conn.queue.put_nowait((_CLOSE, code, reason))
-        except asyncio.QueueFull:  # a slow client: close now, without draining its backlog
-            if self._writer:
-                self._writer.cancel()
-            asyncio.create_task(self._close(code, reason))
+        if len(conn.outbox) >= SEND_QUEUE:  # without draining its backlog
+            self.close_now(code, reason)
+            return
+        conn.outbox.append((_CLOSE, code, reason))
+        self._ready.set()
 
-    async def _write(self, conn: Connection) -> None:
+    async def _write(self) -> None:
+        while not self._done:
+            await self._ready.wait()
+            self._ready.clear()
+            await self.flush()
+
+    async def flush(self) -> None:
+        """Send everything in the outbox, unless another flush is under way (it takes what was
+        added) or the socket is done."""
+        if self._flushing or self._done:
+            return
+        self._flushing = True
+        outbox = self.conn.outbox
         try:
-            while True:
-                item = await conn.queue.get()
+            while outbox:
+                item = outbox.popleft()
                 if isinstance(item, tuple) and item and item[0] is _CLOSE:
+                    self._done = True
+                    outbox.clear()
                     await self._close(item[1], item[2])
                     return
                 await self.ws.send_text(item() if callable(item) else item)
-        except (WebSocketDisconnect, RuntimeError, asyncio.CancelledError):
-            pass
+        except (WebSocketDisconnect, RuntimeError, OSError):  # the peer is gone
+            self._done = True
+            outbox.clear()
+        finally:
+            self._flushing = False
 
     async def _close(self, code: int, reason: str) -> None:
         if self.ws.client_state is WebSocketState.CONNECTED:
@@ -94,12 +120,24 @@ class Socket:
                 pass
 
     async def stop(self) -> None:
-        if self._writer is not None and not self._writer.done():
-            # Let queued messages (session_ended, a close) go out before giving up on them.
+        """Let what is queued (session_ended, a close) go out, for at most half a second."""
+        if self._writer is None or self._writer.done():
+            return
+        loop = asyncio.get_running_loop()
+        until = loop.time() + 0.5
+        while not self._done and (self.conn.outbox or self._flushing):
+            left = until - loop.time()
+            if left <= 0:
+                break
+            if self._flushing:  # the writer's send is under way
+                await asyncio.sleep(min(0.005, left))
+                continue
             try:
-                await asyncio.wait_for(asyncio.shield(self._writer), 0.5)
-            except (TimeoutError, asyncio.CancelledError):
-                self._writer.cancel()
+                await asyncio.wait_for(self.flush(), left)
+            except TimeoutError:
+                break
+        self._done = True
+        self._writer.cancel()
 
 
 async def _send_now(ws: WebSocket, message) -> None:
@@ -143,7 +181,7 @@ async def websocket_endpoint(ws: WebSocket) -> None:
         watchdog = asyncio.create_task(_watch(runner, conn, sock, hub.settings.client_timeout_s))
     try:
         runner.attach(conn)
-        await _serve(ws, runner, conn)
+        await _serve(ws, sock, runner, conn)
     except WebSocketDisconnect:
         pass
     except Exception:  # noqa: BLE001
@@ -250,7 +288,7 @@ async def _authenticate(ws: WebSocket, hub: Hub, hello: Hello):
     return runner, participant_id
 
 
-async def _serve(ws: WebSocket, runner: SessionRunner, conn: Connection) -> None:
+async def _serve(ws: WebSocket, sock: Socket, runner: SessionRunner, conn: Connection) -> None:
     allowed = ALLOWED[conn.role]
     clock = runner.clock
     while True:
@@ -286,6 +324,7 @@ async def _serve(ws: WebSocket, runner: SessionRunner, conn: Connection) -> None
                     message=f"{exc}; nothing was stored, send it again",
                 )
             )
+        await sock.flush()  # the replies, now (see Socket)
         # receive() does not suspend while messages are queued: yield, so that one busy client
         # cannot starve the others, the timers and the flusher.
         await asyncio.sleep(0)

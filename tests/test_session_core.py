@@ -26,7 +26,7 @@ from protocol.engine import (
 from protocol.errors import IllegalEvent
 from protocol.messages import AnswerMsg, ErrorCode, Role, StreamInfo
 from protocol.study import Pose2D, default_study_text, parse_study
-from server.clock import ManualClock
+from server.clock import ManualClock, ServerClock
 from server.session_core import (
     REFUSALS,
     AnswerInput,
@@ -286,6 +286,39 @@ async def test_the_manual_clock_wakes_sleepers_only_when_told_and_never_goes_bac
     with pytest.raises(asyncio.CancelledError):
         await cancelled
     assert clock.next_wakeup is None
+
+
+async def test_call_at_on_the_manual_clock_calls_back_on_the_loop_once_and_can_be_cancelled():
+    clock = ManualClock(start=T0)
+    called = []
+    clock.call_at(T0 + 20, lambda: called.append("b"))
+    clock.call_at(T0 + 10, lambda: called.append("a"))
+    cancelled = clock.call_at(T0 + 15, lambda: called.append("never"))
+    cancelled.cancel()
+    assert clock.next_wakeup == T0 + 10
+    thread = threading.Thread(target=clock.jump_to, args=(T0 + 25,))  # as TestClient's thread
+    thread.start()
+    thread.join()
+    assert called == []  # on the loop, not in the thread that moved the clock
+    await asyncio.sleep(0)
+    assert called == ["a", "b"] and clock.next_wakeup is None
+    due = clock.call_at(T0, lambda: called.append("due"))  # already due: the loop's next turn
+    await asyncio.sleep(0)
+    due.cancel()  # after it fired: a no-op
+    assert called == ["a", "b", "due"]
+
+
+async def test_call_at_on_the_server_clock_never_fires_before_the_deadline():
+    clock = ServerClock(time_scale=10.0)
+    fired = asyncio.Event()
+    at = []
+    deadline = clock.now() + 100_000_000  # 0.1 s of clock time: 10 ms real
+    clock.call_at(deadline, lambda: (at.append(clock.now()), fired.set()))
+    skipped = clock.call_at(deadline, lambda: at.append(None))
+    skipped.cancel()
+    await asyncio.wait_for(fired.wait(), 2)
+    await asyncio.sleep(0.02)
+    assert len(at) == 1 and at[0] >= deadline
 
 
 @pytest.mark.parametrize("mode", ["vr", "real"])
