@@ -25,7 +25,7 @@ from mcap.reader import make_reader
 from websockets.asyncio.client import connect
 
 from protocol.clocksync import ClockEstimator, Probe
-from server.launcher import ServerProcess
+from server.process import ServerProcess
 
 OFFSET_NS = 3_217_000_000
 DRIFT = 50e-6

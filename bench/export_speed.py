@@ -25,8 +25,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from server.demo import run_simulated_session
-from server.launcher import ServerProcess
+from clients.simulator.demo import run_simulated_session
+from server.process import ServerProcess
 
 GOAL = 0.3
 LAYER_GOAL = 0.5

@@ -18,7 +18,6 @@ import argparse
 import asyncio
 import functools
 import json
-import multiprocessing
 import os
 import signal
 import statistics
@@ -30,76 +29,8 @@ from pathlib import Path
 
 from websockets.asyncio.client import connect
 
-from clients.simulator.load import STREAMS, TICK_NS, tick_frames
-from server.launcher import ServerProcess, free_port
-
-TOKEN = "bench-token"
-__all__ = ["STREAMS", "TICK_NS", "TOKEN", "drive", "tick_frames"]  # what other benchmarks use
-
-
-async def one_client(ws_url: str, token: str | None, seconds: float, batch_ticks: int) -> int:
-    sent = 0
-    async with connect(ws_url, max_size=None, ping_interval=None) as ws:
-        if token:
-            await ws.send(
-                json.dumps(
-                    {
-                        "type": "hello",
-                        "version": 1,
-                        "role": "world",
-                        "token": token,
-                        "client": "ingest-bench",
-                    }
-                )
-            )
-            await ws.recv()
-            await ws.send(
-                json.dumps(
-                    {"type": "announce", "streams": [{"name": n, "kind": k} for n, k in STREAMS]}
-                )
-            )
-        seqs = {name: 0 for name, _ in STREAMS}
-        t = time.time_ns()
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            frames = []
-            for _ in range(batch_ticks):
-                frames += tick_frames(seqs, t)
-                t += TICK_NS
-            await ws.send(json.dumps({"type": "frames", "frames": frames}))
-            sent += len(frames)
-            await asyncio.sleep(0)  # let the connection answer the server's keepalive pings
-        if token:  # the pong comes after every frame before it was handled
-            await ws.send(json.dumps({"type": "ping", "id": 1, "t0": 0}))
-            async for raw in ws:
-                if json.loads(raw)["type"] == "pong":
-                    break
-    return sent
-
-
-def client_process(args) -> int:
-    ws_url, tokens, seconds, batch_ticks = args
-
-    async def run():
-        return sum(
-            await asyncio.gather(
-                *(one_client(ws_url, token, seconds, batch_ticks) for token in tokens)
-            )
-        )
-
-    return asyncio.run(run())
-
-
-def drive(
-    ws_url: str, tokens: list[str | None], seconds: float, processes: int = 2, batch_ticks: int = 10
-) -> tuple[int, float]:
-    """All clients, split over `processes` client processes; (frames sent, seconds taken)."""
-    groups = [tokens[i::processes] for i in range(processes)]
-    started = time.monotonic()
-    with multiprocessing.get_context("spawn").Pool(processes) as pool:
-        sent = sum(pool.map(client_process, [(ws_url, g, seconds, batch_ticks) for g in groups]))
-    return sent, time.monotonic() - started
-
+from clients.simulator.load import TOKEN, drive
+from server.process import ServerProcess, free_port
 
 # ---------------------------------------------------------------------------- the baseline
 

@@ -25,10 +25,9 @@ from pathlib import Path
 
 from websockets.asyncio.client import connect
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from bench.ingest import STREAMS, TICK_NS, TOKEN, drive, tick_frames  # noqa: E402
-from server.launcher import ServerProcess  # noqa: E402
-from storage.mcapfile import read_records  # noqa: E402
+from clients.simulator.load import STREAMS, TICK_NS, TOKEN, drive, tick_frames
+from server.process import ServerProcess
+from storage.mcapfile import read_records
 
 
 def start_when_connected(server: ServerProcess, sessions: list[str], deadline_s: float) -> None:
@@ -164,7 +163,7 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=8.0)
     parser.add_argument("--rounds", type=int, default=2, help="off/on pairs (default 2)")
     args = parser.parse_args()
-    from tests.live_model import synthetic_live_model
+    from storage.synthetic import synthetic_live_model
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)

@@ -43,7 +43,7 @@ from websockets.asyncio.client import connect
 from clients.simulator.load import STREAMS, TICK_NS, tick_frames
 from protocol.clocksync import ClockEstimator, Estimate, Probe
 from protocol.study import default_study_text
-from server.launcher import ServerProcess, free_port
+from server.process import ServerProcess, free_port
 
 TOKEN = "bench-token"
 GOAL = 1.25  # ours / bare, for the p99 of pause lateness and of answer-to-ack

@@ -30,7 +30,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from server.launcher import ServerProcess
+from server.process import ServerProcess
 
 # The checkout: the test helpers (tests.ros_nodes) are not installed, so their processes run here.
 ROOT = Path(__file__).resolve().parent.parent

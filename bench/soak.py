@@ -38,7 +38,7 @@ from websockets.exceptions import ConnectionClosed
 
 from protocol.clocksync import ClockEstimator, Estimate, Probe
 from protocol.features import FACIAL_FEATURES
-from server.launcher import ServerProcess
+from server.process import ServerProcess
 
 TOKEN = "soak-token"
 TICK_HZ = 60

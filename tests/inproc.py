@@ -23,7 +23,8 @@ from server.app import create_app
 from server.clock import ManualClock
 from server.hub import Hub
 from server.settings import Settings
-from tests.conftest import EXPERIMENTER_TOKEN, timeout
+from tests.servers import EXPERIMENTER_TOKEN
+from tests.timeouts import timeout
 
 SECOND = 1_000_000_000
 RATINGS = {"competence": 4, "surprise": 2, "intention": 5}

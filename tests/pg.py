@@ -10,7 +10,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from tests.conftest import free_port, timeout
+from server.process import free_port
+from tests.timeouts import timeout
 
 
 def _bin(name: str) -> str:

@@ -8,14 +8,22 @@ import os
 import time
 from pathlib import Path
 
-from tests.conftest import ros_domain, timeout
+from tests.timeouts import timeout
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
+def ros_domain(slot: int) -> int:
+    """A ROS_DOMAIN_ID of its own for each test that starts ROS (slot 0-9), and for each pytest
+    worker (pytest -n): no two tests running at once share a DDS domain."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0")
+    index = int(worker[2:]) if worker[2:].isdigit() else 0
+    return 20 + 10 * (index % 8) + slot
+
+
 def ros_env(tmp_path: Path, slot: int) -> dict:
     """The environment of a process that starts ROS: LOCALHOST discovery, the domain of `slot`
-    (tests.conftest.ros_domain), logs under tmp_path, this checkout importable."""
+    (`ros_domain`), logs under tmp_path, this checkout importable."""
     env = dict(os.environ)
     env.update(
         ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",

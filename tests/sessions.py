@@ -6,8 +6,8 @@ from __future__ import annotations
 import asyncio
 import time
 
-from tests.conftest import timeout
 from tests.studies import default_study_data, study_toml
+from tests.timeouts import timeout
 
 
 def one_task_study() -> str:

@@ -7,7 +7,7 @@ import json
 import subprocess
 from pathlib import Path
 
-from tests.conftest import timeout
+from tests.timeouts import timeout
 
 SCRIPT = Path(__file__).resolve().parent / "node" / "check_messages.mjs"
 

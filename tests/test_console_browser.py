@@ -645,7 +645,7 @@ def test_the_export_button_shows_progress_and_downloads_the_dataset(server_facto
     import zipfile
     from concurrent.futures import ThreadPoolExecutor
 
-    from server.demo import run_simulated_session
+    from clients.simulator.demo import run_simulated_session
 
     server = server_factory(time_scale=60.0)
     with ThreadPoolExecutor(1) as pool:  # Playwright's sync API holds this thread's loop

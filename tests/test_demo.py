@@ -8,7 +8,7 @@ import sys
 
 from mcap.reader import make_reader
 
-from tests.conftest import timeout
+from tests.timeouts import timeout
 
 
 def test_the_demo_completes_a_session_and_leaves_a_database_and_a_recording(tmp_path):

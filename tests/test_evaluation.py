@@ -31,7 +31,7 @@ from storage.evaluation.splits import (
     participant_groups,
     transfer_splits,
 )
-from tests.synthetic_export import write_synthetic_export
+from storage.synthetic import write_synthetic_export
 
 STEPS = 4  # the models take any number of steps; 4 instead of 40 keeps training to seconds
 QUICK = {

@@ -31,7 +31,7 @@ from storage.dataset import load_dataset
 from storage.db import AnswerRow, Database, ParticipantRow, PromptRow, SessionRow
 from storage.export import ExportOptions, export_dataset
 from storage.recorder import Recorder
-from tests.conftest import LiveServer
+from tests.servers import LiveServer
 from tests.sessions import run_session
 from tests.studies import default_study_data, study_toml
 
@@ -563,7 +563,7 @@ def test_only_answered_prompts_are_samples_unless_all_prompts_are_asked_for(tmp_
 def test_the_export_command_writes_the_dataset_and_refuses_to_overwrite_it(tmp_path, capsys):
     import argparse
 
-    from storage.export_cli import add_parsers
+    from storage.cli import add_parsers
 
     build_session(
         tmp_path / "data",

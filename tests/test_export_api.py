@@ -10,8 +10,8 @@ import zipfile
 
 import pytest
 
-from server.demo import run_simulated_session
-from tests.conftest import HTTPError
+from clients.simulator.demo import run_simulated_session
+from server.process import HTTPError
 
 
 async def test_an_export_runs_in_the_background_and_downloads_as_a_zip(server_factory, tmp_path):

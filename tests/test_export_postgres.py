@@ -8,9 +8,9 @@ import argparse
 import numpy as np
 import psycopg
 
+from storage.cli import add_parsers
 from storage.dataset import load_dataset
 from storage.export import export_dataset
-from storage.export_cli import add_parsers
 from storage.mcapfile import read_records
 from tests.sessions import one_task_study, run_session
 

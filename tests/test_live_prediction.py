@@ -17,11 +17,10 @@ from storage.dataset import load_dataset
 from storage.export import export_dataset
 from storage.mcapfile import read_records
 from storage.model import TRUSTED_TYPES, ModelError, load_model, train
-from tests.conftest import timeout
-from tests.live_model import synthetic_live_model
+from storage.synthetic import synthetic_live_model, write_synthetic_export
 from tests.mcap_node import read_with_node
 from tests.sessions import one_task_study, run_session
-from tests.synthetic_export import write_synthetic_export
+from tests.timeouts import timeout
 
 TREES = 10  # the paper's 100 where the model's quality matters; here its plumbing does
 

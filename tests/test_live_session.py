@@ -15,7 +15,7 @@ from mcap.reader import make_reader
 from clients.simulator.client import run_simulation
 from protocol.engine import EVENT_ADAPTER, Engine, Phase
 from protocol.study import parse_study
-from tests.conftest import timeout
+from tests.timeouts import timeout
 
 
 async def wait_until_streaming(server, sid: str, seconds: float = 10.0) -> None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from tests.conftest import HTTPError
+from server.process import HTTPError
 
 
 def test_a_second_session_for_the_same_participant_and_codes_that_already_exist(live_server):

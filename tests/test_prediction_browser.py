@@ -12,10 +12,10 @@ from pathlib import Path
 from playwright.sync_api import expect
 
 from clients.simulator.client import run_simulation
+from storage.synthetic import synthetic_live_model
 from tests.browser import chromium
-from tests.conftest import timeout
-from tests.live_model import synthetic_live_model
 from tests.sessions import one_task_study
+from tests.timeouts import timeout
 
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts" / "console"
 WAIT = 40_000 * float(os.environ.get("SEAN_TOGETHER_TEST_TIMEOUT_SCALE", "1"))  # ms

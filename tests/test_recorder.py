@@ -25,8 +25,8 @@ from mcap.stream_reader import StreamReader
 import storage.recorder
 from protocol.messages import StreamKind
 from storage.recorder import Recorder, RecorderError
-from tests.conftest import timeout
 from tests.mcap_node import assert_node_reads_it_all
+from tests.timeouts import timeout
 
 T0 = 1_760_000_000_000_000_000
 MS = 1_000_000

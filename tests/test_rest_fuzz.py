@@ -13,7 +13,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from tests.conftest import timeout
+from tests.timeouts import timeout
 
 EXAMPLES = int(os.environ.get("SEAN_TOGETHER_REST_FUZZ_EXAMPLES", "5"))
 SCHEMATHESIS = Path(sys.executable).with_name("schemathesis")

@@ -11,8 +11,9 @@ from mcap.reader import make_reader
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed
 
-from tests.conftest import LiveServer, timeout
+from tests.servers import LiveServer
 from tests.studies import study_toml
+from tests.timeouts import timeout
 from tests.wsclient import RATINGS, Client, now_ns
 
 NEVER_TO_ROBOT = {"prompt", "answer_ack", "state"}

@@ -22,8 +22,8 @@ import numpy as np
 from mcap.reader import make_reader
 
 from protocol.study import default_study_text
-from tests.conftest import timeout
 from tests.ros_helpers import ROOT, read_jsonl, ros_env, wait_for
+from tests.timeouts import timeout
 from tests.wsclient import Client, now_ns
 
 NS = 1_000_000_000

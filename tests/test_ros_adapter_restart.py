@@ -11,9 +11,10 @@ import subprocess
 import sys
 import time
 
-from server.launcher import ServerProcess, free_port
-from tests.conftest import EXPERIMENTER_TOKEN, TIMEOUT_SCALE, timeout
+from server.process import ServerProcess, free_port
 from tests.ros_helpers import ROOT, read_jsonl, ros_env, wait_for
+from tests.servers import EXPERIMENTER_TOKEN
+from tests.timeouts import TIMEOUT_SCALE, timeout
 
 PARAMS = '[topics]\npose = "/odom"\npose_type = "odometry"\n'
 

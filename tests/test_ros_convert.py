@@ -18,7 +18,7 @@ from clients.ros_adapter.convert import (
     quaternion_from_yaw,
     yaw_from_quaternion,
 )
-from tests.conftest import ros_domain
+from tests.ros_helpers import ros_domain
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -25,7 +25,7 @@ from pathlib import Path
 import pytest
 from playwright.sync_api import expect
 
-from server.launcher import free_port
+from server.process import free_port
 from tests.browser import chromium
 from tests.test_phone_browser import PHONE, SCREEN_LOG
 

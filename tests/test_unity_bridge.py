@@ -54,8 +54,8 @@ from protocol.messages import (
     WorldSnapshot,
     json_schema,
 )
-from tests.conftest import timeout
 from tests.studies import default_study_data, study_toml
+from tests.timeouts import timeout
 
 BRIDGE = Path(__file__).resolve().parent.parent / "clients" / "unity_bridge"
 MCS, MONO = shutil.which("mcs"), shutil.which("mono")

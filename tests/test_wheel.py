@@ -23,7 +23,7 @@ from pathlib import Path
 
 from playwright.sync_api import expect
 
-from server.launcher import free_port
+from server.process import free_port
 from tests.browser import chromium
 
 ROOT = Path(__file__).resolve().parent.parent

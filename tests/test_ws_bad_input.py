@@ -178,7 +178,7 @@ async def test_bad_or_missing_tokens_close_with_4401_and_wrong_roles_with_4403(l
 
 
 def test_participant_tokens_are_refused_on_experimenter_endpoints(live_server):
-    from tests.conftest import HTTPError
+    from server.process import HTTPError
 
     session, creds = new_session(live_server)
     other, _ = new_session(live_server)

@@ -8,7 +8,7 @@ import time
 
 from websockets.asyncio.client import ClientConnection, connect
 
-from tests.conftest import timeout
+from tests.timeouts import timeout
 
 
 class Client:

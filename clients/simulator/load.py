@@ -1,4 +1,5 @@
-"""Fixed VR-shaped frames for load: one 60 Hz step of what a VR world sends, for the benchmarks.
+"""Load for the benchmarks: fixed VR-shaped frames (one 60 Hz step of what a VR world sends), and
+many worlds sending them as fast as a server takes them, from client processes of their own.
 
 Unlike `world`, nothing here moves: the values are constant, so a benchmark measures the path of a
 frame through the server, not the simulation.
@@ -6,7 +7,13 @@ frame through the server, not the simulation.
 
 from __future__ import annotations
 
+import asyncio
+import json
+import multiprocessing
+import time
 from typing import Any
+
+from websockets.asyncio.client import connect
 
 # (stream name, stream kind) of a VR world: robot, participant, pedestrians, gaze, face.
 STREAMS = [
@@ -17,6 +24,7 @@ STREAMS = [
     ("face", "face"),
 ]
 TICK_NS = 16_666_667  # one 60 Hz step of simulated time
+TOKEN = "bench-token"  # the experimenter token of the servers the load benchmarks start
 
 
 def tick_frames(seqs: dict[str, int], t: int) -> list[dict[str, Any]]:
@@ -38,3 +46,67 @@ def tick_frames(seqs: dict[str, int], t: int) -> list[dict[str, Any]]:
     add("gaze", {"yaw": 0.32, "pitch": -0.04, "valid": True})
     add("face", {"values": [round(0.01 * i, 3) for i in range(73)]})
     return frames
+
+
+async def one_client(ws_url: str, token: str | None, seconds: float, batch_ticks: int) -> int:
+    sent = 0
+    async with connect(ws_url, max_size=None, ping_interval=None) as ws:
+        if token:
+            await ws.send(
+                json.dumps(
+                    {
+                        "type": "hello",
+                        "version": 1,
+                        "role": "world",
+                        "token": token,
+                        "client": "ingest-bench",
+                    }
+                )
+            )
+            await ws.recv()
+            await ws.send(
+                json.dumps(
+                    {"type": "announce", "streams": [{"name": n, "kind": k} for n, k in STREAMS]}
+                )
+            )
+        seqs = {name: 0 for name, _ in STREAMS}
+        t = time.time_ns()
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            frames = []
+            for _ in range(batch_ticks):
+                frames += tick_frames(seqs, t)
+                t += TICK_NS
+            await ws.send(json.dumps({"type": "frames", "frames": frames}))
+            sent += len(frames)
+            await asyncio.sleep(0)  # let the connection answer the server's keepalive pings
+        if token:  # the pong comes after every frame before it was handled
+            await ws.send(json.dumps({"type": "ping", "id": 1, "t0": 0}))
+            async for raw in ws:
+                if json.loads(raw)["type"] == "pong":
+                    break
+    return sent
+
+
+def client_process(args) -> int:
+    ws_url, tokens, seconds, batch_ticks = args
+
+    async def run():
+        return sum(
+            await asyncio.gather(
+                *(one_client(ws_url, token, seconds, batch_ticks) for token in tokens)
+            )
+        )
+
+    return asyncio.run(run())
+
+
+def drive(
+    ws_url: str, tokens: list[str | None], seconds: float, processes: int = 2, batch_ticks: int = 10
+) -> tuple[int, float]:
+    """All clients, split over `processes` client processes; (frames sent, seconds taken)."""
+    groups = [tokens[i::processes] for i in range(processes)]
+    started = time.monotonic()
+    with multiprocessing.get_context("spawn").Pool(processes) as pool:
+        sent = sum(pool.map(client_process, [(ws_url, g, seconds, batch_ticks) for g in groups]))
+    return sent, time.monotonic() - started

@@ -1,9 +1,10 @@
-"""The `export` and `baseline` subcommands of `sean-together` (added by server/cli.py); the
-`baseline` one is defined in storage/evaluation/cli.py."""
+"""The storage subcommands of `sean-together` (assembled by server/cli.py): `export`, `train`,
+`doctor`, and `baseline` (defined in storage/evaluation/cli.py)."""
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 from pathlib import Path
@@ -58,7 +59,75 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    from storage.dataset import DatasetError, load_dataset
+    from storage.model import ModelError, train
+
+    try:
+        ds = load_dataset(args.dataset)
+        model = train(ds, feature_set=args.feature_set, seed=args.seed)
+    except (DatasetError, ModelError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except ImportError as exc:
+        print(
+            f"error: training needs scikit-learn and skops: pip install "
+            f"'sean-together[baseline]' ({exc})",
+            file=sys.stderr,
+        )
+        return 2
+    path = model.save(args.out)
+    t = model.trained_on
+    print(
+        f"trained {model.feature_set} forests for {', '.join(model.question_ids)} on "
+        f"{t['samples']} samples of {t['sessions']} sessions; wrote {path}"
+    )
+    return 0
+
+
+def cmd_doctor(args: argparse.Namespace) -> int:
+    from storage.doctor import diagnose, format_report
+    from storage.recovery import is_complete, recover
+
+    report = diagnose(args.recording)
+    print(json.dumps(report, indent=2) if args.json else format_report(report))
+    if args.recover:
+        if is_complete(args.recording) and report["damage"] is None:
+            print("nothing to recover: the recording is complete")
+        else:
+            done = recover(args.recording)
+            print(
+                f"recovered {done.messages} messages on {done.channels} channels into "
+                f"{done.path}; the damaged original is {done.damaged}"
+            )
+    return 0 if report["complete"] or args.recover else 1
+
+
 def add_parsers(subparsers) -> None:
+    doctor = subparsers.add_parser(
+        "doctor", help="report a recording's health; --recover repairs it"
+    )
+    doctor.add_argument("recording", type=Path)
+    doctor.add_argument(
+        "--recover",
+        action="store_true",
+        help="rewrite a damaged recording as a complete file (keeps the original "
+        "as RECORDING.damaged)",
+    )
+    doctor.add_argument("--json", action="store_true")
+    doctor.set_defaults(func=cmd_doctor)
+
+    fit = subparsers.add_parser(
+        "train",
+        help="train the live model: the paper's random forest per "
+        "question on an export (docs/prediction.md)",
+    )
+    fit.add_argument("dataset", type=Path, help="an export folder (sean-together export)")
+    fit.add_argument("--out", type=Path, required=True, help="the model file to write")
+    fit.add_argument("--feature-set", choices=("nav", "facial", "nav+facial"), default="nav+facial")
+    fit.add_argument("--seed", type=int, default=0)
+    fit.set_defaults(func=cmd_train)
+
     export = subparsers.add_parser(
         "export",
         help="turn sessions into the SEAN TOGETHER dataset (one sample per answered "

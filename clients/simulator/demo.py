@@ -3,10 +3,15 @@
 Starts `sean-together serve` (SQLite and MCAP files in the data folder), creates a session for the
 default study, runs the simulator as SEAN and its participant through every task, and reports
 where the results are.
+
+The demo is the simulator's driver, not a wire client: it composes a server (a child process,
+`server.process`: nothing of the server runs here), the simulator, and for `--predict` the export
+and the model from `storage` (docs/architecture.md, "The tool belt").
 """
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import os
 import secrets
@@ -14,8 +19,8 @@ import sys
 import time
 from pathlib import Path
 
-from server.launcher import ServerProcess
-from storage.layout import DataLayout
+from clients.simulator.client import SimulatorError, run_simulation
+from server.process import ServerProcess
 
 
 async def run_simulated_session(
@@ -24,8 +29,6 @@ async def run_simulated_session(
     """Create a session on `server`, run the simulator in it as SEAN and its participant, start
     it once the world is connected (as an experimenter would), and wait for the end.
     Returns (session id, SimulationResult); `on_created(session, credentials)` is called first."""
-    from clients.simulator.client import run_simulation
-
     session = await asyncio.to_thread(
         server.api, "POST", "/api/sessions", {"mode": mode, "participant_code": code, "seed": seed}
     )
@@ -57,17 +60,16 @@ async def run_simulated_session(
 def train_on_earlier_sessions(data_dir: Path, mode: str) -> Path | None:
     """`demo --predict`: export the folder's ended sessions and train the live model on them
     (docs/prediction.md); None, said why, when there are fewer than three."""
-    from server.settings import Settings
     from storage.dataset import load_dataset
-    from storage.db import Database
     from storage.export import export_dataset
+    from storage.layout import DatabaseNotFound, DataLayout
     from storage.model import train
 
-    settings = Settings(data_dir=data_dir)
-    if not (data_dir / "sean-together.db").exists():
+    try:  # the server the demo starts keeps SQLite in the data folder (no database URL)
+        db = DataLayout(data_dir).open_database(create=False)
+    except DatabaseNotFound:
         ended = []
     else:
-        db = Database(settings.db_url)
         ended = [r.id for r in db.list_sessions() if r.status == "ended"]
         db.close()
     if len(ended) < 3:
@@ -118,7 +120,7 @@ def run_demo(
     port: int | None = None,
     predict: bool = False,
 ) -> int:
-    from clients.simulator.client import SimulatorError
+    from storage.layout import DataLayout  # here, so that building the CLI parser stays quick
 
     data_dir = data_dir.resolve()
     data_dir.mkdir(parents=True, exist_ok=True)
@@ -181,3 +183,44 @@ def run_demo(
         return 0
     finally:
         server.stop()
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data-dir", type=Path, default=Path("data/demo"))
+    parser.add_argument(
+        "--time-scale",
+        type=float,
+        default=20.0,
+        help="clock speed of the demo server and simulator (default 20)",
+    )
+    parser.add_argument("--mode", choices=("vr", "real"), default="vr")
+    parser.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="default: the number of this run in the data folder (1, 2, ...)",
+    )
+    parser.add_argument("--port", type=int, default=None, help="default: a free port")
+    parser.add_argument(
+        "--keep-serving",
+        action="store_true",
+        help="keep the server up after the session, to look at it in the console",
+    )
+    parser.add_argument(
+        "--predict",
+        action="store_true",
+        help="train the live model on the folder's earlier sessions (at least "
+        "three) and predict this one live (docs/prediction.md)",
+    )
+
+
+def cli(args: argparse.Namespace) -> int:
+    return run_demo(
+        data_dir=args.data_dir,
+        time_scale=args.time_scale,
+        mode=args.mode,
+        seed=args.seed,
+        keep_serving=args.keep_serving,
+        port=args.port,
+        predict=args.predict,
+    )

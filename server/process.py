@@ -1,6 +1,8 @@
-"""Start `sean-together serve` in its own process on a loopback port, and talk REST to it.
+"""The server as a child process: `sean-together serve` on a loopback port, and REST to it.
 
-Used by the demo, the benchmarks and the tests: each runs the real server, as a lab would.
+Used by the demo, the benchmarks and the tests: each runs the real server, as a lab would. This
+module imports nothing of the server but its errors: the server runs in the child, and whoever
+starts it talks to it over HTTP and the websocket like any other client.
 """
 
 from __future__ import annotations
@@ -15,6 +17,8 @@ import urllib.error
 import urllib.request
 from pathlib import Path
 
+from server.errors import ServerError
+
 
 def free_port() -> int:
     with socket.socket() as s:
@@ -22,10 +26,16 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-class HTTPError(Exception):
+class HTTPError(ServerError):
+    """The server answered a request with an error status; `body` is its JSON, else its bytes."""
+
     def __init__(self, status: int, body):
         self.status, self.body = status, body
         super().__init__(f"HTTP {status}: {body}")
+
+
+class ServerDidNotStart(ServerError):
+    """The child exited, or did not answer its health check in time; the message holds its log."""
 
 
 class ServerProcess:
@@ -82,13 +92,13 @@ class ServerProcess:
         deadline = time.monotonic() + 20 * self.timeout_scale
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
-                raise RuntimeError(f"server exited: {self.log()}")
+                raise ServerDidNotStart(f"server exited: {self.log()}")
             try:
                 self.api("GET", "/api/health", auth=False)
                 return self
             except (urllib.error.URLError, ConnectionError, HTTPError):
                 time.sleep(0.05)
-        raise RuntimeError(f"server did not start: {self.log()}")
+        raise ServerDidNotStart(f"server did not start: {self.log()}")
 
     def log(self) -> str:
         return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""

@@ -1,13 +1,18 @@
-"""A small export written straight to disk in the dataset format (docs/dataset.md), with a signal
-planted where the tests want one: for the evaluation's tests, which need many participants and
-a known answer, in seconds rather than the minutes a simulated study of that size takes."""
+"""Synthetic data in the dataset format, for the tests and the benchmarks: an export written
+straight to disk (docs/dataset.md) with a signal planted where a test wants one, and a live model
+trained on it, for whoever needs a model but not its quality (as scikit-learn's
+`make_classification` serves its own tests and examples). Seconds, where a simulated study of the
+same size takes minutes."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+
+from protocol.study import RATING_MAX, RATING_MIN
 
 QUESTIONS = ("competence", "surprise", "intention")
 LOW = {"competence": [1, 2], "surprise": [4, 5], "intention": [1, 2]}
@@ -36,8 +41,8 @@ def write_synthetic_export(
     modes = ["vr"] * participants + ["real"] * real_participants
     n = len(modes) * per_participant
     t, k = steps, people
-    r = rng.integers(1, 6, size=n)  # the latent rating, shared by the three questions
-    z = (r - 3.0) / 2.0  # -1 .. 1
+    r = rng.integers(RATING_MIN, RATING_MAX + 1, size=n)  # the latent rating, for all three
+    z = (r - (RATING_MIN + RATING_MAX) / 2) / ((RATING_MAX - RATING_MIN) / 2)  # -1 .. 1
     noise = lambda *shape: rng.normal(0, 1, size=(n,) + shape).astype(np.float32)
     s = signal
     facial = (0.3 * noise(t, 73)).astype(np.float32)
@@ -88,7 +93,8 @@ def write_synthetic_export(
     }
     if resnet:
         arrays["map_resnet18"] = noise(t, 512)
-    ratings = np.stack([r, 6 - r, r], axis=1).astype(np.int8)  # surprise is reverse-keyed
+    reverse = RATING_MIN + RATING_MAX - r  # surprise is reverse-keyed
+    ratings = np.stack([r, reverse, r], axis=1).astype(np.int8)
     if shuffle_labels:
         ratings = ratings[rng.permutation(n)]
     low = np.stack([np.isin(ratings[:, j], LOW[q]) for j, q in enumerate(QUESTIONS)], 1)
@@ -105,7 +111,7 @@ def write_synthetic_export(
     out = Path(out)
     for folder in ("features", "labels", "meta"):
         (out / folder).mkdir(parents=True, exist_ok=True)
-    manifest = {
+    manifest: dict[str, Any] = {
         "format": "sean-together-dataset",
         "format_version": "1",
         "samples": n,
@@ -144,3 +150,24 @@ def write_synthetic_export(
         manifest["meta"][name] = {"file": f"meta/{name}.npy"}
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
     return out
+
+
+def synthetic_live_model(folder: Path, *, feature_set: str = "nav+facial", trees: int = 10) -> Path:
+    """The live model's forests (storage/model.py) trained on a small synthetic export shaped as a
+    live session's windows are (the export's default options), for the default study's
+    questions. Writes the export and the model file under `folder`; returns the model's path."""
+    from storage.dataset import load_dataset
+    from storage.export.options import ExportOptions
+    from storage.model import train
+
+    options = ExportOptions()
+    export = write_synthetic_export(
+        folder / "export",
+        participants=3,
+        per_participant=6,
+        steps=options.steps,
+        people=options.max_people,
+        px=options.occupancy_px,
+    )
+    model = train(load_dataset(export), feature_set=feature_set, trees=trees)
+    return model.save(folder / "model.skops")
