@@ -25,6 +25,7 @@ from __future__ import annotations
 from pydantic import ValidationError
 from pydantic_core import from_json
 
+from protocol.errors import ProtocolError
 from protocol.messages import (
     CLIENT_MESSAGE,
     MAX_MESSAGE_BYTES,
@@ -39,7 +40,7 @@ MAX_REASON = 300  # characters of an error reply's message
 MAX_REF = 64  # characters of an echoed `type`
 
 
-class WireError(Exception):
+class WireError(ProtocolError):
     """A client message that is refused: becomes an `error` reply; the socket lives on."""
 
     def __init__(self, code: ErrorCode, message: str, ref: str | None = None):

@@ -33,7 +33,7 @@ from protocol.messages import ClientInfo, Role, SessionState, StreamHealth
 from protocol.study import parse_study
 from server.hub import Hub, ParticipantNotFound, StudyNotFound
 from server.prediction import ModelError, load_for_session
-from server.runner import SessionRunner, StorageError
+from server.runner import CommitFailed, SessionRunner
 from server.session_core import refusal
 from storage.db import SessionRow
 from storage.model import LiveModel
@@ -381,7 +381,7 @@ def _control(hub: Hub, session_id: str, make_event) -> SessionPublic:
         runner.apply(make_event(hub.clock.now(), runner))
     except IllegalEvent as exc:
         raise HTTPException(409, refusal(exc).detail) from None
-    except StorageError:  # logged by the runner; the session is as it was before the control
+    except CommitFailed:  # logged by the runner; the session is as it was before the control
         raise HTTPException(503, "storage_unavailable") from None
     return _public(hub, _row(hub, session_id))
 
@@ -435,7 +435,7 @@ async def add_note(session_id: str, body: NoteCreate, hub: HubDep, _: Experiment
     runner = _runner(hub, session_id)
     try:
         at = runner.note(kind="note", text=body.text)
-    except StorageError:
+    except CommitFailed:
         raise HTTPException(503, "storage_unavailable") from None
     return {"at_ns": at, "text": body.text}
 

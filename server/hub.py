@@ -10,6 +10,7 @@ from protocol.engine import Engine
 from protocol.study import Study, default_study_text, parse_study
 from server.auth import Claims, ExperimenterAuth, Tokens
 from server.clock import Clock
+from server.errors import ServerError
 from server.runner import SessionRunner, events_from_log, recovery_pause
 from server.settings import Settings
 from storage.db import Database, ParticipantRow, SessionRow
@@ -19,7 +20,7 @@ log = logging.getLogger("sean_together.hub")
 DEFAULT_STUDY_ID = "default"
 
 
-class StudyNotFound(LookupError):
+class StudyNotFound(ServerError):
     """No study with this id (a 404 for the API)."""
 
     def __init__(self, study_id: str):
@@ -27,7 +28,7 @@ class StudyNotFound(LookupError):
         super().__init__(f"no study {study_id!r}")
 
 
-class ParticipantNotFound(LookupError):
+class ParticipantNotFound(ServerError):
     """No participant with this id (a 404 for the API)."""
 
     def __init__(self, participant_id: str):

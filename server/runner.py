@@ -4,7 +4,7 @@ The core decides; the runner does: it commits a step to the database, and only o
 succeeded makes it the core's state, records it and sends its messages. Everything happens
 synchronously on the event loop, with no await between the decision and the commit, so events are
 serialised without a lock and nothing is acknowledged before it is committed. A commit that fails
-leaves the session exactly as it was before the event (`StorageError`; docs/server.md, "Atomic
+leaves the session exactly as it was before the event (`CommitFailed`; docs/server.md, "Atomic
 steps"). A timer task sleeps on the clock it was given until the engine's next deadline (never
 polls) and feeds it a tick.
 """
@@ -56,6 +56,7 @@ from protocol.messages import (
 from protocol.study import Study
 from protocol.wire import mapped_time_problem
 from server.clock import Clock
+from server.errors import ServerError
 from server.prediction import SessionPrediction
 from server.session_core import (
     AnswerInput,
@@ -75,10 +76,10 @@ SEND_QUEUE = 4096  # messages a client may fall behind before it is dropped
 SILENT_AFTER_NS = 1_000_000_000  # a stream silent this long (session time) is flagged
 RETRY_AFTER_FAILURE_S = 0.05  # a timer step whose commit failed is retried after this (real s)
 
-__all__ = ["ClientError", "Connection", "SessionRunner", "StorageError"]
+__all__ = ["ClientError", "CommitFailed", "Connection", "SessionRunner"]
 
 
-class StorageError(Exception):
+class CommitFailed(ServerError):
     """The database did not take a step: nothing of it happened (the session goes on)."""
 
 
@@ -300,7 +301,7 @@ class SessionRunner:
                 continue  # something changed the schedule: look again
             try:
                 self.apply(Tick(at=self.clock.now()))
-            except StorageError:  # logged; the tick is retried with the engine as it was
+            except CommitFailed:  # logged; the tick is retried with the engine as it was
                 await asyncio.sleep(RETRY_AFTER_FAILURE_S)
             except Exception:  # noqa: BLE001 - a fault here must not kill the session silently
                 log.exception("session %s: timer step failed", self.id)
@@ -321,7 +322,7 @@ class SessionRunner:
 
     def perform(self, step: Step) -> None:
         """Commit a step; if the database takes it, make it the session's, send its messages
-        and record it. Raises StorageError (logged, nothing done) when the commit fails."""
+        and record it. Raises CommitFailed (logged, nothing done) when the commit fails."""
         commit = step.commit
         if commit is not None:
             try:
@@ -345,7 +346,7 @@ class SessionRunner:
                     commit.kind,
                     commit.seq,
                 )
-                raise StorageError(f"{commit.kind} not stored: {type(exc).__name__}") from exc
+                raise CommitFailed(f"{commit.kind} not stored: {type(exc).__name__}") from exc
         self.core.accept(step)
         # Committed: queue the messages (the writers send them once this call returns), then
         # record.
@@ -394,7 +395,7 @@ class SessionRunner:
 
     def apply(self, event: Event) -> list[Effect]:
         """Step the engine with an event and perform it. Raises IllegalEvent (nothing changes)
-        when the engine refuses the event, StorageError when the commit fails."""
+        when the engine refuses the event, CommitFailed when the commit fails."""
         step = self.core.event(event)
         if step is None:
             return []
@@ -481,13 +482,13 @@ class SessionRunner:
         kind = "client_connected" if connected else "client_disconnected"
         try:
             self.note(kind=kind, text=text, data=data)
-        except StorageError:
+        except CommitFailed:
             pass  # logged by perform; the presence below is the engine's and matters more
         try:
             step = self.core.presence(conn.role, connected=connected, at=self.clock.now())
             if step is not None:
                 self.perform(step)
-        except StorageError:
+        except CommitFailed:
             pass
 
     def announce(self, conn: Connection, streams: list[StreamInfo]) -> list[ClientError]:
@@ -600,7 +601,7 @@ class SessionRunner:
             )
 
     def answer(self, conn: Connection, msg: AnswerMsg) -> AnswerAck:
-        """Commit an answer, then acknowledge it (ClientError for a refusal, StorageError when
+        """Commit an answer, then acknowledge it (ClientError for a refusal, CommitFailed when
         the database did not take it: nothing is acknowledged, the client sends it again)."""
         now, tapped = self.clock.now(), conn.to_server(msg.tapped_at)
         problem = mapped_time_problem("tapped_at", tapped, now)

@@ -85,6 +85,7 @@ from protocol.messages import (
     TaskStartedMsg,
 )
 from protocol.study import RATING_MAX, RATING_MIN, Study
+from server.errors import ServerError
 from storage.db import AnswerRow, PromptRow
 
 PARTICIPANT_ROLES = (Role.WORLD, Role.ROBOT, Role.PHONE)  # one connection each; consoles: many
@@ -119,7 +120,7 @@ def next_point_message(study: Study, state: EngineState) -> NextPoint | None:
 # ----------------------------------------------------------------------------------- refusals
 
 
-class ClientError(Exception):
+class ClientError(ServerError):
     """A message the session cannot take; becomes an `error` reply, the socket lives on."""
 
     def __init__(self, code: ErrorCode, message: str):
@@ -384,12 +385,27 @@ class SessionCore:
 
     # -- engine events --------------------------------------------------------------------
 
-    def event(self, event: Event, *, answer: AnswerInput | None = None) -> Step | None:
+    def event(self, event: Event) -> Step | None:
         """The step for one engine event; None for a tick that changes nothing. Raises
         IllegalEvent (the core unchanged) when the engine refuses it."""
         state, effects = engine_step(self.study, self.seed, self.state, event)
         if isinstance(event, Tick) and not effects:
             return None
+        return self._step(event, state, effects, None)
+
+    def _decide(self, event: Event, answer: AnswerInput | None = None) -> Step:
+        """The step for an event that is not a tick: it always makes one (its log row, at
+        least). Raises IllegalEvent (the core unchanged) when the engine refuses it."""
+        state, effects = engine_step(self.study, self.seed, self.state, event)
+        return self._step(event, state, effects, answer)
+
+    def _step(
+        self,
+        event: Event,
+        state: EngineState,
+        effects: list[Effect],
+        answer: AnswerInput | None,
+    ) -> Step:
         opened, closed = [], []
         answered = set()
         for effect in effects:
@@ -544,11 +560,9 @@ class SessionCore:
             )
         event = Answer(at=at, prompt_id=answer.msg.prompt_id, ratings=answer.msg.ratings)
         try:
-            step = self.event(event, answer=answer)
+            return self._decide(event, answer)
         except IllegalEvent as exc:
             raise client_error(exc) from None
-        assert step is not None
-        return step
 
     def goal_reached(self, role: Role, task_index: int, *, at: int) -> Step:
         """The robot's pose decides: while a robot is connected, only the robot reports it."""
@@ -558,11 +572,9 @@ class SessionCore:
                 "a robot client is connected: the robot reports goal_reached",
             )
         try:
-            step = self.event(GoalReached(at=at, task_index=task_index))
+            return self._decide(GoalReached(at=at, task_index=task_index))
         except IllegalEvent as exc:
             raise client_error(exc) from None
-        assert step is not None
-        return step
 
     # -- notes, connections, streams --------------------------------------------------------
 

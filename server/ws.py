@@ -40,7 +40,7 @@ from protocol.messages import (
 )
 from protocol.wire import WireError, parse_client_message
 from server.hub import Hub
-from server.runner import ClientError, Connection, SessionRunner, StorageError
+from server.runner import ClientError, CommitFailed, Connection, SessionRunner
 
 log = logging.getLogger("sean_together.ws")
 router = APIRouter()
@@ -278,7 +278,7 @@ async def _serve(ws: WebSocket, runner: SessionRunner, conn: Connection) -> None
             _dispatch(runner, conn, msg, received)
         except ClientError as exc:
             conn.send(ErrorMsg(code=exc.code, message=str(exc), ref=msg.type))
-        except StorageError as exc:  # logged by the runner; nothing of the message happened
+        except CommitFailed as exc:  # logged by the runner; nothing of the message happened
             conn.send(
                 ErrorMsg(
                     code=ErrorCode.INTERNAL,

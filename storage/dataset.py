@@ -9,10 +9,12 @@ from typing import Literal
 
 import numpy as np
 
+from storage.errors import StorageError
+
 SUPPORTED_VERSIONS = ("1",)
 
 
-class DatasetError(Exception):
+class DatasetError(StorageError):
     """The folder is not a readable export (no manifest, an unknown version, a missing file)."""
 
 

@@ -194,10 +194,11 @@ class Database:
             s.add(ServerSecret(key=key, value=value))
             try:
                 s.commit()
-            except IntegrityError:  # another process won the race
+            except IntegrityError:  # another process won the race, or the row itself was refused
                 s.rollback()
                 stored = s.get(ServerSecret, key)
-                assert stored is not None, "the conflict means another process stored it"
+                if stored is None:  # no race to lose: the database's own refusal stands
+                    raise
                 return stored.value
             return value
 

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from storage.db import Database
+from storage.errors import StorageError
 
 DATABASE_FILE = "sean-together.db"
 RECORDINGS = "recordings"
@@ -27,7 +28,7 @@ EXPORTS = "exports"
 _PART = re.compile(r"^(?P<session>.+?)(?:\.(?P<n>[1-9][0-9]*))?\.mcap$")
 
 
-class DatabaseNotFound(Exception):
+class DatabaseNotFound(StorageError):
     """There is no database where the layout says, and the caller asked not to create one."""
 
 

@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from storage.errors import StorageError
+
 MAGIC = b"\x89MCAP0\r\n"
 OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 1, 2, 3, 4, 5, 6
 OP_MESSAGE_INDEX, OP_METADATA, OP_DATA_END = 7, 12, 15
@@ -35,7 +37,7 @@ _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publis
 MESSAGE_HEADER_BYTES = 31  # opcode, record length and the message head above
 
 
-class McapReadError(Exception):
+class McapReadError(StorageError):
     """An MCAP file, or a part of one, cannot be read."""
 
 

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from storage.dataset import Dataset
+from storage.errors import StorageError
 from storage.evaluation.features import (
     FEATURE_SETS,
     EvaluationError,
@@ -57,7 +58,7 @@ TRUSTED_TYPES = [
 ]
 
 
-class ModelError(Exception):
+class ModelError(StorageError):
     """A model file that cannot be used: unreadable, unsafe, or made for other streams/study."""
 
 

@@ -14,6 +14,8 @@ from typing import Any
 
 import numpy as np
 
+from storage.errors import StorageError
+
 UNKNOWN = -1  # nav_msgs/OccupancyGrid's unknown, also used for outside the map
 EMBEDDING_DIM = 512
 RESNET_INPUT_PX = 224
@@ -113,7 +115,7 @@ def to_intensity(crops: np.ndarray) -> np.ndarray:
 # ------------------------------------------------------------------------------ ResNet-18 (torch)
 
 
-class ResNetUnavailable(RuntimeError):
+class ResNetUnavailable(StorageError):
     """The embedding was asked for but torch is not installed (the `resnet` extra)."""
 
 

@@ -54,6 +54,7 @@ from protocol.messages import (
     StreamKind,
 )
 from storage import foxglove
+from storage.errors import StorageError
 
 PROFILE = "sean-together"
 FORMAT_VERSION = "1"
@@ -143,7 +144,7 @@ def stream_topic(name: str) -> str:
     return f"/world/{name}"
 
 
-class RecorderError(Exception):
+class RecorderError(StorageError):
     """The recording could not be written (the writer thread's error is the cause)."""
 
 

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from storage.dataset import Dataset
+from storage.errors import StorageError
 
 FEATURE_SETS: dict[str, tuple[str, ...]] = {
     "facial": ("facial",),
@@ -33,7 +34,7 @@ FOV_DEG = 120.0  # the real-world comparison: 120 degrees forward and 120 backwa
 FOV_MAX_PEOPLE = 5  # ... and the 5 nearest people in them
 
 
-class EvaluationError(Exception):
+class EvaluationError(StorageError):
     """The evaluation cannot run on this dataset or with these options."""
 
 

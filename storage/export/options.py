@@ -6,12 +6,14 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from storage.errors import StorageError
+
 FORMAT_VERSION = "1"
 NS = 1_000_000_000
 Warn = Callable[[str], None]
 
 
-class ExportError(Exception):
+class ExportError(StorageError):
     """The export as a whole cannot go on (no database, an unknown session, an existing output)."""
 
 
