@@ -17,7 +17,7 @@ from dataclasses import dataclass, replace
 from enum import StrEnum
 from typing import Annotated, Any, Literal, NoReturn
 
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
+from pydantic import BaseModel, ConfigDict, Field, StrictInt, TypeAdapter
 
 from protocol.errors import IllegalEvent
 from protocol.study import RATING_MAX, RATING_MIN, Pose2D, Study, seconds_to_ns
@@ -53,7 +53,7 @@ class Answer(_Frozen):
     kind: Literal["answer"] = "answer"
     at: int
     prompt_id: str
-    ratings: dict[str, int]
+    ratings: dict[str, StrictInt]  # never a bool made 1; the scale is checked in `_on_answer`
 
 
 class SkipPrompt(_Frozen):
@@ -544,8 +544,11 @@ def _on_answer(step: _Step, event: Answer) -> None:
             f"{sorted(missing)}, unknown {sorted(extra)}",
         )
     for qid, rating in event.ratings.items():
-        if isinstance(rating, bool) or not RATING_MIN <= rating <= RATING_MAX:
-            step.fail("rating_out_of_range", f"{qid}: rating {rating!r} is outside 1-5")
+        if not RATING_MIN <= rating <= RATING_MAX:
+            step.fail(
+                "rating_out_of_range",
+                f"{qid}: rating {rating!r} is outside {RATING_MIN}-{RATING_MAX}",
+            )
     step.close_prompt(event.at, "answered", dict(event.ratings))
 
 

@@ -14,6 +14,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, Strict, TypeAdapter, model_validator
 
 from protocol.features import FACIAL_FEATURES
+from protocol.study import RATING_MAX, RATING_MIN
 
 PROTOCOL_VERSION = 1
 MAX_MESSAGE_BYTES = 2 * 1024 * 1024  # larger messages get `message_too_large`; the socket lives on
@@ -37,7 +38,8 @@ ClientTime = Annotated[
 ]
 Finite = Annotated[float, Strict(), Field(allow_inf_nan=False)]
 Flag = Annotated[bool, Strict()]
-Rating = Annotated[int, Strict(), Field(ge=1, le=5)]
+# The wire's strict type check; the engine's check (protocol/engine.py) is the answer rule.
+Rating = Annotated[int, Strict(), Field(ge=RATING_MIN, le=RATING_MAX)]
 Count = Annotated[int, Strict(), Field(gt=0, le=100_000)]
 Cell = Annotated[int, Strict(), Field(ge=-1, le=100)]
 TaskIndex = Annotated[int, Strict(), Field(ge=0, le=MAX_TASK_INDEX)]
@@ -535,10 +537,12 @@ class LivePrediction(_Msg):
     """The live model's prediction of one question from the window ending at `window_end`
     (docs/prediction.md)."""
 
-    rating: int = Field(ge=1, le=5)
+    rating: int = Field(ge=RATING_MIN, le=RATING_MAX)
     p_low: float = Field(ge=0.0, le=1.0, description="Probability of a rating the study calls low.")
     low: bool = Field(description="Whether the predicted rating is a low one.")
-    probabilities: dict[str, float] = Field(description="Rating '1'..'5' -> probability.")
+    probabilities: dict[str, float] = Field(
+        description=f"Rating '{RATING_MIN}'..'{RATING_MAX}' -> probability."
+    )
     window_end: int = Field(description="The window's end, server clock (ns).")
     window_active: int = Field(description="The window's end, session active time (ns).")
 

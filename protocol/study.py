@@ -16,6 +16,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from protocol.errors import StudyError, StudyIssue
 
 NS_PER_S = 1_000_000_000
+# The answer scale: a rating is an integer RATING_MIN to RATING_MAX (a 5-point Likert item).
+RATING_MIN, RATING_MAX = 1, 5
+RATINGS = tuple(range(RATING_MIN, RATING_MAX + 1))
 
 
 def seconds_to_ns(seconds: float) -> int:
@@ -58,8 +61,11 @@ class Question(_Strict):
     @field_validator("anchors")
     @classmethod
     def _five_anchors(cls, anchors: tuple[str, ...]) -> tuple[str, ...]:
-        if len(anchors) != 5:
-            raise ValueError(f"needs exactly 5 anchor labels (ratings 1-5), got {len(anchors)}")
+        if len(anchors) != len(RATINGS):
+            raise ValueError(
+                f"needs exactly {len(RATINGS)} anchor labels (ratings {RATING_MIN}-{RATING_MAX}), "
+                f"got {len(anchors)}"
+            )
         return anchors
 
     def is_low(self, rating: int) -> bool:
@@ -95,9 +101,6 @@ class Study(_Strict):
         return tuple(q.id for q in self.questions)
 
 
-RATING_MIN, RATING_MAX = 1, 5
-
-
 def _semantic_issues(study: Study) -> list[StudyIssue]:
     issues: list[StudyIssue] = []
     names = set(study.behaviours)
@@ -121,9 +124,12 @@ def _semantic_issues(study: Study) -> list[StudyIssue]:
         for rating in question.low_ratings:
             if not RATING_MIN <= rating <= RATING_MAX:
                 issues.append(
-                    StudyIssue(f"questions[{i}].low_ratings", f"rating {rating} is outside 1-5")
+                    StudyIssue(
+                        f"questions[{i}].low_ratings",
+                        f"rating {rating} is outside {RATING_MIN}-{RATING_MAX}",
+                    )
                 )
-        if len(set(question.low_ratings)) == RATING_MAX:
+        if set(question.low_ratings) >= set(RATINGS):
             issues.append(
                 StudyIssue(
                     f"questions[{i}].low_ratings", "every rating is low: the label says nothing"

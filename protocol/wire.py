@@ -33,6 +33,7 @@ from protocol.messages import (
     ErrorCode,
     ErrorMsg,
 )
+from protocol.study import RATING_MAX, RATING_MIN
 
 MAX_JSON_DEPTH = 201  # pydantic-core's (jiter's) nesting limit, measured; a message needs 6
 MAX_CLOCK_DISTANCE_NS = 24 * 3600 * 10**9  # a mapped client time within a day of the server's
@@ -106,7 +107,7 @@ def _classify(exc: ValidationError, kind: object) -> tuple[ErrorCode, str]:
     if kind == "answer" and loc[:1] == ("ratings",) and len(loc) == 2:
         return (
             ErrorCode.RATING_OUT_OF_RANGE,
-            f"ratings.{_clip(str(loc[1]), 64)}: a rating is an integer 1-5",
+            f"ratings.{_clip(str(loc[1]), 64)}: a rating is an integer {RATING_MIN}-{RATING_MAX}",
         )
     where = ".".join(_clip(str(p), 64) for p in loc)
     return ErrorCode.INVALID_MESSAGE, f"{where}: {err['msg']}" if where else err["msg"]

@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from protocol.messages import LivePrediction, Predictions, PromptMark
+from protocol.study import RATING_MAX, RATING_MIN, RATINGS
 from server.clock import Clock
 from storage.db import PredictionRow
 from storage.export.live import LiveBuffer
@@ -58,12 +59,12 @@ PREDICTION_SCHEMA = {
         "question": {"type": "string"},
         "window_end": {"type": "integer", "description": "server clock, ns"},
         "window_active_s": {"type": "number", "description": "session active time, s"},
-        "rating": {"type": "integer", "minimum": 1, "maximum": 5},
+        "rating": {"type": "integer", "minimum": RATING_MIN, "maximum": RATING_MAX},
         "p_low": {"type": "number", "minimum": 0, "maximum": 1},
         "low": {"type": "boolean"},
         "probabilities": {
             "type": "object",
-            "properties": {str(r): {"type": "number"} for r in range(1, 6)},
+            "properties": {str(r): {"type": "number"} for r in RATINGS},
         },
         "prompt_id": {
             "type": ["string", "null"],

@@ -84,7 +84,7 @@ from protocol.messages import (
     TaskEndedMsg,
     TaskStartedMsg,
 )
-from protocol.study import RATING_MAX, RATING_MIN, Study
+from protocol.study import Study
 from server.errors import ServerError
 from storage.db import AnswerRow, PromptRow
 
@@ -542,17 +542,14 @@ class SessionCore:
 
     def answer(self, answer: AnswerInput, *, at: int) -> Step:
         """An answer from a client: refused for the wrong role, acknowledged again (and recorded
-        as a duplicate, not stored) for a prompt already answered, else an engine event."""
+        as a duplicate, not stored) for a prompt already answered, else an engine event. What an
+        answer may hold (the open prompt, its questions, the rating scale) is the engine's rule;
+        its refusal becomes the wire's error through REFUSALS."""
         if answer.role is not self.answerer:
             raise ClientError(
                 ErrorCode.NOT_ALLOWED_FOR_ROLE,
                 f"in {self.mode} mode the {self.answerer.value} client answers",
             )
-        for qid, rating in answer.msg.ratings.items():  # before the duplicate check
-            if isinstance(rating, bool) or not RATING_MIN <= rating <= RATING_MAX:
-                raise ClientError(
-                    ErrorCode.RATING_OUT_OF_RANGE, f"{qid}: rating {rating!r} is outside 1-5"
-                )
         if answer.msg.prompt_id in self.answered:
             return Step(
                 records=(self._answer_record(answer, at, duplicate=True),),

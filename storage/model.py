@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from protocol.study import RATINGS
 from storage.dataset import Dataset
 from storage.errors import StorageError
 from storage.evaluation.features import (
@@ -154,7 +155,7 @@ class LiveModel:
             forest = self.forests[question["id"]]
             proba = self._packed[question["id"]].proba(x[0])
             classes = [int(c) for c in forest.classes_]
-            probabilities = {r: 0.0 for r in range(1, 6)}
+            probabilities = {r: 0.0 for r in RATINGS}
             for c, p in zip(classes, proba.tolist()):
                 probabilities[c] = round(float(p), 6)
             rating = classes[int(np.argmax(proba))]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+from pydantic import ValidationError
 
 from protocol.engine import (
     Answer,
@@ -199,3 +200,9 @@ def test_illegal_events_raise_one_error_with_a_stable_code_and_change_nothing(pr
         engine.handle(event)
     assert info.value.code == code
     assert engine.state is state
+
+
+@pytest.mark.parametrize("rating", [True, 3.0, "3"])
+def test_an_answer_event_holds_integer_ratings_only_never_a_bool_taken_for_1(rating):
+    with pytest.raises(ValidationError):
+        Answer(at=T0, prompt_id="p0001", ratings={"competence": rating})

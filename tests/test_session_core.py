@@ -198,6 +198,27 @@ def test_an_answer_already_stored_is_acknowledged_again_and_not_committed():
     assert info.value.code is ErrorCode.NOT_ALLOWED_FOR_ROLE
 
 
+@pytest.mark.parametrize("rating", [0, 6, -(2**63)])
+def test_the_rating_scale_is_the_engines_rule_and_its_refusal_the_wires_code(rating):
+    """The core does not check ratings itself: an answer that got past the wire's type check
+    (here built without it) is refused by the engine, mapped to `rating_out_of_range`, and the
+    core is exactly as it was."""
+    core = new_core("vr")
+    core.accept(core.event(StartSession(at=T0)))
+    at = T0
+    while core.state.phase is not Phase.PROMPTING:
+        at = core.next_deadline()
+        core.accept(core.event(Tick(at=at)))
+    before = (core.state, core.seq, set(core.answered))
+    ratings = {**RATINGS, "surprise": rating}
+    msg = AnswerMsg.model_construct(prompt_id=core.state.prompt.id, ratings=ratings, tapped_at=at)
+    with pytest.raises(ClientError) as info:
+        core.answer(AnswerInput(role=W, msg=msg, tapped_at_server=at), at=at)
+    assert info.value.code is ErrorCode.RATING_OUT_OF_RANGE
+    assert "surprise" in str(info.value)
+    assert (core.state, core.seq, set(core.answered)) == before
+
+
 def test_engine_refusals_map_to_wire_codes_and_http_details_from_one_table():
     for code, (wire, detail) in REFUSALS.items():
         r = refusal(IllegalEvent(code, "running", "answer", "why"))

@@ -9,6 +9,8 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
+from protocol.study import RATING_MAX, RATING_MIN
+
 # Mean rating per question for a window showing only that behaviour (before the person's bias).
 BEHAVIOUR_MEANS: dict[str, dict[str, float]] = {
     "nav_stack": {"competence": 4.4, "surprise": 1.7, "intention": 4.3},
@@ -69,7 +71,7 @@ class Rater:
         for qid in question_ids:
             value = self.expected(qid, segments, phase) + MOOD_SIGN.get(qid, 0.0) * mood
             value += float(self._rng.normal(0.0, self.noise_sd))
-            ratings[qid] = int(min(5, max(1, round(value))))
+            ratings[qid] = int(min(RATING_MAX, max(RATING_MIN, round(value))))
         return ratings
 
     def think_time(self) -> float:

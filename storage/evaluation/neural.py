@@ -27,7 +27,9 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-CLASSES = 5
+from protocol.study import RATING_MIN, RATINGS
+
+CLASSES = len(RATINGS)  # one logit per rating, lowest first
 HEAD = (512, 256, 64)
 
 
@@ -279,14 +281,14 @@ class NeuralClassifier:
         parameters = sum(p.numel() for p in model.parameters())
         self.trained = TrainedNet(model, scale, node_scale, 0, 0, parameters)
         tx, tn, tm = self._tensors(x, valid, train.get("nodes"), train.get("node_mask"))
-        ty = torch.from_numpy(np.asarray(train["y"], np.int64) - 1)
+        ty = torch.from_numpy(np.asarray(train["y"], np.int64) - RATING_MIN)
         vx, vn, vm = self._tensors(
             validation["x"],
             validation["valid"],
             validation.get("nodes"),
             validation.get("node_mask"),
         )
-        vy = torch.from_numpy(np.asarray(validation["y"], np.int64) - 1)
+        vy = torch.from_numpy(np.asarray(validation["y"], np.int64) - RATING_MIN)
         optimiser = torch.optim.AdamW(model.parameters(), lr=hyper.learning_rate, weight_decay=0.01)
         loss_fn = torch.nn.CrossEntropyLoss()
         generator = torch.Generator().manual_seed(self.seed)
@@ -330,4 +332,4 @@ class NeuralClassifier:
         model = self.trained.model.eval()
         with torch.inference_mode():
             logits = model(x, n, m)
-        return logits.argmax(1).numpy().astype(np.int64) + 1
+        return logits.argmax(1).numpy().astype(np.int64) + RATING_MIN

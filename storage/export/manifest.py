@@ -6,6 +6,7 @@ import hashlib
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from protocol.study import RATING_MAX, RATING_MIN, RATINGS
 from storage.export.features import FEATURE_GROUPS
 from storage.export.options import FORMAT_VERSION
 from storage.export.writer import META_FIELDS
@@ -17,7 +18,7 @@ if TYPE_CHECKING:
 class Stats:
     def __init__(self, question_ids: list[str], layout: dict):
         self.question_ids = question_ids
-        self.hist = {q: [0] * 5 for q in question_ids}
+        self.hist = {q: [0] * len(RATINGS) for q in question_ids}
         self.low = {q: 0 for q in question_ids}
         self.masks = {name: [0, 0] for name, spec in layout.items() if name.endswith("_mask")}
         self.participants: dict[str, dict] = {}  # participant id -> its code and sessions
@@ -26,8 +27,8 @@ class Stats:
 
     def add(self, sample: Sample) -> None:
         for q, r in sample.ratings.items():
-            if q in self.hist and 1 <= r <= 5:
-                self.hist[q][r - 1] += 1
+            if q in self.hist and RATING_MIN <= r <= RATING_MAX:
+                self.hist[q][r - RATING_MIN] += 1
         for q, is_low in sample.low.items():
             self.low[q] += int(is_low)
         for name in self.masks:
