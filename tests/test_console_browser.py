@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
 import re
 import threading
 import time
@@ -25,6 +24,7 @@ from clients.simulator.client import run_simulation
 from tests.browser import chromium  # noqa: E402
 from tests.studies import DELETE, study_toml  # noqa: E402
 from tests.test_phone_browser import Relay  # noqa: E402
+from tests.timeouts import TIMEOUT_SCALE
 
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts" / "console"
 DESKTOP = {"viewport": {"width": 1280, "height": 800}}
@@ -38,7 +38,7 @@ PHONE = {
 TABLET = {"viewport": {"width": 820, "height": 1180}, "device_scale_factor": 2, "has_touch": True}
 
 # Every wait is a multiple of one unit; slow machines scale it with the environment.
-SCALE = float(os.environ.get("SEAN_TOGETHER_TEST_TIMEOUT_SCALE", "1"))
+SCALE = TIMEOUT_SCALE
 WAIT = 15_000 * SCALE  # ms
 LONG_WAIT = 40_000 * SCALE
 

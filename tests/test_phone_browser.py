@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import itertools
 import json
-import os
 import re
 import socket
 import struct
@@ -32,6 +31,7 @@ from playwright.sync_api import Browser, Page, expect  # noqa: E402
 
 from protocol.study import default_study
 from tests.browser import chromium  # noqa: E402
+from tests.timeouts import TIMEOUT_SCALE
 
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts" / "phone"
 PHONE = {
@@ -44,7 +44,7 @@ SMALL_PHONE = {**PHONE, "viewport": {"width": 320, "height": 568}}
 MIN_TARGET_PX = 44
 
 # Every wait is a multiple of one unit; slow machines scale it with the environment.
-UNIT_MS = 1000 * float(os.environ.get("SEAN_TOGETHER_TEST_TIMEOUT_SCALE", "1"))
+UNIT_MS = 1000 * TIMEOUT_SCALE
 PROMPT_WAIT = 30 * UNIT_MS  # the first pause is 36 s of active time after the start (sped up)
 WAIT = 10 * UNIT_MS
 

@@ -5,7 +5,6 @@ simulator as SEAN and its participant. Screenshot: test-artifacts/console/predic
 from __future__ import annotations
 
 import asyncio
-import os
 import threading
 from pathlib import Path
 
@@ -15,10 +14,10 @@ from clients.simulator.client import run_simulation
 from storage.synthetic import synthetic_live_model
 from tests.browser import chromium
 from tests.sessions import one_task_study
-from tests.timeouts import timeout
+from tests.timeouts import TIMEOUT_SCALE, timeout
 
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts" / "console"
-WAIT = 40_000 * float(os.environ.get("SEAN_TOGETHER_TEST_TIMEOUT_SCALE", "1"))  # ms
+WAIT = 40_000 * TIMEOUT_SCALE  # ms
 
 
 def test_the_console_draws_each_questions_predictions_pauses_and_answers(server_factory, tmp_path):

@@ -28,8 +28,9 @@ from playwright.sync_api import expect
 from server.process import free_port
 from tests.browser import chromium
 from tests.test_phone_browser import PHONE, SCREEN_LOG
+from tests.timeouts import TIMEOUT_SCALE
 
-SCALE = float(os.environ.get("SEAN_TOGETHER_TEST_TIMEOUT_SCALE", "1"))
+SCALE = TIMEOUT_SCALE
 TOKEN = "tls-test-token"
 LAB_HOST = "lab.test"
 

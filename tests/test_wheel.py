@@ -25,9 +25,10 @@ from playwright.sync_api import expect
 
 from server.process import free_port
 from tests.browser import chromium
+from tests.timeouts import TIMEOUT_SCALE
 
 ROOT = Path(__file__).resolve().parent.parent
-SCALE = float(os.environ.get("SEAN_TOGETHER_TEST_TIMEOUT_SCALE", "1"))
+SCALE = TIMEOUT_SCALE
 TOKEN = "wheel-test-token"
 
 
