@@ -80,3 +80,19 @@ def test_a_benchmark_runs_as_a_script_on_the_installed_package(path):
         and node.value.id == "sys"
     ]
     assert touches_path == [], f"{path.name} uses sys.path at lines {touches_path}"
+
+
+def test_conftest_holds_only_fixtures_and_the_helpers_live_in_named_modules():
+    tree = ast.parse((ROOT / "tests" / "conftest.py").read_text())
+    defined = [n for n in tree.body if isinstance(n, ast.FunctionDef | ast.ClassDef | ast.Assign)]
+    not_fixtures = [
+        getattr(n, "name", None) or ast.unparse(n)
+        for n in defined
+        if not (
+            isinstance(n, ast.FunctionDef)
+            and any("fixture" in ast.unparse(d) for d in n.decorator_list)
+        )
+    ]
+    assert not_fixtures == []
+    for path in sorted((ROOT / "tests").rglob("*.py")):
+        assert "tests.conftest" not in _imports(path), f"{path.name}: import from a named module"
