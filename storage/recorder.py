@@ -18,11 +18,13 @@ from __future__ import annotations
 import json
 import struct
 import sys
+import tempfile
 import threading
 import time
 import zlib
 from array import array
 from collections import deque
+from collections.abc import Iterable, Iterator
 from concurrent.futures import Future
 from pathlib import Path
 from typing import Any
@@ -129,6 +131,13 @@ FOXGLOVE_PERIOD_NS = 33_000_000
 # (a disk that cannot keep up slows ingest down rather than filling the memory).
 MAX_PENDING_BYTES = 64 * 1024 * 1024
 
+# The chunk indexes wait for the summary in an unnamed file next to the recording, written through
+# a buffer of this size (a system call every few hundred chunks), not in memory: a chunk index is
+# about 180 bytes, 4 chunks a second, 2.5 MB per session-hour (docs/recording.md).
+CHUNK_INDEX_BUFFER = 64 * 1024
+# The summary is written from that file in pieces of this size.
+_SUMMARY_PIECE = 1024 * 1024
+
 # A message record's opcode, length, channel id, sequence, log time and publish time (MCAP spec).
 _MESSAGE = struct.Struct("<BQHIQQ")
 _MESSAGE_FIXED = 22  # the record length without the data
@@ -173,10 +182,11 @@ class Recorder:
         self._channels: dict[str, int] = {}
         self._closed = False
         self.messages = 0
-        self.flush_latencies: list[int] = []  # per chunk: its oldest message's wait for disk, ns
+        # Per chunk, the newest 4096: its oldest message's wait for disk, ns.
+        self.flush_latencies: deque[int] = deque(maxlen=4096)
         self._new_chunk()
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._writer = _Writer(open(self.path, "wb", buffering=0), self.flush_latencies)
+        self._writer = _Writer(self.path, self.flush_latencies)
         self._writer.header(
             _record(Header(profile=PROFILE, library=f"sean-together/{FORMAT_VERSION}"))
         )
@@ -479,10 +489,18 @@ class _Writer:
     the disk anyway (`drain`) does what is left itself, which saves waiting for the OS to run
     the thread. Whoever writes holds `file_lock`, and jobs are only taken under it, so the
     order holds. The Python work per chunk is a few small packs; zstd and the write run
-    without the GIL."""
+    without the GIL.
 
-    def __init__(self, file, latencies: list[int]):
-        self._file = file
+    The summary's chunk indexes, one per chunk, go to an unnamed temporary file in the
+    recording's folder (gone with the process if it dies, on the same disk as the recording)
+    and are copied into the summary at the end; the rest of the summary is a few records per
+    channel. So a recording's memory does not grow with its length."""
+
+    def __init__(self, path: Path, latencies: deque[int]):
+        self._file = open(path, "wb", buffering=0)
+        self._chunk_indexes = tempfile.TemporaryFile(
+            dir=path.parent, prefix=f".{path.name}.", buffering=CHUNK_INDEX_BUFFER
+        )
         self._latencies = latencies
         self._jobs: deque = deque()
         self._thread = _WriterThread.shared()
@@ -496,7 +514,6 @@ class _Writer:
         # The summary, built up as the file is written.
         self._schemas: list[bytes] = []
         self._channels: list[bytes] = []
-        self._chunk_indexes: list[bytes] = []
         self._metadata_indexes: list[bytes] = []
         self._stats = Statistics(
             attachment_count=0,
@@ -584,6 +601,7 @@ class _Writer:
                     self._file.flush()
                 if self._finished:
                     self._file.close()
+                    self._chunk_indexes.close()
             except OSError as exc:
                 self._error = self._error or exc
         for future in done:
@@ -651,7 +669,7 @@ class _Writer:
             offset += _MESSAGE_INDEX.size + 8 * len(entries)
             counts[channel_id] = counts.get(channel_id, 0) + len(entries) // 2
         self._write(*records)
-        self._chunk_indexes.append(
+        self._chunk_indexes.write(
             _record(
                 ChunkIndex(
                     message_start_time=job.start,
@@ -676,11 +694,12 @@ class _Writer:
         stats.chunk_count += 1
         if job.oldest is not None:  # in the file now: this is the real wait
             self._latencies.append(time.monotonic_ns() - job.oldest)
-            del self._latencies[:-4096]
 
     def _do_finish(self) -> None:
         """Data end, then the summary (schemas, channels, statistics, chunk and metadata
-        indexes), its offsets and the footer, as the `mcap` package's writer lays them out."""
+        indexes), its offsets and the footer, as the `mcap` package's writer lays them out. The
+        chunk indexes are copied from their file in pieces, so the summary of a long recording
+        is never in memory whole."""
         self._write(_DATA_END)
         summary_start = self._offset
         stats = self._stats
@@ -690,31 +709,36 @@ class _Writer:
         stats.channel_message_counts = {
             i: counts.get(i, 0) for i in range(1, len(self._channels) + 1)
         }
-        groups = [
-            (Opcode.SCHEMA, self._schemas),
-            (Opcode.CHANNEL, self._channels),
-            (Opcode.STATISTICS, [_record(stats)]),
-            (Opcode.CHUNK_INDEX, self._chunk_indexes),
-            (Opcode.METADATA_INDEX, self._metadata_indexes),
+        spill = self._chunk_indexes
+        spill_length = spill.tell()
+        spill.flush()
+        spill.seek(0)
+        groups: list[tuple[int, int, Iterable[bytes]]] = [  # opcode, length, its bytes
+            (Opcode.SCHEMA, *_whole(self._schemas)),
+            (Opcode.CHANNEL, *_whole(self._channels)),
+            (Opcode.STATISTICS, *_whole([_record(stats)])),
+            (Opcode.CHUNK_INDEX, spill_length, _pieces(spill, spill_length)),
+            (Opcode.METADATA_INDEX, *_whole(self._metadata_indexes)),
         ]
-        summary, offsets = bytearray(), bytearray()
-        for opcode, records in groups:
-            if records:
-                group = b"".join(records)
-                offsets += _record(
-                    SummaryOffset(
-                        group_opcode=opcode,
-                        group_start=summary_start + len(summary),
-                        group_length=len(group),
-                    )
+        offsets, crc = bytearray(), 0
+        for opcode, length, pieces in groups:
+            if not length:
+                continue
+            offsets += _record(
+                SummaryOffset(
+                    group_opcode=opcode,
+                    group_start=self._offset,
+                    group_length=length,
                 )
-                summary += group
-        summary_offset_start = summary_start + len(summary)
-        summary += offsets
+            )
+            for piece in pieces:
+                crc = zlib.crc32(piece, crc)
+                self._write(piece)
+        summary_offset_start = self._offset
         footer_head = struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, summary_offset_start)
-        crc = zlib.crc32(footer_head, zlib.crc32(summary))
+        crc = zlib.crc32(footer_head, zlib.crc32(offsets, crc))
         self._write(
-            bytes(summary),
+            bytes(offsets),
             _record(
                 Footer(
                     summary_start=summary_start,
@@ -724,3 +748,18 @@ class _Writer:
             ),
             MCAP0_MAGIC,
         )
+
+
+def _whole(records: list[bytes]) -> tuple[int, list[bytes]]:
+    data = b"".join(records)
+    return len(data), [data]
+
+
+def _pieces(file, length: int) -> Iterator[bytes]:
+    """`length` bytes of `file` from where it is, in pieces of at most `_SUMMARY_PIECE`."""
+    while length:
+        piece = file.read(min(length, _SUMMARY_PIECE))
+        if not piece:
+            raise RecorderError(f"the chunk index file ended {length} bytes early")
+        length -= len(piece)
+        yield piece

@@ -14,6 +14,7 @@ import random
 import shutil
 import threading
 import time
+import tracemalloc
 from pathlib import Path
 
 import pytest
@@ -260,3 +261,34 @@ def test_a_disk_that_cannot_keep_up_makes_the_writer_wait_instead_of_filling_mem
     assert not producer.is_alive() and peak[0] <= limit + 2 * chunk
     found = [m.sequence for _, _, m in make_reader(io.BytesIO(bytes(received))).iter_messages()]
     assert found == list(range(2000))
+
+
+def test_a_long_recording_keeps_its_chunk_indexes_on_disk_not_in_memory(tmp_path, monkeypatch):
+    """A chunk index is about 180 bytes, 4 a second per session: an hour-long session would hold
+    2.5 MB of them until its file closes. They wait in a file; the summary copies them in pieces
+    (made small here, so that the copy takes many)."""
+    monkeypatch.setattr(storage.recorder, "_SUMMARY_PIECE", 4096)
+    path = tmp_path / "se_long.mcap"
+    note = {"text": "n", "kind": "note"}
+    used = []
+    tracemalloc.start()
+    try:
+        with Recorder(path, metadata={}, chunk_size=1) as rec:  # a chunk per message
+            for i in range(9000):
+                rec.write("/session/notes", log_time=T0 + i * MS, message=note)
+                if i in (999, 8999):
+                    rec.flush()
+                    used.append(tracemalloc.get_traced_memory()[0])
+    finally:
+        tracemalloc.stop()
+    # 8000 chunk indexes held in memory were 1.3 MB; the flush waits (4096 ints) and the free
+    # lists of a few small types are about 0.3 MB.
+    assert used[1] - used[0] < 600_000, used
+    assert not [p for p in tmp_path.iterdir() if p != path]  # the index file has no name
+    with open(path, "rb") as handle:
+        reader = make_reader(handle)
+        summary = reader.get_summary()
+        assert summary is not None and len(summary.chunk_indexes) >= 9000
+        assert summary.statistics is not None and summary.statistics.message_count == 9000
+    # Both readers find every message through the summary's chunk indexes.
+    assert assert_node_reads_it_all(path)["indexed"]["channels"]["/session/notes"]["count"] == 9000
