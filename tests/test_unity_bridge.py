@@ -587,6 +587,28 @@ def test_the_csharp_client_runs_a_live_session_through_two_server_restarts(
     assert len(clocks) >= 6 and all(abs(c["offset"] + CLOCK_OFFSET_NS) < 20_000_000 for c in clocks)
 
 
+QUIET_TIMEOUT_S = 3.5  # between the bridge's 2 s heartbeat and the 5 s of its clock bursts
+
+
+def test_the_heartbeat_keeps_a_quiet_world_connected_and_5_s_would_not(build, server_factory):
+    """A world that captures nothing (no frames) sends only its heartbeat and its clock bursts.
+    Against a server that closes a silent world after 3.5 s, the default heartbeat keeps it on
+    its first connection; a client sending only every 5 s (the clock bursts alone, as before the
+    heartbeat) is closed with 4410, so this would fail with that interval."""
+    server = server_factory(
+        time_scale=1.0, extra_env={"SEAN_TOGETHER_CLIENT_TIMEOUT_S": str(QUIET_TIMEOUT_S)}
+    )
+    tokens = []
+    for code in ("QUIET", "SLOW"):
+        sid = server.api("POST", "/api/sessions", {"mode": "vr", "participant_code": code})["id"]
+        tokens.append(server.api("GET", f"/api/sessions/{sid}/credentials")["world_token"])
+    result = _run(build, "--quiet", server.ws_url, "7", *tokens, seconds=60)
+    assert result.returncode == 0, result.stdout + result.stderr
+    quiet = next(line for line in result.stdout.splitlines() if line.startswith("@quiet"))
+    assert "default: connections=1 closes=[];" in quiet, quiet
+    assert "4410" in quiet.split("every 5 s:")[1], quiet
+
+
 def test_every_asset_of_the_package_has_its_meta_file_for_a_git_url_install():
     spec = importlib.util.spec_from_file_location("unity_meta", BRIDGE / "Tests" / "unity_meta.py")
     unity_meta = importlib.util.module_from_spec(spec)

@@ -20,6 +20,7 @@ namespace SeanTogether.Protocol
         public const int CloseForbidden = 4403;
         public const int CloseHelloTimeout = 4408;
         public const int CloseReplaced = 4409;
+        public const int CloseSilent = 4410; // nothing received for the server's client_timeout_s
     }
 
     public enum StreamKind { RobotPose, ParticipantPose, Pedestrians, Gaze, Face, Occupancy, Goal }

@@ -40,6 +40,12 @@ namespace SeanTogether
         public double ProbeSpacingSeconds = 0.01;
         public double ResyncSeconds = 5;
         public double PongTimeoutSeconds = 2;
+        /// <summary>A ping goes out whenever nothing else has been sent for this long (frames and
+        /// clock bursts count). The server closes a world it has heard nothing from for its
+        /// `client_timeout_s` (6 s by default) with 4410; the wire protocol asks for something
+        /// at least every 2 s, so that a late ping on a busy frame is still well inside it.</summary>
+        public double HeartbeatSeconds = DefaultHeartbeatSeconds;
+        public const double DefaultHeartbeatSeconds = 2;
         /// <summary>A new burst this far from the current estimate means the server's clock
         /// changed (a restart with another time scale): start the drift fit afresh.</summary>
         public double ClockJumpMs = 20;
@@ -56,6 +62,7 @@ namespace SeanTogether
             if (string.IsNullOrEmpty(Token)) throw new ArgumentException("the session's device token is required");
             if (Streams == null || Streams.Count == 0) throw new ArgumentException("announce at least one stream");
             if (!(FlushHz > 0)) throw new ArgumentException("FlushHz must be positive");
+            if (!(HeartbeatSeconds > 0)) throw new ArgumentException("HeartbeatSeconds must be positive");
             if (MaxFramesPerMessage < 1 || MaxFramesPerMessage > WireProtocol.MaxFramesPerMessage)
                 throw new ArgumentException("MaxFramesPerMessage must be 1-" + WireProtocol.MaxFramesPerMessage);
             if (MaxMessageChars > WireProtocol.MaxMessageBytes / 2)
@@ -313,6 +320,10 @@ namespace SeanTogether
             public readonly ConcurrentDictionary<long, TaskCompletionSource<ClockProbe>> Pongs =
                 new ConcurrentDictionary<long, TaskCompletionSource<ClockProbe>>();
             public volatile bool Welcomed, ClockReady, Closing;
+            /// <summary>The sender's time (seconds since the connection opened) and when it last
+            /// sent something; both only used by the sender task.</summary>
+            public readonly Stopwatch Clock = Stopwatch.StartNew();
+            public double LastSent;
             public Task Sender, ClockSync;
 
             public void Enqueue(Outgoing item, bool afterClock)
@@ -456,20 +467,31 @@ namespace SeanTogether
 
         private async Task SendLoop(Connection c)
         {
-            var sw = Stopwatch.StartNew();
+            Stopwatch sw = c.Clock;
             double period = 1.0 / _options.FlushHz;
+            double heartbeat = _options.HeartbeatSeconds;
             double nextFlush = 0;
             try
             {
                 while (!c.Cts.IsCancellationRequested)
                 {
-                    double wait = Math.Max(0, nextFlush - sw.Elapsed.TotalSeconds);
-                    await c.Wake.WaitAsync(TimeSpan.FromSeconds(wait), c.Cts.Token).ConfigureAwait(false);
+                    // Woken by anything queued; else at the next flush or heartbeat, whichever is first.
+                    double now = sw.Elapsed.TotalSeconds;
+                    double due = c.Welcomed ? c.LastSent + heartbeat : now + heartbeat;
+                    if (c.ClockReady) due = Math.Min(due, nextFlush);
+                    await c.Wake.WaitAsync(TimeSpan.FromSeconds(Math.Max(0, due - now)), c.Cts.Token).ConfigureAwait(false);
                     Outgoing o;
                     while (c.Immediate.TryDequeue(out o))
                     {
                         if (o.Close) { await CloseGracefully(c).ConfigureAwait(false); return; }
                         await SendText(c, o).ConfigureAwait(false);
+                    }
+                    if (c.Welcomed && sw.Elapsed.TotalSeconds - c.LastSent >= heartbeat)
+                    {
+                        // Nothing sent for a while (no frames, between clock bursts): a ping, whose
+                        // pong nobody waits for, so that the server knows the world is still here.
+                        long id = Interlocked.Increment(ref _pingId);
+                        await SendText(c, new Outgoing { Build = () => ClientMessages.Ping(id, _clock.NowNs()) }).ConfigureAwait(false);
                     }
                     if (!c.ClockReady) { nextFlush = Math.Max(nextFlush, sw.Elapsed.TotalSeconds); continue; }
                     while (c.AfterClock.TryDequeue(out o)) await SendText(c, o).ConfigureAwait(false);
@@ -496,6 +518,7 @@ namespace SeanTogether
         {
             byte[] bytes = Encoding.UTF8.GetBytes(o.Build());
             await c.Ws.SendAsync(new ArraySegment<byte>(bytes), WebSocketMessageType.Text, true, c.Cts.Token).ConfigureAwait(false);
+            c.LastSent = c.Clock.Elapsed.TotalSeconds;
             if (o.Sent != null) o.Sent();
         }
 
@@ -509,6 +532,7 @@ namespace SeanTogether
                 {
                     byte[] bytes = Encoding.UTF8.GetBytes(batch.Json);
                     await c.Ws.SendAsync(new ArraySegment<byte>(bytes), WebSocketMessageType.Text, true, c.Cts.Token).ConfigureAwait(false);
+                    c.LastSent = c.Clock.Elapsed.TotalSeconds;
                     lock (_gate) _framesSent += batch.Count;
                 }
                 catch
