@@ -120,6 +120,7 @@ def write_synthetic_export(
             "max_people": k,
             "fov_deg": None,
             "resnet_weights": "synthetic.pth" if resnet else None,
+            "resnet_weights_sha256": None,  # no weights file behind the synthetic embedding
         },
         "features": {},
         "meta": {},

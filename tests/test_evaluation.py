@@ -269,6 +269,9 @@ def test_occupancy_is_resnet18_whenever_weights_are_there(tmp_path, monkeypatch)
     )
     encoding, _ = choose_occupancy(embedded)
     assert (encoding.kind, encoding.weights) == ("resnet18-export", "synthetic.pth")
+    # The export's weights by content too (its manifest's options, docs/dataset.md).
+    embedded.manifest["options"]["resnet_weights_sha256"] = "ab" * 32
+    assert choose_occupancy(embedded)[0].weights_sha256 == "ab" * 32
     weights = save_random_weights(tmp_path / "w.pth")
     monkeypatch.setenv(RESNET_ENV, str(weights))
     encoding, found = choose_occupancy(plain)

@@ -29,7 +29,7 @@ from protocol.messages import StreamKind
 from protocol.study import Pose2D, default_study_text
 from storage.dataset import load_dataset
 from storage.db import AnswerRow, Database, ParticipantRow, PromptRow, SessionRow
-from storage.export import ExportOptions, export_dataset
+from storage.export import ExportError, ExportOptions, export_dataset
 from storage.recorder import Recorder
 from tests.servers import LiveServer
 from tests.sessions import run_session
@@ -622,6 +622,9 @@ def test_the_occupancy_embedding_uses_a_local_resnet18_state_dict(tmp_path):
         "occupancy_mask",
         "map_resnet18",
     ]
+    assert ds.manifest["options"]["resnet_weights"] == "resnet18.pt"
+    digest = hashlib.sha256(weights.read_bytes()).hexdigest()
+    assert ds.manifest["options"]["resnet_weights_sha256"] == digest
     direct = ResNet18Encoder(weights).embed(ds.features["occupancy"][0])
     np.testing.assert_allclose(emb[0], direct, rtol=1e-5, atol=1e-6)
     assert torch.is_tensor(torch.load(weights, weights_only=True)["conv1.weight"])
@@ -631,6 +634,26 @@ def test_the_occupancy_embedding_uses_a_local_resnet18_state_dict(tmp_path):
     torch.save({"conv1.weight": torch.zeros(1)}, tmp_path / "other.pt")
     with pytest.raises(ValueError, match="not a torchvision-layout ResNet-18"):
         ResNet18Encoder(tmp_path / "other.pt")
+
+
+def test_the_options_name_the_resnet_weights_by_content_as_well_as_by_file_name(tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    (tmp_path / "a" / "resnet18.pt").write_bytes(b"one set of weights")
+    (tmp_path / "b" / "resnet18.pt").write_bytes(b"another set of weights")
+    a = ExportOptions(resnet_weights=tmp_path / "a" / "resnet18.pt").as_dict()
+    b = ExportOptions(resnet_weights=tmp_path / "b" / "resnet18.pt").as_dict()
+    assert a["resnet_weights"] == b["resnet_weights"] == "resnet18.pt"
+    assert a["resnet_weights_sha256"] == hashlib.sha256(b"one set of weights").hexdigest()
+    assert b["resnet_weights_sha256"] == hashlib.sha256(b"another set of weights").hexdigest()
+    none = ExportOptions().as_dict()
+    assert none["resnet_weights"] is None and none["resnet_weights_sha256"] is None
+    with pytest.raises(ExportError, match="cannot read the ResNet-18 weights"):
+        ExportOptions(resnet_weights=tmp_path / "missing.pt")
+    # A model file's options, read back from such a manifest: the key is additive.
+    from storage.model import options_from_manifest
+
+    assert options_from_manifest({"options": a}) == ExportOptions()
 
 
 # ------------------------------------------------------------------- simulated sessions, for real

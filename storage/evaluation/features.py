@@ -64,7 +64,7 @@ class OccupancyEncoding:
 
     kind: str
     weights: str | None = None  # a file name, for resnet18 kinds
-    weights_sha256: str | None = None  # when computed here: the file we read
+    weights_sha256: str | None = None  # the file we read, or the export's (from its manifest)
 
     @property
     def description(self) -> str:
@@ -101,8 +101,15 @@ def choose_occupancy(
     if pooled:
         return OccupancyEncoding("pooled-9x9"), None
     if "map_resnet18" in ds.features and weights is None:
-        name = (ds.manifest.get("options") or {}).get("resnet_weights")
-        return OccupancyEncoding("resnet18-export", name), None
+        options = ds.manifest.get("options") or {}
+        return (
+            OccupancyEncoding(
+                "resnet18-export",
+                options.get("resnet_weights"),
+                options.get("resnet_weights_sha256"),
+            ),
+            None,
+        )
     if weights is not None:
         if not Path(weights).is_file():
             raise EvaluationError(f"{weights}: no such ResNet-18 weights file")

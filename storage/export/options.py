@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from storage.errors import StorageError
@@ -30,6 +31,7 @@ class ExportOptions:
     occupancy_px: int = 72  # 0.1 m per pixel, the resolution of the paper's lab map
     all_prompts: bool = False  # also prompts that were skipped, timed out or missed (no labels)
     resnet_weights: Path | None = None
+    _resnet_weights_sha256: str | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self):
         if self.window_s <= 0 or self.rate_hz <= 0:
@@ -47,6 +49,17 @@ class ExportOptions:
                 raise ExportError(f"{name} must be within 0-360 degrees")
         if self.occupancy_px <= 0 or self.occupancy_size_m <= 0:
             raise ExportError("the occupancy crop needs a positive size")
+        # Read when the options are made, just before the export loads the weights; not an
+        # argument, so options read back from a manifest or a model file (storage.model, which
+        # drops the weights) are made as before.
+        digest = None if self.resnet_weights is None else _sha256(Path(self.resnet_weights))
+        object.__setattr__(self, "_resnet_weights_sha256", digest)
+
+    @property
+    def resnet_weights_sha256(self) -> str | None:
+        """The weights file's SHA-256 (hex): the manifest names the weights by file name and by
+        content, so two files under one name are told apart."""
+        return self._resnet_weights_sha256
 
     @property
     def steps(self) -> int:
@@ -76,4 +89,13 @@ class ExportOptions:
             "occupancy_px": self.occupancy_px,
             "all_prompts": self.all_prompts,
             "resnet_weights": weights,
+            "resnet_weights_sha256": self.resnet_weights_sha256,
         }
+
+
+def _sha256(path: Path) -> str:
+    try:
+        with open(path, "rb") as file:
+            return hashlib.file_digest(file, "sha256").hexdigest()
+    except OSError as exc:
+        raise ExportError(f"{path}: cannot read the ResNet-18 weights ({exc.strerror})") from None
