@@ -133,7 +133,7 @@ MAX_PENDING_BYTES = 64 * 1024 * 1024
 
 # The chunk indexes wait for the summary in an unnamed file next to the recording, written through
 # a buffer of this size (a system call every few hundred chunks), not in memory: a chunk index is
-# about 180 bytes, 4 chunks a second, 2.5 MB per session-hour (docs/recording.md).
+# about 150 bytes, 4 chunks a second, 2 MB per session-hour (docs/recording.md).
 CHUNK_INDEX_BUFFER = 64 * 1024
 # The summary is written from that file in pieces of this size.
 _SUMMARY_PIECE = 1024 * 1024

@@ -264,8 +264,8 @@ def test_a_disk_that_cannot_keep_up_makes_the_writer_wait_instead_of_filling_mem
 
 
 def test_a_long_recording_keeps_its_chunk_indexes_on_disk_not_in_memory(tmp_path, monkeypatch):
-    """A chunk index is about 180 bytes, 4 a second per session: an hour-long session would hold
-    2.5 MB of them until its file closes. They wait in a file; the summary copies them in pieces
+    """A chunk index is about 150 bytes, 4 a second per session: an hour-long session would hold
+    2 MB of them until its file closes. They wait in a file; the summary copies them in pieces
     (made small here, so that the copy takes many)."""
     monkeypatch.setattr(storage.recorder, "_SUMMARY_PIECE", 4096)
     path = tmp_path / "se_long.mcap"
