@@ -31,6 +31,14 @@ PHONE_DIR = ROOT / "clients" / "mobile_survey"
 CONSOLE_DIR = Path(__file__).resolve().parent / "console"
 
 
+# The event loop shares the GIL with the recorder's writer thread (and the SQLite checkpointer
+# and the live predictor). When the loop releases the GIL for a moment (every database call,
+# every socket write), a thread that takes it keeps it until it blocks or for the switch
+# interval: Python's default, 5 ms, is how late that makes a due pause. 0.5 ms bounds the wait
+# at the cost of more thread switches (bench/prompt_latency.py).
+SWITCH_INTERVAL_S = 0.0005
+
+
 def create_app(settings: Settings | None = None, *, clock: Clock | None = None) -> FastAPI:
     """`clock`: the sessions' clock (tests pass a `ManualClock`); default the server clock."""
     settings = settings or get_settings()
@@ -74,6 +82,7 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
         # server: out of the collector's sight, a full collection takes microseconds instead of
         # the 70-80 ms that it would stall the event loop (and every due pause) for.
         gc.freeze()
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
         try:
             yield
         finally:
