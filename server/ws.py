@@ -46,14 +46,18 @@ log = logging.getLogger("sean_together.ws")
 router = APIRouter()
 
 _CLOSE = object()
+REPLY_WAIT_S = 0.05  # how long a handler waits for a client that does not read (Socket)
 
 
 class Socket:
     """A websocket and the one way out of its connection's outbox, in order: `flush` sends what
     the outbox holds, and only one flush runs at a time. A writer task flushes when woken (for
     messages that other clients' events and the timers queue); the task that handled a message
-    flushes its own replies at once, without a hop through the loop (uvicorn's send does not
-    suspend, so an acknowledgement leaves in the same turn as the answer it acknowledges)."""
+    sends its own replies at once (`reply`), without a hop through the loop: uvicorn's send does
+    not suspend while the client reads, so an acknowledgement leaves in the same turn as the
+    answer it acknowledges. A client that stops reading makes send wait (the transport's flow
+    control): `reply` then gives up after `REPLY_WAIT_S` and leaves the rest to the writer task,
+    so that the handler goes on reading what the client sends."""
 
     def __init__(self, ws: WebSocket):
         self.ws = ws
@@ -61,6 +65,7 @@ class Socket:
         self._writer: asyncio.Task | None = None
         self._ready = asyncio.Event()
         self._flushing = False
+        self._stalled = False  # a reply found the client not reading: the writer sends
         self._done = False  # closed, or the peer is gone: nothing more is sent
 
     def bind(self, conn: Connection) -> None:
@@ -89,23 +94,40 @@ class Socket:
             await self._ready.wait()
             self._ready.clear()
             await self.flush()
+            if not self.conn.outbox:
+                self._stalled = False  # the client reads again
+
+    async def reply(self) -> None:
+        """Send the outbox now, from the task that handled a message; if the client is not
+        reading, stop waiting for it after REPLY_WAIT_S (nothing is lost: the writer task
+        sends the rest)."""
+        if self._stalled or self._flushing or self._done or not self.conn.outbox:
+            return
+        try:
+            async with asyncio.timeout(REPLY_WAIT_S):  # a timer handle, not a task: no hop
+                await self.flush()
+        except TimeoutError:
+            self._stalled = True
+            self._ready.set()
 
     async def flush(self) -> None:
         """Send everything in the outbox, unless another flush is under way (it takes what was
-        added) or the socket is done."""
+        added) or the socket is done. An item leaves the outbox once it is sent: a flush that
+        is cancelled while it waits for the client loses nothing."""
         if self._flushing or self._done:
             return
         self._flushing = True
         outbox = self.conn.outbox
         try:
             while outbox:
-                item = outbox.popleft()
+                item = outbox[0]
                 if isinstance(item, tuple) and item and item[0] is _CLOSE:
                     self._done = True
                     outbox.clear()
                     await self._close(item[1], item[2])
                     return
                 await self.ws.send_text(item() if callable(item) else item)
+                outbox.popleft()
         except (WebSocketDisconnect, RuntimeError, OSError):  # the peer is gone
             self._done = True
             outbox.clear()
@@ -324,7 +346,7 @@ async def _serve(ws: WebSocket, sock: Socket, runner: SessionRunner, conn: Conne
                     message=f"{exc}; nothing was stored, send it again",
                 )
             )
-        await sock.flush()  # the replies, now (see Socket)
+        await sock.reply()  # the replies, now (see Socket)
         # receive() does not suspend while messages are queued: yield, so that one busy client
         # cannot starve the others, the timers and the flusher.
         await asyncio.sleep(0)
