@@ -564,6 +564,11 @@ class Predictions(_Msg):
     pauses: list[int] = Field(
         default_factory=list, description="Session active time (ns) at each pause."
     )
+    unavailable: str | None = Field(
+        default=None,
+        description="Set when the session's model is not predicting: it was rebuilt after a "
+        "server restart and its model file is gone or changed (why, in words).",
+    )
 
 
 class WorldSnapshot(_Msg):

@@ -35,7 +35,7 @@ from server.hub import Hub, ParticipantNotFound, StudyNotFound
 from server.prediction import ModelError, load_for_session
 from server.runner import SessionRunner, StorageError
 from server.session_core import refusal
-from storage.db import SessionRow
+from storage.db import SessionModelRow, SessionRow
 from storage.model import LiveModel
 
 # ------------------------------------------------------------------------------------- deps
@@ -120,6 +120,19 @@ class ParticipantDetail(ParticipantPublic):
     sessions: list[str]
 
 
+class SessionModelPublic(BaseModel):
+    """The live model a session was created with (docs/prediction.md)."""
+
+    path: str
+    sha256: str
+    status: Literal["predicting", "unavailable", "not_running"] = Field(
+        description="predicting: its worker runs; unavailable: the session was rebuilt after a "
+        "restart and the model could not be loaded again (see reason), and it ran on without; "
+        "not_running: the session ended (or this server does not run it)."
+    )
+    reason: str | None = Field(default=None, description="Why the model is unavailable.")
+
+
 class SessionPublic(BaseModel):
     id: str
     study_id: str
@@ -138,6 +151,9 @@ class SessionPublic(BaseModel):
     )
     study_toml: str = Field(description="The study as this session runs it (a snapshot).")
     state: SessionState | None = Field(description="Live state, while the server runs it.")
+    model: SessionModelPublic | None = Field(
+        default=None, description="The live model, in a session created with one."
+    )
 
 
 class Credentials(BaseModel):
@@ -290,7 +306,21 @@ def _public(hub: Hub, row: SessionRow) -> SessionPublic:
         recording_bytes=_recording_bytes(hub, row),
         participant=ParticipantPublic(id=participant.id, code=participant.code),
         state=runner.state_message(Role.CONSOLE) if runner else None,
+        model=_model_public(hub.db.session_model(session_id=row.id), runner),
     )
+
+
+def _model_public(
+    stored: SessionModelRow | None, runner: SessionRunner | None
+) -> SessionModelPublic | None:
+    if stored is None:
+        return None
+    public = SessionModelPublic(path=stored.path, sha256=stored.sha256, status="not_running")
+    if runner is not None and runner.prediction_off is not None:
+        public.status, public.reason = "unavailable", runner.prediction_off.unavailable
+    elif runner is not None and runner.prediction is not None and not runner.ended:
+        public.status = "predicting"
+    return public
 
 
 def _recording_bytes(hub: Hub, row: SessionRow) -> int | None:
@@ -338,13 +368,13 @@ async def create_session(body: SessionCreate, hub: HubDep, _: ExperimenterDep) -
             participant_code=body.participant_code,
             seed=body.seed,
             participant_id=body.participant_id,
+            model=model,
+            model_path=Path(model_path) if model_path is not None else None,
         )
     except StudyNotFound:
         raise HTTPException(404, "study_not_found") from None
     except ParticipantNotFound:
         raise HTTPException(404, "participant_not_found") from None
-    if model is not None:
-        runner.start_prediction(model, Path(model_path))
     return _public(hub, _row(hub, runner.id))
 
 

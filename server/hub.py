@@ -5,14 +5,17 @@ from __future__ import annotations
 import hashlib
 import logging
 import secrets
+from pathlib import Path
 
 from protocol.engine import Engine
 from protocol.study import Study, default_study_text, parse_study
 from server.auth import Claims, ExperimenterAuth, Tokens
 from server.clock import Clock
+from server.prediction import ModelError, load_for_session, unavailable
 from server.runner import SessionRunner, events_from_log, recovery_pause
 from server.settings import Settings
-from storage.db import Database, ParticipantRow, SessionRow
+from storage.db import Database, ParticipantRow, SessionModelRow, SessionRow
+from storage.model import LiveModel
 
 log = logging.getLogger("sean_together.hub")
 
@@ -86,9 +89,13 @@ class Hub:
         participant_code: str | None,
         seed: int | None,
         participant_id: str | None = None,
+        model: LiveModel | None = None,
+        model_path: Path | None = None,
     ) -> SessionRunner:
         """A new session, for a new participant (`participant_code`) or for one that exists
-        (`participant_id`: a second session of the same person)."""
+        (`participant_id`: a second session of the same person); with `model` (read from
+        `model_path`, checked to fit) it predicts live, and the model is stored with it so that
+        a restart brings it back."""
         study_row = self.db.get_study(study_id=study_id)
         if study_row is None:
             raise StudyNotFound(study_id)
@@ -109,8 +116,17 @@ class Hub:
             time_scale=self.settings.time_scale,
             participant_id=participant.id,
         )
-        self.db.create_session(session=row, participant=participant)
-        return self._runner_for(row, events=[])
+        stored = None
+        if model is not None:
+            assert model_path is not None and model.sha256 is not None, "a model read from a file"
+            stored = SessionModelRow(
+                session_id=row.id, path=str(Path(model_path).resolve()), sha256=model.sha256
+            )
+        self.db.create_session(session=row, participant=participant, model=stored)
+        runner = self._runner_for(row, events=[])
+        if model is not None and stored is not None:
+            runner.start_prediction(model, Path(stored.path))
+        return runner
 
     def _runner_for(self, row: SessionRow, *, events) -> SessionRunner:
         study = parse_study(row.study_toml, source=f"session {row.id}")
@@ -149,9 +165,19 @@ class Hub:
                     self.unrecoverable[row.id],
                 )
                 continue
+            stored = self.db.session_model(session_id=row.id)
+            off = None
+            if stored is not None:  # before the recovery pause: the predictor takes it in
+                off = self._restore_model(runner, stored, events)
             if events:
                 recovery_pause(runner)
                 recovered.append(row.id)
+            if stored is not None and off is not None:
+                runner.note(
+                    kind="prediction_unavailable",
+                    text=f"live prediction is off in the rebuilt session: {off}",
+                    data={"path": stored.path, "sha256": stored.sha256, "reason": off},
+                )
         if recovered:
             log.warning(
                 "rebuilt %d unfinished session(s) from their event logs: %s",
@@ -159,6 +185,43 @@ class Hub:
                 ", ".join(recovered),
             )
         return recovered
+
+    def _restore_model(
+        self, runner: SessionRunner, stored: SessionModelRow, events: list
+    ) -> str | None:
+        """Load a rebuilt session's model again and start its prediction where the recording
+        left off; None, or why it cannot (the file is gone, changed or no longer fits), in
+        which case the session runs on without prediction, and says so (`prediction_off`)."""
+        questions = [
+            {"id": q.id, "low_ratings": list(q.low_ratings)} for q in runner.study.questions
+        ]
+        try:
+            model = load_for_session(
+                stored.path, study_questions=questions, mode=runner.mode, sha256=stored.sha256
+            )
+        except ModelError as exc:
+            reason = str(exc)
+            runner.prediction_off = unavailable(stored.path, reason)
+            log.error("session %s: live prediction is off after the restart: %s", runner.id, reason)
+            return reason
+        parts = [
+            p for p in self.settings.layout.recording_parts(runner.id) if p != runner.recorder.path
+        ]
+        predicted = {r.prompt_id for r in self.db.prompt_predictions(session_id=runner.id)}
+        prediction = runner.start_prediction(
+            model, Path(stored.path), history=parts, predicted=predicted
+        )
+        engine = Engine(runner.study, runner.row.seed)
+        prediction.restore(
+            [e.model_dump(mode="json") for event in events for e in engine.handle(event)]
+        )
+        log.warning(
+            "session %s: live prediction restarted with %s (sha256 %s)",
+            runner.id,
+            stored.path,
+            stored.sha256[:12],
+        )
+        return None
 
     def runner(self, session_id: str) -> SessionRunner | None:
         return self.runners.get(session_id)

@@ -22,7 +22,7 @@ import queue
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -33,6 +33,7 @@ from protocol.messages import LivePrediction, Predictions, PromptMark
 from server.clock import Clock
 from storage.db import PredictionRow
 from storage.export.live import LiveBuffer
+from storage.export.options import NS
 from storage.model import LiveModel, ModelError, Prediction, load_model
 
 if TYPE_CHECKING:
@@ -139,7 +140,12 @@ class LivePredictor:
         clock: Clock,
         deliver: Callable[[Outcome], None],
         period_ns: int = PERIOD_NS,
+        history: Sequence[Path] = (),
+        predicted: Collection[str] = (),
     ):
+        """`history`: the recording parts of a session rebuilt after a restart, read (on the
+        worker, before anything queued) for what a window can still reach; `predicted`: the
+        prompts whose prediction is stored already."""
         self.model = model
         self.clock = clock
         self.buffer = LiveBuffer(model.options)
@@ -153,6 +159,10 @@ class LivePredictor:
         self._rest_until = 0  # perf_counter_ns: no periodic window before (the duty cycle)
         self.failures = 0
         self.compute_ns: deque[int] = deque(maxlen=4096)
+        self._history = list(history)
+        self._predicted = set(predicted)
+        self.history_effects = 0  # effects and frames read back from the earlier parts
+        self.history_frames = 0
 
     # -- from the event loop --------------------------------------------------------------
 
@@ -174,6 +184,15 @@ class LivePredictor:
     # -- the worker thread ----------------------------------------------------------------
 
     def _run(self) -> None:
+        if self._history:
+            try:
+                self._read_history()
+            except Exception:  # noqa: BLE001 - the session predicts on with what comes next
+                self.failures += 1
+                log.exception(
+                    "live prediction: the recording before the restart cannot be read; windows "
+                    "reaching back before it miss its frames"
+                )
         while True:
             time.sleep(TICK_S)
             items = []
@@ -201,6 +220,44 @@ class LivePredictor:
                 log.exception("live prediction failed")
             if stop:
                 return
+
+    def _read_history(self) -> None:
+        """Feed the buffer what the earlier parts hold that a window can still reach: every
+        effect (the timeline), every state message, and the frames of the last window's worth
+        of active time, as the export reads them; queue the prompts opened there whose
+        prediction was not stored."""
+        from storage.export.recording import EFFECTS_TOPIC, STATE_KINDS, WINDOW_KINDS, Recording
+
+        recording = Recording(self._history, lambda m: log.warning("live prediction: %s", m), "")
+        try:
+            found = recording.all_messages(EFFECTS_TOPIC)
+            effects = [found.load(i) for i in range(len(found))]
+            self.history_effects = len(effects)
+            for effect in effects:
+                self.buffer.add_effect(effect)
+                prompt = effect.get("prompt") if effect.get("kind") == "pause" else None
+                if prompt and prompt["id"] not in self._predicted:
+                    self._prompts.append((prompt["id"], int(effect["active"]), int(effect["due"])))
+            timeline = self.buffer.timeline
+            if not timeline.segments:
+                return
+            last = max(int(e["active"]) for e in effects)
+            self._next = max(self._next, (last // self._period + 1) * self._period)
+            opt = self.model.options
+            reach = round((opt.window_s + opt.tolerance_s) * NS) + opt.tolerance_ns
+            earliest = min([last, *(active for _, active, _ in self._prompts)])
+            wall, _ = timeline.to_wall(np.array([max(earliest - reach, 0)]))
+            lo = int(wall[0]) if wall[0] >= 0 else timeline.segments[0].wall0
+            for kind in STATE_KINDS:
+                found = recording.all_messages(kind)
+                for i in range(len(found)):
+                    self.buffer.add_frame(kind, int(found.pub[i]), found.load(i))
+            for kind, found in recording.window(WINDOW_KINDS, lo, 2**62).items():
+                for i in range(len(found)):
+                    self.buffer.add_frame(kind, int(found.pub[i]), found.load(i))
+                self.history_frames += len(found)
+        finally:
+            recording.close()
 
     def _due(self, *, final: bool) -> None:
         buffer = self.buffer
@@ -274,29 +331,57 @@ def cached_model(path: str | Path) -> LiveModel:
     return model
 
 
-def load_for_session(path: str | Path, *, study_questions: list[dict], mode: str) -> LiveModel:
-    """The model file for a new session, or ModelError saying why it does not fit."""
+def load_for_session(
+    path: str | Path, *, study_questions: list[dict], mode: str, sha256: str | None = None
+) -> LiveModel:
+    """The model file for a session, or ModelError saying why it does not fit; `sha256`: the
+    file must still be the one a session was created with (a session rebuilt after a restart)."""
     model = cached_model(path)
+    if sha256 is not None and model.sha256 != sha256:
+        raise ModelError(
+            f"{path}: the file changed since the session was created "
+            f"(sha256 {model.sha256}, the session's model {sha256})"
+        )
     model.check_fits(study_questions=study_questions, mode=mode)
     return model
+
+
+def unavailable(path: str | Path, reason: str) -> Predictions:
+    """What the console shows of a session whose model could not be loaded again."""
+    return Predictions(model=Path(path).name, questions=[], unavailable=reason)
 
 
 class SessionPrediction:
     """A session runner's side of live prediction (on the event loop): records each outcome,
     keeps what the console shows, stores the predictions at prompts' openings."""
 
-    def __init__(self, runner: SessionRunner, model: LiveModel, path: Path):
+    def __init__(
+        self,
+        runner: SessionRunner,
+        model: LiveModel,
+        path: Path,
+        *,
+        history: Sequence[Path] = (),
+        predicted: Collection[str] = (),
+    ):
         self.runner = runner
         self.model = model
         self.path = Path(path)
-        self.sha256 = model_sha256(path)
+        self.sha256 = model.sha256 or model_sha256(path)
         self._loop = asyncio.get_running_loop()
         self._outbox: queue.SimpleQueue = queue.SimpleQueue()
-        self.predictor = LivePredictor(model, clock=runner.clock, deliver=self._from_worker)
+        self.predictor = LivePredictor(
+            model,
+            clock=runner.clock,
+            deliver=self._from_worker,
+            history=history,
+            predicted=predicted,
+        )
         self.latest: dict[str, LivePrediction] = {}
         self.marks: dict[str, PromptMark] = {}
         self.pauses: list[int] = []
         self.latencies: deque[int] = deque(maxlen=4096)  # window end to record, server clock
+        self._low = {q["id"]: set(q["low_ratings"]) for q in model.questions}
         self.recorded = 0
         rec = runner.recorder
         for question in model.question_ids:
@@ -317,6 +402,30 @@ class SessionPrediction:
 
     def effect(self, effect: dict) -> None:
         self.predictor.effect(effect)
+        self._mark(effect)
+
+    def restore(self, effects: list[dict]) -> None:
+        """The console's strip of a session rebuilt after a restart: its pauses and prompts
+        (the engine's effects, replayed from the event log), the answers and the predictions
+        stored at the prompts' openings."""
+        for effect in effects:
+            self._mark(effect)
+        db, sid = self.runner.db, self.runner.id
+        for answer in db.answers(session_id=sid):
+            self.answered(answer.prompt_id, {answer.question_id: answer.rating})
+        for row in db.prompt_predictions(session_id=sid):
+            mark = self.marks.get(row.prompt_id)
+            if mark is not None and row.question_id in self.model.question_ids:
+                mark.predicted[row.question_id] = LivePrediction(
+                    rating=row.rating,
+                    p_low=row.p_low,
+                    low=row.rating in self._low[row.question_id],
+                    probabilities=json.loads(row.probabilities),
+                    window_end=row.window_end_ns,
+                    window_active=row.window_active_ns,
+                )
+
+    def _mark(self, effect: dict) -> None:
         if effect.get("kind") == "pause":
             self.pauses.append(int(effect["active"]))
             if effect.get("prompt"):

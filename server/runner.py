@@ -16,7 +16,7 @@ import json
 import logging
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -45,6 +45,7 @@ from protocol.messages import (
     ClockReport,
     ErrorCode,
     Frames,
+    Predictions,
     RobotStatusMsg,
     Role,
     SessionState,
@@ -216,6 +217,7 @@ class SessionRunner:
         self._wake = asyncio.Event()
         self._tasks: list[asyncio.Task] = []
         self.prediction: SessionPrediction | None = None  # live prediction (server/prediction.py)
+        self.prediction_off: Predictions | None = None  # its model could not be loaded again
         self.recorder = Recorder(
             layout.next_recording_part(row.id),
             metadata={
@@ -267,10 +269,19 @@ class SessionRunner:
             if not self.ended:
                 self.recorder.maybe_flush()
 
-    def start_prediction(self, model: LiveModel, path: Path) -> None:
-        """Predict the study's questions live with `model` (checked to fit by the caller)."""
-        self.prediction = SessionPrediction(self, model, path)
+    def start_prediction(
+        self,
+        model: LiveModel,
+        path: Path,
+        *,
+        history: Sequence[Path] = (),
+        predicted: Collection[str] = (),
+    ) -> SessionPrediction:
+        """Predict the study's questions live with `model` (checked to fit by the caller);
+        `history` and `predicted`: a session rebuilt after a restart (SessionPrediction)."""
+        self.prediction = SessionPrediction(self, model, path, history=history, predicted=predicted)
         self.prediction.start()
+        return self.prediction
 
     def _stop_prediction(self) -> None:
         if self.prediction is not None:
@@ -431,7 +442,9 @@ class SessionRunner:
                         clients=self.clients(),
                         map_version=self.map_version,
                         robot=self.robot_status,
-                        predictions=self.prediction.snapshot() if self.prediction else None,
+                        predictions=(
+                            self.prediction.snapshot() if self.prediction else self.prediction_off
+                        ),
                     )
                 )
 

@@ -134,6 +134,18 @@ class PredictionRow(SQLModel, table=True):
     model_sha256: str
 
 
+class SessionModelRow(SQLModel, table=True):
+    """The live model a session was created with (docs/prediction.md): its file and the SHA-256
+    of the bytes read, so that a session rebuilt after a restart predicts with the same model or
+    says why it cannot. A table of its own, gained by create_all as `prompt_prediction` is."""
+
+    __tablename__ = "session_model"
+    session_id: str = Field(foreign_key="session.id", primary_key=True)
+    path: str  # absolute, on the server machine
+    sha256: str
+    created_at: datetime = Field(default_factory=_now)
+
+
 # ---------------------------------------------------------------------------------- the database
 
 
@@ -223,10 +235,20 @@ class Database:
 
     # -- sessions ---------------------------------------------------------------------------
 
-    def create_session(self, *, session: SessionRow, participant: ParticipantRow) -> SessionRow:
+    def create_session(
+        self,
+        *,
+        session: SessionRow,
+        participant: ParticipantRow,
+        model: SessionModelRow | None = None,
+    ) -> SessionRow:
+        """The session, its participant and the model it predicts with, in one transaction."""
         with self.session() as s:
             s.add(participant)
             s.add(session)
+            if model is not None:
+                s.flush()  # the session's row first: the model's refers to it
+                s.add(model)
             s.commit()
             return session
 
@@ -374,6 +396,12 @@ class Database:
                     .order_by(col(PredictionRow.id))
                 )
             )
+
+    # -- live prediction: a session's model --------------------------------------------------
+
+    def session_model(self, *, session_id: str) -> SessionModelRow | None:
+        with self.session() as s:
+            return s.get(SessionModelRow, session_id)
 
     def answers(self, *, session_id: str, prompt_id: str | None = None) -> list[AnswerRow]:
         with self.session() as s:

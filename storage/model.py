@@ -112,6 +112,7 @@ class LiveModel:
         questions: list[dict],
         forests: dict[str, Any],
         trained_on: dict,
+        sha256: str | None = None,
     ):
         self.feature_set = feature_set
         self.options = options
@@ -120,6 +121,7 @@ class LiveModel:
         self.questions = questions  # [{"id", "text", "low_ratings"}] in the study's order
         self.forests = forests
         self.trained_on = trained_on
+        self.sha256 = sha256  # of the file it was read from (None: trained, not yet read)
         self._packed: dict[str, PackedForest] | None = None  # built at the first prediction
 
     @property
@@ -284,14 +286,18 @@ class PackedForest:
 def load_model(path: str | Path) -> LiveModel:
     """Read a model file; ModelError (never code run) for anything but a model file of ours."""
     path = Path(path)
-    if not path.is_file():
-        raise ModelError(f"{path}: no such model file")
+    try:
+        data = path.read_bytes()  # read once: the hash is of the bytes the model comes from
+    except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
+        raise ModelError(f"{path}: no such model file") from None
+    except OSError as exc:
+        raise ModelError(f"{path}: cannot be read ({exc.strerror or exc})") from None
     try:
         import skops.io as sio  # seconds: it imports every type it could trust
     except ImportError:  # pragma: no cover - depends on the environment
         raise ModelError("live models need skops: pip install 'sean-together[baseline]'") from None
     try:
-        untrusted = set(sio.get_untrusted_types(file=path)) - set(TRUSTED_TYPES)
+        untrusted = set(sio.get_untrusted_types(data=data)) - set(TRUSTED_TYPES)
     except Exception as exc:  # noqa: BLE001 - not a skops archive at all
         raise ModelError(f"{path}: not a model file ({type(exc).__name__}: {exc})") from None
     if untrusted:
@@ -299,7 +305,7 @@ def load_model(path: str | Path) -> LiveModel:
             f"{path}: refused, it holds types a model file does not: {', '.join(sorted(untrusted))}"
         )
     try:
-        state = sio.load(path, trusted=TRUSTED_TYPES)
+        state = sio.loads(data, trusted=TRUSTED_TYPES)
     except Exception as exc:  # noqa: BLE001 - a damaged archive
         raise ModelError(f"{path}: unreadable model file ({type(exc).__name__}: {exc})") from None
     if not isinstance(state, dict) or state.get("format") != MODEL_FORMAT:
@@ -314,6 +320,7 @@ def load_model(path: str | Path) -> LiveModel:
             questions=list(state["questions"]),
             forests=dict(state["forests"]),
             trained_on=dict(state["trained_on"]),
+            sha256=hashlib.sha256(data).hexdigest(),
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise ModelError(f"{path}: incomplete model file ({exc})") from None

@@ -30,6 +30,20 @@ export class PredictionStrip {
     }
     this.container.hidden = false;
     this.snapshot = predictions;
+    if (predictions.unavailable) { // rebuilt after a restart without its model: say why
+      const key = `off|${predictions.unavailable}`;
+      if (key !== this.drawn) {
+        this.drawn = key;
+        const body = this.container.querySelector(".prediction-body") || this.container;
+        const off = document.createElement("p");
+        off.className = "prediction-off";
+        off.setAttribute("role", "status");
+        off.textContent = `Live prediction is off for ${predictions.model}: ` +
+          predictions.unavailable;
+        body.replaceChildren(off);
+      }
+      return;
+    }
     for (const question of predictions.questions) {
       if (!this.series.has(question)) this.series.set(question, new Map());
       const p = predictions.latest[question];
