@@ -12,6 +12,7 @@ arrives before the effect that pauses its time is still placed right.
 
 from __future__ import annotations
 
+import heapq
 from typing import Any
 
 import numpy as np
@@ -81,7 +82,12 @@ class LiveBuffer:
         self._columns = {kind: _Column() for kind in WINDOW_KINDS + STATE_KINDS}
         self._effects: list[dict] = []
         self._timeline: Timeline | None = None
-        self._latest: dict[str, int] = {}  # kind -> the latest publish time fed
+        self._latest: dict[str, int] = {}  # kind -> the latest publish time fed, up to `now`
+        # The server clock, as the feeder last saw it (`settle`). A frame captured after it (a
+        # client whose clock estimate is still wrong, as after a server restart) cannot say a
+        # window's frames are all in until the clock has passed it: (publish time, kind).
+        self.now = 2**62
+        self._ahead: list[tuple[int, str]] = []
         self._size = 0
         self._trim_at = 4096
         self._horizon_ns = round((options.window_s + options.tolerance_s + _MARGIN_S) * NS)
@@ -97,10 +103,22 @@ class LiveBuffer:
         column.pub.append(publish_time)
         column.data.append(data)
         if publish_time > self._latest.get(kind, -1):
-            self._latest[kind] = publish_time
+            if publish_time <= self.now:
+                self._latest[kind] = publish_time
+            else:
+                heapq.heappush(self._ahead, (publish_time, kind))
         self._size += 1
         if self._size >= self._trim_at:
             self._trim()
+
+    def settle(self, now: int) -> None:
+        """The server clock is at `now`: frames captured up to it count from now on."""
+        self.now = now
+        ahead = self._ahead
+        while ahead and ahead[0][0] <= now:
+            publish_time, kind = heapq.heappop(ahead)
+            if publish_time > self._latest.get(kind, -1):
+                self._latest[kind] = publish_time
 
     def add_effect(self, effect: dict) -> None:
         """An engine effect as the recording has it (`kind`, `due`, `active`, ...)."""
