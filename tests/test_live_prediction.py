@@ -172,10 +172,18 @@ async def test_the_server_predicts_live_with_the_exports_own_features(server_fac
 
 @pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
 def test_prompt_predictions_are_a_table_an_existing_database_gains(backend, tmp_path, request):
-    """Made by create_all next to tables that are already there (no migration), on both."""
+    """Made by create_all next to tables that are already there (no migration), on both; as is
+    the table of each session's model, written in the session's own transaction."""
     from sqlalchemy import inspect
 
-    from storage.db import Database, ParticipantRow, PredictionRow, SessionRow, make_engine
+    from storage.db import (
+        Database,
+        ParticipantRow,
+        PredictionRow,
+        SessionModelRow,
+        SessionRow,
+        make_engine,
+    )
 
     if backend == "sqlite":
         url = f"sqlite:///{tmp_path / 'db.sqlite'}"
@@ -194,12 +202,23 @@ def test_prompt_predictions_are_a_table_an_existing_database_gains(backend, tmp_
         participant_id=participant.id,
     )
     db.create_session(session=session, participant=participant)
-    with db.engine.begin() as connection:  # a database from before the table
+    with db.engine.begin() as connection:  # a database from before the tables
         PredictionRow.__table__.drop(connection)
+        SessionModelRow.__table__.drop(connection)
     assert "prompt_prediction" not in inspect(db.engine).get_table_names()
     db.close()
     db = Database(url)
-    assert "prompt_prediction" in inspect(make_engine(url, create=False)).get_table_names()
+    tables = inspect(make_engine(url, create=False)).get_table_names()
+    assert {"prompt_prediction", "session_model"} <= set(tables)
+    with_model = SessionRow(**{**session.model_dump(), "id": f"se_{backend}_m"})
+    db.create_session(
+        session=with_model,
+        participant=participant,
+        model=SessionModelRow(session_id=with_model.id, path="/m.skops", sha256="cd" * 32),
+    )
+    stored = db.session_model(session_id=with_model.id)
+    assert (stored.path, stored.sha256) == ("/m.skops", "cd" * 32)
+    assert db.session_model(session_id=session.id) is None
     row = {
         "session_id": f"se_{backend}",
         "prompt_id": "p0001",
