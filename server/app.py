@@ -19,6 +19,7 @@ from server.auth import setup_auth
 from server.clock import Clock, ServerClock
 from server.exports import Exports
 from server.hub import Hub
+from server.prediction import preload
 from server.settings import Settings, get_settings
 from storage.db import Database
 from storage.recovery import recover_directory
@@ -58,6 +59,8 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
             clock=clock or ServerClock(settings.time_scale, not_before=db.last_event_at()),
         )
         hub.ensure_default_study()
+        if settings.model is not None:  # before any session, the rebuilt ones included
+            preload(settings.model)
         for done in recover_directory(settings.layout):
             log.warning(
                 "recovered unfinished recording %s (%d messages; %s); the original is kept as %s",

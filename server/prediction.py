@@ -1,23 +1,25 @@
 """Live prediction in a session (docs/prediction.md): the export's features of the last window of
 active time, the live model's forest on them, at a steady rate, off the event loop.
 
-The ingest path only puts (kind, publish time, data) on a queue (`LivePredictor.frame`: one
-C-level put, no parsing). A worker thread owns the session's `LiveBuffer`: it takes what the
-queue holds, and whenever a window is due (every `PERIOD_NS` of active time, and at every
-prompt's opening) and its frames are all in (`LiveBuffer.ready`), computes the window's
-features and the model's predictions; numpy releases the GIL for much of that. The worker wakes
-every `TICK_S` rather than on each frame. Outcomes go back to the event loop
-(`call_soon_threadsafe`), which records them on `/prediction/<question>`, keeps the latest for
-the console, and stores the prediction at each prompt's opening next to its answers.
+The ingest path only puts (kind, publish time, packed data) on a queue (`LivePredictor.frame`:
+`marshal.dumps` and one C-level put, no parsing). A worker thread owns the session's
+`LiveBuffer`: it takes what the queue holds, and whenever a window is due (every `PERIOD_NS` of
+active time, and at every prompt's opening) and its frames are all in (`LiveBuffer.ready`),
+computes the window's features and the model's predictions. The worker wakes every `TICK_S`
+rather than on each frame. Outcomes go back to the event loop (`call_soon_threadsafe`), which
+records them on `/prediction/<question>`, keeps the latest for the console, and stores the
+prediction at each prompt's opening next to its answers.
 """
 
 from __future__ import annotations
 
 import asyncio
 import base64
+import gc
 import hashlib
 import json
 import logging
+import marshal
 import queue
 import threading
 import time
@@ -49,6 +51,7 @@ DUTY = 0.5  # periodic windows take at most this share of a core (faster clocks:
 # second that the event loop pays for in GIL hand-overs.
 TICK_S = 0.02
 _EFFECT, _STOP = "effect", "stop"
+_pack = marshal.dumps
 
 # The /prediction/<question> channel: a Foxglove Plot panel draws `.rating` and `.p_low`
 # (and `.probabilities.1` ..) against the window's end (the message's publish time).
@@ -167,7 +170,10 @@ class LivePredictor:
     # -- from the event loop --------------------------------------------------------------
 
     def frame(self, kind: str, publish_time: int, data: Any) -> None:
-        self._inbox.put((kind, publish_time, data))
+        # Packed here, on the loop (half a microsecond): a frame's dicts and lists, queued and
+        # then buffered for seconds, would each be walked by the cyclic collector, generation
+        # after generation; bytes are not (docs/prediction.md, "Cost").
+        self._inbox.put((kind, publish_time, _pack(data)))
 
     def effect(self, effect: dict) -> None:
         self._inbox.put((_EFFECT, 0, effect))
@@ -214,7 +220,7 @@ class LivePredictor:
                 elif kind is _STOP:
                     stop = True
                 else:
-                    self.buffer.add_frame(kind, publish_time, data)
+                    self.buffer.add_packed(kind, publish_time, data)
             try:
                 self._due(final=stop)
             except Exception:  # noqa: BLE001 - a model fault must not end the session's worker
@@ -331,6 +337,22 @@ def cached_model(path: str | Path) -> LiveModel:
                 _MODELS.clear()
             _MODELS[key] = model
     return model
+
+
+def preload(path: str | Path) -> None:
+    """Read the server's model (`serve --model`) before any session exists, then take the heap
+    as it is out of the cyclic collector's passes (`gc.freeze`). Importing scikit-learn and
+    skops adds some 220,000 objects that live as long as the process; a live session's buffer
+    keeps its frames long enough for the collector to promote them, so full collections come
+    every second or so, and each would walk those objects again: a quarter of a second on this
+    machine, a third of a busy server's time and the worst of its prediction latency. Before
+    any session, nothing frozen is a session's (whose cycles would then never be collected)."""
+    try:
+        cached_model(path)
+    except ModelError:
+        return  # the caller says why (serve fails at start); sessions are refused with it
+    gc.collect()
+    gc.freeze()
 
 
 def load_for_session(

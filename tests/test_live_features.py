@@ -85,3 +85,7 @@ def test_a_frame_mapped_ahead_of_the_server_clock_says_nothing_until_the_clock_p
     assert buffer.ready(9 * s) and not buffer.ready(11 * s)
     buffer.settle(20 * s)  # the clock reached the early stamp: it counts now
     assert buffer.ready(19 * s)
+    # A client on a time line of its own (minutes ahead: no clock being corrected) is taken as
+    # it comes, so that the buffer stays bounded (the last window's worth) whatever the stamps.
+    buffer.add_frame("robot_pose", 200 * s, {})
+    assert buffer.ready(199 * s)

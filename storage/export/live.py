@@ -12,7 +12,9 @@ arrives before the effect that pauses its time is still placed right.
 
 from __future__ import annotations
 
-import heapq
+import bisect
+import marshal
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -25,34 +27,54 @@ from storage.export.resample import StateStream
 from storage.export.timeline import Timeline, window_steps
 
 _MARGIN_S = 2.0  # active time kept beyond a window and its tolerance
+# A frame stamped ahead of the server clock waits for it (`settle`) up to this far: further,
+# it is not a clock estimate being corrected but a client's own time line, taken as it comes
+# (as a replay or a load generator sends), which keeps the buffer bounded whatever the stamps.
+_AHEAD_NS = 60 * NS
 
 
 class BufferedFrames:
     """A stream's frames from the buffer, sorted by publish time (arrival order among equals,
-    as a recording's file order): `storage.export.resample.Frames`."""
+    as a recording's file order): `storage.export.resample.Frames`. Each frame's data is held
+    packed (`marshal`: bytes, which the cyclic collector never walks) and unpacked when a step
+    uses it; what a parser made of it is kept for the next window (`decode`)."""
 
-    def __init__(self, pub: np.ndarray, data: list[Any]):
+    def __init__(self, pub: np.ndarray, data: list[bytes], parsed: dict[int, tuple]):
         self.pub = pub
         self._data = data
+        self._parsed = parsed
 
     def __len__(self) -> int:
         return len(self.pub)
 
     def take(self, keep: np.ndarray) -> BufferedFrames:
-        return BufferedFrames(self.pub[keep], [d for d, k in zip(self._data, keep) if k])
+        return BufferedFrames(
+            self.pub[keep], [d for d, k in zip(self._data, keep) if k], self._parsed
+        )
 
     def load(self, i: int) -> Any:
-        return self._data[i]
+        return marshal.loads(self._data[i])
+
+    def decode(self, i: int, parse: Callable[[Any], Any]) -> Any:
+        packed = self._data[i]
+        hit = self._parsed.get(id(packed))
+        if hit is not None and hit[0] is packed and hit[1] is parse:
+            return hit[2]
+        value = parse(marshal.loads(packed))  # a parser's error is the caller's to handle
+        self._parsed[id(packed)] = (packed, parse, value)
+        return value
 
 
 class _Column:
-    """One stream's frames in arrival order."""
+    """One stream's frames in arrival order, and what windows parsed of them (by the packed
+    data's identity, which the column keeps alive)."""
 
-    __slots__ = ("pub", "data")
+    __slots__ = ("pub", "data", "parsed")
 
     def __init__(self):
         self.pub: list[int] = []
-        self.data: list[Any] = []
+        self.data: list[bytes] = []
+        self.parsed: dict[int, tuple] = {}
 
     def frames(self, lo: int | None = None, hi: int | None = None) -> BufferedFrames:
         pub = np.asarray(self.pub, dtype=np.int64)
@@ -60,13 +82,16 @@ class _Column:
         pub = pub[order]
         a = 0 if lo is None else int(np.searchsorted(pub, lo, side="left"))
         b = len(pub) if hi is None else int(np.searchsorted(pub, hi, side="right"))
-        return BufferedFrames(pub[a:b], [self.data[i] for i in order[a:b].tolist()])
+        return BufferedFrames(pub[a:b], [self.data[i] for i in order[a:b].tolist()], self.parsed)
 
     def drop(self, gone: np.ndarray) -> None:
         if gone.any():
             keep = np.flatnonzero(~gone).tolist()
             self.pub = [self.pub[i] for i in keep]
             self.data = [self.data[i] for i in keep]
+            if self.parsed:
+                held = set(map(id, self.data))
+                self.parsed = {k: v for k, v in self.parsed.items() if k in held}
 
 
 class LiveBuffer:
@@ -85,9 +110,9 @@ class LiveBuffer:
         self._latest: dict[str, int] = {}  # kind -> the latest publish time fed, up to `now`
         # The server clock, as the feeder last saw it (`settle`). A frame captured after it (a
         # client whose clock estimate is still wrong, as after a server restart) cannot say a
-        # window's frames are all in until the clock has passed it: (publish time, kind).
+        # window's frames are all in until the clock has passed it (up to `_AHEAD_NS`).
         self.now = 2**62
-        self._ahead: list[tuple[int, str]] = []
+        self._ahead: dict[str, list[int]] = {}  # kind -> such publish times, increasing
         self._size = 0
         self._trim_at = 4096
         self._horizon_ns = round((options.window_s + options.tolerance_s + _MARGIN_S) * NS)
@@ -97,16 +122,22 @@ class LiveBuffer:
     def add_frame(self, kind: str, publish_time: int, data: Any) -> None:
         """A frame of a stream kind (`robot_pose`, `gaze`, ...; others are ignored): its
         publish time (the capture time on the server clock) and its JSON data."""
+        self.add_packed(kind, publish_time, marshal.dumps(data))
+
+    def add_packed(self, kind: str, publish_time: int, packed: bytes) -> None:
+        """`add_frame` with the data packed already (`marshal.dumps`, by the feeder)."""
         column = self._columns.get(kind)
         if column is None:
             return
         column.pub.append(publish_time)
-        column.data.append(data)
+        column.data.append(packed)
         if publish_time > self._latest.get(kind, -1):
-            if publish_time <= self.now:
+            if publish_time <= self.now or publish_time - self.now > _AHEAD_NS:
                 self._latest[kind] = publish_time
             else:
-                heapq.heappush(self._ahead, (publish_time, kind))
+                ahead = self._ahead.setdefault(kind, [])
+                if not ahead or publish_time > ahead[-1]:
+                    ahead.append(publish_time)
         self._size += 1
         if self._size >= self._trim_at:
             self._trim()
@@ -114,11 +145,12 @@ class LiveBuffer:
     def settle(self, now: int) -> None:
         """The server clock is at `now`: frames captured up to it count from now on."""
         self.now = now
-        ahead = self._ahead
-        while ahead and ahead[0][0] <= now:
-            publish_time, kind = heapq.heappop(ahead)
-            if publish_time > self._latest.get(kind, -1):
-                self._latest[kind] = publish_time
+        for kind, ahead in self._ahead.items():
+            if ahead and ahead[0] <= now:
+                i = bisect.bisect_right(ahead, now)
+                if ahead[i - 1] > self._latest.get(kind, -1):
+                    self._latest[kind] = ahead[i - 1]
+                del ahead[:i]
 
     def add_effect(self, effect: dict) -> None:
         """An engine effect as the recording has it (`kind`, `due`, `active`, ...)."""

@@ -57,6 +57,10 @@ class Messages:
         """Message i's JSON payload, decoded."""
         return decode_json(self.payload(i))
 
+    def decode(self, i: int, parse):
+        """Message i parsed (each window of the export parses its own)."""
+        return parse(self.load(i))
+
     def take(self, keep: np.ndarray) -> Messages:
         return Messages(
             self.pub[keep],

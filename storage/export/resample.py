@@ -98,6 +98,9 @@ class Frames(Protocol):
     def load(self, i: int) -> Any:
         """Frame i's data, as the wire's JSON object; ValueError if it is not one."""
 
+    def decode(self, i: int, parse: Callable[[Any], Any]) -> Any:
+        """`parse(load(i))`, which a holder of the frames may keep for the next window."""
+
 
 class Stream:
     """One stream's frames in a window, decoded lazily (only the samples a step needs)."""
@@ -132,7 +135,7 @@ class Stream:
                 if i in self.decoded:
                     continue
                 try:
-                    self.decoded[i] = self.parse(self.messages.load(i))
+                    self.decoded[i] = self.messages.decode(i, self.parse)
                 except (ValueError, KeyError, TypeError, IndexError, AttributeError):
                     bad.append(i)
             if not bad:
@@ -170,7 +173,7 @@ class StateStream:
         if i in self._bad:
             return None
         try:
-            value = parse(self.messages.load(i))
+            value = self.messages.decode(i, parse)
         except (ValueError, KeyError, TypeError, IndexError, AttributeError):
             self._bad.add(i)
             self.damaged += 1
