@@ -21,6 +21,7 @@ import json
 import logging
 import marshal
 import queue
+import sys
 import threading
 import time
 from collections import deque
@@ -50,6 +51,7 @@ DUTY = 0.5  # periodic windows take at most this share of a core (faster clocks:
 # on the queue itself: a waiting reader is woken by every put, thousands of thread switches a
 # second that the event loop pays for in GIL hand-overs.
 TICK_S = 0.02
+SWITCH_INTERVAL_S = 0.001  # the interpreter's, once a session predicts (LivePredictor.start)
 _EFFECT, _STOP = "effect", "stop"
 _pack = marshal.dumps
 
@@ -179,6 +181,13 @@ class LivePredictor:
         self._inbox.put((_EFFECT, 0, effect))
 
     def start(self) -> None:
+        # A worker that gives the GIL up (numpy does, on every large array) waits for it again
+        # behind a busy event loop for up to the interpreter's switch interval: 5 ms by default,
+        # a hundred times in a window under load. 1 ms keeps the window's latency near its
+        # compute time (bench/live_prediction.py: p99 280 -> 53 ms at saturation) for a few
+        # more hand-overs of the loop's, only while a worker wants the GIL.
+        if sys.getswitchinterval() > SWITCH_INTERVAL_S:
+            sys.setswitchinterval(SWITCH_INTERVAL_S)
         self._thread.start()
 
     def stop(self, timeout_s: float = 5.0) -> None:

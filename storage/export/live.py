@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import bisect
 import marshal
+from array import array
 from collections.abc import Callable
 from typing import Any
 
@@ -58,7 +59,7 @@ class BufferedFrames:
     def decode(self, i: int, parse: Callable[[Any], Any]) -> Any:
         packed = self._data[i]
         hit = self._parsed.get(id(packed))
-        if hit is not None and hit[0] is packed and hit[1] is parse:
+        if hit is not None and hit[0] is packed and hit[1] == parse:  # a bound method: ==
             return hit[2]
         value = parse(marshal.loads(packed))  # a parser's error is the caller's to handle
         self._parsed[id(packed)] = (packed, parse, value)
@@ -72,12 +73,15 @@ class _Column:
     __slots__ = ("pub", "data", "parsed")
 
     def __init__(self):
-        self.pub: list[int] = []
+        self.pub = array("q")  # int64 publish times: numpy reads them without a conversion
         self.data: list[bytes] = []
         self.parsed: dict[int, tuple] = {}
 
+    def times(self) -> np.ndarray:
+        return np.frombuffer(self.pub, dtype=np.int64).copy()  # a copy: `pub` grows on
+
     def frames(self, lo: int | None = None, hi: int | None = None) -> BufferedFrames:
-        pub = np.asarray(self.pub, dtype=np.int64)
+        pub = self.times()
         order = np.argsort(pub, kind="stable")
         pub = pub[order]
         a = 0 if lo is None else int(np.searchsorted(pub, lo, side="left"))
@@ -86,9 +90,9 @@ class _Column:
 
     def drop(self, gone: np.ndarray) -> None:
         if gone.any():
-            keep = np.flatnonzero(~gone).tolist()
-            self.pub = [self.pub[i] for i in keep]
-            self.data = [self.data[i] for i in keep]
+            keep = np.flatnonzero(~gone)
+            self.pub = array("q", self.times()[keep].tobytes())
+            self.data = [self.data[i] for i in keep.tolist()]
             if self.parsed:
                 held = set(map(id, self.data))
                 self.parsed = {k: v for k, v in self.parsed.items() if k in held}
@@ -226,7 +230,7 @@ class LiveBuffer:
             cut = int(timeline.to_wall(np.array([max(now - self._horizon_ns, 0)]))[0][0])
             settled = max(int(e["due"]) for e in self._effects)
             for kind, column in self._columns.items():
-                pub = np.asarray(column.pub, dtype=np.int64)
+                pub = column.times()
                 gone = pub < cut
                 if kind in STATE_KINDS:
                     if gone.any():
