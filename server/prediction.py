@@ -217,8 +217,6 @@ class LivePredictor:
                 except queue.Empty:
                     break
             stop = False
-            # Everything queued arrived by now: a frame captured later is mapped ahead.
-            self.buffer.settle(self.clock.now())
             for kind, publish_time, data in items:
                 if kind is _EFFECT:
                     self.buffer.add_effect(data)

@@ -66,26 +66,3 @@ async def test_the_live_buffer_gives_every_prompt_the_exported_features(
         for name, exported in ds.features.items():
             assert live[name].dtype == exported.dtype, name
             np.testing.assert_array_equal(live[name], exported[i], err_msg=f"{prompt_id} {name}")
-
-
-def test_a_frame_mapped_ahead_of_the_server_clock_says_nothing_until_the_clock_passes_it():
-    """A client whose clock estimate is still wrong (as right after a server restart) sends
-    frames stamped seconds ahead; they must not make a window look complete before the frames
-    that belong in it have come."""
-    s = 1_000_000_000
-    buffer = LiveBuffer()
-    buffer.add_effect({"kind": "task_started", "due": 0, "active": 0, "task_index": 0})
-    buffer.settle(10 * s)
-    buffer.add_frame("robot_pose", 9 * s, {})
-    assert not buffer.ready(9 * s)
-    buffer.add_frame("robot_pose", 20 * s, {})  # 10 s ahead of the clock
-    assert not buffer.ready(9 * s)
-    buffer.settle(12 * s)
-    buffer.add_frame("robot_pose", 11 * s, {})  # on time again: this one says it
-    assert buffer.ready(9 * s) and not buffer.ready(11 * s)
-    buffer.settle(20 * s)  # the clock reached the early stamp: it counts now
-    assert buffer.ready(19 * s)
-    # A client on a time line of its own (minutes ahead: no clock being corrected) is taken as
-    # it comes, so that the buffer stays bounded (the last window's worth) whatever the stamps.
-    buffer.add_frame("robot_pose", 200 * s, {})
-    assert buffer.ready(199 * s)

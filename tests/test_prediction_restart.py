@@ -203,6 +203,26 @@ async def test_a_killed_server_predicts_on_with_the_exports_features(server_fact
     assert session["model"]["status"] == "predicting", session["model"]
     assert session["state"]["phase"] == "paused"
     restarted_at = session["state"]["active"]
+    # The reconnected world stamps its first frames with its estimate of the first server's
+    # (time-scaled) clock, seconds ahead of this one's, until its clock report: frames out of
+    # order, which no window can take as the export does. Resumed once they lie in the pause.
+    await _until(
+        lambda: any(
+            c["role"] == "world" and c["clock_synced"]
+            for c in server.api("GET", f"/api/sessions/{sid}/streams")["clients"]
+        ),
+        30,
+        "the world's clock report",
+    )
+    synced_at = server.api("GET", "/api/health", auth=False)["server_time"]
+    await _until(
+        lambda: (
+            server.api("GET", "/api/health", auth=False)["server_time"] > synced_at + 20 * SECOND
+        ),
+        30,
+        "the server clock past the early stamps",
+    )
+    resumed_at = server.api("GET", "/api/health", auth=False)["server_time"]
     server.api("POST", f"/api/sessions/{sid}/resume")
     result = await asyncio.wait_for(simulation, timeout(120))
     assert result.session_ended == "completed" and result.reconnects >= 1, result
@@ -233,6 +253,13 @@ async def test_a_killed_server_predicts_on_with_the_exports_features(server_fact
     assert any(
         p["active_ns"] - 8 * SECOND < restarted_at for p in done if p["prompt_id"] not in before
     ), (restarted_at, before, [(p["prompt_id"], p["active_ns"]) for p in done])
+    # The premise: after the resume, every stream's frames came in capture order.
+    _, stream = read_records(parts[0])
+    latest: dict[str, int] = {}
+    for channel, message in stream:
+        if channel.topic.startswith("/world/") and message.publish_time >= resumed_at:
+            assert message.publish_time >= latest.get(channel.topic, 0), channel.topic
+            latest[channel.topic] = message.publish_time
     assert ds.features["robot_pose_mask"].sum() >= 40
     for i, prompt_id in enumerate(ds.meta["prompt_id"].tolist()):
         live = inputs[prompt_id]

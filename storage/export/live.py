@@ -12,7 +12,6 @@ arrives before the effect that pauses its time is still placed right.
 
 from __future__ import annotations
 
-import bisect
 import marshal
 from array import array
 from collections.abc import Callable
@@ -28,10 +27,6 @@ from storage.export.resample import StateStream
 from storage.export.timeline import Timeline, window_steps
 
 _MARGIN_S = 2.0  # active time kept beyond a window and its tolerance
-# A frame stamped ahead of the server clock waits for it (`settle`) up to this far: further,
-# it is not a clock estimate being corrected but a client's own time line, taken as it comes
-# (as a replay or a load generator sends), which keeps the buffer bounded whatever the stamps.
-_AHEAD_NS = 60 * NS
 
 
 class BufferedFrames:
@@ -111,12 +106,7 @@ class LiveBuffer:
         self._columns = {kind: _Column() for kind in WINDOW_KINDS + STATE_KINDS}
         self._effects: list[dict] = []
         self._timeline: Timeline | None = None
-        self._latest: dict[str, int] = {}  # kind -> the latest publish time fed, up to `now`
-        # The server clock, as the feeder last saw it (`settle`). A frame captured after it (a
-        # client whose clock estimate is still wrong, as after a server restart) cannot say a
-        # window's frames are all in until the clock has passed it (up to `_AHEAD_NS`).
-        self.now = 2**62
-        self._ahead: dict[str, list[int]] = {}  # kind -> such publish times, increasing
+        self._latest: dict[str, int] = {}  # kind -> the latest publish time fed
         self._size = 0
         self._trim_at = 4096
         self._horizon_ns = round((options.window_s + options.tolerance_s + _MARGIN_S) * NS)
@@ -136,25 +126,10 @@ class LiveBuffer:
         column.pub.append(publish_time)
         column.data.append(packed)
         if publish_time > self._latest.get(kind, -1):
-            if publish_time <= self.now or publish_time - self.now > _AHEAD_NS:
-                self._latest[kind] = publish_time
-            else:
-                ahead = self._ahead.setdefault(kind, [])
-                if not ahead or publish_time > ahead[-1]:
-                    ahead.append(publish_time)
+            self._latest[kind] = publish_time
         self._size += 1
         if self._size >= self._trim_at:
             self._trim()
-
-    def settle(self, now: int) -> None:
-        """The server clock is at `now`: frames captured up to it count from now on."""
-        self.now = now
-        for kind, ahead in self._ahead.items():
-            if ahead and ahead[0] <= now:
-                i = bisect.bisect_right(ahead, now)
-                if ahead[i - 1] > self._latest.get(kind, -1):
-                    self._latest[kind] = ahead[i - 1]
-                del ahead[:i]
 
     def add_effect(self, effect: dict) -> None:
         """An engine effect as the recording has it (`kind`, `due`, `active`, ...)."""
