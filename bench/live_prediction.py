@@ -56,6 +56,16 @@ def latencies(recordings: Path) -> list[float]:
     return out
 
 
+def process_cpu_s(pid: int) -> float | None:
+    """CPU seconds (user + system) a process has used so far; None off Linux. Unlike frames per
+    second, this does not move with a neighbour's load on a shared machine."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def run(tmp: Path, name: str, clients: int, seconds: float, model: Path | None) -> dict:
     env = {"SEAN_TOGETHER_MODEL": str(model)} if model else {}
     server = ServerProcess(
@@ -72,7 +82,9 @@ def run(tmp: Path, name: str, clients: int, seconds: float, model: Path | None) 
         ]
         starter = threading.Thread(target=start_when_connected, args=(server, sessions, 30))
         starter.start()
+        cpu_before = process_cpu_s(server.proc.pid)
         sent, took = drive(server.ws_url, tokens, seconds)
+        cpu_after = process_cpu_s(server.proc.pid)
         starter.join()
         health = [server.api("GET", f"/api/sessions/{sid}/streams") for sid in sessions]
         recorded = sum(s["count"] for h in health for s in h["streams"])
@@ -84,6 +96,7 @@ def run(tmp: Path, name: str, clients: int, seconds: float, model: Path | None) 
         "sent": sent,
         "recorded": recorded,
         "fps": recorded / took,
+        "cpu_us": None if cpu_before is None else (cpu_after - cpu_before) / recorded * 1e6,
         "latency_ms": latencies(server.data_dir / "recordings") if model else [],
     }
 
@@ -149,6 +162,9 @@ def merged(results: list[dict]) -> dict:
         "recorded": sum(r["recorded"] for r in results),
         "fps": sum(fps) / len(fps),
         "runs": [round(f) for f in fps],
+        "cpu_us": None
+        if any(r["cpu_us"] is None for r in results)
+        else sorted(r["cpu_us"] for r in results)[len(results) // 2],
         "latency_ms": [x for r in results for x in r["latency_ms"]],
     }
 
@@ -193,6 +209,13 @@ def main() -> int:
         )
     ratio = on["fps"] / off["fps"]
     print(f"ratio on/off {ratio:.3f} (goal >= 0.90: {'met' if ratio >= 0.9 else 'NOT met'})")
+    if off["cpu_us"] and on["cpu_us"]:
+        cost = off["cpu_us"] / on["cpu_us"]
+        print(
+            f"server CPU per frame (median run): off {off['cpu_us']:.1f} us, on "
+            f"{on['cpu_us']:.1f} us; off/on {cost:.3f}, the throughput ratio of a server bound "
+            f"by its own CPU (load average now {os.getloadavg()[0]:.1f})"
+        )
     for label, lat in (("under that load", on["latency_ms"]), ("one real-time session", paced)):
         if not lat:
             print(f"latency {label}: no predictions recorded")
