@@ -84,3 +84,34 @@ def test_the_console_draws_each_questions_predictions_pauses_and_answers(server_
     server.api("POST", f"/api/sessions/{sid}/end")
     thread.join(timeout(30))
     assert not errors, errors
+
+
+def test_the_console_says_why_a_rebuilt_session_predicts_no_more(server_factory, tmp_path):
+    """A session created with a model whose file was replaced while the server was down: after
+    the restart its card says that live prediction is off, and why."""
+    model = synthetic_live_model(tmp_path / "model")
+    server = server_factory(time_scale=10.0, data_dir=tmp_path / "data")
+    sid = server.api("POST", "/api/sessions", {"mode": "vr", "model": str(model)})["id"]
+    server.api("POST", f"/api/sessions/{sid}/start")
+    server.stop()
+    model.write_bytes(synthetic_live_model(tmp_path / "other", trees=11).read_bytes())
+    server.start()
+    assert server.api("GET", f"/api/sessions/{sid}")["model"]["status"] == "unavailable"
+    with chromium(WAIT) as browser:
+        page = browser.new_context(viewport={"width": 1280, "height": 900}).new_page()
+        page_errors: list[str] = []
+        page.on("pageerror", lambda exc: page_errors.append(str(exc)))
+        page.goto(f"{server.base_url}/console/#session/{sid}")
+        page.get_by_label("Experimenter token").fill(server.token)
+        page.get_by_role("button", name="Log in").click()
+        expect(page.locator("#s-id")).to_have_text(sid)
+        card = page.locator("#prediction")
+        expect(card).to_be_visible()
+        expect(card.locator(".prediction-off")).to_contain_text(
+            "Live prediction is off for model.skops:"
+        )
+        expect(card.locator(".prediction-off")).to_contain_text(
+            "the file changed since the session was created"
+        )
+        expect(card.locator("svg.prediction-strip")).to_have_count(0)
+        assert not page_errors, page_errors
