@@ -20,6 +20,7 @@ from server.auth import setup_auth
 from server.clock import Clock, ServerClock
 from server.exports import Exports
 from server.hub import Hub
+from server.prediction import preload
 from server.settings import Settings, get_settings
 from storage.db import Database
 from storage.recovery import recover_directory
@@ -67,6 +68,8 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
             clock=clock or ServerClock(settings.time_scale, not_before=db.last_event_at()),
         )
         hub.ensure_default_study()
+        if settings.model is not None:  # before any session, the rebuilt ones included
+            preload(settings.model)
         for done in recover_directory(settings.layout):
             log.warning(
                 "recovered unfinished recording %s (%d messages; %s); the original is kept as %s",
@@ -75,14 +78,17 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
                 done.damage,
                 done.damaged,
             )
+        # What exists now (the imported modules, about 100,000 objects; with a model, 220,000
+        # more) lives as long as the server: out of the collector's sight, a full collection
+        # takes microseconds instead of the 70-80 ms that it would stall the event loop (and
+        # every due pause) for. Before any session (the rebuilt ones included): nothing frozen
+        # is a session's, whose cycles would never be collected.
+        gc.collect()
+        gc.freeze()
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
         hub.recover()
         app.state.hub = hub
         app.state.exports = Exports(settings)
-        # What exists now (the imported modules, about 100,000 objects) lives as long as the
-        # server: out of the collector's sight, a full collection takes microseconds instead of
-        # the 70-80 ms that it would stall the event loop (and every due pause) for.
-        gc.freeze()
-        sys.setswitchinterval(SWITCH_INTERVAL_S)
         try:
             yield
         finally:

@@ -12,6 +12,9 @@ arrives before the effect that pauses its time is still placed right.
 
 from __future__ import annotations
 
+import marshal
+from array import array
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -28,44 +31,66 @@ _MARGIN_S = 2.0  # active time kept beyond a window and its tolerance
 
 class BufferedFrames:
     """A stream's frames from the buffer, sorted by publish time (arrival order among equals,
-    as a recording's file order): `storage.export.resample.Frames`."""
+    as a recording's file order): `storage.export.resample.Frames`. Each frame's data is held
+    packed (`marshal`: bytes, which the cyclic collector never walks) and unpacked when a step
+    uses it; what a parser made of it is kept for the next window (`decode`)."""
 
-    def __init__(self, pub: np.ndarray, data: list[Any]):
+    def __init__(self, pub: np.ndarray, data: list[bytes], parsed: dict[int, tuple]):
         self.pub = pub
         self._data = data
+        self._parsed = parsed
 
     def __len__(self) -> int:
         return len(self.pub)
 
     def take(self, keep: np.ndarray) -> BufferedFrames:
-        return BufferedFrames(self.pub[keep], [d for d, k in zip(self._data, keep) if k])
+        return BufferedFrames(
+            self.pub[keep], [d for d, k in zip(self._data, keep) if k], self._parsed
+        )
 
     def load(self, i: int) -> Any:
-        return self._data[i]
+        return marshal.loads(self._data[i])
+
+    def decode(self, i: int, parse: Callable[[Any], Any]) -> Any:
+        packed = self._data[i]
+        hit = self._parsed.get(id(packed))
+        if hit is not None and hit[0] is packed and hit[1] == parse:  # a bound method: ==
+            return hit[2]
+        value = parse(marshal.loads(packed))  # a parser's error is the caller's to handle
+        self._parsed[id(packed)] = (packed, parse, value)
+        return value
 
 
 class _Column:
-    """One stream's frames in arrival order."""
+    """One stream's frames in arrival order, and what windows parsed of them (by the packed
+    data's identity, which the column keeps alive)."""
 
-    __slots__ = ("pub", "data")
+    __slots__ = ("pub", "data", "parsed")
 
     def __init__(self):
-        self.pub: list[int] = []
-        self.data: list[Any] = []
+        self.pub = array("q")  # int64 publish times: numpy reads them without a conversion
+        self.data: list[bytes] = []
+        self.parsed: dict[int, tuple] = {}
+
+    def times(self) -> np.ndarray:
+        return np.frombuffer(self.pub, dtype=np.int64).copy()  # a copy: `pub` grows on
 
     def frames(self, lo: int | None = None, hi: int | None = None) -> BufferedFrames:
-        pub = np.asarray(self.pub, dtype=np.int64)
+        pub = self.times()
         order = np.argsort(pub, kind="stable")
         pub = pub[order]
         a = 0 if lo is None else int(np.searchsorted(pub, lo, side="left"))
         b = len(pub) if hi is None else int(np.searchsorted(pub, hi, side="right"))
-        return BufferedFrames(pub[a:b], [self.data[i] for i in order[a:b].tolist()])
+        return BufferedFrames(pub[a:b], [self.data[i] for i in order[a:b].tolist()], self.parsed)
 
     def drop(self, gone: np.ndarray) -> None:
         if gone.any():
-            keep = np.flatnonzero(~gone).tolist()
-            self.pub = [self.pub[i] for i in keep]
-            self.data = [self.data[i] for i in keep]
+            keep = np.flatnonzero(~gone)
+            self.pub = array("q", self.times()[keep].tobytes())
+            self.data = [self.data[i] for i in keep.tolist()]
+            if self.parsed:
+                held = set(map(id, self.data))
+                self.parsed = {k: v for k, v in self.parsed.items() if k in held}
 
 
 class LiveBuffer:
@@ -91,11 +116,15 @@ class LiveBuffer:
     def add_frame(self, kind: str, publish_time: int, data: Any) -> None:
         """A frame of a stream kind (`robot_pose`, `gaze`, ...; others are ignored): its
         publish time (the capture time on the server clock) and its JSON data."""
+        self.add_packed(kind, publish_time, marshal.dumps(data))
+
+    def add_packed(self, kind: str, publish_time: int, packed: bytes) -> None:
+        """`add_frame` with the data packed already (`marshal.dumps`, by the feeder)."""
         column = self._columns.get(kind)
         if column is None:
             return
         column.pub.append(publish_time)
-        column.data.append(data)
+        column.data.append(packed)
         if publish_time > self._latest.get(kind, -1):
             self._latest[kind] = publish_time
         self._size += 1
@@ -176,7 +205,7 @@ class LiveBuffer:
             cut = int(timeline.to_wall(np.array([max(now - self._horizon_ns, 0)]))[0][0])
             settled = max(int(e["due"]) for e in self._effects)
             for kind, column in self._columns.items():
-                pub = np.asarray(column.pub, dtype=np.int64)
+                pub = column.times()
                 gone = pub < cut
                 if kind in STATE_KINDS:
                     if gone.any():
