@@ -19,10 +19,10 @@ from storage.db import Database
 from storage.export import export_dataset
 from storage.mcapfile import read_records
 from storage.model import load_model
-from tests.conftest import timeout
+from storage.synthetic import synthetic_live_model
 from tests.inproc import SECOND, running_app
-from tests.live_model import synthetic_live_model
 from tests.sessions import one_task_study
+from tests.timeouts import timeout
 
 TREES = 10
 QUESTIONS = {"competence", "surprise", "intention"}
