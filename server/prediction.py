@@ -1,12 +1,12 @@
 """Live prediction in a session (docs/prediction.md): the export's features of the last window of
 active time, the live model's forest on them, at a steady rate, off the event loop.
 
-The ingest path only puts (kind, publish time, packed data) on a queue (`LivePredictor.frame`:
-`marshal.dumps` and one C-level put, no parsing). A worker thread owns the session's
-`LiveBuffer`: it takes what the queue holds, and whenever a window is due (every `PERIOD_NS` of
-active time, and at every prompt's opening) and its frames are all in (`LiveBuffer.ready`),
-computes the window's features and the model's predictions. The worker wakes every `TICK_S`
-rather than on each frame. Outcomes go back to the event loop (`call_soon_threadsafe`), which
+The ingest path only appends (publish time, packed data) to the session's `LiveBuffer`
+(`LivePredictor.frame`: `marshal.dumps` and an append under the stream's lock, no parsing);
+engine effects come through a queue. A worker thread reads the buffer: whenever a window is due
+(every `PERIOD_NS` of active time, and at every prompt's opening) and its frames are all in
+(`LiveBuffer.ready`), it computes the window's features and the model's predictions, and it
+trims the buffer. Nothing of its work is per frame; it wakes every `TICK_S`. Outcomes go back to the event loop (`call_soon_threadsafe`), which
 records them on `/prediction/<question>`, keeps the latest for the console, and stores the
 prediction at each prompt's opening next to its answers.
 """
@@ -173,10 +173,11 @@ class LivePredictor:
     # -- from the event loop --------------------------------------------------------------
 
     def frame(self, kind: str, publish_time: int, data: Any) -> None:
-        # Packed here, on the loop (half a microsecond): a frame's dicts and lists, queued and
-        # then buffered for seconds, would each be walked by the cyclic collector, generation
-        # after generation; bytes are not (docs/prediction.md, "Cost").
-        self._inbox.put((kind, publish_time, _pack(data)))
+        # Packed here, on the loop (half a microsecond): a frame's dicts and lists, buffered
+        # for seconds, would each be walked by the cyclic collector, generation after
+        # generation; bytes are not (docs/prediction.md, "Cost"). Straight into the buffer's
+        # column (an append under the column's lock): the worker has nothing to do per frame.
+        self.buffer.add_packed(kind, publish_time, _pack(data))
 
     def effect(self, effect: dict) -> None:
         self._inbox.put((_EFFECT, 0, effect))
@@ -218,7 +219,7 @@ class LivePredictor:
                 except queue.Empty:
                     break
             stop = False
-            for kind, publish_time, data in items:
+            for kind, _, data in items:
                 if kind is _EFFECT:
                     self.buffer.add_effect(data)
                     if data.get("kind") == "pause" and data.get("prompt"):
@@ -227,8 +228,6 @@ class LivePredictor:
                         )
                 elif kind is _STOP:
                     stop = True
-                else:
-                    self.buffer.add_packed(kind, publish_time, data)
             try:
                 self._due(final=stop)
             except Exception:  # noqa: BLE001 - a model fault must not end the session's worker

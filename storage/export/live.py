@@ -13,6 +13,7 @@ arrives before the effect that pauses its time is still placed right.
 from __future__ import annotations
 
 import marshal
+import threading
 from array import array
 from collections.abc import Callable
 from typing import Any
@@ -63,33 +64,55 @@ class BufferedFrames:
 
 class _Column:
     """One stream's frames in arrival order, and what windows parsed of them (by the packed
-    data's identity, which the column keeps alive)."""
+    data's identity, which the column keeps alive). The feeder (the server's event loop) appends
+    while the worker reads and trims: both under the column's lock, held for an append or a
+    copy, never for a computation."""
 
-    __slots__ = ("pub", "data", "parsed")
+    __slots__ = ("pub", "data", "parsed", "lock")
 
     def __init__(self):
         self.pub = array("q")  # int64 publish times: numpy reads them without a conversion
         self.data: list[bytes] = []
-        self.parsed: dict[int, tuple] = {}
+        self.parsed: dict[int, tuple] = {}  # the worker's alone
+        self.lock = threading.Lock()
+
+    def append(self, publish_time: int, packed: bytes) -> None:
+        with self.lock:
+            self.pub.append(publish_time)
+            self.data.append(packed)
+
+    def snapshot(self) -> tuple[np.ndarray, list[bytes]]:
+        """The publish times and the data so far (copies: the column grows on)."""
+        with self.lock:
+            return np.frombuffer(self.pub, dtype=np.int64).copy(), list(self.data)
 
     def times(self) -> np.ndarray:
-        return np.frombuffer(self.pub, dtype=np.int64).copy()  # a copy: `pub` grows on
+        with self.lock:
+            return np.frombuffer(self.pub, dtype=np.int64).copy()
+
+    def __bool__(self) -> bool:
+        return len(self.pub) > 0
 
     def frames(self, lo: int | None = None, hi: int | None = None) -> BufferedFrames:
-        pub = self.times()
+        pub, data = self.snapshot()
         order = np.argsort(pub, kind="stable")
         pub = pub[order]
         a = 0 if lo is None else int(np.searchsorted(pub, lo, side="left"))
         b = len(pub) if hi is None else int(np.searchsorted(pub, hi, side="right"))
-        return BufferedFrames(pub[a:b], [self.data[i] for i in order[a:b].tolist()], self.parsed)
+        return BufferedFrames(pub[a:b], [data[i] for i in order[a:b].tolist()], self.parsed)
 
     def drop(self, gone: np.ndarray) -> None:
+        """Drop the frames `gone` marks, of the first len(gone) (those appended since are
+        kept)."""
         if gone.any():
             keep = np.flatnonzero(~gone)
-            self.pub = array("q", self.times()[keep].tobytes())
-            self.data = [self.data[i] for i in keep.tolist()]
+            with self.lock:
+                tail_pub = np.frombuffer(self.pub, dtype=np.int64)[len(gone) :].copy()
+                kept_pub = np.frombuffer(self.pub, dtype=np.int64)[keep]
+                self.pub = array("q", kept_pub.tobytes() + tail_pub.tobytes())
+                self.data = [self.data[i] for i in keep.tolist()] + self.data[len(gone) :]
+                held = set(map(id, self.data)) if self.parsed else set()
             if self.parsed:
-                held = set(map(id, self.data))
                 self.parsed = {k: v for k, v in self.parsed.items() if k in held}
 
 
@@ -119,15 +142,20 @@ class LiveBuffer:
         self.add_packed(kind, publish_time, marshal.dumps(data))
 
     def add_packed(self, kind: str, publish_time: int, packed: bytes) -> None:
-        """`add_frame` with the data packed already (`marshal.dumps`, by the feeder)."""
+        """`add_frame` with the data packed already (`marshal.dumps`, by the feeder). May be
+        called from another thread than the one that computes windows (`maintain`, `window`):
+        the server's event loop feeds, its prediction worker reads."""
         column = self._columns.get(kind)
         if column is None:
             return
-        column.pub.append(publish_time)
-        column.data.append(packed)
+        column.append(publish_time, packed)
         if publish_time > self._latest.get(kind, -1):
             self._latest[kind] = publish_time
-        self._size += 1
+        self._size += 1  # a count for when to trim: an increment lost to a race only delays it
+
+    def maintain(self) -> None:
+        """Drop what no window can use any more, once the buffer has grown by half since the
+        last time (the reader's to call, before its windows: amortised O(1) per frame)."""
         if self._size >= self._trim_at:
             self._trim()
 
@@ -161,6 +189,7 @@ class LiveBuffer:
     def window(self, end: int, end_wall: int) -> dict[str, np.ndarray]:
         """The feature arrays (storage.export.features.group_layout) of the window ending at
         active time `end`, from the frames fed so far."""
+        self.maintain()
         timeline = self.timeline
         if not timeline.segments:
             raise ValueError("no running time yet: no task has started")
@@ -175,7 +204,7 @@ class LiveBuffer:
         )
         frames = {k: self._columns[k].frames(steps.lo_wall, steps.hi_wall) for k in WINDOW_KINDS}
         state = {
-            k: StateStream(self._columns[k].frames(), k) if self._columns[k].pub else None
+            k: StateStream(self._columns[k].frames(), k) if self._columns[k] else None
             for k in STATE_KINDS
         }
         return window_features(
