@@ -20,6 +20,7 @@ from server.auth import setup_auth
 from server.clock import Clock, ServerClock
 from server.exports import Exports
 from server.hub import Hub
+from server.prediction import preload
 from server.settings import Settings, get_settings
 from storage.db import Database
 from storage.recovery import recover_directory
@@ -29,6 +30,14 @@ log = logging.getLogger("sean_together")
 ROOT = Path(__file__).resolve().parent.parent
 PHONE_DIR = ROOT / "clients" / "mobile_survey"
 CONSOLE_DIR = Path(__file__).resolve().parent / "console"
+
+
+# The event loop shares the GIL with the recorder's writer thread (and the SQLite checkpointer
+# and the live predictor). When the loop releases the GIL for a moment (every database call,
+# every socket write), a thread that takes it keeps it until it blocks or for the switch
+# interval: Python's default, 5 ms, is how late that makes a due pause. 0.5 ms bounds the wait
+# at the cost of more thread switches (bench/prompt_latency.py).
+SWITCH_INTERVAL_S = 0.0005
 
 
 def create_app(settings: Settings | None = None, *, clock: Clock | None = None) -> FastAPI:
@@ -59,6 +68,8 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
             clock=clock or ServerClock(settings.time_scale, not_before=db.last_event_at()),
         )
         hub.ensure_default_study()
+        if settings.model is not None:  # before any session, the rebuilt ones included
+            preload(settings.model)
         for done in recover_directory(settings.layout):
             log.warning(
                 "recovered unfinished recording %s (%d messages; %s); the original is kept as %s",
@@ -67,13 +78,17 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
                 done.damage,
                 done.damaged,
             )
+        # What exists now (the imported modules, about 100,000 objects; with a model, 220,000
+        # more) lives as long as the server: out of the collector's sight, a full collection
+        # takes microseconds instead of the 70-80 ms that it would stall the event loop (and
+        # every due pause) for. Before any session (the rebuilt ones included): nothing frozen
+        # is a session's, whose cycles would never be collected.
+        gc.collect()
+        gc.freeze()
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
         hub.recover()
         app.state.hub = hub
         app.state.exports = Exports(settings)
-        # What exists now (the imported modules, about 100,000 objects) lives as long as the
-        # server: out of the collector's sight, a full collection takes microseconds instead of
-        # the 70-80 ms that it would stall the event loop (and every due pause) for.
-        gc.freeze()
         try:
             yield
         finally:
