@@ -6,9 +6,10 @@ The ingest path only appends (publish time, packed data) to the session's `LiveB
 engine effects come through a queue. A worker thread reads the buffer: whenever a window is due
 (every `PERIOD_NS` of active time, and at every prompt's opening) and its frames are all in
 (`LiveBuffer.ready`), it computes the window's features and the model's predictions, and it
-trims the buffer. Nothing of its work is per frame; it wakes every `TICK_S`. Outcomes go back to the event loop (`call_soon_threadsafe`), which
-records them on `/prediction/<question>`, keeps the latest for the console, and stores the
-prediction at each prompt's opening next to its answers.
+trims the buffer. Nothing of its work is per frame; it wakes every `TICK_S`. Outcomes go back
+to the event loop (`call_soon_threadsafe`), which records them on `/prediction/<question>`,
+keeps the latest for the console, and stores the prediction at each prompt's opening next to its
+answers.
 """
 
 from __future__ import annotations
