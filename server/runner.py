@@ -15,6 +15,7 @@ import asyncio
 import json
 import logging
 import time
+from array import array
 from collections import deque
 from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, field
@@ -22,6 +23,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from pydantic import BaseModel, ValidationError
 
 from protocol.engine import (
@@ -126,8 +128,14 @@ class Connection:
         self.wake()
 
 
+_RECENT = 4096  # receive times kept per stream, for the rate (a power of two)
+_LATENCIES = 512  # receive - capture times kept per stream (a power of two)
+
+
 class StreamStats:
-    """Live health of one stream: rate, last message age, sequence gaps, latency."""
+    """Live health of one stream: rate, last message age, sequence gaps, latency. The recent
+    receive times and latencies are rings of int64 (36 KB a stream; Python ints in a deque took
+    five times that)."""
 
     __slots__ = (
         "name",
@@ -138,8 +146,8 @@ class StreamStats:
         "gaps",
         "missing",
         "last_at",
-        "recent",
-        "latencies",
+        "_recent",
+        "_latencies",
     )
 
     def __init__(self, name: str, kind: StreamKind, role: Role):
@@ -147,37 +155,40 @@ class StreamStats:
         self.count = self.gaps = self.missing = 0
         self.last_seq: int | None = None
         self.last_at: int | None = None
-        self.recent: deque[int] = deque(maxlen=4096)  # receive times, for the rate
-        self.latencies: deque[int] = deque(maxlen=512)  # receive - mapped capture time
+        self._recent = array("q", bytes(8 * _RECENT))
+        self._latencies = array("q", bytes(8 * _LATENCIES))
 
     def add(self, seq: int, received: int, captured: int) -> None:
         if self.last_seq is not None and seq > self.last_seq + 1:
             self.gaps += 1
             self.missing += seq - self.last_seq - 1
         self.last_seq = seq if self.last_seq is None else max(seq, self.last_seq)
-        self.count += 1
+        i = self.count
+        self._recent[i & (_RECENT - 1)] = received
+        self._latencies[i & (_LATENCIES - 1)] = received - captured
+        self.count = i + 1
         self.last_at = received
-        self.recent.append(received)
-        self.latencies.append(received - captured)
 
     def report(self, now: int, window: int = 2_000_000_000) -> StreamHealth:
-        recent = [t for t in self.recent if now - t <= window]
+        recent = np.frombuffer(self._recent, dtype=np.int64)[: min(self.count, _RECENT)]
+        in_window = int(np.count_nonzero(now - recent <= window))
         age = None if self.last_at is None else now - self.last_at
-        ordered = sorted(self.latencies)
+        ordered = np.sort(
+            np.frombuffer(self._latencies, dtype=np.int64)[: min(self.count, _LATENCIES)]
+        )
+        n = len(ordered)
         return StreamHealth(
             stream=self.name,
             kind=self.kind,
             client=self.role,
             count=self.count,
-            rate_hz=round(len(recent) / (window / 1e9), 2),
+            rate_hz=round(in_window / (window / 1e9), 2),
             last_age_ms=None if age is None else round(age / 1e6, 1),
             silent=age is None or age > SILENT_AFTER_NS,
             gaps=self.gaps,
             missing=self.missing,
-            latency_ms_median=round(ordered[len(ordered) // 2] / 1e6, 3) if ordered else None,
-            latency_ms_p99=round(ordered[int(0.99 * (len(ordered) - 1))] / 1e6, 3)
-            if ordered
-            else None,
+            latency_ms_median=round(int(ordered[n // 2]) / 1e6, 3) if n else None,
+            latency_ms_p99=round(int(ordered[int(0.99 * (n - 1))]) / 1e6, 3) if n else None,
         )
 
 

@@ -109,3 +109,24 @@ def test_a_new_occupancy_map_bumps_the_version_and_is_served_by_rest(app):
     console = app.console(sid)
     snapshot = console.expect("world")
     assert snapshot["map_version"] == 1 and "map" not in snapshot["streams"]
+
+
+def test_the_health_rings_keep_the_latest_receive_times_and_latencies_past_their_size():
+    from protocol.messages import Role, StreamKind
+    from server.runner import _LATENCIES, _RECENT, StreamStats
+
+    stats = StreamStats("gaze", StreamKind.GAZE, Role.WORLD)
+    period = SECOND // 120
+    n = 3 * _RECENT + 17  # the rings wrap: what they report is the latest frames only
+    for i in range(n):
+        received = i * period
+        stats.add(i, received, received - (i % 1000) * 1000)  # latency i % 1000 us
+    now = (n - 1) * period
+    report = stats.report(now)
+    in_window = sum(1 for i in range(n - _RECENT, n) if now - i * period <= 2 * SECOND)
+    assert report.count == n and report.rate_hz == round(in_window / 2.0, 2)
+    assert 119 <= report.rate_hz <= 121
+    latest = sorted((i % 1000) * 1000 for i in range(n - _LATENCIES, n))
+    assert report.latency_ms_median == round(latest[len(latest) // 2] / 1e6, 3)
+    assert report.latency_ms_p99 == round(latest[int(0.99 * (len(latest) - 1))] / 1e6, 3)
+    assert report.gaps == 0 and not report.silent
