@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import socket
+import ssl
 import subprocess
 import sys
 import time
@@ -51,7 +52,11 @@ class ServerProcess:
         timeout_scale: float = 1.0,
         log_level: str = "warning",
         port: int | None = None,
+        tls: tuple[Path, Path] | None = None,
+        ca: Path | None = None,
     ):
+        """`tls`: (certificate, key) to serve HTTPS and WSS with (`serve --tls-cert --tls-key`);
+        `ca`: the authority this process's own requests verify the certificate against."""
         self.timeout_scale = timeout_scale
         self.log_level = log_level
         self.data_dir = data_dir
@@ -59,8 +64,11 @@ class ServerProcess:
         self.token = token
         self.extra_env = extra_env or {}
         self.port = port or free_port()
-        self.base_url = f"http://127.0.0.1:{self.port}"
-        self.ws_url = f"ws://127.0.0.1:{self.port}/ws"
+        self.tls = tls
+        self.context = ssl.create_default_context(cafile=str(ca)) if ca is not None else None
+        secure = "s" if tls else ""
+        self.base_url = f"http{secure}://127.0.0.1:{self.port}"
+        self.ws_url = f"ws{secure}://127.0.0.1:{self.port}/ws"
         self.proc: subprocess.Popen | None = None
         self.log_path = data_dir / "server.log"
 
@@ -84,6 +92,11 @@ class ServerProcess:
                 str(self.time_scale),
                 "--log-level",
                 self.log_level,
+                *(
+                    ()
+                    if self.tls is None
+                    else ("--tls-cert", str(self.tls[0]), "--tls-key", str(self.tls[1]))
+                ),
             ],
             env=env,
             stdout=self._log,
@@ -130,7 +143,9 @@ class ServerProcess:
             self.base_url + path, data=data, method=method, headers=headers
         )
         try:
-            with urllib.request.urlopen(request, timeout=10 * self.timeout_scale) as response:
+            with urllib.request.urlopen(
+                request, timeout=10 * self.timeout_scale, context=self.context
+            ) as response:
                 body = response.read()
                 return body if raw else json.loads(body)
         except urllib.error.HTTPError as exc:

@@ -12,20 +12,13 @@ from __future__ import annotations
 
 import base64
 import hashlib
-import json
-import os
-import ssl
 import subprocess
-import sys
-import time
-import urllib.error
-import urllib.request
 from pathlib import Path
 
 import pytest
 from playwright.sync_api import expect
 
-from server.process import free_port
+from server.process import ServerProcess, free_port
 from tests.browser import chromium
 from tests.test_phone_browser import PHONE, SCREEN_LOG
 from tests.timeouts import TIMEOUT_SCALE
@@ -116,61 +109,23 @@ def spki_hash(cert: Path) -> str:
     return base64.b64encode(hashlib.sha256(der).digest()).decode()
 
 
-class TlsServer:
-    def __init__(self, tmp_path: Path, cert: Path, key: Path, ca: Path):
-        self.port = free_port()
-        self.context = ssl.create_default_context(cafile=str(ca))  # verifies chain and name
-        env = {k: v for k, v in os.environ.items() if not k.startswith("SEAN_TOGETHER_")}
-        env["SEAN_TOGETHER_EXPERIMENTER_TOKEN"] = TOKEN
-        env["SEAN_TOGETHER_PUBLIC_URL"] = f"https://{LAB_HOST}:{self.port}"
-        with open(tmp_path / "tls-server.log", "wb") as log:  # the child keeps its own copy
-            self.proc = subprocess.Popen(
-                [
-                    sys.executable,
-                    "-m",
-                    "server.cli",
-                    "serve",
-                    "--port",
-                    str(self.port),
-                    "--data-dir",
-                    str(tmp_path / "data"),
-                    "--time-scale",
-                    "40",
-                    "--log-level",
-                    "warning",
-                    "--tls-cert",
-                    str(cert),
-                    "--tls-key",
-                    str(key),
-                ],
-                env=env,
-                stdout=log,
-                stderr=subprocess.STDOUT,
-            )
-        deadline = time.monotonic() + 20 * SCALE
-        while True:
-            try:
-                self.api("GET", "/api/health")
-                break
-            except (urllib.error.URLError, ConnectionError):
-                assert self.proc.poll() is None, (tmp_path / "tls-server.log").read_text()
-                assert time.monotonic() < deadline, "the HTTPS server did not start"
-                time.sleep(0.05)
-
-    def api(self, method: str, path: str, body: dict | None = None):
-        # 127.0.0.1 is in the certificate too: the name is checked, the traffic stays local.
-        request = urllib.request.Request(
-            f"https://127.0.0.1:{self.port}{path}",
-            method=method,
-            data=None if body is None else json.dumps(body).encode(),
-            headers={"Authorization": f"Bearer {TOKEN}", "Content-Type": "application/json"},
-        )
-        with urllib.request.urlopen(request, context=self.context, timeout=10 * SCALE) as reply:
-            return json.loads(reply.read())
-
-    def stop(self) -> None:
-        self.proc.terminate()
-        self.proc.wait(timeout=10)
+def tls_server(tmp_path: Path, cert: Path, key: Path, ca: Path) -> ServerProcess:
+    """The real server on HTTPS/WSS (`serve --tls-cert --tls-key`); its REST client verifies the
+    chain and the name against the lab's CA (127.0.0.1 is in the certificate too: the name is
+    checked, the traffic stays local)."""
+    port = free_port()
+    data = tmp_path / "data"
+    data.mkdir(parents=True)
+    return ServerProcess(
+        data,
+        time_scale=40,
+        token=TOKEN,
+        extra_env={"SEAN_TOGETHER_PUBLIC_URL": f"https://{LAB_HOST}:{port}"},
+        timeout_scale=SCALE,
+        port=port,
+        tls=(cert, key),
+        ca=ca,
+    ).start()
 
 
 @pytest.fixture
@@ -194,7 +149,7 @@ def test_the_phone_page_over_https_is_a_secure_context_and_holds_the_wake_lock(
     tmp_path, certificates, live_server
 ):
     ca, cert, key = certificates
-    server = TlsServer(tmp_path, cert, key, ca)
+    server = tls_server(tmp_path, cert, key, ca)
     try:
         session = server.api("POST", "/api/sessions", {"mode": "real", "participant_code": "P21"})
         creds = server.api("GET", f"/api/sessions/{session['id']}/credentials")
