@@ -25,7 +25,7 @@ from pathlib import Path
 
 from websockets.asyncio.client import connect
 
-from clients.simulator.load import STREAMS, TICK_NS, TOKEN, drive, tick_frames
+from clients.simulator.load import STREAMS, TICK_NS, TOKEN, drive, join_as_world, tick_frames
 from server.process import ServerProcess
 from storage.mcapfile import read_records
 
@@ -103,23 +103,7 @@ def run(tmp: Path, name: str, clients: int, seconds: float, model: Path | None) 
 async def paced_world(ws_url: str, token: str, seconds: float) -> None:
     """A world sending a VR session's frames in real time: a 60 Hz tick stamped with now."""
     async with connect(ws_url, max_size=None) as ws:
-        await ws.send(
-            json.dumps(
-                {
-                    "type": "hello",
-                    "version": 1,
-                    "role": "world",
-                    "token": token,
-                    "client": "paced-bench",
-                }
-            )
-        )
-        await ws.recv()
-        await ws.send(
-            json.dumps(
-                {"type": "announce", "streams": [{"name": n, "kind": k} for n, k in STREAMS]}
-            )
-        )
+        await join_as_world(ws, token, "paced-bench")
         seqs = {name: 0 for name, _ in STREAMS}
         started = time.monotonic()
         n = 0

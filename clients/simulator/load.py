@@ -48,27 +48,24 @@ def tick_frames(seqs: dict[str, int], t: int) -> list[dict[str, Any]]:
     return frames
 
 
+async def join_as_world(ws, token: str, client: str) -> None:
+    """Hello as a session's world, its welcome, and the announce of a VR world's STREAMS."""
+    await ws.send(
+        json.dumps(
+            {"type": "hello", "version": 1, "role": "world", "token": token, "client": client}
+        )
+    )
+    await ws.recv()
+    await ws.send(
+        json.dumps({"type": "announce", "streams": [{"name": n, "kind": k} for n, k in STREAMS]})
+    )
+
+
 async def one_client(ws_url: str, token: str | None, seconds: float, batch_ticks: int) -> int:
     sent = 0
     async with connect(ws_url, max_size=None, ping_interval=None) as ws:
         if token:
-            await ws.send(
-                json.dumps(
-                    {
-                        "type": "hello",
-                        "version": 1,
-                        "role": "world",
-                        "token": token,
-                        "client": "ingest-bench",
-                    }
-                )
-            )
-            await ws.recv()
-            await ws.send(
-                json.dumps(
-                    {"type": "announce", "streams": [{"name": n, "kind": k} for n, k in STREAMS]}
-                )
-            )
+            await join_as_world(ws, token, "ingest-bench")
         seqs = {name: 0 for name, _ in STREAMS}
         t = time.time_ns()
         end = time.monotonic() + seconds
