@@ -22,7 +22,6 @@ import random
 import signal
 import threading
 import time
-import urllib.parse
 from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -45,6 +44,7 @@ from clients.ros_adapter.executor import (
     Velocity,
 )
 from clients.ros_adapter.params import Params
+from protocol.client import AnchoredClock, websocket_url
 from protocol.clocksync import ClockEstimator, Probe
 from protocol.messages import (
     MAX_FRAMES_PER_MESSAGE,
@@ -123,44 +123,6 @@ class AdapterResult:
         return asdict(self)
 
 
-class AdapterClock:
-    """Client time: anchored at the first welcome, then monotonic at the server's time scale."""
-
-    def __init__(self) -> None:
-        self._base: int | None = None
-        self._mono = 0
-        self.scale = 1.0
-
-    @property
-    def anchored(self) -> bool:
-        return self._base is not None
-
-    def anchor(self, server_time: int, scale: float) -> None:
-        if self._base is None:
-            self._base, self._mono, self.scale = server_time, time.monotonic_ns(), scale
-        elif scale != self.scale:
-            self._base, self._mono, self.scale = self.now(), time.monotonic_ns(), scale
-
-    def now(self) -> int:
-        if self._base is None:
-            raise RuntimeError("the clock is anchored at the first welcome")
-        return self._base + int((time.monotonic_ns() - self._mono) * self.scale)
-
-
-def websocket_url(server: str) -> str:
-    """ws://HOST:PORT/ws from http://HOST:PORT, ws://HOST:PORT or either with /ws."""
-    if "://" not in server:
-        server = "http://" + server
-    parts = urllib.parse.urlsplit(server)
-    scheme = {"http": "ws", "https": "wss", "ws": "ws", "wss": "wss"}.get(parts.scheme)
-    if scheme is None or not parts.netloc:
-        raise AdapterError(f"not a server URL: {server!r}")
-    path = parts.path.rstrip("/")
-    if not path.endswith("/ws"):
-        path += "/ws"
-    return urllib.parse.urlunsplit((scheme, parts.netloc, path, "", ""))
-
-
 class EventLog:
     """JSON lines of what the adapter heard and did, with the wall clock (for audits, the
     pause benchmark and the tests); writes from both threads."""
@@ -193,13 +155,16 @@ class Adapter:
         stop_after_session: bool = True,
         seed: int | None = None,
     ):
-        self.url = websocket_url(server_url)
+        try:
+            self.url = websocket_url(server_url)
+        except ValueError as exc:
+            raise AdapterError(str(exc)) from None
         self.token = token
         self.params = params
         self.give_up_after_s = give_up_after_s
         self.stop_after_session = stop_after_session
         self.result = AdapterResult()
-        self.clock = AdapterClock()
+        self.clock = AnchoredClock()
         self.events = EventLog(event_log)
         self.executor = Executor(params)
         self._lock = threading.Lock()  # the executor, its effects and the stream state

@@ -24,6 +24,7 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
 
 from clients.simulator.rater import Rater
 from clients.simulator.world import World
+from protocol.client import AnchoredClock, websocket_url
 from protocol.clocksync import ClockEstimator, Probe
 from protocol.messages import (
     CLOSE_FORBIDDEN,
@@ -138,47 +139,6 @@ class SimulationResult:
         return asdict(self)
 
 
-class ScaledClock:
-    """The simulator's clock: runs time_scale times faster than real time, like the server's.
-
-    Anchored at the first welcome (server_time then), so frame times start close to the server's.
-    """
-
-    def __init__(self) -> None:
-        self._base: int | None = None
-        self._mono = 0
-        self.scale = 1.0
-
-    @property
-    def anchored(self) -> bool:
-        return self._base is not None
-
-    def anchor(self, server_time: int, scale: float) -> None:
-        if self._base is None:
-            self._base, self._mono, self.scale = server_time, time.monotonic_ns(), scale
-        elif scale != self.scale:  # the server came back with another scale: go on from now
-            self._base, self._mono, self.scale = self.now(), time.monotonic_ns(), scale
-
-    def now(self) -> int:
-        if self._base is None:
-            raise RuntimeError("the clock is anchored at the first welcome")
-        return self._base + int((time.monotonic_ns() - self._mono) * self.scale)
-
-
-def websocket_url(server: str) -> str:
-    """ws://HOST:PORT/ws from http://HOST:PORT, ws://HOST:PORT or either with /ws."""
-    if "://" not in server:
-        server = "http://" + server
-    parts = urllib.parse.urlsplit(server)
-    scheme = {"http": "ws", "https": "wss", "ws": "ws", "wss": "wss"}.get(parts.scheme)
-    if scheme is None:
-        raise SimulatorError(f"not a server URL: {server!r}")
-    path = parts.path.rstrip("/")
-    if not path.endswith("/ws"):
-        path += "/ws"
-    return urllib.parse.urlunsplit((scheme, parts.netloc, path, "", ""))
-
-
 def http_base(server: str) -> str:
     if "://" not in server:
         server = "http://" + server
@@ -242,14 +202,17 @@ class Simulation:
             raise ValueError(f"mode must be 'vr' or 'real', not {mode!r}")
         if mode == "real" and not phone_token:
             raise ValueError("mode 'real' needs the participant's phone token")
-        self.url = websocket_url(server_url)
+        try:
+            self.url = websocket_url(server_url)
+        except ValueError as exc:
+            raise SimulatorError(str(exc)) from None
         self.mode = mode
         self.stop_after_session = stop_after_session
         self.give_up_after_s = give_up_after_s
         self.expected_time_scale = time_scale  # a check: the server's clock sets the pace
         self.world = World(seed)
         self.rater = Rater(seed)
-        self.clock = ScaledClock()
+        self.clock = AnchoredClock()
         self.result = SimulationResult()
         self._backoff_rng = random.Random(seed)
         self.world_link = _Link(Role.WORLD, world_token)
