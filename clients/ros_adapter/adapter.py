@@ -44,21 +44,19 @@ from clients.ros_adapter.executor import (
     Velocity,
 )
 from clients.ros_adapter.params import Params
-from protocol.client import AnchoredClock, websocket_url
-from protocol.clocksync import ClockEstimator, Probe
+from protocol.client import AnchoredClock, clock_report, ping_burst, websocket_url
+from protocol.clocksync import ClockEstimator
 from protocol.messages import (
     MAX_FRAMES_PER_MESSAGE,
     PROTOCOL_VERSION,
     SERVER_MESSAGE,
     Announce,
     BehaviourMsg,
-    ClockReport,
     ErrorMsg,
     Frames,
     GoalReachedMsg,
     Hello,
     PauseMsg,
-    Ping,
     Pong,
     ResumeMsg,
     RobotStatusMsg,
@@ -79,10 +77,7 @@ CLIENT_NAME = "sean-together-ros-adapter/0.1"
 NS_PER_S = 1_000_000_000
 SEND_PERIOD_S = 0.05
 STATUS_PERIOD_S = 1.0
-CLOCK_PROBES = 5
 CLOCK_RESYNC_S = 10.0
-PONG_TIMEOUT_S = 2.0
-MAX_DRIFT_PPM = 1000.0
 MAX_STAMP_AGE_S = 5.0  # an older (or future) stamp comes from another clock: use the arrival
 BACKOFF_MIN_S, BACKOFF_MAX_S = 0.25, 5.0
 MAX_OUTBOX = 20_000
@@ -687,34 +682,18 @@ class Adapter:
             else:
                 self.result.frames_dropped += len(chunk)
 
+    def _next_ping_id(self) -> int:
+        self._ping_id += 1
+        return self._ping_id
+
     async def _clock_sync(self) -> None:
-        loop = asyncio.get_running_loop()
         while True:
-            probes = []
-            for _ in range(CLOCK_PROBES):
-                self._ping_id += 1
-                fut = loop.create_future()
-                self._pongs[self._ping_id] = fut
-                if not await self._send(Ping(id=self._ping_id, t0=self.clock.now())):
-                    return
-                try:
-                    pong, t3 = await asyncio.wait_for(fut, PONG_TIMEOUT_S)
-                except TimeoutError:
-                    self._pongs.pop(self._ping_id, None)
-                    continue
-                probes.append(Probe(t0=pong.t0, t1=pong.t1, t2=pong.t2, t3=t3))
-                await asyncio.sleep(0.02)
+            probes = await ping_burst(self._send, self.clock.now, self._pongs, self._next_ping_id)
+            if probes is None:
+                return
             estimate = self._estimator.add_burst(probes) if probes else None
             if estimate is not None:
-                drift = min(MAX_DRIFT_PPM, max(-MAX_DRIFT_PPM, estimate.drift_ppm))
-                await self._send(
-                    ClockReport(
-                        offset=estimate.offset,
-                        rtt=max(0, estimate.rtt),
-                        at=estimate.at,
-                        drift_ppm=drift,
-                    )
-                )
+                await self._send(clock_report(estimate))
                 self.events.write("clock", offset=estimate.offset, rtt=estimate.rtt)
                 self._wake.set()
             await asyncio.sleep(CLOCK_RESYNC_S)

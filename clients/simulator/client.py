@@ -24,8 +24,8 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
 
 from clients.simulator.rater import Rater
 from clients.simulator.world import World
-from protocol.client import AnchoredClock, websocket_url
-from protocol.clocksync import ClockEstimator, Probe
+from protocol.client import AnchoredClock, clock_report, ping_burst, websocket_url
+from protocol.clocksync import ClockEstimator
 from protocol.messages import (
     CLOSE_FORBIDDEN,
     CLOSE_REPLACED,
@@ -39,7 +39,6 @@ from protocol.messages import (
     AnswerAck,
     AnswerMsg,
     BehaviourMsg,
-    ClockReport,
     ErrorMsg,
     Frames,
     GoalReachedMsg,
@@ -79,13 +78,10 @@ SEND_PERIOD_S = 0.05  # real seconds between `frames` batches
 MAX_STEPS_PER_TICK = 2 * STEP_HZ  # more than this in one go: let the event loop breathe
 LAG_WARN_S = 3.0  # real seconds the world may stay behind before we say so
 RATING_WINDOW_S = 8.0  # the participant judges the last 8 s of active time (the sample window)
-CLOCK_PROBES = 5
 CLOCK_RESYNC_S = 10.0
 # The server closes a connection it hears nothing from for 6 s (docs/wire-protocol.md): a link
 # that has sent nothing for this long sends a ping (a phone between prompts, a frozen world).
 KEEPALIVE_S = 1.0
-PONG_TIMEOUT_S = 2.0
-MAX_DRIFT_PPM = 1000.0  # the most ClockReport accepts; more means a jump, not a drift
 BACKOFF_MIN_S, BACKOFF_MAX_S = 0.25, 5.0
 FRAMES_PER_BATCH = 1000  # well under MAX_FRAMES_PER_MESSAGE, and well under 2 MiB of faces
 
@@ -677,22 +673,10 @@ class Simulation:
 
     async def _clock_sync(self, link: _Link) -> None:
         """A burst of pings now and every CLOCK_RESYNC_S; report protocol.clocksync's estimate."""
-        loop = asyncio.get_running_loop()
         while True:
-            probes = []
-            for _ in range(CLOCK_PROBES):
-                ping_id = link.next_ping_id()
-                fut = loop.create_future()
-                link.pongs[ping_id] = fut
-                if not await link.send(Ping(id=ping_id, t0=self.clock.now())):
-                    return
-                try:
-                    pong, t3 = await asyncio.wait_for(fut, PONG_TIMEOUT_S)
-                except TimeoutError:
-                    link.pongs.pop(ping_id, None)
-                    continue
-                probes.append(Probe(t0=pong.t0, t1=pong.t1, t2=pong.t2, t3=t3))
-                await asyncio.sleep(0.02)
+            probes = await ping_burst(link.send, self.clock.now, link.pongs, link.next_ping_id)
+            if probes is None:
+                return
             estimate = link.estimator.add_burst(probes) if probes else None
             if estimate is not None:
                 if link is self.world_link:
@@ -704,14 +688,7 @@ class Simulation:
                     estimate.rtt,
                     estimate.drift_ppm,
                 )
-                await link.send(
-                    ClockReport(
-                        offset=estimate.offset,
-                        rtt=max(0, estimate.rtt),
-                        at=estimate.at,
-                        drift_ppm=min(MAX_DRIFT_PPM, max(-MAX_DRIFT_PPM, estimate.drift_ppm)),
-                    )
-                )
+                await link.send(clock_report(estimate))
             await asyncio.sleep(CLOCK_RESYNC_S)
 
     # ------------------------------------------------------------------------ stepping, frames
