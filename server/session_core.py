@@ -86,7 +86,7 @@ from protocol.messages import (
 )
 from protocol.study import Study
 from server.errors import ServerError
-from storage.db import AnswerRow, PromptRow
+from storage.db import AnswerBase, PromptBase
 
 PARTICIPANT_ROLES = (Role.WORLD, Role.ROBOT, Role.PHONE)  # one connection each; consoles: many
 # The experimenter's controls: REST route name -> the engine event kind it sends.
@@ -213,9 +213,9 @@ class Commit:
     at_ns: int
     payload: dict[str, Any]
     engine_event: bool
-    opened: tuple[PromptRow, ...] = ()
+    opened: tuple[PromptBase, ...] = ()
     closed: tuple[tuple[str, int, str], ...] = ()
-    answers: tuple[AnswerRow, ...] = ()
+    answers: tuple[AnswerBase, ...] = ()
     session_values: dict[str, Any] | None = None
 
 
@@ -412,7 +412,7 @@ class SessionCore:
             if isinstance(effect, Paused) and effect.prompt is not None:
                 p = effect.prompt
                 opened.append(
-                    PromptRow(
+                    PromptBase(
                         session_id=self.session_id,
                         prompt_id=p.id,
                         task_index=p.task_index,
@@ -434,7 +434,7 @@ class SessionCore:
         if answer is not None:
             for qid, rating in answer.msg.ratings.items():
                 rows.append(
-                    AnswerRow(
+                    AnswerBase(
                         session_id=self.session_id,
                         prompt_id=answer.msg.prompt_id,
                         question_id=qid,

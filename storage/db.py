@@ -76,10 +76,10 @@ class SessionRow(SQLModel, table=True):
     ended_reason: str | None = None
 
 
-class PromptRow(SQLModel, table=True):
-    __tablename__ = "prompt"
-    __table_args__ = (UniqueConstraint("session_id", "prompt_id"),)
-    id: int | None = Field(default=None, primary_key=True)
+class PromptBase(SQLModel):
+    """A prompt's columns: what a step opens (`commit_step`), without SQLAlchemy's per-instance
+    state, which costs a table row ten times as much to build on the event loop."""
+
     session_id: str = Field(foreign_key="session.id", index=True)
     prompt_id: str
     task_index: int
@@ -95,10 +95,15 @@ class PromptRow(SQLModel, table=True):
     outcome: str | None = None  # answered | skipped | timed_out | missed
 
 
-class AnswerRow(SQLModel, table=True):
-    __tablename__ = "answer"
-    __table_args__ = (UniqueConstraint("session_id", "prompt_id", "question_id"),)
+class PromptRow(PromptBase, table=True):
+    __tablename__ = "prompt"
+    __table_args__ = (UniqueConstraint("session_id", "prompt_id"),)
     id: int | None = Field(default=None, primary_key=True)
+
+
+class AnswerBase(SQLModel):
+    """An answer's columns, as a step carries them (see PromptBase)."""
+
     session_id: str = Field(foreign_key="session.id", index=True)
     prompt_id: str
     question_id: str
@@ -108,6 +113,12 @@ class AnswerRow(SQLModel, table=True):
     received_at_ns: int = Field(sa_type=BigInteger)
     active_ns: int = Field(sa_type=BigInteger)
     role: str  # which client answered: world (VR) or phone (real)
+
+
+class AnswerRow(AnswerBase, table=True):
+    __tablename__ = "answer"
+    __table_args__ = (UniqueConstraint("session_id", "prompt_id", "question_id"),)
+    id: int | None = Field(default=None, primary_key=True)
 
 
 class EventRow(SQLModel, table=True):
@@ -409,9 +420,9 @@ class Database:
         at_ns: int,
         payload: dict,
         engine_event: bool,
-        opened: Sequence[PromptRow] = (),
+        opened: Sequence[PromptBase] = (),
         closed: Sequence[tuple[str, int, str]] = (),
-        answers: Sequence[AnswerRow] = (),
+        answers: Sequence[AnswerBase] = (),
         session_values: dict | None = None,
     ) -> None:
         """One transaction: the event, the prompts it opened or closed, the answers it carried,
