@@ -363,6 +363,9 @@ class SessionCore:
     answered: set[str] = field(default_factory=set)
     connected: set[Role] = field(default_factory=set)  # world, robot, phone (not consoles)
     stream_owner: dict[str, Role] = field(default_factory=dict)
+    # The session row's status columns as this core last committed them: a step writes only
+    # those that changed (most ticks change none). None until the first commit.
+    stored_values: dict[str, Any] | None = None
 
     @property
     def ended(self) -> bool:
@@ -379,6 +382,8 @@ class SessionCore:
         """The step is committed: make it the core's state."""
         if step.commit is not None:
             self.seq = step.commit.seq + 1
+            if step.commit.session_values:
+                self.stored_values = {**(self.stored_values or {}), **step.commit.session_values}
         if step.state is not None:
             self.state = step.state
         self.answered |= step.answered
@@ -449,6 +454,9 @@ class SessionCore:
         values: dict[str, Any] = {"status": state.phase.value, "task_index": state.task_index}
         if any(isinstance(e, SessionEnded) for e in effects):
             values["ended_reason"] = state.ended_reason
+        stored = self.stored_values
+        if stored is not None:
+            values = {k: v for k, v in values.items() if k not in stored or stored[k] != v}
         payload = EVENT_ADAPTER.dump_python(event, mode="json")
         commit = Commit(
             seq=self.seq,
@@ -459,7 +467,7 @@ class SessionCore:
             opened=tuple(opened),
             closed=tuple(closed),
             answers=tuple(rows),
-            session_values=values,
+            session_values=values or None,
         )
         records = self._records(event.at, payload, effects, answer)
         after = self.answered | answered

@@ -263,11 +263,21 @@ class Database:
         self.url = url
         self.engine = make_engine(url, create=create)
         self._steps: _StepStatements | None = None  # compiled on the first commit_step
+        # SQLite: commit_step keeps its connection (a pool checkout and return cost 40-70 us
+        # a step on a busy loop). A server's connection to PostgreSQL can break (a restart):
+        # there every step checks one out, pinged, as any other query does.
+        self._keep_step_connection = self.engine.dialect.name == "sqlite"
+        self._step_raw: Any = None
+        self._step_lock = threading.Lock()  # one step at a time on the kept connection
         self._checkpointer: threading.Thread | None = None
         self._closing = threading.Event()
 
     def close(self) -> None:
         self._closing.set()
+        with self._step_lock:
+            if self._step_raw is not None:
+                self._step_raw.close()  # back to the pool, which dispose() closes
+                self._step_raw = None
         if self._checkpointer is not None:
             self._checkpointer.join()
             self._checkpoint()  # the last steps reach the database file
@@ -432,7 +442,8 @@ class Database:
         the driver: statements compiled once for the dialect (`_StepStatements`), the driver's
         cursor, one commit (about 0.1 ms on SQLite where SQLAlchemy's execution took 0.6-0.7 ms;
         `bench/commit_step.py`). The values are plain ints, strings and bools, which every
-        driver binds as SQLAlchemy would. Any fault rolls back and discards the connection."""
+        driver binds as SQLAlchemy would. On SQLite the connection is kept from one step to
+        the next (`_keep_step_connection`). Any fault rolls back and discards the connection."""
         sql = self._steps
         if sql is None:
             sql = self._steps = _StepStatements(self.engine.dialect)
@@ -441,9 +452,55 @@ class Database:
                     target=self._checkpoints, name="sqlite-checkpoint", daemon=True
                 )
                 self._checkpointer.start()
-        raw = self.engine.raw_connection()
+        with self._step_lock:
+            raw = self._step_raw or self.engine.raw_connection()
+            self._step_raw = None  # kept again only once this step is committed
+            try:
+                self._write_step(
+                    raw.cursor(),
+                    sql,
+                    session_id=session_id,
+                    seq=seq,
+                    kind=kind,
+                    at_ns=at_ns,
+                    payload=payload,
+                    engine_event=engine_event,
+                    opened=opened,
+                    closed=closed,
+                    answers=answers,
+                    session_values=session_values,
+                )
+                raw.commit()
+            except BaseException:
+                try:
+                    raw.rollback()
+                except Exception:  # noqa: BLE001 - the connection is discarded below either way
+                    pass
+                raw.invalidate()  # a connection that failed once is not given to the next step
+                raw.close()
+                raise
+            if self._keep_step_connection and not self._closing.is_set():
+                self._step_raw = raw
+            else:
+                raw.close()  # back to the pool
+
+    @staticmethod
+    def _write_step(
+        cursor,
+        sql: _StepStatements,
+        *,
+        session_id: str,
+        seq: int,
+        kind: str,
+        at_ns: int,
+        payload: dict,
+        engine_event: bool,
+        opened: Sequence[PromptBase],
+        closed: Sequence[tuple[str, int, str]],
+        answers: Sequence[AnswerBase],
+        session_values: dict | None,
+    ) -> None:
         try:
-            cursor = raw.cursor()
             cursor.execute(
                 sql.event.sql,
                 sql.event.bind(
@@ -483,17 +540,8 @@ class Database:
                 cursor.execute(
                     update_session.sql, update_session.bind(w_id=session_id, **session_values)
                 )
-            cursor.close()
-            raw.commit()
-        except BaseException:
-            try:
-                raw.rollback()
-            except Exception:  # noqa: BLE001 - the connection is discarded below either way
-                pass
-            raw.invalidate()  # a connection that failed once is not given to the next step
-            raise
         finally:
-            raw.close()  # back to the pool (a no-op after invalidate)
+            cursor.close()
 
     def last_event_at(self) -> int:
         """The latest event time of any session (0 when there is none)."""
