@@ -41,7 +41,6 @@ from protocol.messages import (
     CLOSE_TOO_SLOW,
     MAX_STREAMS,
     STREAM_DATA,
-    AnswerAck,
     AnswerMsg,
     ClientInfo,
     ClockReport,
@@ -351,9 +350,10 @@ class SessionRunner:
 
     # -- performing steps -------------------------------------------------------------------
 
-    def perform(self, step: Step) -> None:
-        """Commit a step; if the database takes it, make it the session's, send its messages
-        and record it. Raises CommitFailed (logged, nothing done) when the commit fails."""
+    def perform(self, step: Step, reply_to: Connection | None = None) -> None:
+        """Commit a step; if the database takes it, make it the session's, send its reply (to
+        `reply_to`) and its messages, and record it. Raises CommitFailed (logged, nothing done)
+        when the commit fails."""
         commit = step.commit
         if commit is not None:
             try:
@@ -379,8 +379,10 @@ class SessionRunner:
                 )
                 raise CommitFailed(f"{commit.kind} not stored: {type(exc).__name__}") from exc
         self.core.accept(step)
-        # Committed: queue the messages (the writers send them once this call returns), then
-        # record.
+        # Committed: queue the reply and the messages (the writers send them once this call
+        # returns), then record.
+        if reply_to is not None and step.reply is not None:
+            reply_to.send(step.reply)
         for send in step.sends:
             if send.to is Role.CONSOLE:
                 self._to_consoles(send.message)
@@ -635,9 +637,10 @@ class SessionRunner:
                 conn.role.value, log_time=self.clock.now(), message=msg.model_dump(mode="json")
             )
 
-    def answer(self, conn: Connection, msg: AnswerMsg) -> AnswerAck:
-        """Commit an answer, then acknowledge it (ClientError for a refusal, CommitFailed when
-        the database did not take it: nothing is acknowledged, the client sends it again)."""
+    def answer(self, conn: Connection, msg: AnswerMsg) -> None:
+        """Commit an answer, then acknowledge it, first of the messages it makes (ClientError
+        for a refusal, CommitFailed when the database did not take it: nothing is
+        acknowledged, the client sends it again)."""
         now, tapped = self.clock.now(), conn.to_server(msg.tapped_at)
         problem = mapped_time_problem("tapped_at", tapped, now)
         if problem is not None:  # nothing outside what storage holds (protocol/wire.py)
@@ -645,8 +648,7 @@ class SessionRunner:
         step = self.core.answer(
             AnswerInput(role=conn.role, msg=msg, tapped_at_server=tapped), at=now
         )
-        self.perform(step)
-        return step.reply
+        self.perform(step, reply_to=conn)
 
     def goal_reached(self, conn: Connection, task_index: int) -> None:
         self.perform(self.core.goal_reached(conn.role, task_index, at=self.clock.now()))

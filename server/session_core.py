@@ -222,8 +222,9 @@ class Commit:
 @dataclass(frozen=True)
 class Step:
     """What one event, note or message makes the shell do, in this order: commit; then (if the
-    commit succeeded) `accept`, record, send, close. `reply` goes to the client that sent the
-    message this step answers."""
+    commit succeeded) `accept`, reply, send, close, record. `reply` goes to the client that sent
+    the message this step answers, ahead of the step's other messages: an acknowledgement is
+    what that client waits for."""
 
     commit: Commit | None = None
     records: tuple[Record | LogLine, ...] = ()

@@ -372,7 +372,7 @@ def _dispatch(runner: SessionRunner, conn: Connection, msg, received: int) -> No
     elif isinstance(msg, ClockReport):
         runner.clock_report(conn, msg)
     elif isinstance(msg, AnswerMsg):
-        conn.send(runner.answer(conn, msg))
+        runner.answer(conn, msg)  # its acknowledgement, once committed, goes out first
     elif isinstance(msg, RobotStatusMsg):
         runner.robot_report(conn, msg)
     elif isinstance(msg, GoalReachedMsg):

@@ -56,8 +56,10 @@ def test_an_answer_whose_commit_fails_is_not_taken_and_a_resend_is(app, caplog):
     assert "answer" not in [e["kind"] for e in app.api("GET", f"/api/sessions/{sid}/events")]
     # Storage is back: the client's resent answer is taken, once.
     world.send(answer)
-    assert world.expect("prompt_closed")["outcome"] == "answered"  # closed, then acknowledged
-    assert world.expect("answer_ack", prompt_id=prompt["id"])["duplicate"] is False
+    # Acknowledged first (the message the client waits for), then the prompt's close.
+    assert world.recv()["type"] == "answer_ack"
+    assert world.seen[-1] == {"type": "answer_ack", "prompt_id": prompt["id"], "duplicate": False}
+    assert world.expect("prompt_closed")["outcome"] == "answered"
     prompts = app.api("GET", f"/api/sessions/{sid}/prompts")
     assert prompts[0]["outcome"] == "answered" and len(prompts[0]["answers"]) == 3
     app.api("POST", f"/api/sessions/{sid}/end")

@@ -547,8 +547,9 @@ function choose(questionId, rating) {
   scrollTo?.scrollIntoView({ behavior, block: next ? "nearest" : "end" });
 }
 
-// The server sends prompt_closed and the new state before the answer_ack, so "Sending…" rests on
-// the stored answer, not on the prompt still being open.
+// The server sends the answer_ack before the prompt_closed and the new state it caused, so
+// "Sending…" rests on the stored answer, not on the prompt still being open, and an acknowledged
+// answer whose prompt is not closed yet shows "thanks".
 function currentScreen() {
   if (app.stopped) return app.stopped;
   if (performance.now() < app.thanksUntil) return "thanks";
