@@ -35,9 +35,11 @@ CONSOLE_DIR = Path(__file__).resolve().parent / "console"
 # The event loop shares the GIL with the recorder's writer thread (and the SQLite checkpointer
 # and the live predictor). When the loop releases the GIL for a moment (every database call,
 # every socket write), a thread that takes it keeps it until it blocks or for the switch
-# interval: Python's default, 5 ms, is how late that makes a due pause. 0.5 ms bounds the wait
-# at the cost of more thread switches (bench/prompt_latency.py).
-SWITCH_INTERVAL_S = 0.0005
+# interval: Python's default, 5 ms, is how late that makes a due pause. 0.1 ms bounds the wait
+# at the cost of more thread switches: a step's commit lets the GIL go five or six times, and at
+# 0.5 ms its p90 under bench/prompt_latency.py's load was 0.67-0.68 ms, at 0.1 ms 0.48-0.50 ms
+# (median the same, 0.30 ms; server CPU per frame the same).
+SWITCH_INTERVAL_S = 0.0001
 
 
 def create_app(settings: Settings | None = None, *, clock: Clock | None = None) -> FastAPI:
