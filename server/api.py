@@ -226,12 +226,15 @@ router = APIRouter(prefix="/api")
 
 
 @router.get("/health")
-async def health(hub: HubDep) -> dict[str, Any]:
+async def health(request: Request, hub: HubDep) -> dict[str, Any]:
+    loop = request.app.state.loop_watch.stats()
     return {
         "status": "ok",
         "time_scale": hub.clock.time_scale,
         "server_time": hub.clock.now(),
         "sessions_live": sum(not r.ended for r in hub.runners.values()),
+        # server/loopwatch.py: times the event loop was blocked for 100 ms or more
+        "loop": {"stalls": loop.stalls, "longest_ms": loop.longest_ms},
     }
 
 

@@ -5,6 +5,7 @@ The database and the hub are created in the lifespan, never at import time.
 
 from __future__ import annotations
 
+import asyncio
 import gc
 import logging
 import sys
@@ -20,6 +21,7 @@ from server.auth import setup_auth
 from server.clock import Clock, ServerClock
 from server.exports import Exports
 from server.hub import Hub
+from server.loopwatch import LoopWatch
 from server.prediction import preload
 from server.settings import Settings, get_settings
 from storage.db import Database
@@ -91,9 +93,12 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
         hub.recover()
         app.state.hub = hub
         app.state.exports = Exports(settings)
+        app.state.loop_watch = watch = LoopWatch(asyncio.get_running_loop())
+        watch.start()
         try:
             yield
         finally:
+            watch.stop()
             await hub.shutdown()
             db.close()
 

@@ -65,9 +65,10 @@ async def test_an_answer_during_a_postgresql_outage_is_refused_and_taken_once_it
     cluster.resume()
 
     await world.send(answer)
-    closed = await world.expect("prompt_closed", 20)
+    ack = await world.expect("answer_ack", 20, prompt_id=prompt["id"])  # first, then the close
+    assert ack["duplicate"] is False
+    closed = await world.expect("prompt_closed")
     assert (closed["prompt_id"], closed["outcome"]) == (prompt["id"], "answered")
-    assert (await world.expect("answer_ack", prompt_id=prompt["id"]))["duplicate"] is False
     prompts = server.api("GET", f"/api/sessions/{sid}/prompts")
     assert prompts[0]["outcome"] == "answered" and len(prompts[0]["answers"]) == 3
     with psycopg.connect(cluster.url.replace("postgresql+psycopg", "postgresql")) as conn:
