@@ -80,7 +80,7 @@ class PromptBase(SQLModel):
     """A prompt's columns: what a step opens (`commit_step`), without SQLAlchemy's per-instance
     state, which costs a table row ten times as much to build on the event loop."""
 
-    session_id: str = Field(foreign_key="session.id", index=True)
+    session_id: str = Field(foreign_key="session.id")  # indexed first in the unique one
     prompt_id: str
     task_index: int
     phase: str
@@ -104,7 +104,7 @@ class PromptRow(PromptBase, table=True):
 class AnswerBase(SQLModel):
     """An answer's columns, as a step carries them (see PromptBase)."""
 
-    session_id: str = Field(foreign_key="session.id", index=True)
+    session_id: str = Field(foreign_key="session.id")  # indexed first in the unique one
     prompt_id: str
     question_id: str
     rating: int
