@@ -127,6 +127,12 @@ class Connection:
         self.wake()
 
 
+# Each stream kind's check, straight to its validator (BaseModel.model_validate's wrapper is a
+# microsecond a frame on the hot path); the model built is dropped.
+_VALIDATE = {
+    kind: model.__pydantic_validator__.validate_python for kind, model in STREAM_DATA.items()
+}
+
 _RECENT = 4096  # receive times kept per stream, for the rate (a power of two)
 _LATENCIES = 512  # receive - capture times kept per stream (a power of two)
 
@@ -553,6 +559,7 @@ class SessionRunner:
         now = self.clock.now()
         errors: list[ClientError] = []
         rec, latest, to_server, stats = self.recorder, self.latest, conn.to_server, self.stats
+        validate = _VALIDATE
         predict = self.prediction.predictor.frame if self.prediction is not None else None
         for frame in msg.frames:
             kind = conn.streams.get(frame.stream)
@@ -564,7 +571,7 @@ class SessionRunner:
                 )
                 continue
             try:
-                STREAM_DATA[kind].model_validate(frame.data)
+                validate[kind](frame.data)
             except ValidationError as exc:
                 errors.append(
                     ClientError(

@@ -123,6 +123,7 @@ CLOCK_SCHEMA = {
 
 # Which of our streams also go to a Foxglove channel, and as what.
 _FOXGLOVE_CHILD = {StreamKind.ROBOT_POSE: "robot", StreamKind.PARTICIPANT_POSE: "participant"}
+_FOXGLOVE_DERIVED = frozenset((*_FOXGLOVE_CHILD, StreamKind.PEDESTRIANS))  # copied, throttled
 # Foxglove copies of pose streams are for looking at: at most 30 per second (capture time) is
 # smooth to the eye and keeps the copies off the ingest budget. Our own channels keep every frame.
 FOXGLOVE_PERIOD_NS = 33_000_000
@@ -177,6 +178,7 @@ class Recorder:
         self._chunk_size = chunk_size
         self._last_flush = time.monotonic()
         self._kinds: dict[str, StreamKind] = {}
+        self._stream_channels: dict[str, int] = {}  # a stream's name -> its channel, per frame
         self._foxglove_last: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
@@ -307,16 +309,17 @@ class Recorder:
             self._channels[topic] = self._channel(
                 topic, f"sean_together.{model.__name__}", model.model_json_schema()
             )
+        self._stream_channels[name] = self._channels[topic]
 
     def write_frame(
         self, name: str, *, seq: int, log_time: int, publish_time: int, data: dict[str, Any]
     ) -> None:
         if self._closed:
             return
-        channels = self._channels
-        self._add(channels[stream_topic(name)], log_time, publish_time, seq, _DUMPS(data))
+        self._add(self._stream_channels[name], log_time, publish_time, seq, _DUMPS(data))
         kind = self._kinds[name]
-        if kind in _FOXGLOVE_CHILD or kind is StreamKind.PEDESTRIANS:
+        if kind in _FOXGLOVE_DERIVED:
+            channels = self._channels
             last = self._foxglove_last.get(name, -FOXGLOVE_PERIOD_NS)
             if publish_time - last >= FOXGLOVE_PERIOD_NS:
                 self._foxglove_last[name] = publish_time
@@ -329,7 +332,7 @@ class Recorder:
                 self._add(channels[topic], log_time, publish_time, seq, _DUMPS(message))
         elif kind is StreamKind.OCCUPANCY:
             self._add(
-                channels["/foxglove/occupancy"],
+                self._channels["/foxglove/occupancy"],
                 log_time,
                 publish_time,
                 seq,
