@@ -231,6 +231,7 @@ class Simulation:
         self._lag_warned = False
         self._lag_since: float | None = None
         self._seq = {s.name: 0 for s in STREAMS}
+        self._last_t = {s.name: 0 for s in STREAMS}  # a stream's capture times never go back
         self._outbox: list[dict] = []
         self._goal_pending: GoalReachedMsg | None = None
         self._goal_sent_for: set[int] = set()
@@ -748,6 +749,10 @@ class Simulation:
             )
 
     def _queue(self, stream: str, t: int, data: dict) -> None:
+        # The map is queued again at a reconnect (at the clock's now) and then at the task's
+        # start as the server tells it (a moment that may lie a little before): the later frame
+        # must not be captured before the earlier one.
+        t = self._last_t[stream] = max(t, self._last_t[stream])
         self._outbox.append({"stream": stream, "seq": self._seq[stream], "t": t, "data": data})
         self._seq[stream] += 1
 
