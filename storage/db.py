@@ -452,25 +452,64 @@ class Database:
                     target=self._checkpoints, name="sqlite-checkpoint", daemon=True
                 )
                 self._checkpointer.start()
+        with self._step_connection() as raw:
+            cursor = raw.cursor()
+            try:
+                cursor.execute(
+                    sql.event.sql,
+                    sql.event.bind(
+                        session_id=session_id,
+                        seq=seq,
+                        kind=kind,
+                        at_ns=at_ns,
+                        payload=json.dumps(payload, separators=(",", ":")),
+                        engine=engine_event,
+                    ),
+                )
+                if opened:
+                    cursor.executemany(
+                        sql.prompt.sql,
+                        [
+                            sql.prompt.bind(**row.model_dump(include=sql.prompt_columns))
+                            for row in opened
+                        ],
+                    )
+                for prompt_id, closed_at, outcome in closed:
+                    cursor.execute(
+                        sql.close_prompt.sql,
+                        sql.close_prompt.bind(
+                            w_session=session_id,
+                            w_prompt=prompt_id,
+                            closed=closed_at,
+                            outcome=outcome,
+                        ),
+                    )
+                if answers:
+                    cursor.executemany(
+                        sql.answer.sql,
+                        [
+                            sql.answer.bind(**row.model_dump(include=sql.answer_columns))
+                            for row in answers
+                        ],
+                    )
+                if session_values:
+                    update_session = sql.session_update(frozenset(session_values))
+                    cursor.execute(
+                        update_session.sql, update_session.bind(w_id=session_id, **session_values)
+                    )
+            finally:
+                cursor.close()
+            raw.commit()
+
+    @contextmanager
+    def _step_connection(self) -> Iterator[Any]:
+        """The connection for one step: kept from step to step on SQLite, checked out of the
+        pool (pinged) elsewhere. A step that raises rolls back and discards it."""
         with self._step_lock:
             raw = self._step_raw or self.engine.raw_connection()
             self._step_raw = None  # kept again only once this step is committed
             try:
-                self._write_step(
-                    raw.cursor(),
-                    sql,
-                    session_id=session_id,
-                    seq=seq,
-                    kind=kind,
-                    at_ns=at_ns,
-                    payload=payload,
-                    engine_event=engine_event,
-                    opened=opened,
-                    closed=closed,
-                    answers=answers,
-                    session_values=session_values,
-                )
-                raw.commit()
+                yield raw
             except BaseException:
                 try:
                     raw.rollback()
@@ -483,65 +522,6 @@ class Database:
                 self._step_raw = raw
             else:
                 raw.close()  # back to the pool
-
-    @staticmethod
-    def _write_step(
-        cursor,
-        sql: _StepStatements,
-        *,
-        session_id: str,
-        seq: int,
-        kind: str,
-        at_ns: int,
-        payload: dict,
-        engine_event: bool,
-        opened: Sequence[PromptBase],
-        closed: Sequence[tuple[str, int, str]],
-        answers: Sequence[AnswerBase],
-        session_values: dict | None,
-    ) -> None:
-        try:
-            cursor.execute(
-                sql.event.sql,
-                sql.event.bind(
-                    session_id=session_id,
-                    seq=seq,
-                    kind=kind,
-                    at_ns=at_ns,
-                    payload=json.dumps(payload, separators=(",", ":")),
-                    engine=engine_event,
-                ),
-            )
-            if opened:
-                cursor.executemany(
-                    sql.prompt.sql,
-                    [
-                        sql.prompt.bind(**row.model_dump(include=sql.prompt_columns))
-                        for row in opened
-                    ],
-                )
-            for prompt_id, closed_at, outcome in closed:
-                cursor.execute(
-                    sql.close_prompt.sql,
-                    sql.close_prompt.bind(
-                        w_session=session_id, w_prompt=prompt_id, closed=closed_at, outcome=outcome
-                    ),
-                )
-            if answers:
-                cursor.executemany(
-                    sql.answer.sql,
-                    [
-                        sql.answer.bind(**row.model_dump(include=sql.answer_columns))
-                        for row in answers
-                    ],
-                )
-            if session_values:
-                update_session = sql.session_update(frozenset(session_values))
-                cursor.execute(
-                    update_session.sql, update_session.bind(w_id=session_id, **session_values)
-                )
-        finally:
-            cursor.close()
 
     def last_event_at(self) -> int:
         """The latest event time of any session (0 when there is none)."""
