@@ -365,7 +365,7 @@ class SessionCore:
     connected: set[Role] = field(default_factory=set)  # world, robot, phone (not consoles)
     stream_owner: dict[str, Role] = field(default_factory=dict)
     # The session row's status columns as this core last committed them: a step writes only
-    # those that changed (most ticks change none). None until the first commit.
+    # those that changed (a behaviour switch changes none). None until the first commit.
     stored_values: dict[str, Any] | None = None
 
     @property

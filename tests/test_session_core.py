@@ -186,6 +186,29 @@ def test_nothing_changes_until_the_step_is_accepted():
     assert core.event(Tick(at=T0 + 1)) is None  # nothing due: no step, nothing to commit
 
 
+@pytest.mark.parametrize("mode", ["vr", "real"])
+def test_a_step_writes_only_the_session_columns_that_changed(mode):
+    """Replaying a whole session's commits onto a row gives the engine's last state; a step
+    that changes neither the phase nor the task writes no session column at all."""
+    core, steps = run_session(mode)
+    row: dict = {}
+    for step in steps:
+        values = step.commit.session_values
+        assert values is None or values, values  # never an empty update
+        changed = {
+            "status": step.state.phase.value,
+            "task_index": step.state.task_index,
+        }.items() - row.items()
+        assert set((values or {}).keys()) - {"ended_reason"} == {k for k, _ in changed}
+        row.update(values or {})
+    assert row == {
+        "status": core.state.phase.value,
+        "task_index": core.state.task_index,
+        "ended_reason": core.state.ended_reason,
+    }
+    assert any(s.commit.session_values is None for s in steps)  # the behaviour switches
+
+
 def test_an_answer_already_stored_is_acknowledged_again_and_not_committed():
     core, _ = run_session("vr")
     first = sorted(core.answered)[0]
