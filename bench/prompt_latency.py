@@ -211,6 +211,12 @@ class Ours:
     async def start(self, sid: str) -> None:
         await asyncio.to_thread(self.server.api, "POST", f"/api/sessions/{sid}/start")
 
+    def stalls(self) -> int | None:
+        """Times the server's event loop was blocked 100 ms or more (server/loopwatch.py; None
+        for a checkout from before it)."""
+        loop = self.server.api("GET", "/api/health").get("loop")
+        return None if loop is None else loop["stalls"]
+
     async def end(self, sid: str) -> int:
         """Ends the session; the frames it recorded."""
         api = self.server.api
@@ -257,6 +263,9 @@ class Bare:
             await ws.send(json.dumps({"type": "start", "session": sid}))
             await ws.recv()
 
+    def stalls(self) -> None:
+        return None  # not watched
+
     async def end(self, sid: str) -> int:
         async with connect(f"ws://127.0.0.1:{self.port}") as ws:
             await ws.send(json.dumps({"type": "end", "session": sid}))
@@ -268,7 +277,7 @@ async def measure(target, sessions: int, prompts: int, load: float) -> dict:
     stream until their last prompt is answered; then the frames are counted and the sessions
     ended (creating or ending a session takes the loop for a few ms: not what this measures)."""
     opened = [await target.open() for _ in range(sessions)]
-    cpu = cpu_seconds(target.pid)
+    cpu, stalls = cpu_seconds(target.pid), target.stalls()
     runs = []
     for _, world, phone in opened:
         clock = await server_clock(world)
@@ -278,6 +287,8 @@ async def measure(target, sessions: int, prompts: int, load: float) -> dict:
         await target.start(sid)
     await asyncio.gather(*tasks)
     cpu = cpu_seconds(target.pid) - cpu
+    if stalls is not None:
+        stalls = target.stalls() - stalls
     recorded = 0
     for sid, _, _ in opened:
         recorded += await target.end(sid)
@@ -293,6 +304,7 @@ async def measure(target, sessions: int, prompts: int, load: float) -> dict:
         "sent": sum(r.sent for r in runs),
         "recorded": recorded,
         "cpu": cpu,
+        "stalls": stalls,
     }
 
 
@@ -458,6 +470,7 @@ def report(m: dict) -> None:
     print(
         f"  {m['name']}: frames sent {m['sent']}, recorded {m['recorded']}, lost {lost}; "
         f"server CPU {m['cpu']:.1f} s ({per_frame:.0f} us per frame)"
+        + ("" if m["stalls"] is None else f"; event loop blocked >= 100 ms: {m['stalls']} times")
     )
     print(row("pause late", m["late"]))
     print(row("answer-to-ack", m["ack"]))
