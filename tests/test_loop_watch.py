@@ -10,6 +10,7 @@ import time
 
 from server.loopwatch import LoopWatch
 from tests.inproc import running_app
+from tests.timeouts import timeout
 
 
 def blocks_the_loop(seconds: float) -> None:
@@ -20,17 +21,20 @@ async def watched(body, **kwargs) -> LoopWatch:
     watch = LoopWatch(asyncio.get_running_loop(), **kwargs)
     watch.start()
     try:
-        await body()
+        await body(watch)
     finally:
         watch.stop()
     return watch
 
 
 def test_a_blocked_loop_is_counted_and_logged_with_what_held_it(caplog):
-    async def body():
+    async def body(watch: LoopWatch):
         await asyncio.sleep(0.1)
         blocks_the_loop(0.4)
-        await asyncio.sleep(0.15)  # the watch sees the loop turn again
+        deadline = time.monotonic() + timeout(5)
+        while watch.stats().longest_ms == 0:  # until the watch has seen the loop turn again
+            assert time.monotonic() < deadline, "the stall was never seen to end"
+            await asyncio.sleep(0.01)
 
     with caplog.at_level(logging.WARNING, logger="sean_together.loop"):
         watch = asyncio.run(watched(body, threshold_s=0.1, period_s=0.01))
@@ -43,7 +47,7 @@ def test_a_blocked_loop_is_counted_and_logged_with_what_held_it(caplog):
 
 
 def test_a_loop_that_turns_is_never_reported(caplog):
-    async def body():
+    async def body(watch: LoopWatch):
         for _ in range(30):  # busy, but never for long
             t = time.monotonic()
             while time.monotonic() - t < 0.005:
