@@ -1,12 +1,13 @@
 """Live prediction in a session (docs/prediction.md): the export's features of the last window of
 active time, the live model's forest on them, at a steady rate, off the event loop.
 
-The ingest path only appends (publish time, packed data) to the session's `LiveBuffer`
-(`LivePredictor.frame`: `marshal.dumps` and an append under the stream's lock, no parsing);
-engine effects come through a queue. A worker thread reads the buffer: whenever a window is due
-(every `PERIOD_NS` of active time, and at every prompt's opening) and its frames are all in
-(`LiveBuffer.ready`), it computes the window's features and the model's predictions, and it
-trims the buffer. Nothing of its work is per frame; it wakes every `TICK_S`. Outcomes go back
+The ingest path hands each message's frames over in one batch (`LivePredictor.frames`: one
+append to a deque; each frame is its kind, publish time and the JSON bytes the recorder made of
+it, nothing packed or parsed again); engine effects come through a queue. A worker thread owns
+the session's `LiveBuffer`: every `TICK_S` it moves the batches into the buffer, and whenever a
+window is due (every `PERIOD_NS` of active time, and at every prompt's opening) and its frames
+are all in (`LiveBuffer.ready`), it computes the window's features and the model's predictions,
+and it trims the buffer. Outcomes go back
 to the event loop (`call_soon_threadsafe`), which records them on `/prediction/<question>`,
 keeps the latest for the console, and stores the prediction at each prompt's opening next to its
 answers.
@@ -20,7 +21,6 @@ import gc
 import hashlib
 import json
 import logging
-import marshal
 import queue
 import sys
 import threading
@@ -29,7 +29,7 @@ from collections import deque
 from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -55,7 +55,6 @@ DUTY = 0.5  # periodic windows take at most this share of a core (faster clocks:
 TICK_S = 0.02
 SWITCH_INTERVAL_S = 0.001  # the interpreter's, once a session predicts (LivePredictor.start)
 _EFFECT, _STOP = "effect", "stop"
-_pack = marshal.dumps
 
 # The /prediction/<question> channel: a Foxglove Plot panel draws `.rating` and `.p_low`
 # (and `.probabilities.1` ..) against the window's end (the message's publish time).
@@ -161,6 +160,9 @@ class LivePredictor:
         self._next = period_ns  # the next periodic window's end, active time
         self._prompts: list[tuple[str, int, int]] = []  # (id, active, due) still to predict
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()
+        # The loop's batches of frames: deque.append and popleft are atomic, so the loop takes
+        # no lock and never waits (a SimpleQueue.put costs the loop more, per message).
+        self._frames: deque[Sequence[tuple[str, int, bytes | None]]] = deque()
         self._thread = threading.Thread(target=self._run, name="live-prediction", daemon=True)
         self.skipped = 0  # periodic windows left out by a worker that fell behind
         self._rest_until = 0  # perf_counter_ns: no periodic window before (the duty cycle)
@@ -173,12 +175,12 @@ class LivePredictor:
 
     # -- from the event loop --------------------------------------------------------------
 
-    def frame(self, kind: str, publish_time: int, data: Any) -> None:
-        # Packed here, on the loop (half a microsecond): a frame's dicts and lists, buffered
-        # for seconds, would each be walked by the cyclic collector, generation after
-        # generation; bytes are not (docs/prediction.md, "Cost"). Straight into the buffer's
-        # column (an append under the column's lock): the worker has nothing to do per frame.
-        self.buffer.add_packed(kind, publish_time, _pack(data))
+    def frames(self, frames: Sequence[tuple[str, int, bytes | None]]) -> None:
+        """A message's accepted frames: (stream kind, publish time, the JSON bytes recorded of
+        its data). Bytes, not the frames' dicts: buffered for seconds, those would be walked by
+        the cyclic collector generation after generation (docs/prediction.md, "Cost"). One
+        append per message; the worker moves them into the buffer at its next tick."""
+        self._frames.append(frames)
 
     def effect(self, effect: dict) -> None:
         self._inbox.put((_EFFECT, 0, effect))
@@ -219,6 +221,9 @@ class LivePredictor:
                     items.append(self._inbox.get_nowait())
                 except queue.Empty:
                     break
+            batches = self._frames
+            while batches:
+                self.buffer.add_frames(batches.popleft())
             stop = False
             for kind, _, data in items:
                 if kind is _EFFECT:

@@ -551,7 +551,7 @@ class SessionRunner:
         now = self.clock.now()
         errors: list[ClientError] = []
         rec, latest, to_server, stats = self.recorder, self.latest, conn.to_server, self.stats
-        predict = self.prediction.predictor.frame if self.prediction is not None else None
+        feed: list | None = [] if self.prediction is not None else None  # (kind, t, JSON bytes)
         for frame in msg.frames:
             kind = conn.streams.get(frame.stream)
             if kind is None:
@@ -580,17 +580,19 @@ class SessionRunner:
                     )
                 )
                 continue
-            rec.write_frame(
+            packed = rec.write_frame(
                 frame.stream, seq=frame.seq, log_time=now, publish_time=captured, data=frame.data
             )
             stats[frame.stream].add(frame.seq, now, captured)
-            if predict is not None:
-                predict(kind.value, captured, frame.data)
+            if feed is not None:
+                feed.append((kind, captured, packed))
             if kind is StreamKind.OCCUPANCY:  # large and rare: consoles fetch it by REST
                 self.occupancy = frame.data
                 self.map_version += 1
             elif kind is not StreamKind.FACE:
                 latest[frame.stream] = frame.data
+        if feed:
+            self.prediction.predictor.frames(feed)
         rec.maybe_flush()
         return errors
 

@@ -310,11 +310,13 @@ class Recorder:
 
     def write_frame(
         self, name: str, *, seq: int, log_time: int, publish_time: int, data: dict[str, Any]
-    ) -> None:
+    ) -> bytes | None:
+        """Record a frame; its message's JSON bytes (None once closed), for live prediction."""
         if self._closed:
-            return
+            return None
         channels = self._channels
-        self._add(channels[stream_topic(name)], log_time, publish_time, seq, _DUMPS(data))
+        packed = _DUMPS(data)
+        self._add(channels[stream_topic(name)], log_time, publish_time, seq, packed)
         kind = self._kinds[name]
         if kind in _FOXGLOVE_CHILD or kind is StreamKind.PEDESTRIANS:
             last = self._foxglove_last.get(name, -FOXGLOVE_PERIOD_NS)
@@ -335,6 +337,7 @@ class Recorder:
                 seq,
                 _DUMPS(foxglove.grid(data, publish_time)),
             )
+        return packed
 
     def write(
         self, topic: str, *, log_time: int, message: dict[str, Any], publish_time: int | None = None

@@ -2,39 +2,50 @@
 as they arrive, and the window ending at any recent active time, computed by the very code
 that exports a recording (`features.resampled_window`, `features.window_features`).
 
-Feeding is cheap (two list appends per frame, nothing parsed: a window decodes the few samples
-its steps use) and the buffer keeps only what a window can still reach: the last window's
-worth of active time (and what came since, during a pause), and the latest state message (goal,
-occupancy) before it. Frames are
-stored by publish time alone and mapped to active time when a window is made, so a frame that
-arrives before the effect that pauses its time is still placed right.
+Feeding is cheap (two list appends per frame, nothing parsed: each frame is held as the JSON
+bytes its recording has, and a window decodes, with the export's decoder, the few samples its
+steps use) and the buffer keeps only what a window can still reach: the last window's worth of
+active time (and what came since, during a pause), and the latest state message (goal,
+occupancy) before it. Frames are stored by publish time alone and mapped to active time when a
+window is made, so a frame that arrives before the effect that pauses its time is still placed
+right. A buffer is one thread's (the server's prediction worker feeds and reads it: the event
+loop hands frames over in batches, `server.prediction.LivePredictor.frames`).
 """
 
 from __future__ import annotations
 
-import marshal
-import threading
 from array import array
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import numpy as np
+from pydantic_core import to_json
 
 from storage import occupancy as occ
 from storage.export.features import resampled_window, window_features
 from storage.export.options import NS, ExportOptions
-from storage.export.recording import STATE_KINDS, WINDOW_KINDS
+from storage.export.recording import STATE_KINDS, WINDOW_KINDS, decode_json
 from storage.export.resample import StateStream
 from storage.export.timeline import Timeline, window_steps
 
 _MARGIN_S = 2.0  # active time kept beyond a window and its tolerance
 
 
+def pack(data: Any) -> bytes:
+    """A frame's data as the recorder writes it (`storage.recorder.Recorder.write_frame`)."""
+    return to_json(data)
+
+
+def unpack(packed: bytes) -> Any:
+    """A frame's data back, decoded as the export decodes a recording's message."""
+    return decode_json(packed.decode())
+
+
 class BufferedFrames:
     """A stream's frames from the buffer, sorted by publish time (arrival order among equals,
     as a recording's file order): `storage.export.resample.Frames`. Each frame's data is held
-    packed (`marshal`: bytes, which the cyclic collector never walks) and unpacked when a step
-    uses it; what a parser made of it is kept for the next window (`decode`)."""
+    packed (its recording's JSON bytes, which the cyclic collector never walks) and unpacked
+    when a step uses it; what a parser made of it is kept for the next window (`decode`)."""
 
     def __init__(self, pub: np.ndarray, data: list[bytes], parsed: dict[int, tuple]):
         self.pub = pub
@@ -50,70 +61,76 @@ class BufferedFrames:
         )
 
     def load(self, i: int) -> Any:
-        return marshal.loads(self._data[i])
+        return unpack(self._data[i])
 
     def decode(self, i: int, parse: Callable[[Any], Any]) -> Any:
         packed = self._data[i]
         hit = self._parsed.get(id(packed))
         if hit is not None and hit[0] is packed and hit[1] == parse:  # a bound method: ==
             return hit[2]
-        value = parse(marshal.loads(packed))  # a parser's error is the caller's to handle
+        value = parse(unpack(packed))  # a parser's error is the caller's to handle
         self._parsed[id(packed)] = (packed, parse, value)
         return value
 
 
 class _Column:
     """One stream's frames in arrival order, and what windows parsed of them (by the packed
-    data's identity, which the column keeps alive). The feeder (the server's event loop) appends
-    while the worker reads and trims: both under the column's lock, held for an append or a
-    copy, never for a computation."""
+    data's identity, which the column keeps alive)."""
 
-    __slots__ = ("pub", "data", "parsed", "lock")
+    __slots__ = ("pub", "data", "parsed", "ordered")
 
     def __init__(self):
         self.pub = array("q")  # int64 publish times: numpy reads them without a conversion
         self.data: list[bytes] = []
-        self.parsed: dict[int, tuple] = {}  # the worker's alone
-        self.lock = threading.Lock()
-
-    def append(self, publish_time: int, packed: bytes) -> None:
-        with self.lock:
-            self.pub.append(publish_time)
-            self.data.append(packed)
-
-    def snapshot(self) -> tuple[np.ndarray, list[bytes]]:
-        """The publish times and the data so far (copies: the column grows on)."""
-        with self.lock:
-            return np.frombuffer(self.pub, dtype=np.int64).copy(), list(self.data)
+        self.parsed: dict[int, tuple] = {}
+        self.ordered = True  # arrival order is publish-time order (frames of a stream come so)
 
     def times(self) -> np.ndarray:
-        with self.lock:
-            return np.frombuffer(self.pub, dtype=np.int64).copy()
+        return np.frombuffer(self.pub, dtype=np.int64).copy()
 
     def __bool__(self) -> bool:
         return len(self.pub) > 0
 
     def frames(self, lo: int | None = None, hi: int | None = None) -> BufferedFrames:
-        pub, data = self.snapshot()
+        """The frames published in [lo, hi], sorted: in the usual case a slice, found by
+        bisection (a window's cost does not grow with the frames held)."""
+        if self.ordered:
+            pub = np.frombuffer(self.pub, dtype=np.int64)  # a view: released before returning
+            a = 0 if lo is None else int(np.searchsorted(pub, lo, side="left"))
+            b = len(pub) if hi is None else int(np.searchsorted(pub, hi, side="right"))
+            taken = pub[a:b].copy()
+            del pub
+            return BufferedFrames(taken, self.data[a:b], self.parsed)
+        pub = self.times()
         order = np.argsort(pub, kind="stable")
         pub = pub[order]
         a = 0 if lo is None else int(np.searchsorted(pub, lo, side="left"))
         b = len(pub) if hi is None else int(np.searchsorted(pub, hi, side="right"))
-        return BufferedFrames(pub[a:b], [data[i] for i in order[a:b].tolist()], self.parsed)
+        return BufferedFrames(pub[a:b], [self.data[i] for i in order[a:b].tolist()], self.parsed)
 
     def drop(self, gone: np.ndarray) -> None:
-        """Drop the frames `gone` marks, of the first len(gone) (those appended since are
-        kept)."""
-        if gone.any():
-            keep = np.flatnonzero(~gone)
-            with self.lock:
-                tail_pub = np.frombuffer(self.pub, dtype=np.int64)[len(gone) :].copy()
-                kept_pub = np.frombuffer(self.pub, dtype=np.int64)[keep]
-                self.pub = array("q", kept_pub.tobytes() + tail_pub.tobytes())
-                self.data = [self.data[i] for i in keep.tolist()] + self.data[len(gone) :]
-                held = set(map(id, self.data)) if self.parsed else set()
-            if self.parsed:
-                self.parsed = {k: v for k, v in self.parsed.items() if k in held}
+        """Drop the frames `gone` marks (one flag per frame held)."""
+        if not gone.any():
+            return
+        keep = np.flatnonzero(~gone)
+        parsed = self.parsed
+        if keep.size == 0 or keep[0] + keep.size == len(gone):  # the oldest go: a prefix
+            n = len(gone) - keep.size
+            if parsed:
+                for packed in self.data[:n]:
+                    parsed.pop(id(packed), None)
+            del self.pub[:n]
+            del self.data[:n]
+            return
+        pub = np.frombuffer(self.pub, dtype=np.int64)
+        kept_pub = pub[keep]
+        del pub
+        self.pub = array("q", kept_pub.tobytes())
+        if parsed:
+            for i in np.flatnonzero(gone).tolist():
+                parsed.pop(id(self.data[i]), None)
+        self.data = [self.data[i] for i in keep.tolist()]
+        self.ordered = bool(np.all(kept_pub[1:] >= kept_pub[:-1]))
 
 
 class LiveBuffer:
@@ -134,24 +151,32 @@ class LiveBuffer:
         self._trim_at = 4096
         self._horizon_ns = round((options.window_s + options.tolerance_s + _MARGIN_S) * NS)
 
-    # -- feeding (the ingest path: no parsing, no numpy) ----------------------------------
+    # -- feeding (no parsing, no numpy) -----------------------------------------------------
 
     def add_frame(self, kind: str, publish_time: int, data: Any) -> None:
         """A frame of a stream kind (`robot_pose`, `gaze`, ...; others are ignored): its
         publish time (the capture time on the server clock) and its JSON data."""
-        self.add_packed(kind, publish_time, marshal.dumps(data))
+        self.add_frames(((kind, publish_time, pack(data)),))
 
-    def add_packed(self, kind: str, publish_time: int, packed: bytes) -> None:
-        """`add_frame` with the data packed already (`marshal.dumps`, by the feeder). May be
-        called from another thread than the one that computes windows (`maintain`, `window`):
-        the server's event loop feeds, its prediction worker reads."""
-        column = self._columns.get(kind)
-        if column is None:
-            return
-        column.append(publish_time, packed)
-        if publish_time > self._latest.get(kind, -1):
-            self._latest[kind] = publish_time
-        self._size += 1  # a count for when to trim: an increment lost to a race only delays it
+    def add_frames(self, frames: Iterable[tuple[str, int, bytes | None]]) -> None:
+        """Frames as (stream kind, publish time, data packed as the recording has it:
+        `Recorder.write_frame`'s bytes, or `pack`); a frame without data (None: its recorder
+        had closed) or of another kind is left out."""
+        columns, latest = self._columns, self._latest
+        n = 0
+        for kind, publish_time, packed in frames:
+            column = columns.get(kind)
+            if column is None or packed is None:
+                continue
+            column.pub.append(publish_time)
+            column.data.append(packed)
+            last = latest.get(kind)
+            if last is None or publish_time >= last:
+                latest[kind] = publish_time
+            else:
+                column.ordered = False
+            n += 1
+        self._size += n
 
     def maintain(self) -> None:
         """Drop what no window can use any more, once the buffer has grown by half since the
