@@ -39,6 +39,7 @@ from server.clock import Clock
 from storage.db import PredictionRow
 from storage.export.live import LiveBuffer
 from storage.export.options import NS
+from storage.export.timeline import Timeline
 from storage.model import LiveModel, ModelError, Prediction, load_model
 
 if TYPE_CHECKING:
@@ -158,6 +159,7 @@ class LivePredictor:
         self._deliver = deliver
         self._period = period_ns
         self._next = period_ns  # the next periodic window's end, active time
+        self._next_wall: tuple[object, int, int] | None = None  # (timeline, _next, its wall)
         self._prompts: list[tuple[str, int, int]] = []  # (id, active, due) still to predict
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()
         # The loop's batches of frames: deque.append and popleft are atomic, so the loop takes
@@ -295,9 +297,8 @@ class LivePredictor:
             return
         ready: list[tuple[int, int]] = []
         while len(ready) < 10_000:
-            wall, seg = timeline.to_wall(np.array([self._next]))
-            end_wall = int(wall[0])
-            if seg[0] < 0 or end_wall > now or not buffer.ready(end_wall):
+            end_wall = self._wall_of_next(timeline)
+            if end_wall < 0 or end_wall > now or not buffer.ready(end_wall):
                 break
             ready.append((self._next, end_wall))
             self._next += self._period
@@ -308,6 +309,15 @@ class LivePredictor:
         for end, end_wall in ready[-MAX_BURST:]:
             spent = self._emit(end, end_wall, None)
             self._rest_until = time.perf_counter_ns() + round(spent * (1 - DUTY) / DUTY)
+
+    def _wall_of_next(self, timeline: Timeline) -> int:
+        """The wall time of the next periodic window's end (-1: not in running time), worked
+        out again only when the window or the timeline changes: most ticks find nothing due."""
+        cached = self._next_wall
+        if cached is None or cached[0] is not timeline or cached[1] != self._next:
+            wall, seg = timeline.to_wall(np.array([self._next]))
+            cached = self._next_wall = (timeline, self._next, int(wall[0]) if seg[0] >= 0 else -1)
+        return cached[2]
 
     def _emit(self, end: int, end_wall: int, prompt_id: str | None) -> int:
         """Predict one window and hand it over; the time it took (ns)."""
