@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from array import array
 from collections.abc import Callable, Iterable
+from itertools import compress
 from typing import Any
 
 import numpy as np
@@ -56,9 +57,12 @@ class BufferedFrames:
         return len(self.pub)
 
     def take(self, keep: np.ndarray) -> BufferedFrames:
-        return BufferedFrames(
-            self.pub[keep], [d for d, k in zip(self._data, keep) if k], self._parsed
-        )
+        kept = np.flatnonzero(keep)
+        if kept.size and kept[-1] - kept[0] + 1 == kept.size:  # one run (the usual): a slice
+            data = self._data[int(kept[0]) : int(kept[-1]) + 1]
+        else:
+            data = list(compress(self._data, keep.tolist()))
+        return BufferedFrames(self.pub[kept], data, self._parsed)
 
     def load(self, i: int) -> Any:
         return unpack(self._data[i])
