@@ -8,7 +8,15 @@ on both and their ratio (goal: within 10 %), and the prediction latency, the win
 record on /prediction/<question> (server clock), p50/p99 under that load and with one session
 whose world sends in real time (60 Hz) on an otherwise idle server (goal: p99 < 100 ms).
 
+The load's frames are stamped with the clock (`--stamps clock`, the default): each 8 s window
+then holds the frames sent in those 8 s, 20-30 times a VR session's, so every window does a
+real window's work (every step bracketed and decoded, every feature, the trees) and more. With
+`--stamps ahead` they are a VR session's 60 Hz stamps in fast forward, whose capture times run
+ahead of the clock by far more than a window: every window but the first finds no frames, and
+the "on" server only pays for feeding the buffer (docs/prediction.md, "Cost").
+
 Run: .venv/bin/python bench/live_prediction.py [--clients 4] [--seconds 8] [--rounds 2]
+    [--stamps clock|ahead]
 """
 
 from __future__ import annotations
@@ -65,7 +73,9 @@ def process_cpu_s(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def run(tmp: Path, name: str, clients: int, seconds: float, model: Path | None) -> dict:
+def run(
+    tmp: Path, name: str, clients: int, seconds: float, model: Path | None, stamp_now: bool
+) -> dict:
     env = {"SEAN_TOGETHER_MODEL": str(model)} if model else {}
     server = ServerProcess(
         tmp / name, time_scale=1.0, token=TOKEN, extra_env=env, timeout_scale=6.0
@@ -82,7 +92,7 @@ def run(tmp: Path, name: str, clients: int, seconds: float, model: Path | None) 
         starter = threading.Thread(target=start_when_connected, args=(server, sessions, 30))
         starter.start()
         cpu_before = process_cpu_s(server.proc.pid)
-        sent, took = drive(server.ws_url, tokens, seconds)
+        sent, took = drive(server.ws_url, tokens, seconds, stamp_now=stamp_now)
         cpu_after = process_cpu_s(server.proc.pid)
         starter.join()
         health = [server.api("GET", f"/api/sessions/{sid}/streams") for sid in sessions]
@@ -162,6 +172,12 @@ def main() -> int:
     parser.add_argument("--clients", type=int, default=4)
     parser.add_argument("--seconds", type=float, default=8.0)
     parser.add_argument("--rounds", type=int, default=2, help="off/on pairs (default 2)")
+    parser.add_argument(
+        "--stamps",
+        choices=["clock", "ahead"],
+        default="clock",
+        help="the load's capture times: the clock's (default) or 60 Hz apart in fast forward",
+    )
     args = parser.parse_args()
     from storage.synthetic import synthetic_live_model
 
@@ -171,19 +187,21 @@ def main() -> int:
         model = synthetic_live_model(tmp / "model", trees=100)
         print(
             f"model: nav+facial, 100 trees x 3 questions ({model.stat().st_size / 1e6:.1f} MB, "
-            f"made in {time.monotonic() - started:.0f} s)",
+            f"made in {time.monotonic() - started:.0f} s); load average {os.getloadavg()[0]:.1f}",
             flush=True,
         )
         # Off and on alternate, so that a neighbour's load on this machine falls on both.
         runs = {"off": [], "on": []}
         for i in range(args.rounds):
-            runs["off"].append(run(tmp, f"off{i}", args.clients, args.seconds, None))
-            runs["on"].append(run(tmp, f"on{i}", args.clients, args.seconds, model))
+            now = args.stamps == "clock"
+            runs["off"].append(run(tmp, f"off{i}", args.clients, args.seconds, None, now))
+            runs["on"].append(run(tmp, f"on{i}", args.clients, args.seconds, model, now))
+            print(f"round {i + 1}: load average {os.getloadavg()[0]:.1f}", flush=True)
         off, on = (merged(runs[k]) for k in ("off", "on"))
         paced = run_paced(tmp, args.seconds, model)
     print(
         f"{args.clients} sessions, {args.rounds} x {args.seconds:.0f} s each way, VR-shaped "
-        f"frames as fast as taken (cores: {os.cpu_count()})"
+        f"frames as fast as taken, stamped {args.stamps} (cores: {os.cpu_count()})"
     )
     for label, r in (("prediction off", off), ("prediction on ", on)):
         print(

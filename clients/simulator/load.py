@@ -61,7 +61,13 @@ async def join_as_world(ws, token: str, client: str) -> None:
     )
 
 
-async def one_client(ws_url: str, token: str | None, seconds: float, batch_ticks: int) -> int:
+async def one_client(
+    ws_url: str, token: str | None, seconds: float, batch_ticks: int, stamp_now: bool = False
+) -> int:
+    """Frames as fast as the server takes them. Stamped 60 Hz apart (a VR session in fast
+    forward: its capture times run ahead of the clock), or, with `stamp_now`, spread over the
+    time since the last message (capture times follow the clock; a window of time then holds
+    as many frames as the load sends in it)."""
     sent = 0
     async with connect(ws_url, max_size=None, ping_interval=None) as ws:
         if token:
@@ -71,9 +77,15 @@ async def one_client(ws_url: str, token: str | None, seconds: float, batch_ticks
         end = time.monotonic() + seconds
         while time.monotonic() < end:
             frames = []
-            for _ in range(batch_ticks):
-                frames += tick_frames(seqs, t)
-                t += TICK_NS
+            if stamp_now:
+                now = max(time.time_ns(), t + batch_ticks)  # capture times strictly increase
+                for i in range(1, batch_ticks + 1):
+                    frames += tick_frames(seqs, t + (now - t) * i // batch_ticks)
+                t = now
+            else:
+                for _ in range(batch_ticks):
+                    frames += tick_frames(seqs, t)
+                    t += TICK_NS
             await ws.send(json.dumps({"type": "frames", "frames": frames}))
             sent += len(frames)
             await asyncio.sleep(0)  # let the connection answer the server's keepalive pings
@@ -86,12 +98,12 @@ async def one_client(ws_url: str, token: str | None, seconds: float, batch_ticks
 
 
 def client_process(args) -> int:
-    ws_url, tokens, seconds, batch_ticks = args
+    ws_url, tokens, seconds, batch_ticks, stamp_now = args
 
     async def run():
         return sum(
             await asyncio.gather(
-                *(one_client(ws_url, token, seconds, batch_ticks) for token in tokens)
+                *(one_client(ws_url, token, seconds, batch_ticks, stamp_now) for token in tokens)
             )
         )
 
@@ -99,11 +111,18 @@ def client_process(args) -> int:
 
 
 def drive(
-    ws_url: str, tokens: list[str | None], seconds: float, processes: int = 2, batch_ticks: int = 10
+    ws_url: str,
+    tokens: list[str | None],
+    seconds: float,
+    processes: int = 2,
+    batch_ticks: int = 10,
+    stamp_now: bool = False,
 ) -> tuple[int, float]:
-    """All clients, split over `processes` client processes; (frames sent, seconds taken)."""
+    """All clients, split over `processes` client processes; (frames sent, seconds taken).
+    `stamp_now`: capture times follow the clock (`one_client`)."""
     groups = [tokens[i::processes] for i in range(processes)]
     started = time.monotonic()
     with multiprocessing.get_context("spawn").Pool(processes) as pool:
-        sent = sum(pool.map(client_process, [(ws_url, g, seconds, batch_ticks) for g in groups]))
+        args = [(ws_url, g, seconds, batch_ticks, stamp_now) for g in groups]
+        sent = sum(pool.map(client_process, args))
     return sent, time.monotonic() - started
