@@ -31,6 +31,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 from websockets.asyncio.client import connect
 
 from clients.simulator.load import STREAMS, TICK_NS, TOKEN, drive, join_as_world, tick_frames
@@ -50,17 +51,44 @@ def start_when_connected(server: ServerProcess, sessions: list[str], deadline_s:
         time.sleep(0.05)
 
 
-def latencies(recordings: Path) -> list[float]:
-    """latency_ms of every periodic prediction recorded under `recordings`."""
-    out = []
+def latencies(recordings: Path) -> tuple[list[float], list[float]]:
+    """Of every periodic prediction recorded under `recordings`: its latency_ms (the window's
+    end to its record), and the time from when its frames were in (the first frame captured
+    after the window's end has arrived in every stream, by the recording's log times) to its
+    record. The two differ when ingest runs behind: frames arrive seconds after their capture
+    when the load sends faster than the server takes them."""
+    out, after_in = [], []
     for path in sorted(recordings.glob("*.mcap")):
         _, stream = read_records(path)
+        frames: dict[str, tuple[list[int], list[int]]] = {}
+        records = []
         for channel, message in stream:
-            if channel.topic.startswith("/prediction/") and channel.topic != "/prediction/inputs":
+            topic = channel.topic
+            if topic.startswith("/world/"):
+                pub, log = frames.setdefault(topic, ([], []))
+                pub.append(message.publish_time)
+                log.append(message.log_time)
+            elif topic.startswith("/prediction/") and topic != "/prediction/inputs":
                 record = json.loads(message.data)
                 if record["prompt_id"] is None:
                     out.append(record["latency_ms"])
-    return out
+                    records.append((record["window_end"], message.log_time))
+        arrival = []  # per stream: publish times sorted, and the earliest arrival from each on
+        for pub, log in frames.values():
+            order = np.argsort(pub, kind="stable")
+            first = np.minimum.accumulate(np.asarray(log)[order][::-1])[::-1]
+            arrival.append((np.asarray(pub)[order], first))
+        for end, logged in records:
+            ready = max(
+                (
+                    int(first[i])
+                    for pub, first in arrival
+                    if (i := int(np.searchsorted(pub, end, side="right"))) < len(pub)
+                ),
+                default=end,
+            )
+            after_in.append(max(0, logged - max(ready, end)) / 1e6)
+    return out, after_in
 
 
 def process_cpu_s(pid: int) -> float | None:
@@ -106,7 +134,7 @@ def run(
         "recorded": recorded,
         "fps": recorded / took,
         "cpu_us": None if cpu_before is None else (cpu_after - cpu_before) / recorded * 1e6,
-        "latency_ms": latencies(server.data_dir / "recordings") if model else [],
+        "latency_ms": latencies(server.data_dir / "recordings") if model else ([], []),
     }
 
 
@@ -125,7 +153,7 @@ async def paced_world(ws_url: str, token: str, seconds: float) -> None:
             await asyncio.sleep(max(0.0, started + n * TICK_NS / 1e9 - time.monotonic()))
 
 
-def run_paced(tmp: Path, seconds: float, model: Path) -> list[float]:
+def run_paced(tmp: Path, seconds: float, model: Path) -> tuple[list[float], list[float]]:
     server = ServerProcess(
         tmp / "paced",
         time_scale=1.0,
@@ -158,7 +186,7 @@ def merged(results: list[dict]) -> dict:
         "cpu_us": None
         if any(r["cpu_us"] is None for r in results)
         else sorted(r["cpu_us"] for r in results)[len(results) // 2],
-        "latency_ms": [x for r in results for x in r["latency_ms"]],
+        "latency_ms": tuple([x for r in results for x in r["latency_ms"][i]] for i in (0, 1)),
     }
 
 
@@ -217,15 +245,22 @@ def main() -> int:
             f"{on['cpu_us']:.1f} us; off/on {cost:.3f}, the throughput ratio of a server bound "
             f"by its own CPU (load average now {os.getloadavg()[0]:.1f})"
         )
-    for label, lat in (("under that load", on["latency_ms"]), ("one real-time session", paced)):
+    # The goal is on the prediction's own latency: from the window's end, or from when its
+    # frames were in if they came later (an ingest that runs behind a load sent faster than it
+    # takes frames: its frames arrive seconds after their capture, prediction or not).
+    for label, (lat, after_in) in (
+        ("under that load", on["latency_ms"]),
+        ("one real-time session", paced),
+    ):
         if not lat:
             print(f"latency {label}: no predictions recorded")
             continue
-        p99 = percentile(lat, 0.99)
+        p99 = percentile(after_in, 0.99)
         print(
-            f"latency {label}: {len(lat)} predictions, window end to record p50 "
-            f"{percentile(lat, 0.5):.1f} ms, p99 {p99:.1f} ms, max {max(lat):.1f} ms "
-            f"(goal p99 < 100 ms: {'met' if p99 < 100 else 'NOT met'})"
+            f"latency {label}: {len(lat)} predictions; window end to record p50 "
+            f"{percentile(lat, 0.5):.1f} ms, p99 {percentile(lat, 0.99):.1f} ms; from its frames "
+            f"in to record p50 {percentile(after_in, 0.5):.1f} ms, p99 {p99:.1f} ms, max "
+            f"{max(after_in):.1f} ms (goal p99 < 100 ms: {'met' if p99 < 100 else 'NOT met'})"
         )
     return 0
 

@@ -66,3 +66,59 @@ async def test_the_live_buffer_gives_every_prompt_the_exported_features(
         for name, exported in ds.features.items():
             assert live[name].dtype == exported.dtype, name
             np.testing.assert_array_equal(live[name], exported[i], err_msg=f"{prompt_id} {name}")
+
+
+def test_frames_out_of_arrival_order_give_the_same_windows():
+    """The buffer's fast paths (a stream that came in publish-time order is sliced, its oldest
+    frames dropped as a prefix) and its general ones (sorted, dropped by mask) agree: a session's
+    frames fed in order and fed with every message's ticks reversed give the same windows,
+    trimmed alike (the two gaze frames of a tick share its time: their arrival order holds);
+    frames without data (a closed recorder's) and of other kinds are left out."""
+    from clients.simulator.load import TICK_NS, tick_frames
+    from storage.export.live import pack
+
+    t0, s = 10**18, 10**9
+    effects = [
+        {"kind": "task_started", "due": t0, "active": 0, "task_index": 0},
+        {"kind": "pause", "due": t0 + 10 * s, "active": 10 * s},
+        {"kind": "resume", "due": t0 + 11 * s, "active": 10 * s},
+    ]
+    seqs = {name: 0 for name in ("robot_pose", "participant_pose", "pedestrians", "gaze", "face")}
+    messages = []  # each: its ticks' frames, in order and with the ticks reversed
+    for tick in range(0, 25 * 60, 10):
+        ticks = [
+            [(f["stream"], t, pack(f["data"])) for f in tick_frames(seqs, t)]
+            for t in (t0 + k * TICK_NS for k in range(tick, tick + 10))
+        ]
+        odd = [("robot_pose", t0, None), ("lidar", t0, b"{}")]
+        messages.append((sum(ticks, []) + odd, sum(ticks[::-1], []) + odd))
+    ordered, reversed_ = LiveBuffer(), LiveBuffer()
+    for buffer in (ordered, reversed_):
+        for effect in effects:
+            buffer.add_effect(effect)
+    windows = {}
+    for i, (in_order, ticks_reversed) in enumerate(messages):
+        ordered.add_frames(in_order)
+        reversed_.add_frames(ticks_reversed)
+        wall = (i + 1) * 10 * TICK_NS - s  # every 2.5 s, a window ending 1 s before the frames
+        if i % 15 == 14 and not 10 * s <= wall <= 11 * s:
+            end = wall if wall < 10 * s else wall - s  # active time (the pause took 1 s)
+            windows[end] = ordered.window(end, t0 + wall), reversed_.window(end, t0 + wall)
+    assert ordered._columns["gaze"].ordered and not reversed_._columns["gaze"].ordered
+    assert len(ordered) == len(reversed_)  # trimmed alike, of the oldest and the paused frames
+    for buffer in (ordered, reversed_):
+        held = buffer._columns["gaze"].times()
+        assert held.min() > t0 + 5 * s and not ((held > t0 + 10 * s) & (held < t0 + 11 * s)).any()
+    assert any(w["robot_pose_mask"].all() for w, _ in windows.values())
+    for end, (a, b) in windows.items():
+        assert set(a) == set(b)
+        for name in a:
+            np.testing.assert_array_equal(a[name], b[name], err_msg=f"{end} {name}")
+    # What a window keeps of a stream's frames: one run (a slice) or any other selection.
+    frames = reversed_._columns["gaze"].frames()
+    for keep in (np.arange(len(frames)) % 3 == 0, np.arange(len(frames)) >= 7):
+        taken = frames.take(keep)
+        assert taken.pub.tolist() == frames.pub[keep].tolist()
+        picked = [frames._data[i] for i in np.flatnonzero(keep).tolist()]
+        assert len(taken._data) == len(picked)
+        assert all(a is b for a, b in zip(taken._data, picked))  # the frames, not equal ones
