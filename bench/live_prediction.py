@@ -8,7 +8,15 @@ on both and their ratio (goal: within 10 %), and the prediction latency, the win
 record on /prediction/<question> (server clock), p50/p99 under that load and with one session
 whose world sends in real time (60 Hz) on an otherwise idle server (goal: p99 < 100 ms).
 
+The load's frames are stamped with the clock (`--stamps clock`, the default): each 8 s window
+then holds the frames sent in those 8 s, 20-30 times a VR session's, so every window does a
+real window's work (every step bracketed and decoded, every feature, the trees) and more. With
+`--stamps ahead` they are a VR session's 60 Hz stamps in fast forward, whose capture times run
+ahead of the clock by far more than a window: every window but the first finds no frames, and
+the "on" server only pays for feeding the buffer (docs/prediction.md, "Cost").
+
 Run: .venv/bin/python bench/live_prediction.py [--clients 4] [--seconds 8] [--rounds 2]
+    [--stamps clock|ahead]
 """
 
 from __future__ import annotations
@@ -23,6 +31,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 from websockets.asyncio.client import connect
 
 from clients.simulator.load import STREAMS, TICK_NS, TOKEN, drive, join_as_world, tick_frames
@@ -42,17 +51,44 @@ def start_when_connected(server: ServerProcess, sessions: list[str], deadline_s:
         time.sleep(0.05)
 
 
-def latencies(recordings: Path) -> list[float]:
-    """latency_ms of every periodic prediction recorded under `recordings`."""
-    out = []
+def latencies(recordings: Path) -> tuple[list[float], list[float]]:
+    """Of every periodic prediction recorded under `recordings`: its latency_ms (the window's
+    end to its record), and the time from when its frames were in (the first frame captured
+    after the window's end has arrived in every stream, by the recording's log times) to its
+    record. The two differ when ingest runs behind: frames arrive seconds after their capture
+    when the load sends faster than the server takes them."""
+    out, after_in = [], []
     for path in sorted(recordings.glob("*.mcap")):
         _, stream = read_records(path)
+        frames: dict[str, tuple[list[int], list[int]]] = {}
+        records = []
         for channel, message in stream:
-            if channel.topic.startswith("/prediction/") and channel.topic != "/prediction/inputs":
+            topic = channel.topic
+            if topic.startswith("/world/"):
+                pub, log = frames.setdefault(topic, ([], []))
+                pub.append(message.publish_time)
+                log.append(message.log_time)
+            elif topic.startswith("/prediction/") and topic != "/prediction/inputs":
                 record = json.loads(message.data)
                 if record["prompt_id"] is None:
                     out.append(record["latency_ms"])
-    return out
+                    records.append((record["window_end"], message.log_time))
+        arrival = []  # per stream: publish times sorted, and the earliest arrival from each on
+        for pub, log in frames.values():
+            order = np.argsort(pub, kind="stable")
+            first = np.minimum.accumulate(np.asarray(log)[order][::-1])[::-1]
+            arrival.append((np.asarray(pub)[order], first))
+        for end, logged in records:
+            ready = max(
+                (
+                    int(first[i])
+                    for pub, first in arrival
+                    if (i := int(np.searchsorted(pub, end, side="right"))) < len(pub)
+                ),
+                default=end,
+            )
+            after_in.append(max(0, logged - max(ready, end)) / 1e6)
+    return out, after_in
 
 
 def process_cpu_s(pid: int) -> float | None:
@@ -65,7 +101,9 @@ def process_cpu_s(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def run(tmp: Path, name: str, clients: int, seconds: float, model: Path | None) -> dict:
+def run(
+    tmp: Path, name: str, clients: int, seconds: float, model: Path | None, stamp_now: bool
+) -> dict:
     env = {"SEAN_TOGETHER_MODEL": str(model)} if model else {}
     server = ServerProcess(
         tmp / name, time_scale=1.0, token=TOKEN, extra_env=env, timeout_scale=6.0
@@ -82,7 +120,7 @@ def run(tmp: Path, name: str, clients: int, seconds: float, model: Path | None) 
         starter = threading.Thread(target=start_when_connected, args=(server, sessions, 30))
         starter.start()
         cpu_before = process_cpu_s(server.proc.pid)
-        sent, took = drive(server.ws_url, tokens, seconds)
+        sent, took = drive(server.ws_url, tokens, seconds, stamp_now=stamp_now)
         cpu_after = process_cpu_s(server.proc.pid)
         starter.join()
         health = [server.api("GET", f"/api/sessions/{sid}/streams") for sid in sessions]
@@ -96,7 +134,7 @@ def run(tmp: Path, name: str, clients: int, seconds: float, model: Path | None) 
         "recorded": recorded,
         "fps": recorded / took,
         "cpu_us": None if cpu_before is None else (cpu_after - cpu_before) / recorded * 1e6,
-        "latency_ms": latencies(server.data_dir / "recordings") if model else [],
+        "latency_ms": latencies(server.data_dir / "recordings") if model else ([], []),
     }
 
 
@@ -115,7 +153,7 @@ async def paced_world(ws_url: str, token: str, seconds: float) -> None:
             await asyncio.sleep(max(0.0, started + n * TICK_NS / 1e9 - time.monotonic()))
 
 
-def run_paced(tmp: Path, seconds: float, model: Path) -> list[float]:
+def run_paced(tmp: Path, seconds: float, model: Path) -> tuple[list[float], list[float]]:
     server = ServerProcess(
         tmp / "paced",
         time_scale=1.0,
@@ -148,7 +186,7 @@ def merged(results: list[dict]) -> dict:
         "cpu_us": None
         if any(r["cpu_us"] is None for r in results)
         else sorted(r["cpu_us"] for r in results)[len(results) // 2],
-        "latency_ms": [x for r in results for x in r["latency_ms"]],
+        "latency_ms": tuple([x for r in results for x in r["latency_ms"][i]] for i in (0, 1)),
     }
 
 
@@ -162,6 +200,12 @@ def main() -> int:
     parser.add_argument("--clients", type=int, default=4)
     parser.add_argument("--seconds", type=float, default=8.0)
     parser.add_argument("--rounds", type=int, default=2, help="off/on pairs (default 2)")
+    parser.add_argument(
+        "--stamps",
+        choices=["clock", "ahead"],
+        default="clock",
+        help="the load's capture times: the clock's (default) or 60 Hz apart in fast forward",
+    )
     args = parser.parse_args()
     from storage.synthetic import synthetic_live_model
 
@@ -171,19 +215,21 @@ def main() -> int:
         model = synthetic_live_model(tmp / "model", trees=100)
         print(
             f"model: nav+facial, 100 trees x 3 questions ({model.stat().st_size / 1e6:.1f} MB, "
-            f"made in {time.monotonic() - started:.0f} s)",
+            f"made in {time.monotonic() - started:.0f} s); load average {os.getloadavg()[0]:.1f}",
             flush=True,
         )
         # Off and on alternate, so that a neighbour's load on this machine falls on both.
         runs = {"off": [], "on": []}
         for i in range(args.rounds):
-            runs["off"].append(run(tmp, f"off{i}", args.clients, args.seconds, None))
-            runs["on"].append(run(tmp, f"on{i}", args.clients, args.seconds, model))
+            now = args.stamps == "clock"
+            runs["off"].append(run(tmp, f"off{i}", args.clients, args.seconds, None, now))
+            runs["on"].append(run(tmp, f"on{i}", args.clients, args.seconds, model, now))
+            print(f"round {i + 1}: load average {os.getloadavg()[0]:.1f}", flush=True)
         off, on = (merged(runs[k]) for k in ("off", "on"))
         paced = run_paced(tmp, args.seconds, model)
     print(
         f"{args.clients} sessions, {args.rounds} x {args.seconds:.0f} s each way, VR-shaped "
-        f"frames as fast as taken (cores: {os.cpu_count()})"
+        f"frames as fast as taken, stamped {args.stamps} (cores: {os.cpu_count()})"
     )
     for label, r in (("prediction off", off), ("prediction on ", on)):
         print(
@@ -199,15 +245,22 @@ def main() -> int:
             f"{on['cpu_us']:.1f} us; off/on {cost:.3f}, the throughput ratio of a server bound "
             f"by its own CPU (load average now {os.getloadavg()[0]:.1f})"
         )
-    for label, lat in (("under that load", on["latency_ms"]), ("one real-time session", paced)):
+    # The goal is on the prediction's own latency: from the window's end, or from when its
+    # frames were in if they came later (an ingest that runs behind a load sent faster than it
+    # takes frames: its frames arrive seconds after their capture, prediction or not).
+    for label, (lat, after_in) in (
+        ("under that load", on["latency_ms"]),
+        ("one real-time session", paced),
+    ):
         if not lat:
             print(f"latency {label}: no predictions recorded")
             continue
-        p99 = percentile(lat, 0.99)
+        p99 = percentile(after_in, 0.99)
         print(
-            f"latency {label}: {len(lat)} predictions, window end to record p50 "
-            f"{percentile(lat, 0.5):.1f} ms, p99 {p99:.1f} ms, max {max(lat):.1f} ms "
-            f"(goal p99 < 100 ms: {'met' if p99 < 100 else 'NOT met'})"
+            f"latency {label}: {len(lat)} predictions; window end to record p50 "
+            f"{percentile(lat, 0.5):.1f} ms, p99 {percentile(lat, 0.99):.1f} ms; from its frames "
+            f"in to record p50 {percentile(after_in, 0.5):.1f} ms, p99 {p99:.1f} ms, max "
+            f"{max(after_in):.1f} ms (goal p99 < 100 ms: {'met' if p99 < 100 else 'NOT met'})"
         )
     return 0
 

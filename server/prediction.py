@@ -1,12 +1,13 @@
 """Live prediction in a session (docs/prediction.md): the export's features of the last window of
 active time, the live model's forest on them, at a steady rate, off the event loop.
 
-The ingest path only appends (publish time, packed data) to the session's `LiveBuffer`
-(`LivePredictor.frame`: `marshal.dumps` and an append under the stream's lock, no parsing);
-engine effects come through a queue. A worker thread reads the buffer: whenever a window is due
-(every `PERIOD_NS` of active time, and at every prompt's opening) and its frames are all in
-(`LiveBuffer.ready`), it computes the window's features and the model's predictions, and it
-trims the buffer. Nothing of its work is per frame; it wakes every `TICK_S`. Outcomes go back
+The ingest path hands each message's frames over in one batch (`LivePredictor.frames`: one
+append to a deque; each frame is its kind, publish time and the JSON bytes the recorder made of
+it, nothing packed or parsed again); engine effects come through a queue. A worker thread owns
+the session's `LiveBuffer`: every `TICK_S` it moves the batches into the buffer, and whenever a
+window is due (every `PERIOD_NS` of active time, and at every prompt's opening) and its frames
+are all in (`LiveBuffer.ready`), it computes the window's features and the model's predictions,
+and it trims the buffer. Outcomes go back
 to the event loop (`call_soon_threadsafe`), which records them on `/prediction/<question>`,
 keeps the latest for the console, and stores the prediction at each prompt's opening next to its
 answers.
@@ -20,7 +21,6 @@ import gc
 import hashlib
 import json
 import logging
-import marshal
 import queue
 import sys
 import threading
@@ -29,7 +29,7 @@ from collections import deque
 from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -39,6 +39,7 @@ from server.clock import Clock
 from storage.db import PredictionRow
 from storage.export.live import LiveBuffer
 from storage.export.options import NS
+from storage.export.timeline import Timeline
 from storage.model import LiveModel, ModelError, Prediction, load_model
 
 if TYPE_CHECKING:
@@ -55,7 +56,6 @@ DUTY = 0.5  # periodic windows take at most this share of a core (faster clocks:
 TICK_S = 0.02
 SWITCH_INTERVAL_S = 0.001  # the interpreter's, once a session predicts (LivePredictor.start)
 _EFFECT, _STOP = "effect", "stop"
-_pack = marshal.dumps
 
 # The /prediction/<question> channel: a Foxglove Plot panel draws `.rating` and `.p_low`
 # (and `.probabilities.1` ..) against the window's end (the message's publish time).
@@ -159,8 +159,12 @@ class LivePredictor:
         self._deliver = deliver
         self._period = period_ns
         self._next = period_ns  # the next periodic window's end, active time
+        self._next_wall: tuple[object, int, int] | None = None  # (timeline, _next, its wall)
         self._prompts: list[tuple[str, int, int]] = []  # (id, active, due) still to predict
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()
+        # The loop's batches of frames: deque.append and popleft are atomic, so the loop takes
+        # no lock and never waits (a SimpleQueue.put costs the loop more, per message).
+        self._frames: deque[Sequence[tuple[str, int, bytes | None]]] = deque()
         self._thread = threading.Thread(target=self._run, name="live-prediction", daemon=True)
         self.skipped = 0  # periodic windows left out by a worker that fell behind
         self._rest_until = 0  # perf_counter_ns: no periodic window before (the duty cycle)
@@ -173,12 +177,12 @@ class LivePredictor:
 
     # -- from the event loop --------------------------------------------------------------
 
-    def frame(self, kind: str, publish_time: int, data: Any) -> None:
-        # Packed here, on the loop (half a microsecond): a frame's dicts and lists, buffered
-        # for seconds, would each be walked by the cyclic collector, generation after
-        # generation; bytes are not (docs/prediction.md, "Cost"). Straight into the buffer's
-        # column (an append under the column's lock): the worker has nothing to do per frame.
-        self.buffer.add_packed(kind, publish_time, _pack(data))
+    def frames(self, frames: Sequence[tuple[str, int, bytes | None]]) -> None:
+        """A message's accepted frames: (stream kind, publish time, the JSON bytes recorded of
+        its data). Bytes, not the frames' dicts: buffered for seconds, those would be walked by
+        the cyclic collector generation after generation (docs/prediction.md, "Cost"). One
+        append per message; the worker moves them into the buffer at its next tick."""
+        self._frames.append(frames)
 
     def effect(self, effect: dict) -> None:
         self._inbox.put((_EFFECT, 0, effect))
@@ -219,6 +223,9 @@ class LivePredictor:
                     items.append(self._inbox.get_nowait())
                 except queue.Empty:
                     break
+            batches = self._frames
+            while batches:
+                self.buffer.add_frames(batches.popleft())
             stop = False
             for kind, _, data in items:
                 if kind is _EFFECT:
@@ -290,9 +297,8 @@ class LivePredictor:
             return
         ready: list[tuple[int, int]] = []
         while len(ready) < 10_000:
-            wall, seg = timeline.to_wall(np.array([self._next]))
-            end_wall = int(wall[0])
-            if seg[0] < 0 or end_wall > now or not buffer.ready(end_wall):
+            end_wall = self._wall_of_next(timeline)
+            if end_wall < 0 or end_wall > now or not buffer.ready(end_wall):
                 break
             ready.append((self._next, end_wall))
             self._next += self._period
@@ -303,6 +309,15 @@ class LivePredictor:
         for end, end_wall in ready[-MAX_BURST:]:
             spent = self._emit(end, end_wall, None)
             self._rest_until = time.perf_counter_ns() + round(spent * (1 - DUTY) / DUTY)
+
+    def _wall_of_next(self, timeline: Timeline) -> int:
+        """The wall time of the next periodic window's end (-1: not in running time), worked
+        out again only when the window or the timeline changes: most ticks find nothing due."""
+        cached = self._next_wall
+        if cached is None or cached[0] is not timeline or cached[1] != self._next:
+            wall, seg = timeline.to_wall(np.array([self._next]))
+            cached = self._next_wall = (timeline, self._next, int(wall[0]) if seg[0] >= 0 else -1)
+        return cached[2]
 
     def _emit(self, end: int, end_wall: int, prompt_id: str | None) -> int:
         """Predict one window and hand it over; the time it took (ns)."""

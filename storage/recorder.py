@@ -313,10 +313,12 @@ class Recorder:
 
     def write_frame(
         self, name: str, *, seq: int, log_time: int, publish_time: int, data: dict[str, Any]
-    ) -> None:
+    ) -> bytes | None:
+        """Record a frame; its message's JSON bytes (None once closed), for live prediction."""
         if self._closed:
-            return
-        self._add(self._stream_channels[name], log_time, publish_time, seq, _DUMPS(data))
+            return None
+        packed = _DUMPS(data)
+        self._add(self._stream_channels[name], log_time, publish_time, seq, packed)
         kind = self._kinds[name]
         if kind in _FOXGLOVE_DERIVED:
             channels = self._channels
@@ -338,6 +340,7 @@ class Recorder:
                 seq,
                 _DUMPS(foxglove.grid(data, publish_time)),
             )
+        return packed
 
     def write(
         self, topic: str, *, log_time: int, message: dict[str, Any], publish_time: int | None = None
