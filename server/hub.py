@@ -12,7 +12,7 @@ from protocol.study import Study, default_study_text, parse_study
 from server.auth import Claims, ExperimenterAuth, Tokens
 from server.clock import Clock
 from server.errors import ServerError
-from server.prediction import ModelError, load_for_session, unavailable
+from server.prediction import ModelError, file_sha256, load_for_session, unavailable
 from server.runner import SessionRunner, events_from_log, recovery_pause
 from server.settings import Settings
 from storage.db import Database, ParticipantRow, SessionModelRow, SessionRow
@@ -97,6 +97,8 @@ class Hub:
         (`participant_id`: a second session of the same person); with `model` (read from
         `model_path`, checked to fit) it predicts live, and the model is stored with it so that
         a restart brings it back."""
+        if model is not None and model_path is None:
+            raise ModelError("a session's model comes with the path it was read from")
         study_row = self.db.get_study(study_id=study_id)
         if study_row is None:
             raise StudyNotFound(study_id)
@@ -118,15 +120,15 @@ class Hub:
             participant_id=participant.id,
         )
         stored = None
-        if model is not None:
-            assert model_path is not None and model.sha256 is not None, "a model read from a file"
+        if model is not None:  # with its path (checked above)
+            model_path = Path(model_path).resolve()
             stored = SessionModelRow(
-                session_id=row.id, path=str(Path(model_path).resolve()), sha256=model.sha256
+                session_id=row.id, path=str(model_path), sha256=file_sha256(model)
             )
         self.db.create_session(session=row, participant=participant, model=stored)
         runner = self._runner_for(row, events=[])
-        if model is not None and stored is not None:
-            runner.start_prediction(model, Path(stored.path))
+        if model is not None:
+            runner.start_prediction(model, model_path)
         return runner
 
     def _runner_for(self, row: SessionRow, *, events) -> SessionRunner:

@@ -18,11 +18,9 @@ from __future__ import annotations
 import asyncio
 import base64
 import gc
-import hashlib
 import json
 import logging
 import queue
-import sys
 import threading
 import time
 from collections import deque
@@ -54,7 +52,6 @@ DUTY = 0.5  # periodic windows take at most this share of a core (faster clocks:
 # on the queue itself: a waiting reader is woken by every put, thousands of thread switches a
 # second that the event loop pays for in GIL hand-overs.
 TICK_S = 0.02
-SWITCH_INTERVAL_S = 0.001  # the interpreter's, once a session predicts (LivePredictor.start)
 _EFFECT, _STOP = "effect", "stop"
 
 # The /prediction/<question> channel: a Foxglove Plot panel draws `.rating` and `.p_low`
@@ -188,13 +185,9 @@ class LivePredictor:
         self._inbox.put((_EFFECT, 0, effect))
 
     def start(self) -> None:
-        # A worker that gives the GIL up (numpy does, on every large array) waits for it again
-        # behind a busy event loop for up to the interpreter's switch interval: 5 ms by default,
-        # a hundred times in a window under load. 1 ms keeps the window's latency near its
-        # compute time (bench/live_prediction.py: p99 280 -> 53 ms at saturation) for a few
-        # more hand-overs of the loop's, only while a worker wants the GIL.
-        if sys.getswitchinterval() > SWITCH_INTERVAL_S:
-            sys.setswitchinterval(SWITCH_INTERVAL_S)
+        # The worker gives the GIL up (numpy does, on every large array) and waits for it again
+        # behind a busy event loop for up to the switch interval, which the server sets for all
+        # of its threads at start (server/app.py).
         self._thread.start()
 
     def stop(self, timeout_s: float = 5.0) -> None:
@@ -271,13 +264,16 @@ class LivePredictor:
             earliest = min([last, *(active for _, active, _ in self._prompts)])
             wall, _ = timeline.to_wall(np.array([max(earliest - reach, 0)]))
             lo = int(wall[0]) if wall[0] >= 0 else timeline.segments[0].wall0
+            # The recorded bytes as they are: what the loop would have handed over live.
             for kind in STATE_KINDS:
                 found = recording.all_messages(kind)
-                for i in range(len(found)):
-                    self.buffer.add_frame(kind, int(found.pub[i]), found.load(i))
+                self.buffer.add_frames(
+                    (kind, int(found.pub[i]), found.data(i)) for i in range(len(found))
+                )
             for kind, found in recording.window(WINDOW_KINDS, lo, 2**62).items():
-                for i in range(len(found)):
-                    self.buffer.add_frame(kind, int(found.pub[i]), found.load(i))
+                self.buffer.add_frames(
+                    (kind, int(found.pub[i]), found.data(i)) for i in range(len(found))
+                )
                 self.history_frames += len(found)
         finally:
             recording.close()
@@ -334,8 +330,11 @@ class LivePredictor:
         return spent
 
 
-def model_sha256(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+def file_sha256(model: LiveModel) -> str:
+    """The SHA-256 of the file a session's model was read from (`load_model` records it)."""
+    if model.sha256 is None:
+        raise ModelError("a session's model is one read from its file (load_for_session)")
+    return model.sha256
 
 
 _MODELS: dict[tuple[str, int, int], LiveModel] = {}  # by path, mtime and size
@@ -414,7 +413,7 @@ class SessionPrediction:
         self.runner = runner
         self.model = model
         self.path = Path(path)
-        self.sha256 = model.sha256 or model_sha256(path)
+        self.sha256 = file_sha256(model)
         self._loop = asyncio.get_running_loop()
         self._outbox: queue.SimpleQueue = queue.SimpleQueue()
         self.predictor = LivePredictor(

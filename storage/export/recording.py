@@ -47,15 +47,18 @@ class Messages:
     def __len__(self) -> int:
         return len(self.pub)
 
-    def payload(self, i: int) -> str:
+    def data(self, i: int) -> bytes:
+        """Message i's JSON payload, as recorded."""
         o = int(self._offset[i])
-        return self._buffers[int(self._src[i])][
-            o + MESSAGE_HEADER_BYTES : o + 9 + int(self._length[i])
-        ].decode()
+        return bytes(
+            self._buffers[int(self._src[i])][
+                o + MESSAGE_HEADER_BYTES : o + 9 + int(self._length[i])
+            ]
+        )
 
     def load(self, i: int):
         """Message i's JSON payload, decoded."""
-        return decode_json(self.payload(i))
+        return decode_json(self.data(i).decode())
 
     def decode(self, i: int, parse):
         """Message i parsed (each window of the export parses its own)."""
