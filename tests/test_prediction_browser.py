@@ -8,7 +8,7 @@ import asyncio
 import threading
 from pathlib import Path
 
-from playwright.sync_api import expect
+from playwright.sync_api import Page, expect
 
 from clients.simulator.client import run_simulation
 from storage.synthetic import synthetic_live_model
@@ -18,6 +18,18 @@ from tests.timeouts import TIMEOUT_SCALE, timeout
 
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts" / "console"
 WAIT = 40_000 * TIMEOUT_SCALE  # ms
+
+
+def open_console(browser, server, sid: str) -> tuple[Page, list[str]]:
+    """The console logged in on session `sid`, and the page errors it will have raised."""
+    page = browser.new_context(viewport={"width": 1280, "height": 900}).new_page()
+    page_errors: list[str] = []
+    page.on("pageerror", lambda exc: page_errors.append(str(exc)))
+    page.goto(f"{server.base_url}/console/#session/{sid}")
+    page.get_by_label("Experimenter token").fill(server.token)
+    page.get_by_role("button", name="Log in").click()
+    expect(page.locator("#s-id")).to_have_text(sid)
+    return page, page_errors
 
 
 def test_the_console_draws_each_questions_predictions_pauses_and_answers(server_factory, tmp_path):
@@ -50,13 +62,7 @@ def test_the_console_draws_each_questions_predictions_pauses_and_answers(server_
     thread = threading.Thread(target=simulate, daemon=True)
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     with chromium(WAIT) as browser:
-        page = browser.new_context(viewport={"width": 1280, "height": 900}).new_page()
-        page_errors: list[str] = []
-        page.on("pageerror", lambda exc: page_errors.append(str(exc)))
-        page.goto(f"{server.base_url}/console/#session/{sid}")
-        page.get_by_label("Experimenter token").fill(server.token)
-        page.get_by_role("button", name="Log in").click()
-        expect(page.locator("#s-id")).to_have_text(sid)
+        page, page_errors = open_console(browser, server, sid)
         thread.start()
         world = page.locator("#client-list tr[data-role=world]")
         expect(world.locator(".badge")).to_have_text("connected")
@@ -97,13 +103,7 @@ def test_the_console_says_why_a_rebuilt_session_predicts_no_more(server_factory,
     server.start()
     assert server.api("GET", f"/api/sessions/{sid}")["model"]["status"] == "unavailable"
     with chromium(WAIT) as browser:
-        page = browser.new_context(viewport={"width": 1280, "height": 900}).new_page()
-        page_errors: list[str] = []
-        page.on("pageerror", lambda exc: page_errors.append(str(exc)))
-        page.goto(f"{server.base_url}/console/#session/{sid}")
-        page.get_by_label("Experimenter token").fill(server.token)
-        page.get_by_role("button", name="Log in").click()
-        expect(page.locator("#s-id")).to_have_text(sid)
+        page, page_errors = open_console(browser, server, sid)
         card = page.locator("#prediction")
         expect(card).to_be_visible()
         expect(card.locator(".prediction-off")).to_contain_text(
