@@ -95,6 +95,7 @@ class Connection:
     name: str
     close: Callable[[int, str], Any]  # schedules closing the socket
     wake: Callable[[], Any] = lambda: None  # tells the socket's writer that the outbox has more
+    push: Callable[[], Any] = lambda: None  # sends the outbox now (a timer's step: `perform`)
     outbox: deque = field(default_factory=deque)  # text, or a function that makes it at send time
     streams: dict[str, StreamKind] = field(default_factory=dict)
     offset: int = 0  # server clock = client clock + offset (+ drift since `clock_at`)
@@ -385,15 +386,21 @@ class SessionRunner:
                 )
                 raise CommitFailed(f"{commit.kind} not stored: {type(exc).__name__}") from exc
         self.core.accept(step)
-        # Committed: queue the reply and the messages (the writers send them once this call
-        # returns), then record.
+        # Committed: the reply and the messages, then the recording. The clients' own messages
+        # leave now (`Connection.push`), the reply first; the consoles' with their writers.
+        pushed: list[Connection] = []
         if reply_to is not None and step.reply is not None:
             reply_to.send(step.reply)
+            pushed.append(reply_to)
         for send in step.sends:
             if send.to is Role.CONSOLE:
                 self._to_consoles(send.message)
             elif (conn := self.connections.get(send.to)) is not None:
                 conn.send(send.message)
+                if conn not in pushed:
+                    pushed.append(conn)
+        for conn in pushed:
+            conn.push()
         for close in step.closes:
             if close.to is Role.CONSOLE:
                 targets = list(self.consoles)

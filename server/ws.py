@@ -9,6 +9,8 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
+from collections.abc import Coroutine
+from typing import Any
 
 from fastapi import APIRouter, WebSocket
 from starlette.websockets import WebSocketDisconnect, WebSocketState
@@ -63,6 +65,7 @@ class Socket:
         self.ws = ws
         self.conn: Connection | None = None
         self._writer: asyncio.Task | None = None
+        self._pushing: asyncio.Future | None = None  # a push's flush that had to wait (`push`)
         self._ready = asyncio.Event()
         self._flushing = False
         self._stalled = False  # a reply found the client not reading: the writer sends
@@ -71,13 +74,15 @@ class Socket:
     def bind(self, conn: Connection) -> None:
         self.conn = conn
         conn.wake = self._ready.set
+        conn.push = self.push
         self._writer = asyncio.create_task(self._write())
 
     def close_now(self, code: int, reason: str) -> None:
         """Close without draining the outbox (the peer may be gone: nothing would drain it)."""
         self._done = True
-        if self._writer:
-            self._writer.cancel()
+        for task in (self._writer, self._pushing):
+            if task is not None:
+                task.cancel()
         asyncio.create_task(self._close(code, reason))
 
     def request_close(self, code: int, reason: str) -> None:
@@ -109,6 +114,22 @@ class Socket:
         except TimeoutError:
             self._stalled = True
             self._ready.set()
+
+    def push(self) -> None:
+        """Send the outbox now, from a callback that is not a task (a timer's step): a due
+        pause leaves in the turn its timer fired in, not one turn of the loop later behind
+        every message that arrived meanwhile, which is where the writer task would send it.
+        uvicorn's send does not suspend while the client reads, so the flush runs to its end
+        here; if it does suspend (the client stopped reading), a task finishes it, and the
+        outbox is as safe as with any flush."""
+        if self._stalled or self._flushing or self._done or not self.conn.outbox:
+            return
+        flush = self.flush()
+        try:
+            waiting_on = flush.send(None)
+        except StopIteration:
+            return
+        self._pushing = asyncio.ensure_future(_finish(flush, waiting_on))
 
     async def flush(self) -> None:
         """Send everything in the outbox, unless another flush is under way (it takes what was
@@ -160,6 +181,24 @@ class Socket:
                 break
         self._done = True
         self._writer.cancel()
+
+
+async def _finish(coro: Coroutine[Any, Any, None], waiting_on: object) -> None:
+    """Run to its end a coroutine whose first step ran outside any task and suspended on
+    `waiting_on`, resuming it as its task would have (asyncio's Task.__step, in short)."""
+    while True:
+        try:
+            if waiting_on is None:  # a bare yield: `await asyncio.sleep(0)`
+                await asyncio.sleep(0)
+            else:
+                await waiting_on  # type: ignore[misc]  # a future: the coroutine reads its result
+            resume, value = coro.send, None
+        except BaseException as exc:  # noqa: BLE001 - cancelled: the coroutine is told
+            resume, value = coro.throw, exc
+        try:
+            waiting_on = resume(value)  # type: ignore[operator]
+        except StopIteration:
+            return
 
 
 async def _send_now(ws: WebSocket, message) -> None:

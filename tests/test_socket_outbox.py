@@ -95,3 +95,46 @@ async def test_a_client_too_far_behind_is_dropped_and_the_close_goes_out_when_it
         await asyncio.sleep(0)
     assert ws.closed is not None and ws.closed[0] == CLOSE_TOO_SLOW
     await sock.stop()
+
+
+async def test_a_push_sends_in_the_callers_turn_without_the_writer_task():
+    ws, sock, conn = socket_pair()
+    conn.send_text("pause")
+    conn.send_text(lambda: "prompt, rendered when sent")
+    conn.push()  # a plain call, as a timer's callback makes it: no await anywhere
+    assert ws.sent == ["pause", "prompt, rendered when sent"] and not conn.outbox
+    await sock.stop()
+
+
+async def test_a_push_to_a_client_that_stopped_reading_is_finished_later_in_order():
+    ws, sock, conn = socket_pair()
+    ws.reading.clear()
+    conn.send_text("m0")
+    conn.send_text("m1")
+    conn.push()  # the send waits on the client: the push returns, a task finishes the flush
+    assert ws.sent == [] and list(conn.outbox) == ["m0", "m1"]
+    conn.send_text("m2")
+    conn.push()  # a flush is under way: it takes m2 too
+    await sock.reply()  # so is a reply's
+    ws.reading.set()
+    for _ in range(20):
+        await asyncio.sleep(0)
+    assert ws.sent == ["m0", "m1", "m2"] and not conn.outbox
+    conn.send_text("m3")
+    conn.push()  # and the next push sends at once again
+    assert ws.sent[-1] == "m3"
+    await sock.stop()
+
+
+async def test_closing_a_socket_stops_a_waiting_push():
+    ws, sock, conn = socket_pair()
+    ws.reading.clear()
+    conn.send_text("m0")
+    conn.push()
+    pushing = sock._pushing  # noqa: SLF001 - the task that finishes the push
+    assert pushing is not None and not pushing.done()
+    sock.close_now(CLOSE_TOO_SLOW, "client too slow")
+    for _ in range(5):
+        await asyncio.sleep(0)
+    assert pushing.cancelled()
+    assert ws.sent == []  # the peer got nothing more once the socket was closed
