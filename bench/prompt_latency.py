@@ -18,8 +18,15 @@ Receive times are mapped to each server's clock with a ping burst (protocol.cloc
 Goals: p99 pause lateness and p99 answer-to-ack each within 1.25x of the bare server's, no frame
 lost. `--load K` streams K times the VR rate.
 
+The sessions start spread over one prompt cycle (`--start spread`, the default), as a lab's
+sessions start at their own times, or all at once (`--start together`): then every session
+pauses, and is answered, within the same few milliseconds as all the others, so a due pause
+waits behind the other sessions' steps, a protocol step being some 10 times the work of the bare
+server's (a decision, a transaction of up to five statements, the recording, the consoles).
+
 Run: .venv/bin/python bench/prompt_latency.py [--sessions 10] [--prompts 30] [--load 1]
-         [--rounds 3] [--also ../main]   (--also: the server of another checkout, before/after)
+         [--rounds 3] [--start spread|together] [--also ../main]
+         (--also: the server of another checkout, before/after)
 """
 
 from __future__ import annotations
@@ -272,10 +279,11 @@ class Bare:
             return json.loads(await ws.recv())["frames"]
 
 
-async def measure(target, sessions: int, prompts: int, load: float) -> dict:
-    """Steady state: every session is created and connected first, then all start together and
-    stream until their last prompt is answered; then the frames are counted and the sessions
-    ended (creating or ending a session takes the loop for a few ms: not what this measures)."""
+async def measure(target, sessions: int, prompts: int, load: float, spread_s: float) -> dict:
+    """Steady state: every session is created and connected first, then they start, `spread_s`
+    apart in all (0: one after the other at once), and stream until their last prompt is
+    answered; then the frames are counted and the sessions ended (creating or ending a session
+    takes the loop for a few ms: not what this measures)."""
     opened = [await target.open() for _ in range(sessions)]
     cpu, stalls = cpu_seconds(target.pid), target.stalls()
     runs = []
@@ -283,7 +291,10 @@ async def measure(target, sessions: int, prompts: int, load: float) -> dict:
         clock = await server_clock(world)
         runs.append(Session(world, phone, clock, prompts=prompts, load=load))
     tasks = [asyncio.create_task(run.run()) for run in runs]
-    for sid, _, _ in opened:
+    loop = asyncio.get_running_loop()
+    first = loop.time()
+    for i, (sid, _, _) in enumerate(opened):
+        await asyncio.sleep(max(0.0, first + i * spread_s / sessions - loop.time()))
         await target.start(sid)
     await asyncio.gather(*tasks)
     cpu = cpu_seconds(target.pid) - cpu
@@ -490,6 +501,14 @@ def main() -> int:
         "--rounds", type=int, default=3, help="bare and ours this many times, in alternating order"
     )
     parser.add_argument(
+        "--start",
+        choices=("spread", "together"),
+        default="spread",
+        help="spread: the sessions start over one prompt cycle of the bare server, as sessions "
+        "of a lab start at their own times; together: at once, so that every session pauses and "
+        "is answered in the same few milliseconds as the others",
+    )
+    parser.add_argument(
         "--also",
         type=Path,
         action="append",
@@ -502,6 +521,9 @@ def main() -> int:
         f"{args.sessions} sessions, {args.prompts} prompts each, {360 * args.load:.0f} "
         f"frames/s per session (cores: {os.cpu_count()})"
     )
+    spread_s = sum(BARE_GAPS_S) if args.start == "spread" else 0.0
+    start = f"over {spread_s:.1f} s" if spread_s else "together"
+    print(f"sessions start {start} (--start {args.start})")
     print(f"{'ms':>15} {'median':>8} {'p99':>8} {'max':>8}")
     makers = [Bare, Ours] + [functools.partial(Ours, checkout=c.resolve()) for c in args.also]
     ratios: dict[str, list[tuple[float, ...]]] = {}
@@ -512,7 +534,7 @@ def main() -> int:
             for make in makers if n % 2 == 0 else makers[::-1]:
                 with make(Path(tmp)) as target:
                     results[target.name] = asyncio.run(
-                        measure(target, args.sessions, args.prompts, args.load)
+                        measure(target, args.sessions, args.prompts, args.load, spread_s)
                     )
                     results[target.name]["name"] = target.name
         bare = results.pop("bare")
