@@ -121,7 +121,8 @@ class Socket:
         every message that arrived meanwhile, which is where the writer task would send it.
         uvicorn's send does not suspend while the client reads, so the flush runs to its end
         here; if it does suspend (the client stopped reading), a task finishes it, and the
-        outbox is as safe as with any flush."""
+        outbox is as safe as with any flush. It never raises: its caller has committed a step
+        and goes on to record it; a send that fails unexpectedly closes this socket (1011)."""
         if self._stalled or self._flushing or self._done or not self.conn.outbox:
             return
         flush = self.flush()
@@ -129,7 +130,24 @@ class Socket:
             waiting_on = flush.send(None)
         except StopIteration:
             return
-        self._pushing = asyncio.ensure_future(_finish(flush, waiting_on))
+        except Exception:  # noqa: BLE001 - logged; this socket is closed, the step goes on
+            self._push_failed()
+            return
+        self._pushing = asyncio.ensure_future(self._finish_push(flush, waiting_on))
+
+    async def _finish_push(self, flush: Coroutine[Any, Any, None], waiting_on: object) -> None:
+        try:
+            await _finish(flush, waiting_on)
+        except Exception:  # noqa: BLE001 - as in push
+            self._push_failed()
+
+    def _push_failed(self) -> None:
+        log.exception(
+            "session %s: sending to the %s client failed",
+            self.conn.session_id,
+            self.conn.role.value,
+        )
+        self.close_now(CLOSE_INTERNAL, "internal error")
 
     async def flush(self) -> None:
         """Send everything in the outbox, unless another flush is under way (it takes what was
@@ -180,7 +198,9 @@ class Socket:
             except TimeoutError:
                 break
         self._done = True
-        self._writer.cancel()
+        for task in (self._writer, self._pushing):
+            if task is not None:
+                task.cancel()
 
 
 async def _finish(coro: Coroutine[Any, Any, None], waiting_on: object) -> None:

@@ -12,7 +12,7 @@ import asyncio
 
 from starlette.websockets import WebSocketState
 
-from protocol.messages import CLOSE_TOO_SLOW, Role
+from protocol.messages import CLOSE_INTERNAL, CLOSE_TOO_SLOW, Role
 from server.runner import SEND_QUEUE, Connection
 from server.ws import REPLY_WAIT_S, Socket
 
@@ -138,3 +138,28 @@ async def test_closing_a_socket_stops_a_waiting_push():
         await asyncio.sleep(0)
     assert pushing.cancelled()
     assert ws.sent == []  # the peer got nothing more once the socket was closed
+
+
+class BrokenSocket(HeldSocket):
+    """A send that fails in a way the outbox does not expect (not a disconnect)."""
+
+    async def send_text(self, text: str) -> None:
+        await self.reading.wait()
+        raise ValueError("broken")
+
+
+async def test_a_push_whose_send_fails_closes_that_socket_and_does_not_raise():
+    for held in (False, True):  # failing at once, or once the client reads again
+        ws = BrokenSocket()
+        sock = Socket(ws)  # type: ignore[arg-type]
+        conn = Connection(role=Role.PHONE, session_id="se", name="t", close=sock.request_close)
+        sock.bind(conn)
+        if held:
+            ws.reading.clear()
+        conn.send_text("prompt")
+        conn.push()  # the step that queued it goes on: push never raises
+        ws.reading.set()
+        for _ in range(10):
+            await asyncio.sleep(0)
+        assert ws.closed == (CLOSE_INTERNAL, "internal error")
+        await sock.stop()
