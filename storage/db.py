@@ -184,6 +184,10 @@ class _Compiled:
             return values
         return tuple(values[name] for name in self.order)
 
+    def bind_rows(self, rows: Sequence[SQLModel], columns: set[str]) -> list[Any]:
+        """Each row's `columns`, bound: the parameters of an `executemany`."""
+        return [self.bind(**row.model_dump(include=columns)) for row in rows]
+
 
 class _StepStatements:
     """What `Database.commit_step` executes, compiled for one dialect."""
@@ -468,11 +472,7 @@ class Database:
                 )
                 if opened:
                     cursor.executemany(
-                        sql.prompt.sql,
-                        [
-                            sql.prompt.bind(**row.model_dump(include=sql.prompt_columns))
-                            for row in opened
-                        ],
+                        sql.prompt.sql, sql.prompt.bind_rows(opened, sql.prompt_columns)
                     )
                 for prompt_id, closed_at, outcome in closed:
                     cursor.execute(
@@ -486,11 +486,7 @@ class Database:
                     )
                 if answers:
                     cursor.executemany(
-                        sql.answer.sql,
-                        [
-                            sql.answer.bind(**row.model_dump(include=sql.answer_columns))
-                            for row in answers
-                        ],
+                        sql.answer.sql, sql.answer.bind_rows(answers, sql.answer_columns)
                     )
                 if session_values:
                     update_session = sql.session_update(frozenset(session_values))
