@@ -71,6 +71,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         create_app(settings),
         host=args.host,
         port=args.port,
+        ws="websockets-sansio",  # its send awaits nothing bound to a task (server/ws.py push)
         ws_max_size=8 * 1024 * 1024,
         log_level=args.log_level,
         **tls,

@@ -121,8 +121,12 @@ class Socket:
         every message that arrived meanwhile, which is where the writer task would send it.
         uvicorn's send does not suspend while the client reads, so the flush runs to its end
         here; if it does suspend (the client stopped reading), a task finishes it, and the
-        outbox is as safe as with any flush. It never raises: its caller has committed a step
-        and goes on to record it; a send that fails unexpectedly closes this socket (1011)."""
+        outbox is as safe as with any flush. The first part runs in the caller's task, or in
+        none: this holds because the send path awaits only its transport's `writable` event,
+        nothing bound to a task (a timeout would be); the server runs uvicorn's
+        websockets-sansio protocol for that reason (server/cli.py). It never raises: its caller
+        has committed a step and goes on to record it; a send that fails unexpectedly closes
+        this socket (1011)."""
         if self._stalled or self._flushing or self._done or not self.conn.outbox:
             return
         flush = self.flush()
@@ -134,6 +138,9 @@ class Socket:
             self._push_failed()
             return
         self._pushing = asyncio.ensure_future(self._finish_push(flush, waiting_on))
+        # Cancelled before its first step (a close in this same turn), the task never resumes
+        # the flush: close it then, so that it lets go of the socket (`_flushing`) at once.
+        self._pushing.add_done_callback(lambda _task: flush.close())
 
     async def _finish_push(self, flush: Coroutine[Any, Any, None], waiting_on: object) -> None:
         try:
@@ -210,8 +217,10 @@ async def _finish(coro: Coroutine[Any, Any, None], waiting_on: object) -> None:
         try:
             if waiting_on is None:  # a bare yield: `await asyncio.sleep(0)`
                 await asyncio.sleep(0)
-            else:
-                await waiting_on  # type: ignore[misc]  # a future: the coroutine reads its result
+            else:  # a future the coroutine marked as the one it blocks on: unmark it, as
+                # Task.__step does (asyncio refuses to await a future left marked)
+                waiting_on._asyncio_future_blocking = False  # type: ignore[attr-defined]
+                await waiting_on  # type: ignore[misc]  # the coroutine reads its result
             resume, value = coro.send, None
         except BaseException as exc:  # noqa: BLE001 - cancelled: the coroutine is told
             resume, value = coro.throw, exc

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import asyncio
 
+import pytest
+import uvloop
 from starlette.websockets import WebSocketState
 
 from protocol.messages import CLOSE_INTERNAL, CLOSE_TOO_SLOW, Role
@@ -106,38 +108,63 @@ async def test_a_push_sends_in_the_callers_turn_without_the_writer_task():
     await sock.stop()
 
 
-async def test_a_push_to_a_client_that_stopped_reading_is_finished_later_in_order():
-    ws, sock, conn = socket_pair()
-    ws.reading.clear()
-    conn.send_text("m0")
-    conn.send_text("m1")
-    conn.push()  # the send waits on the client: the push returns, a task finishes the flush
-    assert ws.sent == [] and list(conn.outbox) == ["m0", "m1"]
-    conn.send_text("m2")
-    conn.push()  # a flush is under way: it takes m2 too
-    await sock.reply()  # so is a reply's
-    ws.reading.set()
-    for _ in range(20):
-        await asyncio.sleep(0)
-    assert ws.sent == ["m0", "m1", "m2"] and not conn.outbox
-    conn.send_text("m3")
-    conn.push()  # and the next push sends at once again
-    assert ws.sent[-1] == "m3"
-    await sock.stop()
+# A held push is finished by a task that resumes the flush as asyncio's own Task would; the
+# server runs on uvloop (uvicorn picks it), the in-process tests on asyncio: both are checked.
+LOOPS = {"asyncio": asyncio.run, "uvloop": uvloop.run}
 
 
-async def test_closing_a_socket_stops_a_waiting_push():
-    ws, sock, conn = socket_pair()
-    ws.reading.clear()
-    conn.send_text("m0")
-    conn.push()
-    pushing = sock._pushing  # noqa: SLF001 - the task that finishes the push
-    assert pushing is not None and not pushing.done()
-    sock.close_now(CLOSE_TOO_SLOW, "client too slow")
-    for _ in range(5):
+async def turns(n: int = 5) -> None:
+    """Let the loop run for a while: the held send's waiter is not done in the push's turn."""
+    for _ in range(n):
         await asyncio.sleep(0)
-    assert pushing.cancelled()
-    assert ws.sent == []  # the peer got nothing more once the socket was closed
+    await asyncio.sleep(0.01)
+
+
+@pytest.mark.parametrize("loop", LOOPS)
+def test_a_push_to_a_client_that_stopped_reading_is_finished_later_in_order(loop):
+    async def main():
+        ws, sock, conn = socket_pair()
+        ws.reading.clear()
+        conn.send_text("m0")
+        conn.send_text("m1")
+        conn.push()  # the send waits on the client: the push returns, a task finishes it
+        assert ws.sent == [] and list(conn.outbox) == ["m0", "m1"]
+        await turns()  # the client reads nothing for a while
+        conn.send_text("m2")
+        conn.push()  # a flush is under way: it takes m2 too
+        await sock.reply()  # so is a reply's
+        await turns()
+        assert ws.sent == [] and list(conn.outbox) == ["m0", "m1", "m2"]  # nothing lost
+        ws.reading.set()
+        await turns()
+        assert ws.sent == ["m0", "m1", "m2"] and not conn.outbox
+        conn.send_text("m3")
+        conn.push()  # and the next push sends at once again
+        assert ws.sent[-1] == "m3"
+        await sock.stop()
+
+    LOOPS[loop](main())
+
+
+@pytest.mark.parametrize("loop", LOOPS)
+@pytest.mark.parametrize("when", ["in the same turn", "while the send waits"])
+def test_closing_a_socket_stops_a_waiting_push(loop, when):
+    async def main():
+        ws, sock, conn = socket_pair()
+        ws.reading.clear()
+        conn.send_text("m0")
+        conn.push()
+        pushing = sock._pushing  # noqa: SLF001 - the task that finishes the push
+        assert pushing is not None and not pushing.done()
+        if when == "while the send waits":
+            await turns()
+        sock.close_now(CLOSE_TOO_SLOW, "client too slow")
+        await turns()
+        assert pushing.cancelled()
+        assert not sock._flushing  # noqa: SLF001 - the flush let go of the socket
+        assert ws.sent == []  # the peer got nothing more once the socket was closed
+
+    LOOPS[loop](main())
 
 
 class BrokenSocket(HeldSocket):
@@ -148,8 +175,10 @@ class BrokenSocket(HeldSocket):
         raise ValueError("broken")
 
 
-async def test_a_push_whose_send_fails_closes_that_socket_and_does_not_raise():
-    for held in (False, True):  # failing at once, or once the client reads again
+@pytest.mark.parametrize("loop", LOOPS)
+@pytest.mark.parametrize("held", [False, True])  # failing at once, or once the client reads
+def test_a_push_whose_send_fails_closes_that_socket_and_does_not_raise(loop, held):
+    async def main():
         ws = BrokenSocket()
         sock = Socket(ws)  # type: ignore[arg-type]
         conn = Connection(role=Role.PHONE, session_id="se", name="t", close=sock.request_close)
@@ -158,8 +187,11 @@ async def test_a_push_whose_send_fails_closes_that_socket_and_does_not_raise():
             ws.reading.clear()
         conn.send_text("prompt")
         conn.push()  # the step that queued it goes on: push never raises
+        if held:
+            await turns()
         ws.reading.set()
-        for _ in range(10):
-            await asyncio.sleep(0)
+        await turns()
         assert ws.closed == (CLOSE_INTERNAL, "internal error")
         await sock.stop()
+
+    LOOPS[loop](main())
