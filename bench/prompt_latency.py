@@ -98,7 +98,7 @@ class Session:
         self.prompts, self.period = prompts, TICK_NS / 1e9 / load
         self.pauses: list[tuple[int, int]] = []  # (due, received), server clock
         self.opened: list[tuple[int, int]] = []  # (opened_at, received), server clock
-        self.acks: list[float] = []  # ms, phone clock
+        self.acks: list[tuple[int, float]] = []  # (sent, ms), this process's clock
         self.sent = 0
         self.streaming = True
         self.drained = asyncio.Event()  # the world's last ping is answered
@@ -157,7 +157,7 @@ class Session:
                     )
                 )
             elif msg["type"] == "answer_ack" and sent_at is not None:
-                self.acks.append((now - sent_at) / 1e6)
+                self.acks.append((sent_at, (now - sent_at) / 1e6))
                 sent_at = None
                 if len(self.acks) >= self.prompts:
                     return
@@ -282,8 +282,9 @@ class Bare:
 async def measure(target, sessions: int, prompts: int, load: float, spread_s: float) -> dict:
     """Steady state: every session is created and connected first, then they start, `spread_s`
     apart in all (0: one after the other at once), and stream until their last prompt is
-    answered; then the frames are counted and the sessions ended (creating or ending a session
-    takes the loop for a few ms: not what this measures)."""
+    answered; then the frames are counted and the sessions ended. Creating, starting or ending a
+    session takes the loop for a few ms, which is not what this measures: pauses, prompts and
+    answers before the last session has started are not counted."""
     opened = [await target.open() for _ in range(sessions)]
     cpu, stalls = cpu_seconds(target.pid), target.stalls()
     runs = []
@@ -296,6 +297,9 @@ async def measure(target, sessions: int, prompts: int, load: float, spread_s: fl
     for i, (sid, _, _) in enumerate(opened):
         await asyncio.sleep(max(0.0, first + i * spread_s / sessions - loop.time()))
         await target.start(sid)
+    # Starting a session is a REST call and a step on our server, a task on the bare one: what
+    # is due before the last start is done is not counted (`--start together`: nothing is).
+    settled = time.time_ns()
     await asyncio.gather(*tasks)
     cpu = cpu_seconds(target.pid) - cpu
     if stalls is not None:
@@ -308,10 +312,15 @@ async def measure(target, sessions: int, prompts: int, load: float, spread_s: fl
         await world.close()
         await phone.close()
     n = [min(len(r.pauses), len(r.opened)) for r in runs]
+    since = [r.clock.to_server(settled) for r in runs]  # on each session's server clock
     return {
-        "late": [(rec - due) / 1e6 for r in runs for due, rec in r.pauses],
-        "ack": [a for r in runs for a in r.acks],
-        "latency": [(rec - o) / 1e6 for r, k in zip(runs, n) for o, rec in r.opened[:k]],
+        "late": [
+            (rec - due) / 1e6 for r, t in zip(runs, since) for due, rec in r.pauses if due > t
+        ],
+        "ack": [ms for r in runs for sent, ms in r.acks if sent > settled],
+        "latency": [
+            (rec - o) / 1e6 for r, k, t in zip(runs, n, since) for o, rec in r.opened[:k] if o > t
+        ],
         "sent": sum(r.sent for r in runs),
         "recorded": recorded,
         "cpu": cpu,

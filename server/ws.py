@@ -174,7 +174,14 @@ class Socket:
                     return
                 await self.ws.send_text(item() if callable(item) else item)
                 outbox.popleft()
-        except (WebSocketDisconnect, RuntimeError, OSError):  # the peer is gone
+        except (WebSocketDisconnect, RuntimeError, OSError) as exc:  # the peer is gone
+            log.debug(
+                "session %s: the %s client is gone (%r); %d queued message(s) dropped",
+                self.conn.session_id,
+                self.conn.role.value,
+                exc,
+                len(outbox),
+            )
             self._done = True
             outbox.clear()
         finally:
