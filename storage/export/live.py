@@ -57,11 +57,13 @@ class BufferedFrames:
         return len(self.pub)
 
     def take(self, keep: np.ndarray) -> BufferedFrames:
-        kept = np.flatnonzero(keep)
-        if kept.size and kept[-1] - kept[0] + 1 == kept.size:  # one run (the usual): a slice
+        kept = np.flatnonzero(keep) if keep.dtype == bool else keep
+        if kept.size and kept[-1] - kept[0] + 1 == kept.size:  # one run: a slice
             data = self._data[int(kept[0]) : int(kept[-1]) + 1]
-        else:
+        elif keep.dtype == bool:
             data = list(compress(self._data, keep.tolist()))
+        else:
+            data = [self._data[i] for i in kept.tolist()]
         return BufferedFrames(self.pub[kept], data, self._parsed)
 
     def load(self, i: int) -> Any:

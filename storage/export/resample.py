@@ -93,7 +93,8 @@ class Frames(Protocol):
 
     def __len__(self) -> int: ...
 
-    def take(self, keep: np.ndarray) -> Frames: ...
+    def take(self, keep: np.ndarray) -> Frames:
+        """The frames `keep` names: a mask of them all, or their indices in ascending order."""
 
     def load(self, i: int) -> Any:
         """Frame i's data, as the wire's JSON object; ValueError if it is not one."""
@@ -102,8 +103,49 @@ class Frames(Protocol):
         """`parse(load(i))`, which a holder of the frames may keep for the next window."""
 
 
+def bracketing(
+    pub: np.ndarray,
+    ranges: tuple[np.ndarray, np.ndarray, np.ndarray],
+    steps: np.ndarray,
+    step_seg: np.ndarray,
+    bad: frozenset[int] | set[int] = frozenset(),
+) -> np.ndarray:
+    """The frames that `brackets` can take for the steps, found by bisection on the publish
+    times (sorted), ascending: for each step, the latest frame of its segment at or before it
+    and the earliest after it, leaving out the frames `bad` names. A segment's frames are those
+    published in [first, last] of it, where active time is the publish time less the
+    segment's offset (`ranges`: `Timeline.wall_ranges`), so "at or before the step" is
+    "published at or before the step's active time plus the offset". `brackets` over these
+    frames alone gives what it gives over all the window's frames: what it takes for a step is
+    the two frames around it in its own segment, nothing else."""
+    first, last, offset = ranges
+    ok = step_seg >= 0
+    seg = step_seg[ok]
+    if len(pub) == 0 or seg.size == 0:
+        return np.zeros(0, np.int64)
+    lo, hi = first[seg], last[seg]
+    wall = steps[ok] + offset[seg]
+    left = np.searchsorted(pub, np.minimum(hi, wall), side="right") - 1
+    right = np.searchsorted(pub, np.maximum(lo, wall + 1), side="left")
+    n = len(pub)
+    if bad:  # a damaged frame is skipped: the next one out from the step stands in
+        left, right = left.tolist(), right.tolist()
+        for k in range(len(left)):
+            while left[k] in bad:
+                left[k] -= 1
+            while right[k] in bad:
+                right[k] += 1
+        left, right = np.array(left, np.int64), np.array(right, np.int64)
+    left_in = (left >= 0) & (pub[np.clip(left, 0, n - 1)] >= lo)
+    right_in = (right < n) & (pub[np.clip(right, 0, n - 1)] <= hi)
+    return np.unique(np.concatenate([left[left_in], right[right_in]]))
+
+
 class Stream:
-    """One stream's frames in a window, decoded lazily (only the samples a step needs)."""
+    """One stream's frames in a window, decoded lazily (only the samples a step needs).
+
+    Of a window's frames, only those that bracket a step are mapped to active time and laid
+    out (`bracketing`): at most two per step, however many frames the window holds."""
 
     def __init__(
         self,
@@ -115,38 +157,42 @@ class Stream:
         parse: Callable[[Any], Any],
     ):
         self.kind = kind
-        active, seg = timeline.to_active(messages.pub)
+        self.timeline = timeline
+        self.all = messages
         # Paused time is not in a window; nor is anything after the prompt opened.
-        keep = (seg >= 0) & (active >= lo) & (active <= hi)
-        self.t = active[keep]
-        self.seg = seg[keep]
-        self.messages = messages.take(keep)
+        self.ranges = timeline.wall_ranges(lo, hi)
         self.parse = parse
-        self.decoded: dict[int, Any] = {}
+        self.t = np.zeros(0, np.int64)  # the bracketing frames' active times, once resolved
+        self.seg = np.zeros(0, np.int64)
+        self.messages = messages.take(np.zeros(0, np.int64))
+        self.decoded: dict[int, Any] = {}  # by index into self.t
         self.damaged = 0
 
     def resolve(self, steps: np.ndarray, step_seg: np.ndarray, tol: int) -> Brackets:
         """Brackets over the samples that decode; a damaged sample is dropped and the steps
         around it are bracketed again."""
+        timeline, bad = self.timeline, set()
+        decoded: dict[int, Any] = {}  # by index into the window's frames
         while True:
+            picked = bracketing(self.all.pub, self.ranges, steps, step_seg, bad)
+            self.t, self.seg = timeline.to_active(self.all.pub[picked])
+            self.messages = self.all.take(picked)
+            self.decoded = {}
             br = brackets(self.t, self.seg, steps, step_seg, tol)
-            bad = []
+            failed = []
             for i in br.needed():
-                if i in self.decoded:
-                    continue
-                try:
-                    self.decoded[i] = self.messages.decode(i, self.parse)
-                except (ValueError, KeyError, TypeError, IndexError, AttributeError):
-                    bad.append(i)
-            if not bad:
+                j = int(picked[i])
+                if j not in decoded:
+                    try:
+                        decoded[j] = self.messages.decode(i, self.parse)
+                    except (ValueError, KeyError, TypeError, IndexError, AttributeError):
+                        failed.append(j)
+                        continue
+                self.decoded[i] = decoded[j]
+            if not failed:
                 return br
-            self.damaged += len(bad)
-            keep = np.ones(len(self.t), bool)
-            keep[bad] = False
-            remap = np.cumsum(keep) - 1
-            self.t, self.seg = self.t[keep], self.seg[keep]
-            self.messages = self.messages.take(keep)
-            self.decoded = {int(remap[i]): v for i, v in self.decoded.items() if keep[i]}
+            self.damaged += len(failed)
+            bad.update(failed)
 
     def values(self, width: int) -> np.ndarray:
         """Decoded samples as rows (NaN where not decoded: no step uses them)."""

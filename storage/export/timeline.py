@@ -64,6 +64,21 @@ class Timeline:
         active = self._active0[safe] + (wall - self._wall0[safe])
         return np.where(ok, active, 0), np.where(ok, idx, -1)
 
+    def wall_ranges(self, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per segment, the wall times [first, last] that `to_active` maps into it at an
+        active time within [lo, hi] (first > last: none), and its offset (wall time minus
+        active time, in it): a segment holds the wall times from its start up to the next
+        segment's start (exclusive: a later segment that starts at the same time takes them
+        all) and to its own end, and its active time grows with them."""
+        if not self.segments:
+            z = np.zeros(0, np.int64)
+            return z, z, z
+        offset = self._wall0 - self._active0
+        nxt = np.append(self._wall0[1:] - 1, np.int64(2**62))
+        first = np.maximum(self._wall0, lo + offset)
+        last = np.minimum(np.minimum(nxt, self._wall0 + self._dur), hi + offset)
+        return first, last, offset
+
     def to_wall(self, active: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(wall time, segment index or -1) of each active time. An active time at a pause maps to
         the moment the pause began (the end of the earlier segment)."""
