@@ -171,7 +171,8 @@ class Stream:
     def resolve(self, steps: np.ndarray, step_seg: np.ndarray, tol: int) -> Brackets:
         """Brackets over the samples that decode; a damaged sample is dropped and the steps
         around it are bracketed again."""
-        timeline, bad = self.timeline, set()
+        timeline = self.timeline
+        bad: set[int] = set()  # the window's frames that did not decode
         decoded: dict[int, Any] = {}  # by index into the window's frames
         while True:
             picked = bracketing(self.all.pub, self.ranges, steps, step_seg, bad)
