@@ -178,15 +178,16 @@ class _Compiled:
         assert isinstance(compiled, SQLCompiler), "DML compiles with the dialect's SQL compiler"
         self.sql = compiled.string
         self.order = tuple(compiled.positiontup or ()) if compiled.positional else None
+        self.names = set(compiled.binds)  # every parameter's name, whatever the paramstyle
 
     def bind(self, **values: object) -> Any:  # a tuple or a dict: the driver's paramstyle
         if self.order is None:
             return values
         return tuple(values[name] for name in self.order)
 
-    def bind_rows(self, rows: Sequence[SQLModel], columns: set[str]) -> list[Any]:
-        """Each row's `columns`, bound: the parameters of an `executemany`."""
-        return [self.bind(**row.model_dump(include=columns)) for row in rows]
+    def bind_rows(self, rows: Sequence[SQLModel]) -> list[Any]:
+        """Each row's values for this statement's parameters, bound: an `executemany`'s."""
+        return [self.bind(**row.model_dump(include=self.names)) for row in rows]
 
 
 class _StepStatements:
@@ -471,9 +472,7 @@ class Database:
                     ),
                 )
                 if opened:
-                    cursor.executemany(
-                        sql.prompt.sql, sql.prompt.bind_rows(opened, sql.prompt_columns)
-                    )
+                    cursor.executemany(sql.prompt.sql, sql.prompt.bind_rows(opened))
                 for prompt_id, closed_at, outcome in closed:
                     cursor.execute(
                         sql.close_prompt.sql,
@@ -485,9 +484,7 @@ class Database:
                         ),
                     )
                 if answers:
-                    cursor.executemany(
-                        sql.answer.sql, sql.answer.bind_rows(answers, sql.answer_columns)
-                    )
+                    cursor.executemany(sql.answer.sql, sql.answer.bind_rows(answers))
                 if session_values:
                     update_session = sql.session_update(frozenset(session_values))
                     cursor.execute(
