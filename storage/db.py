@@ -185,9 +185,15 @@ class _Compiled:
             return values
         return tuple(values[name] for name in self.order)
 
-    def bind_rows(self, rows: Sequence[SQLModel]) -> list[Any]:
-        """Each row's values for this statement's parameters, bound: an `executemany`'s."""
-        return [self.bind(**row.model_dump(include=self.names)) for row in rows]
+    def execute(self, cursor: Any, **values: object) -> None:
+        """Run the statement on a driver cursor with these parameters."""
+        cursor.execute(self.sql, self.bind(**values))
+
+    def execute_rows(self, cursor: Any, rows: Sequence[SQLModel]) -> None:
+        """Run it once per row (`executemany`), each with the row's values for its parameters."""
+        cursor.executemany(
+            self.sql, [self.bind(**row.model_dump(include=self.names)) for row in rows]
+        )
 
 
 class _StepStatements:
@@ -460,35 +466,30 @@ class Database:
         with self._step_connection() as raw:
             cursor = raw.cursor()
             try:
-                cursor.execute(
-                    sql.event.sql,
-                    sql.event.bind(
-                        session_id=session_id,
-                        seq=seq,
-                        kind=kind,
-                        at_ns=at_ns,
-                        payload=json.dumps(payload, separators=(",", ":")),
-                        engine=engine_event,
-                    ),
+                sql.event.execute(
+                    cursor,
+                    session_id=session_id,
+                    seq=seq,
+                    kind=kind,
+                    at_ns=at_ns,
+                    payload=json.dumps(payload, separators=(",", ":")),
+                    engine=engine_event,
                 )
                 if opened:
-                    cursor.executemany(sql.prompt.sql, sql.prompt.bind_rows(opened))
+                    sql.prompt.execute_rows(cursor, opened)
                 for prompt_id, closed_at, outcome in closed:
-                    cursor.execute(
-                        sql.close_prompt.sql,
-                        sql.close_prompt.bind(
-                            w_session=session_id,
-                            w_prompt=prompt_id,
-                            closed=closed_at,
-                            outcome=outcome,
-                        ),
+                    sql.close_prompt.execute(
+                        cursor,
+                        w_session=session_id,
+                        w_prompt=prompt_id,
+                        closed=closed_at,
+                        outcome=outcome,
                     )
                 if answers:
-                    cursor.executemany(sql.answer.sql, sql.answer.bind_rows(answers))
+                    sql.answer.execute_rows(cursor, answers)
                 if session_values:
-                    update_session = sql.session_update(frozenset(session_values))
-                    cursor.execute(
-                        update_session.sql, update_session.bind(w_id=session_id, **session_values)
+                    sql.session_update(frozenset(session_values)).execute(
+                        cursor, w_id=session_id, **session_values
                     )
             finally:
                 cursor.close()
