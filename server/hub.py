@@ -12,7 +12,13 @@ from protocol.study import Study, default_study_text, parse_study
 from server.auth import Claims, ExperimenterAuth, Tokens
 from server.clock import Clock
 from server.errors import ServerError
-from server.prediction import ModelError, file_sha256, load_for_session, unavailable
+from server.prediction import (
+    ModelError,
+    PredictionProcess,
+    file_sha256,
+    load_for_session,
+    unavailable,
+)
 from server.runner import SessionRunner, events_from_log, recovery_pause
 from server.settings import Settings
 from storage.db import Database, ParticipantRow, SessionModelRow, SessionRow
@@ -60,6 +66,7 @@ class Hub:
         self.tokens = tokens
         self.runners: dict[str, SessionRunner] = {}
         self.unrecoverable: dict[str, str] = {}  # session id -> why it could not be rebuilt
+        self.predictions = PredictionProcess(clock)  # live prediction, started when needed
 
     # -- studies ------------------------------------------------------------------------------
 
@@ -128,7 +135,7 @@ class Hub:
         self.db.create_session(session=row, participant=participant, model=stored)
         runner = self._runner_for(row, events=[])
         if model is not None:
-            runner.start_prediction(model, model_path)
+            runner.start_prediction(model, model_path, process=self.predictions)
         return runner
 
     def _runner_for(self, row: SessionRow, *, events) -> SessionRunner:
@@ -212,7 +219,7 @@ class Hub:
         ]
         predicted = {r.prompt_id for r in self.db.prompt_predictions(session_id=runner.id)}
         prediction = runner.start_prediction(
-            model, Path(stored.path), history=parts, predicted=predicted
+            model, Path(stored.path), history=parts, predicted=predicted, process=self.predictions
         )
         engine = Engine(runner.study, runner.row.seed)
         prediction.restore(
@@ -240,3 +247,4 @@ class Hub:
     async def shutdown(self) -> None:
         for runner in self.runners.values():
             await runner.shutdown()
+        await self.predictions.stop()

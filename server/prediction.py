@@ -1,16 +1,16 @@
 """Live prediction in a session (docs/prediction.md): the export's features of the last window of
-active time, the live model's forest on them, at a steady rate, off the event loop.
+active time, the live model's forest on them, at a steady rate, in a process of its own.
 
 The ingest path hands each message's frames over in one batch (`LivePredictor.frames`: one
-append to a deque; each frame is its kind, publish time and the JSON bytes the recorder made of
-it, nothing packed or parsed again); engine effects come through a queue. A worker thread owns
-the session's `LiveBuffer`: every `TICK_S` it moves the batches into the buffer, and whenever a
-window is due (every `PERIOD_NS` of active time, and at every prompt's opening) and its frames
-are all in (`LiveBuffer.ready`), it computes the window's features and the model's predictions,
-and it trims the buffer. Outcomes go back
-to the event loop (`call_soon_threadsafe`), which records them on `/prediction/<question>`,
-keeps the latest for the console, and stores the prediction at each prompt's opening next to its
-answers.
+append to the session's stream; each frame is its kind, publish time and the JSON bytes the
+recorder made of it, nothing packed or parsed again); engine effects go to the same stream. Every
+`TICK_S` the server's `PredictionProcess` sends what every session queued to the prediction
+process (`server.prediction_worker`) in one write, with the loop's clock; that process owns the
+sessions' buffers and models, predicts every window that is due and complete, and writes the
+outcomes back. A loop task reads them, and `SessionPrediction` records them on
+`/prediction/<question>`, keeps the latest for the console, and stores the prediction at each
+prompt's opening next to its answers. The loop never waits on the process; if it dies, every
+predicting session runs on without prediction and says so.
 """
 
 from __future__ import annotations
@@ -20,12 +20,11 @@ import base64
 import gc
 import json
 import logging
-import queue
-import threading
-import time
+import pickle
+import signal
+import sys
 from collections import deque
 from collections.abc import Callable, Collection, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -34,25 +33,31 @@ import numpy as np
 from protocol.messages import LivePrediction, Predictions, PromptMark
 from protocol.study import RATING_MAX, RATING_MIN, RATINGS
 from server.clock import Clock
+from server.prediction_worker import (
+    PERIOD_NS,
+    Outcome,
+    SessionSpec,
+    cached_model,
+    frame_message,
+)
 from storage.db import PredictionRow
-from storage.export.live import LiveBuffer
-from storage.export.options import NS
-from storage.export.timeline import Timeline
-from storage.model import LiveModel, ModelError, Prediction, load_model
+from storage.model import LiveModel, ModelError
 
 if TYPE_CHECKING:
     from server.runner import SessionRunner
 
 log = logging.getLogger("sean_together.prediction")
 
-PERIOD_NS = 500_000_000  # 2 Hz of active time
-MAX_BURST = 1  # a worker that fell behind predicts the latest window only
-DUTY = 0.5  # periodic windows take at most this share of a core (faster clocks: fewer windows)
-# The worker wakes this often (real seconds) and takes everything queued since. It never waits
-# on the queue itself: a waiting reader is woken by every put, thousands of thread switches a
-# second that the event loop pays for in GIL hand-overs.
+# The loop sends what the sessions queued this often (real seconds), in one write: a write per
+# message would cost the loop a system call each, thousands a second.
 TICK_S = 0.02
-_EFFECT, _STOP = "effect", "stop"
+# Unsent bytes above which the process is taken as stuck (some 8 s of the bench's saturating
+# load): it is stopped, and its sessions run on without prediction.
+MAX_BACKLOG = 64 * 2**20
+# A session's end waits this long for its last windows: the process answers within a tick, but
+# not while it is still reading the model of a session created moments before (seconds).
+CLOSE_TIMEOUT_S = 10.0
+WORKER_MODULE = "server.prediction_worker"
 
 # The /prediction/<question> channel: a Foxglove Plot panel draws `.rating` and `.p_low`
 # (and `.probabilities.1` ..) against the window's end (the message's publish time).
@@ -123,211 +128,251 @@ def decode_arrays(encoded: dict[str, dict]) -> dict[str, np.ndarray]:
     }
 
 
-@dataclass(frozen=True)
-class Outcome:
-    """One window's predictions."""
-
-    end: int  # active time
-    end_wall: int
-    prompt_id: str | None
-    predictions: dict[str, Prediction]
-    arrays: dict[str, np.ndarray] | None  # the window's features, at a prompt's opening
-
-
 class LivePredictor:
-    """The worker: a session's live buffer and model on a thread of its own."""
+    """A session's stream to the prediction process, on the event loop: its batches of frames
+    and its effects, in order, until the next tick takes them."""
 
-    def __init__(
-        self,
-        model: LiveModel,
-        *,
-        clock: Clock,
-        deliver: Callable[[Outcome], None],
-        period_ns: int = PERIOD_NS,
-        history: Sequence[Path] = (),
-        predicted: Collection[str] = (),
-    ):
-        """`history`: the recording parts of a session rebuilt after a restart, read (on the
-        worker, before anything queued) for what a window can still reach; `predicted`: the
-        prompts whose prediction is stored already."""
-        self.model = model
-        self.clock = clock
-        self.buffer = LiveBuffer(model.options)
-        self._deliver = deliver
-        self._period = period_ns
-        self._next = period_ns  # the next periodic window's end, active time
-        self._next_wall: tuple[object, int, int] | None = None  # (timeline, _next, its wall)
-        self._prompts: list[tuple[str, int, int]] = []  # (id, active, due) still to predict
-        self._inbox: queue.SimpleQueue = queue.SimpleQueue()
-        # The loop's batches of frames: deque.append and popleft are atomic, so the loop takes
-        # no lock and never waits (a SimpleQueue.put costs the loop more, per message).
-        self._frames: deque[Sequence[tuple[str, int, bytes | None]]] = deque()
-        self._thread = threading.Thread(target=self._run, name="live-prediction", daemon=True)
-        self.skipped = 0  # periodic windows left out by a worker that fell behind
-        self._rest_until = 0  # perf_counter_ns: no periodic window before (the duty cycle)
-        self.failures = 0
-        self.compute_ns: deque[int] = deque(maxlen=4096)
-        self._history = list(history)
-        self._predicted = set(predicted)
-        self.history_effects = 0  # effects and frames read back from the earlier parts
+    def __init__(self) -> None:
+        self.pending: list[Sequence[tuple[str, int, bytes | None]] | dict] = []
+        self.history_effects = 0  # what the process read back of the earlier parts
         self.history_frames = 0
-
-    # -- from the event loop --------------------------------------------------------------
 
     def frames(self, frames: Sequence[tuple[str, int, bytes | None]]) -> None:
         """A message's accepted frames: (stream kind, publish time, the JSON bytes recorded of
-        its data). Bytes, not the frames' dicts: buffered for seconds, those would be walked by
-        the cyclic collector generation after generation (docs/prediction.md, "Cost"). One
-        append per message; the worker moves them into the buffer at its next tick."""
-        self._frames.append(frames)
+        its data). Bytes, not the frames' dicts: nothing is packed again, and the pickle that
+        carries them to the process copies them as they are. One append per message."""
+        self.pending.append(frames)
 
     def effect(self, effect: dict) -> None:
-        self._inbox.put((_EFFECT, 0, effect))
+        self.pending.append(effect)
 
-    def start(self) -> None:
-        # The worker gives the GIL up (numpy does, on every large array) and waits for it again
-        # behind a busy event loop for up to the switch interval, which the server sets for all
-        # of its threads at start (server/app.py).
-        self._thread.start()
+    def take(self) -> list:
+        pending, self.pending = self.pending, []
+        return pending
 
-    def stop(self, timeout_s: float = 5.0) -> None:
-        """Predict the prompts still waiting with the frames there are, then end the thread."""
-        if self._thread.is_alive():
-            self._inbox.put((_STOP, 0, None))
-            self._thread.join(timeout_s)
 
-    # -- the worker thread ----------------------------------------------------------------
+class PredictionProcess:
+    """The server's one prediction process (server/prediction_worker.py), shared by all
+    predicting sessions: started when the first one starts (or at start, `serve --model`),
+    fed every `TICK_S`, its outcomes read by a task; when it dies, its sessions are told."""
 
-    def _run(self) -> None:
-        if self._history:
-            try:
-                self._read_history()
-            except Exception:  # noqa: BLE001 - the session predicts on with what comes next
-                self.failures += 1
-                log.exception(
-                    "live prediction: the recording before the restart cannot be read; windows "
-                    "reaching back before it miss its frames"
-                )
-        while True:
-            time.sleep(TICK_S)
-            items = []
-            while True:
-                try:
-                    items.append(self._inbox.get_nowait())
-                except queue.Empty:
-                    break
-            batches = self._frames
-            while batches:
-                self.buffer.add_frames(batches.popleft())
-            stop = False
-            for kind, _, data in items:
-                if kind is _EFFECT:
-                    self.buffer.add_effect(data)
-                    if data.get("kind") == "pause" and data.get("prompt"):
-                        self._prompts.append(
-                            (data["prompt"]["id"], int(data["active"]), int(data["due"]))
-                        )
-                elif kind is _STOP:
-                    stop = True
-            try:
-                self._due(final=stop)
-            except Exception:  # noqa: BLE001 - a model fault must not end the session's worker
-                self.failures += 1
-                log.exception("live prediction failed")
-            if stop:
-                return
+    def __init__(self, clock: Clock):
+        self.clock = clock
+        self.sessions: dict[str, SessionPrediction] = {}
+        self.proc: asyncio.subprocess.Process | None = None
+        self._spawning: asyncio.Task | None = None
+        self._reader: asyncio.Task | None = None
+        self._timer: asyncio.TimerHandle | None = None
+        self._outbox: list[tuple] = []  # messages not yet written (the process is starting)
+        self._closing: dict[str, asyncio.Future] = {}
+        self._tasks: set[asyncio.Task] = set()  # sessions' ends waiting on their last windows
+        self._stop_reason: str | None = None  # why this server stopped the process
+        self._stopping = False
+        self.started = 0  # processes started, over the server's life
 
-    def _read_history(self) -> None:
-        """Feed the buffer what the earlier parts hold that a window can still reach: every
-        effect (the timeline), every state message, and the frames of the last window's worth
-        of active time, as the export reads them; queue the prompts opened there whose
-        prediction was not stored."""
-        from storage.export.recording import EFFECTS_TOPIC, STATE_KINDS, WINDOW_KINDS, Recording
+    @property
+    def pid(self) -> int | None:
+        return None if self.proc is None else self.proc.pid
 
-        recording = Recording(self._history, lambda m: log.warning("live prediction: %s", m), "")
+    def start(self, preload: str | Path | None = None) -> None:
+        """Start the process unless it runs; `preload`: have it read this model now."""
+        if preload is not None:
+            self._outbox.append(("preload", str(Path(preload).resolve())))
+        if self._spawning is None:
+            self._stopping, self._stop_reason = False, None
+            self._spawning = asyncio.get_running_loop().create_task(self._spawn())
+            self._arm()
+        self._write()
+
+    def attach(self, session: SessionPrediction, spec: SessionSpec) -> None:
+        self.start()
+        self.sessions[session.runner.id] = session
+        self._outbox.append(("open", session.runner.id, spec))
+        self._write()
+
+    async def close_session(self, session_id: str) -> None:
+        """Send what the session queued and its end; wait (at most `CLOSE_TIMEOUT_S`) until the
+        process has predicted its prompts still waiting and their outcomes are recorded."""
+        if session_id not in self.sessions:
+            return
+        future = self._closing.get(session_id)
+        if future is None:
+            future = self._closing[session_id] = asyncio.get_running_loop().create_future()
+            self._flush(then=("close", session_id, self.clock.now()))
         try:
-            found = recording.all_messages(EFFECTS_TOPIC)
-            effects = [found.load(i) for i in range(len(found))]
-            self.history_effects = len(effects)
-            for effect in effects:
-                self.buffer.add_effect(effect)
-                prompt = effect.get("prompt") if effect.get("kind") == "pause" else None
-                if prompt and prompt["id"] not in self._predicted:
-                    self._prompts.append((prompt["id"], int(effect["active"]), int(effect["due"])))
-            timeline = self.buffer.timeline
-            if not timeline.segments:
-                return
-            last = max(int(e["active"]) for e in effects)
-            self._next = max(self._next, (last // self._period + 1) * self._period)
-            opt = self.model.options
-            reach = round((opt.window_s + opt.tolerance_s) * NS) + opt.tolerance_ns
-            earliest = min([last, *(active for _, active, _ in self._prompts)])
-            wall, _ = timeline.to_wall(np.array([max(earliest - reach, 0)]))
-            lo = int(wall[0]) if wall[0] >= 0 else timeline.segments[0].wall0
-            # The recorded bytes as they are: what the loop would have handed over live.
-            for kind in STATE_KINDS:
-                found = recording.all_messages(kind)
-                self.buffer.add_frames(
-                    (kind, int(found.pub[i]), found.data(i)) for i in range(len(found))
-                )
-            for kind, found in recording.window(WINDOW_KINDS, lo, 2**62).items():
-                self.buffer.add_frames(
-                    (kind, int(found.pub[i]), found.data(i)) for i in range(len(found))
-                )
-                self.history_frames += len(found)
-        finally:
-            recording.close()
-
-    def _due(self, *, final: bool) -> None:
-        buffer = self.buffer
-        timeline = buffer.timeline
-        if not timeline.segments:
-            return
-        now = self.clock.now()
-        for prompt in list(self._prompts):
-            prompt_id, active, due = prompt
-            if final or (due <= now and buffer.ready(due)):
-                self._prompts.remove(prompt)
-                self._emit(active, due, prompt_id)
-        if final:
-            return
-        ready: list[tuple[int, int]] = []
-        while len(ready) < 10_000:
-            end_wall = self._wall_of_next(timeline)
-            if end_wall < 0 or end_wall > now or not buffer.ready(end_wall):
-                break
-            ready.append((self._next, end_wall))
-            self._next += self._period
-        if time.perf_counter_ns() < self._rest_until:  # resting: these are left out
-            self.skipped += len(ready)
-            return
-        self.skipped += max(0, len(ready) - MAX_BURST)
-        for end, end_wall in ready[-MAX_BURST:]:
-            spent = self._emit(end, end_wall, None)
-            self._rest_until = time.perf_counter_ns() + round(spent * (1 - DUTY) / DUTY)
-
-    def _wall_of_next(self, timeline: Timeline) -> int:
-        """The wall time of the next periodic window's end (-1: not in running time), worked
-        out again only when the window or the timeline changes: most ticks find nothing due."""
-        cached = self._next_wall
-        if cached is None or cached[0] is not timeline or cached[1] != self._next:
-            wall, seg = timeline.to_wall(np.array([self._next]))
-            cached = self._next_wall = (timeline, self._next, int(wall[0]) if seg[0] >= 0 else -1)
-        return cached[2]
-
-    def _emit(self, end: int, end_wall: int, prompt_id: str | None) -> int:
-        """Predict one window and hand it over; the time it took (ns)."""
-        started = time.perf_counter_ns()
-        window = self.buffer.window(end, end_wall)
-        predictions = self.model.predict(window)
-        spent = time.perf_counter_ns() - started
-        self.compute_ns.append(spent)
-        self._deliver(
-            Outcome(
-                end, end_wall, prompt_id, predictions, window if prompt_id is not None else None
+            await asyncio.wait_for(asyncio.shield(future), CLOSE_TIMEOUT_S)
+        except TimeoutError:
+            log.warning(
+                "session %s: the prediction process did not answer the session's end within "
+                "%.0f s; its last windows are not recorded",
+                session_id,
+                CLOSE_TIMEOUT_S,
             )
-        )
-        return spent
+        finally:
+            self._closing.pop(session_id, None)
+            self.sessions.pop(session_id, None)
+
+    def finish(self, session_id: str, then: Callable[[], None]) -> None:
+        """`close_session`, then `then()`, in a task (the caller is synchronous)."""
+
+        async def finish() -> None:
+            try:
+                await self.close_session(session_id)
+            finally:
+                then()
+
+        task = asyncio.get_running_loop().create_task(finish(), name=f"finish-{session_id}")
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    async def wait_finished(self) -> None:
+        while self._tasks:
+            await asyncio.gather(*self._tasks, return_exceptions=True)
+
+    async def stop(self) -> None:
+        """At the server's shutdown (its sessions' ends awaited first): the process's input
+        closed, so that it ends; killed if it does not within a few seconds."""
+        await self.wait_finished()
+        self._stopping = True
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+        if self._spawning is not None:
+            await asyncio.gather(self._spawning, return_exceptions=True)
+        proc = self.proc
+        if proc is not None:
+            if proc.stdin is not None and not proc.stdin.is_closing():
+                proc.stdin.close()
+            try:
+                await asyncio.wait_for(proc.wait(), CLOSE_TIMEOUT_S)
+            except TimeoutError:
+                proc.kill()
+                await proc.wait()
+        if self._reader is not None:
+            await asyncio.gather(self._reader, return_exceptions=True)
+
+    def kill(self, reason: str) -> None:
+        """Stop the process (its sessions run on without prediction, saying `reason`)."""
+        if self.proc is not None and self.proc.returncode is None:
+            self._stop_reason = reason
+            self.proc.kill()
+
+    # -- feeding ------------------------------------------------------------------------------
+
+    def _arm(self) -> None:
+        self._timer = asyncio.get_running_loop().call_later(TICK_S, self._tick)
+
+    def _tick(self) -> None:
+        self._timer = None
+        if self._stopping or self._spawning is None:
+            return
+        try:
+            self._flush()
+        except Exception:  # noqa: BLE001 - a fault here must not stop the ticks
+            log.exception("live prediction: sending to the prediction process failed")
+        self._arm()
+
+    def _flush(self, then: tuple | None = None) -> None:
+        streams = {sid: entries for sid, s in self.sessions.items() if (entries := s.take())}
+        if self.sessions:
+            self._outbox.append(("tick", self.clock.now(), streams))
+        if then is not None:
+            self._outbox.append(then)
+        self._write()
+
+    def _write(self) -> None:
+        proc = self.proc
+        if proc is None or proc.stdin is None or proc.stdin.is_closing() or not self._outbox:
+            return
+        out = []
+        for message in self._outbox:
+            out += frame_message(message)
+        self._outbox.clear()
+        proc.stdin.writelines(out)
+        backlog = proc.stdin.transport.get_write_buffer_size()
+        if backlog > MAX_BACKLOG:
+            self.kill(
+                f"the prediction process fell {backlog / 2**20:.0f} MiB behind the sessions' "
+                "frames and was stopped"
+            )
+
+    # -- the process ----------------------------------------------------------------------------
+
+    async def _spawn(self) -> None:
+        try:
+            # stderr is the server's: the process's log lines land in the server's log.
+            proc = await asyncio.create_subprocess_exec(
+                sys.executable,
+                "-m",
+                WORKER_MODULE,
+                stdin=asyncio.subprocess.PIPE,
+                stdout=asyncio.subprocess.PIPE,
+            )
+        except OSError as exc:
+            self._ended(None, f"the prediction process could not start: {exc}")
+            return
+        self.proc = proc
+        self.started += 1
+        log.info("live prediction: the prediction process runs (pid %d)", proc.pid)
+        self._reader = asyncio.get_running_loop().create_task(self._read(proc))
+        self._write()
+
+    async def _read(self, proc: asyncio.subprocess.Process) -> None:
+        source = proc.stdout
+        try:
+            while True:
+                header = await source.readexactly(4)
+                data = await source.readexactly(int.from_bytes(header, "big"))
+                try:
+                    self._dispatch(pickle.loads(data))
+                except Exception:  # noqa: BLE001 - one bad outcome must not stop the reading
+                    log.exception("live prediction: a message of the prediction process failed")
+        except (asyncio.IncompleteReadError, ConnectionError):
+            pass
+        code = await proc.wait()
+        if code < 0:
+            how = f"killed by {signal.Signals(-code).name}"
+        else:
+            how = f"exit code {code}"
+        self._ended(proc, self._stop_reason or f"the prediction process ended ({how})")
+
+    def _dispatch(self, message: tuple) -> None:
+        kind, sid = message[0], message[1]
+        session = self.sessions.get(sid)
+        if kind == "closed":
+            future = self._closing.get(sid)
+            if future is not None and not future.done():
+                future.set_result(None)
+        elif session is None:
+            return
+        elif kind == "outcome":
+            session.record(message[2])
+        elif kind == "unavailable":
+            self.sessions.pop(sid, None)
+            session.lost(message[2])
+        elif kind == "history":
+            session.predictor.history_effects, session.predictor.history_frames = message[2:4]
+
+    def _ended(self, proc: asyncio.subprocess.Process | None, reason: str) -> None:
+        """The process is gone: its sessions run on without prediction (unless the server
+        stopped it at its shutdown), and the next session with a model starts another."""
+        if proc is not None and proc is not self.proc:
+            return
+        self.proc, self._spawning, self._reader = None, None, None
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+        self._outbox.clear()
+        sessions, self.sessions = list(self.sessions.values()), {}
+        for future in self._closing.values():
+            if not future.done():
+                future.set_result(None)
+        if self._stopping:
+            return
+        if sessions:
+            log.error("live prediction is off in %d session(s): %s", len(sessions), reason)
+        for session in sessions:
+            session.lost(reason)
 
 
 def file_sha256(model: LiveModel) -> str:
@@ -335,30 +380,6 @@ def file_sha256(model: LiveModel) -> str:
     if model.sha256 is None:
         raise ModelError("a session's model is one read from its file (load_for_session)")
     return model.sha256
-
-
-_MODELS: dict[tuple[str, int, int], LiveModel] = {}  # by path, mtime and size
-_MODELS_LOCK = threading.Lock()
-
-
-def cached_model(path: str | Path) -> LiveModel:
-    """A model file, read once per version of it (a forest takes seconds to read; sessions
-    share it: predicting only reads it)."""
-    path = Path(path).resolve()
-    try:
-        stat = path.stat()
-    except OSError:
-        raise ModelError(f"{path}: no such model file") from None
-    key = (str(path), stat.st_mtime_ns, stat.st_size)
-    with _MODELS_LOCK:
-        model = _MODELS.get(key)
-    if model is None:
-        model = load_model(path)
-        with _MODELS_LOCK:
-            if len(_MODELS) >= 4:
-                _MODELS.clear()
-            _MODELS[key] = model
-    return model
 
 
 def preload(path: str | Path) -> None:
@@ -398,8 +419,9 @@ def unavailable(path: str | Path, reason: str) -> Predictions:
 
 
 class SessionPrediction:
-    """A session runner's side of live prediction (on the event loop): records each outcome,
-    keeps what the console shows, stores the predictions at prompts' openings."""
+    """A session runner's side of live prediction (on the event loop): feeds the prediction
+    process, records each outcome, keeps what the console shows, stores the predictions at
+    prompts' openings."""
 
     def __init__(
         self,
@@ -407,6 +429,7 @@ class SessionPrediction:
         model: LiveModel,
         path: Path,
         *,
+        process: PredictionProcess,
         history: Sequence[Path] = (),
         predicted: Collection[str] = (),
     ):
@@ -414,14 +437,14 @@ class SessionPrediction:
         self.model = model
         self.path = Path(path)
         self.sha256 = file_sha256(model)
-        self._loop = asyncio.get_running_loop()
-        self._outbox: queue.SimpleQueue = queue.SimpleQueue()
-        self.predictor = LivePredictor(
-            model,
-            clock=runner.clock,
-            deliver=self._from_worker,
-            history=history,
-            predicted=predicted,
+        self.process = process
+        self.predictor = LivePredictor()
+        self._spec = SessionSpec(
+            path=str(self.path.resolve()),
+            sha256=self.sha256,
+            period_ns=PERIOD_NS,
+            history=tuple(str(p) for p in history),
+            predicted=tuple(sorted(predicted)),
         )
         self.latest: dict[str, LivePrediction] = {}
         self.marks: dict[str, PromptMark] = {}
@@ -436,13 +459,40 @@ class SessionPrediction:
             )
         rec.add_channel(INPUTS_TOPIC, "sean_together.PredictionInputs", INPUTS_SCHEMA)
 
-    def start(self) -> None:
-        self.predictor.start()
+    def take(self) -> list:
+        return self.predictor.take()
 
-    def stop(self) -> None:
-        """At the session's end, before the recording closes: the last outcomes recorded."""
-        self.predictor.stop()
-        self._drain()
+    def start(self) -> None:
+        self.process.attach(self, self._spec)
+
+    def finish(self, then: Callable[[], None]) -> None:
+        """At the session's end: the prompts still waiting predicted and recorded, then
+        `then()` (the recording completed), in a task."""
+        self.process.finish(self.runner.id, then)
+
+    async def stop(self) -> None:
+        """At the server's shutdown, before the recording closes: the last outcomes recorded."""
+        await self.process.close_session(self.runner.id)
+
+    def lost(self, reason: str) -> None:
+        """The prediction process is gone, or cannot read the model: the session runs on
+        without prediction, and says so (as a rebuilt session whose model cannot be loaded
+        again does): its event log, the server's log, the session API and the console."""
+        runner = self.runner
+        if runner.prediction is self:
+            runner.prediction = None
+        runner.prediction_off = unavailable(self.path, reason)
+        log.error("session %s: live prediction is off: %s", runner.id, reason)
+        if runner.ended:
+            return
+        try:
+            runner.note(
+                kind="prediction_unavailable",
+                text=f"live prediction is off: {reason}",
+                data={"path": self._spec.path, "sha256": self.sha256, "reason": reason},
+            )
+        except Exception:  # noqa: BLE001 - a storage fault; the session goes on all the same
+            log.exception("session %s: noting that prediction is off failed", runner.id)
 
     # -- hooks of the runner ----------------------------------------------------------------
 
@@ -494,23 +544,11 @@ class SessionPrediction:
 
     # -- outcomes -----------------------------------------------------------------------------
 
-    def _from_worker(self, outcome: Outcome) -> None:
-        self._outbox.put(outcome)
+    def record(self, outcome: Outcome) -> None:
         try:
-            self._loop.call_soon_threadsafe(self._drain)
-        except RuntimeError:  # the loop is closing: stop() drains what is left
-            pass
-
-    def _drain(self) -> None:
-        while True:
-            try:
-                outcome = self._outbox.get_nowait()
-            except queue.Empty:
-                return
-            try:
-                self._record(outcome)
-            except Exception:  # noqa: BLE001 - recording a prediction must not stop the session
-                log.exception("session %s: recording a prediction failed", self.runner.id)
+            self._record(outcome)
+        except Exception:  # noqa: BLE001 - recording a prediction must not stop the session
+            log.exception("session %s: recording a prediction failed", self.runner.id)
 
     def _record(self, outcome: Outcome) -> None:
         runner = self.runner
@@ -579,4 +617,11 @@ class SessionPrediction:
             runner.db.add_prompt_predictions(rows=rows)
 
 
-__all__ = ["LivePredictor", "ModelError", "SessionPrediction", "load_for_session"]
+__all__ = [
+    "LivePredictor",
+    "ModelError",
+    "PredictionProcess",
+    "SessionPrediction",
+    "cached_model",
+    "load_for_session",
+]

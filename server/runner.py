@@ -59,7 +59,7 @@ from protocol.study import Study
 from protocol.wire import mapped_time_problem
 from server.clock import Clock, Timer
 from server.errors import ServerError
-from server.prediction import SessionPrediction
+from server.prediction import PredictionProcess, SessionPrediction
 from server.session_core import (
     AnswerInput,
     ClientError,
@@ -300,21 +300,28 @@ class SessionRunner:
         *,
         history: Sequence[Path] = (),
         predicted: Collection[str] = (),
+        process: PredictionProcess,
     ) -> SessionPrediction:
-        """Predict the study's questions live with `model` (checked to fit by the caller);
-        `history` and `predicted`: a session rebuilt after a restart (SessionPrediction)."""
-        self.prediction = SessionPrediction(self, model, path, history=history, predicted=predicted)
+        """Predict the study's questions live with `model` (checked to fit by the caller), in
+        the server's prediction `process`; `history` and `predicted`: a session rebuilt after a
+        restart (SessionPrediction)."""
+        self.prediction = SessionPrediction(
+            self, model, path, process=process, history=history, predicted=predicted
+        )
         self.prediction.start()
         return self.prediction
 
-    def _stop_prediction(self) -> None:
-        if self.prediction is not None:
-            self.prediction.stop()
+    def _complete_recording(self) -> None:
+        """At the session's end: the recording completed now, or, with live prediction, as soon
+        as the prediction process's last windows are recorded (in a task: perform is sync)."""
+        if self.prediction is None:
+            self.recorder.close()
+        else:
+            self.prediction.finish(then=self.recorder.close)
 
     async def shutdown(self) -> None:
-        if self.prediction is not None:  # the worker's last windows, then record them here
-            await asyncio.to_thread(self.prediction.predictor.stop)
-            self.prediction.stop()
+        if self.prediction is not None:  # the process's last windows, then record them here
+            await self.prediction.stop()
         self._stopped = True
         for timer in (self._timer, self._retry):
             if timer is not None:
@@ -432,8 +439,7 @@ class SessionRunner:
             # holds the event itself.
             asyncio.get_running_loop().call_soon(rec.flush_nowait)
         if step.ended:
-            self._stop_prediction()  # its last records go in before the file is completed
-            self.recorder.close()  # complete the file now: it is ready for export at once
+            self._complete_recording()  # ready for export at once, or once predictions are in
             try:
                 self.db.update_session(session_id=self.id, ended_at=datetime.now(UTC))
             except Exception:  # noqa: BLE001 - the end itself is committed; this is a detail

@@ -5,7 +5,9 @@ predictions are on /prediction/<question> in the recording and next to the answe
 
 from __future__ import annotations
 
+import asyncio
 import json
+import time
 import urllib.error
 import urllib.request
 
@@ -23,6 +25,15 @@ from tests.sessions import one_task_study, run_session
 from tests.timeouts import timeout
 
 TREES = 10  # the paper's 100 where the model's quality matters; here its plumbing does
+
+
+async def until(condition, seconds: float, what: str):
+    """`condition()`'s value once truthy (asked off the event loop), within `seconds`."""
+    deadline = time.monotonic() + timeout(seconds)
+    while not (value := await asyncio.to_thread(condition)):
+        assert time.monotonic() < deadline, f"{what} did not hold within {seconds} s"
+        await asyncio.sleep(0.05)
+    return value
 
 
 def post(server, path: str, body: dict) -> tuple[int, dict]:
@@ -123,7 +134,15 @@ async def test_the_server_predicts_live_with_the_exports_own_features(server_fac
         assert needle in reply["detail"]["message"]
 
     sid = await run_session(server, study["id"], seed=12, code="P02", model=str(model_path))
-    prompts = server.api("GET", f"/api/sessions/{sid}/prompts")
+
+    def predicted() -> list[dict] | None:
+        """The prompts once each answered one has its prediction: the last ones are stored
+        moments after the end (the prediction process's answer to it)."""
+        prompts = server.api("GET", f"/api/sessions/{sid}/prompts")
+        done = [p for p in prompts if p["outcome"] == "answered"]
+        return prompts if all(p["prediction"] for p in done) else None
+
+    prompts = await until(predicted, 15, "the predictions of the answered prompts")
     server.stop()
     answered = [p for p in prompts if p["outcome"] == "answered"]
     assert len(answered) >= 3
@@ -239,8 +258,8 @@ def test_prompt_predictions_are_a_table_an_existing_database_gains(backend, tmp_
 
 def test_session_creation_checks_the_model_strictly(tmp_path):
     """In-process (tests/inproc.py): `model` is a string or nothing; a model that does not fit
-    the study is refused before a session exists; one that fits starts the session's worker,
-    which the session's end stops."""
+    the study is refused before a session exists; one that fits predicts
+    in the server's prediction process, until the session's end."""
     from protocol.study import default_study_text
     from tests.inproc import running_app
 
@@ -264,9 +283,11 @@ def test_session_creation_checks_the_model_strictly(tmp_path):
         )
         assert len(app.api("GET", "/api/sessions")) == before  # nothing was created
         sid, _ = app.session("vr", model=str(path))
-        prediction = app.hub.runner(sid).prediction
-        assert prediction is not None and prediction.predictor._thread.is_alive()
+        runner, process = app.hub.runner(sid), app.hub.predictions
+        assert runner.prediction is not None and sid in process.sessions
+        app.wait_for(lambda: process.pid is not None, what="the prediction process")
         app.api("POST", f"/api/sessions/{sid}/abort")
-        assert not prediction.predictor._thread.is_alive()
+        app.wait_for(lambda: runner.recorder.closed, what="the recording completed")
+        assert sid not in process.sessions
         without, _ = app.session("vr")
         assert app.hub.runner(without).prediction is None

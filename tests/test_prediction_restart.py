@@ -60,7 +60,7 @@ def test_a_rebuilt_session_predicts_again_with_the_model_it_was_created_with(tmp
         assert session["state"]["phase"] == "paused"
         assert session["model"]["status"] == "predicting"
         prediction = again.hub.runner(sid).prediction
-        assert prediction is not None and prediction.predictor._thread.is_alive()
+        assert prediction is not None and sid in again.hub.predictions.sessions
         assert prediction.sha256 == stored.sha256
         events = again.api("GET", f"/api/sessions/{sid}/events")
         assert "prediction_unavailable" not in {e["kind"] for e in events}
@@ -75,7 +75,7 @@ def test_a_rebuilt_session_predicts_again_with_the_model_it_was_created_with(tmp
         again.wait_for(lambda: prediction.predictor.history_effects == recorded, what="the history")
         assert prediction.pauses == [0]
         again.api("POST", f"/api/sessions/{sid}/abort")
-        assert not prediction.predictor._thread.is_alive()
+        again.wait_for(lambda: sid not in again.hub.predictions.sessions, what="the session's end")
         assert again.api("GET", f"/api/sessions/{sid}")["model"]["status"] == "not_running"
     assert any("live prediction restarted" in r.getMessage() for r in caplog.records)
 
