@@ -319,6 +319,7 @@ class PredictionProcess:
 
     async def _read(self, proc: asyncio.subprocess.Process) -> None:
         source = proc.stdout
+        assert source is not None  # piped
         try:
             while True:
                 header = await source.readexactly(4)

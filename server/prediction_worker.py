@@ -357,9 +357,11 @@ def main() -> int:
     threading.Thread(target=_read_into, args=(source, inbox), name="stdin", daemon=True).start()
     # What reading a model file imports, now, while the reader drains the pipe: seconds that
     # the first session's windows would otherwise wait.
-    import sklearn.ensemble  # noqa: F401
-    import skops.io  # noqa: F401
-
+    try:
+        import sklearn.ensemble  # noqa: F401
+        import skops.io  # noqa: F401
+    except ImportError:  # a model file cannot be read then; `load_model` says why
+        pass
     worker._freeze()
     try:
         while (message := inbox.get()) is not None:

@@ -1,0 +1,168 @@
+"""The prediction process (docs/prediction.md, "In the server"): one per server, shared by its
+predicting sessions; when it dies mid-session, the session runs on without prediction and says
+so, nothing else of it changes, and the next session with a model starts another process."""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import json
+import os
+import signal
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+
+from server.prediction_worker import Outcome, frame_message, read_message
+from storage.mcapfile import read_records
+from storage.model import Prediction
+from storage.synthetic import synthetic_live_model
+from tests.mcap_node import read_with_node
+from tests.sessions import one_task_study
+from tests.timeouts import timeout
+
+TREES = 10
+
+
+def children(pid: int) -> set[int]:
+    """The processes a process started (any of its threads), from /proc."""
+    found: set[int] = set()
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            found |= {int(c) for c in (task / "children").read_text().split()}
+        except OSError:  # the thread ended meanwhile
+            pass
+    return found
+
+
+def _post(server, path: str, body: dict) -> dict:
+    """POST with time for the server's first model file (reading it imports skops)."""
+    request = urllib.request.Request(
+        server.base_url + path,
+        data=json.dumps(body).encode(),
+        method="POST",
+        headers={"Content-Type": "application/json", "Authorization": f"Bearer {server.token}"},
+    )
+    with urllib.request.urlopen(request, timeout=timeout(60)) as response:
+        return json.loads(response.read())
+
+
+async def _until(condition, seconds: float, what: str):
+    deadline = time.monotonic() + timeout(seconds)
+    while not (value := await asyncio.to_thread(condition)):
+        assert time.monotonic() < deadline, f"{what} did not hold within {seconds} s"
+        await asyncio.sleep(0.05)
+    return value
+
+
+def test_messages_are_framed_pickles_read_back_whole_or_not_at_all():
+    outcome = Outcome(
+        end=5 * 10**8,
+        end_wall=2**62,
+        prompt_id="p0001",
+        predictions={"competence": Prediction(4, 0.1, False, {1: 0.05, 4: 0.9})},
+        arrays={"robot_pose": np.arange(6, dtype=np.float32).reshape(2, 3)},
+    )
+    frames = [("robot_pose", 7, b'{"x":1.0}'), ("gaze", 8, b"{}")]
+    wire = b"".join(frame_message(("outcome", "se_1", outcome)) + frame_message(("tick", 9, {})))
+    wire_with_frames = b"".join(frame_message(("tick", 1, {"se_1": [frames, {"kind": "x"}]})))
+    source = io.BytesIO(wire + wire_with_frames)
+    kind, sid, got = read_message(source)
+    assert (kind, sid, got.prompt_id, got.predictions) == (
+        "outcome",
+        "se_1",
+        "p0001",
+        {"competence": Prediction(4, 0.1, False, {1: 0.05, 4: 0.9})},
+    )
+    np.testing.assert_array_equal(got.arrays["robot_pose"], outcome.arrays["robot_pose"])
+    assert read_message(source) == ("tick", 9, {})
+    assert read_message(source) == ("tick", 1, {"se_1": [frames, {"kind": "x"}]})
+    assert read_message(source) is None  # the end of the input
+    assert read_message(io.BytesIO(wire[:-3])) is not None  # the first message is whole
+    cut = io.BytesIO(wire_with_frames[:-1])
+    assert read_message(cut) is None  # a message cut short is the end, never half a message
+
+
+async def test_a_killed_prediction_process_leaves_the_session_running_without_it(
+    server_factory, tmp_path
+):
+    """A real server, its prediction process SIGKILLed mid-session: the session runs to its
+    end, every answer stored, and says that prediction is off (event log, API); its recording
+    is complete; a new session with a model starts a new process that predicts."""
+    from clients.simulator.client import run_simulation
+
+    path = synthetic_live_model(tmp_path / "model", trees=TREES)
+    server = server_factory(time_scale=10.0)
+    study = server.api("POST", "/api/studies", text_body=one_task_study())
+    body = {"mode": "vr", "study_id": study["id"], "seed": 12, "model": str(path)}
+    sid = _post(server, "/api/sessions", body)["id"]
+    creds = server.api("GET", f"/api/sessions/{sid}/credentials")
+    simulation = asyncio.create_task(
+        run_simulation(
+            server.ws_url, world_token=creds["world_token"], seed=12, give_up_after_s=timeout(60)
+        )
+    )
+    await _until(
+        lambda: any(
+            e["kind"] == "client_connected"
+            for e in server.api("GET", f"/api/sessions/{sid}/events")
+        ),
+        30,
+        "the world's connection",
+    )
+    server.api("POST", f"/api/sessions/{sid}/start")
+
+    def one_predicted() -> list[dict] | None:
+        prompts = server.api("GET", f"/api/sessions/{sid}/prompts")
+        done = [p for p in prompts if p["outcome"] == "answered" and p["prediction"]]
+        return prompts if done else None
+
+    before = await _until(one_predicted, 60, "an answered prompt with its prediction")
+    (worker,) = children(server.proc.pid)
+    os.kill(worker, signal.SIGKILL)
+
+    def off() -> dict | None:
+        model = server.api("GET", f"/api/sessions/{sid}")["model"]
+        return model if model["status"] == "unavailable" else None
+
+    model = await _until(off, 10, "the session saying that prediction is off")
+    assert "the prediction process ended (killed by SIGKILL)" in model["reason"], model
+    note = next(
+        e
+        for e in server.api("GET", f"/api/sessions/{sid}/events")
+        if e["kind"] == "prediction_unavailable"
+    )
+    assert note["payload"]["reason"] == model["reason"] and not note["engine"]
+    assert note["payload"]["sha256"] == model["sha256"]
+
+    result = await asyncio.wait_for(simulation, timeout(120))
+    assert result.session_ended == "completed", result
+    prompts = server.api("GET", f"/api/sessions/{sid}/prompts")
+    assert len(prompts) > len(before)  # prompts opened after the kill
+    assert all(p["outcome"] == "answered" for p in prompts), prompts
+    assert all(p["prediction"] for p in before if p["outcome"] == "answered")
+    assert prompts[-1]["prediction"] is None  # opened after the kill: no prediction
+    session = server.api("GET", f"/api/sessions/{sid}")
+    assert session["status"] == "ended" and session["model"]["status"] == "unavailable"
+    assert "killed by SIGKILL" in server.log()
+
+    # The next session with a model starts a process of its own, and predicts.
+    again = _post(server, "/api/sessions", {**body, "seed": 13})["id"]
+    assert server.api("GET", f"/api/sessions/{again}")["model"]["status"] == "predicting"
+    new = await _until(lambda: children(server.proc.pid), 30, "a new prediction process")
+    assert worker not in new
+    server.api("POST", f"/api/sessions/{again}/abort")
+    server.stop()
+
+    # The recording of the first session is complete (read by its index, @mcap/core under Node),
+    # with the predictions made before the kill.
+    recording = server.data_dir / "recordings" / f"{sid}.mcap"
+    channels = read_with_node(recording)["indexed"]["channels"]
+    assert channels["/prediction/competence"]["count"] > 0
+    predicted_before = sum(1 for p in before if p["prediction"])
+    assert predicted_before <= channels["/prediction/inputs"]["count"] < len(prompts)
+    _, records = read_records(recording)
+    kinds = [json.loads(m.data)["kind"] for c, m in records if c.topic == "/protocol/effects"]
+    assert kinds[-1] == "session_ended"
