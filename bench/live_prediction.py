@@ -15,8 +15,13 @@ real window's work (every step bracketed and decoded, every feature, the trees) 
 ahead of the clock by far more than a window: every window but the first finds no frames, and
 the "on" server only pays for feeding the buffer (docs/prediction.md, "Cost").
 
+CPU per recorded frame is read from /proc over each run: the server's loop thread (its main
+thread), its other threads (the recorder's writer, a baseline's prediction threads) and its child
+processes (the prediction process), and their total. `--also DIR` runs a baseline tree's "on"
+server in the same rounds (e.g. `git archive` of main, unpacked in /tmp), next to this tree's.
+
 Run: .venv/bin/python bench/live_prediction.py [--clients 4] [--seconds 8] [--rounds 2]
-    [--stamps clock|ahead]
+    [--stamps clock|ahead] [--also DIR]
 """
 
 from __future__ import annotations
@@ -91,25 +96,75 @@ def latencies(recordings: Path) -> tuple[list[float], list[float]]:
     return out, after_in
 
 
-def process_cpu_s(pid: int) -> float | None:
-    """CPU seconds (user + system) a process has used so far; None off Linux. Unlike frames per
-    second, this does not move with a neighbour's load on a shared machine."""
+def _cpu_s(stat: Path) -> float | None:
     try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        fields = stat.read_text().rsplit(")", 1)[1].split()
     except OSError:
         return None
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def children(pid: int) -> set[int]:
+    """The processes a process started (from any of its threads)."""
+    found: set[int] = set()
+    try:
+        tasks = list(Path(f"/proc/{pid}/task").iterdir())
+    except OSError:
+        return found
+    for task in tasks:
+        try:
+            found |= {int(c) for c in (task / "children").read_text().split()}
+        except OSError:
+            pass
+    return found
+
+
+def cpu_snapshot(pid: int) -> dict[str, float] | None:
+    """CPU seconds (user + system) so far: the server's loop thread (its main thread), its other
+    threads, and its child processes (the prediction process); None off Linux. Unlike frames
+    per second, CPU per frame does not move much with a neighbour's load on a shared machine."""
+    whole = _cpu_s(Path(f"/proc/{pid}/stat"))
+    if whole is None:
+        return None
+    loop = _cpu_s(Path(f"/proc/{pid}/task/{pid}/stat")) or 0.0
+    kids = sum(_cpu_s(Path(f"/proc/{c}/stat")) or 0.0 for c in children(pid))
+    return {"loop": loop, "threads": whole - loop, "worker": kids}
+
+
+def cpu_per_frame(before: dict | None, after: dict | None, frames: int) -> dict | None:
+    """Microseconds a recorded frame cost, per part and in all (the server and its prediction
+    process: a worker process started during the run counts from zero)."""
+    if before is None or after is None or not frames:
+        return None
+    per = {k: (after[k] - before.get(k, 0.0)) / frames * 1e6 for k in after}
+    per["total"] = sum(per.values())
+    return per
+
+
 def run(
-    tmp: Path, name: str, clients: int, seconds: float, model: Path | None, stamp_now: bool
+    tmp: Path,
+    name: str,
+    clients: int,
+    seconds: float,
+    model: Path | None,
+    stamp_now: bool,
+    code: Path | None = None,
 ) -> dict:
+    """One server's run; `code`: the source tree it runs (a baseline's), else this one's."""
     env = {"SEAN_TOGETHER_MODEL": str(model)} if model else {}
+    if code is not None:
+        env["PYTHONPATH"] = str(code)
     server = ServerProcess(
         tmp / name, time_scale=1.0, token=TOKEN, extra_env=env, timeout_scale=6.0
     )
     server.data_dir.mkdir(parents=True)
-    server.start()
+    here = Path.cwd()
+    if code is not None:  # `python -m` puts the working directory first on the path
+        os.chdir(code)
+    try:
+        server.start()
+    finally:
+        os.chdir(here)
     try:
         sessions = [
             server.api("POST", "/api/sessions", {"mode": "vr"})["id"] for _ in range(clients)
@@ -119,9 +174,9 @@ def run(
         ]
         starter = threading.Thread(target=start_when_connected, args=(server, sessions, 30))
         starter.start()
-        cpu_before = process_cpu_s(server.proc.pid)
+        cpu_before = cpu_snapshot(server.proc.pid)
         sent, took = drive(server.ws_url, tokens, seconds, stamp_now=stamp_now)
-        cpu_after = process_cpu_s(server.proc.pid)
+        cpu_after = cpu_snapshot(server.proc.pid)
         starter.join()
         health = [server.api("GET", f"/api/sessions/{sid}/streams") for sid in sessions]
         recorded = sum(s["count"] for h in health for s in h["streams"])
@@ -133,7 +188,7 @@ def run(
         "sent": sent,
         "recorded": recorded,
         "fps": recorded / took,
-        "cpu_us": None if cpu_before is None else (cpu_after - cpu_before) / recorded * 1e6,
+        "cpu": cpu_per_frame(cpu_before, cpu_after, recorded),
         "latency_ms": latencies(server.data_dir / "recordings") if model else ([], []),
     }
 
@@ -153,16 +208,27 @@ async def paced_world(ws_url: str, token: str, seconds: float) -> None:
             await asyncio.sleep(max(0.0, started + n * TICK_NS / 1e9 - time.monotonic()))
 
 
-def run_paced(tmp: Path, seconds: float, model: Path) -> tuple[list[float], list[float]]:
+def run_paced(
+    tmp: Path, seconds: float, model: Path, code: Path | None = None
+) -> tuple[list[float], list[float]]:
+    env = {"SEAN_TOGETHER_MODEL": str(model)}
+    if code is not None:
+        env["PYTHONPATH"] = str(code)
     server = ServerProcess(
-        tmp / "paced",
+        tmp / ("paced-also" if code else "paced"),
         time_scale=1.0,
         token=TOKEN,
-        extra_env={"SEAN_TOGETHER_MODEL": str(model)},
+        extra_env=env,
         timeout_scale=6.0,
     )
     server.data_dir.mkdir(parents=True)
-    server.start()
+    here = Path.cwd()
+    if code is not None:
+        os.chdir(code)
+    try:
+        server.start()
+    finally:
+        os.chdir(here)
     try:
         sid = server.api("POST", "/api/sessions", {"mode": "vr"})["id"]
         token = server.api("GET", f"/api/sessions/{sid}/credentials")["world_token"]
@@ -178,14 +244,15 @@ def run_paced(tmp: Path, seconds: float, model: Path) -> tuple[list[float], list
 
 def merged(results: list[dict]) -> dict:
     fps = sorted(r["fps"] for r in results)
+    cpu = None
+    if all(r["cpu"] is not None for r in results):  # the median run's, by its total
+        cpu = sorted((r["cpu"] for r in results), key=lambda c: c["total"])[len(results) // 2]
     return {
         "sent": sum(r["sent"] for r in results),
         "recorded": sum(r["recorded"] for r in results),
         "fps": sum(fps) / len(fps),
         "runs": [round(f) for f in fps],
-        "cpu_us": None
-        if any(r["cpu_us"] is None for r in results)
-        else sorted(r["cpu_us"] for r in results)[len(results) // 2],
+        "cpu": cpu,
         "latency_ms": tuple([x for r in results for x in r["latency_ms"][i]] for i in (0, 1)),
     }
 
@@ -206,9 +273,17 @@ def main() -> int:
         default="clock",
         help="the load's capture times: the clock's (default) or 60 Hz apart in fast forward",
     )
+    parser.add_argument(
+        "--also",
+        type=Path,
+        metavar="DIR",
+        help="a baseline source tree (e.g. a `git archive` of main): its prediction-on server "
+        "runs in the same rounds, next to this tree's, against the same prediction-off server",
+    )
     args = parser.parse_args()
     from storage.synthetic import synthetic_live_model
 
+    kinds = ["off", "on", *(["on (also)"] if args.also else [])]
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         started = time.monotonic()
@@ -218,40 +293,60 @@ def main() -> int:
             f"made in {time.monotonic() - started:.0f} s); load average {os.getloadavg()[0]:.1f}",
             flush=True,
         )
-        # Off and on alternate, so that a neighbour's load on this machine falls on both.
-        runs = {"off": [], "on": []}
+        # Off and on alternate, so that a neighbour's load on this machine falls on all.
+        runs: dict[str, list[dict]] = {k: [] for k in kinds}
+        now = args.stamps == "clock"
         for i in range(args.rounds):
-            now = args.stamps == "clock"
-            runs["off"].append(run(tmp, f"off{i}", args.clients, args.seconds, None, now))
-            runs["on"].append(run(tmp, f"on{i}", args.clients, args.seconds, model, now))
+            for kind in kinds:
+                code = args.also.resolve() if kind == "on (also)" else None
+                runs[kind].append(
+                    run(
+                        tmp,
+                        f"{kind.split()[0]}{len(runs[kind])}{'b' if code else ''}",
+                        args.clients,
+                        args.seconds,
+                        None if kind == "off" else model,
+                        now,
+                        code,
+                    )
+                )
             print(f"round {i + 1}: load average {os.getloadavg()[0]:.1f}", flush=True)
-        off, on = (merged(runs[k]) for k in ("off", "on"))
-        paced = run_paced(tmp, args.seconds, model)
+        results = {k: merged(runs[k]) for k in kinds}
+        paced = {"on": run_paced(tmp, args.seconds, model)}
+        if args.also:
+            paced["on (also)"] = run_paced(tmp, args.seconds, model, args.also.resolve())
     print(
         f"{args.clients} sessions, {args.rounds} x {args.seconds:.0f} s each way, VR-shaped "
         f"frames as fast as taken, stamped {args.stamps} (cores: {os.cpu_count()})"
+        + (f"; 'also': {args.also}" if args.also else "")
     )
-    for label, r in (("prediction off", off), ("prediction on ", on)):
+    off = results["off"]
+    for kind, r in results.items():
         print(
-            f"{label}: {r['fps']:>8.0f} frames/s, mean of {r['runs']}  (sent {r['sent']}, "
-            f"recorded {r['recorded']}, lost {r['sent'] - r['recorded']})"
+            f"prediction {kind:<9}: {r['fps']:>8.0f} frames/s, mean of {r['runs']}  (sent "
+            f"{r['sent']}, recorded {r['recorded']}, lost {r['sent'] - r['recorded']})"
         )
-    ratio = on["fps"] / off["fps"]
-    print(f"ratio on/off {ratio:.3f} (goal >= 0.90: {'met' if ratio >= 0.9 else 'NOT met'})")
-    if off["cpu_us"] and on["cpu_us"]:
-        cost = off["cpu_us"] / on["cpu_us"]
+    for kind in kinds[1:]:
+        ratio = results[kind]["fps"] / off["fps"]
         print(
-            f"server CPU per frame (median run): off {off['cpu_us']:.1f} us, on "
-            f"{on['cpu_us']:.1f} us; off/on {cost:.3f}, the throughput ratio of a server bound "
-            f"by its own CPU (load average now {os.getloadavg()[0]:.1f})"
+            f"ratio {kind}/off {ratio:.3f} (goal >= 0.90: {'met' if ratio >= 0.9 else 'NOT met'})"
         )
+    print("CPU per recorded frame, us (median run): loop thread + other threads + child processes")
+    for kind, r in results.items():
+        c = r["cpu"]
+        if c is not None:
+            print(
+                f"  {kind:<9}: {c['total']:5.1f} = loop {c['loop']:.1f} + threads "
+                f"{c['threads']:.1f} + prediction process {c['worker']:.1f}; off/this "
+                f"{off['cpu']['total'] / c['total']:.3f}"
+            )
+    print(f"(load average now {os.getloadavg()[0]:.1f})")
     # The goal is on the prediction's own latency: from the window's end, or from when its
     # frames were in if they came later (an ingest that runs behind a load sent faster than it
     # takes frames: its frames arrive seconds after their capture, prediction or not).
-    for label, (lat, after_in) in (
-        ("under that load", on["latency_ms"]),
-        ("one real-time session", paced),
-    ):
+    rows = [(f"{k}, under that load", results[k]["latency_ms"]) for k in kinds[1:]]
+    rows += [(f"{k}, one real-time session", lat) for k, lat in paced.items()]
+    for label, (lat, after_in) in rows:
         if not lat:
             print(f"latency {label}: no predictions recorded")
             continue

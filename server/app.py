@@ -74,7 +74,7 @@ def create_app(settings: Settings | None = None, *, clock: Clock | None = None) 
         hub.ensure_default_study()
         if settings.model is not None:  # before any session, the rebuilt ones included
             preload(settings.model)
-            hub.predictions.start(preload=settings.model)  # the process reads it now too
+            await hub.predictions.preload(settings.model)  # the process reads it now too
         for done in recover_directory(settings.layout):
             log.warning(
                 "recovered unfinished recording %s (%d messages; %s); the original is kept as %s",

@@ -165,6 +165,7 @@ class PredictionProcess:
         self._timer: asyncio.TimerHandle | None = None
         self._outbox: list[tuple] = []  # messages not yet written (the process is starting)
         self._closing: dict[str, asyncio.Future] = {}
+        self._preloads: dict[str, asyncio.Future] = {}
         self._tasks: set[asyncio.Task] = set()  # sessions' ends waiting on their last windows
         self._stop_reason: str | None = None  # why this server stopped the process
         self._stopping = False
@@ -183,6 +184,21 @@ class PredictionProcess:
             self._spawning = asyncio.get_running_loop().create_task(self._spawn())
             self._arm()
         self._write()
+
+    async def preload(self, path: str | Path, timeout_s: float = 120.0) -> None:
+        """Start the process with the server's model (`serve --model`) and wait until it has
+        read it (seconds: a forest's file), so that the first session's windows do not wait."""
+        path = str(Path(path).resolve())
+        future = self._preloads[path] = asyncio.get_running_loop().create_future()
+        self.start(preload=path)
+        try:
+            reason = await asyncio.wait_for(future, timeout_s)
+        except TimeoutError:
+            reason = f"not read within {timeout_s:.0f} s"
+        finally:
+            self._preloads.pop(path, None)
+        if reason is not None:  # sessions with it say why when they open
+            log.error("live prediction: the prediction process cannot read %s: %s", path, reason)
 
     def attach(self, session: SessionPrediction, spec: SessionSpec) -> None:
         self.start()
@@ -340,7 +356,11 @@ class PredictionProcess:
     def _dispatch(self, message: tuple) -> None:
         kind, sid = message[0], message[1]
         session = self.sessions.get(sid)
-        if kind == "closed":
+        if kind == "preloaded":
+            preload = self._preloads.get(sid)  # by the model's path
+            if preload is not None and not preload.done():
+                preload.set_result(message[2])
+        elif kind == "closed":
             future = self._closing.get(sid)
             if future is not None and not future.done():
                 future.set_result(None)
@@ -368,6 +388,9 @@ class PredictionProcess:
         for future in self._closing.values():
             if not future.done():
                 future.set_result(None)
+        for future in self._preloads.values():
+            if not future.done():
+                future.set_result(reason)
         if self._stopping:
             return
         if sessions:

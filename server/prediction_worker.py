@@ -7,6 +7,7 @@ both ways are length-prefixed pickles (`write_message`, `read_message`), between
 own two ends. In: `("open", session, spec)`, `("tick", now, {session: [entries]})` (an entry is a
 batch of frames, a list, or an engine effect, a dict), `("close", session, now)`,
 `("preload", path)`. Out: `("ready", session)`, `("unavailable", session, reason)`,
+`("preloaded", path, None or why not)`,
 `("history", session, effects, frames)`, `("outcome", session, Outcome)`, `("closed", session)`.
 A reader thread takes the input off stdin as it comes (a model being read never stops the pipe
 being drained); the main thread handles it in order. The process ends at the end of its input.
@@ -277,11 +278,13 @@ class Worker:
                 self._predict(sid, windows, now, final=True)
             self.send(("closed", sid))
         elif kind == "preload":
+            reason = None
             try:
                 cached_model(message[1])
             except ModelError as exc:
-                log.error("prediction process: the server's model cannot be read: %s", exc)
+                reason = str(exc)
             self._freeze()
+            self.send(("preloaded", message[1], reason))
         else:
             log.error("prediction process: unknown message %r", kind)
 
@@ -325,6 +328,8 @@ class Worker:
             return
         for outcome in outcomes:
             self.send(("outcome", sid, outcome))
+        if outcomes:  # now, not after the other sessions' windows
+            self.out.flush()
 
     def _freeze(self) -> None:
         """Take the heap as it is out of the cyclic collector's passes, while no session's
