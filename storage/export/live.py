@@ -8,8 +8,8 @@ steps use) and the buffer keeps only what a window can still reach: the last win
 active time (and what came since, during a pause), and the latest state message (goal,
 occupancy) before it. Frames are stored by publish time alone and mapped to active time when a
 window is made, so a frame that arrives before the effect that pauses its time is still placed
-right. A buffer is one thread's (the server's prediction worker feeds and reads it: the event
-loop hands frames over in batches, `server.prediction.LivePredictor.frames`).
+right. A buffer is one thread's (the server's prediction process feeds and reads it: the event
+loop sends it the frames in batches, `server.prediction.PredictionProcess`).
 """
 
 from __future__ import annotations
