@@ -166,3 +166,47 @@ async def test_a_killed_prediction_process_leaves_the_session_running_without_it
     _, records = read_records(recording)
     kinds = [json.loads(m.data)["kind"] for c, m in records if c.topic == "/protocol/effects"]
     assert kinds[-1] == "session_ended"
+
+
+def test_a_prediction_process_that_stops_taking_frames_is_stopped_and_its_sessions_say_so(
+    tmp_path, monkeypatch
+):
+    """In-process: the process stops reading (SIGSTOP), the frames queue in the pipe's
+    transport; above the bound it is killed, and its session runs on without prediction."""
+    import server.prediction as prediction
+    from tests.inproc import SECOND, running_app
+
+    path = synthetic_live_model(tmp_path / "model", trees=TREES)
+    monkeypatch.setattr(prediction, "MAX_BACKLOG", 2**20)
+    with running_app(tmp_path / "data") as app:
+        sid, _ = app.session("vr", model=str(path))
+        app.api("POST", f"/api/sessions/{sid}/start")
+        runner, process = app.hub.runner(sid), app.hub.predictions
+        app.wait_for(lambda: process.pid is not None, what="the prediction process")
+        worker = process.pid
+        os.kill(worker, signal.SIGSTOP)
+        try:
+            for i in range(40):  # 4 MB (the pipe holds 64 kB), fed as the ingest path does
+                frame = b"[%d" % i + b",0" * 50_000 + b"]"  # each its own bytes, 100 kB
+                process.sessions[sid].predictor.frames([("robot_pose", app.clock.now(), frame)])
+            model = app.wait_for(
+                lambda: (
+                    (m := app.api("GET", f"/api/sessions/{sid}")["model"])["status"]
+                    == "unavailable"
+                    and m
+                ),
+                what="the session saying that prediction is off",
+            )
+        finally:
+            try:
+                os.kill(worker, signal.SIGCONT)
+            except ProcessLookupError:
+                pass
+        assert "MiB behind the sessions' frames and was stopped" in model["reason"], model
+        assert runner.prediction is None and process.pid is None
+        note = app.api("GET", f"/api/sessions/{sid}/events")[-1]
+        assert note["kind"] == "prediction_unavailable"
+        assert note["payload"]["reason"] == model["reason"]
+        app.clock.advance(2 * SECOND)  # the session goes on, and ends as any other
+        app.api("POST", f"/api/sessions/{sid}/end")
+        app.wait_for(lambda: runner.recorder.closed, what="the recording completed")
