@@ -72,7 +72,9 @@ def test_a_rebuilt_session_predicts_again_with_the_model_it_was_created_with(tmp
         _, records = read_records(data / "recordings" / f"{sid}.mcap")
         recorded = sum(c.topic == "/protocol/effects" for c, _ in records)
         assert recorded >= 1
-        again.wait_for(lambda: prediction.predictor.history_effects == recorded, what="the history")
+        again.wait_for(
+            lambda: prediction.predictor.history_effects == recorded, 30, what="the history"
+        )
         assert prediction.pauses == [0]
         again.api("POST", f"/api/sessions/{sid}/abort")
         again.wait_for(lambda: sid not in again.hub.predictions.sessions, what="the session's end")
@@ -226,7 +228,16 @@ async def test_a_killed_server_predicts_on_with_the_exports_features(server_fact
     server.api("POST", f"/api/sessions/{sid}/resume")
     result = await asyncio.wait_for(simulation, timeout(120))
     assert result.session_ended == "completed" and result.reconnects >= 1, result
-    prompts = server.api("GET", f"/api/sessions/{sid}/prompts")
+
+    def predicted() -> list[dict] | None:
+        """The prompts once each answered one has its prediction: the last ones are stored
+        moments after the end, and a prediction process that started with the session (or the
+        rebuilt one) takes seconds to import scikit-learn and read the model first."""
+        prompts = server.api("GET", f"/api/sessions/{sid}/prompts")
+        done = [p for p in prompts if p["outcome"] == "answered"]
+        return prompts if all(p["prediction"] for p in done) else None
+
+    prompts = await _until(predicted, 30, "the predictions of the answered prompts")
     server.stop()
 
     done = [p for p in prompts if p["outcome"] == "answered"]
