@@ -347,10 +347,12 @@ class PredictionProcess:
         except (asyncio.IncompleteReadError, ConnectionError):
             pass
         code = await proc.wait()
+        how = f"exit code {code}"
         if code < 0:
-            how = f"killed by {signal.Signals(-code).name}"
-        else:
-            how = f"exit code {code}"
+            try:
+                how = f"killed by {signal.Signals(-code).name}"
+            except ValueError:
+                how = f"killed by signal {-code}"
         self._ended(proc, self._stop_reason or f"the prediction process ended ({how})")
 
     def _dispatch(self, message: tuple) -> None:

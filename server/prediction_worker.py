@@ -19,6 +19,7 @@ import gc
 import logging
 import pickle
 import queue
+import signal
 import struct
 import sys
 import threading
@@ -355,6 +356,9 @@ def main() -> int:
         level=logging.INFO,
         format="%(asctime)s %(levelname)s prediction process: %(message)s",
     )
+    # A Ctrl-C at the server's terminal reaches this process too: the server's shutdown ends it
+    # (its input closed) once the sessions' last windows are made.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     source, out = sys.stdin.buffer, sys.stdout.buffer
     sys.stdin, sys.stdout = None, sys.stderr  # the pipes carry messages only
     worker = Worker(out)
