@@ -60,7 +60,7 @@ def test_a_rebuilt_session_predicts_again_with_the_model_it_was_created_with(tmp
         assert session["state"]["phase"] == "paused"
         assert session["model"]["status"] == "predicting"
         prediction = again.hub.runner(sid).prediction
-        assert prediction is not None and prediction.predictor._thread.is_alive()
+        assert prediction is not None and sid in again.hub.predictions.sessions
         assert prediction.sha256 == stored.sha256
         events = again.api("GET", f"/api/sessions/{sid}/events")
         assert "prediction_unavailable" not in {e["kind"] for e in events}
@@ -72,10 +72,12 @@ def test_a_rebuilt_session_predicts_again_with_the_model_it_was_created_with(tmp
         _, records = read_records(data / "recordings" / f"{sid}.mcap")
         recorded = sum(c.topic == "/protocol/effects" for c, _ in records)
         assert recorded >= 1
-        again.wait_for(lambda: prediction.predictor.history_effects == recorded, what="the history")
+        again.wait_for(
+            lambda: prediction.predictor.history_effects == recorded, 30, what="the history"
+        )
         assert prediction.pauses == [0]
         again.api("POST", f"/api/sessions/{sid}/abort")
-        assert not prediction.predictor._thread.is_alive()
+        again.wait_for(lambda: sid not in again.hub.predictions.sessions, what="the session's end")
         assert again.api("GET", f"/api/sessions/{sid}")["model"]["status"] == "not_running"
     assert any("live prediction restarted" in r.getMessage() for r in caplog.records)
 
@@ -226,7 +228,16 @@ async def test_a_killed_server_predicts_on_with_the_exports_features(server_fact
     server.api("POST", f"/api/sessions/{sid}/resume")
     result = await asyncio.wait_for(simulation, timeout(120))
     assert result.session_ended == "completed" and result.reconnects >= 1, result
-    prompts = server.api("GET", f"/api/sessions/{sid}/prompts")
+
+    def predicted() -> list[dict] | None:
+        """The prompts once each answered one has its prediction: the last ones are stored
+        moments after the end, and a prediction process that started with the session (or the
+        rebuilt one) takes seconds to import scikit-learn and read the model first."""
+        prompts = server.api("GET", f"/api/sessions/{sid}/prompts")
+        done = [p for p in prompts if p["outcome"] == "answered"]
+        return prompts if all(p["prediction"] for p in done) else None
+
+    prompts = await _until(predicted, 30, "the predictions of the answered prompts")
     server.stop()
 
     done = [p for p in prompts if p["outcome"] == "answered"]
