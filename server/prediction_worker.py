@@ -153,8 +153,14 @@ class SessionWindows:
                     self._prompts.append(
                         (entry["prompt"]["id"], int(entry["active"]), int(entry["due"]))
                     )
+                    self._hold()
             else:
                 buffer.add_frames(entry)
+
+    def _hold(self) -> None:
+        """The buffer keeps the frames of the earliest prompt still waiting for its window: one
+        opened before a restart, read back from the recording, may lie far behind the streams."""
+        self.buffer.hold(min((active for _, active, _ in self._prompts), default=None))
 
     def read_history(self) -> None:
         """Feed the buffer what the earlier parts hold that a window can still reach: every
@@ -175,6 +181,7 @@ class SessionWindows:
                 prompt = effect.get("prompt") if effect.get("kind") == "pause" else None
                 if prompt and prompt["id"] not in self._predicted:
                     self._prompts.append((prompt["id"], int(effect["active"]), int(effect["due"])))
+            self._hold()
             timeline = self.buffer.timeline
             if not timeline.segments:
                 return
@@ -211,7 +218,10 @@ class SessionWindows:
             prompt_id, active, due = prompt
             if final or (due <= now and buffer.ready(due)):
                 self._prompts.remove(prompt)
-                outcomes.append(self._emit(active, due, prompt_id)[0])
+                try:
+                    outcomes.append(self._emit(active, due, prompt_id)[0])
+                finally:  # held while its window was made
+                    self._hold()
         if final:
             return outcomes
         ready: list[tuple[int, int]] = []

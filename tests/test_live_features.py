@@ -16,10 +16,14 @@ from storage.mcapfile import read_records
 from tests.sessions import one_task_study, run_session
 
 
-def live_windows(recording) -> tuple[dict[str, dict[str, np.ndarray]], LiveBuffer, int]:
+def live_windows(
+    recording, *, late: bool = False
+) -> tuple[dict[str, dict[str, np.ndarray]], LiveBuffer, int]:
     """Replay a recording in its file order (the order the server received and wrote it) into
     a live buffer; each prompt's window as soon as every stream's frames up to its opening are
-    in. Returns the windows by prompt id, the buffer and the number of frames fed."""
+    in, or (`late`) every one only after the whole recording, the prompts held meanwhile
+    (`LiveBuffer.hold`, as a session rebuilt after a restart holds those it reads back). Returns
+    the windows by prompt id, the buffer and the number of frames fed."""
     buffer, windows, pending, fed = LiveBuffer(), {}, [], 0
     _, stream = read_records(recording)
     for channel, message in stream:
@@ -28,6 +32,7 @@ def live_windows(recording) -> tuple[dict[str, dict[str, np.ndarray]], LiveBuffe
             buffer.add_effect(effect)
             if effect["kind"] == "pause":
                 pending.append((effect["prompt"]["id"], effect["active"], effect["due"]))
+                buffer.hold(min(p[1] for p in pending))
         elif channel.topic.startswith("/world/"):
             buffer.add_frame(
                 channel.topic.removeprefix("/world/"),
@@ -35,11 +40,15 @@ def live_windows(recording) -> tuple[dict[str, dict[str, np.ndarray]], LiveBuffe
                 json.loads(message.data),
             )
             fed += 1
-        for prompt in [p for p in pending if buffer.ready(p[2])]:
+        for prompt in [p for p in pending if buffer.ready(p[2]) and not late]:
             windows[prompt[0]] = buffer.window(prompt[1], prompt[2])
             pending.remove(prompt)
-    for prompt_id, active, due in pending:  # the streams ended before showing a later frame
+            buffer.hold(min((p[1] for p in pending), default=None))
+    while pending:  # late, or the streams ended before showing a later frame
+        prompt_id, active, due = pending[0]
         windows[prompt_id] = buffer.window(active, due)
+        pending.pop(0)
+        buffer.hold(min((p[1] for p in pending), default=None))
     return windows, buffer, fed
 
 
@@ -55,17 +64,25 @@ async def test_the_live_buffer_gives_every_prompt_the_exported_features(
     ds = load_dataset(tmp_path / "out")
     assert report.samples == len(ds) >= 3
 
-    windows, buffer, fed = live_windows(server.data_dir / "recordings" / f"{sid}.mcap")
+    recording = server.data_dir / "recordings" / f"{sid}.mcap"
+    windows, buffer, fed = live_windows(recording)
     assert len(buffer) < fed / 3  # bounded: the last window's worth, not the session
+    # Every prompt's window made after the whole session, as for prompts read back after a
+    # restart: the held prompts' frames survive the trims (which did run: the buffer is bounded
+    # by the first prompt's reach, not the session's).
+    late, held, _ = live_windows(recording, late=True)
+    assert len(held) < fed
     # The comparison is of data (at least a window's worth, even when a busy machine made the
     # simulated world fall behind and its frames late).
     assert ds.features["robot_pose_mask"].sum() >= 40 and ds.features["facial_mask"].any()
     for i, prompt_id in enumerate(ds.meta["prompt_id"].tolist()):
-        live = windows[prompt_id]
-        assert set(live) == set(ds.features)
-        for name, exported in ds.features.items():
-            assert live[name].dtype == exported.dtype, name
-            np.testing.assert_array_equal(live[name], exported[i], err_msg=f"{prompt_id} {name}")
+        for live in (windows[prompt_id], late[prompt_id]):
+            assert set(live) == set(ds.features)
+            for name, exported in ds.features.items():
+                assert live[name].dtype == exported.dtype, name
+                np.testing.assert_array_equal(
+                    live[name], exported[i], err_msg=f"{prompt_id} {name}"
+                )
 
 
 def test_frames_out_of_arrival_order_give_the_same_windows():

@@ -153,6 +153,8 @@ class LiveBuffer:
         self._effects: list[dict] = []
         self._timeline: Timeline | None = None
         self._latest: dict[str, int] = {}  # kind -> the latest publish time fed
+        # The earliest active time a window still to be made ends at (`hold`): kept from trims.
+        self._held: int | None = None
         self._size = 0
         self._trim_at = 4096
         self._horizon_ns = round((options.window_s + options.tolerance_s + _MARGIN_S) * NS)
@@ -189,6 +191,12 @@ class LiveBuffer:
         last time (the reader's to call, before its windows: amortised O(1) per frame)."""
         if self._size >= self._trim_at:
             self._trim()
+
+    def hold(self, active: int | None) -> None:
+        """Keep what a window ending at active time `active` reaches, however far behind the
+        streams it lies (None: nothing held): a prompt still waiting for its window, e.g. one
+        opened before a restart and read back from the recording."""
+        self._held = active
 
     def add_effect(self, effect: dict) -> None:
         """An engine effect as the recording has it (`kind`, `due`, `active`, ...)."""
@@ -248,10 +256,10 @@ class LiveBuffer:
 
     def _trim(self) -> None:
         """Drop what no window can use any more: frames captured before the reach of a window
-        ending where the slowest stream is (a state keeps its latest such message), and frames of
-        a continuous stream captured in paused time before the latest effect (final: the
-        effects come in order). Amortised O(1) per frame: the next trim waits until the buffer
-        has grown by half."""
+        ending where the slowest stream is, or where the window held (`hold`) ends if that is
+        earlier (a state keeps its latest such message), and frames of a continuous stream
+        captured in paused time before the latest effect (final: the effects come in order).
+        Amortised O(1) per frame: the next trim waits until the buffer has grown by half."""
         timeline = self.timeline
         # Windows wait for the slowest stream (`ready`): keep what a window ending at its
         # latest frame reaches, not the fastest stream's, nor a state message's.
@@ -262,6 +270,8 @@ class LiveBuffer:
             # end stopped it.
             last = segments[-1]
             now = last.active0 + min(latest - last.wall0, last.duration)
+            if self._held is not None:
+                now = min(now, self._held)
             cut = int(timeline.to_wall(np.array([max(now - self._horizon_ns, 0)]))[0][0])
             settled = max(int(e["due"]) for e in self._effects)
             for kind, column in self._columns.items():
