@@ -30,8 +30,9 @@ message to the phone carries a behaviour name.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 from pydantic import BaseModel
@@ -220,20 +221,50 @@ class Commit:
 
 
 @dataclass(frozen=True)
+class Then:
+    """What a committed step does once its reply is out: its messages, closes and records."""
+
+    sends: tuple[Send, ...] = ()
+    closes: tuple[Close, ...] = ()
+    records: tuple[Record | LogLine, ...] = ()
+
+
+@dataclass(frozen=True)
 class Step:
     """What one event, note or message makes the shell do, in this order: commit; then (if the
     commit succeeded) `accept`, reply, send, close, record. `reply` goes to the client that sent
     the message this step answers, ahead of the step's other messages: an acknowledgement is
-    what that client waits for."""
+    what that client waits for.
+
+    `then` is what comes after the reply, or the function that makes it: an engine step's
+    messages and records are made the first time they are asked for (`sends`, `closes`,
+    `records`), so that the reply need not wait for them (server/runner.py `perform`). It is a
+    function of the step's own values only, never of the core as it is later."""
 
     commit: Commit | None = None
-    records: tuple[Record | LogLine, ...] = ()
-    sends: tuple[Send, ...] = ()
-    closes: tuple[Close, ...] = ()
     reply: BaseModel | None = None
     state: EngineState | None = None  # the engine's state once this step is committed
     effects: tuple[Effect, ...] = ()
     answered: frozenset[str] = frozenset()  # prompts this step closes as answered
+    # A function of the fields above (and the session's fixed values): not compared.
+    then: Then | Callable[[], Then] = field(default=Then(), compare=False)
+
+    @cached_property
+    def after(self) -> Then:
+        """The messages, closes and records (made now if they were not yet)."""
+        return self.then() if callable(self.then) else self.then
+
+    @property
+    def sends(self) -> tuple[Send, ...]:
+        return self.after.sends
+
+    @property
+    def closes(self) -> tuple[Close, ...]:
+        return self.after.closes
+
+    @property
+    def records(self) -> tuple[Record | LogLine, ...]:
+        return self.after.records
 
     @property
     def ended(self) -> bool:
@@ -470,37 +501,36 @@ class SessionCore:
             answers=tuple(rows),
             session_values=values or None,
         )
-        records = self._records(event.at, payload, effects, answer)
-        after = self.answered | answered
-        sends: list[Send] = []
-        for effect in effects:
-            sends.extend(fan_out(effect, study=self.study, mode=self.mode))
-        sends.append(
-            Send(Role.PHONE, StateMsg(state=self._state(state, Role.PHONE, event.at, len(after))))
-        )
-        sends.append(
-            Send(
-                Role.CONSOLE, StateMsg(state=self._state(state, Role.CONSOLE, event.at, len(after)))
-            )
-        )
-        closes = ()
-        if state.phase is Phase.ENDED:
-            closes = tuple(
-                Close(role, CLOSE_SESSION_ENDED, "session ended")
-                for role in (*PARTICIPANT_ROLES, Role.CONSOLE)
-            )
         reply = None
         if answer is not None:
             reply = AnswerAck(prompt_id=answer.msg.prompt_id, duplicate=False)
+        answered_after = len(self.answered) + len(answered - self.answered)
+
+        def then() -> Then:
+            # Made after the commit and the reply (Step.after), from this step's values and the
+            # session's fixed ones (study, mode): never from the core as it is by then.
+            sends: list[Send] = []
+            for effect in effects:
+                sends.extend(fan_out(effect, study=self.study, mode=self.mode))
+            for role in (Role.PHONE, Role.CONSOLE):
+                shown = self._state(state, role, event.at, answered_after)
+                sends.append(Send(role, StateMsg(state=shown)))
+            closes = ()
+            if state.phase is Phase.ENDED:
+                closes = tuple(
+                    Close(role, CLOSE_SESSION_ENDED, "session ended")
+                    for role in (*PARTICIPANT_ROLES, Role.CONSOLE)
+                )
+            records = self._records(event.at, payload, effects, answer)
+            return Then(sends=tuple(sends), closes=closes, records=records)
+
         return Step(
             commit=commit,
-            records=records,
-            sends=tuple(sends),
-            closes=closes,
             reply=reply,
             state=state,
             effects=tuple(effects),
             answered=frozenset(answered),
+            then=then,
         )
 
     def _records(
@@ -561,8 +591,8 @@ class SessionCore:
             )
         if answer.msg.prompt_id in self.answered:
             return Step(
-                records=(self._answer_record(answer, at, duplicate=True),),
                 reply=AnswerAck(prompt_id=answer.msg.prompt_id, duplicate=True),
+                then=Then(records=(self._answer_record(answer, at, duplicate=True),)),
             )
         event = Answer(at=at, prompt_id=answer.msg.prompt_id, ratings=answer.msg.ratings)
         try:
@@ -589,8 +619,10 @@ class SessionCore:
         payload = {"text": text, "kind": kind, **(data or {})}
         return Step(
             commit=Commit(seq=self.seq, kind=kind, at_ns=at, payload=payload, engine_event=False),
-            records=(Record("/session/notes", at, payload), LogLine(f"{kind}: {text}", at)),
-            sends=(Send(Role.CONSOLE, LogMsg(at=at, kind=kind, data=payload)),),
+            then=Then(
+                sends=(Send(Role.CONSOLE, LogMsg(at=at, kind=kind, data=payload)),),
+                records=(Record("/session/notes", at, payload), LogLine(f"{kind}: {text}", at)),
+            ),
         )
 
     def presence(self, role: Role, *, connected: bool, at: int) -> Step | None:

@@ -178,7 +178,8 @@ def test_nothing_changes_until_the_step_is_accepted():
     assert step.commit.seq == 0 and step.commit.kind == "start"
     assert step.commit.session_values == {"status": "running", "task_index": 0}
     # Not accepted (the commit failed): the same event again makes the same step.
-    assert core.event(StartSession(at=T0)) == step
+    again = core.event(StartSession(at=T0))
+    assert again == step and again.after == step.after
     core.accept(step)
     assert core.state is step.state and core.seq == 1
     with pytest.raises(IllegalEvent):
