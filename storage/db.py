@@ -9,9 +9,10 @@ from __future__ import annotations
 import json
 import logging
 import threading
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from datetime import UTC, datetime
+from operator import attrgetter
 from typing import Any
 
 from sqlalchemy import BigInteger, Table, UniqueConstraint, bindparam, event, insert, update
@@ -169,6 +170,17 @@ class SessionModelRow(SQLModel, table=True):
 # ---------------------------------------------------------------------------------- the database
 
 
+def _tuple_of(names: Sequence[str]) -> Callable[[object], tuple]:
+    """A function from an object to the tuple of its attributes `names` (attrgetter's own tuple
+    for two or more)."""
+    if len(names) > 1:
+        return attrgetter(*names)
+    if names:
+        one = attrgetter(names[0])
+        return lambda row: (one(row),)
+    return lambda row: ()
+
+
 class _Compiled:
     """A statement compiled once for a dialect: its SQL text, and how its parameters are bound
     (in order for positional paramstyles such as SQLite's, by name for PostgreSQL's)."""
@@ -178,7 +190,10 @@ class _Compiled:
         assert isinstance(compiled, SQLCompiler), "DML compiles with the dialect's SQL compiler"
         self.sql = compiled.string
         self.order = tuple(compiled.positiontup or ()) if compiled.positional else None
-        self.names = set(compiled.binds)  # every parameter's name, whatever the paramstyle
+        self.names = tuple(sorted(compiled.binds))  # every parameter's name, any paramstyle
+        # A row's parameters straight from its attributes, in the order bound: a model_dump
+        # per row cost more than the row's INSERT.
+        self._of_row = _tuple_of(self.order or self.names)
 
     def bind(self, **values: object) -> Any:  # a tuple or a dict: the driver's paramstyle
         if self.order is None:
@@ -190,10 +205,14 @@ class _Compiled:
         cursor.execute(self.sql, self.bind(**values))
 
     def execute_rows(self, cursor: Any, rows: Sequence[SQLModel]) -> None:
-        """Run it once per row (`executemany`), each with the row's values for its parameters."""
-        cursor.executemany(
-            self.sql, [self.bind(**row.model_dump(include=self.names)) for row in rows]
-        )
+        """Run it once per row (`executemany`), each with the row's values for its parameters
+        (attributes of the same names)."""
+        of_row = self._of_row
+        if self.order is not None:
+            cursor.executemany(self.sql, [of_row(row) for row in rows])
+        else:
+            names = self.names
+            cursor.executemany(self.sql, [dict(zip(names, of_row(row))) for row in rows])
 
 
 class _StepStatements:
