@@ -5,8 +5,9 @@ succeeded makes it the core's state, records it and sends its messages. Everythi
 synchronously on the event loop, with no await between the decision and the commit, so events are
 serialised without a lock and nothing is acknowledged before it is committed. A commit that fails
 leaves the session exactly as it was before the event (`CommitFailed`; docs/server.md, "Atomic
-steps"). A timer task sleeps on the clock it was given until the engine's next deadline (never
-polls) and feeds it a tick.
+steps"). An answer's acknowledgement leaves right after its commit, and the rest of its step in
+the loop's next turn, ahead of anything else the session does (`perform`, `settle`). One timer on
+the clock it was given holds the engine's next deadline (never polls) and feeds it a tick.
 """
 
 from __future__ import annotations
@@ -237,6 +238,7 @@ class SessionRunner:
         self.map_version = 0
         self._timer: Timer | None = None  # the engine's next deadline (`_arm`)
         self._retry: asyncio.TimerHandle | None = None
+        self._unsettled: Step | None = None  # replied to; the rest waits a turn (`perform`)
         self._started = self._stopped = False
         self._tasks: list[asyncio.Task] = []
         self.prediction: SessionPrediction | None = None  # live prediction (server/prediction.py)
@@ -312,6 +314,7 @@ class SessionRunner:
             self.prediction.stop()
 
     async def shutdown(self) -> None:
+        self.settle()
         if self.prediction is not None:  # the worker's last windows, then record them here
             await asyncio.to_thread(self.prediction.predictor.stop)
             self.prediction.stop()
@@ -358,9 +361,17 @@ class SessionRunner:
     # -- performing steps -------------------------------------------------------------------
 
     def perform(self, step: Step, reply_to: Connection | None = None) -> None:
-        """Commit a step; if the database takes it, make it the session's, send its reply (to
-        `reply_to`) and its messages, and record it. Raises CommitFailed (logged, nothing done)
-        when the commit fails."""
+        """Commit a step; if the database takes it, make it the session's and carry it out: its
+        reply (to `reply_to`), its messages, its records. Raises CommitFailed (logged, nothing
+        done) when the commit fails.
+
+        A step with a reply (an answer's `answer_ack`) sends the reply at once and leaves the
+        rest for the loop's next turn (`settle`): the acknowledgements of answers that arrive
+        together all leave before any of their steps' messages and records are even made. The
+        session's order holds: whatever the session does next (a step, a client coming or
+        going, frames, shutdown) settles first, so nothing of a later step is sent or recorded
+        before what an earlier one left. A timer's step has no reply and is carried out at once."""
+        self.settle()
         commit = step.commit
         if commit is not None:
             try:
@@ -386,12 +397,31 @@ class SessionRunner:
                 )
                 raise CommitFailed(f"{commit.kind} not stored: {type(exc).__name__}") from exc
         self.core.accept(step)
-        # Committed: the reply and the messages, then the recording. The clients' own messages
-        # leave now (`Connection.push`), the reply first; the consoles' with their writers.
-        pushed: list[Connection] = []
         if reply_to is not None and step.reply is not None:
             reply_to.send(step.reply)
-            pushed.append(reply_to)
+            reply_to.push()  # the acknowledgement leaves now, in this loop turn
+            self._unsettled = step
+            asyncio.get_running_loop().call_soon(self.settle)
+            return
+        self._carry_out(step)
+
+    def settle(self) -> None:
+        """Carry out the step whose reply has gone and whose rest waits (`perform`). A fault
+        here is logged: the step is committed and acknowledged, and the session goes on."""
+        step = self._unsettled
+        if step is None:
+            return
+        self._unsettled = None
+        try:
+            self._carry_out(step)
+        except Exception:  # noqa: BLE001 - what the database holds stands
+            log.exception("session %s: carrying out a committed step failed", self.id)
+
+    def _carry_out(self, step: Step) -> None:
+        """A committed step's messages (each client's leave now: `Connection.push`; the
+        consoles' with their writers), closes and records, then the timer."""
+        commit = step.commit
+        pushed: list[Connection] = []
         for send in step.sends:
             if send.to is Role.CONSOLE:
                 self._to_consoles(send.message)
@@ -489,6 +519,7 @@ class SessionRunner:
     # -- client input -------------------------------------------------------------------------
 
     def attach(self, conn: Connection) -> None:
+        self.settle()  # what an earlier step left goes first (`perform`)
         if conn.role is Role.CONSOLE:
             self.consoles.add(conn)
             return
@@ -509,6 +540,7 @@ class SessionRunner:
         )
 
     def detach(self, conn: Connection) -> None:
+        self.settle()
         if conn.role is Role.CONSOLE:
             self.consoles.discard(conn)
             return
@@ -550,6 +582,7 @@ class SessionRunner:
                 ErrorCode.INVALID_MESSAGE,
                 f"a session has at most {MAX_STREAMS} streams; {len(self.stats)} are announced",
             )
+        self.settle()
         taken, errors = self.core.announce(conn.role, streams)
         for info in taken:
             conn.streams[info.name] = info.kind
@@ -561,6 +594,8 @@ class SessionRunner:
     def frames(self, conn: Connection, msg: Frames) -> list[ClientError]:
         """The hot path: validate, map the clock, record. Bad frames are reported, good ones
         kept."""
+        if self._unsettled is not None:
+            self.settle()  # an earlier step's records and effects go first (`perform`)
         if self.ended:
             raise ClientError(ErrorCode.SESSION_NOT_RUNNING, "the session has ended")
         now = self.clock.now()
@@ -645,6 +680,7 @@ class SessionRunner:
 
     def clock_report(self, conn: Connection, msg: ClockReport) -> None:
         """Adopt a client's clock estimate, and record it so the mapping can be redone offline."""
+        self.settle()
         conn.offset, conn.rtt, conn.clock_synced = msg.offset, msg.rtt, True
         conn.drift = msg.drift_ppm * 1e-6 if msg.at is not None else 0.0
         conn.clock_at = msg.at or 0
@@ -671,6 +707,7 @@ class SessionRunner:
 
     def robot_report(self, conn: Connection, msg: RobotStatusMsg) -> None:
         """Keep the robot's latest status (for the console) and record every one."""
+        self.settle()
         if self.ended:
             raise ClientError(ErrorCode.SESSION_NOT_RUNNING, "the session has ended")
         if self.robot is conn:
