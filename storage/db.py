@@ -128,7 +128,8 @@ class EventRow(SQLModel, table=True):
     __tablename__ = "event"
     __table_args__ = (UniqueConstraint("session_id", "seq"),)
     id: int | None = Field(default=None, primary_key=True)
-    session_id: str = Field(foreign_key="session.id", index=True)
+    # Indexed first in the unique one: a second index on it alone cost every step's commit ~7 %.
+    session_id: str = Field(foreign_key="session.id")
     seq: int
     kind: str
     at_ns: int = Field(sa_type=BigInteger)
