@@ -480,7 +480,7 @@ class SessionCore:
                         tapped_at_ns=answer.tapped_at_server,
                         received_at_ns=event.at,
                         active_ns=state.active,
-                        role=answer.role,
+                        role=answer.role.value,  # a str: the enum costs a conversion
                     )
                 )
         values: dict[str, Any] = {"status": state.phase.value, "task_index": state.task_index}
