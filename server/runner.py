@@ -5,10 +5,9 @@ succeeded makes it the core's state, records it and sends its messages. Everythi
 synchronously on the event loop, with no await between the decision and the commit, so events are
 serialised without a lock and nothing is acknowledged before it is committed. A commit that fails
 leaves the session exactly as it was before the event (`CommitFailed`; docs/server.md, "Atomic
-steps"). What a client waits for (an answer's acknowledgement, a tick's pause) leaves right after
-the commit, and the rest of the step in the loop's next turn, ahead of anything else the session
-does (`perform`, `settle`). One timer on the clock it was given holds the engine's next deadline
-(never polls) and feeds it a tick.
+steps"). An answer's acknowledgement leaves right after its commit, and the rest of its step in
+the loop's next turn, ahead of anything else the session does (`perform`, `settle`). One timer on
+the clock it was given holds the engine's next deadline (never polls) and feeds it a tick.
 """
 
 from __future__ import annotations
