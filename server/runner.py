@@ -65,7 +65,6 @@ from server.session_core import (
     AnswerInput,
     ClientError,
     LogLine,
-    Send,
     SessionCore,
     Step,
 )
@@ -239,9 +238,7 @@ class SessionRunner:
         self.map_version = 0
         self._timer: Timer | None = None  # the engine's next deadline (`_arm`)
         self._retry: asyncio.TimerHandle | None = None
-        # A step whose reply or first messages have gone, the rest waiting a turn (`perform`),
-        # and whether its first messages went too.
-        self._unsettled: tuple[Step, bool] | None = None
+        self._unsettled: Step | None = None  # replied to; the rest waits a turn (`perform`)
         self._started = self._stopped = False
         self._tasks: list[asyncio.Task] = []
         self.prediction: SessionPrediction | None = None  # live prediction (server/prediction.py)
@@ -368,15 +365,12 @@ class SessionRunner:
         reply (to `reply_to`), its messages, its records. Raises CommitFailed (logged, nothing
         done) when the commit fails.
 
-        What a client waits for leaves at once: a step's reply (an answer's `answer_ack`), or,
-        without one, what its effects tell the world, robot and phone (`Step.urgent`: a pause,
-        a resume). The rest (an answer's other messages, the consoles' and the `state`s, the
-        records, the timer) is made and carried out in the loop's next turn (`settle`), so that
-        the acknowledgements of answers read together, and an answer read before a tick fires,
-        leave before that follow-up work. The session's order holds: whatever the session does
-        next (a step, a client coming or going, frames, a report, shutdown) settles first, so
-        nothing of a later step is sent or recorded before what an earlier one left. The
-        session's last step is carried out whole before this returns (its recording complete)."""
+        A step with a reply (an answer's `answer_ack`) sends the reply at once and leaves the
+        rest for the loop's next turn (`settle`): the acknowledgements of answers that arrive
+        together all leave before any of their steps' messages and records are even made. The
+        session's order holds: whatever the session does next (a step, a client coming or
+        going, frames, shutdown) settles first, so nothing of a later step is sent or recorded
+        before what an earlier one left. A timer's step has no reply and is carried out at once."""
         self.settle()
         commit = step.commit
         if commit is not None:
@@ -406,34 +400,29 @@ class SessionRunner:
         if reply_to is not None and step.reply is not None:
             reply_to.send(step.reply)
             reply_to.push()  # the acknowledgement leaves now, in this loop turn
-            sent_first = False
-        else:
-            self._send(step.urgent)  # a pause, a resume: what the world and robot wait for
-            sent_first = True
-        if step.ended:  # the session's last step: its recording is complete when this returns
-            self._carry_out(step, sent_first=sent_first)
+            self._unsettled = step
+            asyncio.get_running_loop().call_soon(self.settle)
             return
-        self._unsettled = (step, sent_first)
-        asyncio.get_running_loop().call_soon(self.settle)
+        self._carry_out(step)
 
     def settle(self) -> None:
-        """Carry out the rest of the step whose reply or first messages have gone (`perform`).
-        A fault here is logged: the step is committed and its client told, and the session
-        goes on."""
-        if self._unsettled is None:
+        """Carry out the step whose reply has gone and whose rest waits (`perform`). A fault
+        here is logged: the step is committed and acknowledged, and the session goes on."""
+        step = self._unsettled
+        if step is None:
             return
-        step, sent_first = self._unsettled
         self._unsettled = None
         try:
-            self._carry_out(step, sent_first=sent_first)
+            self._carry_out(step)
         except Exception:  # noqa: BLE001 - what the database holds stands
             log.exception("session %s: carrying out a committed step failed", self.id)
 
-    def _send(self, sends: Sequence[Send]) -> None:
-        """Messages to their connections: each client's leave now (`Connection.push`), the
-        consoles' with their writers."""
+    def _carry_out(self, step: Step) -> None:
+        """A committed step's messages (each client's leave now: `Connection.push`; the
+        consoles' with their writers), closes and records, then the timer."""
+        commit = step.commit
         pushed: list[Connection] = []
-        for send in sends:
+        for send in step.sends:
             if send.to is Role.CONSOLE:
                 self._to_consoles(send.message)
             elif (conn := self.connections.get(send.to)) is not None:
@@ -442,12 +431,6 @@ class SessionRunner:
                     pushed.append(conn)
         for conn in pushed:
             conn.push()
-
-    def _carry_out(self, step: Step, *, sent_first: bool) -> None:
-        """A committed step's messages (but `urgent`, if they have gone), closes and records,
-        then the timer."""
-        commit = step.commit
-        self._send(step.after.sends if sent_first else step.sends)
         for close in step.closes:
             if close.to is Role.CONSOLE:
                 targets = list(self.consoles)

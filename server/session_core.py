@@ -222,8 +222,7 @@ class Commit:
 
 @dataclass(frozen=True)
 class Then:
-    """What a committed step does once its reply and its first messages are out: its other
-    messages (the consoles', the `state`s), closes and records."""
+    """What a committed step does once its reply is out: its messages, closes and records."""
 
     sends: tuple[Send, ...] = ()
     closes: tuple[Close, ...] = ()
@@ -237,37 +236,27 @@ class Step:
     the message this step answers, ahead of the step's other messages: an acknowledgement is
     what that client waits for.
 
-    A step's messages come in two parts, each made the first time it is asked for: `first`, what
-    the effects tell the world, robot and phone (a pause, a prompt, a resume), and `then`, the
-    rest (the consoles' messages, the `state`s, the closes, the records), so that the shell can
-    send what a client waits for before the rest is even made (server/runner.py `perform`).
-    Both are functions of the step's own values only, never of the core as it is later. For
-    each role, `first` comes before `then` in the order of `sends`."""
+    `then` is what comes after the reply, or the function that makes it: an engine step's
+    messages and records are made the first time they are asked for (`sends`, `closes`,
+    `records`), so that the reply need not wait for them (server/runner.py `perform`). It is a
+    function of the step's own values only, never of the core as it is later."""
 
     commit: Commit | None = None
     reply: BaseModel | None = None
     state: EngineState | None = None  # the engine's state once this step is committed
     effects: tuple[Effect, ...] = ()
     answered: frozenset[str] = frozenset()  # prompts this step closes as answered
-    # Functions of the fields above (and the session's fixed values): not compared.
-    first: tuple[Send, ...] | Callable[[], tuple[Send, ...]] = field(default=(), compare=False)
+    # A function of the fields above (and the session's fixed values): not compared.
     then: Then | Callable[[], Then] = field(default=Then(), compare=False)
 
     @cached_property
-    def urgent(self) -> tuple[Send, ...]:
-        """The messages to the world, robot and phone that the effects make (made now if they
-        were not yet)."""
-        return self.first() if callable(self.first) else self.first
-
-    @cached_property
     def after(self) -> Then:
-        """The other messages, the closes and the records (made now if they were not yet)."""
+        """The messages, closes and records (made now if they were not yet)."""
         return self.then() if callable(self.then) else self.then
 
     @property
     def sends(self) -> tuple[Send, ...]:
-        """Every message of the step: `urgent`, then the rest."""
-        return self.urgent + self.after.sends
+        return self.after.sends
 
     @property
     def closes(self) -> tuple[Close, ...]:
@@ -314,28 +303,8 @@ def answer_role(mode: str) -> Role:
     return Role.WORLD if mode == "vr" else Role.PHONE
 
 
-def fan_out(
-    effect: Effect, *, study: Study, mode: str, participants: bool = True, console: bool = True
-) -> list[Send]:
-    """The messages one engine effect makes, and to whom (the table in the module docstring):
-    the world's, robot's and phone's first, then the consoles'; `participants` or `console`
-    False leaves those out (and does not make them)."""
-    sends: list[Send] = []
-    if participants:
-        sends.extend(_to_participants(effect, study=study, mode=mode))
-    if console:
-        if isinstance(effect, SessionEnded):
-            sends.append(Send(Role.CONSOLE, SessionEndedMsg(reason=effect.reason)))
-        sends.append(
-            Send(
-                Role.CONSOLE,
-                LogMsg(at=effect.due, kind=effect.kind, data=effect.model_dump(mode="json")),
-            )
-        )
-    return sends
-
-
-def _to_participants(effect: Effect, *, study: Study, mode: str) -> list[Send]:
+def fan_out(effect: Effect, *, study: Study, mode: str) -> list[Send]:
+    """The messages one engine effect makes, and to whom (the table in the module docstring)."""
     sends: list[Send] = []
 
     def to(roles: Iterable[Role], message: BaseModel) -> None:
@@ -380,7 +349,13 @@ def _to_participants(effect: Effect, *, study: Study, mode: str) -> list[Send]:
     elif isinstance(effect, TaskEnded):
         to(PARTICIPANT_ROLES, TaskEndedMsg(task_index=effect.task_index, reason=effect.reason))
     elif isinstance(effect, SessionEnded):
-        to(PARTICIPANT_ROLES, SessionEndedMsg(reason=effect.reason))
+        to((*PARTICIPANT_ROLES, Role.CONSOLE), SessionEndedMsg(reason=effect.reason))
+    sends.append(
+        Send(
+            Role.CONSOLE,
+            LogMsg(at=effect.due, kind=effect.kind, data=effect.model_dump(mode="json")),
+        )
+    )
     return sends
 
 
@@ -531,20 +506,12 @@ class SessionCore:
             reply = AnswerAck(prompt_id=answer.msg.prompt_id, duplicate=False)
         answered_after = len(self.answered) + len(answered - self.answered)
 
-        # Both made after the commit (Step.urgent, Step.after), from this step's values and the
-        # session's fixed ones (study, mode): never from the core as it is by then.
-        def first() -> tuple[Send, ...]:
-            study, mode = self.study, self.mode
-            return tuple(
-                send
-                for effect in effects
-                for send in fan_out(effect, study=study, mode=mode, console=False)
-            )
-
         def then() -> Then:
+            # Made after the commit and the reply (Step.after), from this step's values and the
+            # session's fixed ones (study, mode): never from the core as it is by then.
             sends: list[Send] = []
             for effect in effects:
-                sends.extend(fan_out(effect, study=self.study, mode=self.mode, participants=False))
+                sends.extend(fan_out(effect, study=self.study, mode=self.mode))
             for role in (Role.PHONE, Role.CONSOLE):
                 shown = self._state(state, role, event.at, answered_after)
                 sends.append(Send(role, StateMsg(state=shown)))
@@ -563,7 +530,6 @@ class SessionCore:
             state=state,
             effects=tuple(effects),
             answered=frozenset(answered),
-            first=first,
             then=then,
         )
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from protocol.engine import EndSession, PauseSession, StartSession, Tick
+from protocol.engine import EndSession, PauseSession, StartSession
 from protocol.messages import AnswerMsg, ClockReport, Frame, Frames, Role, StreamInfo
 from server.auth import ExperimenterAuth, Tokens
 from server.clock import ManualClock
@@ -80,12 +80,10 @@ class Lab:
         return runner, world, phone
 
     async def open_prompts(self, *runners: SessionRunner) -> None:
-        """Jump to the latest of their next deadlines: each opens its first prompt, and the rest
-        of its step is carried out."""
+        """Jump to the latest of their next deadlines: each opens its first prompt."""
         self.clock.jump_to(max(r.core.next_deadline() for r in runners))
         for _ in range(100):
             if all(r.state.prompt is not None for r in runners):
-                await asyncio.sleep(0)
                 return
             await asyncio.sleep(0)
         raise AssertionError("the prompts did not open")
@@ -200,29 +198,3 @@ async def test_a_client_that_connects_before_the_rest_of_the_step_hears_it_once(
     await asyncio.sleep(0)
     assert world.sent == FOLLOW_UP[Role.WORLD] and world.closed is not None
     assert again.sent == ["task_started", "behaviour"]
-
-
-async def test_a_ticks_pause_leaves_at_once_and_its_rest_after_an_answer_of_the_same_turn(lab):
-    """A tick sends what the world and the phone wait for (the pause, the prompt) at once; its
-    records and the phone's `state` wait a turn, behind an answer acknowledged in that turn."""
-    answering, _, other_phone = lab.session()
-    await lab.open_prompts(answering)
-    ticking, world, phone = lab.session()  # started now: its first pause is still to come
-    await asyncio.sleep(0)  # the start's own rest
-    recorded_before = ticking.recorder.messages
-    phone.messages.clear()
-    ticking.apply(Tick(at=ticking.core.next_deadline()))  # its timer, first in a turn
-    lab.answer(answering, other_phone)  # an answer read before, in the same turn
-    assert world.sent[-1] == "pause" and phone.sent == ["prompt"]
-    assert other_phone.sent[-1] == "answer_ack"
-    assert ticking.recorder.messages == recorded_before
-    await asyncio.sleep(0)
-    assert phone.sent == ["prompt", "state"]
-    assert ticking.recorder.messages > recorded_before
-
-
-async def test_the_last_step_of_a_session_is_carried_out_before_it_returns(lab):
-    runner, world, _ = lab.session()
-    runner.apply(EndSession(at=lab.clock.now()))
-    assert runner.recorder.closed  # complete, ready for export, in the same turn
-    assert world.sent[-1] == "session_ended" and world.closed is not None
