@@ -572,6 +572,7 @@ class SessionPrediction:
 
     def record(self, outcome: Outcome) -> None:
         try:
+            self.runner.settle()  # an earlier step's records first: the file keeps their order
             self._record(outcome)
         except Exception:  # noqa: BLE001 - recording a prediction must not stop the session
             log.exception("session %s: recording a prediction failed", self.runner.id)
