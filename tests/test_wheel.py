@@ -5,7 +5,8 @@ the build leaves nothing in the worktree. It is installed into a fresh virtualen
 ordinary resolver: the project only from the wheel, its dependencies from a view of the test
 environment's site-packages (symlinks, without this project's own editable install), so nothing
 is downloaded. Then `sean-together serve` from that virtualenv, run from a directory outside the
-checkout, must answer the console, the phone page, their assets and the OpenAPI page.
+checkout, must answer the console, the phone page, their assets and the OpenAPI page, and, with
+`--model`, run its live prediction process (`python -m server.prediction_worker`, from the wheel).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from pathlib import Path
 from playwright.sync_api import expect
 
 from server.process import free_port
+from storage.synthetic import synthetic_live_model
 from tests.browser import chromium
 from tests.timeouts import TIMEOUT_SCALE
 
@@ -133,6 +135,7 @@ def test_the_installed_wheel_serves_the_console_the_phone_page_and_the_openapi_p
     ).stdout.strip()
     assert Path(where).is_relative_to(purelib), where  # the project comes from the wheel alone
 
+    model = synthetic_live_model(tmp_path / "model", trees=2)
     port = free_port()
     env["SEAN_TOGETHER_EXPERIMENTER_TOKEN"] = TOKEN
     with open(tmp_path / "server.log", "wb") as log:  # the child keeps its own descriptor
@@ -144,6 +147,8 @@ def test_the_installed_wheel_serves_the_console_the_phone_page_and_the_openapi_p
                 str(port),
                 "--data-dir",
                 str(elsewhere / "data"),
+                "--model",
+                str(model),
                 "--log-level",
                 "warning",
             ],
@@ -154,7 +159,7 @@ def test_the_installed_wheel_serves_the_console_the_phone_page_and_the_openapi_p
         )
     base = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 20 * SCALE
+        deadline = time.monotonic() + 60 * SCALE  # the model read in both processes first
         while _get_or_none(f"{base}/api/health") is None:
             assert server.poll() is None, (tmp_path / "server.log").read_text()
             assert time.monotonic() < deadline, "the installed server did not start"
@@ -183,6 +188,17 @@ def test_the_installed_wheel_serves_the_console_the_phone_page_and_the_openapi_p
             page.goto(f"{base}/m/")
             expect(page.get_by_text("This link is not valid")).to_be_visible()
             assert failed == []
+
+        # `serve --model` answers only once its prediction process has read the model: the
+        # process runs, from the wheel, and said nothing wrong.
+        children = [
+            Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+            for task in Path(f"/proc/{server.pid}/task").iterdir()
+            for pid in (task / "children").read_text().split()
+        ]
+        assert [c for c in children if b"server.prediction_worker" in c], children
+        log_text = (tmp_path / "server.log").read_text()
+        assert "prediction" not in log_text.lower(), log_text
     finally:
         server.terminate()
         server.wait(timeout=10)
