@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import rclpy
 from geometry_msgs.msg import PoseArray, PoseStamped, PoseWithCovarianceStamped, Twist
 from nav_msgs.msg import OccupancyGrid, Odometry
+from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -32,6 +33,7 @@ from clients.ros_adapter.executor import Pose2D, Velocity
 from clients.ros_adapter.params import Params
 
 NODE_NAME = "sean_together_adapter"
+CLOSE_ACK_S = 1.0  # at most this long, per output, for the subscribers to take the last message
 
 # Latched, as Nav2's map_server publishes the map: a late subscriber still gets the last one.
 LATCHED = QoSProfile(
@@ -103,6 +105,14 @@ class RosSide:
             pass
 
     def close(self) -> None:
+        # The last commands (the stop's zero velocity, the red light) reach the base before the
+        # node goes: a reliable writer destroyed at once drops what its readers have not yet
+        # acknowledged, and a loaded machine's base process may not have read them yet.
+        for publisher in (self._base, self._light, self._goal):
+            try:
+                publisher.wait_for_all_acked(Duration(seconds=CLOSE_ACK_S))
+            except Exception:  # noqa: BLE001 - closing goes on; the base's own timeout holds it
+                pass
         self._executor.shutdown(timeout_sec=1.0)
         self.node.destroy_node()
         if self.context.ok():
