@@ -14,7 +14,7 @@ import urllib.request
 import numpy as np
 import pytest
 
-from server.prediction import decode_arrays
+from server.prediction import CLOSE_TIMEOUT_S, decode_arrays
 from storage.dataset import load_dataset
 from storage.export import export_dataset
 from storage.mcapfile import read_records
@@ -287,7 +287,12 @@ def test_session_creation_checks_the_model_strictly(tmp_path):
         assert runner.prediction is not None and sid in process.sessions
         app.wait_for(lambda: process.pid is not None, what="the prediction process")
         app.api("POST", f"/api/sessions/{sid}/abort")
-        app.wait_for(lambda: runner.recorder.closed, what="the recording completed")
+        # Completed once the process has made the session's last windows: it may still be
+        # importing scikit-learn and reading the model (seconds on a busy machine), at most
+        # CLOSE_TIMEOUT_S.
+        app.wait_for(
+            lambda: runner.recorder.closed, CLOSE_TIMEOUT_S + 5, what="the recording completed"
+        )
         assert sid not in process.sessions
         without, _ = app.session("vr")
         assert app.hub.runner(without).prediction is None

@@ -114,12 +114,15 @@ async def test_a_killed_prediction_process_leaves_the_session_running_without_it
     )
     server.api("POST", f"/api/sessions/{sid}/start")
 
-    def one_predicted() -> list[dict] | None:
+    def predicted() -> list[dict] | None:
+        """The prompts, once one is answered and every answered one has its prediction (a
+        prompt's is stored when its window's frames are in: on a busy machine, after its
+        answer)."""
         prompts = server.api("GET", f"/api/sessions/{sid}/prompts")
-        done = [p for p in prompts if p["outcome"] == "answered" and p["prediction"]]
-        return prompts if done else None
+        done = [p for p in prompts if p["outcome"] == "answered"]
+        return prompts if done and all(p["prediction"] for p in done) else None
 
-    before = await _until(one_predicted, 60, "an answered prompt with its prediction")
+    before = await _until(predicted, 60, "the answered prompts with their predictions")
     (worker,) = children(server.proc.pid)
     os.kill(worker, signal.SIGKILL)
 
