@@ -131,6 +131,12 @@ class SessionModelPublic(BaseModel):
         "not_running: the session ended (or this server does not run it)."
     )
     reason: str | None = Field(default=None, description="Why the model is unavailable.")
+    ready: bool = Field(
+        default=False,
+        description="predicting, and the server's prediction process has read the model and "
+        "makes the session's windows (a process that is starting takes seconds; the windows "
+        "due meanwhile are made when it is ready, prompts' all, periodic ones thinned)",
+    )
 
 
 class SessionPublic(BaseModel):
@@ -322,7 +328,7 @@ def _model_public(
     if runner is not None and runner.prediction_off is not None:
         public.status, public.reason = "unavailable", runner.prediction_off.unavailable
     elif runner is not None and runner.prediction is not None and not runner.ended:
-        public.status = "predicting"
+        public.status, public.ready = "predicting", runner.prediction.ready
     return public
 
 

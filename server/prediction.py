@@ -373,6 +373,8 @@ class PredictionProcess:
         elif kind == "unavailable":
             self.sessions.pop(sid, None)
             session.lost(message[2])
+        elif kind == "ready":
+            session.ready = True
         elif kind == "history":
             session.predictor.history_effects, session.predictor.history_frames = message[2:4]
 
@@ -478,6 +480,7 @@ class SessionPrediction:
         self.latencies: deque[int] = deque(maxlen=4096)  # window end to record, server clock
         self._low = {q["id"]: set(q["low_ratings"]) for q in model.questions}
         self.recorded = 0
+        self.ready = False  # the prediction process has the session open (its model read)
         rec = runner.recorder
         for question in model.question_ids:
             rec.add_channel(

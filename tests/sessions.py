@@ -38,6 +38,11 @@ async def run_session(
         {"mode": mode, "study_id": study_id, "participant_code": code, "seed": seed, **create},
     )
     sid = session["id"]
+    deadline = time.monotonic() + timeout(60)
+    while create.get("model") and not session["model"]["ready"]:  # the process reads it first
+        assert session["model"]["status"] == "predicting" and time.monotonic() < deadline, session
+        await asyncio.sleep(0.05)
+        session = await asyncio.to_thread(server.api, "GET", f"/api/sessions/{sid}")
     creds = await asyncio.to_thread(server.api, "GET", f"/api/sessions/{sid}/credentials")
     simulation = asyncio.create_task(
         run_simulation(
