@@ -42,7 +42,14 @@ def test_a_rebuilt_session_predicts_again_with_the_model_it_was_created_with(tmp
             "sha256": load_model(path).sha256,
             "status": "predicting",
             "reason": None,
+            "ready": model["ready"],  # False until the prediction process has read the model
         }
+        model = first.wait_for(
+            lambda: (m := first.api("GET", f"/api/sessions/{sid}")["model"])["ready"] and m,
+            60,
+            what="the prediction process ready",
+        )
+        assert model["status"] == "predicting"
         first.api("POST", f"/api/sessions/{sid}/start")
         first.clock.advance(3 * SECOND)
         stopped_at = first.clock.now()
