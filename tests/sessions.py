@@ -4,10 +4,80 @@ session run by the simulator as SEAN (and, in real mode, its phone)."""
 from __future__ import annotations
 
 import asyncio
+import json
 import time
+import urllib.error
+import urllib.request
 
 from tests.studies import default_study_data, study_toml
 from tests.timeouts import timeout
+
+
+async def until(condition, seconds: float, what: str):
+    """`condition()`'s value once truthy (asked off the event loop), within `seconds`."""
+    deadline = time.monotonic() + timeout(seconds)
+    while not (value := await asyncio.to_thread(condition)):
+        assert time.monotonic() < deadline, f"{what} did not hold within {seconds} s"
+        await asyncio.sleep(0.05)
+    return value
+
+
+def post(server, path: str, body: dict) -> tuple[int, dict]:
+    """POST with time for the server's first model file: reading it imports skops and the
+    types it trusts, seconds on a busy machine. Its status and JSON body."""
+    request = urllib.request.Request(
+        server.base_url + path,
+        data=json.dumps(body).encode(),
+        method="POST",
+        headers={"Content-Type": "application/json", "Authorization": f"Bearer {server.token}"},
+    )
+    try:
+        with urllib.request.urlopen(request, timeout=timeout(60)) as response:
+            return response.status, json.loads(response.read())
+    except urllib.error.HTTPError as exc:
+        return exc.code, json.loads(exc.read())
+
+
+def created(server, path: str, body: dict) -> dict:
+    """`post`, which must succeed: its JSON body."""
+    status, reply = post(server, path, body)
+    assert status in (200, 201), (status, reply)
+    return reply
+
+
+async def started_session(server, body: dict, *, seed: int, seconds: float = 60):
+    """A VR session created with `body` (POST /api/sessions), its world simulated (seed
+    `seed`, giving up after `seconds`) and the session started once the world is connected:
+    its id and the simulation's task. A session with a model starts once the prediction process
+    is ready for it (`model.ready`)."""
+    from clients.simulator.client import run_simulation
+
+    sid = created(server, "/api/sessions", body)["id"]
+    if body.get("model"):
+        await until(
+            lambda: server.api("GET", f"/api/sessions/{sid}")["model"]["ready"],
+            60,
+            "the prediction process ready",
+        )
+    creds = server.api("GET", f"/api/sessions/{sid}/credentials")
+    simulation = asyncio.create_task(
+        run_simulation(
+            server.ws_url,
+            world_token=creds["world_token"],
+            seed=seed,
+            give_up_after_s=timeout(seconds),
+        )
+    )
+    await until(
+        lambda: any(
+            e["kind"] == "client_connected"
+            for e in server.api("GET", f"/api/sessions/{sid}/events")
+        ),
+        30,
+        "the world's connection",
+    )
+    server.api("POST", f"/api/sessions/{sid}/start")
+    return sid, simulation
 
 
 def one_task_study() -> str:

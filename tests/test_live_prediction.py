@@ -5,11 +5,7 @@ predictions are on /prediction/<question> in the recording and next to the answe
 
 from __future__ import annotations
 
-import asyncio
 import json
-import time
-import urllib.error
-import urllib.request
 
 import numpy as np
 import pytest
@@ -21,35 +17,9 @@ from storage.mcapfile import read_records
 from storage.model import TRUSTED_TYPES, ModelError, load_model, train
 from storage.synthetic import synthetic_live_model, write_synthetic_export
 from tests.mcap_node import read_with_node
-from tests.sessions import one_task_study, run_session
-from tests.timeouts import timeout
+from tests.sessions import one_task_study, post, run_session, until
 
 TREES = 10  # the paper's 100 where the model's quality matters; here its plumbing does
-
-
-async def until(condition, seconds: float, what: str):
-    """`condition()`'s value once truthy (asked off the event loop), within `seconds`."""
-    deadline = time.monotonic() + timeout(seconds)
-    while not (value := await asyncio.to_thread(condition)):
-        assert time.monotonic() < deadline, f"{what} did not hold within {seconds} s"
-        await asyncio.sleep(0.05)
-    return value
-
-
-def post(server, path: str, body: dict) -> tuple[int, dict]:
-    """POST with time for the server's first model file: reading it imports skops and the
-    types it trusts, seconds on a busy machine."""
-    request = urllib.request.Request(
-        server.base_url + path,
-        data=json.dumps(body).encode(),
-        method="POST",
-        headers={"Content-Type": "application/json", "Authorization": f"Bearer {server.token}"},
-    )
-    try:
-        with urllib.request.urlopen(request, timeout=timeout(60)) as response:
-            return response.status, json.loads(response.read())
-    except urllib.error.HTTPError as exc:
-        return exc.code, json.loads(exc.read())
 
 
 @pytest.fixture(scope="module")

@@ -9,8 +9,6 @@ import io
 import json
 import os
 import signal
-import time
-import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +18,7 @@ from storage.mcapfile import read_records
 from storage.model import Prediction
 from storage.synthetic import synthetic_live_model
 from tests.mcap_node import read_with_node
-from tests.sessions import one_task_study
+from tests.sessions import created, one_task_study, started_session, until
 from tests.timeouts import timeout
 
 TREES = 10
@@ -35,26 +33,6 @@ def children(pid: int) -> set[int]:
         except OSError:  # the thread ended meanwhile
             pass
     return found
-
-
-def _post(server, path: str, body: dict) -> dict:
-    """POST with time for the server's first model file (reading it imports skops)."""
-    request = urllib.request.Request(
-        server.base_url + path,
-        data=json.dumps(body).encode(),
-        method="POST",
-        headers={"Content-Type": "application/json", "Authorization": f"Bearer {server.token}"},
-    )
-    with urllib.request.urlopen(request, timeout=timeout(60)) as response:
-        return json.loads(response.read())
-
-
-async def _until(condition, seconds: float, what: str):
-    deadline = time.monotonic() + timeout(seconds)
-    while not (value := await asyncio.to_thread(condition)):
-        assert time.monotonic() < deadline, f"{what} did not hold within {seconds} s"
-        await asyncio.sleep(0.05)
-    return value
 
 
 def test_messages_are_framed_pickles_read_back_whole_or_not_at_all():
@@ -91,28 +69,12 @@ async def test_a_killed_prediction_process_leaves_the_session_running_without_it
     """A real server, its prediction process SIGKILLed mid-session: the session runs to its
     end, every answer stored, and says that prediction is off (event log, API); its recording
     is complete; a new session with a model starts a new process that predicts."""
-    from clients.simulator.client import run_simulation
 
     path = synthetic_live_model(tmp_path / "model", trees=TREES)
     server = server_factory(time_scale=10.0)
     study = server.api("POST", "/api/studies", text_body=one_task_study())
     body = {"mode": "vr", "study_id": study["id"], "seed": 12, "model": str(path)}
-    sid = _post(server, "/api/sessions", body)["id"]
-    creds = server.api("GET", f"/api/sessions/{sid}/credentials")
-    simulation = asyncio.create_task(
-        run_simulation(
-            server.ws_url, world_token=creds["world_token"], seed=12, give_up_after_s=timeout(60)
-        )
-    )
-    await _until(
-        lambda: any(
-            e["kind"] == "client_connected"
-            for e in server.api("GET", f"/api/sessions/{sid}/events")
-        ),
-        30,
-        "the world's connection",
-    )
-    server.api("POST", f"/api/sessions/{sid}/start")
+    sid, simulation = await started_session(server, body, seed=12)
 
     def predicted() -> list[dict] | None:
         """The prompts, once one is answered and every answered one has its prediction (a
@@ -122,7 +84,7 @@ async def test_a_killed_prediction_process_leaves_the_session_running_without_it
         done = [p for p in prompts if p["outcome"] == "answered"]
         return prompts if done and all(p["prediction"] for p in done) else None
 
-    before = await _until(predicted, 60, "the answered prompts with their predictions")
+    before = await until(predicted, 60, "the answered prompts with their predictions")
     (worker,) = children(server.proc.pid)
     os.kill(worker, signal.SIGKILL)
 
@@ -130,7 +92,7 @@ async def test_a_killed_prediction_process_leaves_the_session_running_without_it
         model = server.api("GET", f"/api/sessions/{sid}")["model"]
         return model if model["status"] == "unavailable" else None
 
-    model = await _until(off, 10, "the session saying that prediction is off")
+    model = await until(off, 10, "the session saying that prediction is off")
     assert "the prediction process ended (killed by SIGKILL)" in model["reason"], model
     note = next(
         e
@@ -152,9 +114,9 @@ async def test_a_killed_prediction_process_leaves_the_session_running_without_it
     assert "killed by SIGKILL" in server.log()
 
     # The next session with a model starts a process of its own, and predicts.
-    again = _post(server, "/api/sessions", {**body, "seed": 13})["id"]
+    again = created(server, "/api/sessions", {**body, "seed": 13})["id"]
     assert server.api("GET", f"/api/sessions/{again}")["model"]["status"] == "predicting"
-    new = await _until(lambda: children(server.proc.pid), 30, "a new prediction process")
+    new = await until(lambda: children(server.proc.pid), 30, "a new prediction process")
     assert worker not in new
     server.api("POST", f"/api/sessions/{again}/abort")
     server.stop()

@@ -7,8 +7,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import time
-import urllib.request
 
 import numpy as np
 
@@ -21,7 +19,7 @@ from storage.mcapfile import read_records
 from storage.model import load_model
 from storage.synthetic import synthetic_live_model
 from tests.inproc import SECOND, running_app
-from tests.sessions import one_task_study
+from tests.sessions import one_task_study, started_session, until
 from tests.timeouts import timeout
 
 TREES = 10
@@ -139,53 +137,17 @@ def test_a_model_file_replaced_or_gone_leaves_the_rebuilt_session_without_predic
         assert model["status"] == "unavailable" and was in model["reason"]  # as it ran
 
 
-def _post(server, path: str, body: dict) -> dict:
-    """POST with time for the server's first model file (reading it imports skops)."""
-    request = urllib.request.Request(
-        server.base_url + path,
-        data=json.dumps(body).encode(),
-        method="POST",
-        headers={"Content-Type": "application/json", "Authorization": f"Bearer {server.token}"},
-    )
-    with urllib.request.urlopen(request, timeout=timeout(60)) as response:
-        return json.loads(response.read())
-
-
-async def _until(condition, seconds: float, what: str):
-    deadline = time.monotonic() + timeout(seconds)
-    while not (value := await asyncio.to_thread(condition)):
-        assert time.monotonic() < deadline, f"{what} did not hold within {seconds} s"
-        await asyncio.sleep(0.05)
-    return value
-
-
 async def test_a_killed_server_predicts_on_with_the_exports_features(server_factory, tmp_path):
     """A real server, SIGKILLed mid-session and started again on the same data: the rebuilt
     session predicts with its model from where the recording left off (the worker reads the
     earlier part back), so every prompt's live features, before and after the restart, are the
     export's features of the whole recording, number for number."""
-    from clients.simulator.client import run_simulation
 
     path = synthetic_live_model(tmp_path / "model", trees=TREES)
     server = server_factory(time_scale=10.0, data_dir=tmp_path / "data")
     study = server.api("POST", "/api/studies", text_body=one_task_study())
     body = {"mode": "vr", "study_id": study["id"], "seed": 12, "model": str(path)}
-    sid = _post(server, "/api/sessions", body)["id"]
-    creds = server.api("GET", f"/api/sessions/{sid}/credentials")
-    simulation = asyncio.create_task(
-        run_simulation(
-            server.ws_url, world_token=creds["world_token"], seed=12, give_up_after_s=timeout(60)
-        )
-    )
-    await _until(
-        lambda: any(
-            e["kind"] == "client_connected"
-            for e in server.api("GET", f"/api/sessions/{sid}/events")
-        ),
-        30,
-        "the world's connection",
-    )
-    server.api("POST", f"/api/sessions/{sid}/start")
+    sid, simulation = await started_session(server, body, seed=12)
 
     def answered() -> list[str]:
         prompts = server.api("GET", f"/api/sessions/{sid}/prompts")
@@ -195,7 +157,7 @@ async def test_a_killed_server_predicts_on_with_the_exports_features(server_fact
         got = answered()
         return got if len(got) >= 2 else None
 
-    before = await _until(two_answered, 60, "two answers")
+    before = await until(two_answered, 60, "two answers")
     answered_at = max(p["active_ns"] for p in server.api("GET", f"/api/sessions/{sid}/prompts"))
 
     def running_on() -> dict | None:
@@ -204,7 +166,7 @@ async def test_a_killed_server_predicts_on_with_the_exports_features(server_fact
 
     # Paused (a logged event) between two prompts, then killed: the active time the rebuilt
     # session goes on from lies inside the next prompt's window.
-    assert (await _until(running_on, 30, "active time on"))["phase"] == "running"
+    assert (await until(running_on, 30, "active time on"))["phase"] == "running"
     server.api("POST", f"/api/sessions/{sid}/pause")
     server.kill()
     server.start()  # the same port and data folder: the simulator reconnects
@@ -215,7 +177,7 @@ async def test_a_killed_server_predicts_on_with_the_exports_features(server_fact
     # The reconnected world stamps its first frames with its estimate of the first server's
     # (time-scaled) clock, seconds ahead of this one's, until its clock report: frames out of
     # order, which no window can take as the export does. Resumed once they lie in the pause.
-    await _until(
+    await until(
         lambda: any(
             c["role"] == "world" and c["clock_synced"]
             for c in server.api("GET", f"/api/sessions/{sid}/streams")["clients"]
@@ -224,7 +186,7 @@ async def test_a_killed_server_predicts_on_with_the_exports_features(server_fact
         "the world's clock report",
     )
     synced_at = server.api("GET", "/api/health", auth=False)["server_time"]
-    await _until(
+    await until(
         lambda: (
             server.api("GET", "/api/health", auth=False)["server_time"] > synced_at + 20 * SECOND
         ),
@@ -244,7 +206,7 @@ async def test_a_killed_server_predicts_on_with_the_exports_features(server_fact
         done = [p for p in prompts if p["outcome"] == "answered"]
         return prompts if all(p["prediction"] for p in done) else None
 
-    prompts = await _until(predicted, 30, "the predictions of the answered prompts")
+    prompts = await until(predicted, 30, "the predictions of the answered prompts")
     server.stop()
 
     done = [p for p in prompts if p["outcome"] == "answered"]
