@@ -31,9 +31,9 @@ import tempfile
 import time
 from pathlib import Path
 
+from clients.simulator.load import fast_switching_study
 from protocol.engine import StartSession, Tick
 from protocol.messages import AnswerMsg, Role
-from protocol.study import default_study_text
 from server.auth import ExperimenterAuth, Tokens
 from server.clock import ManualClock
 from server.hub import Hub
@@ -42,21 +42,6 @@ from server.settings import Settings
 from storage.db import Database
 
 TOGETHER = 10
-
-
-def fast_study() -> str:
-    """Short behaviours and pauses and no task end (as bench/prompt_latency.py's study)."""
-    text = default_study_text()
-    for old, new in [
-        ("duration_s = 40.0", "duration_s = 1.2"),
-        ("duration_s = 20.0", "duration_s = 1.0"),
-        ("before_s = 4.0", "before_s = 0.3"),
-        ("after_s = 8.0", "after_s = 0.4"),
-        ("max_duration_s = 240.0", "max_duration_s = 100000.0"),
-    ]:
-        assert old in text, old
-        text = text.replace(old, new)
-    return text
 
 
 class Client:
@@ -92,7 +77,7 @@ async def measure(answers: int) -> dict[str, list[float]]:
         auth=ExperimenterAuth("unused"),
         tokens=Tokens(b"k" * 32),
     )
-    study_id, _ = hub.add_study(fast_study())
+    study_id, _ = hub.add_study(fast_switching_study())
     sessions = []
     for _ in range(TOGETHER):
         runner = hub.create_session(study_id=study_id, mode="real", participant_code=None, seed=3)

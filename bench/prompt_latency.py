@@ -47,29 +47,13 @@ from pathlib import Path
 
 from websockets.asyncio.client import connect
 
-from clients.simulator.load import STREAMS, TICK_NS, tick_frames
+from clients.simulator.load import STREAMS, TICK_NS, fast_switching_study, tick_frames
 from protocol.clocksync import ClockEstimator, Estimate, Probe
-from protocol.study import default_study_text
 from server.process import ServerProcess, free_port
 
 TOKEN = "bench-token"
 GOAL = 1.25  # ours / bare, for the p99 of pause lateness and of answer-to-ack
 BARE_GAPS_S = (0.7, 0.4)  # active time between a resume and the next pause, alternating
-
-
-def fast_study() -> str:
-    text = default_study_text()
-    for old, new in [
-        ("duration_s = 40.0", "duration_s = 1.2"),
-        ("duration_s = 20.0", "duration_s = 1.0"),
-        ("before_s = 4.0", "before_s = 0.3"),
-        ("after_s = 8.0", "after_s = 0.4"),
-        ("max_duration_s = 240.0", "max_duration_s = 100000.0"),
-        ('name = "sean-together-default"', 'name = "bench-fast-switching"'),
-    ]:
-        assert old in text, old
-        text = text.replace(old, new)
-    return text
 
 
 # ------------------------------------------------------------------------------ the clients
@@ -193,7 +177,8 @@ class Ours:
             self.server.start()
         finally:
             os.chdir(here)
-        self.study_id = self.server.api("POST", "/api/studies", text_body=fast_study())["id"]
+        study = self.server.api("POST", "/api/studies", text_body=fast_switching_study())
+        self.study_id = study["id"]
         self.pid = self.server.proc.pid
         return self
 

@@ -15,6 +15,8 @@ from typing import Any
 
 from websockets.asyncio.client import connect
 
+from protocol.study import default_study_text
+
 # (stream name, stream kind) of a VR world: robot, participant, pedestrians, gaze, face.
 STREAMS = [
     ("robot_pose", "robot_pose"),
@@ -25,6 +27,24 @@ STREAMS = [
 ]
 TICK_NS = 16_666_667  # one 60 Hz step of simulated time
 TOKEN = "bench-token"  # the experimenter token of the servers the load benchmarks start
+
+
+def fast_switching_study() -> str:
+    """The default study with short behaviours and pauses and no task end, so that the load
+    benchmarks see many pauses and answers in a few seconds."""
+    text = default_study_text()
+    for old, new in [
+        ("duration_s = 40.0", "duration_s = 1.2"),
+        ("duration_s = 20.0", "duration_s = 1.0"),
+        ("before_s = 4.0", "before_s = 0.3"),
+        ("after_s = 8.0", "after_s = 0.4"),
+        ("max_duration_s = 240.0", "max_duration_s = 100000.0"),
+        ('name = "sean-together-default"', 'name = "bench-fast-switching"'),
+    ]:
+        if old not in text:
+            raise ValueError(f"the default study no longer has {old!r}")
+        text = text.replace(old, new)
+    return text
 
 
 def tick_frames(seqs: dict[str, int], t: int) -> list[dict[str, Any]]:
