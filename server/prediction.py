@@ -23,7 +23,6 @@ import logging
 import pickle
 import signal
 import sys
-from collections import deque
 from collections.abc import Callable, Collection, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -477,9 +476,7 @@ class SessionPrediction:
         self.latest: dict[str, LivePrediction] = {}
         self.marks: dict[str, PromptMark] = {}
         self.pauses: list[int] = []
-        self.latencies: deque[int] = deque(maxlen=4096)  # window end to record, server clock
         self._low = {q["id"]: set(q["low_ratings"]) for q in model.questions}
-        self.recorded = 0
         self.ready = False  # the prediction process has the session open (its model read)
         rec = runner.recorder
         for question in model.question_ids:
@@ -586,7 +583,6 @@ class SessionPrediction:
             return
         now = runner.clock.now()
         latency = now - outcome.end_wall
-        self.latencies.append(latency)
         rows = []
         for question, p in outcome.predictions.items():
             live = LivePrediction(
@@ -610,7 +606,6 @@ class SessionPrediction:
                     **p.as_dict(),
                 },
             )
-            self.recorded += 1
             if outcome.prompt_id is None:
                 self.latest[question] = live
             else:

@@ -134,9 +134,7 @@ class SessionWindows:
         self._next = period_ns  # the next periodic window's end, active time
         self._next_wall: tuple[object, int, int] | None = None  # (timeline, _next, its wall)
         self._prompts: list[tuple[str, int, int]] = []  # (id, active, due) still to predict
-        self.skipped = 0  # periodic windows left out by a session that fell behind
         self._rest_until = 0  # perf_counter_ns: no periodic window before (the duty cycle)
-        self.failures = 0
         self._history = list(history)
         self._predicted = set(predicted)
         self.history_effects = 0  # effects and frames read back from the earlier parts
@@ -232,9 +230,7 @@ class SessionWindows:
             ready.append((self._next, end_wall))
             self._next += self._period
         if time.perf_counter_ns() < self._rest_until:  # resting: these are left out
-            self.skipped += len(ready)
             return outcomes
-        self.skipped += max(0, len(ready) - MAX_BURST)
         for end, end_wall in ready[-MAX_BURST:]:
             outcome, spent = self._emit(end, end_wall, None)
             outcomes.append(outcome)
@@ -323,7 +319,6 @@ class Worker:
             try:
                 windows.read_history()
             except Exception:  # noqa: BLE001 - the session predicts on with what comes next
-                windows.failures += 1
                 log.exception(
                     "live prediction: the recording before the restart cannot be read; windows "
                     "reaching back before it miss its frames"
@@ -334,7 +329,6 @@ class Worker:
         try:
             outcomes = windows.due(now, final=final)
         except Exception:  # noqa: BLE001 - a model fault must not end the session's prediction
-            windows.failures += 1
             log.exception("session %s: live prediction failed", sid)
             return
         for outcome in outcomes:
