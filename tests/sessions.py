@@ -46,10 +46,11 @@ def created(server, path: str, body: dict) -> dict:
 
 
 async def started_session(server, body: dict, *, seed: int, seconds: float = 60):
-    """A VR session created with `body` (POST /api/sessions), its world simulated (seed
-    `seed`, giving up after `seconds`) and the session started once the world is connected:
-    its id and the simulation's task. A session with a model starts once the prediction process
-    is ready for it (`model.ready`)."""
+    """A session created with `body` (POST /api/sessions), its world (and in real mode its
+    phone) simulated with seed `seed`, giving up after `seconds` (times the test timeout
+    scale), and the session started once the world is connected: its id and the simulation's
+    task. A session with a model starts once the prediction process is ready for it
+    (`model.ready`)."""
     from clients.simulator.client import run_simulation
 
     sid = created(server, "/api/sessions", body)["id"]
@@ -64,18 +65,24 @@ async def started_session(server, body: dict, *, seed: int, seconds: float = 60)
         run_simulation(
             server.ws_url,
             world_token=creds["world_token"],
+            phone_token=creds["phone_token"],
+            mode=body.get("mode", "vr"),
             seed=seed,
             give_up_after_s=timeout(seconds),
         )
     )
     await until(
-        lambda: any(
-            e["kind"] == "client_connected"
-            for e in server.api("GET", f"/api/sessions/{sid}/events")
+        lambda: (
+            simulation.done()
+            or any(
+                e["kind"] == "client_connected"
+                for e in server.api("GET", f"/api/sessions/{sid}/events")
+            )
         ),
         30,
         "the world's connection",
     )
+    assert not simulation.done(), simulation  # the simulator gave up before it connected
     server.api("POST", f"/api/sessions/{sid}/start")
     return sid, simulation
 
@@ -99,38 +106,10 @@ async def run_session(
     """One session of `study_id` (more of POST /api/sessions' body in `create`), started once
     the world is connected; its id when it ended. The simulator runs with `sim_seed` (default:
     the session's seed) and must finish within `seconds` (times the test timeout scale)."""
-    from clients.simulator.client import run_simulation
-
-    session = await asyncio.to_thread(
-        server.api,
-        "POST",
-        "/api/sessions",
-        {"mode": mode, "study_id": study_id, "participant_code": code, "seed": seed, **create},
+    body = {"mode": mode, "study_id": study_id, "participant_code": code, "seed": seed, **create}
+    sid, simulation = await started_session(
+        server, body, seed=seed if sim_seed is None else sim_seed, seconds=seconds
     )
-    sid = session["id"]
-    deadline = time.monotonic() + timeout(60)
-    while create.get("model") and not session["model"]["ready"]:  # the process reads it first
-        assert session["model"]["status"] == "predicting" and time.monotonic() < deadline, session
-        await asyncio.sleep(0.05)
-        session = await asyncio.to_thread(server.api, "GET", f"/api/sessions/{sid}")
-    creds = await asyncio.to_thread(server.api, "GET", f"/api/sessions/{sid}/credentials")
-    simulation = asyncio.create_task(
-        run_simulation(
-            server.ws_url,
-            world_token=creds["world_token"],
-            phone_token=creds["phone_token"],
-            mode=mode,
-            seed=seed if sim_seed is None else sim_seed,
-        )
-    )
-    deadline = time.monotonic() + timeout(30)
-    while not any(
-        e["kind"] == "client_connected"
-        for e in await asyncio.to_thread(server.api, "GET", f"/api/sessions/{sid}/events")
-    ):
-        assert not simulation.done() and time.monotonic() < deadline
-        await asyncio.sleep(0.05)
-    await asyncio.to_thread(server.api, "POST", f"/api/sessions/{sid}/start")
     result = await asyncio.wait_for(simulation, timeout(seconds))
     assert result.session_ended == "completed", result
     return sid
