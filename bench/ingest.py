@@ -63,7 +63,8 @@ async def handler(ws):
 async def main():
     stop = asyncio.Event()
     asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, stop.set)
-    async with serve(handler, "127.0.0.1", port, max_size=None):
+    # No compression, as ours (server/cli.py): the same hot path on both sides.
+    async with serve(handler, "127.0.0.1", port, max_size=None, compression=None):
         print("ready", flush=True)
         await stop.wait()
     writer.finish()

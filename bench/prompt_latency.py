@@ -440,7 +440,8 @@ async def bare_server(port: int, directory: Path) -> None:
 
     stop = asyncio.Event()
     asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, stop.set)
-    async with serve(handler, "127.0.0.1", port, max_size=None):
+    # No compression, as ours (server/cli.py): the same hot path on both sides.
+    async with serve(handler, "127.0.0.1", port, max_size=None, compression=None):
         print("ready", flush=True)
         await stop.wait()
     for s in sessions.values():

@@ -73,6 +73,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
         port=args.port,
         ws="websockets-sansio",  # its send awaits nothing bound to a task (server/ws.py push)
         ws_max_size=8 * 1024 * 1024,
+        # No permessage-deflate: a lab's clients are on its own network, and compressing every
+        # frame batch and push costs the loop CPU and latency (docs/timing.md, "Fifth pass").
+        ws_per_message_deflate=False,
         log_level=args.log_level,
         **tls,
     )

@@ -330,3 +330,14 @@ async def test_hostile_input_gets_an_error_the_socket_lives_and_nothing_bad_is_s
     recording = server.data_dir / "recordings" / f"{session['id']}.mcap"
     result = assert_node_reads_it_all(recording)  # every message strict JSON (no NaN, no inf)
     assert result["indexed"]["channels"]["/world/robot_pose"]["count"] == 1
+
+
+async def test_a_client_offering_permessage_deflate_gets_plain_frames(live_server):
+    """The server declines compression (server/cli.py): the `websockets` client offers it by
+    default, as browsers do, and must be answered without the extension."""
+    from websockets.asyncio.client import connect
+
+    async with connect(live_server.ws_url) as ws:  # compression="deflate", the default
+        assert "permessage-deflate" in ws.request.headers.get("Sec-WebSocket-Extensions", "")
+        assert ws.response.headers.get("Sec-WebSocket-Extensions") is None
+        assert ws.protocol.extensions == []
