@@ -445,15 +445,18 @@ class SessionRunner:
     def _send_and_record(self, step: Step) -> None:
         commit = step.commit
         pushed: list[Connection] = []
-        for send in step.sends:
+        for send in step.sends:  # the participants' and the robot's first: a pause is due now
             if send.to is Role.CONSOLE:
-                self._to_consoles(send.message)
-            elif (conn := self.connections.get(send.to)) is not None:
+                continue
+            if (conn := self.connections.get(send.to)) is not None:
                 conn.send(send.message)
                 if conn not in pushed:
                     pushed.append(conn)
         for conn in pushed:
             conn.push()
+        for send in step.sends:  # then the consoles', with their writers
+            if send.to is Role.CONSOLE:
+                self._to_consoles(send.message)
         for close in step.closes:
             if close.to is Role.CONSOLE:
                 targets = list(self.consoles)

@@ -222,11 +222,16 @@ class Commit:
 
 @dataclass(frozen=True)
 class Then:
-    """What a committed step does once its reply is out: its messages, closes and records."""
+    """What a committed step does once its reply is out: its messages, closes and records.
+    `records` may be the function that makes them: the shell asks for them after the step's
+    messages have left (server/runner.py `_send_and_record`)."""
 
     sends: tuple[Send, ...] = ()
     closes: tuple[Close, ...] = ()
-    records: tuple[Record | LogLine, ...] = ()
+    # Compared as Step.records, the records made.
+    records: tuple[Record | LogLine, ...] | Callable[[], tuple[Record | LogLine, ...]] = field(
+        default=(), compare=False
+    )
 
 
 @dataclass(frozen=True)
@@ -262,9 +267,10 @@ class Step:
     def closes(self) -> tuple[Close, ...]:
         return self.after.closes
 
-    @property
+    @cached_property
     def records(self) -> tuple[Record | LogLine, ...]:
-        return self.after.records
+        records = self.after.records
+        return records() if callable(records) else records
 
     @property
     def ended(self) -> bool:
@@ -521,8 +527,11 @@ class SessionCore:
                     Close(role, CLOSE_SESSION_ENDED, "session ended")
                     for role in (*PARTICIPANT_ROLES, Role.CONSOLE)
                 )
-            records = self._records(event.at, payload, effects, answer)
-            return Then(sends=tuple(sends), closes=closes, records=records)
+            return Then(
+                sends=tuple(sends),
+                closes=closes,
+                records=lambda: self._records(event.at, payload, effects, answer),
+            )
 
         return Step(
             commit=commit,

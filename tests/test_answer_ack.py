@@ -253,3 +253,37 @@ async def test_a_fault_in_the_rest_of_a_step_still_arms_the_sessions_next_deadli
             break
     assert runner.state.prompt is not None
     assert "pause" in world.sent
+
+
+async def test_a_pause_leaves_before_its_steps_records_and_consoles(lab, monkeypatch):
+    """A timer's step sends to the participants first (the pause is due now); the consoles'
+    messages and the step's records are made after (server/runner.py `_send_and_record`)."""
+    from server.session_core import SessionCore
+
+    runner, world, _ = lab.session()
+    console = Client(runner, Role.CONSOLE)
+    runner.attach(console.conn)
+    await asyncio.sleep(0)  # the console's catch-up
+    order: list[str] = []
+    for client in (world, console):  # what each takes, as it leaves
+
+        def noted(client=client, take=client._take) -> None:
+            before = len(client.messages)
+            take()
+            order.extend(f"{client.conn.role.value} {m['type']}" for m in client.messages[before:])
+
+        client.conn.push = noted
+    world.conn.wake = lambda: None  # the world's socket sends at `push`, the consoles' at once
+    console.conn.wake = console.conn.push
+    made = SessionCore._records
+
+    def records(self, *args, **kwargs):
+        order.append("records")
+        return made(self, *args, **kwargs)
+
+    monkeypatch.setattr(SessionCore, "_records", records)
+    await lab.open_prompts(runner)
+    pause = order.index("world pause")
+    assert "records" in order[pause:] and "console state" in order[pause:]
+    before = order[:pause]
+    assert "records" not in before and not any(o.startswith("console") for o in before)

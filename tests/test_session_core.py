@@ -179,7 +179,7 @@ def test_nothing_changes_until_the_step_is_accepted():
     assert step.commit.session_values == {"status": "running", "task_index": 0}
     # Not accepted (the commit failed): the same event again makes the same step.
     again = core.event(StartSession(at=T0))
-    assert again == step and again.after == step.after
+    assert again == step and again.after == step.after and again.records == step.records
     core.accept(step)
     assert core.state is step.state and core.seq == 1
     with pytest.raises(IllegalEvent):
