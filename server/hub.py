@@ -19,7 +19,7 @@ from server.prediction import (
     load_for_session,
     unavailable,
 )
-from server.runner import Later, SessionRunner, events_from_log, recovery_pause
+from server.runner import SessionRunner, events_from_log, recovery_pause
 from server.settings import Settings
 from storage.db import Database, ParticipantRow, SessionModelRow, SessionRow
 from storage.model import LiveModel
@@ -67,7 +67,6 @@ class Hub:
         self.runners: dict[str, SessionRunner] = {}
         self.unrecoverable: dict[str, str] = {}  # session id -> why it could not be rebuilt
         self.predictions = PredictionProcess(clock)  # live prediction, started when needed
-        self.later = Later()  # the sessions' steps' rests, one a loop turn (server/runner.py)
 
     # -- studies ------------------------------------------------------------------------------
 
@@ -150,7 +149,6 @@ class Hub:
             clock=self.clock,
             layout=self.settings.layout,
             console_hz=self.settings.console_hz,
-            later=self.later,
         )
         self.runners[row.id] = runner
         runner.start_tasks()

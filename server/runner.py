@@ -199,37 +199,6 @@ class StreamStats:
         )
 
 
-class Later:
-    """The loop's lane for the rests of steps whose urgent part is done: a timer's step once its
-    messages to the participants have left, an answer's once its `answer_ack` has. One
-    session's rest per loop turn, so that what the loop reads in between (another session's
-    answer) waits behind one rest, not behind every rest that is due (docs/timing.md, "Fifth
-    pass"). A session's own next step settles its rest first (`SessionRunner.settle`); the lane
-    only makes sure that nothing waits for long. One per hub, and so per loop."""
-
-    def __init__(self) -> None:
-        self._waiting: deque[SessionRunner] = deque()
-        self._scheduled = False
-
-    def add(self, runner: SessionRunner) -> None:
-        self._waiting.append(runner)
-        if not self._scheduled:
-            self._scheduled = True
-            asyncio.get_running_loop().call_soon(self._next)
-
-    def _next(self) -> None:
-        self._scheduled = False
-        waiting = self._waiting
-        while waiting:
-            runner = waiting.popleft()
-            if runner.unsettled:  # not settled by the session's own next step already
-                runner.settle()
-                break
-        if waiting:
-            self._scheduled = True
-            asyncio.get_running_loop().call_soon(self._next)
-
-
 class SessionRunner:
     def __init__(
         self,
@@ -241,7 +210,6 @@ class SessionRunner:
         clock: Clock,
         layout: DataLayout,
         console_hz: float = 10.0,
-        later: Later | None = None,
     ):
         self.id = row.id
         self.row = row
@@ -270,10 +238,7 @@ class SessionRunner:
         self.map_version = 0
         self._timer: Timer | None = None  # the engine's next deadline (`_arm`)
         self._retry: asyncio.TimerHandle | None = None
-        # Committed steps whose rest waits (`perform`): (step, its participants' messages sent)
-        self._unsettled: deque[tuple[Step, bool]] = deque()
-        self._unsent = 0  # of those, the ones whose participants' messages wait too
-        self._later = later if later is not None else Later()
+        self._unsettled: Step | None = None  # replied to; the rest waits a turn (`perform`)
         self._started = self._stopped = False
         self._tasks: list[asyncio.Task] = []
         self.prediction: SessionPrediction | None = None  # live prediction (server/prediction.py)
@@ -392,7 +357,7 @@ class SessionRunner:
         if self.ended or self._stopped:
             return
         try:
-            self.apply(Tick(at=self.clock.now()), timer=True)
+            self.apply(Tick(at=self.clock.now()))
         except Exception as exc:  # noqa: BLE001 - a fault here must not stop the schedule
             if not isinstance(exc, CommitFailed):  # a storage fault is logged by perform
                 log.exception("session %s: timer step failed", self.id)
@@ -403,25 +368,18 @@ class SessionRunner:
 
     # -- performing steps -------------------------------------------------------------------
 
-    def perform(
-        self, step: Step, reply_to: Connection | None = None, *, timer: bool = False
-    ) -> None:
+    def perform(self, step: Step, reply_to: Connection | None = None) -> None:
         """Commit a step; if the database takes it, make it the session's and carry it out: its
         reply (to `reply_to`), its messages, its records. Raises CommitFailed (logged, nothing
         done) when the commit fails.
 
-        What is urgent goes now, the rest waits its turn in the loop's lane (`Later`):
-        * a step with a reply (an answer's `answer_ack`) sends the reply and nothing else;
-        * a timer's step (`timer`) sends its messages to the participants and the robot (the
-          pause is due now); its consoles' messages and records wait.
-        Any other step (a control, a note, a client coming or going) is carried out at once.
-
-        The session's order holds: whatever the session does next settles what waits first
-        (`settle`), so nothing of a later step is sent or recorded before what an earlier one
-        left. One exception: an answer goes ahead of a timer's step's rest, which holds nothing
-        for a participant (its consoles' messages and records still go before the answer's)."""
-        if self._unsettled and (reply_to is None or self._unsent):
-            self.settle()
+        A step with a reply (an answer's `answer_ack`) sends the reply at once and leaves the
+        rest for the loop's next turn (`settle`): the acknowledgements of answers that arrive
+        together all leave before any of their steps' messages and records are even made. The
+        session's order holds: whatever the session does next (a step, a client coming or
+        going, frames, shutdown) settles first, so nothing of a later step is sent or recorded
+        before what an earlier one left. A timer's step has no reply and is carried out at once."""
+        self.settle()
         commit = step.commit
         if commit is not None:
             try:
@@ -450,47 +408,30 @@ class SessionRunner:
         if reply_to is not None and step.reply is not None:
             reply_to.send(step.reply)
             reply_to.push()  # the acknowledgement leaves now, in this loop turn
-            self._wait(step, sent=False)
-        elif timer and not step.ended:
-            try:
-                self._send_to_participants(step)
-            finally:  # its records wait even when a send failed
-                self._wait(step, sent=True)
-        else:
-            self._carry_out(step)
-
-    @property
-    def unsettled(self) -> bool:
-        """Whether a committed step's rest waits (`perform`)."""
-        return bool(self._unsettled)
-
-    def _wait(self, step: Step, *, sent: bool) -> None:
-        self._unsettled.append((step, sent))
-        if not sent:
-            self._unsent += 1
-        self._later.add(self)
+            self._unsettled = step
+            asyncio.get_running_loop().call_soon(self.settle)
+            return
+        self._carry_out(step)
 
     def settle(self) -> None:
-        """Carry out, in order, the rests of the steps that wait (`perform`). A fault is
-        logged: the step is committed (and acknowledged), and the session goes on."""
-        waiting = self._unsettled
-        while waiting:
-            step, sent = waiting.popleft()
-            if not sent:
-                self._unsent -= 1
-            try:
-                self._carry_out(step, sent=sent)
-            except Exception:  # noqa: BLE001 - what the database holds stands
-                log.exception("session %s: carrying out a committed step failed", self.id)
-
-    def _carry_out(self, step: Step, *, sent: bool = False) -> None:
-        """A committed step's messages (each client's leave now: `Connection.push`; the
-        consoles' with their writers; `sent`: the participants' have gone already), closes and
-        records, then its end and the timer: those even when a message or a record fails (the
-        session's schedule must go on, and its recording be completed at its end; the fault is
-        raised after them). A timer's step arms the next deadline itself."""
+        """Carry out the step whose reply has gone and whose rest waits (`perform`). A fault
+        here is logged: the step is committed and acknowledged, and the session goes on."""
+        step = self._unsettled
+        if step is None:
+            return
+        self._unsettled = None
         try:
-            self._send_and_record(step, sent=sent)
+            self._carry_out(step)
+        except Exception:  # noqa: BLE001 - what the database holds stands
+            log.exception("session %s: carrying out a committed step failed", self.id)
+
+    def _carry_out(self, step: Step) -> None:
+        """A committed step's messages (each client's leave now: `Connection.push`; the
+        consoles' with their writers), closes and records, then its end and the timer: those
+        even when a message or a record fails (the session's schedule must go on, and its
+        recording be completed at its end; the fault is raised after them)."""
+        try:
+            self._send_and_record(step)
         finally:
             if step.ended:
                 self._complete_recording()  # ready for export at once, or once predictions are in
@@ -498,13 +439,13 @@ class SessionRunner:
                     self.db.update_session(session_id=self.id, ended_at=datetime.now(UTC))
                 except Exception:  # noqa: BLE001 - the end itself is committed; this is a detail
                     log.exception("session %s: storing ended_at failed", self.id)
-            if step.state is not None and not sent:
+            if step.state is not None:
                 self._arm()  # the schedule may have changed
 
-    def _send_to_participants(self, step: Step) -> None:
-        """The step's messages to the participants and the robot, pushed now."""
+    def _send_and_record(self, step: Step) -> None:
+        commit = step.commit
         pushed: list[Connection] = []
-        for send in step.sends:
+        for send in step.sends:  # the participants' and the robot's first: a pause is due now
             if send.to is Role.CONSOLE:
                 continue
             if (conn := self.connections.get(send.to)) is not None:
@@ -513,11 +454,6 @@ class SessionRunner:
                     pushed.append(conn)
         for conn in pushed:
             conn.push()
-
-    def _send_and_record(self, step: Step, *, sent: bool) -> None:
-        commit = step.commit
-        if not sent:  # the participants' and the robot's first: a pause is due now
-            self._send_to_participants(step)
         for send in step.sends:  # then the consoles', with their writers
             if send.to is Role.CONSOLE:
                 self._to_consoles(send.message)
@@ -552,14 +488,13 @@ class SessionRunner:
             # holds the event itself.
             asyncio.get_running_loop().call_soon(rec.flush_nowait)
 
-    def apply(self, event: Event, *, timer: bool = False) -> list[Effect]:
-        """Step the engine with an event and perform it (`timer`: the engine's deadline's tick).
-        Raises IllegalEvent (nothing changes) when the engine refuses the event, CommitFailed
-        when the commit fails."""
+    def apply(self, event: Event) -> list[Effect]:
+        """Step the engine with an event and perform it. Raises IllegalEvent (nothing changes)
+        when the engine refuses the event, CommitFailed when the commit fails."""
         step = self.core.event(event)
         if step is None:
             return []
-        self.perform(step, timer=timer)
+        self.perform(step)
         return list(step.effects)
 
     def note(self, *, kind: str, text: str, data: dict | None = None) -> int:
@@ -677,7 +612,7 @@ class SessionRunner:
     def frames(self, conn: Connection, msg: Frames) -> list[ClientError]:
         """The hot path: validate, map the clock, record. Bad frames are reported, good ones
         kept."""
-        if self._unsettled:
+        if self._unsettled is not None:
             self.settle()  # an earlier step's records and effects go first (`perform`)
         if self.ended:
             raise ClientError(ErrorCode.SESSION_NOT_RUNNING, "the session has ended")

@@ -127,8 +127,7 @@ async def test_answers_that_arrive_together_are_all_acknowledged_before_any_foll
     assert [phone.sent for _, _, phone in sessions] == [["answer_ack"]] * 3
     assert [world.sent for _, world, _ in sessions] == [[]] * 3
     assert [runner.recorder.messages for runner, _, _ in sessions] == recorded_before
-    for _ in range(10):  # the next turns (the lane: one session's rest a turn)
-        await asyncio.sleep(0)
+    await asyncio.sleep(0)  # the next turn: each step's messages and records
     assert [phone.sent for _, _, phone in sessions] == [["answer_ack", *FOLLOW_UP[Role.PHONE]]] * 3
     assert [world.sent for _, world, _ in sessions] == [FOLLOW_UP[Role.WORLD]] * 3
     assert all(
@@ -285,51 +284,6 @@ async def test_a_pause_leaves_before_its_steps_records_and_consoles(lab, monkeyp
     monkeypatch.setattr(SessionCore, "_records", records)
     await lab.open_prompts(runner)
     pause = order.index("world pause")
-    assert order[pause + 1 :] == []  # the rest waits its turn in the loop's lane
-    await asyncio.sleep(0)
     assert "records" in order[pause:] and "console state" in order[pause:]
     before = order[:pause]
     assert "records" not in before and not any(o.startswith("console") for o in before)
-
-
-async def test_the_lane_carries_out_one_sessions_rest_a_loop_turn(lab):
-    """Timers that fire together send their pauses at once; their records follow one session a
-    turn, so that what the loop reads in between waits behind one rest, not all of them."""
-    sessions = [lab.session() for _ in range(3)]
-    runners = [runner for runner, _, _ in sessions]
-    await asyncio.sleep(0)  # the starts' rests
-    for _ in range(5):
-        await asyncio.sleep(0)
-    assert not any(r.unsettled for r in runners)
-    lab.clock.jump_to(max(r.core.next_deadline() for r in runners))
-    await asyncio.sleep(0)  # the three timers fire in this turn
-    assert all(r.state.prompt is not None for r in runners)
-    assert all("pause" in world.sent for _, world, _ in sessions)
-    waiting = []
-    for _ in range(3):
-        waiting.append(sum(r.unsettled for r in runners))
-        await asyncio.sleep(0)
-    assert waiting == [3, 2, 1] and not any(r.unsettled for r in runners)
-
-
-async def test_an_answer_goes_ahead_of_its_timer_steps_rest_but_not_its_records(lab):
-    runner, world, phone = lab.session()
-    console = Client(runner, Role.CONSOLE)
-    runner.attach(console.conn)
-    for _ in range(5):
-        await asyncio.sleep(0)
-    console.messages.clear()
-    lab.clock.jump_to(runner.core.next_deadline())
-    await asyncio.sleep(0)  # the timer fires: the pause and its prompt
-    assert runner.unsettled and "prompt" in phone.sent
-    lab.answer(runner, phone)  # in the same turn: acknowledged before the pause's rest
-    assert phone.sent[-1] == "answer_ack" and console.messages == []
-    for _ in range(5):
-        await asyncio.sleep(0)
-    assert phone.sent[-3:] == ["answer_ack", *FOLLOW_UP[Role.PHONE]]
-    states = [m["state"] for m in console.messages if m["type"] == "state"]
-    assert [s["phase"] for s in states] == ["prompting", "running"]  # the pause's, the answer's
-    runner.apply(EndSession(at=lab.clock.now()))
-    await asyncio.sleep(0)
-    events = [e["kind"] for e in recorded(runner, "/protocol/events")]
-    assert events[-3:] == ["tick", "answer", "end"]
