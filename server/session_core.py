@@ -510,7 +510,8 @@ class SessionCore:
         reply = None
         if answer is not None:
             reply = AnswerAck(prompt_id=answer.msg.prompt_id, duplicate=False)
-        answered_after = len(self.answered | answered)
+        # Not len(self.answered | answered): that copies every answered prompt at every step.
+        answered_after = len(self.answered) + len(answered - self.answered)
 
         def then() -> Then:
             # Made after the commit and the reply (Step.after), from this step's values and the
