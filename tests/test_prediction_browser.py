@@ -11,6 +11,7 @@ from pathlib import Path
 from playwright.sync_api import Page, expect
 
 from clients.simulator.client import run_simulation
+from server.process import HTTPError
 from storage.synthetic import synthetic_live_model
 from tests.browser import chromium
 from tests.sessions import one_task_study
@@ -86,7 +87,10 @@ def test_the_console_draws_each_questions_predictions_pauses_and_answers(server_
         page.screenshot(path=str(ARTIFACTS / "prediction.png"), full_page=True)
         card.screenshot(path=str(ARTIFACTS / "prediction-card.png"))
         assert not page_errors, page_errors
-    server.api("POST", f"/api/sessions/{sid}/end")
+    try:  # its one task may have run to its end while the browser looked (a loaded machine)
+        server.api("POST", f"/api/sessions/{sid}/end")
+    except HTTPError as exc:
+        assert (exc.status, exc.body) == (409, {"detail": "not_allowed_while_ended"}), exc
     thread.join(timeout(30))
     assert not errors, errors
 
