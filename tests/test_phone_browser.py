@@ -631,7 +631,9 @@ def test_network_loss_without_any_sign_is_noticed_by_the_ping(live_server, phone
     expect(page.locator("#conn")).to_have_attribute("data-conn", "down", timeout=10 * UNIT_MS)
     relay.cut()
     relay.restore()
-    expect(page.locator("#conn")).to_have_attribute("data-conn", "ok")
+    # Its attempts while nothing got through have grown its backoff to the cap (4 s, +25 %
+    # jitter): the next one may be 5 s away, and a loaded machine adds to that.
+    expect(page.locator("#conn")).to_have_attribute("data-conn", "ok", timeout=20 * UNIT_MS)
     assert wait_for_prompt(page) == prompt_id
     assert wire.sockets >= 2
 
