@@ -16,7 +16,9 @@ Measured, in ms:
   prompt latency = the phone receives the prompt - the engine opened it (ours only)
 Receive times are mapped to each server's clock with a ping burst (protocol.clocksync) first.
 Goals: p99 pause lateness and p99 answer-to-ack each within 1.25x of the bare server's, no frame
-lost. `--load K` streams K times the VR rate.
+lost. The verdict is on the median of the rounds' ratios; every round's samples together
+are also given, with the bootstrap's 90 % interval (within the run: runs differ more).
+`--load K` streams K times the VR rate.
 
 The sessions start spread over one prompt cycle (`--start spread`, the default), as a lab's
 sessions start at their own times, or all at once (`--start together`): then every session
@@ -470,6 +472,21 @@ def row(name: str, values: list[float]) -> str:
     return f"{name:>15} {statistics.median(values):>8.2f} {p99(values):>8.2f} {max(values):>8.2f}"
 
 
+def pooled_ratio(ours: list[float], bare: list[float], *, draws: int = 2000) -> tuple[float, ...]:
+    """The p99 of `ours` over the p99 of `bare`, every round's samples together, and its 90 %
+    interval by the bootstrap (each side resampled with replacement, `draws` times; a fixed
+    seed): one round's p99 is the sixth-worst of some 600 answers, and moves from run to run."""
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    a, b = np.asarray(ours), np.asarray(bare)
+    ratios = np.percentile(rng.choice(a, (draws, a.size)), 99, axis=1) / np.percentile(
+        rng.choice(b, (draws, b.size)), 99, axis=1
+    )
+    low, high = np.percentile(ratios, [5, 95])
+    return float(np.percentile(a, 99) / np.percentile(b, 99)), float(low), float(high)
+
+
 def report(m: dict) -> None:
     lost = m["sent"] - m["recorded"]
     per_frame = m["cpu"] / max(m["recorded"], 1) * 1e6
@@ -523,6 +540,7 @@ def main() -> int:
     makers = [Bare, Ours] + [functools.partial(Ours, checkout=c.resolve()) for c in args.also]
     ratios: dict[str, list[tuple[float, ...]]] = {}
     lost: dict[str, int] = {}
+    pooled: dict[str, dict[str, list[float]]] = {}  # every round's samples, per server
     for n in range(args.rounds):
         results = {}
         with tempfile.TemporaryDirectory() as tmp:
@@ -532,6 +550,9 @@ def main() -> int:
                         measure(target, args.sessions, args.prompts, args.load, spread_s)
                     )
                     results[target.name]["name"] = target.name
+        for name, m in results.items():
+            for k in ("late", "ack"):
+                pooled.setdefault(name, {}).setdefault(k, []).extend(m[k])
         bare = results.pop("bare")
         print(f"round {n + 1} (load average {os.getloadavg()[0]:.1f})")
         report(bare)
@@ -558,6 +579,14 @@ def main() -> int:
             f"{late:.2f}, answer-to-ack {ack:.2f}; frames lost {lost[name]} (goal <= {GOAL}, "
             f"nothing lost): {'met' if ok else 'NOT met'}; at the median: pause late "
             f"{late_median:.2f}, answer-to-ack {ack_median:.2f}"
+        )
+        late_all, ack_all = (
+            pooled_ratio(pooled[name][k], pooled["bare"][k]) for k in ("late", "ack")
+        )
+        print(
+            f"  every round's samples together, ours / bare at p99 [90 % interval]: pause late "
+            f"{late_all[0]:.2f} [{late_all[1]:.2f}, {late_all[2]:.2f}], answer-to-ack "
+            f"{ack_all[0]:.2f} [{ack_all[1]:.2f}, {ack_all[2]:.2f}]"
         )
     return 0
 
