@@ -7,48 +7,22 @@ from __future__ import annotations
 
 import asyncio
 import json
-import time
 from collections import Counter
 
 from mcap.reader import make_reader
 
-from clients.simulator.client import run_simulation
 from protocol.engine import EVENT_ADAPTER, Engine, Phase
 from protocol.study import parse_study
+from tests.sessions import started_session
 from tests.timeouts import timeout
-
-
-async def wait_until_streaming(server, sid: str, seconds: float = 10.0) -> None:
-    """Until the world is connected and has announced its streams (no fixed sleep)."""
-    deadline = time.monotonic() + timeout(seconds)
-    while time.monotonic() < deadline:
-        health = server.api("GET", f"/api/sessions/{sid}/streams")
-        if any(c["role"] == "world" for c in health["clients"]) and health["streams"]:
-            return
-        await asyncio.sleep(0.01)
-    raise AssertionError("the simulated world did not connect and announce its streams")
 
 
 async def test_a_simulated_session_answers_every_prompt_once_and_its_log_replays(server_factory):
     mode = "vr"
     server = server_factory(time_scale=60.0)
-    session = server.api(
-        "POST", "/api/sessions", {"mode": mode, "participant_code": "SIM", "seed": 11}
-    )
-    sid = session["id"]
-    creds = server.api("GET", f"/api/sessions/{sid}/credentials")
-    simulation = asyncio.create_task(
-        run_simulation(
-            server.ws_url,
-            world_token=creds["world_token"],
-            phone_token=creds["phone_token"],
-            mode=mode,
-            seed=3,
-        )
-    )
-    await wait_until_streaming(server, sid)
-    server.api("POST", f"/api/sessions/{sid}/start")
-    result = await asyncio.wait_for(simulation, 240)
+    body = {"mode": mode, "participant_code": "SIM", "seed": 11}
+    sid, simulation = await started_session(server, body, seed=3, seconds=240)
+    result = await asyncio.wait_for(simulation, timeout(240))
 
     final = server.api("GET", f"/api/sessions/{sid}")
     assert final["status"] == "ended" and final["ended_reason"] == "completed"
