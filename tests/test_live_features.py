@@ -25,6 +25,10 @@ def live_windows(
     (`LiveBuffer.hold`, as a session rebuilt after a restart holds those it reads back). Returns
     the windows by prompt id, the buffer and the number of frames fed."""
     buffer, windows, pending, fed = LiveBuffer(), {}, [], 0
+
+    def hold() -> None:  # the earliest prompt still waiting, as the prediction process holds it
+        buffer.hold(min((p[1] for p in pending), default=None))
+
     _, stream = read_records(recording)
     for channel, message in stream:
         if channel.topic == "/protocol/effects":
@@ -32,7 +36,7 @@ def live_windows(
             buffer.add_effect(effect)
             if effect["kind"] == "pause":
                 pending.append((effect["prompt"]["id"], effect["active"], effect["due"]))
-                buffer.hold(min(p[1] for p in pending))
+                hold()
         elif channel.topic.startswith("/world/"):
             buffer.add_frame(
                 channel.topic.removeprefix("/world/"),
@@ -43,12 +47,12 @@ def live_windows(
         for prompt in [p for p in pending if buffer.ready(p[2]) and not late]:
             windows[prompt[0]] = buffer.window(prompt[1], prompt[2])
             pending.remove(prompt)
-            buffer.hold(min((p[1] for p in pending), default=None))
+            hold()
     while pending:  # late, or the streams ended before showing a later frame
         prompt_id, active, due = pending[0]
         windows[prompt_id] = buffer.window(active, due)
         pending.pop(0)
-        buffer.hold(min((p[1] for p in pending), default=None))
+        hold()
     return windows, buffer, fed
 
 
