@@ -47,6 +47,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 from websockets.asyncio.client import connect
 
 from clients.simulator.load import STREAMS, TICK_NS, fast_switching_study, tick_frames
@@ -476,8 +477,6 @@ def pooled_ratio(ours: list[float], bare: list[float], *, draws: int = 2000) -> 
     """The p99 of `ours` over the p99 of `bare`, every round's samples together, and its 90 %
     interval by the bootstrap (each side resampled with replacement, `draws` times; a fixed
     seed): one round's p99 is the sixth-worst of some 600 answers, and moves from run to run."""
-    import numpy as np
-
     rng = np.random.default_rng(0)
     a, b = np.asarray(ours), np.asarray(bare)
     ratios = np.percentile(rng.choice(a, (draws, a.size)), 99, axis=1) / np.percentile(
