@@ -532,7 +532,7 @@ class Simulation:
             self._frozen = False
             self._unhold_at = None
             self._pending_behaviours.clear()
-            started = self._server_moment()
+            started = self._client_time(message.due)
             self._restart_steps(started)
             self._queue_task_frames(started)
         elif isinstance(message, BehaviourMsg):
@@ -563,7 +563,7 @@ class Simulation:
             if message.prompt is not None and self.answer_link is self.world_link:
                 self._on_prompt(message.prompt)
         elif isinstance(message, ResumeMsg):
-            self._resume_at(self._server_moment())
+            self._resume_at(self._client_time(message.due))
         elif isinstance(message, TaskEndedMsg):
             log.info("task %d ended (%s)", message.task_index, message.reason)
             if message.task_index not in self._ended_tasks:
@@ -582,6 +582,13 @@ class Simulation:
     def _server_moment(self) -> int:
         """Client time at which the server most likely sent the message we are handling."""
         return self.clock.now() - self._one_way
+
+    def _client_time(self, due: int | None) -> int:
+        """Client time of a moment the server names (a task's start, a resume), else our best
+        guess of when it sent the message. The server's moment keeps the world's active time
+        the server's: a message we handle late (a busy machine) must not shift the world behind,
+        or each later switch would show up late in what the participant saw."""
+        return self._server_moment() if due is None else due - self._offset
 
     def _pause_at(self, at: int) -> None:
         """Stop the world's active time at client time `at` (the pause's due)."""
