@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import re
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -30,16 +31,20 @@ def exported(tmp_path_factory):
 def test_the_forest_beats_the_random_baseline_leave_one_participant_out(exported):
     ds = exported
     assert len(set(ds.meta["participant_code"].tolist())) == len(SIM_PARTICIPANTS) >= 3
-    config = Config(protocol="lopo", models=("random", "rf"), questions=["competence"])
-    results = run(ds, config)  # Fig. 6's protocol: Nav.+Facial features
+    # Fig. 6's protocol (Nav.+Facial features), over five seeds: one participant's eight test
+    # samples make one seed's F1 a coarse figure, for the random draws as much as the forest.
+    config = Config(protocol="lopo", models=("random", "rf"), questions=["competence"], seeds=5)
+    results = run(ds, config)
     assert len(results.splits[""]) == len(SIM_PARTICIPANTS)
     # The simulated participants rate what the robot did, and react to it in their faces.
     forest = results.cell("competence", "rf", "nav+facial", "binary_f1")
     random = results.cell("competence", "random", "nav+facial", "binary_f1")
     assert len(forest.values) == len(SIM_PARTICIPANTS)
     assert forest.mean > random.mean, (forest.values, random.values)
-    again = run(ds, config)  # seeds are fixed: the same export gives the same scores
-    assert [r.scores for r in again.runs] == [r.scores for r in results.runs]
+    # Seeds are fixed: the same export gives the same scores (the first seed's, run again).
+    again = run(ds, replace(config, seeds=1))
+    first = [r.scores for r in results.runs if r.seed == again.runs[0].seed]
+    assert [r.scores for r in again.runs] == first
 
 
 def test_the_nav_features_are_what_the_navigation_rendering_showed(exported):
