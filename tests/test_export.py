@@ -4,8 +4,10 @@ trajectories, damaged and missing data, and simulated sessions from a real serve
 from __future__ import annotations
 
 import asyncio
+import fcntl
 import hashlib
 import math
+import os
 import shutil
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -660,7 +662,7 @@ def test_the_options_name_the_resnet_weights_by_content_as_well_as_by_file_name(
 
 SIM_TIME_SCALE = 20.0  # faster and the simulated world falls behind the clock on a busy machine
 SIM_PARTICIPANTS = ("P01", "P02", "P03", "P04", "P05", "P06")
-_SIMULATED: dict[str, Path] = {}  # one simulated study per test run, shared with test_baseline
+_SIMULATED: dict[str, Path] = {}  # this process's simulated study, shared with test_baseline
 
 
 def short_study() -> str:
@@ -686,16 +688,27 @@ async def _run_sessions(server: LiveServer, study_id: str) -> list[str]:
 
 def simulated_study(tmp_path_factory) -> Path:
     """A data folder with one completed session per participant, from a real server on loopback
-    and the simulator over websockets (made once per test run)."""
+    and the simulator over websockets, made once per test run: pytest-xdist's workers share the
+    run's temporary folder, and the first to take its lock makes the study for all of them (the
+    others wait, where each made its own before: 30 s of two cores)."""
     if "data" not in _SIMULATED:
-        data_dir = tmp_path_factory.mktemp("simulated-study")
-        server = LiveServer(data_dir, time_scale=SIM_TIME_SCALE)
-        server.start()
-        try:
-            study = server.api("POST", "/api/studies", text_body=short_study())
-            asyncio.run(_run_sessions(server, study["id"]))
-        finally:
-            server.stop()
+        worker = os.environ.get("PYTEST_XDIST_WORKER")
+        root = tmp_path_factory.getbasetemp()
+        root = root.parent if worker else root  # the workers' folders lie side by side
+        data_dir, done = root / "simulated-study", root / "simulated-study.done"
+        with open(root / "simulated-study.lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+            if not done.exists():  # not made yet, or its maker failed half-way: start afresh
+                shutil.rmtree(data_dir, ignore_errors=True)
+                data_dir.mkdir()
+                server = LiveServer(data_dir, time_scale=SIM_TIME_SCALE)
+                server.start()
+                try:
+                    study = server.api("POST", "/api/studies", text_body=short_study())
+                    asyncio.run(_run_sessions(server, study["id"]))
+                finally:
+                    server.stop()
+                done.touch()
         _SIMULATED["data"] = data_dir
     return _SIMULATED["data"]
 
