@@ -55,10 +55,14 @@ class KeepingConnection:
 
 
 def connected_simulation(clock: ManualClock) -> tuple[Simulation, KeepingConnection]:
-    sim = Simulation(
-        "http://127.0.0.1:1", world_token="w", phone_token=None, mode="vr", seed=3,
+    sim = Simulation(  # never connects: the test hands it the server's messages itself
+        "http://127.0.0.1:1",
+        world_token="w",
+        phone_token=None,
+        mode="vr",
+        seed=3,
         stop_after_session=True,
-    )  # fmt: skip
+    )
     sim.clock = clock
     ws = KeepingConnection()
     sim.world_link.ws, sim.world_link.welcomed, sim.world_link.announced = ws, True, True
