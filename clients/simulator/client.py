@@ -222,6 +222,7 @@ class Simulation:
         self._step_base = 0  # client time of step 0 since the last (re)start of stepping
         self._step_k = 0
         self._offset = 0  # server clock = client clock + offset (from the world link's probes)
+        self._grid_offset = 0  # the offset the world's step grid was laid out with
         self._one_way = 0  # half the best round trip: how long ago the server acted
         self._pending_behaviours: list[tuple[float, str]] = []  # (task active s, behaviour)
         self._unhold_at: int | None = None  # real mode: the robot goes on at this client time
@@ -397,6 +398,7 @@ class Simulation:
         link.estimator = ClockEstimator()
         if link is self.world_link:
             self._offset = welcome.server_time - self._server_moment()
+            self._grid_offset = self._offset  # a new clock: the grid is laid out afresh below
         state = welcome.state
         log.info(
             "%s: joined session %s (phase %s, task %s, time scale %g)",
@@ -532,9 +534,16 @@ class Simulation:
             self._frozen = False
             self._unhold_at = None
             self._pending_behaviours.clear()
-            started = self._client_time(message.due)
-            self._restart_steps(started)
-            self._queue_task_frames(started)
+            # A catch-up after a mid-task connect (`t` set) starts the world now: its `due` is
+            # the task's start, long before the world was there.
+            started = self._client_time(message.due if message.t is None else None)
+            # A late-handled task_ended let the old task's steps run past this start: the new
+            # task's frames begin after them (capture times never go back), and the world
+            # makes up the interval without frames, so its active time stays the server's.
+            behind = max(0, self._last_step_frame() - started)
+            self._restart_steps(started + behind)
+            self._fast_forward(behind)
+            self._queue_task_frames(started + behind)
         elif isinstance(message, BehaviourMsg):
             if self._task_active and message.task_index == world.task_index:
                 log.debug(
@@ -688,7 +697,8 @@ class Simulation:
             estimate = link.estimator.add_burst(probes) if probes else None
             if estimate is not None:
                 if link is self.world_link:
-                    self._offset, self._one_way = estimate.offset, max(0, estimate.rtt) // 2
+                    self._one_way = max(0, estimate.rtt) // 2
+                    self._set_offset(estimate.offset)
                 log.debug(
                     "%s: clock offset %d ns, rtt %d ns, drift %.3f ppm",
                     link.role,
@@ -699,10 +709,37 @@ class Simulation:
                 await link.send(clock_report(estimate))
             await asyncio.sleep(CLOCK_RESYNC_S)
 
+    def _set_offset(self, offset: int) -> None:
+        """Take a new estimate of the world link's clock offset. A world stepping on a grid laid
+        out with an older one moves to the new one, its active time kept the server's: before
+        the first ping burst the offset is the welcome's, wrong by as long as the welcome took
+        to be handled, and a task started then would otherwise lag (or lead) by as much."""
+        self._offset = offset
+        shift = offset - self._grid_offset  # > 0: the grid started late
+        if not self._stepping() or abs(shift) <= NS_PER_S // STEP_HZ:
+            return  # a frozen world restarts on the new offset; within a step is the grid's
+        log.debug("the world's clock offset moved by %+.3f s", shift / NS_PER_S)
+        if shift > 0:
+            self._fast_forward(shift)  # the interval went by without frames
+        else:
+            self._step_base -= shift  # stand still as long
+        if self._unhold_at is not None:  # real mode: the robot's moment to go on moves too
+            self._unhold_at -= shift
+            missed = self._last_step_time() - self._unhold_at
+            if missed > 0:  # it lies behind the steps taken: the robot makes up the interval
+                self._apply_unhold(self._unhold_at)
+                self._fast_forward(missed)
+        self._grid_offset = offset
+
     # ------------------------------------------------------------------------ stepping, frames
 
     def _restart_steps(self, at: int) -> None:
         self._step_base, self._step_k = at, 0
+        self._grid_offset = self._offset
+
+    def _last_step_frame(self) -> int:
+        """The capture time of the latest step's frames (0 before any)."""
+        return max(self._last_t[name] for name, _ in _EVERY_STEP)
 
     def _last_step_time(self) -> int:
         return self._step_base + self._step_k * NS_PER_S // STEP_HZ
