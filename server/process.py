@@ -111,6 +111,7 @@ class ServerProcess:
                 return self
             except (urllib.error.URLError, ConnectionError, HTTPError):
                 time.sleep(0.05)
+        self.stop()  # not answering in time: it must not go on writing into the data folder
         raise ServerDidNotStart(f"server did not start: {self.log()}")
 
     def log(self) -> str:

@@ -702,8 +702,8 @@ def simulated_study(tmp_path_factory) -> Path:
                 shutil.rmtree(data_dir, ignore_errors=True)
                 data_dir.mkdir()
                 server = LiveServer(data_dir, time_scale=SIM_TIME_SCALE)
-                server.start()
                 try:
+                    server.start()
                     study = server.api("POST", "/api/studies", text_body=short_study())
                     asyncio.run(_run_sessions(server, study["id"]))
                 finally:
