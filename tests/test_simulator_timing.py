@@ -251,3 +251,50 @@ def test_a_late_handled_task_end_does_not_set_the_next_task_behind():
     task_1 = [t for t in gaze if t > ended + late]
     assert task_1[0] == ended + late + STEP
     assert sim.world.time == pytest.approx(10.0 - HORIZON_S, abs=1.5 / STEP_HZ)
+
+
+def test_a_reconnected_worlds_catch_up_for_its_own_task_lets_it_go_on_where_it_was():
+    """The world link drops 45 s into a task (spinning since 40 s) and comes back; the server's
+    catch-up names the task and its behaviour. The robot stays where it is, with the spin it
+    had, and the task's time is not counted twice."""
+    clock = ManualClock(T0)
+    sim, _ = connected_simulation(clock)
+
+    async def session() -> None:
+        await sim._dispatch_world(task_started(0, due=T0))
+        await sim._dispatch_world(
+            BehaviourMsg(task_index=0, behaviour="nav_stack", previous=None, t=0)
+        )
+        await sim._dispatch_world(
+            BehaviourMsg(task_index=0, behaviour="spinning", previous="nav_stack", t=40 * S)
+        )
+        run_until(sim, clock, T0 + 45 * S)
+        world = sim.world
+        before = (world.rx, world.ry, world.ryaw, world.time, world.recent_behaviours(8.0))
+        await sim._dispatch_world(task_started(0, due=None, t=45 * S))
+        await sim._dispatch_world(
+            BehaviourMsg(task_index=0, behaviour="spinning", previous="nav_stack", t=40 * S)
+        )
+        assert (world.rx, world.ry, world.ryaw, world.time, world.recent_behaviours(8.0)) == before
+        assert sim._active_before_task == 0
+
+    asyncio.run(session())
+
+
+def test_a_world_that_joins_a_task_midway_shows_its_behaviour_at_once():
+    """A world that first connects 45 s into a task (spinning since 40 s) starts the task with
+    the task's active time, so the catch-up's switch applies now, not 40 s later."""
+    clock = ManualClock(T0 + 45 * S)
+    sim, _ = connected_simulation(clock)
+
+    async def session() -> None:
+        await sim._dispatch_world(task_started(0, due=None, t=45 * S))
+        await sim._dispatch_world(
+            BehaviourMsg(task_index=0, behaviour="spinning", previous="nav_stack", t=40 * S)
+        )
+        run_until(sim, clock, T0 + 47 * S)
+
+    asyncio.run(session())
+    assert sim.world.behaviour == "spinning"
+    assert sim.world.time == pytest.approx(47.0 - HORIZON_S, abs=1.5 / STEP_HZ)
+    assert sim._tracking_active is False  # the earlier active time is not the world's to add up

@@ -521,13 +521,26 @@ class Simulation:
     async def _dispatch_world(self, message: BaseModel) -> None:
         world = self.world
         if isinstance(message, TaskStartedMsg):
+            if (
+                message.t is not None
+                and self._task_active
+                and message.task_index == world.task_index
+            ):
+                # The catch-up after a reconnect to the task the world is in: the welcome has
+                # lined it up (_resume_world_from); starting it again would put the robot back
+                # at the start and count the task's time twice.
+                log.debug("task %d goes on after the reconnect", message.task_index)
+                return
             log.info("task %d (%s) started", message.task_index, message.name)
             if world.task_index is not None:
                 self._active_before_task += round(world.time * NS_PER_S)
+            if message.t is not None:  # joined this task midway: earlier active time unknown
+                self._tracking_active = False
             world.start_task(
                 message.task_index,
                 (message.start.x, message.start.y, message.start.yaw),
                 (message.goal.x, message.goal.y),
+                active_s=0.0 if message.t is None else message.t / NS_PER_S,
             )
             self._task_active = True
             self._goal_pending = None
@@ -545,7 +558,18 @@ class Simulation:
             self._fast_forward(behind)
             self._queue_task_frames(started + behind)
         elif isinstance(message, BehaviourMsg):
-            if self._task_active and message.task_index == world.task_index:
+            current = self._task_active and message.task_index == world.task_index
+            if (
+                current
+                and not self._pending_behaviours
+                and message.behaviour == world.behaviour
+                and message.t / NS_PER_S <= world.time + 0.5 / STEP_HZ
+            ):
+                # A catch-up's behaviour that the world already shows (the welcome set it):
+                # setting it again would plan it afresh (another way to spin, another wrong
+                # goal). The paper's schedules never repeat a behaviour back to back.
+                log.debug("behaviour %s: already shown", message.behaviour)
+            elif current:
                 log.debug(
                     "behaviour %s at task time %.2f s (world %.2f s)",
                     message.behaviour,

@@ -464,9 +464,15 @@ class World:
     # ---------------------------------------------------------------------------- task control
 
     def start_task(
-        self, task_index: int, start_pose: tuple[float, float, float], goal: tuple[float, float]
+        self,
+        task_index: int,
+        start_pose: tuple[float, float, float],
+        goal: tuple[float, float],
+        active_s: float = 0.0,
     ) -> None:
-        """Place robot and follower at the task's start; the robot waits for its first behaviour."""
+        """Place robot and follower at the task's start; the robot waits for its first behaviour.
+        `active_s`: the task's active time now, for a world that joins a task midway (its
+        behaviours' switch times are the task's)."""
         self.task_index = task_index
         self.goal_xy = (float(goal[0]), float(goal[1]))
         self.rx, self.ry, self.ryaw = (
@@ -479,7 +485,7 @@ class World:
         self._path = None
         self.wrong_goal = None
         self.plan_failed = False
-        self.time = 0.0
+        self.time = float(active_s)
         self.held = False
         self._log = []
         self._segment_rng = None
