@@ -105,11 +105,12 @@ class ServerProcess:
         deadline = time.monotonic() + 20 * self.timeout_scale
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
+                self.stop()  # closes its log
                 raise ServerDidNotStart(f"server exited: {self.log()}")
             try:
                 self.api("GET", "/api/health", auth=False)
                 return self
-            except (urllib.error.URLError, ConnectionError, HTTPError):
+            except (OSError, HTTPError):  # refused, reset, or no reply within the timeout
                 time.sleep(0.05)
         self.stop()  # not answering in time: it must not go on writing into the data folder
         raise ServerDidNotStart(f"server did not start: {self.log()}")

@@ -16,8 +16,11 @@ from protocol.messages import (
     PauseMsg,
     Pose,
     ResumeMsg,
+    Role,
+    SessionState,
     TaskEndedMsg,
     TaskStartedMsg,
+    Welcome,
 )
 from protocol.study import default_study
 
@@ -40,6 +43,9 @@ class ManualClock:
 
     def set(self, now: int) -> None:
         self._now = now
+
+    def anchor(self, server_time: int, scale: float) -> None:
+        pass  # set by hand
 
 
 class KeepingConnection:
@@ -157,9 +163,11 @@ def test_a_corrected_clock_offset_moves_the_worlds_steps_onto_the_servers_time(
     """The client's clock runs 7 s behind the server's. Until the first ping burst is back the
     offset is the welcome's, wrong by `error_s` (the welcome was handled late, or early: the
     sign is the test's), and the task starts on that estimate. The burst's estimate comes while
-    the world runs, or during the first pause (in real mode after the resume was handled, while
-    the robot still waits for its moment to go on). Either way the world has 36 s of active
-    time at the first pause and 48 s at the second, as the server's schedule says."""
+    the world runs, or just after the first pause's resume was handled (in real mode, with the
+    welcome's offset too low, while the robot still waits for its moment to go on). Either way
+    the world has 36 s of active time at the first pause and 48 s at the second, as the
+    server's schedule says, and was stepped through as much time as went by: no interval is
+    simulated twice."""
     offset, error = 7 * S, int(error_s * S)
     clock = ManualClock(T0 - offset)
     sim, _ = connected_simulation(clock, mode)
@@ -188,6 +196,9 @@ def test_a_corrected_clock_offset_moves_the_worlds_steps_onto_the_servers_time(
 
     asyncio.run(session())
     assert sim.world.time == pytest.approx(48.0, abs=1.5 / STEP_HZ)
+    # VR: frozen through the pause; real: the people walked on through its 14 s.
+    stepped = 48.0 if mode == "vr" else 62.0
+    assert sim.world.total_time == pytest.approx(stepped, abs=2.5 / STEP_HZ)
 
 
 def test_a_resume_without_its_moment_steps_from_when_the_server_most_likely_sent_it():
@@ -212,8 +223,9 @@ def test_a_resume_without_its_moment_steps_from_when_the_server_most_likely_sent
 
 
 def test_a_mid_task_catch_up_starts_the_world_when_it_joined_not_at_the_tasks_start():
-    """A world that connects 20 s into a task gets the task's start (`due`) with its active
-    time (`t`): its steps begin now, not with 20 s of frames for an interval it was not in."""
+    """A catch-up that names the task's start (`due`, which the message's schema allows
+    beside `t`; today's server sends `t` alone) to a world that connects 20 s into the task:
+    its steps begin now, not with 20 s of frames for an interval it was not in."""
     clock = ManualClock(T0 + 20 * S)
     sim, ws = connected_simulation(clock)
 
@@ -230,8 +242,9 @@ def test_a_mid_task_catch_up_starts_the_world_when_it_joined_not_at_the_tasks_st
 
 def test_a_late_handled_task_end_does_not_set_the_next_task_behind():
     """Task 0 ends and task 1 starts at the same server moment, but the end reaches the world
-    0.4 s late: it stepped task 0 on past its end. Task 1's frames begin after those (capture
-    times never go back), and its world has the server's active time all the same."""
+    0.4 s late: it stepped task 0 on past its end. Task 1's steps begin after those, one
+    capture time each (they used to be clamped onto task 0's last), and its world has the
+    server's active time all the same."""
     late = 4 * S // 10
     clock = ManualClock(T0)
     sim, ws = connected_simulation(clock)
@@ -282,10 +295,13 @@ def test_a_reconnected_worlds_catch_up_for_its_own_task_lets_it_go_on_where_it_w
 
 
 def test_a_world_that_joins_a_task_midway_shows_its_behaviour_at_once():
-    """A world that first connects 45 s into a task (spinning since 40 s) starts the task with
-    the task's active time, so the catch-up's switch applies now, not 40 s later."""
+    """A world that first connects 45 s into a task (spinning since 40 s), after 30 s of
+    earlier tasks, starts the task with the task's active time, so the catch-up's switch
+    applies now, not 40 s later; the welcome's session active time gives it the earlier tasks'
+    sum, so later reconnects can realign it."""
     clock = ManualClock(T0 + 45 * S)
     sim, _ = connected_simulation(clock)
+    sim._tracking_active, sim._welcome_active = False, 75 * S  # a first welcome mid-session
 
     async def session() -> None:
         await sim._dispatch_world(task_started(0, due=None, t=45 * S))
@@ -297,4 +313,102 @@ def test_a_world_that_joins_a_task_midway_shows_its_behaviour_at_once():
     asyncio.run(session())
     assert sim.world.behaviour == "spinning"
     assert sim.world.time == pytest.approx(47.0 - HORIZON_S, abs=1.5 / STEP_HZ)
-    assert sim._tracking_active is False  # the earlier active time is not the world's to add up
+    assert sim._tracking_active is True
+    assert sim._active_before_task == 30 * S
+
+
+def welcome(server_time: int, active: int, phase: str = "running") -> Welcome:
+    state = SessionState(
+        session_id="s",
+        mode="real",
+        phase=phase,
+        task_index=0,
+        task_count=1,
+        behaviour="nav_stack",
+        active=active,
+        at=server_time,
+    )
+    return Welcome(
+        role=Role.WORLD, session_id="s", time_scale=1.0, server_time=server_time, state=state
+    )
+
+
+@pytest.mark.parametrize("restarted", [False, True])
+def test_a_real_mode_reconnect_keeps_the_worlds_steps_and_takes_the_next_estimate_as_its_clock(
+    restarted,
+):
+    """Real mode, the offset known from ping bursts; at 20 s the world link reconnects and the
+    welcome is handled 0.3 s late (its offset is 0.3 s low), to the same server or to one
+    restarted with another clock (1,000 s ahead). The world stepped on through it; the next
+    burst's estimate is that server's clock, not a correction of the world's steps: the world
+    has 36 s of active time at a pause due at 36 s."""
+    offset, late = 7 * S, 3 * S // 10
+    jump = 1_000 * S if restarted else 0
+    clock = ManualClock(T0 - offset)
+    sim, _ = connected_simulation(clock, "real")
+    sim._offset = sim._grid_offset = offset
+
+    def client(server_time: int) -> int:
+        return server_time - offset
+
+    async def session() -> None:
+        await sim._dispatch_world(task_started(0, due=T0))
+        await sim._dispatch_world(
+            BehaviourMsg(task_index=0, behaviour="nav_stack", previous=None, t=0)
+        )
+        run_until(sim, clock, client(T0 + 20 * S) + late)
+        await sim._on_welcome(sim.world_link, welcome(T0 + 20 * S + jump, active=20 * S))
+        run_until(sim, clock, client(T0 + 21 * S))
+        sim._set_offset(offset + jump)  # the first burst on the new link
+        run_until(sim, clock, client(T0 + 36 * S))
+        await sim._dispatch_world(PauseMsg(reason="experimenter", due=T0 + 36 * S + jump))
+
+    asyncio.run(session())
+    assert sim.world.time == pytest.approx(36.0, abs=1.5 / STEP_HZ)
+
+
+@pytest.mark.parametrize("mode", ["vr", "real"])
+def test_a_world_that_joins_during_a_pause_goes_on_at_the_resume(mode):
+    """A world that first connects 14 s into a pause (at 36 s of active time) gets the
+    catch-up: the task with its active time, the behaviour, and the pause with its due, long
+    past. The pause ran past nothing of this world's, so it goes on at the resume, and has
+    48 s of active time 12 s after it."""
+    clock = ManualClock(T0 + 50 * S)
+    sim, _ = connected_simulation(clock, mode)
+    sim._welcome_active = 36 * S
+
+    async def session() -> None:
+        await sim._dispatch_world(task_started(0, due=None, t=36 * S))
+        await sim._dispatch_world(
+            BehaviourMsg(task_index=0, behaviour="nav_stack", previous=None, t=0)
+        )
+        await sim._dispatch_world(PauseMsg(reason="experimenter", due=T0 + 36 * S))
+        run_until(sim, clock, T0 + 60 * S)
+        await sim._dispatch_world(ResumeMsg(due=T0 + 60 * S))
+        run_until(sim, clock, T0 + 72 * S)
+        await sim._dispatch_world(PauseMsg(reason="experimenter", due=T0 + 72 * S))
+
+    asyncio.run(session())
+    assert sim.world.time == pytest.approx(48.0, abs=1.5 / STEP_HZ)
+
+
+def test_a_switch_to_the_behaviour_shown_is_a_new_segment_even_when_handled_late():
+    """A study may schedule a behaviour twice in a row. Its switch, handled after the world
+    reached its time, starts a new segment (a new plan): only a catch-up's behaviour that the
+    world already shows is left as it is."""
+    clock = ManualClock(T0)
+    sim, _ = connected_simulation(clock)
+
+    async def session() -> None:
+        await sim._dispatch_world(task_started(0, due=T0))
+        await sim._dispatch_world(
+            BehaviourMsg(task_index=0, behaviour="spinning", previous=None, t=0)
+        )
+        run_until(sim, clock, T0 + 40 * S + S // 5)  # the world is past 40 s
+        await sim._dispatch_world(
+            BehaviourMsg(task_index=0, behaviour="spinning", previous="spinning", t=40 * S)
+        )
+        run_until(sim, clock, T0 + 44 * S)
+
+    asyncio.run(session())
+    assert [name for name, _ in sim.world.recent_behaviours(8.0)] == ["spinning", "spinning"]

@@ -222,7 +222,14 @@ class Simulation:
         self._step_base = 0  # client time of step 0 since the last (re)start of stepping
         self._step_k = 0
         self._offset = 0  # server clock = client clock + offset (from the world link's probes)
-        self._grid_offset = 0  # the offset the world's step grid was laid out with
+        # The offset the world's step grid was laid out with; None: the grid went on through a
+        # reconnect (real mode), and the next estimate is taken as its own, without a shift.
+        self._grid_offset: int | None = 0
+        self._joined_grid = (
+            False  # the grid began mid-task (a catch-up): no earlier pause ran on it
+        )
+        self._catch_up_behaviour = False  # the next behaviour is a catch-up's, not a switch
+        self._welcome_active: int | None = None  # the world link's last welcome: session active
         self._one_way = 0  # half the best round trip: how long ago the server acted
         self._pending_behaviours: list[tuple[float, str]] = []  # (task active s, behaviour)
         self._unhold_at: int | None = None  # real mode: the robot goes on at this client time
@@ -398,7 +405,10 @@ class Simulation:
         link.estimator = ClockEstimator()
         if link is self.world_link:
             self._offset = welcome.server_time - self._server_moment()
-            self._grid_offset = self._offset  # a new clock: the grid is laid out afresh below
+            # In VR the grid is laid out afresh below (on this offset); in real mode it goes on,
+            # and what this server's clock is to it comes with the first ping burst.
+            self._grid_offset = None
+            self._welcome_active = welcome.state.active
         state = welcome.state
         log.info(
             "%s: joined session %s (phase %s, task %s, time scale %g)",
@@ -521,6 +531,7 @@ class Simulation:
     async def _dispatch_world(self, message: BaseModel) -> None:
         world = self.world
         if isinstance(message, TaskStartedMsg):
+            self._catch_up_behaviour = message.t is not None  # the current behaviour comes next
             if (
                 message.t is not None
                 and self._task_active
@@ -534,8 +545,13 @@ class Simulation:
             log.info("task %d (%s) started", message.task_index, message.name)
             if world.task_index is not None:
                 self._active_before_task += round(world.time * NS_PER_S)
-            if message.t is not None:  # joined this task midway: earlier active time unknown
-                self._tracking_active = False
+            if message.t is not None:
+                # Joined this task midway: the welcome's session active time (sent with this
+                # catch-up, at the same moment) less the task's is what the earlier tasks had.
+                known = self._welcome_active is not None
+                if self._welcome_active is not None:
+                    self._active_before_task = self._welcome_active - message.t
+                self._tracking_active = known
             world.start_task(
                 message.task_index,
                 (message.start.x, message.start.y, message.start.yaw),
@@ -547,27 +563,23 @@ class Simulation:
             self._frozen = False
             self._unhold_at = None
             self._pending_behaviours.clear()
-            # A catch-up after a mid-task connect (`t` set) starts the world now: its `due` is
-            # the task's start, long before the world was there.
+            # A catch-up after a mid-task connect (`t` set) starts the world now, even if it
+            # names the task's start (`due`): that lies long before the world was there.
             started = self._client_time(message.due if message.t is None else None)
             # A late-handled task_ended let the old task's steps run past this start: the new
             # task's frames begin after them (capture times never go back), and the world
             # makes up the interval without frames, so its active time stays the server's.
             behind = max(0, self._last_step_frame() - started)
             self._restart_steps(started + behind)
+            self._joined_grid = message.t is not None
             self._fast_forward(behind)
             self._queue_task_frames(started + behind)
         elif isinstance(message, BehaviourMsg):
             current = self._task_active and message.task_index == world.task_index
-            if (
-                current
-                and not self._pending_behaviours
-                and message.behaviour == world.behaviour
-                and message.t / NS_PER_S <= world.time + 0.5 / STEP_HZ
-            ):
-                # A catch-up's behaviour that the world already shows (the welcome set it):
-                # setting it again would plan it afresh (another way to spin, another wrong
-                # goal). The paper's schedules never repeat a behaviour back to back.
+            catch_up, self._catch_up_behaviour = self._catch_up_behaviour, False
+            if current and catch_up and message.behaviour == world.behaviour:
+                # The catch-up's behaviour, which the world already shows (the welcome set it):
+                # setting it again would plan it afresh (another way to spin, another wrong goal).
                 log.debug("behaviour %s: already shown", message.behaviour)
             elif current:
                 log.debug(
@@ -625,6 +637,8 @@ class Simulation:
 
     def _pause_at(self, at: int) -> None:
         """Stop the world's active time at client time `at` (the pause's due)."""
+        if self._joined_grid:  # a pause that began before the world joined: it ran past nothing
+            at = max(at, self._step_base)
         if self._stepping() and not self.world.held:
             self._advance(at, max_steps=int(MAX_CATCH_UP_S * STEP_HZ))
             # The world stops on its step grid, short of `at` by less than a step, or past it
@@ -739,20 +753,26 @@ class Simulation:
         the first ping burst the offset is the welcome's, wrong by as long as the welcome took
         to be handled, and a task started then would otherwise lag (or lead) by as much."""
         self._offset = offset
+        if self._grid_offset is None:  # the grid went on through a reconnect: this is its clock
+            self._grid_offset = offset
+            return
         shift = offset - self._grid_offset  # > 0: the grid started late
         if not self._stepping() or abs(shift) <= NS_PER_S // STEP_HZ:
             return  # a frozen world restarts on the new offset; within a step is the grid's
         log.debug("the world's clock offset moved by %+.3f s", shift / NS_PER_S)
-        if shift > 0:
-            self._fast_forward(shift)  # the interval went by without frames
+        unhold = self._unhold_at
+        if unhold is not None:  # real mode: the robot's moment to go on moves too
+            unhold = self._unhold_at = unhold - shift
+        if shift > 0:  # step the world on, without frames, from where it stands on the new grid
+            held = shift  # the robot still waits through (part of) the interval
+            if unhold is not None:
+                held = min(shift, max(0, unhold - (self._last_step_time() - shift)))
+            self._fast_forward(held)
+            if held < shift and unhold is not None:
+                self._apply_unhold(unhold)
+                self._fast_forward(shift - held)
         else:
             self._step_base -= shift  # stand still as long
-        if self._unhold_at is not None:  # real mode: the robot's moment to go on moves too
-            self._unhold_at -= shift
-            missed = self._last_step_time() - self._unhold_at
-            if missed > 0:  # it lies behind the steps taken: the robot makes up the interval
-                self._apply_unhold(self._unhold_at)
-                self._fast_forward(missed)
         self._grid_offset = offset
 
     # ------------------------------------------------------------------------ stepping, frames
@@ -760,6 +780,7 @@ class Simulation:
     def _restart_steps(self, at: int) -> None:
         self._step_base, self._step_k = at, 0
         self._grid_offset = self._offset
+        self._joined_grid = False
 
     def _last_step_frame(self) -> int:
         """The capture time of the latest step's frames (0 before any)."""
