@@ -30,23 +30,35 @@ class Timeline:
     def from_effects(cls, effects: list[dict]) -> Timeline:
         """Running from task_started or resume until pause, task_ended or session_ended. The
         duration is the engine's active time between the two, so a stretch the engine did not
-        count (the time between a crash and the last logged event) is left out."""
+        count (the time between a crash and the last logged event) is left out.
+
+        A start while running means the stop before it is not in the recording: a part cut
+        short by a crash, whose rebuilt session resumes in the next part. The running stretch
+        ended at the active time the new start names (the engine's, from its event log), so
+        the same active time is never mapped to two wall times."""
         segments: list[Segment] = []
         start: tuple[int, int, int] | None = None
         task = -1
+
+        def close(start: tuple[int, int, int], due: int, active: int) -> None:
+            wall0, active0, t = start
+            duration = max(0, min(active - active0, due - wall0))
+            segments.append(Segment(wall0, active0, duration, t))
+
         for effect in effects:
             kind = effect.get("kind")
             due, active = int(effect["due"]), int(effect["active"])
-            if kind == "task_started":
-                task = int(effect.get("task_index", task + 1))
             if kind in ("task_started", "resume"):
+                if start is not None and (due, active) != start[:2]:
+                    close(start, due, active)
+                    start = None
+                if kind == "task_started":
+                    task = int(effect.get("task_index", task + 1))
                 if start is None:
                     start = (due, active, task)
             elif kind in ("pause", "task_ended", "session_ended"):
                 if start is not None:
-                    wall0, active0, t = start
-                    duration = max(0, min(active - active0, due - wall0))
-                    segments.append(Segment(wall0, active0, duration, t))
+                    close(start, due, active)
                     start = None
         if start is not None:  # still running when the recording stops
             wall0, active0, t = start
