@@ -375,7 +375,7 @@ def test_a_world_that_joins_during_a_pause_goes_on_at_the_resume(mode):
     48 s of active time 12 s after it."""
     clock = ManualClock(T0 + 50 * S)
     sim, _ = connected_simulation(clock, mode)
-    sim._welcome_active = 36 * S
+    sim._welcome_active, sim._welcome_paused = 36 * S, True
 
     async def session() -> None:
         await sim._dispatch_world(task_started(0, due=None, t=36 * S))
@@ -412,3 +412,28 @@ def test_a_switch_to_the_behaviour_shown_is_a_new_segment_even_when_handled_late
 
     asyncio.run(session())
     assert [name for name, _ in sim.world.recent_behaviours(8.0)] == ["spinning", "spinning"]
+
+
+@pytest.mark.parametrize("mode", ["vr", "real"])
+def test_a_world_that_joins_just_before_a_late_pause_makes_up_what_it_ran_past(mode):
+    """The server's timer for a pause due at 36 s fires 0.2 s late, and a world joins in
+    between: its catch-up says running, at 36.2 s. The pause that follows ran 0.2 s past its
+    due on the world's steps, which the world waits out at the resume, as any late pause."""
+    clock = ManualClock(T0 + 36 * S + S // 5)
+    sim, _ = connected_simulation(clock, mode)
+    sim._welcome_active, sim._welcome_paused = 36 * S + S // 5, False
+
+    async def session() -> None:
+        await sim._dispatch_world(task_started(0, due=None, t=36 * S + S // 5))
+        await sim._dispatch_world(
+            BehaviourMsg(task_index=0, behaviour="nav_stack", previous=None, t=0)
+        )
+        run_until(sim, clock, T0 + 36 * S + S // 4)
+        await sim._dispatch_world(PauseMsg(reason="experimenter", due=T0 + 36 * S))
+        run_until(sim, clock, T0 + 50 * S)
+        await sim._dispatch_world(ResumeMsg(due=T0 + 50 * S))
+        run_until(sim, clock, T0 + 62 * S)
+        await sim._dispatch_world(PauseMsg(reason="experimenter", due=T0 + 62 * S))
+
+    asyncio.run(session())
+    assert sim.world.time == pytest.approx(48.0, abs=1.5 / STEP_HZ)

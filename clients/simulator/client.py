@@ -225,9 +225,9 @@ class Simulation:
         # The offset the world's step grid was laid out with; None: the grid went on through a
         # reconnect (real mode), and the next estimate is taken as its own, without a shift.
         self._grid_offset: int | None = 0
-        self._joined_grid = (
-            False  # the grid began mid-task (a catch-up): no earlier pause ran on it
-        )
+        # Joined mid-task during a pause: the catch-up's pause began before the world's steps.
+        self._joined_grid = False
+        self._welcome_paused = False  # the world link's last welcome: in a pause
         self._catch_up_behaviour = False  # the next behaviour is a catch-up's, not a switch
         self._welcome_active: int | None = None  # the world link's last welcome: session active
         self._one_way = 0  # half the best round trip: how long ago the server acted
@@ -409,6 +409,7 @@ class Simulation:
             # and what this server's clock is to it comes with the first ping burst.
             self._grid_offset = None
             self._welcome_active = welcome.state.active
+            self._welcome_paused = welcome.state.phase in ("prompting", "paused")
         state = welcome.state
         log.info(
             "%s: joined session %s (phase %s, task %s, time scale %g)",
@@ -571,7 +572,7 @@ class Simulation:
             # makes up the interval without frames, so its active time stays the server's.
             behind = max(0, self._last_step_frame() - started)
             self._restart_steps(started + behind)
-            self._joined_grid = message.t is not None
+            self._joined_grid = message.t is not None and self._welcome_paused
             self._fast_forward(behind)
             self._queue_task_frames(started + behind)
         elif isinstance(message, BehaviourMsg):
@@ -637,8 +638,9 @@ class Simulation:
 
     def _pause_at(self, at: int) -> None:
         """Stop the world's active time at client time `at` (the pause's due)."""
-        if self._joined_grid:  # a pause that began before the world joined: it ran past nothing
-            at = max(at, self._step_base)
+        if self._joined_grid:  # the catch-up's pause began before the world joined: it ran
+            at = max(at, self._step_base)  # past nothing of the world's
+            self._joined_grid = False
         if self._stepping() and not self.world.held:
             self._advance(at, max_steps=int(MAX_CATCH_UP_S * STEP_HZ))
             # The world stops on its step grid, short of `at` by less than a step, or past it
