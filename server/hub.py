@@ -218,13 +218,19 @@ class Hub:
             p for p in self.settings.layout.recording_parts(runner.id) if p != runner.recorder.path
         ]
         predicted = {r.prompt_id for r in self.db.prompt_predictions(session_id=runner.id)}
-        prediction = runner.start_prediction(
-            model, Path(stored.path), history=parts, predicted=predicted, process=self.predictions
-        )
+        # The engine is deterministic: the event log gives every effect before the restart,
+        # those a part cut short by the crash lost too (the export takes them from it then).
         engine = Engine(runner.study, runner.row.seed)
-        prediction.restore(
-            [e.model_dump(mode="json") for event in events for e in engine.handle(event)]
+        effects = [e.model_dump(mode="json") for event in events for e in engine.handle(event)]
+        prediction = runner.start_prediction(
+            model,
+            Path(stored.path),
+            history=parts,
+            predicted=predicted,
+            history_effects=effects,
+            process=self.predictions,
         )
+        prediction.restore(effects)
         log.warning(
             "session %s: live prediction restarted with %s (sha256 %s)",
             runner.id,

@@ -90,6 +90,9 @@ class SessionSpec:
     period_ns: int = PERIOD_NS
     history: tuple[str, ...] = ()
     predicted: tuple[str, ...] = field(default=())
+    # The engine's effects before the restart, replayed from the event log (a part cut short
+    # lost its last ones: the export takes them from the log too); None: the recorded ones.
+    history_effects: tuple[dict, ...] | None = None
 
 
 _MODELS: dict[tuple[str, int, int], LiveModel] = {}  # by path, mtime and size
@@ -127,6 +130,7 @@ class SessionWindows:
         period_ns: int = PERIOD_NS,
         history: Sequence[Path] = (),
         predicted: Collection[str] = (),
+        history_effects: Sequence[dict] | None = None,
     ):
         self.model = model
         self.buffer = LiveBuffer(model.options)
@@ -136,6 +140,7 @@ class SessionWindows:
         self._prompts: list[tuple[str, int, int]] = []  # (id, active, due) still to predict
         self._rest_until = 0  # perf_counter_ns: no periodic window before (the duty cycle)
         self._history = list(history)
+        self._history_effects = None if history_effects is None else list(history_effects)
         self._predicted = set(predicted)
         self.history_effects = 0  # effects and frames read back from the earlier parts
         self.history_frames = 0
@@ -171,8 +176,10 @@ class SessionWindows:
 
         recording = Recording(self._history, lambda m: log.warning("live prediction: %s", m), "")
         try:
-            found = recording.all_messages(EFFECTS_TOPIC)
-            effects = [found.load(i) for i in range(len(found))]
+            effects = self._history_effects
+            if effects is None:
+                found = recording.all_messages(EFFECTS_TOPIC)
+                effects = [found.load(i) for i in range(len(found))]
             self.history_effects = len(effects)
             for effect in effects:
                 self.buffer.add_effect(effect)
@@ -311,6 +318,7 @@ class Worker:
             period_ns=spec.period_ns,
             history=[Path(p) for p in spec.history],
             predicted=spec.predicted,
+            history_effects=spec.history_effects,
         )
         self._freeze()
         self.sessions[sid] = windows

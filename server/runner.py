@@ -302,13 +302,20 @@ class SessionRunner:
         *,
         history: Sequence[Path] = (),
         predicted: Collection[str] = (),
+        history_effects: Sequence[dict] | None = None,
         process: PredictionProcess,
     ) -> SessionPrediction:
         """Predict the study's questions live with `model` (checked to fit by the caller), in
-        the server's prediction `process`; `history` and `predicted`: a session rebuilt after a
-        restart (SessionPrediction)."""
+        the server's prediction `process`; `history`, `predicted` and `history_effects`: a
+        session rebuilt after a restart (SessionPrediction)."""
         self.prediction = SessionPrediction(
-            self, model, path, process=process, history=history, predicted=predicted
+            self,
+            model,
+            path,
+            process=process,
+            history=history,
+            predicted=predicted,
+            history_effects=history_effects,
         )
         self.prediction.start()
         return self.prediction

@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import fcntl
 import hashlib
+import json
 import math
 import os
 import shutil
@@ -787,6 +788,88 @@ def test_simulated_sessions_export_to_the_documented_shapes_and_twice_identicall
 
     export(sim_data, tmp_path / "b")
     assert _tree(tmp_path / "a") == _tree(tmp_path / "b")
+
+
+def without_messages(src: Path, dst: Path, drop: Callable[[str, bytes], bool]) -> int:
+    """A copy of the recording `src` without the messages `drop` picks (by topic and data),
+    written with the mcap library's writer; how many were left out."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    dropped = 0
+    with open(src, "rb") as f_in, open(dst, "wb") as f_out:
+        reader = make_reader(f_in)
+        header = reader.get_header()
+        writer = Writer(f_out)
+        writer.start(profile=header.profile, library=header.library)
+        for record in reader.iter_metadata():
+            writer.add_metadata(record.name, record.metadata)
+        schemas: dict[int, int] = {}
+        channels: dict[int, int] = {}
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            if drop(channel.topic, message.data):
+                dropped += 1
+                continue
+            if schema is not None and schema.id not in schemas:
+                schemas[schema.id] = writer.register_schema(
+                    schema.name, schema.encoding, schema.data
+                )
+            if channel.id not in channels:
+                channels[channel.id] = writer.register_channel(
+                    channel.topic,
+                    channel.message_encoding,
+                    schemas.get(channel.schema_id, 0),
+                    channel.metadata,
+                )
+            writer.add_message(
+                channels[channel.id],
+                message.log_time,
+                message.data,
+                message.publish_time,
+                message.sequence,
+            )
+        writer.finish()
+    return dropped
+
+
+def test_a_recording_that_lost_a_stop_is_exported_from_the_event_log_as_the_whole_one_is(
+    sim_data, tmp_path
+):
+    """A part cut short by a crash loses the engine's last effects, and the rebuilt session
+    starts again in the next part: a start while running. What else the lost tail held is not
+    in the recording, so the export takes the session's effects from the event log, says so,
+    and its windows are those of the whole recording. Here the first task's end is left out,
+    so the second task starts while the first is running."""
+    data = tmp_path / "data"
+    shutil.copytree(sim_data, data)
+    db = Database(f"sqlite:///{data / 'sean-together.db'}")
+    first = sorted(db.list_sessions(), key=lambda s: (s.created_at, s.id))[0]
+    db.close()
+    part = data / "recordings" / f"{first.id}.mcap"
+    ends: list[bytes] = []
+
+    def first_task_end(topic: str, payload: bytes) -> bool:
+        if topic == "/protocol/effects" and json.loads(payload)["kind"] == "task_ended":
+            ends.append(payload)
+            return len(ends) == 1
+        return False
+
+    assert without_messages(sim_data / "recordings" / part.name, part, first_task_end) == 1
+    assert len(ends) == 2  # the second task's end is kept
+    warnings: list[str] = []
+    export_dataset(
+        data, tmp_path / "out", sessions=[first.id], progress=False, warn=warnings.append
+    )
+    ds = load_dataset(tmp_path / "out")
+    text = "\n".join(warnings)
+    assert "without the stop before 1 later start(s) (a part cut short)" in text, text
+    assert "taken from the database's event log instead" in text, text
+    export_dataset(sim_data, tmp_path / "whole", sessions=[first.id], progress=False)
+    whole = load_dataset(tmp_path / "whole")
+    assert ds.meta["prompt_id"].tolist() == whole.meta["prompt_id"].tolist()
+    assert ds.meta["task_index"].tolist().count(1) > 0  # windows in the second task
+    for name, array in whole.features.items():
+        np.testing.assert_array_equal(ds.features[name], array, err_msg=name)
 
 
 def test_a_truncated_recording_is_read_as_far_as_it_goes_and_a_garbage_one_is_skipped(

@@ -19,8 +19,7 @@ def effects_across_a_restart() -> list[dict]:
         {"kind": "task_started", "due": W1, "active": 0, "task_index": 0},
         {"kind": "pause", "due": W1 + 36 * S, "active": 36 * S},
         {"kind": "resume", "due": W1 + 43 * S, "active": 36 * S},
-        # Paused at 50 s of active time (W1 + 57 s), then killed: the part ends before it. (A
-        # kill while running, the last logged event at 50 s, records the same effects.)
+        # Paused at 50 s of active time (W1 + 57 s), then killed: the part ends before it.
         {"kind": "resume", "due": W2, "active": 50 * S},
         {"kind": "pause", "due": W2 + 6 * S, "active": 56 * S},
     ]
@@ -28,6 +27,7 @@ def effects_across_a_restart() -> list[dict]:
 
 def test_a_start_while_running_ends_the_stretch_at_the_active_time_it_names():
     timeline = Timeline.from_effects(effects_across_a_restart())
+    assert timeline.stops_lost == 1  # the export takes the effects from the event log then
     assert timeline.segments == [
         Segment(W1, 0, 36 * S, 0),
         Segment(W1 + 43 * S, 36 * S, 14 * S, 0),
@@ -51,3 +51,24 @@ def test_a_resume_at_the_very_moment_of_a_start_is_the_same_stretch():
         ]
     )
     assert timeline.segments == [Segment(W1, 0, 10 * S, 0)]
+    assert timeline.stops_lost == 0
+
+
+def test_a_task_start_while_running_ends_the_earlier_tasks_stretch():
+    """The first task's end was lost with the part's tail: its stretch ends at the second
+    task's start, and keeps its own task index."""
+    timeline = Timeline.from_effects(
+        [
+            {"kind": "task_started", "due": W1, "active": 0, "task_index": 0},
+            {"kind": "task_started", "due": W1 + 30 * S, "active": 20 * S, "task_index": 1},
+            {"kind": "task_ended", "due": W1 + 40 * S, "active": 30 * S},
+        ]
+    )
+    assert timeline.segments == [
+        Segment(W1, 0, 20 * S, 0),
+        Segment(W1 + 30 * S, 20 * S, 10 * S, 1),
+    ]
+    assert timeline.stops_lost == 1
+    first, last, _ = timeline.wall_ranges(0, 30 * S)
+    assert first.tolist() == [W1, W1 + 30 * S]
+    assert last.tolist() == [W1 + 20 * S, W1 + 40 * S]

@@ -314,7 +314,10 @@ class Exporter:
             self.warn(f"{label}: {EFFECTS_TOPIC}: {damaged} damaged messages skipped")
         paused = {(e.get("prompt") or {}).get("id") for e in effects if e["kind"] == "pause"}
         missing = [p.prompt_id for p in info.prompts if p.prompt_id not in paused]
-        if not effects or damaged or missing:
+        # A start while running: a part cut short by a crash lost the stop before it (and
+        # perhaps more), where the rebuilt session went on in the next part.
+        lost = Timeline.from_effects(sorted(effects, key=lambda e: int(e["due"]))).stops_lost
+        if not effects or damaged or missing or lost:
             problem = (
                 "not in the recording"
                 if not effects
@@ -322,6 +325,8 @@ class Exporter:
                 f"{' ...' if len(missing) > 3 else ''}"
                 if missing
                 else "damaged"
+                if damaged
+                else f"without the stop before {lost} later start(s) (a part cut short)"
             )
             # The engine is deterministic: its effects follow from the logged events.
             try:

@@ -20,8 +20,9 @@ class Segment:
 class Timeline:
     """Maps between wall time and session active time, from the engine's effects."""
 
-    def __init__(self, segments: list[Segment]):
+    def __init__(self, segments: list[Segment], *, stops_lost: int = 0):
         self.segments = segments
+        self.stops_lost = stops_lost  # starts while running: effects lost before them
         self._wall0 = np.array([s.wall0 for s in segments], dtype=np.int64)
         self._active0 = np.array([s.active0 for s in segments], dtype=np.int64)
         self._dur = np.array([s.duration for s in segments], dtype=np.int64)
@@ -35,10 +36,13 @@ class Timeline:
         A start while running means the stop before it is not in the recording: a part cut
         short by a crash, whose rebuilt session resumes in the next part. The running stretch
         ended at the active time the new start names (the engine's, from its event log), so
-        the same active time is never mapped to two wall times."""
+        the same active time is never mapped to two wall times. What else the lost tail held
+        (a pause and resume more) is not known here: `stops_lost` counts such starts, and the
+        export then takes the effects from the event log."""
         segments: list[Segment] = []
         start: tuple[int, int, int] | None = None
         task = -1
+        lost = 0
 
         def close(start: tuple[int, int, int], due: int, active: int) -> None:
             wall0, active0, t = start
@@ -52,6 +56,7 @@ class Timeline:
                 if start is not None and (due, active) != start[:2]:
                     close(start, due, active)
                     start = None
+                    lost += 1
                 if kind == "task_started":
                     task = int(effect.get("task_index", task + 1))
                 if start is None:
@@ -63,7 +68,7 @@ class Timeline:
         if start is not None:  # still running when the recording stops
             wall0, active0, t = start
             segments.append(Segment(wall0, active0, 2**62 - wall0, t))
-        return cls(segments)
+        return cls(segments, stops_lost=lost)
 
     def to_active(self, wall: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(active time, segment index or -1 in paused time) of each wall time."""
