@@ -96,6 +96,11 @@ def task_started(index: int, due: int, t: int | None = None) -> TaskStartedMsg:
     )
 
 
+def switch(behaviour: str, t: int, previous: str | None = None) -> BehaviourMsg:
+    """Task 0's switch to `behaviour` at task active time `t`."""
+    return BehaviourMsg(task_index=0, behaviour=behaviour, previous=previous, t=t)
+
+
 def run_until(sim: Simulation, clock: ManualClock, until: int) -> None:
     """The stepper's work, every 10 ms of client time up to `until`."""
     while clock.now() < until:
@@ -111,21 +116,12 @@ def test_late_handled_starts_and_resumes_keep_the_worlds_active_time_the_servers
     server's moment; the participant still saw 8 s of nav_stack at the first pause, 8 s of
     spinning at the second, and the frames carry the server's active time."""
     late = int(late_s * S)
-    task = default_study().tasks[0]
     clock = ManualClock(T0 + late)
     sim, ws = connected_simulation(clock)
 
     async def session() -> None:
-        def pose(p) -> Pose:
-            return Pose(x=p.x, y=p.y, yaw=p.yaw)
-
-        started = TaskStartedMsg(
-            task_index=0, name=task.name, start=pose(task.start), goal=pose(task.goal), due=T0
-        )
-        await sim._dispatch_world(started)
-        await sim._dispatch_world(
-            BehaviourMsg(task_index=0, behaviour="nav_stack", previous=None, t=0)
-        )
+        await sim._dispatch_world(task_started(0, due=T0))
+        await sim._dispatch_world(switch("nav_stack", 0))
         # The first pause: due at 36 s of active time, handled on time.
         run_until(sim, clock, T0 + 36 * S)
         await sim._dispatch_world(PauseMsg(reason="experimenter", due=T0 + 36 * S))
@@ -136,9 +132,7 @@ def test_late_handled_starts_and_resumes_keep_the_worlds_active_time_the_servers
         resumed = T0 + 50 * S
         clock.set(resumed + late)
         await sim._dispatch_world(ResumeMsg(due=resumed))
-        await sim._dispatch_world(
-            BehaviourMsg(task_index=0, behaviour="spinning", previous="nav_stack", t=40 * S)
-        )
+        await sim._dispatch_world(switch("spinning", 40 * S, "nav_stack"))
         # The second pause: 48 s of active time, 12 s after the resume.
         run_until(sim, clock, resumed + 12 * S)
         await sim._dispatch_world(PauseMsg(reason="experimenter", due=resumed + 12 * S))
@@ -275,19 +269,13 @@ def test_a_reconnected_worlds_catch_up_for_its_own_task_lets_it_go_on_where_it_w
 
     async def session() -> None:
         await sim._dispatch_world(task_started(0, due=T0))
-        await sim._dispatch_world(
-            BehaviourMsg(task_index=0, behaviour="nav_stack", previous=None, t=0)
-        )
-        await sim._dispatch_world(
-            BehaviourMsg(task_index=0, behaviour="spinning", previous="nav_stack", t=40 * S)
-        )
+        await sim._dispatch_world(switch("nav_stack", 0))
+        await sim._dispatch_world(switch("spinning", 40 * S, "nav_stack"))
         run_until(sim, clock, T0 + 45 * S)
         world = sim.world
         before = (world.rx, world.ry, world.ryaw, world.time, world.recent_behaviours(8.0))
         await sim._dispatch_world(task_started(0, due=None, t=45 * S))
-        await sim._dispatch_world(
-            BehaviourMsg(task_index=0, behaviour="spinning", previous="nav_stack", t=40 * S)
-        )
+        await sim._dispatch_world(switch("spinning", 40 * S, "nav_stack"))
         assert (world.rx, world.ry, world.ryaw, world.time, world.recent_behaviours(8.0)) == before
         assert sim._active_before_task == 0
 
@@ -305,9 +293,7 @@ def test_a_world_that_joins_a_task_midway_shows_its_behaviour_at_once():
 
     async def session() -> None:
         await sim._dispatch_world(task_started(0, due=None, t=45 * S))
-        await sim._dispatch_world(
-            BehaviourMsg(task_index=0, behaviour="spinning", previous="nav_stack", t=40 * S)
-        )
+        await sim._dispatch_world(switch("spinning", 40 * S, "nav_stack"))
         run_until(sim, clock, T0 + 47 * S)
 
     asyncio.run(session())
@@ -317,11 +303,12 @@ def test_a_world_that_joins_a_task_midway_shows_its_behaviour_at_once():
     assert sim._active_before_task == 30 * S
 
 
-def welcome(server_time: int, active: int, phase: str = "running") -> Welcome:
+def welcome(server_time: int, active: int) -> Welcome:
+    """A real-mode world's welcome, the session running task 0."""
     state = SessionState(
         session_id="s",
         mode="real",
-        phase=phase,
+        phase="running",
         task_index=0,
         task_count=1,
         behaviour="nav_stack",
@@ -353,9 +340,7 @@ def test_a_real_mode_reconnect_keeps_the_worlds_steps_and_takes_the_next_estimat
 
     async def session() -> None:
         await sim._dispatch_world(task_started(0, due=T0))
-        await sim._dispatch_world(
-            BehaviourMsg(task_index=0, behaviour="nav_stack", previous=None, t=0)
-        )
+        await sim._dispatch_world(switch("nav_stack", 0))
         run_until(sim, clock, client(T0 + 20 * S) + late)
         await sim._on_welcome(sim.world_link, welcome(T0 + 20 * S + jump, active=20 * S))
         run_until(sim, clock, client(T0 + 21 * S))
@@ -368,25 +353,33 @@ def test_a_real_mode_reconnect_keeps_the_worlds_steps_and_takes_the_next_estimat
 
 
 @pytest.mark.parametrize("mode", ["vr", "real"])
-def test_a_world_that_joins_during_a_pause_goes_on_at_the_resume(mode):
-    """A world that first connects 14 s into a pause (at 36 s of active time) gets the
-    catch-up: the task with its active time, the behaviour, and the pause with its due, long
-    past. The pause ran past nothing of this world's, so it goes on at the resume, and has
-    48 s of active time 12 s after it."""
-    clock = ManualClock(T0 + 50 * S)
+@pytest.mark.parametrize("paused", [True, False])
+def test_a_world_that_joins_around_a_pause_goes_on_with_the_servers_active_time(mode, paused):
+    """A pause is due at 36 s of active time, and a world first connects
+    * 14 s into it (`paused`): the catch-up is the task at 36 s, the behaviour, and the pause
+      with its due, long past. That pause ran past nothing of this world's, so the world goes
+      on at the resume;
+    * 0.2 s after its due, before the server's timer for it fired (late): the catch-up says
+      running, at 36.2 s, and the pause that follows ran 0.2 s past its due on the world's
+      steps, which the world waits out at the resume, as after any late pause.
+    Either way the world has 48 s of active time 12 s after the resume."""
+    joined = T0 + (50 * S if paused else 36 * S + S // 5)
+    t = 36 * S if paused else 36 * S + S // 5
+    resumed = T0 + 60 * S
+    clock = ManualClock(joined)
     sim, _ = connected_simulation(clock, mode)
-    sim._welcome_active, sim._welcome_paused = 36 * S, True
+    sim._welcome_active, sim._welcome_paused = t, paused
 
     async def session() -> None:
-        await sim._dispatch_world(task_started(0, due=None, t=36 * S))
-        await sim._dispatch_world(
-            BehaviourMsg(task_index=0, behaviour="nav_stack", previous=None, t=0)
-        )
+        await sim._dispatch_world(task_started(0, due=None, t=t))
+        await sim._dispatch_world(switch("nav_stack", 0))
+        if not paused:
+            run_until(sim, clock, joined + S // 20)  # the world steps on past the due
         await sim._dispatch_world(PauseMsg(reason="experimenter", due=T0 + 36 * S))
-        run_until(sim, clock, T0 + 60 * S)
-        await sim._dispatch_world(ResumeMsg(due=T0 + 60 * S))
-        run_until(sim, clock, T0 + 72 * S)
-        await sim._dispatch_world(PauseMsg(reason="experimenter", due=T0 + 72 * S))
+        run_until(sim, clock, resumed)
+        await sim._dispatch_world(ResumeMsg(due=resumed))
+        run_until(sim, clock, resumed + 12 * S)
+        await sim._dispatch_world(PauseMsg(reason="experimenter", due=resumed + 12 * S))
 
     asyncio.run(session())
     assert sim.world.time == pytest.approx(48.0, abs=1.5 / STEP_HZ)
@@ -401,39 +394,10 @@ def test_a_switch_to_the_behaviour_shown_is_a_new_segment_even_when_handled_late
 
     async def session() -> None:
         await sim._dispatch_world(task_started(0, due=T0))
-        await sim._dispatch_world(
-            BehaviourMsg(task_index=0, behaviour="spinning", previous=None, t=0)
-        )
+        await sim._dispatch_world(switch("spinning", 0))
         run_until(sim, clock, T0 + 40 * S + S // 5)  # the world is past 40 s
-        await sim._dispatch_world(
-            BehaviourMsg(task_index=0, behaviour="spinning", previous="spinning", t=40 * S)
-        )
+        await sim._dispatch_world(switch("spinning", 40 * S, "spinning"))
         run_until(sim, clock, T0 + 44 * S)
 
     asyncio.run(session())
     assert [name for name, _ in sim.world.recent_behaviours(8.0)] == ["spinning", "spinning"]
-
-
-@pytest.mark.parametrize("mode", ["vr", "real"])
-def test_a_world_that_joins_just_before_a_late_pause_makes_up_what_it_ran_past(mode):
-    """The server's timer for a pause due at 36 s fires 0.2 s late, and a world joins in
-    between: its catch-up says running, at 36.2 s. The pause that follows ran 0.2 s past its
-    due on the world's steps, which the world waits out at the resume, as any late pause."""
-    clock = ManualClock(T0 + 36 * S + S // 5)
-    sim, _ = connected_simulation(clock, mode)
-    sim._welcome_active, sim._welcome_paused = 36 * S + S // 5, False
-
-    async def session() -> None:
-        await sim._dispatch_world(task_started(0, due=None, t=36 * S + S // 5))
-        await sim._dispatch_world(
-            BehaviourMsg(task_index=0, behaviour="nav_stack", previous=None, t=0)
-        )
-        run_until(sim, clock, T0 + 36 * S + S // 4)
-        await sim._dispatch_world(PauseMsg(reason="experimenter", due=T0 + 36 * S))
-        run_until(sim, clock, T0 + 50 * S)
-        await sim._dispatch_world(ResumeMsg(due=T0 + 50 * S))
-        run_until(sim, clock, T0 + 62 * S)
-        await sim._dispatch_world(PauseMsg(reason="experimenter", due=T0 + 62 * S))
-
-    asyncio.run(session())
-    assert sim.world.time == pytest.approx(48.0, abs=1.5 / STEP_HZ)
