@@ -549,10 +549,9 @@ class Simulation:
             if message.t is not None:
                 # Joined this task midway: the welcome's session active time (sent with this
                 # catch-up, at the same moment) less the task's is what the earlier tasks had.
-                known = self._welcome_active is not None
+                self._tracking_active = self._welcome_active is not None
                 if self._welcome_active is not None:
                     self._active_before_task = self._welcome_active - message.t
-                self._tracking_active = known
             world.start_task(
                 message.task_index,
                 (message.start.x, message.start.y, message.start.yaw),

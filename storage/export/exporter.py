@@ -62,6 +62,10 @@ class Source:
     size: int | None = None
 
 
+def _due(effect: dict) -> int:
+    return int(effect["due"])
+
+
 class Exporter:
     """Reads a data folder and yields samples; collects warnings and the source recordings."""
 
@@ -312,11 +316,13 @@ class Exporter:
                     damaged += 1
         if damaged:
             self.warn(f"{label}: {EFFECTS_TOPIC}: {damaged} damaged messages skipped")
+        # Stable: effects of one step share their due and keep the engine's order.
+        effects.sort(key=_due)
         paused = {(e.get("prompt") or {}).get("id") for e in effects if e["kind"] == "pause"}
         missing = [p.prompt_id for p in info.prompts if p.prompt_id not in paused]
         # A start while running: a part cut short by a crash lost the stop before it (and
         # perhaps more), where the rebuilt session went on in the next part.
-        lost = Timeline.from_effects(sorted(effects, key=lambda e: int(e["due"]))).stops_lost
+        lost = Timeline.from_effects(effects).stops_lost
         if not effects or damaged or missing or lost:
             problem = (
                 "not in the recording"
@@ -339,14 +345,13 @@ class Exporter:
                     f"{label}: {EFFECTS_TOPIC} {problem}; pauses taken from the database's "
                     f"event log instead"
                 )
-                effects = replayed
+                effects = sorted(replayed, key=_due)
             else:
                 self.warn(
                     f"{label}: {EFFECTS_TOPIC} {problem}, and the database has no event "
                     f"log to rebuild them; windows use the effects that were recorded"
                 )
-        # Stable: effects of one step share their due and keep the engine's order.
-        return sorted(effects, key=lambda e: int(e["due"]))
+        return effects
 
     def _effects_from_log(self, info: SessionInfo) -> list[dict]:
         from protocol.engine import EVENT_ADAPTER, Engine
