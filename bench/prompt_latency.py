@@ -16,8 +16,9 @@ Measured, in ms:
   prompt latency = the phone receives the prompt - the engine opened it (ours only)
 Receive times are mapped to each server's clock with a ping burst (protocol.clocksync) first.
 Goals: p99 pause lateness and p99 answer-to-ack each within 1.25x of the bare server's, no frame
-lost. The verdict is on the median of the rounds' ratios; every round's samples together
-are also given, with the bootstrap's 90 % interval (within the run: runs differ more).
+lost. The verdict needs both the median of the rounds' ratios and the ratio of every round's
+samples together within the goal (that one is given with the bootstrap's 90 % interval, within
+the run: runs differ more).
 `--load K` streams K times the VR rate.
 
 The sessions start spread over one prompt cycle (`--start spread`, the default), as a lab's
@@ -572,20 +573,25 @@ def main() -> int:
         late, ack, late_median, ack_median = (
             statistics.median(r[i] for r in values) for i in range(4)
         )
-        ok = late <= GOAL and ack <= GOAL and lost[name] == 0
-        print(
-            f"{name}, median over {args.rounds} rounds, ours / bare at p99: pause late "
-            f"{late:.2f}, answer-to-ack {ack:.2f}; frames lost {lost[name]} (goal <= {GOAL}, "
-            f"nothing lost): {'met' if ok else 'NOT met'}; at the median: pause late "
-            f"{late_median:.2f}, answer-to-ack {ack_median:.2f}"
-        )
         late_all, ack_all = (
             pooled_ratio(pooled[name][k], pooled["bare"][k]) for k in ("late", "ack")
+        )
+        # Met on both: with two rounds the median is their mean, and one round in which the
+        # bare server stalled (a 33 ms p99 has been seen) would pass a server that missed.
+        ok = max(late, ack, late_all[0], ack_all[0]) <= GOAL and lost[name] == 0
+        print(
+            f"{name}, median over {args.rounds} rounds, ours / bare at p99: pause late "
+            f"{late:.2f}, answer-to-ack {ack:.2f}; frames lost {lost[name]}; at the median: "
+            f"pause late {late_median:.2f}, answer-to-ack {ack_median:.2f}"
         )
         print(
             f"  every round's samples together, ours / bare at p99 [90 % interval]: pause late "
             f"{late_all[0]:.2f} [{late_all[1]:.2f}, {late_all[2]:.2f}], answer-to-ack "
             f"{ack_all[0]:.2f} [{ack_all[1]:.2f}, {ack_all[2]:.2f}]"
+        )
+        print(
+            f"  goal (p99 <= {GOAL} x the bare server's, in the median of the rounds and in "
+            f"every round's samples together; nothing lost): {'met' if ok else 'NOT met'}"
         )
     return 0
 
