@@ -2,13 +2,16 @@
 
 N sessions (10 by default) in real mode, each with a world client streaming VR-shaped frames at
 the VR rate (60 Hz: robot, participant, pedestrians, face, gaze at 120 Hz; one batch per tick)
-and a phone that answers every prompt at once. The same clients run against two servers:
+and a phone that answers every prompt at once. The same clients run against each server:
 
   bare           a plain `websockets` server doing only the hot path: parse each batch, write
                  its frames to a zstd MCAP file, commit answers to SQLite (WAL, as ours), send a
                  pause from a timer
   sean-together  the real server (`sean-together serve`, time scale 1), on a study with short
                  behaviours so that many pauses happen in a few seconds
+  bare on uvicorn  (`--bare-on-uvicorn`) the bare server's hot path served as ours is: uvicorn
+                 as `serve` configures it and a FastAPI websocket route; the part of the gap
+                 that the transport alone makes
 
 Measured, in ms:
   pause late     = the world receives the pause - the pause was due
@@ -28,7 +31,7 @@ waits behind the other sessions' steps, a protocol step being some 10 times the 
 server's (a decision, a transaction of up to five statements, the recording, the consoles).
 
 Run: .venv/bin/python bench/prompt_latency.py [--sessions 10] [--prompts 30] [--load 1]
-         [--rounds 3] [--start spread|together] [--also ../main]
+         [--rounds 3] [--start spread|together] [--also ../main] [--bare-on-uvicorn]
          (--also: the server of another checkout, before/after)
 """
 
@@ -49,6 +52,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from fastapi import FastAPI, WebSocket  # at the top: the route's annotation is resolved here
 from websockets.asyncio.client import connect
 
 from clients.simulator.load import STREAMS, TICK_NS, fast_switching_study, tick_frames
@@ -223,15 +227,16 @@ class Ours:
 
 class Bare:
     name = "bare"
+    flag = "--bare-server"
 
     def __init__(self, tmp: Path):
-        self.dir = tmp / "bare"
+        self.dir = tmp / self.name.replace(" ", "_")
         self.dir.mkdir()
         self.port = free_port()
 
     def __enter__(self) -> Bare:
         self.proc = subprocess.Popen(
-            [sys.executable, __file__, "--bare-server", str(self.port), str(self.dir)],
+            [sys.executable, __file__, self.flag, str(self.port), str(self.dir)],
             stdout=subprocess.PIPE,
             text=True,
         )
@@ -266,6 +271,14 @@ class Bare:
         async with connect(f"ws://127.0.0.1:{self.port}") as ws:
             await ws.send(json.dumps({"type": "end", "session": sid}))
             return json.loads(await ws.recv())["frames"]
+
+
+class BareOnUvicorn(Bare):
+    """The bare server's hot path on our transport (`--bare-on-uvicorn`): what of the gap to
+    the bare server the transport alone makes."""
+
+    name = "bare on uvicorn"
+    flag = "--bare-asgi-server"
 
 
 async def measure(target, sessions: int, prompts: int, load: float, spread_s: float) -> dict:
@@ -320,10 +333,10 @@ async def measure(target, sessions: int, prompts: int, load: float, spread_s: fl
 # ------------------------------------------------------------------------------- the bare server
 
 
-async def bare_server(port: int, directory: Path) -> None:
-    """The baseline: the hot path and nothing else."""
+def bare_hot_path(directory: Path):
+    """The baseline's hot path: (the handler of one websocket, what finishes the files). The
+    socket needs `recv()`, `send(text)` and `async for`, as a `websockets` connection has."""
     from mcap.writer import Writer
-    from websockets.asyncio.server import serve
 
     db = sqlite3.connect(directory / "bare.db", isolation_level=None)
     db.execute("PRAGMA journal_mode=WAL")
@@ -442,16 +455,84 @@ async def bare_server(port: int, directory: Path) -> None:
                 )
                 s["answered"].set()
 
+    def finish() -> None:
+        for s in sessions.values():
+            s["writer"].finish()
+            s["out"].close()
+        db.close()
+
+    return handler, finish
+
+
+async def bare_server(port: int, directory: Path) -> None:
+    """The baseline: the hot path and nothing else, on a plain `websockets` server."""
+    from websockets.asyncio.server import serve
+
+    handler, finish = bare_hot_path(directory)
     stop = asyncio.Event()
     asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, stop.set)
     # No compression, as ours (server/cli.py): the same hot path on both sides.
     async with serve(handler, "127.0.0.1", port, max_size=None, compression=None):
         print("ready", flush=True)
         await stop.wait()
-    for s in sessions.values():
-        s["writer"].finish()
-        s["out"].close()
-    db.close()
+    finish()
+
+
+class _StarletteSocket:
+    """A Starlette websocket as the hot path's handler takes a socket."""
+
+    def __init__(self, ws):
+        self.ws = ws
+
+    async def recv(self) -> str:
+        return await self.ws.receive_text()
+
+    async def send(self, text: str) -> None:
+        await self.ws.send_text(text)
+
+    def __aiter__(self):
+        return self.ws.iter_text()  # ends when the client goes
+
+
+def bare_asgi_server(port: int, directory: Path) -> None:
+    """The same hot path served as ours is: uvicorn as `sean-together serve` configures it
+    (its event loop, `websockets-sansio`, no compression), a FastAPI websocket route."""
+    import uvicorn
+
+    handler, finish = bare_hot_path(directory)
+    app = FastAPI()
+
+    @app.websocket("/")
+    async def endpoint(ws: WebSocket) -> None:
+        await ws.accept()
+        await handler(_StarletteSocket(ws))
+
+    config = uvicorn.Config(
+        app,
+        host="127.0.0.1",
+        port=port,
+        ws="websockets-sansio",
+        ws_max_size=8 * 1024 * 1024,
+        ws_per_message_deflate=False,
+        log_level="warning",
+        lifespan="off",
+        timeout_graceful_shutdown=5,
+    )
+
+    async def run() -> None:
+        server = uvicorn.Server(config)  # stops on SIGTERM
+        serving = asyncio.create_task(server.serve())
+        while not server.started:
+            if serving.done():
+                serving.result()  # raises what stopped it
+                raise RuntimeError("uvicorn stopped before it started")
+            await asyncio.sleep(0.01)
+        print("ready", flush=True)
+        await serving
+
+    with asyncio.Runner(loop_factory=config.get_loop_factory()) as runner:
+        runner.run(run())
+    finish()
 
 
 # ------------------------------------------------------------------------------------ the report
@@ -505,6 +586,9 @@ def main() -> int:
     if len(sys.argv) > 1 and sys.argv[1] == "--bare-server":
         asyncio.run(bare_server(int(sys.argv[2]), Path(sys.argv[3])))
         return 0
+    if len(sys.argv) > 1 and sys.argv[1] == "--bare-asgi-server":
+        bare_asgi_server(int(sys.argv[2]), Path(sys.argv[3]))
+        return 0
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sessions", type=int, default=10)
     parser.add_argument("--prompts", type=int, default=30, help="prompts per session")
@@ -528,6 +612,11 @@ def main() -> int:
         metavar="CHECKOUT",
         help="also measure the server of another source tree (before/after)",
     )
+    parser.add_argument(
+        "--bare-on-uvicorn",
+        action="store_true",
+        help="also measure the bare server's hot path served by uvicorn and FastAPI, as ours is",
+    )
     args = parser.parse_args()
     print(
         f"{args.sessions} sessions, {args.prompts} prompts each, {360 * args.load:.0f} "
@@ -538,6 +627,8 @@ def main() -> int:
     print(f"sessions start {start} (--start {args.start})")
     print(f"{'ms':>15} {'median':>8} {'p99':>8} {'max':>8}")
     makers = [Bare, Ours] + [functools.partial(Ours, checkout=c.resolve()) for c in args.also]
+    if args.bare_on_uvicorn:
+        makers.append(BareOnUvicorn)
     ratios: dict[str, list[tuple[float, ...]]] = {}
     lost: dict[str, int] = {}
     pooled: dict[str, dict[str, list[float]]] = {}  # every round's samples, per server
