@@ -530,6 +530,9 @@ def bare_asgi_server(port: int, directory: Path) -> None:
         print("ready", flush=True)
         await serving
 
+    # uvicorn stops on SIGTERM, then raises it again with the handler it found: a handler that
+    # does nothing, so that the files are finished, as the bare server's are.
+    signal.signal(signal.SIGTERM, lambda *_: None)
     with asyncio.Runner(loop_factory=config.get_loop_factory()) as runner:
         runner.run(run())
     finish()
