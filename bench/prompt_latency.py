@@ -53,6 +53,7 @@ from pathlib import Path
 
 import numpy as np
 from fastapi import FastAPI, WebSocket  # at the top: the route's annotation is resolved here
+from starlette.websockets import WebSocketState
 from websockets.asyncio.client import connect
 
 from clients.simulator.load import STREAMS, TICK_NS, fast_switching_study, tick_frames
@@ -506,6 +507,8 @@ def bare_asgi_server(port: int, directory: Path) -> None:
     async def endpoint(ws: WebSocket) -> None:
         await ws.accept()
         await handler(_StarletteSocket(ws))
+        if ws.client_state is WebSocketState.CONNECTED:  # as `websockets` closes it: 1000
+            await ws.close()
 
     config = uvicorn.Config(
         app,
@@ -585,6 +588,10 @@ def report(m: dict) -> None:
         print(row("prompt latency", m["latency"]))
 
 
+def _label(name: str) -> str:
+    return "ours" if name.startswith(Ours.name) else name
+
+
 def main() -> int:
     if len(sys.argv) > 1 and sys.argv[1] == "--bare-server":
         asyncio.run(bare_server(int(sys.argv[2]), Path(sys.argv[3])))
@@ -660,7 +667,7 @@ def main() -> int:
             lost[name] = lost.get(name, 0) + ours["sent"] - ours["recorded"]
             report(ours)
             print(
-                f"    ours / bare at p99: pause late {ratio[0]:.2f}, answer-to-ack "
+                f"    {_label(name)} / bare at p99: pause late {ratio[0]:.2f}, answer-to-ack "
                 f"{ratio[1]:.2f} (at the median: {ratio[2]:.2f}, {ratio[3]:.2f})"
             )
     for name, values in ratios.items():
@@ -674,19 +681,21 @@ def main() -> int:
         # bare server stalled (a 33 ms p99 has been seen) would pass a server that missed.
         ok = max(late, ack, late_all[0], ack_all[0]) <= GOAL and lost[name] == 0
         print(
-            f"{name}, median over {args.rounds} rounds, ours / bare at p99: pause late "
+            f"{name}, median over {args.rounds} rounds, {_label(name)} / bare at p99: pause late "
             f"{late:.2f}, answer-to-ack {ack:.2f}; frames lost {lost[name]}; at the median: "
             f"pause late {late_median:.2f}, answer-to-ack {ack_median:.2f}"
         )
         print(
-            f"  every round's samples together, ours / bare at p99 [90 % interval]: pause late "
+            f"  every round's samples together, {_label(name)} / bare at p99 [90 % interval]: "
+            f"pause late "
             f"{late_all[0]:.2f} [{late_all[1]:.2f}, {late_all[2]:.2f}], answer-to-ack "
             f"{ack_all[0]:.2f} [{ack_all[1]:.2f}, {ack_all[2]:.2f}]"
         )
-        print(
-            f"  goal (p99 <= {GOAL} x the bare server's, in the median of the rounds and in "
-            f"every round's samples together; nothing lost): {'met' if ok else 'NOT met'}"
-        )
+        if name.startswith(Ours.name):  # the goal is ours; the other baseline is a reference
+            print(
+                f"  goal (p99 <= {GOAL} x the bare server's, in the median of the rounds and in "
+                f"every round's samples together; nothing lost): {'met' if ok else 'NOT met'}"
+            )
     return 0
 
 
