@@ -10,8 +10,10 @@ and a phone that answers every prompt at once. The same clients run against each
   sean-together  the real server (`sean-together serve`, time scale 1), on a study with short
                  behaviours so that many pauses happen in a few seconds
   bare on uvicorn  (`--bare-on-uvicorn`) the bare server's hot path served as ours is: uvicorn
-                 as `serve` configures it and a FastAPI websocket route; the part of the gap
-                 that the transport alone makes
+                 as `serve` configures it and a FastAPI websocket route. It differs from bare in
+                 its event loop too (uvloop, where bare runs on the standard library's): what
+                 the transport alone costs needs bare on uvloop as well (docs/timing.md,
+                 "Seventh pass")
 
 Measured, in ms:
   pause late     = the world receives the pause - the pause was due
@@ -275,8 +277,7 @@ class Bare:
 
 
 class BareOnUvicorn(Bare):
-    """The bare server's hot path on our transport (`--bare-on-uvicorn`): what of the gap to
-    the bare server the transport alone makes."""
+    """The bare server's hot path on our transport and event loop (`--bare-on-uvicorn`)."""
 
     name = "bare on uvicorn"
     flag = "--bare-asgi-server"
