@@ -459,7 +459,7 @@ class SessionPrediction:
         process: PredictionProcess,
         history: Sequence[Path] = (),
         predicted: Collection[str] = (),
-        history_effects: Sequence[dict] | None = None,
+        history_effects: Sequence[dict] = (),
     ):
         self.runner = runner
         self.model = model
@@ -473,7 +473,7 @@ class SessionPrediction:
             period_ns=PERIOD_NS,
             history=tuple(str(p) for p in history),
             predicted=tuple(sorted(predicted)),
-            history_effects=None if history_effects is None else tuple(history_effects),
+            history_effects=tuple(history_effects),
         )
         self.latest: dict[str, LivePrediction] = {}
         self.marks: dict[str, PromptMark] = {}

@@ -90,9 +90,9 @@ class SessionSpec:
     period_ns: int = PERIOD_NS
     history: tuple[str, ...] = ()
     predicted: tuple[str, ...] = field(default=())
-    # The engine's effects before the restart, replayed from the event log (a part cut short
-    # lost its last ones: the export takes them from the log too); None: the recorded ones.
-    history_effects: tuple[dict, ...] | None = None
+    # The engine's effects before the restart, replayed from the event log by the hub (a part
+    # cut short lost its last ones: the export takes them from the log too).
+    history_effects: tuple[dict, ...] = ()
 
 
 _MODELS: dict[tuple[str, int, int], LiveModel] = {}  # by path, mtime and size
@@ -130,7 +130,7 @@ class SessionWindows:
         period_ns: int = PERIOD_NS,
         history: Sequence[Path] = (),
         predicted: Collection[str] = (),
-        history_effects: Sequence[dict] | None = None,
+        history_effects: Sequence[dict] = (),
     ):
         self.model = model
         self.buffer = LiveBuffer(model.options)
@@ -140,7 +140,7 @@ class SessionWindows:
         self._prompts: list[tuple[str, int, int]] = []  # (id, active, due) still to predict
         self._rest_until = 0  # perf_counter_ns: no periodic window before (the duty cycle)
         self._history = list(history)
-        self._history_effects = None if history_effects is None else list(history_effects)
+        self._history_effects = list(history_effects)
         self._predicted = set(predicted)
         self.history_effects = 0  # effects and frames read back from the earlier parts
         self.history_frames = 0
@@ -166,20 +166,18 @@ class SessionWindows:
         self.buffer.hold(min((active for _, active, _ in self._prompts), default=None))
 
     def read_history(self) -> None:
-        """Feed the buffer what the earlier parts hold that a window can still reach: every
-        effect (the timeline), every state message, and the frames of the last window's worth
-        of active time, as the export reads them; queue the prompts opened there whose
+        """Feed the buffer the engine's effects before the restart (the timeline, replayed
+        from the event log: `history_effects`) and what the earlier parts hold that a window
+        can still reach: every state message and the frames of the last window's worth of
+        active time, as the export reads them; queue the prompts opened before whose
         prediction was not stored."""
         if not self._history:
             return
-        from storage.export.recording import EFFECTS_TOPIC, STATE_KINDS, WINDOW_KINDS, Recording
+        from storage.export.recording import STATE_KINDS, WINDOW_KINDS, Recording
 
         recording = Recording(self._history, lambda m: log.warning("live prediction: %s", m), "")
         try:
             effects = self._history_effects
-            if effects is None:
-                found = recording.all_messages(EFFECTS_TOPIC)
-                effects = [found.load(i) for i in range(len(found))]
             self.history_effects = len(effects)
             for effect in effects:
                 self.buffer.add_effect(effect)

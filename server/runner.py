@@ -302,7 +302,7 @@ class SessionRunner:
         *,
         history: Sequence[Path] = (),
         predicted: Collection[str] = (),
-        history_effects: Sequence[dict] | None = None,
+        history_effects: Sequence[dict] = (),
         process: PredictionProcess,
     ) -> SessionPrediction:
         """Predict the study's questions live with `model` (checked to fit by the caller), in
