@@ -692,7 +692,7 @@ def main() -> int:
             f"{late_all[0]:.2f} [{late_all[1]:.2f}, {late_all[2]:.2f}], answer-to-ack "
             f"{ack_all[0]:.2f} [{ack_all[1]:.2f}, {ack_all[2]:.2f}]"
         )
-        if name.startswith(Ours.name):  # the goal is ours; the other baseline is a reference
+        if _label(name) == "ours":  # the goal is ours; the other baseline is a reference
             print(
                 f"  goal (p99 <= {GOAL} x the bare server's, in the median of the rounds and in "
                 f"every round's samples together; nothing lost): {'met' if ok else 'NOT met'}"
